@@ -1,0 +1,155 @@
+"""The Clip type and the fair format of the paper (Sec. 4.7, Table A6).
+
+Fair format: 49 frames at 8 fps, resized so the shorter side is 256 px, then centre-cropped to
+256x256. The paper does not spell out the temporal policy for clips of other lengths; ours is a
+config field, ``FairFormat.temporal``:
+
+``auto`` (default)
+    If the source spans at least 49 frames at 8 fps (duration >= 48/8 = 6 s plus one frame), take
+    49 frames at 8 fps from the start, each the source frame nearest in time. Otherwise take 49
+    indices uniformly over the whole clip (``round(linspace(0, n-1, 49))``), which repeats frames
+    of short clips rather than inventing new ones.
+``head``
+    Always 8 fps from the start; a clip too short for that is an InputError.
+``uniform``
+    Always 49 indices uniformly over the whole clip, whatever its fps.
+
+The indices used and the policy applied are recorded in ``Clip.meta['fair_format']``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from geot2v.check import check_frames
+from geot2v.errors import InputError, SpecError
+
+TEMPORAL_POLICIES = ("auto", "head", "uniform")
+
+
+@dataclass(frozen=True)
+class FairFormat:
+    """Fair-format settings. Defaults are Table A6."""
+
+    n_frames: int = 49  # A6: 49 frames
+    fps: float = 8.0  # A6: 8 fps
+    size: int = 256  # A6: shorter side 256, centre crop 256x256
+    temporal: str = "auto"  # see module docstring
+
+    def __post_init__(self):
+        if self.temporal not in TEMPORAL_POLICIES:
+            raise SpecError("temporal", f"must be one of {TEMPORAL_POLICIES}, got {self.temporal!r}")
+        if self.n_frames < 2:
+            raise SpecError("n_frames", f"must be >= 2, got {self.n_frames}")
+        if self.size < 8:
+            raise SpecError("size", f"must be >= 8, got {self.size}")
+        if not self.fps > 0:
+            raise SpecError("fps", f"must be > 0, got {self.fps}")
+
+
+@dataclass(frozen=True)
+class Clip:
+    """A video as the pipeline sees it.
+
+    frames: (T, H, W, 3) uint8 RGB. fps: frames per second. source: path it came from (or a
+    ControlBench id). sha256: of the source bytes (of the frame bytes for in-memory clips).
+    meta: free-form provenance (reader, original size, fair-format indices, ...).
+    """
+
+    frames: np.ndarray
+    fps: float
+    source: str
+    sha256: str
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        check_frames(self.frames, f"Clip({self.source}).frames")
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise InputError(self.source, f"fps must be a positive number, got {self.fps}")
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return int(self.frames.shape[1]), int(self.frames.shape[2])
+
+    def replace(self, **kw) -> "Clip":
+        return dataclasses.replace(self, **kw)
+
+
+def temporal_indices(n_src: int, src_fps: float, cfg: FairFormat, source: str = "clip") -> tuple[np.ndarray, str]:
+    """Source frame indices of the fair-format frames, and the policy that produced them.
+
+    >>> idx, how = temporal_indices(120, 24.0, FairFormat())
+    >>> how, idx[:4].tolist(), len(idx)
+    ('head', [0, 3, 6, 9], 49)
+    >>> idx, how = temporal_indices(16, 8.0, FairFormat())
+    >>> how, idx[0], idx[-1], len(idx)
+    ('uniform', 0, 15, 49)
+    """
+    if n_src < 2:
+        raise InputError(source, f"{n_src} frame(s): a clip needs at least 2 frames")
+    n = cfg.n_frames
+    times = np.arange(n) / cfg.fps
+    head_idx = np.round(times * src_fps).astype(np.int64)
+    fits_head = head_idx[-1] <= n_src - 1
+    if cfg.temporal == "head" or (cfg.temporal == "auto" and fits_head):
+        if not fits_head:
+            need = (n - 1) / cfg.fps
+            raise InputError(
+                source,
+                f"temporal policy 'head' needs {need:.3f} s at {cfg.fps} fps; clip has "
+                f"{n_src} frames at {src_fps:.3f} fps ({(n_src - 1) / src_fps:.3f} s)",
+            )
+        return head_idx, "head"
+    return np.round(np.linspace(0, n_src - 1, n)).astype(np.int64), "uniform"
+
+
+def resize_short_side(frame: np.ndarray, size: int) -> np.ndarray:
+    """Resize so the shorter side equals ``size`` (area filter when shrinking, bicubic when enlarging)."""
+    h, w = frame.shape[:2]
+    s = size / min(h, w)
+    nh, nw = max(size, int(round(h * s))), max(size, int(round(w * s)))
+    if (nh, nw) == (h, w):
+        return frame
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_CUBIC
+    return cv2.resize(frame, (nw, nh), interpolation=interp)
+
+
+def center_crop(frame: np.ndarray, size: int) -> np.ndarray:
+    h, w = frame.shape[:2]
+    y0, x0 = (h - size) // 2, (w - size) // 2
+    return frame[y0 : y0 + size, x0 : x0 + size]
+
+
+def spatial_fair(frame: np.ndarray, size: int) -> np.ndarray:
+    """Shorter side to ``size``, then centre crop ``size`` x ``size``."""
+    return np.ascontiguousarray(center_crop(resize_short_side(frame, size), size))
+
+
+def to_fair_format(clip: Clip, cfg: FairFormat = FairFormat()) -> Clip:
+    """Normalise ``clip`` to the fair format (Table A6); records indices and policy in meta."""
+    idx, how = temporal_indices(clip.n_frames, clip.fps, cfg, clip.source)
+    already = clip.hw == (cfg.size, cfg.size)
+    frames = np.stack([clip.frames[i] if already else spatial_fair(clip.frames[i], cfg.size) for i in idx])
+    meta = dict(clip.meta)
+    meta["fair_format"] = {
+        "n_frames": cfg.n_frames,
+        "fps": cfg.fps,
+        "size": cfg.size,
+        "temporal_policy": cfg.temporal,
+        "temporal_applied": how,
+        "source_indices": idx.tolist(),
+        "n_unique_source_frames": int(len(np.unique(idx))),
+        "source_hw": list(clip.hw),
+        "source_fps": clip.fps,
+        "source_n_frames": clip.n_frames,
+    }
+    return Clip(frames=frames, fps=cfg.fps, source=clip.source, sha256=clip.sha256, meta=meta)

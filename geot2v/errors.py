@@ -1,0 +1,63 @@
+"""The project's typed errors. Every error raised for bad user input names the file or field."""
+
+from __future__ import annotations
+
+
+class GeoT2VError(Exception):
+    """Base class of all errors this project raises on purpose."""
+
+
+class InputError(GeoT2VError):
+    """A file or directory given by the user cannot be used.
+
+    >>> str(InputError("clip.mp4", "zero frames"))
+    'clip.mp4: zero frames'
+    """
+
+    def __init__(self, path, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class SpecError(GeoT2VError):
+    """A configuration or suite-spec field is unknown or out of range."""
+
+    def __init__(self, field: str, problem: str, source: str | None = None):
+        self.field = field
+        self.problem = problem
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}field '{field}': {problem}")
+
+
+class ShapeError(GeoT2VError, ValueError):
+    """An array handed to a pure function has the wrong shape, dtype or range."""
+
+
+class BackendUnavailable(GeoT2VError):
+    """A backend's package or weights are missing. Never caught to fall back silently."""
+
+
+class WeightsMissing(BackendUnavailable):
+    """A pretrained checkpoint was not found or did not verify."""
+
+    def __init__(self, name: str, filename: str, searched: list[str], expected: str, source: str):
+        self.name = name
+        self.filename = filename
+        self.searched = searched
+        msg = (
+            f"weights for {name} not found: expected file '{filename}' ({expected}); "
+            f"searched: {', '.join(searched) or '(nothing)'}; obtain it from {source} "
+            f"and place it in $GEOT2V_WEIGHTS or pass --weights-dir"
+        )
+        super().__init__(msg)
+
+
+class StageFailed(GeoT2VError):
+    """A pipeline stage could not produce a result; carries the reason recorded in the profile."""
+
+    def __init__(self, stage: str, reason: str):
+        self.stage = stage
+        self.reason = reason
+        super().__init__(f"stage '{stage}' failed: {reason}")

@@ -1,0 +1,76 @@
+"""Per-frame ground truth that travels with a clip (ControlBench scenes, real sources with poses).
+
+Every field may be ``None`` where it is unknown or undefined for that clip (e.g. a texture
+repaint keeps the cameras but its rigid flow no longer describes the pixels). ``notes`` says why.
+
+Conventions: ``K`` (T,3,3) pixels; ``T_w2c`` (T,3,4) OpenCV world-to-camera; ``depth`` (T,H,W)
+camera z (inf where the ray hits nothing); ``flow`` (T-1,H,W,2) rigid flow from frame t to t+1
+in pixels (dx, dy); ``flow_valid`` (T-1,H,W) True where the point is visible in both frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from geot2v.errors import InputError
+
+_FIELDS = ("K", "T_w2c", "depth", "flow", "flow_valid")
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    K: np.ndarray | None = None
+    T_w2c: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    flow: np.ndarray | None = None
+    flow_valid: np.ndarray | None = None
+    notes: dict = field(default_factory=dict)
+
+    @property
+    def has_cameras(self) -> bool:
+        return self.K is not None and self.T_w2c is not None
+
+    def replace(self, **kw) -> "GroundTruth":
+        return replace(self, **kw)
+
+    def select(self, idx) -> "GroundTruth":
+        """Ground truth of frames ``idx`` (in order). Flow survives only for consecutive runs."""
+        idx = np.asarray(idx)
+        kw = {}
+        for name in ("K", "T_w2c", "depth"):
+            v = getattr(self, name)
+            kw[name] = None if v is None else v[idx]
+        if self.flow is not None and np.all(np.diff(idx) == 1):
+            kw["flow"], kw["flow_valid"] = self.flow[idx[:-1]], self.flow_valid[idx[:-1]]
+        else:
+            kw["flow"] = kw["flow_valid"] = None
+        notes = dict(self.notes)
+        if self.flow is not None and kw["flow"] is None:
+            notes["flow"] = "undefined after non-consecutive frame selection"
+        return GroundTruth(notes=notes, **kw)
+
+    def save(self, path) -> None:
+        from geot2v.io.atomic import canonical_json, write_npz
+
+        arrays = {k: getattr(self, k) for k in _FIELDS if getattr(self, k) is not None}
+        if "depth" in arrays:
+            arrays["depth"] = arrays["depth"].astype(np.float32)
+        if "flow" in arrays:
+            arrays["flow"] = arrays["flow"].astype(np.float32)
+        write_npz(path, notes=np.array(canonical_json(self.notes)), **arrays)
+
+    @classmethod
+    def load(cls, path) -> "GroundTruth":
+        import json
+
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                kw = {k: z[k] for k in _FIELDS if k in z.files}
+                notes = json.loads(str(z["notes"])) if "notes" in z.files else {}
+        except FileNotFoundError:
+            raise InputError(path, "ground-truth file not found") from None
+        except (ValueError, OSError) as e:
+            raise InputError(path, f"not a readable ground-truth npz ({e})") from None
+        return cls(notes=notes, **kw)

@@ -1,0 +1,1 @@
+"""Readers and writers: videos and frame folders, COLMAP text models, PLY, JSON. Atomic writes."""
