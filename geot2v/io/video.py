@@ -115,8 +115,8 @@ def _read_pillow(path: Path, resize_short: int | None) -> Clip:
     try:
         with Image.open(path) as im:
             for fr in ImageSequence.Iterator(im):
+                rgba = fr.convert("RGBA")  # decode first: WebP fills info only then
                 durations.append(fr.info.get("duration", 0) or 0)
-                rgba = fr.convert("RGBA")
                 img = to_rgb8(np.asarray(rgba), src)
                 _check_size(img.shape[0], img.shape[1], src)
                 if resize_short:
@@ -134,9 +134,21 @@ def _read_pillow(path: Path, resize_short: int | None) -> Clip:
     return _finish(frames, fps, src, sha256_file(path), meta)
 
 
+def natural_key(name: str):
+    """Sort key that orders ``2.jpg`` before ``10.jpg``."""
+    import re
+
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def list_frames(path: Path) -> list[Path]:
+    """Frame files of a folder in natural order."""
+    return sorted((p for p in path.iterdir() if p.suffix.lower() in FRAME_EXT), key=lambda p: natural_key(p.name))
+
+
 def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Clip:
     src = str(path)
-    files = sorted(p for p in path.iterdir() if p.suffix.lower() in FRAME_EXT)
+    files = list_frames(path)
     if not files:
         raise InputError(src, f"no {'/'.join(sorted(FRAME_EXT))} frames in folder")
     import hashlib

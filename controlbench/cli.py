@@ -1,0 +1,92 @@
+"""``controlbench``: build, list, preview and validate the ControlBench stress-test suite."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def _build(a) -> int:
+    from controlbench.suite import build_suite, load_spec
+
+    spec = load_spec(a.spec)
+    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet)
+    from collections import Counter
+
+    c = Counter(r["family"] for r in rows)
+    print(f"built {len(rows)} clips into {a.out}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+    return 0
+
+
+def _ls(a) -> int:
+    from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS
+    from controlbench.suite import PRESETS, load_spec
+    from controlbench.transforms import CONTROLS
+
+    print("control families:")
+    for c in CONTROLS.values():
+        ps = ", ".join(f"{k}={v.default} [{v.lo},{v.hi}]" for k, v in c.params.items()) or "no parameters"
+        print(f"  {c.name:16s} {'(qualitative) ' if c.qualitative else ''}{c.doc}; {ps}")
+    print("scene kinds:  " + ", ".join(SCENE_KINDS))
+    print("camera paths: " + ", ".join(PATH_FAMILIES) + "  speeds: " + ", ".join(SPEEDS))
+    print("presets:")
+    for p in PRESETS:
+        s = load_spec(p)
+        print(f"  {p:8s} {s.description}")
+    return 0
+
+
+def _preview(a) -> int:
+    from controlbench.preview import preview_suite
+
+    for p in preview_suite(a.suite, a.out):
+        print(p)
+    return 0
+
+
+def _validate(a) -> int:
+    from controlbench.expectations import run_validation
+
+    return run_validation(a.suite, preset=a.preset, out=a.out, workers=a.workers, weights_dir=a.weights_dir,
+                          limit=a.limit)
+
+
+def main(argv=None) -> int:
+    from geot2v.errors import GeoT2VError
+
+    ap = argparse.ArgumentParser(prog="controlbench", description=__doc__)
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="build a suite from a preset name or a TOML spec")
+    b.add_argument("spec", help="smoke | default | paper | path/to/spec.toml")
+    b.add_argument("--out", required=True)
+    b.add_argument("--real-root", default=None, help="override the spec's real.root")
+    b.add_argument("--workers", type=int, default=1)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(fn=_build)
+    s = sub.add_parser("ls", help="list control families, scene kinds, paths and presets")
+    s.set_defaults(fn=_ls)
+    p = sub.add_parser("preview", help="write a contact-sheet PNG per family")
+    p.add_argument("suite")
+    p.add_argument("--out", default=None)
+    p.set_defaults(fn=_preview)
+    v = sub.add_parser("validate", help="profile a built suite and check every metric expectation")
+    v.add_argument("suite")
+    v.add_argument("--preset", default="smoke")
+    v.add_argument("--out", required=True)
+    v.add_argument("--workers", type=int, default=1)
+    v.add_argument("--weights-dir", default=None)
+    v.add_argument("--limit", type=int, default=None, help="profile at most N clips per family")
+    v.set_defaults(fn=_validate)
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return a.fn(a)
+    except GeoT2VError as e:
+        print(f"controlbench: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,366 @@
+"""Declarative, versioned suite specs (TOML) and the suite builder.
+
+A spec names the fair format, the procedural grid, the real sources and the control families
+with their counts, strengths and seeds. ``build_suite`` turns it into a directory::
+
+    OUT/suite.json            the resolved spec (what was built, with spec version)
+    OUT/clips/<id>.mp4        every clip (H.264), optionally OUT/frames/<id>/000.png ...
+    OUT/gt/<id>.npz           its ground truth (fields that are undefined are absent)
+    OUT/meta/<id>.json        per-clip record: job key and content hashes (written last)
+    OUT/manifest.parquet      one row per clip
+
+Every clip is a deterministic function of (spec, source, seed). Rebuilding skips clips whose
+record matches the job key and whose files still hash to the recorded values.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controlbench import SPEC_VERSION
+from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, RenderSpec, render_clip
+from controlbench.sources import RealSource, sample_subtrajectories, shared_sources, subtrajectory_clip
+from controlbench.transforms import CONTROLS, get_control
+from geot2v.clip import FairFormat
+from geot2v.errors import InputError, SpecError
+from geot2v.groundtruth import GroundTruth
+from geot2v.io.atomic import canonical_json, hash_obj, read_json, safe_join, sha256_bytes, sha256_file, write_json
+from geot2v.io.video import write_mp4, write_png_folder
+
+log = logging.getLogger(__name__)
+SPEC_DIR = Path(__file__).parent / "specs"
+PRESETS = ("smoke", "default", "paper")
+
+_TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
+_FORMAT_KEYS = {"n_frames", "fps", "size"}
+_RENDER_KEYS = {"ss"}
+_PROC_KEYS = {"scenes", "paths", "speeds", "seeds"}
+_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources"}
+_CTRL_KEYS = {"family", "count", "params", "seed", "from"}
+_OUT_KEYS = {"png"}
+
+
+@dataclass(frozen=True)
+class SuiteSpec:
+    name: str
+    version: int
+    fmt: FairFormat
+    render: RenderSpec
+    procedural: dict
+    real: dict
+    controls: tuple
+    png: bool = False
+    description: str = ""
+    origin: str = ""
+
+    def as_dict(self) -> dict:
+        return {
+            "name": self.name, "version": self.version, "description": self.description,
+            "format": {"n_frames": self.fmt.n_frames, "fps": self.fmt.fps, "size": self.fmt.size},
+            "render": {"ss": self.render.ss}, "procedural": self.procedural, "real": self.real,
+            "controls": list(self.controls), "output": {"png": self.png},
+        }
+
+
+def _check_keys(d: dict, allowed: set, where: str, origin: str):
+    if not isinstance(d, dict):
+        raise SpecError(where, f"must be a table, got {type(d).__name__}", origin)
+    for k in d:
+        if k not in allowed:
+            import difflib
+
+            near = difflib.get_close_matches(k, allowed, n=1)
+            hint = f" (did you mean '{near[0]}'?)" if near else ""
+            raise SpecError(f"{where}.{k}" if where else k, f"unknown key{hint}; allowed: {', '.join(sorted(allowed))}", origin)
+
+
+def _int_in(v, lo, hi, field_, origin):
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise SpecError(field_, f"must be an integer in [{lo}, {hi}], got {v!r}", origin)
+    return v
+
+
+def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
+    """Validate a spec dictionary. Unknown keys and out-of-range values are SpecErrors."""
+    _check_keys(data, _TOP_KEYS, "", origin)
+    version = data.get("version", SPEC_VERSION)
+    if version != SPEC_VERSION:
+        raise SpecError("version", f"this build reads spec version {SPEC_VERSION}, got {version!r}", origin)
+    f = data.get("format", {})
+    _check_keys(f, _FORMAT_KEYS, "format", origin)
+    fmt = FairFormat(n_frames=_int_in(f.get("n_frames", 49), 2, 1000, "format.n_frames", origin),
+                     fps=float(f.get("fps", 8.0)),
+                     size=_int_in(f.get("size", 256), 16, 2048, "format.size", origin), temporal="uniform")
+    r = data.get("render", {})
+    _check_keys(r, _RENDER_KEYS, "render", origin)
+    render = RenderSpec(size=fmt.size, ss=_int_in(r.get("ss", 2), 1, 4, "render.ss", origin))
+    p = data.get("procedural", {})
+    _check_keys(p, _PROC_KEYS, "procedural", origin)
+    proc = {
+        "scenes": list(p.get("scenes", [])), "paths": list(p.get("paths", [])),
+        "speeds": list(p.get("speeds", ["slow"])), "seeds": list(p.get("seeds", [0])),
+    }
+    for key, known in (("scenes", SCENE_KINDS), ("paths", PATH_FAMILIES), ("speeds", SPEEDS)):
+        for v in proc[key]:
+            if v not in known:
+                raise SpecError(f"procedural.{key}", f"unknown value {v!r}; known: {', '.join(known)}", origin)
+    for s in proc["seeds"]:
+        _int_in(s, 0, 2**31 - 1, "procedural.seeds", origin)
+    re_ = data.get("real", {})
+    _check_keys(re_, _REAL_KEYS, "real", origin)
+    real = {
+        "root": str(re_.get("root", "")), "count": _int_in(re_.get("count", 0), 0, 100000, "real.count", origin),
+        "strides": list(re_.get("strides", [1, 2])), "seed": _int_in(re_.get("seed", 0), 0, 2**31 - 1, "real.seed", origin),
+        "required": bool(re_.get("required", False)), "sources": list(re_.get("sources", [])),
+    }
+    for s in real["strides"]:
+        _int_in(s, 1, 16, "real.strides", origin)
+    ctrls = []
+    for i, c in enumerate(data.get("controls", [])):
+        where = f"controls[{i}]"
+        _check_keys(c, _CTRL_KEYS, where, origin)
+        if "family" not in c:
+            raise SpecError(f"{where}.family", "missing", origin)
+        try:
+            ctrl = get_control(c["family"])
+        except SpecError as e:
+            raise SpecError(f"{where}.family", e.problem, origin) from None
+        try:
+            params = ctrl.resolve(c.get("params", {}), where=f"{where}.")
+        except SpecError as e:
+            raise SpecError(e.field, e.problem, origin) from None
+        frm = c.get("from", "all")
+        if frm not in ("all", "real", "procedural"):
+            raise SpecError(f"{where}.from", f"must be all, real or procedural, got {frm!r}", origin)
+        ctrls.append({"family": ctrl.name, "count": _int_in(c.get("count", 1), 0, 100000, f"{where}.count", origin),
+                      "params": params, "seed": _int_in(c.get("seed", 0), 0, 2**31 - 1, f"{where}.seed", origin),
+                      "from": frm})
+    o = data.get("output", {})
+    _check_keys(o, _OUT_KEYS, "output", origin)
+    return SuiteSpec(name=str(data.get("name", "custom")), version=version, fmt=fmt, render=render,
+                     procedural=proc, real=real, controls=tuple(ctrls), png=bool(o.get("png", False)),
+                     description=str(data.get("description", "")), origin=origin)
+
+
+def load_spec(name_or_path: str) -> SuiteSpec:
+    """A preset name (smoke, default, paper) or a path to a TOML spec."""
+    p = SPEC_DIR / f"{name_or_path}.toml" if name_or_path in PRESETS else Path(name_or_path)
+    if not p.exists():
+        raise InputError(p, f"suite spec not found (presets: {', '.join(PRESETS)})")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(p, f"not valid TOML ({e})") from None
+    return parse_spec(data, origin=str(p))
+
+
+# ------------------------------------------------------------------------------- jobs
+@dataclass(frozen=True)
+class Job:
+    clip_id: str
+    family: str  # procedural_static | public_real | <control name>
+    kind: str  # procedural | real | control
+    params: dict = field(default_factory=dict)  # everything the clip depends on
+
+    @property
+    def key(self) -> str:
+        return hash_obj({"v": SPEC_VERSION, "family": self.family, "params": self.params})
+
+
+def _slug(s: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in s)
+
+
+def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job], dict]:
+    """All clip jobs of a spec, in a deterministic order, plus notes (e.g. missing real data)."""
+    notes: dict[str, Any] = {}
+    fmt = {"n_frames": spec.fmt.n_frames, "fps": spec.fmt.fps, "size": spec.fmt.size}
+    base_jobs: list[Job] = []
+    pr = spec.procedural
+    for scene in pr["scenes"]:
+        for path in pr["paths"]:
+            for speed in pr["speeds"]:
+                for seed in pr["seeds"]:
+                    cid = f"proc__{scene}__{path}__{speed}__s{seed}"
+                    base_jobs.append(Job(cid, "procedural_static", "procedural",
+                                         {"scene": scene, "path": path, "speed": speed, "seed": seed,
+                                          "ss": spec.render.ss, **fmt}))
+    real_jobs: list[Job] = []
+    rr = spec.real
+    if rr["count"] > 0:
+        root = Path(real_root or rr["root"] or ".")
+        sources = shared_sources(root) if root.exists() else []
+        if rr["sources"]:
+            sources = [s for s in sources if s.name in rr["sources"]]
+        if not sources:
+            msg = f"no real static sources under {root}"
+            if rr["required"]:
+                raise InputError(root, msg)
+            notes["real"] = msg
+            log.warning("%s: building without public-real clips", msg)
+        else:
+            per = [rr["count"] // len(sources) + (1 if i < rr["count"] % len(sources) else 0) for i in range(len(sources))]
+            for si, (src, n) in enumerate(zip(sources, per)):
+                for k in range(n):
+                    cid = f"real__{_slug(src.name)}__{k:04d}"
+                    real_jobs.append(Job(cid, "public_real", "real",
+                                         {"source": src.name, "path": src.path, "poses": src.poses, "k": k,
+                                          "count": n, "strides": rr["strides"], "seed": rr["seed"] + si, **fmt}))
+    pools = {"procedural": base_jobs, "real": real_jobs, "all": real_jobs + base_jobs}
+    ctrl_jobs: list[Job] = []
+    for c in spec.controls:
+        pool = pools[c["from"]] or pools["all"]
+        if not pool:
+            notes.setdefault("controls", []).append(f"{c['family']}: no source clips")
+            continue
+        fam_salt = int(sha256_bytes(c["family"].encode())[:8], 16)
+        rng = np.random.default_rng([c["seed"], fam_salt])
+        order = rng.permutation(len(pool))
+        for i in range(c["count"]):
+            base = pool[order[i % len(pool)]]
+            seed = int(c["seed"] * 100003 + i)
+            cid = f"ctrl__{c['family']}__{base.clip_id}__s{seed}"
+            ctrl_jobs.append(Job(cid, c["family"], "control",
+                                 {"control": c["family"], "params": c["params"], "seed": seed,
+                                  "base": {"clip_id": base.clip_id, "family": base.family, "kind": base.kind,
+                                           "params": base.params}}))
+    return base_jobs + real_jobs + ctrl_jobs, notes
+
+
+@functools.lru_cache(maxsize=4)
+def _load_source(path: str, poses: str | None):
+    return RealSource(Path(path).name, path, poses).load()
+
+
+@functools.lru_cache(maxsize=8)
+def _base_frames(kind: str, params_json: str):
+    p = json.loads(params_json)
+    if kind == "procedural":
+        path = PathSpec(p["path"], p["speed"], p["n_frames"], seed=p["seed"])
+        return render_clip(p["scene"], p["seed"], path, RenderSpec(p["size"], p["ss"]))
+    clip, gt = _load_source(p["path"], p["poses"])
+    runs = sample_subtrajectories(clip.n_frames, p["count"], p["seed"], tuple(p["strides"]), p["n_frames"])
+    fmt = FairFormat(p["n_frames"], p["fps"], p["size"], "uniform")
+    frames, g = subtrajectory_clip(clip, gt, runs[p["k"]], fmt)
+    return frames, g
+
+
+def make_clip(job: Job) -> tuple[np.ndarray, GroundTruth]:
+    """Frames and ground truth of one job (pure: same job, same bytes)."""
+    if job.kind in ("procedural", "real"):
+        return _base_frames(job.kind, canonical_json(job.params))
+    b = job.params["base"]
+    frames, gt = _base_frames(b["kind"], canonical_json(b["params"]))
+    return get_control(job.params["control"])(frames, gt, job.params["params"], job.params["seed"])
+
+
+def _record_ok(out: Path, job: Job) -> bool:
+    meta = out / "meta" / f"{job.clip_id}.json"
+    if not meta.exists():
+        return False
+    try:
+        rec = read_json(meta)
+        return (rec.get("key") == job.key
+                and sha256_file(out / rec["video_path"]) == rec["sha256"]
+                and sha256_file(out / rec["gt_path"]) == rec["gt_sha256"])
+    except (InputError, OSError, KeyError):
+        return False
+
+
+def build_one(job: Job, out: Path, fps: float, png: bool) -> dict:
+    """Build (or verify) one clip; returns its manifest row."""
+    video_rel, gt_rel = f"clips/{job.clip_id}.mp4", f"gt/{job.clip_id}.npz"
+    safe_join(out, video_rel)
+    if not _record_ok(out, job):
+        frames, gt = make_clip(job)
+        codec = write_mp4(out / video_rel, frames, fps)
+        gt.save(out / gt_rel)
+        if png:
+            write_png_folder(out / "frames" / job.clip_id, frames)
+        rec = {"clip_id": job.clip_id, "key": job.key, "family": job.family, "kind": job.kind,
+               "params": job.params, "video_path": video_rel, "gt_path": gt_rel, "codec": codec,
+               "frames_sha256": sha256_bytes(frames.tobytes()), "sha256": sha256_file(out / video_rel),
+               "gt_sha256": sha256_file(out / gt_rel), "n_frames": int(frames.shape[0]),
+               "size": int(frames.shape[1]), "gt_fields": [k for k in ("K", "T_w2c", "depth", "flow")
+                                                            if getattr(gt, k) is not None],
+               "gt_notes": gt.notes, "png_dir": f"frames/{job.clip_id}" if png else ""}
+        write_json(out / "meta" / f"{job.clip_id}.json", rec)
+    rec = read_json(out / "meta" / f"{job.clip_id}.json")
+    p = job.params
+    base = p.get("base", {})
+    src = base.get("clip_id", p.get("source", ""))
+    return {
+        "clip_id": job.clip_id, "family": job.family, "kind": job.kind,
+        "qualitative": bool(job.kind == "control" and CONTROLS[job.family].qualitative),
+        "source": src, "base_clip_id": base.get("clip_id", ""),
+        "scene": p.get("scene", base.get("params", {}).get("scene", "")),
+        "camera_path": p.get("path", "") if job.kind == "procedural" else base.get("params", {}).get("path", "") if base.get("kind") == "procedural" else "",
+        "speed": p.get("speed", base.get("params", {}).get("speed", "")),
+        "transform_params": canonical_json(p.get("params", {})) if job.kind == "control" else "{}",
+        "seed": int(p.get("seed", 0)), "spec_version": SPEC_VERSION, "sha256": rec["sha256"],
+        "frames_sha256": rec["frames_sha256"], "video_path": rec["video_path"], "gt_path": rec["gt_path"],
+        "gt_fields": ",".join(rec["gt_fields"]), "png_dir": rec["png_dir"], "n_frames": rec["n_frames"],
+        "size": rec["size"], "key": job.key,
+    }
+
+
+def write_manifest(rows: list[dict], path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from geot2v.io.atomic import atomic_path
+
+    table = pa.Table.from_pylist(rows)
+    with atomic_path(path, suffix=".parquet") as tmp:
+        pq.write_table(table, tmp)
+
+
+def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None = None,
+                workers: int = 1, progress: bool = True) -> list[dict]:
+    """Build every clip of ``spec`` under ``out``; returns the manifest rows."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs, notes = plan_jobs(spec, real_root)
+    ids = [j.clip_id for j in jobs]
+    if len(set(ids)) != len(ids):
+        raise SpecError("controls", "the spec produces duplicate clip ids", spec.origin)
+    write_json(out / "suite.json", {"spec": spec.as_dict(), "spec_version": SPEC_VERSION,
+                                    "origin": spec.origin, "notes": notes, "n_clips": len(jobs)})
+    rows: list[dict] = []
+    bar = tqdm(total=len(jobs), desc=f"controlbench build {spec.name}", disable=not progress, unit="clip")
+    if workers <= 1:
+        for j in jobs:
+            rows.append(build_one(j, out, spec.fmt.fps, spec.png))
+            bar.update()
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        # group jobs so that a worker reuses the base clip it has just rendered
+        with ProcessPoolExecutor(workers) as ex:
+            futs = [ex.submit(build_one, j, out, spec.fmt.fps, spec.png) for j in jobs]
+            for f in futs:
+                rows.append(f.result())
+                bar.update()
+    bar.close()
+    write_manifest(rows, out / "manifest.parquet")
+    return rows
+
+
+def read_manifest(suite_dir: str | os.PathLike) -> list[dict]:
+    import pyarrow.parquet as pq
+
+    p = Path(suite_dir) / "manifest.parquet"
+    if not p.exists():
+        raise InputError(p, "no manifest.parquet: is this a built suite? (controlbench build SPEC --out DIR)")
+    return pq.read_table(p).to_pylist()

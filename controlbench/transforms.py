@@ -1,0 +1,331 @@
+"""Transformed controls (paper Sec. 4.6, Table A4): pure functions of (frames, gt, params, seed).
+
+Each control returns new frames and the ground truth transformed where it stays defined, or set
+to ``None`` with a note where it does not. Where a strength makes sense, strength 0 is the
+identity. All apply equally to procedural and real sources.
+
+=================  ========================================================================
+frozen             one frame repeated: zero flow, one camera
+digital_zoom       progressive centred crop-and-resize of one frame: a focal-length change
+                   with a fixed pose, no parallax
+lateral_warp       progressive 2D translation + shear of one frame: motion without parallax
+texture_repaint    time-varying re-texturing of image regions: appearance no static scene has
+tps_warp           smoothly time-varying thin-plate-spline deformation of a foreground region
+occlusion_swap     an occluding patch that jumps between two places mid-clip (qualitative)
+shuffled           frame order permuted (qualitative)
+=================  ========================================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from geot2v.errors import SpecError
+from geot2v.groundtruth import GroundTruth
+
+
+@dataclass(frozen=True)
+class Param:
+    default: float
+    lo: float
+    hi: float
+    doc: str
+
+
+@dataclass(frozen=True)
+class Control:
+    name: str
+    fn: Callable
+    params: dict
+    doc: str
+    qualitative: bool = False
+
+    def resolve(self, params: dict | None, where: str = "") -> dict:
+        params = dict(params or {})
+        unknown = set(params) - set(self.params)
+        if unknown:
+            raise SpecError(f"{where}params.{sorted(unknown)[0]}",
+                            f"unknown parameter for '{self.name}'; known: {', '.join(self.params) or '(none)'}")
+        out = {}
+        for k, spec in self.params.items():
+            v = float(params.get(k, spec.default))
+            if not (spec.lo <= v <= spec.hi):
+                raise SpecError(f"{where}params.{k}", f"{v} is outside [{spec.lo}, {spec.hi}] for '{self.name}'")
+            out[k] = v
+        return out
+
+    def __call__(self, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0):
+        p = self.resolve(params)
+        gt = gt if gt is not None else GroundTruth()
+        return self.fn(np.asarray(frames), gt, p, np.random.default_rng(seed))
+
+
+def _grid(h, w):
+    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return jj, ii
+
+
+def _base_index(T: int, where: float) -> int:
+    return int(round(where * (T - 1)))
+
+
+def _remap(img, mx, my):
+    return cv2.remap(img, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+
+
+# ---------------------------------------------------------------------------------- frozen
+def _frozen(frames, gt, p, rng):
+    T, h, w = frames.shape[:3]
+    k = _base_index(T, p["frame"])
+    out = np.repeat(frames[k : k + 1], T, 0)
+    sel = gt.select(np.full(T, k))
+    new = GroundTruth(
+        K=sel.K, T_w2c=sel.T_w2c, depth=sel.depth,
+        flow=np.zeros((T - 1, h, w, 2), np.float32), flow_valid=np.ones((T - 1, h, w), bool),
+        notes={**gt.notes, "control": "frozen", "base_frame": k},
+    )
+    return out, new
+
+
+# ---------------------------------------------------------------------------- digital zoom
+def _zoom(frames, gt, p, rng):
+    T, h, w = frames.shape[:3]
+    k = _base_index(T, p["frame"])
+    base = frames[k]
+    z = 1.0 + p["strength"] * np.linspace(0, 1, T)  # zoom factor per frame
+    cx, cy = w / 2.0, h / 2.0
+    jj, ii = _grid(h, w)
+    out = []
+    for zt in z:
+        # output pixel centre x+0.5 sees base at c + (x+0.5-c)/z
+        mx = cx + (jj + 0.5 - cx) / zt - 0.5
+        my = cy + (ii + 0.5 - cy) / zt - 0.5
+        out.append(_remap(base, mx, my))
+    flows, valids = [], []
+    for t in range(T - 1):
+        r = z[t + 1] / z[t]
+        fx = (jj + 0.5 - cx) * (r - 1)
+        fy = (ii + 0.5 - cy) * (r - 1)
+        nx, ny = jj + fx, ii + fy
+        flows.append(np.stack([fx, fy], -1))
+        valids.append((nx >= 0) & (nx <= w - 1) & (ny >= 0) & (ny <= h - 1))
+    new = GroundTruth(flow=np.stack(flows).astype(np.float32), flow_valid=np.stack(valids),
+                      notes={**gt.notes, "control": "digital_zoom", "base_frame": k})
+    if gt.has_cameras:
+        K = np.repeat(gt.K[k][None], T, 0).copy()
+        K[:, 0, 0] *= z
+        K[:, 1, 1] *= z
+        # A digital zoom is exactly a fixed camera with growing focal length (no parallax).
+        new = new.replace(K=K, T_w2c=np.repeat(gt.T_w2c[k][None], T, 0),
+                          depth=None)
+        new.notes["depth"] = "undefined: zoomed depth is not resampled"
+    return np.stack(out), new
+
+
+# ---------------------------------------------------------------------------- lateral warp
+def _lateral(frames, gt, p, rng):
+    T, h, w = frames.shape[:3]
+    k = _base_index(T, p["frame"])
+    base = frames[k]
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    s = np.linspace(-0.5, 0.5, T)
+    tx = sign * p["strength"] * w * s  # translation in px
+    sh = sign * p["shear"] * s  # shear dx/dy
+    jj, ii = _grid(h, w)
+    cy = h / 2.0
+    out = []
+    for t in range(T):
+        # out(x, y) = base(x - tx - sh*(y-cy), y)
+        out.append(_remap(base, jj - tx[t] - sh[t] * (ii + 0.5 - cy), ii))
+    flows, valids = [], []
+    for t in range(T - 1):
+        fx = (tx[t + 1] - tx[t]) + (sh[t + 1] - sh[t]) * (ii + 0.5 - cy)
+        src_x = jj - tx[t] - sh[t] * (ii + 0.5 - cy)
+        nx = jj + fx
+        valid = (src_x >= 0) & (src_x <= w - 1) & (nx >= 0) & (nx <= w - 1)
+        flows.append(np.stack([fx, np.zeros_like(fx)], -1))
+        valids.append(valid)
+    new = GroundTruth(flow=np.stack(flows).astype(np.float32), flow_valid=np.stack(valids),
+                      notes={**gt.notes, "control": "lateral_warp", "base_frame": k,
+                             "cameras": "undefined: a 2D shear has no pinhole camera"})
+    return np.stack(out), new
+
+
+# ------------------------------------------------------------------------- texture repaint
+def _smooth_mask(rng, h, w, n_regions: int, frac: float) -> np.ndarray:
+    """A soft mask covering about ``frac`` of the image in ``n_regions`` blobs."""
+    m = np.zeros((h, w), np.float32)
+    jj, ii = _grid(h, w)
+    r = np.sqrt(frac * h * w / (np.pi * max(n_regions, 1)))
+    for _ in range(n_regions):
+        cx, cy = rng.uniform(0.15, 0.85) * w, rng.uniform(0.15, 0.85) * h
+        a = rng.uniform(0.7, 1.4)
+        d = np.sqrt(((jj - cx) / (r * a)) ** 2 + ((ii - cy) * a / r) ** 2)
+        m = np.maximum(m, np.clip(1.5 - d, 0, 1))
+    return cv2.GaussianBlur(m, (0, 0), max(1.0, r / 6))
+
+
+def _repaint(frames, gt, p, rng):
+    T, h, w = frames.shape[:3]
+    mask = _smooth_mask(rng, h, w, int(p["regions"]), p["area"]) * p["strength"]
+    lat = rng.random((2, 34, 34)).astype(np.float32)
+    hue0 = rng.uniform(0, 180)
+    out = []
+    jj, ii = _grid(h, w)
+    for t in range(T):
+        ph = t / max(T - 1, 1)
+        # A texture that drifts and changes hue over time, independent of the camera.
+        u = (jj / w * 8 + 3 * ph) % 32
+        v = (ii / h * 8 + 2 * ph) % 32
+        u0, v0 = u.astype(int), v.astype(int)
+        fu, fv = u - u0, v - v0
+        L = lat[0] * (1 - ph) + lat[1] * ph
+        n = (L[v0, u0] * (1 - fu) + L[v0, u0 + 1] * fu) * (1 - fv) + (L[v0 + 1, u0] * (1 - fu) + L[v0 + 1, u0 + 1] * fu) * fv
+        hsv = cv2.cvtColor(frames[t], cv2.COLOR_RGB2HSV).astype(np.float32)
+        hsv[..., 0] = (hsv[..., 0] + hue0 + 90 * ph) % 180
+        hsv[..., 2] = np.clip(hsv[..., 2] * (0.6 + 0.8 * n), 0, 255)
+        rep = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
+        f = frames[t].astype(np.float32) * (1 - mask[..., None]) + rep * mask[..., None]
+        out.append(np.clip(np.round(f), 0, 255).astype(np.uint8))
+    notes = {**gt.notes, "control": "texture_repaint", "repaint_area": float((mask > 0.05).mean())}
+    notes["flow"] = "geometry unchanged; brightness constancy broken inside the repainted regions"
+    return np.stack(out), gt.replace(notes=notes)
+
+
+# ------------------------------------------------------------------------------- TPS warp
+def tps_fit(src: np.ndarray, dst_val: np.ndarray, reg: float = 1e-6):
+    """Thin-plate spline through control points ``src`` (n,2) with values ``dst_val`` (n,k)."""
+    n = len(src)
+    d = np.linalg.norm(src[:, None] - src[None], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Kmat = np.where(d > 0, d**2 * np.log(d), 0.0)
+    P = np.concatenate([np.ones((n, 1)), src], 1)
+    A = np.zeros((n + 3, n + 3))
+    A[:n, :n] = Kmat + reg * np.eye(n)
+    A[:n, n:] = P
+    A[n:, :n] = P.T
+    b = np.zeros((n + 3, dst_val.shape[1]))
+    b[:n] = dst_val
+    return np.linalg.solve(A, b)
+
+
+def tps_eval(src: np.ndarray, coef: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm(pts[:, None] - src[None], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        U = np.where(d > 0, d**2 * np.log(d), 0.0)
+    n = len(src)
+    return U @ coef[:n] + coef[n] + pts @ coef[n + 1 :]
+
+
+def _foreground_mask(gt: GroundTruth, t: int, h: int, w: int, rng) -> np.ndarray:
+    """Foreground: the nearest 35% of pixels where depth is known, else a central ellipse."""
+    if gt.depth is not None and np.isfinite(gt.depth[t]).any():
+        d = gt.depth[t]
+        thr = np.nanpercentile(np.where(np.isfinite(d), d, np.nan), 35)
+        m = (d <= thr).astype(np.float32)
+    else:
+        jj, ii = _grid(h, w)
+        m = ((((jj - w / 2) / (0.28 * w)) ** 2 + ((ii - h * 0.55) / (0.3 * h)) ** 2) <= 1).astype(np.float32)
+    return cv2.GaussianBlur(m, (0, 0), 4.0)
+
+
+def _tps(frames, gt, p, rng):
+    T, h, w = frames.shape[:3]
+    g = int(p["grid"])
+    cx, cy = np.meshgrid(np.linspace(0.2, 0.8, g) * w, np.linspace(0.2, 0.8, g) * h)
+    ctrl = np.stack([cx.ravel(), cy.ravel()], 1)
+    amp = p["strength"] * w * rng.uniform(0.5, 1.0, (len(ctrl), 2))
+    phase = rng.uniform(0, 2 * np.pi, (len(ctrl), 2))
+    jj, ii = _grid(h, w)
+    pts = np.stack([jj.ravel() + 0.5, ii.ravel() + 0.5], 1)
+    out = []
+    for t in range(T):
+        ph = t / max(T - 1, 1)
+        disp = amp * np.sin(2 * np.pi * p["cycles"] * ph + phase) * np.sin(np.pi * ph)
+        coef = tps_fit(ctrl, disp)
+        field = tps_eval(ctrl, coef, pts).reshape(h, w, 2)
+        m = _foreground_mask(gt, t, h, w, rng)[..., None]
+        field = field * m
+        out.append(_remap(frames[t], jj - field[..., 0], ii - field[..., 1]))
+    new = gt.replace(flow=None, flow_valid=None, depth=None,
+                     notes={**gt.notes, "control": "tps_warp",
+                            "flow": "undefined: the foreground moves non-rigidly",
+                            "depth": "undefined inside the warped foreground"})
+    return np.stack(out), new
+
+
+# ------------------------------------------------------------------------- occlusion swap
+def _occlusion(frames, gt, p, rng):
+    T, h, w = frames.shape[:3]
+    ph, pw = int(p["size"] * h), int(p["size"] * w)
+    sy, sx = rng.integers(0, h - ph), rng.integers(0, w - pw)
+    patch = frames[0, sy : sy + ph, sx : sx + pw].copy()
+    patch = patch[::-1, ::-1]  # make it look unlike its surroundings
+    pos = [(int(rng.integers(0, h - ph)), int(rng.integers(0, w // 2 - pw // 2))),
+           (int(rng.integers(0, h - ph)), int(rng.integers(w // 2, w - pw)))]
+    out = frames.copy()
+    valid_mask = np.ones((T, h, w), bool)
+    for t in range(T):
+        y, x = pos[0] if t < T // 2 else pos[1]
+        out[t, y : y + ph, x : x + pw] = patch
+        valid_mask[t, y : y + ph, x : x + pw] = False
+    notes = {**gt.notes, "control": "occlusion_swap", "swap_frame": T // 2}
+    new = gt.replace(notes=notes)
+    if gt.flow is not None:
+        new = new.replace(flow_valid=gt.flow_valid & valid_mask[:-1] & valid_mask[1:])
+    return out, new
+
+
+# -------------------------------------------------------------------------------- shuffled
+def _shuffled(frames, gt, p, rng):
+    T = frames.shape[0]
+    perm = rng.permutation(T)
+    new = gt.select(perm)
+    new = new.replace(notes={**new.notes, "control": "shuffled", "permutation": perm.tolist(),
+                             "flow": "undefined: frame order permuted"})
+    return frames[perm], new
+
+
+CONTROLS: dict[str, Control] = {
+    c.name: c
+    for c in (
+        Control("frozen", _frozen, {"frame": Param(0.0, 0.0, 1.0, "which frame, as a fraction of the clip")},
+                "one frame repeated"),
+        Control("digital_zoom", _zoom, {"strength": Param(0.35, 0.0, 2.0, "final zoom factor minus 1"),
+                                        "frame": Param(0.0, 0.0, 1.0, "base frame, fraction of the clip")},
+                "progressive centred crop-and-resize of one frame"),
+        Control("lateral_warp", _lateral, {"strength": Param(0.3, 0.0, 1.0, "total translation, fraction of width"),
+                                           "shear": Param(0.15, 0.0, 1.0, "total shear dx/dy"),
+                                           "frame": Param(0.0, 0.0, 1.0, "base frame, fraction of the clip")},
+                "progressive 2D translation and shear of one frame"),
+        Control("texture_repaint", _repaint, {"strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
+                                              "area": Param(0.3, 0.01, 0.9, "fraction of the image repainted"),
+                                              "regions": Param(3, 1, 12, "number of repainted regions")},
+                "time-varying re-texturing of image regions"),
+        Control("tps_warp", _tps, {"strength": Param(0.04, 0.0, 0.2, "peak control-point displacement, fraction of width"),
+                                   "grid": Param(4, 2, 8, "control points per side"),
+                                   "cycles": Param(1.0, 0.25, 4.0, "oscillations over the clip")},
+                "smoothly time-varying thin-plate-spline foreground warp"),
+        Control("occlusion_swap", _occlusion, {"size": Param(0.22, 0.05, 0.45, "patch side, fraction of the image")},
+                "occluding patch that jumps position mid-clip", qualitative=True),
+        Control("shuffled", _shuffled, {}, "frame order permuted", qualitative=True),
+    )
+}
+
+
+def get_control(name: str) -> Control:
+    if name not in CONTROLS:
+        import difflib
+
+        near = difflib.get_close_matches(name, CONTROLS, n=2)
+        hint = f"; did you mean {', '.join(near)}?" if near else ""
+        raise SpecError("control", f"unknown control {name!r}{hint} (known: {', '.join(CONTROLS)})")
+    return CONTROLS[name]
+
+
+def apply_control(name: str, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0):
+    return get_control(name)(frames, gt, params, seed)

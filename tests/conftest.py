@@ -1,0 +1,35 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("GEOT2V_SHARED", ROOT.parent / "shared"))
+DATA = SHARED / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data():
+    if not DATA.exists():
+        pytest.skip(f"shared real data not present at {DATA}")
+    return DATA
+
+
+@pytest.fixture(scope="session")
+def small_orbit():
+    """A 64x64, 49-frame procedural orbit with ground truth (rendered once per session)."""
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+
+    return render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 2))
+
+
+@pytest.fixture(scope="session")
+def small_lateral():
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+
+    return render_clip("indoor_room", 1, PathSpec("lateral", "slow", 9, seed=1), RenderSpec(64, 2))
+
+
+def rng(seed=0):
+    return np.random.default_rng(seed)

@@ -1,0 +1,145 @@
+"""Suite specs, the builder, the manifest, rebuild and bad specs."""
+
+import hashlib
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from controlbench.cli import main as cb_main
+from controlbench.suite import build_suite, load_spec, parse_spec, read_manifest
+from geot2v.errors import InputError, SpecError
+from geot2v.groundtruth import GroundTruth
+
+TINY = {
+    "version": 1, "name": "tiny",
+    "format": {"n_frames": 9, "size": 32},
+    "render": {"ss": 1},
+    "procedural": {"scenes": ["object_centric"], "paths": ["orbit"], "speeds": ["slow"], "seeds": [0]},
+    "controls": [{"family": "frozen", "count": 1}, {"family": "shuffled", "count": 1, "seed": 3}],
+    "output": {"png": True},
+}
+
+
+def digest(d):
+    h = hashlib.sha256()
+    for p in sorted(d.rglob("*")):
+        if p.is_file() and "manifest" not in p.name:
+            h.update(p.relative_to(d).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_build_is_deterministic(tmp_path):
+    spec = parse_spec(TINY)
+    build_suite(spec, tmp_path / "a", progress=False)
+    build_suite(spec, tmp_path / "b", progress=False)
+    assert digest(tmp_path / "a") == digest(tmp_path / "b")
+    ta = pq.read_table(tmp_path / "a/manifest.parquet").to_pylist()
+    tb = pq.read_table(tmp_path / "b/manifest.parquet").to_pylist()
+    assert ta == tb
+
+
+def test_manifest_rows_and_gt(tmp_path):
+    rows = build_suite(parse_spec(TINY), tmp_path, progress=False)
+    assert [r["family"] for r in rows] == ["procedural_static", "frozen", "shuffled"]
+    fro = rows[1]
+    assert fro["base_clip_id"] == rows[0]["clip_id"] and fro["spec_version"] == 1
+    gt = GroundTruth.load(tmp_path / fro["gt_path"])
+    assert np.all(gt.flow == 0)
+    assert (tmp_path / fro["png_dir"] / "000.png").exists()
+    assert read_manifest(tmp_path) == rows
+
+
+def test_rebuild_skips_and_repairs(tmp_path):
+    spec = parse_spec(TINY)
+    rows = build_suite(spec, tmp_path, progress=False)
+    vid = tmp_path / rows[0]["video_path"]
+    mtime = vid.stat().st_mtime_ns
+    build_suite(spec, tmp_path, progress=False)
+    assert vid.stat().st_mtime_ns == mtime  # skipped
+    vid.write_bytes(b"corrupted")
+    rows2 = build_suite(spec, tmp_path, progress=False)
+    assert rows2 == rows  # rebuilt to the same bytes
+
+
+def test_no_partial_files_after_failure(tmp_path, monkeypatch):
+    import controlbench.suite as S
+
+    spec = parse_spec(TINY)
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(S.GroundTruth, "save", boom)
+    with pytest.raises(RuntimeError):
+        build_suite(spec, tmp_path, progress=False)
+    leftovers = [p.name for p in tmp_path.rglob("*") if ".tmp" in p.name]
+    assert leftovers == []
+    assert not (tmp_path / "manifest.parquet").exists()
+
+
+@pytest.mark.parametrize(
+    "patch,field",
+    [
+        ({"colour": 1}, "colour"),
+        ({"format": {"size": 4}}, "format.size"),
+        ({"format": {"frames": 9}}, "format.frames"),
+        ({"procedural": {"scenes": ["castle"]}}, "procedural.scenes"),
+        ({"controls": [{"family": "frozn"}]}, "controls[0].family"),
+        ({"controls": [{"family": "tps_warp", "params": {"strength": 9.0}}]}, "controls[0].params.strength"),
+        ({"controls": [{"family": "frozen", "count": -1}]}, "controls[0].count"),
+        ({"version": 99}, "version"),
+    ],
+)
+def test_bad_specs_name_the_field(patch, field):
+    bad = {**TINY, **patch}
+    with pytest.raises(SpecError) as e:
+        parse_spec(bad, origin="spec.toml")
+    assert field in str(e.value) and "spec.toml" in str(e.value)
+
+
+def test_presets_parse_and_have_paper_proportions():
+    d = load_spec("default")
+    counts = {c["family"]: c["count"] for c in d.controls}
+    assert {k: counts[k] for k in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp")} == \
+        dict.fromkeys(("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"), 100)
+    assert d.real["count"] == 1000
+    assert len(d.procedural["scenes"]) == 5 and len(d.procedural["paths"]) == 5
+    assert load_spec("paper").real["required"]
+
+
+def test_missing_spec_and_bad_toml(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        load_spec(str(tmp_path / "nope.toml"))
+    (tmp_path / "bad.toml").write_text("version = = 1")
+    with pytest.raises(InputError, match="TOML"):
+        load_spec(str(tmp_path / "bad.toml"))
+
+
+def test_cli_reports_spec_errors(tmp_path, capsys):
+    (tmp_path / "s.toml").write_text('version = 1\nname = "x"\n[format]\nsize = 3\n')
+    assert cb_main(["build", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "format.size" in capsys.readouterr().err
+
+
+def test_cli_ls(capsys):
+    assert cb_main(["ls"]) == 0
+    out = capsys.readouterr().out
+    for name in ("frozen", "tps_warp", "occlusion_swap", "smoke", "orbit"):
+        assert name in out
+
+
+@pytest.mark.realdata
+def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
+    rows = build_suite(load_spec("smoke"), tmp_path, real_root=str(shared_data / "real_static"), progress=False)
+    fams = {r["family"] for r in rows}
+    assert {"public_real", "procedural_static", "frozen", "tps_warp", "shuffled"} <= fams
+    real = [r for r in rows if r["family"] == "public_real"][0]
+    gt = GroundTruth.load(tmp_path / real["gt_path"])
+    assert gt.has_cameras and gt.K.shape == (49, 3, 3)
+
+    from controlbench.preview import preview_suite
+
+    sheets = preview_suite(tmp_path)
+    assert len(sheets) == len(fams) and all(p.stat().st_size > 1000 for p in sheets)

@@ -1,0 +1,150 @@
+"""Controls: identities at strength 0, closed-form behaviour, ground truth transformed or undefined."""
+
+import cv2
+import numpy as np
+import pytest
+
+from controlbench.transforms import CONTROLS, apply_control, tps_eval, tps_fit
+from geot2v.errors import SpecError
+
+
+def homography_residual(a, b):
+    """Median reprojection error of a RANSAC homography between two frames (px)."""
+    sift = cv2.SIFT_create()
+    ka, da = sift.detectAndCompute(cv2.cvtColor(a, cv2.COLOR_RGB2GRAY), None)
+    kb, db = sift.detectAndCompute(cv2.cvtColor(b, cv2.COLOR_RGB2GRAY), None)
+    m = cv2.BFMatcher(crossCheck=True).match(da, db)
+    pa = np.float32([ka[x.queryIdx].pt for x in m])
+    pb = np.float32([kb[x.trainIdx].pt for x in m])
+    H, inl = cv2.findHomography(pa, pb, cv2.RANSAC, 3.0)
+    proj = cv2.perspectiveTransform(pa[None], H)[0]
+    return float(np.median(np.linalg.norm(proj - pb, axis=1))), float(inl.mean())
+
+
+@pytest.mark.parametrize("name", ["digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"])
+def test_strength_zero_is_identity(small_orbit, name):
+    frames, gt = small_orbit
+    params = {"strength": 0.0}
+    if name == "lateral_warp":
+        params["shear"] = 0.0
+    out, _ = apply_control(name, frames, gt, params, seed=3)
+    if name in ("digital_zoom", "lateral_warp"):  # these hold one base frame
+        assert np.array_equal(out, np.repeat(frames[:1], len(frames), 0))
+    else:
+        assert np.array_equal(out, frames)
+
+
+def test_frozen_has_zero_difference_and_zero_flow(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("frozen", frames, gt, {"frame": 0.5})
+    assert np.all(np.diff(out.astype(int), axis=0) == 0)
+    assert np.array_equal(out[0], frames[24])
+    assert np.all(g.flow == 0) and g.flow_valid.all()
+    assert np.allclose(g.T_w2c, gt.T_w2c[24])
+
+
+def test_shuffled_is_a_permutation(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("shuffled", frames, gt, seed=11)
+    perm = np.array(g.notes["permutation"])
+    assert sorted(perm) == list(range(len(frames)))
+    assert not np.array_equal(perm, np.arange(len(frames)))
+    assert np.array_equal(out, frames[perm]) and g.flow is None
+    assert np.allclose(g.T_w2c, gt.T_w2c[perm])
+
+
+@pytest.mark.parametrize("name", ["digital_zoom", "lateral_warp"])
+def test_zoom_and_lateral_have_no_parallax(name):
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+
+    frames, gt = render_clip("indoor_room", 2, PathSpec("orbit", "slow", 9, seed=2), RenderSpec(128, 2))
+    params = {"strength": 0.4} if name == "digital_zoom" else {"strength": 0.3, "shear": 0.0}
+    out, _ = apply_control(name, frames, gt, params, seed=0)
+    for t in (0, 4, 7):
+        res, inl = homography_residual(out[t], out[t + 1])
+        assert res < 0.5 and inl > 0.8, (t, res, inl)
+    # the source orbit itself has parallax: a single homography explains it worse
+    res_src, _ = homography_residual(frames[0], frames[8])
+    res_ctrl, _ = homography_residual(out[0], out[8])
+    assert res_ctrl < res_src
+
+
+def test_zoom_gt_is_a_focal_change(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("digital_zoom", frames, gt, {"strength": 0.5})
+    assert np.allclose(g.K[-1, 0, 0] / g.K[0, 0, 0], 1.5)
+    assert np.allclose(g.T_w2c, gt.T_w2c[0])
+    # the analytic GT flow explains the zoomed frames
+    h, w = out.shape[1:3]
+    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    t = 20
+    warped = cv2.remap(out[t + 1].astype(np.float32), jj + g.flow[t, ..., 0], ii + g.flow[t, ..., 1], cv2.INTER_LINEAR)
+    v = g.flow_valid[t]
+    assert np.abs(warped - out[t])[v].mean() < 4
+
+
+def test_lateral_gt_flow(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
+    assert g.K is None and "cameras" in g.notes
+    h, w = out.shape[1:3]
+    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    t = 10
+    warped = cv2.remap(out[t + 1].astype(np.float32), jj + g.flow[t, ..., 0], ii + g.flow[t, ..., 1], cv2.INTER_LINEAR)
+    v = g.flow_valid[t]
+    assert np.abs(warped - out[t])[v].mean() < 4
+
+
+def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("texture_repaint", frames, gt, {"area": 0.2}, seed=2)
+    diff = np.abs(out.astype(int) - frames).mean(-1)
+    changed = (diff > 10).mean()
+    assert 0.03 < changed < 0.5
+    assert g.has_cameras  # geometry untouched
+
+
+def test_tps_fits_control_points_exactly():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 100, (9, 2))
+    val = rng.normal(0, 3, (9, 2))
+    coef = tps_fit(src, val, reg=0)
+    assert np.allclose(tps_eval(src, coef, src), val, atol=1e-8)
+    # affine data is reproduced everywhere (the TPS bending part vanishes)
+    aff = src @ np.array([[0.1, 0.2], [-0.3, 0.05]]) + 1.5
+    c2 = tps_fit(src, aff, reg=0)
+    q = rng.uniform(0, 100, (20, 2))
+    assert np.allclose(tps_eval(src, c2, q), q @ np.array([[0.1, 0.2], [-0.3, 0.05]]) + 1.5, atol=1e-6)
+
+
+def test_tps_warp_moves_foreground_not_background(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("tps_warp", frames, gt, {"strength": 0.08}, seed=4)
+    assert g.flow is None and "flow" in g.notes
+    d = gt.depth[24]
+    fg = d <= np.percentile(d[np.isfinite(d)], 20)
+    bg = d >= np.percentile(d[np.isfinite(d)], 80)
+    diff = np.abs(out[24].astype(int) - frames[24]).mean(-1)
+    assert diff[fg].mean() > 3 * diff[bg].mean() + 0.5
+
+
+def test_occlusion_swap_invalidates_patch_flow(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("occlusion_swap", frames, gt, seed=5)
+    assert g.flow_valid.sum() < gt.flow_valid.sum()
+    assert np.abs(out[24].astype(int) - out[23]).sum() > np.abs(frames[24].astype(int) - frames[23]).sum()
+
+
+def test_params_are_validated():
+    with pytest.raises(SpecError, match="outside"):
+        CONTROLS["tps_warp"].resolve({"strength": 5})
+    with pytest.raises(SpecError, match="unknown parameter"):
+        CONTROLS["frozen"].resolve({"strenght": 1})
+
+
+def test_controls_are_pure(small_orbit):
+    frames, gt = small_orbit
+    for name in CONTROLS:
+        a, _ = apply_control(name, frames, gt, seed=9)
+        b, _ = apply_control(name, frames, gt, seed=9)
+        assert np.array_equal(a, b), name
