@@ -1,0 +1,79 @@
+"""Flow metrics: apparent flow F_orig, end-point error, CEMR (paper Sec. 3.1, 4.5).
+
+All functions take flow fields of shape (..., H, W, 2) in pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geot2v.check import check_shape
+
+CEMR_EPS = 1e-6  # Sec. 4.5
+
+
+def mean_flow_magnitude(flows: np.ndarray) -> float:
+    """F_orig: mean adjacent-frame flow magnitude over all pairs and pixels (px/frame).
+
+    >>> f = np.zeros((2, 4, 4, 2)); f[..., 0] = 3; f[..., 1] = 4
+    >>> mean_flow_magnitude(f)
+    5.0
+    """
+    flows = np.asarray(flows)
+    check_shape(flows, (None,) * (flows.ndim - 1) + (2,), "flows")
+    return float(np.linalg.norm(flows, axis=-1).mean())
+
+
+def endpoint_error(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Mean end-point error ||pred - gt||_2 over valid pixels (NaN when none is valid).
+
+    >>> endpoint_error(np.ones((2, 2, 2)), np.zeros((2, 2, 2)))  # doctest: +ELLIPSIS
+    1.414...
+    """
+    e = np.linalg.norm(np.asarray(pred) - np.asarray(gt), axis=-1)
+    if valid is not None:
+        e = e[np.asarray(valid, bool)]
+    return float(e.mean()) if e.size else float("nan")
+
+
+def cemr_pairs(n_frames: int, n_pairs: int = 3) -> list[int]:
+    """Start indices of the uniformly sampled adjacent pairs: (0,1), (23,24), (47,48) for 49.
+
+    >>> cemr_pairs(49)
+    [0, 23, 47]
+    """
+    return sorted(set(np.floor(np.linspace(0, n_frames - 2, n_pairs)).astype(int).tolist()))
+
+
+def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS) -> float:
+    """CEMR_i = 1 - mean_px ||F_orig - F_med||_2 / (mean_px ||F_orig||_2 + eps)  (Sec. 4.5).
+
+    The norm is taken on the residual vector field before spatial averaging (an end-point-style
+    residual, not a difference of magnitudes). When *both* fields carry no motion at all
+    (mean magnitudes <= eps), the ratio is 0/eps: no motion exists to be explained, so the pair is
+    given the clipped low-evidence value -1 (the paper's frozen controls report CEMR = -1.00).
+
+    >>> f = np.ones((4, 4, 2))
+    >>> cemr_pair(f, f)
+    1.0
+    >>> round(cemr_pair(f, np.zeros_like(f)), 4)  # a static render that shows no motion
+    0.0
+    >>> cemr_pair(np.zeros_like(f), np.zeros_like(f))
+    -1.0
+    """
+    f_orig, f_med = np.asarray(f_orig, np.float64), np.asarray(f_med, np.float64)
+    if f_orig.shape != f_med.shape:
+        from geot2v.errors import ShapeError
+
+        raise ShapeError(f"cemr_pair: flow shapes differ {f_orig.shape} vs {f_med.shape}")
+    num = float(np.linalg.norm(f_orig - f_med, axis=-1).mean())
+    den = float(np.linalg.norm(f_orig, axis=-1).mean())
+    if den <= eps and float(np.linalg.norm(f_med, axis=-1).mean()) <= eps:
+        return -1.0
+    return 1.0 - num / (den + eps)
+
+
+def cemr(f_orig: np.ndarray, f_med: np.ndarray) -> tuple[float, list[float]]:
+    """Averaged CEMR over pairs, clipped to [-1, 1]; also returns the unclipped per-pair values."""
+    vals = [cemr_pair(a, b) for a, b in zip(f_orig, f_med)]
+    return float(np.clip(np.mean(vals), -1.0, 1.0)), vals

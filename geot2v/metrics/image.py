@@ -1,0 +1,81 @@
+"""Image distances between videos and renders: L1, PSNR, SSIM, DSSIM (A6: all 49 frames).
+
+Inputs are (..., H, W, 3) arrays, uint8 in [0, 255] or float in [0, 1], numpy or torch; the
+leading dimensions are frames. Per-frame values are returned by the ``*_per_frame`` functions
+and the clip value is their mean over frames. SSIM follows Wang et al. (2004) with an 11x11
+Gaussian window (sigma 1.5), C1 = 0.01^2, C2 = 0.03^2, computed per channel with zero
+"same" padding, as in the 3DGS / DeformableGS training loss, so E_fit and the loss agree.
+DSSIM = (1 - SSIM) / 2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def _to_nchw(x) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+    if t.dtype == torch.uint8:
+        t = t.float() / 255.0
+    t = t.float()
+    if t.ndim == 3:
+        t = t[None]
+    return t.reshape(-1, *t.shape[-3:]).permute(0, 3, 1, 2)
+
+
+def gaussian_window(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.float32) -> torch.Tensor:
+    g = torch.exp(-((torch.arange(size, dtype=dtype, device=device) - size // 2) ** 2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]
+
+
+def ssim_map(a: torch.Tensor, b: torch.Tensor, window: torch.Tensor | None = None) -> torch.Tensor:
+    """SSIM map of NCHW float tensors in [0, 1] (differentiable)."""
+    c = a.shape[1]
+    w = (window if window is not None else gaussian_window(device=a.device, dtype=a.dtype)).expand(c, 1, -1, -1)
+    pad = w.shape[-1] // 2
+    mu_a = F.conv2d(a, w, padding=pad, groups=c)
+    mu_b = F.conv2d(b, w, padding=pad, groups=c)
+    saa = F.conv2d(a * a, w, padding=pad, groups=c) - mu_a**2
+    sbb = F.conv2d(b * b, w, padding=pad, groups=c) - mu_b**2
+    sab = F.conv2d(a * b, w, padding=pad, groups=c) - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mu_a * mu_b + c1) * (2 * sab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (saa + sbb + c2))
+
+
+def ssim_per_frame(video, render) -> np.ndarray:
+    """SSIM of each frame (1 = identical).
+
+    >>> x = np.random.default_rng(0).random((2, 16, 16, 3))
+    >>> np.allclose(ssim_per_frame(x, x), 1)
+    True
+    """
+    with torch.no_grad():
+        return ssim_map(_to_nchw(video), _to_nchw(render)).mean((1, 2, 3)).numpy().astype(np.float64)
+
+
+def dssim_per_frame(video, render) -> np.ndarray:
+    return (1.0 - ssim_per_frame(video, render)) / 2.0
+
+
+def l1_per_frame(video, render) -> np.ndarray:
+    a, b = _to_nchw(video), _to_nchw(render)
+    return (a - b).abs().mean((1, 2, 3)).numpy().astype(np.float64)
+
+
+def psnr_per_frame(video, render) -> np.ndarray:
+    """PSNR in dB of each frame, signals in [0, 1]; inf for identical frames.
+
+    >>> x = np.zeros((1, 4, 4, 3)); y = np.full((1, 4, 4, 3), 0.1)
+    >>> round(float(psnr_per_frame(x, y)[0]), 6)
+    20.0
+    """
+    a, b = _to_nchw(video), _to_nchw(render)
+    mse = ((a - b) ** 2).mean((1, 2, 3)).double().numpy()
+    with np.errstate(divide="ignore"):
+        return 10.0 * np.log10(1.0 / mse)
+
+
+DISTANCES = {"dssim": dssim_per_frame, "l1": l1_per_frame, "psnr": psnr_per_frame, "ssim": ssim_per_frame}

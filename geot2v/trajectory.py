@@ -1,0 +1,274 @@
+"""Trajectory descriptors, the active-evidence gate and prompt-family compliance.
+
+Pure functions (arrays in, numbers out). Settings are Table A5 and "Trajectory descriptor
+details" of the paper:
+
+* centre the camera centres by their mean; scale ``s = max(P95 radius, max per-axis range, eps)``;
+* Savitzky-Golay smoothing per coordinate, the largest odd window <= 11 and >= 3 that the length
+  allows, polynomial order ``min(3, window - 1)``, ``mode='interp'``;
+* resample the smoothed curve at 10 equally spaced arc-length points; the cumulative tangent turn
+  ``Theta_s`` is the sum of the 8 angles between the 9 consecutive chords, in degrees. For an arc
+  whose tangent turns by phi, this is ``8/9 * phi`` (a full circle gives 320 deg): the 10-point
+  discretisation is part of the definition, and the 360 deg gate threshold is applied to it;
+* smoothed path length per step ``l_s / (T-1)``, jitter ``rho_j = l_raw / (l_s + eps)``,
+  horizontal-FOV range from ``K_t``.
+
+Missing, degenerate or non-finite trajectories are a *failed camera-diagnostic case*: the
+descriptor record says so (``ok=False`` and ``reason``) and carries NaN, never a number.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from geot2v.geometry import camera_centers, hfov_deg, rotation_angle_deg
+
+EPS = 1e-8
+N_ARC = 10  # A5: 10 arc-length samples
+SG_MAX_WINDOW = 11  # A5: largest odd window up to 11 frames
+SG_MIN_WINDOW = 3  # A5: at least 3 frames
+FLOW_THRESHOLD = 0.2604628  # A5: px/frame at 256^2
+TURN_THRESHOLD = 360.0  # A5: degrees
+
+
+def sg_window(n: int) -> int:
+    """Largest odd window <= 11 and >= 3 that ``n`` samples allow; 0 when none does.
+
+    >>> [sg_window(n) for n in (2, 3, 4, 10, 11, 49)]
+    [0, 3, 3, 9, 11, 11]
+    """
+    w = min(SG_MAX_WINDOW, n if n % 2 else n - 1)
+    return w if w >= SG_MIN_WINDOW else 0
+
+
+def sg_order(window: int) -> int:
+    return min(3, window - 1)
+
+
+def normalize_centers(c: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre by the mean and divide by ``s = max(P95 radius, max axis range, eps)``."""
+    m = c - c.mean(0)
+    s = max(float(np.percentile(np.linalg.norm(m, axis=1), 95)), float(np.ptp(c, axis=0).max()), EPS)
+    return m / s, s
+
+
+def smooth(c: np.ndarray) -> np.ndarray:
+    w = sg_window(len(c))
+    return savgol_filter(c, w, sg_order(w), axis=0, mode="interp")
+
+
+def path_length(c: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
+
+
+def arc_resample(c: np.ndarray, n: int = N_ARC) -> np.ndarray:
+    """``n`` points equally spaced in arc length along the polyline ``c`` (endpoints included)."""
+    seg = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.linspace(0, s[-1], n)
+    return np.stack([np.interp(q, s, c[:, k]) for k in range(c.shape[1])], 1)
+
+
+def cumulative_turn_deg(points: np.ndarray) -> float:
+    """Sum of angles (degrees) between consecutive chords of a polyline; NaN if a chord is empty.
+
+    >>> round(cumulative_turn_deg(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])), 6)
+    0.0
+    >>> round(cumulative_turn_deg(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0.0]])), 6)
+    90.0
+    """
+    d = np.diff(points, axis=0)
+    n = np.linalg.norm(d, axis=1)
+    if np.any(n < EPS * max(1.0, n.max(initial=0))):
+        return float("nan")
+    u = d / n[:, None]
+    cosang = np.clip(np.einsum("ij,ij->i", u[1:], u[:-1]), -1, 1)
+    return float(np.degrees(np.arccos(cosang)).sum())
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    ok: bool
+    reason: str = ""
+    turn_deg: float = float("nan")  # Theta_s
+    path_per_step: float = float("nan")  # l_s / (T-1), normalised units
+    jitter: float = float("nan")  # rho_j
+    hfov_range_deg: float = float("nan")
+    scale: float = float("nan")
+    sg_window: int = 0
+    sg_order: int = 0
+    centers_norm: list = field(default_factory=list)  # (T,3) raw, normalised
+    centers_smooth: list = field(default_factory=list)  # (T,3)
+    arc_points: list = field(default_factory=list)  # (10,3)
+    hfov_deg: list = field(default_factory=list)  # (T,)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def failed(reason: str, **kw) -> Trajectory:
+    return Trajectory(ok=False, reason=reason, **kw)
+
+
+def trajectory_descriptors(T_w2c: np.ndarray, K: np.ndarray | None = None, width: int = 256) -> Trajectory:
+    """A5 descriptors of a camera path given as (T,3,4) world-to-camera matrices."""
+    T_w2c = np.asarray(T_w2c, np.float64)
+    if T_w2c.ndim != 3 or T_w2c.shape[1:] not in ((3, 4), (4, 4)):
+        return failed(f"poses have shape {T_w2c.shape}, expected (T, 3, 4)")
+    if not np.isfinite(T_w2c).all():
+        return failed(f"{int((~np.isfinite(T_w2c)).any((1, 2)).sum())} pose(s) missing or non-finite")
+    n = len(T_w2c)
+    w = sg_window(n)
+    if w == 0:
+        return failed(f"{n} camera(s): at least {SG_MIN_WINDOW} are needed")
+    hf = hfov_deg(np.asarray(K), width) if K is not None else np.full(n, np.nan)
+    c = camera_centers(T_w2c[:, :3])
+    cn, s = normalize_centers(c)
+    if s <= EPS:
+        return failed("degenerate trajectory: all camera centres coincide", hfov_deg=hf.tolist(), scale=s)
+    cs = smooth(cn)
+    ls, lr = path_length(cs), path_length(cn)
+    if ls <= EPS:
+        return failed("degenerate trajectory: zero smoothed path length", hfov_deg=hf.tolist(), scale=s)
+    arc = arc_resample(cs)
+    turn = cumulative_turn_deg(arc)
+    if not np.isfinite(turn):
+        return failed("degenerate trajectory: repeated arc-length samples", hfov_deg=hf.tolist(), scale=s)
+    return Trajectory(
+        ok=True, turn_deg=turn, path_per_step=ls / (n - 1), jitter=lr / (ls + EPS),
+        hfov_range_deg=float(np.ptp(hf)) if np.isfinite(hf).all() else float("nan"),
+        scale=s, sg_window=w, sg_order=sg_order(w), centers_norm=cn.tolist(), centers_smooth=cs.tolist(),
+        arc_points=arc.tolist(), hfov_deg=hf.tolist(),
+    )
+
+
+# --------------------------------------------------------------------------- active gate
+@dataclass(frozen=True)
+class GateConfig:
+    flow_threshold: float = FLOW_THRESHOLD  # A5
+    turn_threshold: float = TURN_THRESHOLD  # A5
+
+
+@dataclass(frozen=True)
+class GateResult:
+    active: bool
+    flow_ok: bool
+    turn_ok: bool
+    camera_ok: bool
+    reasons: tuple = ()
+
+    def as_dict(self) -> dict:
+        return {"active": self.active, "flow_ok": self.flow_ok, "turn_ok": self.turn_ok,
+                "camera_ok": self.camera_ok, "reasons": list(self.reasons)}
+
+
+def active_gate(mean_flow: float, traj: Trajectory, cfg: GateConfig = GateConfig()) -> GateResult:
+    """A5: active <=> F_orig >= 0.2604628 px/frame AND Theta_s <= 360 deg.
+
+    A failed trajectory fails the gate as a failed camera-diagnostic case; a NaN flow fails the
+    flow condition. Every failed condition is named in ``reasons``.
+    """
+    reasons = []
+    flow_ok = bool(np.isfinite(mean_flow) and mean_flow >= cfg.flow_threshold)
+    if not flow_ok:
+        reasons.append(f"apparent flow {mean_flow:.4g} < {cfg.flow_threshold} px/frame")
+    camera_ok = traj.ok
+    turn_ok = bool(traj.ok and traj.turn_deg <= cfg.turn_threshold)
+    if not camera_ok:
+        reasons.append(f"failed camera diagnostic: {traj.reason}")
+    elif not turn_ok:
+        reasons.append(f"cumulative turn {traj.turn_deg:.1f} > {cfg.turn_threshold} deg")
+    return GateResult(flow_ok and turn_ok, flow_ok, turn_ok, camera_ok, tuple(reasons))
+
+
+# ------------------------------------------------------------------ prompt families (A8)
+FAMILIES = ("orbit", "dolly/forward", "lateral", "roll", "tilt", "mixed/other")
+_PATTERNS = {
+    "roll": r"\b(barrel[- ]roll|rolls?|rolling|dutch angle)\b",
+    "orbit": r"\b(orbit\w*|360[- ]degree|circles? around|arcs? around|revolv\w*|circling)\b",
+    "tilt": r"\b(tilt\w*|pans? (up|down)|panning (up|down)|crane\w*|pedestal (up|down))\b",
+    "lateral": r"\b(lateral\w*|truck\w*|slides?|sliding|sideways|side[- ]to[- ]side|pans? (left|right)|panning (left|right)|strafe\w*)\b",
+    "dolly/forward": r"\b(dolly\w*|push(es)? in|moves? forward|forward|fly[- ]?through|walk[- ]?through|glides? (through|toward|forward)|approach\w*|pulls? (back|out)|zoom\w*|advanc\w*|travel\w* (through|down|along))\b",
+}
+
+
+def prompt_family(prompt: str) -> str:
+    """Deterministic camera-language parser: the one family whose words the prompt uses, or
+    ``mixed/other`` when it uses none or several (roll wins: a barrel roll usually also travels).
+
+    >>> prompt_family("a slow, deliberate 360-degree orbit captures a marble bust")
+    'orbit'
+    >>> prompt_family("The camera embarks on a dynamic barrel-roll journey through a corridor")
+    'roll'
+    >>> prompt_family("a static shot of a lake")
+    'mixed/other'
+    """
+    p = prompt.lower()
+    hits = [f for f, pat in _PATTERNS.items() if re.search(pat, p)]
+    if "roll" in hits:
+        return "roll"
+    return hits[0] if len(hits) == 1 else "mixed/other"
+
+
+@dataclass(frozen=True)
+class Compliance:
+    family: str
+    compliant: bool | None
+    translation: float  # net centre displacement, normalised units
+    rotation: float  # geodesic rotation first -> last, radians
+    rule: str
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _rot_axis(R: np.ndarray) -> np.ndarray:
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    n = np.linalg.norm(w)
+    return w / n if n > 1e-12 else np.zeros(3)
+
+
+def family_compliance(family: str, T_w2c: np.ndarray, traj: Trajectory) -> Compliance:
+    """Documented rules on the estimated trajectory (A8):
+
+    * orbit: rotation >= 15 deg and net translation >= 0.3 (normalised);
+    * dolly/forward: centres move monotonically along the mean optical axis (|Spearman| >= 0.8)
+      and the forward component is >= 50% of the net displacement;
+    * lateral: >= 70% of the net displacement is along the mean camera x axis;
+    * roll: rotation >= 10 deg about an axis within 45 deg of the optical axis;
+    * tilt: rotation >= 8 deg about an axis within 45 deg of the camera x axis, or >= 70% of the
+      net displacement is vertical (camera y);
+    * mixed/other: any of the above.
+    Rotation and axes are in the first camera's frame. A failed trajectory gives ``None``.
+    """
+    from scipy.stats import spearmanr
+
+    if not traj.ok:
+        return Compliance(family, None, float("nan"), float("nan"), f"no trajectory: {traj.reason}")
+    R = T_w2c[:, :3, :3]
+    c = np.asarray(traj.centers_norm)
+    d = c[-1] - c[0]
+    trans = float(np.linalg.norm(d))
+    Rrel = R[-1] @ R[0].T  # first camera -> last camera
+    rot = float(np.radians(rotation_angle_deg(R[-1], R[0])))
+    axis = _rot_axis(Rrel)
+    zc = np.mean(R[:, 2, :], 0)  # mean optical axis in world
+    xc = np.mean(R[:, 0, :], 0)
+    yc = np.mean(R[:, 1, :], 0)
+    zc, xc, yc = (v / max(np.linalg.norm(v), 1e-12) for v in (zc, xc, yc))
+    frac = lambda v: abs(float(d @ v)) / (trans + EPS)
+    proj = c @ zc
+    mono = abs(spearmanr(np.arange(len(proj)), proj)[0]) if np.ptp(proj) > 0 else 0.0
+    rules = {
+        "orbit": rot >= np.radians(15) and trans >= 0.3,
+        "dolly/forward": mono >= 0.8 and frac(zc) >= 0.5,
+        "lateral": frac(xc) >= 0.7,
+        "roll": rot >= np.radians(10) and abs(axis[2]) >= np.cos(np.radians(45)),
+        "tilt": (rot >= np.radians(8) and abs(axis[0]) >= np.cos(np.radians(45))) or frac(yc) >= 0.7,
+    }
+    ok = any(rules.values()) if family == "mixed/other" else rules[family]
+    return Compliance(family, bool(ok), trans, rot, "any family rule" if family == "mixed/other" else family)

@@ -1,0 +1,101 @@
+"""Pretrained weights: where to look, how to verify, and the error when they are missing.
+
+Nothing is ever downloaded. A backend asks :func:`find_weights` for a :class:`WeightSpec`; the
+search order is the explicit ``weights_dir``, ``$GEOT2V_WEIGHTS``, ``$TORCH_HOME/hub/checkpoints``
+(default ``~/.cache/torch/hub/checkpoints``), the Hugging Face cache, and for the LPIPS heads the
+installed ``lpips`` package. A file is accepted only if its sha256 starts with the spec's prefix
+(torchvision names its files after that prefix).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from geot2v.errors import WeightsMissing
+from geot2v.io.atomic import sha256_file
+
+
+@dataclass(frozen=True)
+class WeightSpec:
+    name: str
+    filename: str
+    sha256_prefix: str  # "" when the publisher gives no hash
+    source: str
+    hf_repo: str = ""  # e.g. facebook/VGGT-1B for the Hugging Face cache layout
+    package_path: str = ""  # "lpips:weights/v0.1/alex.pth"
+
+    @property
+    def expected(self) -> str:
+        return f"sha256 {self.sha256_prefix}..." if self.sha256_prefix else "no published hash; sha256 recorded"
+
+
+RAFT_LARGE = WeightSpec("RAFT-Large (torchvision, C_T_SKHT_V2)", "raft_large_C_T_SKHT_V2-ff5fadd5.pth", "ff5fadd5",
+                        "https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth")
+ALEXNET = WeightSpec("AlexNet backbone for LPIPS (torchvision)", "alexnet-owt-7be5be79.pth", "7be5be79",
+                     "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth")
+LPIPS_ALEX = WeightSpec("LPIPS v0.1 AlexNet linear heads", "alex.pth", "",
+                        "the lpips package (pip install lpips), file lpips/weights/v0.1/alex.pth",
+                        package_path="lpips:weights/v0.1/alex.pth")
+VGGT_1B = WeightSpec("VGGT-1B", "model.pt", "", "https://huggingface.co/facebook/VGGT-1B (model.pt)",
+                     hf_repo="facebook/VGGT-1B")
+
+ALL = {"raft_large": RAFT_LARGE, "alexnet": ALEXNET, "lpips_alex": LPIPS_ALEX, "vggt": VGGT_1B}
+
+
+def search_dirs(weights_dir: str | os.PathLike | None = None) -> list[Path]:
+    dirs = []
+    if weights_dir:
+        dirs.append(Path(weights_dir))
+    if os.environ.get("GEOT2V_WEIGHTS"):
+        dirs.append(Path(os.environ["GEOT2V_WEIGHTS"]))
+    torch_home = Path(os.environ.get("TORCH_HOME", Path.home() / ".cache" / "torch"))
+    dirs.append(torch_home / "hub" / "checkpoints")
+    return dirs
+
+
+def _candidates(spec: WeightSpec, weights_dir) -> list[Path]:
+    c = [d / spec.filename for d in search_dirs(weights_dir)]
+    if spec.hf_repo:
+        hf = Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "hub"
+        snap = hf / ("models--" + spec.hf_repo.replace("/", "--")) / "snapshots"
+        if snap.exists():
+            c += sorted(snap.glob(f"*/{spec.filename}"))
+    if spec.package_path:
+        pkg, rel = spec.package_path.split(":")
+        try:
+            import importlib.util
+
+            s = importlib.util.find_spec(pkg)
+            if s and s.origin:
+                c.append(Path(s.origin).parent / rel)
+        except (ImportError, ValueError):
+            pass
+    return c
+
+
+def find_weights(spec: WeightSpec, weights_dir=None) -> tuple[Path, str]:
+    """Path and full sha256 of a verified weight file, or :class:`WeightsMissing`."""
+    searched = []
+    for p in _candidates(spec, weights_dir):
+        searched.append(str(p))
+        if p.is_file():
+            h = sha256_file(p)
+            if spec.sha256_prefix and not h.startswith(spec.sha256_prefix):
+                raise WeightsMissing(spec.name, spec.filename, [f"{p} (sha256 {h[:8]}... does not verify)"],
+                                     spec.expected, spec.source)
+            return p, h
+    raise WeightsMissing(spec.name, spec.filename, searched, spec.expected, spec.source)
+
+
+def weights_status(weights_dir=None) -> list[dict]:
+    """What is present (for ``geot2v weights``)."""
+    out = []
+    for key, spec in ALL.items():
+        try:
+            p, h = find_weights(spec, weights_dir)
+            out.append({"key": key, "name": spec.name, "path": str(p), "sha256": h, "present": True})
+        except WeightsMissing as e:
+            out.append({"key": key, "name": spec.name, "present": False, "error": str(e)})
+    return out
