@@ -1,0 +1,341 @@
+"""The offline camera backend: COLMAP through pycolmap, tuned for short generated videos.
+
+Recipe (measured on real clips; see docs/DESIGN.md and issue notes):
+
+1. SIFT features on the fair-format frames, one shared SIMPLE_PINHOLE camera whose focal
+   length is a prior from an assumed horizontal FOV (default 60 deg), principal point centred;
+2. sequential matching with a wide linear overlap (20; pycolmap's ``quadratic_overlap`` is
+   turned off because it pairs only frames 1, 2, 4, 8, ... apart), or exhaustive matching;
+3. global mapping (``pycolmap.global_mapping``) with the focal length held fixed (incremental
+   mapping as the configurable alternative);
+4. a final bundle adjustment that refines the focal length only when the refined value stays
+   plausible (within ``focal_ratio_bounds`` of the prior) and does not worsen reprojection;
+5. frames left unregistered are registered late by absolute pose estimation against the model
+   (2D-3D correspondences through their verified matches), else filled by a documented, flagged
+   rule: slerp/lerp between the nearest posed neighbours (``interpolated``), or the nearest
+   pose at the ends (``held``). Nothing is filled silently: ``frame_status`` says what happened.
+
+Deterministic: one thread, fixed seeds. A failed reconstruction is a record with every frame
+``unposed`` and the reason in ``provenance['error']``, never an exception.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geot2v.camera import Cameras, subsample_points
+from geot2v.errors import SpecError
+from geot2v.geometry import focal_from_fov
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ColmapConfig:
+    mapper: str = "global"  # global | incremental
+    matching: str = "sequential"  # sequential | exhaustive
+    overlap: int = 20
+    loop_detection: bool = False
+    fov_prior_deg: float = 60.0
+    refine_focal: bool = True  # in the final BA, accepted only when plausible
+    focal_ratio_bounds: tuple = (0.5, 2.0)
+    camera_mode: str = "single"  # single | per_frame
+    max_num_features: int = 8192
+    register_late: bool = True
+    fill: str = "interpolate"  # interpolate | none
+    max_points: int = 120_000
+    seed: int = 0
+    num_threads: int = 1
+
+    def __post_init__(self):
+        for f, allowed in (("mapper", ("global", "incremental")), ("matching", ("sequential", "exhaustive")),
+                           ("camera_mode", ("single", "per_frame")), ("fill", ("interpolate", "none"))):
+            if getattr(self, f) not in allowed:
+                raise SpecError(f"colmap.{f}", f"must be one of {allowed}, got {getattr(self, f)!r}")
+        if not 10 <= self.fov_prior_deg <= 150:
+            raise SpecError("colmap.fov_prior_deg", f"must be in [10, 150], got {self.fov_prior_deg}")
+
+
+def confidence(frac_registered: float, reproj: float, focal_ratio: float, n_points: int, track: float,
+               bounds=(0.5, 2.0)) -> tuple[float, dict]:
+    """``camera_confidence`` in [0, 1]: the product of five factors, each 1 when healthy.
+
+    * registered fraction (frames posed by SfM itself, not filled);
+    * reprojection: 1 at <= 1 px mean error, falling linearly to 0 at 3 px;
+    * focal plausibility: 1 inside ``bounds`` x the FOV prior, else 0.25;
+    * structure: min(1, points / 300);
+    * tracks: min(1, (mean track length - 2) / 2), i.e. 1 from length 4 on.
+    Clips below 0.5 are reported as untrustworthy cameras ("failed camera diagnostic").
+    """
+    f = {
+        "registered": float(frac_registered),
+        "reprojection": float(np.clip(1 - (reproj - 1.0) / 2.0, 0, 1)) if np.isfinite(reproj) else 0.0,
+        "focal": 1.0 if bounds[0] <= focal_ratio <= bounds[1] else 0.25,
+        "structure": float(min(1.0, n_points / 300.0)),
+        "tracks": float(np.clip((track - 2.0) / 2.0, 0, 1)) if np.isfinite(track) else 0.0,
+    }
+    return float(np.prod(list(f.values()))), f
+
+
+def fill_missing(T: np.ndarray, status: list) -> tuple[np.ndarray, list]:
+    """Slerp/lerp unposed frames between posed neighbours; hold the nearest pose at the ends."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    posed = [i for i, s in enumerate(status) if s != "unposed"]
+    if len(posed) < 2:
+        return T, status
+    T = T.copy()
+    status = list(status)
+    R = Rotation.from_matrix(T[posed, :, :3])
+    C = np.stack([-T[i, :, :3].T @ T[i, :, 3] for i in posed])
+    slerp = Slerp(posed, R)
+    for i, s in enumerate(status):
+        if s != "unposed":
+            continue
+        if posed[0] < i < posed[-1]:
+            Ri = slerp([i]).as_matrix()[0]
+            j = np.searchsorted(posed, i)
+            a, b = posed[j - 1], posed[j]
+            ci = C[j - 1] + (C[j] - C[j - 1]) * (i - a) / (b - a)
+            status[i] = "interpolated"
+        else:
+            k = 0 if i < posed[0] else -1
+            Ri, ci = R[k].as_matrix(), C[k]
+            status[i] = "held"
+        T[i] = np.concatenate([Ri, (-Ri @ ci)[:, None]], 1)
+    return T, status
+
+
+class ColmapCameras:
+    name = "colmap"
+
+    def __init__(self, **kw):
+        self.cfg = ColmapConfig(**kw)
+
+    def config(self) -> dict:
+        return asdict(self.cfg)
+
+    @property
+    def version(self) -> str:
+        import pycolmap
+
+        return f"pycolmap-{pycolmap.__version__}"
+
+    # ------------------------------------------------------------------ pipeline pieces
+    def _options(self, f0: float, w: int, h: int):
+        import pycolmap
+
+        c = self.cfg
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "SIMPLE_PINHOLE"
+        reader.camera_params = f"{f0},{w / 2},{h / 2}"
+        ext = pycolmap.FeatureExtractionOptions()
+        ext.num_threads = c.num_threads
+        ext.use_gpu = False
+        ext.sift.max_num_features = c.max_num_features
+        match = pycolmap.FeatureMatchingOptions()
+        match.num_threads = c.num_threads
+        match.use_gpu = False
+        return reader, ext, match
+
+    def _map(self, db: Path, img_dir: Path, out: Path):
+        import pycolmap
+
+        c = self.cfg
+        if c.mapper == "global":
+            o = pycolmap.GlobalPipelineOptions()
+            o.num_threads = c.num_threads
+            o.random_seed = c.seed
+            o.mapper.num_threads = c.num_threads
+            o.mapper.random_seed = c.seed
+            ba = o.mapper.bundle_adjustment
+            ba.refine_focal_length = False
+            ba.refine_principal_point = False
+            ba.refine_extra_params = False
+            ba.ceres.use_gpu = False
+            ba.ceres.solver_options.num_threads = c.num_threads
+            return pycolmap.global_mapping(str(db), str(img_dir), str(out), o)
+        o = pycolmap.IncrementalPipelineOptions()
+        o.num_threads = c.num_threads
+        o.random_seed = c.seed
+        o.ba_refine_focal_length = False
+        o.ba_refine_extra_params = False
+        o.ba_use_gpu = False
+        return pycolmap.incremental_mapping(str(db), str(img_dir), str(out), o)
+
+    def _final_ba(self, rec, f0: float) -> dict:
+        """Bundle adjustment; the focal is refined only if it stays plausible."""
+        import pycolmap
+
+        info = {"focal_prior": f0}
+        before = rec.compute_mean_reprojection_error()
+
+        def run(refine: bool):
+            o = pycolmap.BundleAdjustmentOptions()
+            o.refine_focal_length = refine
+            o.refine_principal_point = False
+            o.refine_extra_params = False
+            o.ceres.use_gpu = False
+            o.ceres.solver_options.num_threads = self.cfg.num_threads
+            pycolmap.bundle_adjustment(rec, o)
+
+        if self.cfg.refine_focal:
+            snapshot = pycolmap.Reconstruction(rec)
+            run(True)
+            fs = [cam.focal_length for cam in rec.cameras.values()]
+            ratio = float(np.median(fs)) / f0
+            lo, hi = self.cfg.focal_ratio_bounds
+            err = rec.compute_mean_reprojection_error()
+            if lo <= ratio <= hi and err <= 1.05 * before + 1e-9:  # robust-loss BA may nudge the mean
+                info.update(focal_refined=True, focal_ratio=ratio)
+                return info | {"reproj_before": before, "reproj_after": err}
+            info.update(focal_refined=False, focal_rejected_ratio=ratio)
+            rec = snapshot  # noqa: F841  (restore below)
+            return info | {"restore": snapshot, "reproj_before": before}
+        run(False)
+        return info | {"focal_refined": False, "reproj_before": before, "reproj_after": rec.compute_mean_reprojection_error()}
+
+    def _register_late(self, rec, db: Path, names: list[str], missing: list[int]) -> list[int]:
+        """Absolute pose for unregistered frames from their matches to registered frames."""
+        import pycolmap
+
+        done = []
+        database = pycolmap.Database.open(str(db)) if hasattr(pycolmap.Database, "open") else pycolmap.Database(str(db))
+        try:
+            by_name = {database.read_image_with_name(n).name: database.read_image_with_name(n) for n in names}
+            reg = {im.name: im for im in rec.images.values() if im.has_pose}
+            cam = next(iter(rec.cameras.values()))
+            for i in missing:
+                q = by_name[names[i]]
+                kq = database.read_keypoints(q.image_id)[:, :2]
+                p2, p3, seen = [], [], set()
+                for rn, rim in reg.items():
+                    rid_db = by_name[rn].image_id
+                    try:
+                        tvg = database.read_two_view_geometry(q.image_id, rid_db)
+                        m = np.asarray(tvg.inlier_matches)
+                    except Exception:
+                        continue
+                    if m.size == 0:
+                        continue
+                    if q.image_id > rid_db:
+                        m = m[:, ::-1]
+                    for a, b in m:
+                        p2d = rim.points2D[int(b)]
+                        if p2d.has_point3D() and int(a) not in seen:
+                            seen.add(int(a))
+                            p2.append(kq[int(a)])
+                            p3.append(rec.points3D[p2d.point3D_id].xyz)
+                if len(p2) < 12:
+                    continue
+                est = pycolmap.estimate_and_refine_absolute_pose(np.array(p2, np.float64), np.array(p3, np.float64), cam)
+                if est is None or est.get("num_inliers", 0) < 12:
+                    continue
+                done.append((i, np.array(est["cam_from_world"].matrix())))
+        finally:
+            database.close()
+        return done
+
+    # ------------------------------------------------------------------------ estimate
+    def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
+        import pycolmap
+
+        if hasattr(pycolmap, "logging"):
+            pycolmap.logging.minloglevel = 2  # COLMAP's own progress log is noise in a panel
+
+        c = self.cfg
+        workdir = Path(workdir)
+        if workdir.exists():
+            shutil.rmtree(workdir)
+        img_dir = workdir / "images"
+        img_dir.mkdir(parents=True)
+        T_, h, w = frames.shape[:3]
+        names = [f"{i:03d}.png" for i in range(T_)]
+        for n, f in zip(names, frames):
+            cv2.imwrite(str(img_dir / n), np.ascontiguousarray(f[:, :, ::-1]))
+        f0 = focal_from_fov(c.fov_prior_deg, w)
+        db = workdir / "database.db"
+        prov = {"backend": "colmap", "version": self.version, "config": self.config()}
+        K = np.repeat(np.array([[f0, 0, w / 2], [0, f0, h / 2], [0, 0, 1.0]])[None], T_, 0)
+        T = np.full((T_, 3, 4), np.nan)
+        status = ["unposed"] * T_
+        empty = lambda err: Cameras(K=K, T_w2c=T, frame_status=status, points=np.zeros((0, 3), np.float32),
+                                    colors=np.zeros((0, 3), np.uint8), backend="colmap",
+                                    provenance=prov | {"error": err},
+                                    evidence={"camera_confidence": 0.0, "frac_registered": 0.0})
+        try:
+            pycolmap.set_random_seed(c.seed)
+            reader, ext, match = self._options(f0, w, h)
+            mode = pycolmap.CameraMode.SINGLE if c.camera_mode == "single" else pycolmap.CameraMode.PER_IMAGE
+            pycolmap.extract_features(str(db), str(img_dir), camera_mode=mode, reader_options=reader,
+                                      extraction_options=ext, device=pycolmap.Device.cpu)
+            if c.matching == "sequential":
+                pair = pycolmap.SequentialPairingOptions()
+                pair.overlap = c.overlap
+                pair.quadratic_overlap = False
+                pair.loop_detection = c.loop_detection
+                pycolmap.match_sequential(str(db), matching_options=match, pairing_options=pair, device=pycolmap.Device.cpu)
+            else:
+                pycolmap.match_exhaustive(str(db), matching_options=match, device=pycolmap.Device.cpu)
+            recs = self._map(db, img_dir, workdir / "sparse")
+        except Exception as e:  # pycolmap raises RuntimeError/ValueError on degenerate input
+            log.warning("COLMAP failed: %s", e)
+            return empty(f"{type(e).__name__}: {e}")
+        if not recs:
+            return empty("no reconstruction: too few verified matches or no valid initial pair")
+        rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        ba = self._final_ba(rec, f0)
+        if "restore" in ba:
+            rec = ba.pop("restore")
+            o = pycolmap.BundleAdjustmentOptions()
+            o.refine_focal_length = False
+            o.refine_principal_point = False
+            o.ceres.use_gpu = False
+            o.ceres.solver_options.num_threads = c.num_threads
+            pycolmap.bundle_adjustment(rec, o)
+            ba["reproj_after"] = rec.compute_mean_reprojection_error()
+        by_name = {im.name: im for im in rec.images.values()}
+        for i, n in enumerate(names):
+            im = by_name.get(n)
+            if im is not None and im.has_pose:
+                K[i] = rec.cameras[im.camera_id].calibration_matrix()
+                T[i] = im.cam_from_world().matrix()
+                status[i] = "registered"
+        n_sfm = sum(s == "registered" for s in status)
+        missing = [i for i, s in enumerate(status) if s == "unposed"]
+        if missing and c.register_late and n_sfm >= 2:
+            try:
+                for i, M in self._register_late(rec, db, names, missing):
+                    T[i] = M
+                    K[i] = K[next(j for j, s in enumerate(status) if s == "registered")]
+                    status[i] = "registered_late"
+            except Exception as e:
+                prov["register_late_error"] = f"{type(e).__name__}: {e}"
+        if c.fill == "interpolate":
+            Kref = K[[i for i, s in enumerate(status) if s != "unposed"]]
+            T, status = fill_missing(T, status)
+            if len(Kref):
+                for i, s in enumerate(status):
+                    if s in ("interpolated", "held"):
+                        K[i] = Kref[0]
+        pts = np.array([p.xyz for p in rec.points3D.values()], np.float32).reshape(-1, 3)
+        cols = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
+        pts, cols = subsample_points(pts, cols, c.max_points, c.seed)
+        reproj = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
+        track = float(rec.compute_mean_track_length()) if rec.num_points3D() else float("nan")
+        fr = float(np.median(K[[i for i, s in enumerate(status) if s != "unposed"], 0, 0]) / f0) if n_sfm else float("nan")
+        frac_reg = sum(s in ("registered", "registered_late") for s in status) / T_
+        conf, factors = confidence(frac_reg, reproj, fr, len(pts), track, c.focal_ratio_bounds)
+        evidence = {"frac_registered": frac_reg, "frac_sfm": n_sfm / T_,
+                    "frac_posed": sum(s != "unposed" for s in status) / T_,
+                    "reprojection_error": reproj, "mean_track_length": track, "n_points": int(len(pts)),
+                    "focal_ratio": fr, "camera_confidence": conf, "confidence_factors": factors,
+                    "n_models": len(recs), "bundle_adjustment": ba}
+        return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap",
+                       provenance=prov, evidence=evidence)
