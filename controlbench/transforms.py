@@ -150,8 +150,13 @@ def _lateral(frames, gt, p, rng):
         flows.append(np.stack([fx, np.zeros_like(fx)], -1))
         valids.append(valid)
     new = GroundTruth(flow=np.stack(flows).astype(np.float32), flow_valid=np.stack(valids),
-                      notes={**gt.notes, "control": "lateral_warp", "base_frame": k,
-                             "cameras": "undefined: a 2D shear has no pinhole camera"})
+                      notes={**gt.notes, "control": "lateral_warp", "base_frame": k})
+    if gt.has_cameras:
+        # As for frozen and zoom, the camera that saw the content is the base frame's, held:
+        # the motion is image-space only (a 2D translation/shear has no moving pinhole camera).
+        sel = gt.select(np.full(T, k))
+        new = new.replace(K=sel.K, T_w2c=sel.T_w2c)
+        new.notes["cameras"] = "base frame camera held; the motion is image-space only"
     return np.stack(out), new
 
 

@@ -86,7 +86,7 @@ def test_zoom_gt_is_a_focal_change(small_orbit):
 def test_lateral_gt_flow(small_orbit):
     frames, gt = small_orbit
     out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
-    assert g.K is None and "cameras" in g.notes
+    assert np.allclose(g.T_w2c, gt.T_w2c[0]) and "image-space" in g.notes["cameras"]
     h, w = out.shape[1:3]
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     t = 10

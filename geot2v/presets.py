@@ -1,0 +1,76 @@
+"""Named presets: whole backend sets, so numbers stay comparable (docs/DESIGN.md).
+
+=========  ======================  ============  ============================  ======================
+preset     cameras                 flow          distance d (primary first)    Gaussians
+=========  ======================  ============  ============================  ======================
+paper      VGGT                    RAFT-Large    LPIPS-Alex, SSIM, PSNR        A6, 10k iterations
+offline    COLMAP (global, prior)  Farneback     DSSIM, PSNR, L1 (+LPIPS)      A6, 10k iterations
+smoke      oracle (ground truth)   Farneback     DSSIM, PSNR, L1               64^2, 300 iterations
+=========  ======================  ============  ============================  ======================
+
+A preset never falls back to another backend: ``paper`` checks its package and weights up front
+and fails with the missing file's name. ``offline`` adds LPIPS only when its weights are present,
+and records whether it did. The rasterizer ``auto`` resolves to gsplat on a CUDA device with
+gsplat installed, else the PyTorch reference; the resolved choice is recorded in every profile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from geot2v.clip import FairFormat
+from geot2v.errors import SpecError
+from geot2v.splat.train import TrainConfig
+from geot2v.trajectory import GateConfig
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    camera: str
+    camera_config: dict = field(default_factory=dict)
+    flow: str = "farneback"
+    flow_config: dict = field(default_factory=dict)
+    distances: tuple = ("dssim", "psnr", "l1", "ssim")
+    primary: str = "dssim"  # the distance d of E_fit, E_med and Delta_stat
+    lpips: str = "if-available"  # required | if-available | off
+    fmt: FairFormat = FairFormat()
+    train: TrainConfig = TrainConfig()
+    gate: GateConfig = GateConfig()
+    max_init_points: int = 120_000  # A6
+    min_init_points: int = 1_000  # below this, random frustum points supplement the init
+    rasterizer: str = "auto"
+    deform_energy_times: int = 16  # A6
+    deform_energy_max_gaussians: int = 50_000  # A6
+    deform_energy_chunk: int = 32_768  # A6
+    heldout_every: int = 0  # >0: withhold every k-th frame from fitting, evaluate on them
+
+    def replace(self, **kw) -> "Preset":
+        return dataclasses.replace(self, **kw)
+
+
+PRESETS = {
+    "paper": Preset("paper", "reproduce the paper: VGGT cameras, RAFT-Large flow, LPIPS-AlexNet", camera="vggt",
+                    flow="raft", distances=("lpips", "ssim", "psnr", "l1"), primary="lpips", lpips="required"),
+    "offline": Preset("offline", "any machine, no weights: COLMAP cameras, Farneback flow, DSSIM/PSNR/L1",
+                      camera="colmap"),
+    "smoke": Preset("smoke", "tests and CPU demos: ground-truth cameras, 64^2, 300 iterations", camera="oracle",
+                    lpips="off", fmt=FairFormat(size=64),
+                    train=dataclasses.replace(TrainConfig(), iterations=300, warmup=150, densify_from=50,
+                                              densify_every=50, densify_until=250, sh_degree=1,
+                                              sh_increase_every=100, deform_width=64, deform_depth=4),
+                    max_init_points=3_000, min_init_points=300),
+}
+
+
+def get_preset(name: str, **overrides) -> Preset:
+    if name not in PRESETS:
+        import difflib
+
+        near = difflib.get_close_matches(name, PRESETS, n=1)
+        raise SpecError("preset", f"unknown preset {name!r}" + (f"; did you mean {near[0]}?" if near else "")
+                        + f" (known: {', '.join(PRESETS)})")
+    p = PRESETS[name]
+    return p.replace(**{k: v for k, v in overrides.items() if v is not None}) if overrides else p

@@ -1,0 +1,461 @@
+"""The staged per-clip pipeline: fair format -> flow -> cameras -> trajectory/gate ->
+DeformableGS -> MedianGS (+ mean collapse) -> metrics -> ``profile.json`` (P(V,p), Sec. 3.1).
+
+Every stage is a function of its inputs and config; its result is cached under
+``OUT/stages/<stage>-<key>.*`` where the key hashes the stage name, its input keys, its config and
+the code version, so a rerun or a killed run resumes. A stage that cannot produce a result
+records why in the profile status and the later stages mark themselves skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import platform
+import subprocess
+import time
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+import geot2v
+from geot2v.errors import BackendUnavailable, GeoT2VError, StageFailed, WeightsMissing
+from geot2v.io.atomic import atomic_path, hash_obj, read_json, write_json, write_npz
+from geot2v.presets import Preset, get_preset
+
+log = logging.getLogger(__name__)
+PROFILE_SCHEMA_VERSION = 1
+STAGE_VERSION = {"ingest": 1, "flow": 1, "cameras": 1, "trajectory": 1, "fit": 1, "static": 1, "metrics": 1}
+STAGES = tuple(STAGE_VERSION)
+
+
+def git_hash() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class StageCache:
+    def __init__(self, root: Path):
+        self.root = Path(root) / "stages"
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def key(self, stage: str, inputs: dict, config: dict) -> str:
+        return hash_obj({"stage": stage, "v": STAGE_VERSION[stage], "code": geot2v.__version__,
+                         "inputs": inputs, "config": config})
+
+    def path(self, stage: str, key: str, ext: str) -> Path:
+        return self.root / f"{stage}-{key}.{ext}"
+
+
+def _resolve_rasterizer(name: str, device: str) -> str:
+    from geot2v.splat.render import gsplat_available
+
+    if name == "auto":
+        return "gsplat" if device.startswith("cuda") and gsplat_available() else "torch"
+    return name
+
+
+def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
+    """Fail up front when a required backend package or weight is missing."""
+    found = {}
+    if preset.lpips == "required" or preset.flow == "raft" or preset.camera == "vggt":
+        from geot2v.weights import ALEXNET, LPIPS_ALEX, RAFT_LARGE, VGGT_1B, find_weights
+
+        need = []
+        if preset.lpips == "required":
+            need += [ALEXNET, LPIPS_ALEX]
+        if preset.flow == "raft":
+            need.append(RAFT_LARGE)
+        if preset.camera == "vggt":
+            need.append(VGGT_1B)
+        for spec in need:
+            p, h = find_weights(spec, weights_dir)
+            found[spec.filename] = h
+        if preset.camera == "vggt":
+            try:
+                import vggt  # noqa: F401
+            except ImportError as e:
+                raise BackendUnavailable(f"preset {preset.name!r} needs the 'vggt' package: {e}") from None
+    return found
+
+
+class Profiler:
+    """Runs the stages for one clip into one output directory."""
+
+    def __init__(self, preset: Preset | str = "offline", out=".", weights_dir=None, device: str | None = None,
+                 camera: str | None = None, progress=None):
+        import torch
+
+        self.preset = get_preset(preset) if isinstance(preset, str) else preset
+        if camera:
+            self.preset = self.preset.replace(camera=camera)
+        self.out = Path(out)
+        self.cache = StageCache(self.out)
+        self.weights_dir = weights_dir
+        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        self.rasterizer = _resolve_rasterizer(self.preset.rasterizer, self.device)
+        self.progress = progress
+        self.weight_hashes = check_preset_ready(self.preset, weights_dir)
+
+    # --------------------------------------------------------------------- stages
+    def _ingest(self, source, gt_path=None, fps=None):
+        from geot2v.io.video import load_fair
+
+        clip = load_fair(source, self.preset.fmt, fps=fps)
+        gt = None
+        if gt_path:
+            from geot2v.groundtruth import GroundTruth
+
+            gt = _rescale_gt(GroundTruth.load(gt_path), clip.frames.shape[1])
+        return clip, gt
+
+    def _flow(self, frames, key):
+        from geot2v.flow import get_flow_backend
+        from geot2v.metrics.flow import cemr_pairs
+
+        p = self.cache.path("flow", key, "npz")
+        if p.exists():
+            z = np.load(p)
+            return {k: z[k] for k in z.files}
+        fb = get_flow_backend(self.preset.flow, **self.preset.flow_config)
+        pairs = cemr_pairs(len(frames))
+        mags, sel = [], {}
+        for i in range(len(frames) - 1):
+            f = fb(frames[i], frames[i + 1])
+            mags.append(float(np.linalg.norm(f, axis=-1).mean()))
+            if i in pairs:
+                sel[i] = f
+        res = {"pair_mean_mag": np.array(mags), "cemr_pairs": np.array(pairs),
+               "cemr_flows": np.stack([sel[i] for i in pairs])}
+        write_npz(p, **res)
+        return res
+
+    def _cameras(self, frames, gt, key):
+        from geot2v.camera import Cameras, get_camera_backend
+
+        p = self.cache.path("cameras", key, "npz")
+        if p.exists():
+            z = np.load(p, allow_pickle=False)
+            meta = json.loads(str(z["meta"]))
+            return Cameras(K=z["K"], T_w2c=z["T"], frame_status=meta["frame_status"], points=z["points"],
+                           colors=z["colors"], backend=meta["backend"], provenance=meta["provenance"],
+                           evidence=meta["evidence"])
+        kw = dict(self.preset.camera_config)
+        if self.preset.camera == "vggt":
+            kw.setdefault("weights_dir", self.weights_dir)
+        be = get_camera_backend(self.preset.camera, **kw)
+        cams = be.estimate(frames, self.out / "work" / "cameras", gt=gt)
+        from geot2v.io.atomic import canonical_json
+
+        meta = {"frame_status": cams.frame_status, "backend": cams.backend, "provenance": cams.provenance,
+                "evidence": cams.evidence}
+        write_npz(p, K=cams.K, T=cams.T_w2c, points=cams.points, colors=cams.colors, meta=np.array(canonical_json(meta)))
+        return cams
+
+    def _fit(self, frames, cams, key, train_idx):
+        import dataclasses
+
+        import torch
+
+        from geot2v.splat.deform import DeformField
+        from geot2v.splat.gaussians import random_points_in_frusta
+        from geot2v.splat.train import GaussianFit, Trainer
+
+        cfg = dataclasses.replace(self.preset.train, rasterizer=self.rasterizer)
+        p = self.cache.path("fit", key, "pt")
+        if p.exists():
+            sd = torch.load(p, map_location=self.device, weights_only=True)
+            meta = json.loads(self.cache.path("fit", key, "json").read_text())
+            params = {k[6:]: v.to(self.device) for k, v in sd.items() if k.startswith("gauss.")}
+            field = None
+            if cfg.deform:
+                field = DeformField(cfg.deform_depth, cfg.deform_width, cfg.xyz_freqs, cfg.t_freqs).to(self.device)
+                field.load_state_dict({k[6:]: v for k, v in sd.items() if k.startswith("field.")})
+            return GaussianFit(params, field, cfg, meta["n_frames"], meta["deform_active"], meta["history"],
+                               meta["timings"], meta["train_frames"]), meta
+        pts, cols = cams.points, cams.colors
+        notes = {}
+        if len(pts) < self.preset.min_init_points:
+            from geot2v.splat.gaussians import scene_extent
+
+            ext = scene_extent(cams.T_w2c)
+            n_add = self.preset.min_init_points - len(pts)
+            rp, rc = random_points_in_frusta(cams.K, cams.T_w2c, n_add, 0.3 * ext, 6.0 * ext, frames.shape[2], cfg.seed)
+            pts, cols = np.concatenate([pts, rp]), np.concatenate([cols, rc])
+            notes["init"] = f"{n_add} random frustum points supplement {len(cams.points)} backend points"
+        fit = Trainer(cfg, self.device).fit(frames, cams.K, cams.T_w2c, pts, cols, train_idx=train_idx,
+                                            progress=self.progress)
+        with atomic_path(p, suffix=".pt") as tmp:
+            torch.save(fit.state_dict(), tmp)
+        meta = {"n_frames": fit.n_frames, "deform_active": fit.deform_active, "history": fit.history,
+                "timings": fit.timings, "train_frames": fit.train_frames, "n_init_points": int(len(pts)),
+                "notes": notes, "config": asdict(cfg)}
+        write_json(self.cache.path("fit", key, "json"), meta)
+        return fit, meta
+
+    def _static(self, fit, cams, key, size):
+        from geot2v.splat.static import collapse, flexible, render_views
+
+        p = self.cache.path("static", key, "npz")
+        if p.exists():
+            z = np.load(p)
+            return {k: z[k] for k in z.files}
+        t0 = time.perf_counter()
+        flex = render_views(fit, lambda t: flexible(fit, t), cams.K, cams.T_w2c, size, self.rasterizer)
+        med = render_views(fit, collapse(fit, "median"), cams.K, cams.T_w2c, size, self.rasterizer)
+        mean = render_views(fit, collapse(fit, "mean"), cams.K, cams.T_w2c, size, self.rasterizer)
+        q = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
+        res = {"flexible": q(flex), "median": q(med), "mean": q(mean), "render_s": np.array(time.perf_counter() - t0)}
+        write_npz(p, **res)
+        return res
+
+    # ----------------------------------------------------------------------- run
+    def run(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None) -> dict:
+        """Profile one clip; always returns (and writes) a profile dict, even on failure."""
+        t_all = time.perf_counter()
+        pr = self.preset
+        prof = _empty_profile(pr, self, source, clip_id, prompt)
+        timings = prof["timings"]
+        status = prof["status"]
+        stage = "ingest"
+        try:
+            t = time.perf_counter()
+            clip, gt = self._ingest(source, gt_path, fps)
+            frames = clip.frames
+            timings["ingest_s"] = time.perf_counter() - t
+            prof["input"].update(sha256=clip.sha256, fair_format=clip.meta["fair_format"],
+                                 reader=clip.meta.get("reader"), gt_path=str(gt_path) if gt_path else None)
+            in_key = hash_obj({"sha": clip.sha256, "fmt": asdict(pr.fmt)})
+            status["completed"].append("ingest")
+
+            stage = "flow"
+            t = time.perf_counter()
+            fk = self.cache.key("flow", {"clip": in_key}, {"flow": pr.flow, "cfg": pr.flow_config})
+            fl = self._flow(frames, fk)
+            timings["flow_s"] = time.perf_counter() - t
+            f_orig = float(np.mean(fl["pair_mean_mag"]))
+            prof["metrics"]["flow"] = f_orig
+            prof["per_frame"]["flow_magnitude"] = fl["pair_mean_mag"].tolist()
+            status["completed"].append("flow")
+
+            stage = "cameras"
+            t = time.perf_counter()
+            gt_key = hash_obj(str(gt_path)) if gt_path else None
+            ck = self.cache.key("cameras", {"clip": in_key, "gt": gt_key}, {"camera": pr.camera, "cfg": pr.camera_config})
+            cams = self._cameras(frames, gt, ck)
+            timings["cameras_s"] = time.perf_counter() - t
+            prof["cameras"] = cams.summary()
+            prof["metrics"]["camera_confidence"] = cams.evidence.get("camera_confidence", float("nan"))
+            self._write_camera_outputs(cams, frames.shape[1:3])
+            if not cams.ok:
+                raise StageFailed("cameras", cams.provenance.get("error")
+                                  or f"{int((~cams.posed).sum())} of {cams.n_frames} frames have no pose")
+            status["completed"].append("cameras")
+
+            stage = "trajectory"
+            from geot2v.trajectory import active_gate, family_compliance, prompt_family, trajectory_descriptors
+
+            traj = trajectory_descriptors(cams.T_w2c, cams.K, frames.shape[2])
+            gate = active_gate(f_orig, traj, pr.gate)
+            prof["trajectory"] = traj.as_dict()
+            prof["gate"] = gate.as_dict()
+            prof["metrics"].update(turn=traj.turn_deg, path_per_step=traj.path_per_step, jitter=traj.jitter,
+                                   hfov_range=traj.hfov_range_deg)
+            if prompt:
+                fam = prompt_family(prompt)
+                prof["prompt_family"] = family_compliance(fam, cams.T_w2c, traj).as_dict()
+            if not gate.active:
+                status["flags"].append("under_acquired")
+            if not gate.flow_ok:
+                status["flags"].append("low_evidence")
+            if not traj.ok:
+                status["flags"].append("failed_camera_diagnostic")
+            if cams.evidence.get("camera_confidence", 1.0) < 0.5:
+                status["flags"].append("camera_untrusted")
+            status["completed"].append("trajectory")
+
+            stage = "fit"
+            t = time.perf_counter()
+            n = len(frames)
+            held = [i for i in range(n) if pr.heldout_every and i % pr.heldout_every == 0]
+            train_idx = [i for i in range(n) if i not in held]
+            kk = self.cache.key("fit", {"clip": in_key, "cams": ck},
+                                {"train": asdict(pr.train), "rast": self.rasterizer, "held": held,
+                                 "init": [pr.max_init_points, pr.min_init_points]})
+            fit, fit_meta = self._fit(frames, cams, kk, train_idx)
+            timings["fit_s"] = time.perf_counter() - t
+            prof["fit"] = {k: fit_meta[k] for k in ("history", "timings", "n_init_points", "notes", "train_frames")}
+            prof["fit"]["n_gaussians"] = int(len(fit.params["means"]))
+            status["completed"].append("fit")
+
+            stage = "static"
+            t = time.perf_counter()
+            sk = self.cache.key("static", {"fit": kk}, {"rast": self.rasterizer})
+            rend = self._static(fit, cams, sk, frames.shape[1:3])
+            timings["static_s"] = time.perf_counter() - t
+            status["completed"].append("static")
+
+            stage = "metrics"
+            t = time.perf_counter()
+            self._metrics(prof, frames, rend, fl, fit, held)
+            timings["metrics_s"] = time.perf_counter() - t
+            status["completed"].append("metrics")
+            self._write_artifacts(frames, rend, fl, fit, prof)
+        except (GeoT2VError, RuntimeError, ValueError, OSError) as e:
+            if isinstance(e, (WeightsMissing, BackendUnavailable)):
+                raise
+            reason = str(e.reason) if isinstance(e, StageFailed) else f"{type(e).__name__}: {e}"
+            status["failed_stage"] = stage
+            status["reason"] = reason
+            if not isinstance(e, GeoT2VError):
+                status["traceback"] = traceback.format_exc(limit=6)
+            status["skipped"] = [s for s in STAGES if s not in status["completed"] and s != stage]
+            log.warning("profile of %s stopped at %s: %s", source, stage, reason)
+        timings["total_s"] = time.perf_counter() - t_all
+        status["ok"] = status["failed_stage"] is None
+        write_json(self.out / "profile.json", prof)
+        return prof
+
+    # --------------------------------------------------------------------- metrics
+    def _metrics(self, prof, frames, rend, fl, fit, held):
+        from geot2v.flow import get_flow_backend
+        from geot2v.metrics.flow import cemr
+        from geot2v.metrics.image import DISTANCES
+        from geot2v.splat.deform import deformation_energy
+
+        pr = self.preset
+        m, pf = prof["metrics"], prof["per_frame"]
+        eval_idx = held if held else list(range(len(frames)))
+        prof["evaluation_frames"] = eval_idx
+        dists = dict(DISTANCES)
+        lp = None
+        if "lpips" in pr.distances or pr.lpips in ("required", "if-available"):
+            try:
+                from geot2v.metrics.lpips import LPIPSAlex
+
+                lp = LPIPSAlex(self.weights_dir, device=self.device)
+                prof["provenance"]["weights"].update({f"lpips:{k}": v for k, v in lp.hashes.items()})
+            except (WeightsMissing, BackendUnavailable) as e:
+                if pr.lpips == "required":
+                    raise
+                prof["status"]["notes"].append(f"LPIPS not computed: {e}")
+        if lp is not None:
+            dists["lpips"] = lp.per_frame
+        v = frames[eval_idx]
+        for name, fn in dists.items():
+            e_fit = np.asarray(fn(v, rend["flexible"][eval_idx]), np.float64)
+            e_med = np.asarray(fn(v, rend["median"][eval_idx]), np.float64)
+            e_mean = np.asarray(fn(v, rend["mean"][eval_idx]), np.float64)
+            m[f"e_fit_{name}"] = float(np.mean(e_fit))
+            m[f"e_med_{name}"] = float(np.mean(e_med))
+            m[f"e_mean_{name}"] = float(np.mean(e_mean))
+            pf[f"e_fit_{name}"] = e_fit.tolist()
+            pf[f"e_med_{name}"] = e_med.tolist()
+        prim = pr.primary if f"e_med_{pr.primary}" in m else "dssim"
+        m["distance"] = prim
+        m["e_fit"] = m[f"e_fit_{prim}"]
+        m["e_med"] = m[f"e_med_{prim}"]
+        m["sf_gap"] = m["e_med"] - m["e_fit"]
+        m["psnr_med"], m["psnr_fit"] = m["e_med_psnr"], m["e_fit_psnr"]
+        m["ssim_med"], m["ssim_fit"] = m["e_med_ssim"], m["e_fit_ssim"]
+        fb = get_flow_backend(pr.flow, **pr.flow_config)
+        pairs = [int(i) for i in fl["cemr_pairs"]]
+        f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
+        c, per_pair = cemr(fl["cemr_flows"], f_med)
+        m["cemr"] = c
+        prof["cemr"] = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
+                        "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}
+        if f_med.size and prof["metrics"]["flow"] < pr.gate.flow_threshold:
+            prof["status"]["notes"].append("CEMR on a low-flow clip is a low-evidence warning (Sec. 4.5)")
+        if fit.deform_active:
+            m["e_deform"] = deformation_energy(fit.field, fit.params["means"], pr.deform_energy_times,
+                                               pr.deform_energy_max_gaussians, pr.deform_energy_chunk, pr.train.seed)
+        else:
+            m["e_deform"] = float("nan")
+            prof["status"]["notes"].append("deformation energy undefined: no deformation was trained")
+        self._f_med = f_med  # kept for the contact sheet
+
+    # ------------------------------------------------------------------- outputs
+    def _write_camera_outputs(self, cams, hw):
+        from geot2v.io.colmap_model import write_colmap_text
+
+        if cams.posed.any():
+            try:
+                write_colmap_text(cams, tuple(hw), self.out / "colmap")
+            except Exception as e:  # the model is an artifact; its failure must not stop the profile
+                log.warning("could not write COLMAP model: %s", e)
+
+    def _write_artifacts(self, frames, rend, fl, fit, prof):
+        from geot2v.io.ply import write_ply
+        from geot2v.report.figures import cemr_contact_sheet
+
+        cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
+                           fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
+        write_ply(self.out / "gaussians.ply", fit)
+
+
+def _rescale_gt(gt, size: int):
+    """Ground truth built at another resolution: rescale intrinsics, resize depth."""
+    if gt.K is None or gt.depth is None and gt.K is None:
+        return gt
+    src = gt.depth.shape[-1] if gt.depth is not None else None
+    if src is None:
+        src = int(round(2 * gt.K[0, 0, 2]))
+    if src == size:
+        return gt
+    import cv2
+
+    s = size / src
+    K = gt.K.copy()
+    K[:, :2] *= s
+    depth = None
+    if gt.depth is not None:
+        depth = np.stack([cv2.resize(d, (size, size), interpolation=cv2.INTER_NEAREST) for d in gt.depth])
+    return gt.replace(K=K, depth=depth, flow=None, flow_valid=None)
+
+
+def _empty_profile(pr: Preset, prof: Profiler, source, clip_id, prompt) -> dict:
+    import torch
+
+    return {
+        "schema_version": PROFILE_SCHEMA_VERSION,
+        "clip_id": clip_id or Path(str(source)).stem,
+        "input": {"source": str(source)},
+        "prompt": prompt,
+        "metrics": {k: float("nan") for k in ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform",
+                                              "psnr_med", "psnr_fit", "ssim_med", "ssim_fit", "path_per_step",
+                                              "jitter", "hfov_range", "camera_confidence")},
+        "per_frame": {},
+        "status": {"ok": False, "completed": [], "failed_stage": None, "reason": None, "skipped": [], "flags": [],
+                   "notes": []},
+        "gate": None, "trajectory": None, "cameras": None, "cemr": None, "fit": None, "prompt_family": None,
+        "timings": {},
+        "provenance": {
+            "preset": pr.name, "preset_config": json.loads(json.dumps(asdict(pr), default=str)),
+            "config_hash": hash_obj(asdict(pr)),
+            "backends": {"camera": pr.camera, "flow": pr.flow, "rasterizer": prof.rasterizer, "distance": pr.primary},
+            "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
+                         **_pkg_versions()},
+            "weights": dict(prof.weight_hashes), "seed": pr.train.seed, "git": git_hash(), "device": prof.device,
+        },
+    }
+
+
+def _pkg_versions() -> dict:
+    out = {}
+    for mod in ("numpy", "cv2", "pycolmap", "gsplat"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:
+            pass
+    return out
+
+
+def is_nan(x) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))

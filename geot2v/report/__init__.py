@@ -1,0 +1,1 @@
+"""Reports: tables and figures are pure views of the compiled panel table (compile, then render)."""

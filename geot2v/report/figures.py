@@ -1,0 +1,103 @@
+"""Figures: the CEMR contact sheet (paper Fig. 3), the A1 trajectory panel, galleries, plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geot2v.io.images import flow_to_rgb, grid, heat, label, write_png
+
+
+def _tile(img, size=128):
+    return cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_NEAREST)
+
+
+def cemr_contact_sheet(path, frames, flexible, median, f_orig, f_med, pairs, metrics, n_cols: int = 6, size=128):
+    """Rows: frames / DeformableGS render / MedianGS render / |frame - MedianGS|; then for each
+    CEMR pair: input flow, MedianGS-render flow, flow-error heatmap, all on one shared scale."""
+    idx = np.round(np.linspace(0, len(frames) - 1, n_cols)).astype(int)
+    diff = np.abs(frames.astype(np.int16) - median.astype(np.int16)).astype(np.uint8)
+    dmax = max(1, int(np.percentile(diff, 99.5)))
+    rows = [
+        [label(_tile(frames[i], size), f"frame {i}") for i in idx],
+        [label(_tile(flexible[i], size), f"DefGS {i}") for i in idx],
+        [label(_tile(median[i], size), f"MedianGS {i}") for i in idx],
+        [label(_tile(heat(diff[i].mean(-1), dmax), size), f"|diff| {i}") for i in idx],
+    ]
+    mags = [np.linalg.norm(f, axis=-1) for f in list(f_orig) + list(f_med)]
+    vmax = max(1e-3, float(np.percentile(np.concatenate([m.ravel() for m in mags]), 99)))
+    frow = []
+    for k, (a, b) in enumerate(zip(f_orig, f_med)):
+        err = np.linalg.norm(a - b, axis=-1)
+        i = pairs[k]
+        frow += [label(_tile(flow_to_rgb(a, vmax), size), f"in flow {i}"),
+                 label(_tile(flow_to_rgb(b, vmax), size), f"render flow {i}"),
+                 label(_tile(heat(err, vmax), size), f"flow err {i}")]
+    rows.append(frow[:n_cols] if len(frow) > n_cols else frow)
+    if len(frow) > n_cols:
+        rows.append(frow[n_cols:])
+    txt = (f"flow {metrics.get('flow', float('nan')):.3f}  E_med {metrics.get('e_med', float('nan')):.4f}  "
+           f"E_fit {metrics.get('e_fit', float('nan')):.4f}  CEMR {metrics.get('cemr', float('nan')):.3f}  "
+           f"gap {metrics.get('sf_gap', float('nan')):.4f}  (shared flow scale {vmax:.2f} px)")
+    img = grid(rows)
+    banner = np.full((22, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(banner, txt, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    write_png(path, np.concatenate([banner, img], 0))
+
+
+def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title: str = ""):
+    """A1-style panel: PCA of raw/smoothed centres (first green, last red), per-frame horizontal
+    FOV, 10-point cumulative turn with the one-revolution line, seven sampled frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geot2v.io.atomic import atomic_path
+
+    fig = plt.figure(figsize=(13, 3.2))
+    gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 2.2])
+    ax = fig.add_subplot(gs[0])
+    if traj.get("ok"):
+        cs = np.asarray(traj["centers_smooth"])
+        cr = np.asarray(traj["centers_norm"])
+        mu = cs.mean(0)
+        _, _, Vt = np.linalg.svd(cs - mu)
+        P = Vt[:2].T
+        pr, ps = (cr - mu) @ P, (cs - mu) @ P
+        ax.plot(pr[:, 0], pr[:, 1], color="0.6", lw=1, label="raw")
+        ax.plot(ps[:, 0], ps[:, 1], color="tab:blue", lw=2, label="smoothed")
+        ax.scatter(*ps[0], color="tab:green", zorder=3)
+        ax.scatter(*ps[-1], color="tab:red", zorder=3)
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "failed camera\n" + traj.get("reason", ""), ha="center", va="center", fontsize=8, wrap=True)
+    ax.set_title("centres (PCA, relative)", fontsize=9)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax = fig.add_subplot(gs[1])
+    hf = np.asarray(traj.get("hfov_deg") or [], float)
+    if hf.size:
+        ax.plot(hf, color="tab:purple")
+    ax.set_title("horizontal FOV (deg)", fontsize=9)
+    ax.set_xlabel("frame", fontsize=8)
+    ax = fig.add_subplot(gs[2])
+    if traj.get("ok"):
+        arc = np.asarray(traj["arc_points"])
+        d = np.diff(arc, axis=0)
+        u = d / np.linalg.norm(d, axis=1, keepdims=True)
+        ang = np.degrees(np.arccos(np.clip((u[1:] * u[:-1]).sum(1), -1, 1)))
+        ax.plot(np.arange(1, len(ang) + 1), np.cumsum(ang), marker="o", color="tab:orange")
+    ax.axhline(360, color="k", ls="--", lw=1)
+    ax.set_title(f"cumulative turn {traj.get('turn_deg', float('nan')):.0f} deg", fontsize=9)
+    ax = fig.add_subplot(gs[3])
+    if frames is not None:
+        idx = np.round(np.linspace(0, len(frames) - 1, 7)).astype(int)
+        ax.imshow(np.concatenate([_tile(frames[i], 96) for i in idx], 1))
+    ax.axis("off")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)

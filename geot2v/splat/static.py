@@ -1,0 +1,59 @@
+"""Static proxies of a DeformableGS fit, and rendering a fit along its cameras.
+
+MedianGS (Sec. 4.4): per Gaussian, the component-wise temporal median of (d_mu, d_q, d_s) over
+all frames' times tau_t, applied to the canonical Gaussians with the DeformableGS conventions
+(``q = normalize(q0) + median d_q``, renormalised by the renderer; ``s = exp(s0) + median d_s``).
+Mean-collapse (A11) replaces the median by the mean through the same code path. A direct static
+3DGS fit is the same trainer with ``deform=False`` (see :class:`TrainConfig`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from geot2v.splat.deform import deformed
+from geot2v.splat.render import render
+from geot2v.splat.train import GaussianFit
+
+AGGREGATES = ("median", "mean")
+
+
+def collapse(fit: GaussianFit, agg: str = "median", n_times: int | None = None) -> dict:
+    """Static Gaussians from the temporal median (or mean) of the deformation offsets."""
+    if agg not in AGGREGATES:
+        raise ValueError(f"aggregate must be one of {AGGREGATES}, got {agg!r}")
+    n = n_times or fit.n_frames
+    with torch.no_grad():
+        offs = [fit.offsets(t / max(n - 1, 1)) for t in range(n)]
+        stacked = [torch.stack(c) for c in zip(*offs)]  # each (n_times, N, k)
+        red = [(s.median(0).values if agg == "median" else s.mean(0)) for s in stacked]
+        means, quats, scales = deformed(fit.params, *red)
+    return {"means": means, "quats": quats, "scales": scales}
+
+
+def flexible(fit: GaussianFit, t: int) -> dict:
+    with torch.no_grad():
+        means, quats, scales = deformed(fit.params, *fit.offsets(fit.tau(t)))
+    return {"means": means, "quats": quats, "scales": scales}
+
+
+def render_views(fit: GaussianFit, geometry, K: np.ndarray, T_w2c: np.ndarray, size: tuple[int, int],
+                 backend: str = "torch") -> np.ndarray:
+    """Render every camera; ``geometry`` is a dict (static) or a callable t -> dict (flexible).
+
+    Returns float32 (T, H, W, 3) in [0, 1].
+    """
+    H, W = size
+    dev = fit.params["means"].device
+    sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
+    op = torch.sigmoid(fit.params["opacities"])
+    Ks = torch.as_tensor(K, dtype=torch.float32, device=dev)
+    Vs = torch.as_tensor(T_w2c[:, :3, :4], dtype=torch.float32, device=dev)
+    out = []
+    with torch.no_grad():
+        for t in range(len(K)):
+            g = geometry(t) if callable(geometry) else geometry
+            r = render(g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree, Vs[t], Ks[t], W, H, backend)
+            out.append(r["rgb"].clamp(0, 1).cpu().numpy())
+    return np.stack(out).astype(np.float32)
