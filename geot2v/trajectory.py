@@ -13,6 +13,11 @@ details" of the paper:
 * smoothed path length per step ``l_s / (T-1)``, jitter ``rho_j = l_raw / (l_s + eps)``,
   horizontal-FOV range from ``K_t``.
 
+Invariance: ``Theta_s`` and ``rho_j`` are invariant to any similarity transform of the cameras.
+``l_s / (T-1)`` is invariant to translation and uniform scale, but A5's scale uses the per-axis
+range, which depends on the orientation of the world axes, so under a rotation it can change by
+up to a factor sqrt(3) (kept as the paper defines it; see tests/properties).
+
 Missing, degenerate or non-finite trajectories are a *failed camera-diagnostic case*: the
 descriptor record says so (``ok=False`` and ``reason``) and carries NaN, never a number.
 """

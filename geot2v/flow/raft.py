@@ -53,7 +53,8 @@ class RAFTLarge:
             return (t * 2 - 1).to(self.device)  # torchvision RAFT expects [-1, 1]
 
         h, w = img0.shape[:2]
-        ph, pw = (-h) % 8, (-w) % 8
+        # multiples of 8, and at least 128 px: RAFT's correlation pyramid needs 16x16 features
+        ph, pw = max((-h) % 8, 128 - h), max((-w) % 8, 128 - w)
         a, b = prep(img0), prep(img1)
         if ph or pw:
             a = torch.nn.functional.pad(a, (0, pw, 0, ph), mode="replicate")

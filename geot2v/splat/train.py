@@ -59,6 +59,7 @@ class TrainConfig:
     deform: bool = True  # False: a direct static 3DGS fit (A5-figure baseline)
     rasterizer: str = "torch"  # torch | gsplat
     seed: int = 0
+    deterministic: bool = True  # torch deterministic algorithms during the fit (CPU: bit-identical reruns)
 
 
 def expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int, delay_mult: float = 1.0,
@@ -193,6 +194,17 @@ class Trainer:
     # ------------------------------------------------------------------------------ fit
     def fit(self, frames: np.ndarray, K: np.ndarray, T_w2c: np.ndarray, points: np.ndarray, colors: np.ndarray,
             train_idx: list[int] | None = None, progress=None) -> GaussianFit:
+        """Fit; with ``deterministic`` the same seed gives bit-identical results on the CPU (index_add
+        and scatter reductions are otherwise thread-order dependent)."""
+        was = torch.are_deterministic_algorithms_enabled()
+        was_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+        torch.use_deterministic_algorithms(self.cfg.deterministic, warn_only=True)
+        try:
+            return self._fit(frames, K, T_w2c, points, colors, train_idx, progress)
+        finally:
+            torch.use_deterministic_algorithms(was, warn_only=was_warn)
+
+    def _fit(self, frames, K, T_w2c, points, colors, train_idx, progress) -> GaussianFit:
         c = self.cfg
         dev = self.device
         torch.manual_seed(c.seed)

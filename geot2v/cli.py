@@ -1,0 +1,219 @@
+"""``geot2v``: profile clips, estimate cameras, describe trajectories, run panels, write reports.
+
+Subcommands mirror the pipeline stages; heavy modules are imported only by the command that
+needs them, so ``--help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+
+def _profile(a) -> int:
+    from geot2v.presets import get_preset
+    from geot2v.profile import Profiler
+
+    preset = get_preset(a.preset, heldout_every=a.heldout_every)
+    prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device, camera=a.camera).run(
+        a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt)
+    m = prof["metrics"]
+    s = prof["status"]
+    print(f"{a.clip}: {'ok' if s['ok'] else 'stopped at ' + str(s['failed_stage']) + ': ' + str(s['reason'])}")
+    keys = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "camera_confidence")
+    print("  " + "  ".join(f"{k}={m[k]:.4g}" if isinstance(m.get(k), float) else f"{k}={m.get(k)}" for k in keys))
+    if prof.get("gate"):
+        print(f"  active={prof['gate']['active']} {'; '.join(prof['gate']['reasons'])}")
+    print(f"  wrote {Path(a.out) / 'profile.json'}")
+    return 0 if s["ok"] else 1
+
+
+def _cameras(a) -> int:
+    from geot2v.camera import get_camera_backend
+    from geot2v.clip import FairFormat
+    from geot2v.io.atomic import write_json, write_npz
+    from geot2v.io.colmap_model import write_colmap_text
+    from geot2v.io.video import load_fair
+
+    out = Path(a.out)
+    clip = load_fair(a.clip, FairFormat(size=a.size))
+    gt = None
+    if a.gt:
+        from geot2v.groundtruth import GroundTruth
+
+        gt = GroundTruth.load(a.gt)
+    kw = {"weights_dir": a.weights_dir} if a.backend == "vggt" else {}
+    cams = get_camera_backend(a.backend, **kw).estimate(clip.frames, out / "work", gt=gt)
+    write_npz(out / "cameras.npz", K=cams.K, T=cams.T_w2c, points=cams.points, colors=cams.colors)
+    write_npz(out / "frames.npz", frames=clip.frames)
+    write_json(out / "cameras.json", cams.summary() | {"clip": str(a.clip), "sha256": clip.sha256})
+    if cams.posed.any():
+        write_colmap_text(cams, clip.hw, out / "colmap")
+    ev = cams.evidence
+    print(f"{a.clip}: {sum(cams.registered)}/{cams.n_frames} registered, {sum(cams.posed)}/{cams.n_frames} posed, "
+          f"confidence {ev.get('camera_confidence', float('nan')):.3f}"
+          + (f", error: {cams.provenance['error']}" if cams.provenance.get("error") else ""))
+    print(f"  wrote {out}/cameras.json, cameras.npz" + (", colmap/" if cams.posed.any() else ""))
+    return 0
+
+
+def _trajectory(a) -> int:
+    import numpy as np
+
+    from geot2v.io.atomic import read_json, write_json
+    from geot2v.report.figures import trajectory_figure
+    from geot2v.trajectory import trajectory_descriptors
+
+    d = Path(a.dir)
+    if (d / "cameras.npz").exists():
+        z = np.load(d / "cameras.npz")
+        K, T = z["K"], z["T"]
+        frames = np.load(d / "frames.npz")["frames"] if (d / "frames.npz").exists() else None
+    elif (d / "cameras.txt").exists() or (d / "colmap").exists():
+        from geot2v.io.colmap_model import read_colmap_model
+
+        cams = read_colmap_model(d / "colmap" if (d / "colmap").exists() else d)
+        K, T, frames = cams.K, cams.T_w2c, None
+    else:
+        from geot2v.errors import InputError
+
+        raise InputError(d, "no cameras.npz or COLMAP model here (run 'geot2v cameras' first)")
+    width = frames.shape[2] if frames is not None else int(round(2 * K[0, 0, 2]))
+    traj = trajectory_descriptors(T, K, width)
+    write_json(d / "trajectory.json", traj.as_dict())
+    title = read_json(d / "cameras.json").get("clip", "") if (d / "cameras.json").exists() else str(d)
+    trajectory_figure(d / "trajectory.png", traj.as_dict(), frames, title=Path(title).name)
+    if traj.ok:
+        print(f"turn {traj.turn_deg:.1f} deg, path/step {traj.path_per_step:.4f}, jitter {traj.jitter:.3f}, "
+              f"FOV range {traj.hfov_range_deg:.2f} deg")
+    else:
+        print(f"failed camera diagnostic: {traj.reason}")
+    print(f"  wrote {d}/trajectory.json, trajectory.png")
+    return 0
+
+
+def _weights(a) -> int:
+    from geot2v.weights import weights_status
+
+    for w in weights_status(a.weights_dir):
+        print(f"{'present' if w['present'] else 'missing':8s} {w['key']:11s} {w['name']}")
+        print("         " + (w["path"] + "  sha256 " + w["sha256"][:16] if w["present"] else w["error"]))
+    return 0
+
+
+def _panel_manifest(a) -> int:
+    from geot2v.panel.manifest import manifest_from_layout, write_manifest
+
+    rows = manifest_from_layout(a.root, prompts_tsv=a.prompts, suite=a.suite)
+    write_manifest(rows, a.out)
+    print(f"wrote {len(rows)} clips to {a.out}")
+    return 0
+
+
+def _panel_run(a) -> int:
+    from geot2v.panel.run import run_panel
+
+    summary = run_panel(a.manifest, preset=a.preset, out=a.out, executor=a.executor, workers=a.workers,
+                        address=a.address, weights_dir=a.weights_dir, gpus_per_clip=a.gpus_per_clip,
+                        limit=a.limit, camera=a.camera)
+    print(json.dumps(summary))
+    return 0 if summary["failed_to_run"] == 0 else 1
+
+
+def _panel_collect(a) -> int:
+    from geot2v.panel.collect import collect
+
+    p, n = collect(a.run)
+    print(f"wrote {p} ({n} rows)")
+    return 0
+
+
+def _report(a) -> int:
+    from geot2v.report.build import build_report
+
+    p = build_report(a.run, a.out, validation=a.validation)
+    print(f"wrote {p}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from geot2v.errors import GeoT2VError
+
+    ap = argparse.ArgumentParser(prog="geot2v", description=__doc__)
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("profile", help="profile one clip into DIR/profile.json")
+    p.add_argument("clip")
+    p.add_argument("--preset", default="offline", help="paper | offline | smoke")
+    p.add_argument("--out", required=True)
+    p.add_argument("--gt", default=None, help="ground-truth npz (ControlBench) for the oracle backend")
+    p.add_argument("--camera", default=None, help="override the preset's camera backend")
+    p.add_argument("--fps", type=float, default=None, help="frame rate of a frame folder (default 8)")
+    p.add_argument("--prompt", default=None, help="prompt text, for prompt-family compliance")
+    p.add_argument("--heldout-every", type=int, default=None, help="withhold every k-th frame from fitting")
+    p.add_argument("--weights-dir", default=None)
+    p.add_argument("--device", default=None)
+    p.set_defaults(fn=_profile)
+
+    c = sub.add_parser("cameras", help="estimate cameras of a clip into DIR")
+    c.add_argument("clip")
+    c.add_argument("--backend", default="colmap", help="colmap | vggt | oracle")
+    c.add_argument("--out", required=True)
+    c.add_argument("--gt", default=None)
+    c.add_argument("--size", type=int, default=256)
+    c.add_argument("--weights-dir", default=None)
+    c.set_defaults(fn=_cameras)
+
+    t = sub.add_parser("trajectory", help="A5 trajectory descriptors and the A1-style figure for DIR")
+    t.add_argument("dir")
+    t.set_defaults(fn=_trajectory)
+
+    w = sub.add_parser("weights", help="list which pretrained weights are present")
+    w.add_argument("--weights-dir", default=None)
+    w.set_defaults(fn=_weights)
+
+    pn = sub.add_parser("panel", help="panels: manifest, run, collect")
+    ps = pn.add_subparsers(dest="panel_cmd", required=True)
+    m = ps.add_parser("manifest", help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders")
+    m.add_argument("root", nargs="?", default=None)
+    m.add_argument("--prompts", default=None, help="TSV with path and prompt columns (e.g. shared MANIFEST.tsv)")
+    m.add_argument("--suite", default=None, help="also include a built ControlBench suite")
+    m.add_argument("--out", required=True)
+    m.set_defaults(fn=_panel_manifest)
+    r = ps.add_parser("run", help="profile every clip of a manifest into RUN/clips/<id>/ (resumable)")
+    r.add_argument("manifest")
+    r.add_argument("--preset", default="offline")
+    r.add_argument("--out", required=True)
+    r.add_argument("--executor", default="local", choices=["local", "ray"])
+    r.add_argument("--workers", type=int, default=1)
+    r.add_argument("--address", default=None, help="Ray cluster address (default: start one locally)")
+    r.add_argument("--gpus-per-clip", type=float, default=1.0, help="fractional GPUs per clip (packing)")
+    r.add_argument("--camera", default=None)
+    r.add_argument("--limit", type=int, default=None)
+    r.add_argument("--weights-dir", default=None)
+    r.set_defaults(fn=_panel_run)
+    co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
+    co.add_argument("run")
+    co.set_defaults(fn=_panel_collect)
+
+    rp = sub.add_parser("report", help="tables and figures from a collected panel")
+    rp.add_argument("run")
+    rp.add_argument("--out", required=True)
+    rp.add_argument("--validation", default=None, help="validation.json that must vouch for the preset")
+    rp.set_defaults(fn=_report)
+
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return a.fn(a)
+    except GeoT2VError as e:
+        print(f"geot2v: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""Flow backends, camera backends and the COLMAP model round trip."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from geot2v.camera import Cameras
+from geot2v.errors import SpecError, WeightsMissing
+from geot2v.flow import get_flow_backend
+from geot2v.metrics.flow import cemr, cemr_pair, cemr_pairs, endpoint_error, mean_flow_magnitude
+
+
+def textured(h=96, w=96, seed=0):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 1.5)
+    img = (img - img.min()) / np.ptp(img)
+    return np.repeat((img * 255).astype(np.uint8)[..., None], 3, -1)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.sampled_from(["farneback", "dis"]), st.integers(-3, 3), st.integers(-3, 3), st.integers(0, 100))
+def test_integer_translation_is_recovered(name, dx, dy, seed):
+    big = textured(160, 160, seed)
+    a = big[32:128, 32:128]
+    b = big[32 - dy : 128 - dy, 32 - dx : 128 - dx]  # content moves by (+dx, +dy)
+    f = get_flow_backend(name)(a, b)
+    inner = f[16:-16, 16:-16]
+    assert np.abs(np.median(inner[..., 0]) - dx) < 0.3 and np.abs(np.median(inner[..., 1]) - dy) < 0.3
+
+
+def test_farneback_epe_on_procedural_gt(small_lateral):
+    frames, gt = small_lateral
+    fb = get_flow_backend("farneback")
+    epe = endpoint_error(fb(frames[0], frames[1]), gt.flow[0], gt.flow_valid[0])
+    zero = endpoint_error(np.zeros_like(gt.flow[0]), gt.flow[0], gt.flow_valid[0])
+    assert epe < 0.5 * zero
+
+
+def test_unknown_backend_suggests():
+    with pytest.raises(SpecError, match="did you mean farneback"):
+        get_flow_backend("farnebak")
+
+
+def test_raft_plumbing_with_random_weights_and_missing_file(tmp_path, monkeypatch):
+    pytest.importorskip("torchvision")
+    from geot2v.flow.raft import RAFTLarge
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.delenv("GEOT2V_WEIGHTS", raising=False)
+    with pytest.raises(WeightsMissing, match="raft_large_C_T_SKHT_V2-ff5fadd5.pth"):
+        RAFTLarge(weights_dir=tmp_path)
+    (tmp_path / "raft_large_C_T_SKHT_V2-ff5fadd5.pth").write_bytes(b"not the weights")
+    with pytest.raises(WeightsMissing, match="does not verify"):
+        RAFTLarge(weights_dir=tmp_path)
+    r = RAFTLarge(random_init=True, device="cpu", num_flow_updates=2)
+    f = r(textured(64, 64), textured(64, 64, 1))
+    assert f.shape == (64, 64, 2) and f.dtype == np.float32 and np.isfinite(f).all()
+    assert "random-init" in r.version
+
+
+def test_cemr_closed_forms():
+    rng = np.random.default_rng(0)
+    f = rng.normal(0, 2, (3, 16, 16, 2))
+    assert cemr(f, f)[0] == 1.0  # renders that move like the video
+    assert abs(cemr(f, np.zeros_like(f))[0]) < 1e-5  # a static render explains nothing
+    assert abs(cemr(f, -f)[0] + 1) < 1e-5  # opposite motion: 1 - 2|f| / (|f| + eps)
+    assert cemr(np.zeros_like(f), f)[0] == -1.0  # frozen video, moving render
+    assert cemr(np.zeros_like(f), np.zeros_like(f))[0] == -1.0  # no motion to explain
+    # the norm is taken on the residual field: a rotated field of equal magnitude is not "explained"
+    rot = np.stack([-f[..., 1], f[..., 0]], -1)
+    assert cemr_pair(f[0], rot[0]) < 0
+    assert cemr_pairs(49) == [0, 23, 47] and mean_flow_magnitude(np.zeros((1, 2, 2, 2))) == 0
+
+
+def test_colmap_text_roundtrip_is_exact(tmp_path, small_orbit):
+    from geot2v.io.colmap_model import read_colmap_model, write_colmap_text
+
+    frames, gt = small_orbit
+    rng = np.random.default_rng(0)
+    K = gt.K.copy()
+    K[:, 0, 0] *= 1 + 0.1 * rng.random(len(K))  # per-frame, anisotropic intrinsics
+    cams = Cameras(K=K, T_w2c=gt.T_w2c, frame_status=["registered"] * len(K),
+                   points=rng.normal(0, 1, (50, 3)).astype(np.float32), colors=rng.integers(0, 255, (50, 3)).astype(np.uint8),
+                   backend="oracle")
+    write_colmap_text(cams, (64, 64), tmp_path / "m")
+    assert {p.name for p in (tmp_path / "m").iterdir()} >= {"cameras.txt", "images.txt", "points3D.txt"}
+    back = read_colmap_model(tmp_path / "m")
+    assert np.allclose(back.K, K, atol=1e-9) and np.allclose(back.T_w2c, gt.T_w2c, atol=1e-9)
+    assert np.allclose(np.sort(back.points, 0), np.sort(cams.points, 0), atol=1e-6)
+
+
+def test_oracle_backend(small_orbit):
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.errors import StageFailed
+    from geot2v.groundtruth import GroundTruth
+
+    frames, gt = small_orbit
+    c = OracleCameras(max_points=2000).estimate(frames, None, gt)
+    assert c.ok and len(c.points) == 2000 and c.evidence["camera_confidence"] == 1.0
+    # the depth-derived points lie on the surfaces the ground-truth depth sees
+    from geot2v.geometry import project
+
+    uv, z = project(c.K[0], c.T_w2c[0], c.points.astype(np.float64))
+    px, py = np.floor(uv).astype(int).T
+    inside = (z > 0) & (px >= 0) & (px < 64) & (py >= 0) & (py < 64)
+    d = gt.depth[0][py[inside], px[inside]]
+    on_surface = np.abs(d - z[inside]) < 0.05 * z[inside]
+    assert inside.sum() > 200 and on_surface.mean() > 0.6  # the rest are occluded from frame 0
+    with pytest.raises(StageFailed, match="no ground-truth cameras"):
+        OracleCameras().estimate(frames, None, GroundTruth())
+
+
+def test_colmap_fill_rule():
+    from geot2v.camera.colmap import fill_missing
+    from geot2v.geometry import camera_centers
+
+    T = np.zeros((5, 3, 4))
+    T[:, :, :3] = np.eye(3)
+    T[:, 0, 3] = -np.arange(5.0)
+    status = ["registered", "unposed", "registered", "registered", "unposed"]
+    T2 = T.copy()
+    T2[[1, 4]] = np.nan
+    Tf, st_ = fill_missing(T2, status)
+    assert st_ == ["registered", "interpolated", "registered", "registered", "held"]
+    assert np.allclose(camera_centers(Tf)[1], [1, 0, 0]) and np.allclose(camera_centers(Tf)[4], [3, 0, 0])
+
+
+def test_confidence_rule():
+    from geot2v.camera.colmap import confidence
+
+    good, _ = confidence(1.0, 0.5, 1.0, 2000, 8.0)
+    assert good == 1.0
+    assert confidence(0.5, 0.5, 1.0, 2000, 8.0)[0] == 0.5
+    assert confidence(1.0, 3.5, 1.0, 2000, 8.0)[0] == 0.0
+    assert confidence(1.0, 0.5, 3.0, 2000, 8.0)[0] == 0.25
