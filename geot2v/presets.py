@@ -5,7 +5,7 @@ preset     cameras                 flow          distance d (primary first)    G
 =========  ======================  ============  ============================  ======================
 paper      VGGT                    RAFT-Large    LPIPS-Alex, SSIM, PSNR        A6, 10k iterations
 offline    COLMAP (global, prior)  Farneback     DSSIM, PSNR, L1 (+LPIPS)      A6, 10k iterations
-smoke      oracle (ground truth)   Farneback     DSSIM, PSNR, L1               64^2, 300 iterations
+smoke      oracle (ground truth)   Farneback     DSSIM, PSNR, L1               64^2, 240 iterations
 =========  ======================  ============  ============================  ======================
 
 A preset never falls back to another backend: ``paper`` checks its package and weights up front
@@ -56,12 +56,12 @@ PRESETS = {
                     flow="raft", distances=("lpips", "ssim", "psnr", "l1"), primary="lpips", lpips="required"),
     "offline": Preset("offline", "any machine, no weights: COLMAP cameras, Farneback flow, DSSIM/PSNR/L1",
                       camera="colmap"),
-    "smoke": Preset("smoke", "tests and CPU demos: ground-truth cameras, 64^2, 300 iterations", camera="oracle",
+    "smoke": Preset("smoke", "tests and CPU demos: ground-truth cameras, 64^2, 240 iterations", camera="oracle",
                     lpips="off", fmt=FairFormat(size=64),
-                    train=dataclasses.replace(TrainConfig(), iterations=300, warmup=150, densify_from=50,
-                                              densify_every=50, densify_until=250, sh_degree=1,
-                                              sh_increase_every=100, deform_width=64, deform_depth=4),
-                    max_init_points=3_000, min_init_points=300),
+                    train=dataclasses.replace(TrainConfig(), iterations=240, warmup=120, densify_from=40,
+                                              densify_every=40, densify_until=200, sh_degree=1,
+                                              sh_increase_every=80, deform_width=64, deform_depth=4),
+                    max_init_points=2_500, min_init_points=300),
 }
 
 

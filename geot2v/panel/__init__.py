@@ -1,0 +1,1 @@
+"""Panels: manifests of clips, resumable local / Ray execution, compilation into one table."""

@@ -1,0 +1,83 @@
+"""Compile ``RUN/clips/*/profile.json`` into ``RUN/panel.parquet``: one row per clip with every
+profile field, the manifest columns, status and provenance. Everything else renders from it."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from geot2v.io.atomic import atomic_path, read_json, safe_join
+
+SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "psnr_fit", "ssim_med",
+           "ssim_fit", "path_per_step", "jitter", "hfov_range", "camera_confidence")
+
+
+def _f(x):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+    return x if math.isfinite(x) or math.isinf(x) else float("nan")
+
+
+def profile_row(prof: dict, manifest_row: dict) -> dict:
+    m = prof.get("metrics", {}) or {}
+    st = prof.get("status", {}) or {}
+    gate = prof.get("gate") or {}
+    cams = prof.get("cameras") or {}
+    pv = prof.get("provenance", {}) or {}
+    pf = prof.get("prompt_family") or {}
+    row = {k: str(v) for k, v in manifest_row.items() if k not in ("path", "gt_path")}
+    row["path"] = str(manifest_row.get("path", ""))
+    for k in SCALARS:
+        row[k] = _f(m.get(k))
+    for k, v in m.items():
+        if k.startswith(("e_fit_", "e_med_", "e_mean_")):
+            row[k] = _f(v)
+    row["distance"] = str(m.get("distance", ""))
+    row["ok"] = bool(st.get("ok"))
+    row["failed_stage"] = str(st.get("failed_stage") or "")
+    row["reason"] = str(st.get("reason") or "")
+    row["flags"] = ",".join(st.get("flags", []))
+    row["active"] = bool(gate.get("active", False))
+    row["gate_reasons"] = "; ".join(gate.get("reasons", []))
+    row["frac_registered"] = _f(cams.get("frac_registered"))
+    row["frac_posed"] = _f(cams.get("frac_posed"))
+    row["prompt_family"] = str(pf.get("family", ""))
+    row["family_compliant"] = "" if pf.get("compliant") is None else str(bool(pf.get("compliant")))
+    row["trans"] = _f(pf.get("translation"))
+    row["rot"] = _f(pf.get("rotation"))
+    row["preset"] = str(pv.get("preset", ""))
+    row["config_hash"] = str(pv.get("config_hash", ""))
+    row["camera_backend"] = str((pv.get("backends") or {}).get("camera", ""))
+    row["flow_backend"] = str((pv.get("backends") or {}).get("flow", ""))
+    row["rasterizer"] = str((pv.get("backends") or {}).get("rasterizer", ""))
+    row["weights"] = json.dumps(pv.get("weights", {}), sort_keys=True)
+    row["git"] = str(pv.get("git", ""))
+    row["time_total_s"] = _f((prof.get("timings") or {}).get("total_s"))
+    return row
+
+
+def collect(run) -> tuple[Path, int]:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    run = Path(run)
+    rows_path = run / "manifest_rows.json"
+    if not rows_path.exists():
+        from geot2v.errors import InputError
+
+        raise InputError(run, "not a panel run directory (no manifest_rows.json)")
+    manifest_rows = read_json(rows_path)
+    out = []
+    for r in sorted(manifest_rows, key=lambda r: r["clip_id"]):
+        p = safe_join(run / "clips", r["clip_id"]) / "profile.json"
+        prof = read_json(p) if p.exists() else {"status": {"ok": False, "failed_stage": "not_run",
+                                                             "reason": "no profile yet (run interrupted?)"}}
+        out.append(profile_row(prof, r))
+    table = pa.Table.from_pylist(out)
+    dst = run / "panel.parquet"
+    with atomic_path(dst, suffix=".parquet") as tmp:
+        pq.write_table(table, tmp)
+    return dst, len(out)

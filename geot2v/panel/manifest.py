@@ -1,0 +1,169 @@
+"""Panel manifests (CSV or parquet), one row per clip.
+
+Schema (``clip_id`` and ``path`` required; the rest optional, empty where unknown):
+
+==============  ==============================================================================
+clip_id         unique id; becomes RUN/clips/<clip_id>/ (must stay inside RUN)
+path            video file, animated image or frame folder (relative to the manifest's folder)
+model           model (or ControlBench family as ``controlbench:<family>``)
+prompt_id       prompt identifier; ``prompt``: its text (drives A8 prompt-family compliance)
+category        object-centric | indoor | outdoor | appearance-stress
+speed           slow | fast
+seed            generation seed (integer)
+gt_path         ControlBench ground truth (.npz), enables the oracle camera backend
+base_clip_id    for ControlBench controls: the untransformed source clip
+geco_fused      optional per-clip GeCo fused inconsistency score
+==============  ==============================================================================
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+from pathlib import Path
+
+from geot2v.errors import InputError
+from geot2v.io.atomic import atomic_path
+
+COLUMNS = ("clip_id", "path", "model", "prompt_id", "prompt", "category", "speed", "seed", "gt_path",
+           "base_clip_id", "family", "geco_fused")
+CATEGORIES = ("object-centric", "indoor", "outdoor", "appearance-stress")
+MEDIA = {".mp4", ".webm", ".mov", ".mkv", ".avi", ".gif", ".webp"}
+
+
+def _norm_row(r: dict) -> dict:
+    out = {k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS}
+    for k, v in r.items():
+        if k not in out:
+            out[k] = v
+    return out
+
+
+def read_manifest(path) -> tuple[list[dict], list[dict]]:
+    """(valid rows, rejected rows with a ``reason``). Relative paths resolve against the file."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError(p, "manifest not found")
+    if p.suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        raw = pq.read_table(p).to_pylist()
+    elif p.suffix in (".csv", ".tsv"):
+        with open(p, newline="") as f:
+            raw = list(csv.DictReader(f, delimiter="\t" if p.suffix == ".tsv" else ","))
+    else:
+        raise InputError(p, "manifest must be .csv, .tsv or .parquet")
+    if not raw:
+        raise InputError(p, "manifest has no rows")
+    if "path" not in raw[0]:
+        raise InputError(p, f"manifest lacks the required column 'path' (has: {', '.join(raw[0])})")
+    good, bad, seen = [], [], set()
+    for i, r in enumerate(raw, start=2 if p.suffix != ".parquet" else 0):
+        r = _norm_row(r)
+        cid = str(r["clip_id"] or "").strip()
+        if not cid:
+            cid = _default_id(r)
+        r["clip_id"] = cid
+        why = None
+        if not str(r["path"]).strip():
+            why = "empty path"
+        elif not cid:
+            why = "no clip_id and no model/prompt_id to derive one"
+        elif cid in seen:
+            why = f"duplicate clip_id {cid!r}"
+        elif str(r["seed"]).strip() not in ("",) and not re.fullmatch(r"-?\d+", str(r["seed"]).strip()):
+            why = f"seed {r['seed']!r} is not an integer"
+        if why:
+            bad.append({"row": i, "clip_id": cid, "reason": why, **{k: r[k] for k in ("path",)}})
+            continue
+        seen.add(cid)
+        for k in ("path", "gt_path"):
+            if r[k] and not os.path.isabs(str(r[k])):
+                r[k] = str((p.parent / str(r[k])).resolve())
+        good.append(r)
+    return good, bad
+
+
+def _default_id(r: dict) -> str:
+    if r.get("model") and r.get("prompt_id"):
+        seed = f"_{r['seed']}" if str(r.get("seed", "")) != "" else ""
+        return f"{r['model']}/{r['prompt_id']}{seed}"
+    return ""
+
+
+def write_manifest(rows: list[dict], path) -> None:
+    p = Path(path)
+    cols = list(COLUMNS) + sorted({k for r in rows for k in r} - set(COLUMNS))
+    if p.suffix == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        with atomic_path(p, suffix=".parquet") as tmp:
+            pq.write_table(pa.Table.from_pylist([{c: str(r.get(c, "")) for c in cols} for r in rows]), tmp)
+        return
+    with atomic_path(p, suffix=".csv") as tmp:
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols)
+            w.writeheader()
+            for r in rows:
+                w.writerow({c: r.get(c, "") for c in cols})
+
+
+def infer_speed(prompt: str) -> str:
+    p = (prompt or "").lower()
+    fast = re.search(r"\b(fast|quick\w*|rapid\w*|swift\w*|dynamic)\b", p)
+    slow = re.search(r"\b(slow\w*|gentle|gently|deliberate\w*|leisurely|steady)\b", p)
+    return "fast" if fast and not slow else "slow" if slow and not fast else ""
+
+
+def load_prompts(tsv) -> dict[str, str]:
+    """``path -> prompt`` from a TSV with ``path`` and ``prompt`` columns (the shared MANIFEST.tsv)."""
+    out = {}
+    with open(tsv, newline="") as f:
+        for r in csv.DictReader(f, delimiter="\t"):
+            if r.get("prompt"):
+                out[r["path"].strip().strip("/")] = r["prompt"].strip()
+    return out
+
+
+def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
+    """Rows from ``root/MODEL/PROMPTID_SEED.ext`` (or any media file name, seed 0), from the GeCo
+    layout ``root/CATEGORY/PROMPTID_SEED/frame_*.png``, and/or a built ControlBench suite."""
+    rows = []
+    prompts = load_prompts(prompts_tsv) if prompts_tsv else {}
+    if root:
+        root = Path(root)
+        if not root.is_dir():
+            raise InputError(root, "not a directory")
+        for model_dir in sorted(d for d in root.iterdir() if d.is_dir()):
+            for item in sorted(model_dir.iterdir()):
+                is_frames = item.is_dir() and any(item.glob("frame_*.png"))
+                if not (is_frames or item.suffix.lower() in MEDIA):
+                    continue
+                stem = item.name if is_frames else item.stem
+                m = re.fullmatch(r"(.+)_(\d+)", stem)
+                pid, seed = (m.group(1), int(m.group(2))) if m else (stem, 0)
+                rel = "/".join(item.parts[-3:])  # e.g. generated/<model>/<file>
+                prompt = prompts.get(rel) or prompts.get("/".join(item.parts[-2:])) or ""
+                cat = model_dir.name if is_frames and model_dir.name in CATEGORIES else ""
+                model = model_dir.name if not is_frames else "geco"
+                rows.append(_norm_row({"clip_id": f"{model}/{pid}_{seed}", "path": str(item.resolve()), "model": model,
+                                       "prompt_id": pid, "prompt": prompt, "category": cat,
+                                       "speed": infer_speed(prompt), "seed": seed}))
+    if suite:
+        import pyarrow.parquet as pq
+
+        suite = Path(suite)
+        mp = suite / "manifest.parquet"
+        if not mp.exists():
+            raise InputError(mp, "not a built ControlBench suite (no manifest.parquet)")
+        for r in pq.read_table(mp).to_pylist():
+            rows.append(_norm_row({"clip_id": f"controlbench/{r['clip_id']}", "path": str((suite / r["video_path"]).resolve()),
+                                   "model": f"controlbench:{r['family']}", "prompt_id": r["clip_id"], "family": r["family"],
+                                   "gt_path": str((suite / r["gt_path"]).resolve()), "seed": r["seed"],
+                                   "base_clip_id": f"controlbench/{r['base_clip_id']}" if r["base_clip_id"] else "",
+                                   "speed": r.get("speed", "")}))
+    if not rows:
+        raise InputError(root or suite or ".", "no clips found")
+    return rows

@@ -1,0 +1,236 @@
+"""``geot2v panel run``: profile every clip of a manifest into ``RUN/clips/<id>/``.
+
+* Resumable: a clip whose ``profile.json`` exists for the same preset config hash is not redone;
+  a killed run picks up where it stopped (and within a clip, the stage cache resumes).
+* Isolated: each clip runs in its own process (a child of this one locally, a task under Ray).
+  A clip that raises, crashes its backend or kills its worker gets a ``profile.json`` with the
+  status that says so; the rest of the panel goes on.
+* Safe: clip ids go through :func:`safe_join`, so a manifest can never write outside RUN.
+* Local executor: N worker slots; with GPUs, slot k is pinned to GPU ``k % n_gpus`` through
+  ``CUDA_VISIBLE_DEVICES`` (several slots per GPU pack clips onto it). Ray executor: one task per
+  clip requesting ``gpus_per_clip`` (fractional for packing) on a cluster (``--address``) or a
+  local ``ray.init()``; the same per-clip function runs in both.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from geot2v.errors import InputError
+from geot2v.io.atomic import hash_obj, read_json, safe_join, sha256_file, write_json
+from geot2v.panel.manifest import read_manifest
+
+log = logging.getLogger(__name__)
+
+
+def preset_hash(preset: str, camera: str | None) -> str:
+    from dataclasses import asdict
+
+    from geot2v.presets import get_preset
+
+    p = get_preset(preset)
+    if camera:
+        p = p.replace(camera=camera)
+    return hash_obj(asdict(p))
+
+
+def _done(clip_dir: Path, phash: str) -> bool:
+    p = clip_dir / "profile.json"
+    if not p.exists():
+        return False
+    try:
+        prof = read_json(p)
+    except InputError:
+        return False
+    return prof.get("provenance", {}).get("config_hash") == phash and not prof.get("status", {}).get("retry")
+
+
+def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=None, device=None) -> dict:
+    """Profile one manifest row (the unit of work of every executor). Never raises."""
+    from geot2v.profile import Profiler
+
+    try:
+        prof = Profiler(preset, out=clip_dir, weights_dir=weights_dir, camera=camera, device=device).run(
+            row["path"], gt_path=row.get("gt_path") or None, prompt=row.get("prompt") or None, clip_id=row["clip_id"])
+        return {"clip_id": row["clip_id"], "ok": prof["status"]["ok"], "reason": prof["status"]["reason"]}
+    except Exception as e:  # a backend that raises past the profile's own handling
+        _write_failure(Path(clip_dir), row, preset, camera, f"{type(e).__name__}: {e}", "profile")
+        return {"clip_id": row["clip_id"], "ok": False, "reason": str(e)}
+
+
+def _write_failure(clip_dir: Path, row: dict, preset: str, camera, reason: str, stage: str, retry=False):
+    clip_dir.mkdir(parents=True, exist_ok=True)
+    write_json(clip_dir / "profile.json", {
+        "schema_version": 1, "clip_id": row["clip_id"], "input": {"source": row.get("path")}, "metrics": {},
+        "status": {"ok": False, "failed_stage": stage, "reason": reason, "completed": [], "flags": [],
+                   "notes": [], "retry": retry},
+        "provenance": {"preset": preset, "config_hash": preset_hash(preset, camera)},
+    })
+
+
+def _gpu_count() -> int:
+    vis = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if vis is not None:
+        return len([v for v in vis.split(",") if v.strip()])
+    try:
+        out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=10).stdout
+        return sum(1 for ln in out.splitlines() if ln.startswith("GPU "))
+    except (OSError, subprocess.SubprocessError):
+        return 0
+
+
+def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s):
+    """Each clip in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
+    n_gpus = _gpu_count()
+    pending = list(todo)
+    running: dict[int, tuple] = {}
+    results = []
+    while pending or running:
+        free = [s for s in range(workers) if s not in running]
+        while pending and free:
+            slot = free.pop(0)
+            row = pending.pop(0)
+            clip_dir = safe_join(clips_root, row["clip_id"])
+            env = dict(os.environ)
+            # concurrent children must not oversubscribe the cores (OpenMP spin-waits cost ~10x here)
+            threads = str(max(1, (os.cpu_count() or 1) // workers))
+            for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+                env.setdefault(var, threads)
+            if n_gpus:
+                env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
+            job = json.dumps({"row": row, "preset": preset, "clip_dir": str(clip_dir), "weights_dir": weights_dir,
+                              "camera": camera})
+            proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+            proc.stdin.write(job)
+            proc.stdin.close()
+            running[slot] = (proc, row, clip_dir, time.monotonic())
+        time.sleep(0.2)
+        for slot, (proc, row, clip_dir, t0) in list(running.items()):
+            rc = proc.poll()
+            if rc is None and timeout_s and time.monotonic() - t0 > timeout_s:
+                proc.kill()
+                rc = proc.wait()
+                _write_failure(clip_dir, row, preset, camera, f"timed out after {timeout_s} s", "profile")
+            if rc is None:
+                continue
+            out = proc.stdout.read()
+            err = proc.stderr.read()
+            del running[slot]
+            if rc == 0:
+                try:
+                    res = json.loads(out.strip().splitlines()[-1])
+                except (ValueError, IndexError):
+                    res = {"clip_id": row["clip_id"], "ok": False, "reason": "worker printed no result"}
+            else:
+                reason = f"worker exited with code {rc}" + (f": {err.strip().splitlines()[-1]}" if err.strip() else "")
+                if not (clip_dir / "profile.json").exists() or not _done(clip_dir, preset_hash(preset, camera)):
+                    _write_failure(clip_dir, row, preset, camera, reason, "worker")
+                res = {"clip_id": row["clip_id"], "ok": False, "reason": reason}
+            results.append(res)
+            bar.update(res)
+    return results
+
+
+def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar):
+    try:
+        import ray
+    except ImportError as e:
+        from geot2v.errors import BackendUnavailable
+
+        raise BackendUnavailable(f"--executor ray needs the 'ray' extra (pip install '.[ray]'): {e}") from None
+    started = False
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        started = True
+    try:
+        gpus = ray.cluster_resources().get("GPU", 0)
+        remote = ray.remote(num_cpus=1, num_gpus=gpus_per_clip if gpus else 0, max_retries=0)(profile_one)
+        refs = {remote.remote(r, preset, str(safe_join(clips_root, r["clip_id"])), weights_dir, camera): r for r in todo}
+        results = []
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                row = refs.pop(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as e:  # the worker died: record it, keep going
+                    reason = f"ray task failed: {type(e).__name__}: {e}"
+                    _write_failure(safe_join(clips_root, row["clip_id"]), row, preset, camera, reason, "worker")
+                    res = {"clip_id": row["clip_id"], "ok": False, "reason": reason}
+                results.append(res)
+                bar.update(res)
+        return results
+    finally:
+        if started:
+            ray.shutdown()
+
+
+class _Progress:
+    def __init__(self, total, skipped):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", disable=None)
+        self.failed = 0
+
+    def update(self, res):
+        self.failed += 0 if res.get("ok") else 1
+        self.bar.set_postfix(failed=self.failed)
+        self.bar.update()
+
+    def close(self):
+        self.bar.close()
+
+
+def run_panel(manifest, preset: str = "offline", out="run", executor: str = "local", workers: int = 1,
+              address=None, weights_dir=None, gpus_per_clip: float = 1.0, limit=None, camera=None,
+              timeout_s: float | None = None, collect_after: bool = True) -> dict:
+    from geot2v.presets import get_preset
+    from geot2v.profile import check_preset_ready, git_hash
+
+    out = Path(out)
+    clips_root = out / "clips"
+    clips_root.mkdir(parents=True, exist_ok=True)
+    rows, rejected = read_manifest(manifest)
+    get_preset(preset)
+    check_preset_ready(get_preset(preset), weights_dir)  # fail up front, not once per clip
+    for r in rows:
+        safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work
+    if limit:
+        rows = rows[:limit]
+    phash = preset_hash(preset, camera)
+    import geot2v
+
+    write_json(out / "run.json", {"preset": preset, "camera_override": camera, "config_hash": phash,
+                                  "manifest": str(manifest), "manifest_sha256": sha256_file(manifest),
+                                  "executor": executor, "workers": workers, "gpus_per_clip": gpus_per_clip,
+                                  "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
+                                  "n_clips": len(rows)})
+    write_json(out / "manifest_rows.json", rows)
+    todo = [r for r in rows if not _done(safe_join(clips_root, r["clip_id"]), phash)]
+    bar = _Progress(len(rows), len(rows) - len(todo))
+    t0 = time.perf_counter()
+    try:
+        if executor == "local":
+            results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s)
+        elif executor == "ray":
+            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar)
+        else:
+            raise InputError(executor, "executor must be local or ray")
+    finally:
+        bar.close()
+    summary = {"clips": len(rows), "ran": len(results), "skipped_done": len(rows) - len(todo),
+               "failed_to_run": sum(1 for r in results if not r["ok"] and "worker" in str(r.get("reason", ""))),
+               "not_ok": sum(1 for r in results if not r["ok"]), "rejected_rows": len(rejected),
+               "wall_s": time.perf_counter() - t0}
+    if collect_after:
+        from geot2v.panel.collect import collect
+
+        collect(out)
+    return summary
