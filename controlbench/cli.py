@@ -52,6 +52,28 @@ def _validate(a) -> int:
                           limit=a.limit)
 
 
+def _demo(a) -> int:
+    """The main job on the embedded default: smoke suite -> validation (profiles every clip as a
+    panel) -> report of that panel, vouched for by the validation it came with."""
+    from pathlib import Path
+
+    from controlbench.expectations import run_validation
+    from controlbench.preview import preview_suite
+    from controlbench.suite import build_suite, load_spec
+    from geot2v.report.build import build_report
+
+    out = Path(a.out)
+    spec = load_spec(a.spec)
+    rows = build_suite(spec, out / "suite", real_root=a.real_root, progress=not a.quiet)
+    print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
+    preview_suite(out / "suite")
+    rc = run_validation(out / "suite", preset=a.preset, out=out / "validate", workers=a.workers)
+    print(f"[2/3] validation {'passed' if rc == 0 else 'FAILED'}: {out / 'validate' / 'validation.md'}")
+    rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json")
+    print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
+    return rc
+
+
 def main(argv=None) -> int:
     from geot2v.errors import GeoT2VError
 
@@ -79,6 +101,14 @@ def main(argv=None) -> int:
     v.add_argument("--weights-dir", default=None)
     v.add_argument("--limit", type=int, default=None, help="profile at most N clips per family")
     v.set_defaults(fn=_validate)
+    d = sub.add_parser("demo", help="the main job: build the smoke suite, validate it, write the report")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--spec", default="smoke")
+    d.add_argument("--preset", default="smoke")
+    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--real-root", default=None)
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(fn=_demo)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

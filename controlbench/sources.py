@@ -112,14 +112,40 @@ def read_re10k_poses(path: str | Path, image_hw: tuple[int, int]):
 
 
 # ------------------------------------------------------------------------------- sources
+def trajectory_order(T_w2c: np.ndarray) -> np.ndarray:
+    """Order the views of an unordered multi-view set along a path: a greedy nearest-neighbour
+    chain over camera centres (normalised by the median neighbour spacing) plus viewing-direction
+    change (radians), started at the view farthest from the centroid."""
+    from geot2v.geometry import camera_centers, rotation_angle_deg
+
+    C = camera_centers(T_w2c[:, :3])
+    R = T_w2c[:, :3, :3]
+    D = np.linalg.norm(C[:, None] - C[None], axis=-1)
+    spacing = np.median(np.sort(D, 1)[:, 1]) or 1.0
+    A = np.radians(rotation_angle_deg(R[:, None], R[None]))
+    cost = D / spacing + A / max(np.median(np.sort(A, 1)[:, 1]), 1e-6)
+    start = int(np.argmax(np.linalg.norm(C - C.mean(0), axis=1)))
+    order, left = [start], set(range(len(C))) - {start}
+    while left:
+        nxt = min(left, key=lambda j: cost[order[-1], j])
+        order.append(nxt)
+        left.remove(nxt)
+    return np.array(order)
+
+
 @dataclass(frozen=True)
 class RealSource:
-    """A real static acquisition: a frame folder or video, with optional poses."""
+    """A real static acquisition: a frame folder or video, with optional poses.
+
+    ``order="file"`` keeps the file (or video) order; ``order="poses"`` reorders the views of an
+    unordered multi-view set along a path with :func:`trajectory_order` (needs poses).
+    """
 
     name: str
     path: str
     poses: str | None = None  # path to sparse model dir, poses_bounds.npy or RE10K .txt
     fps: float | None = None
+    order: str = "file"
 
     def load(self) -> tuple[Clip, GroundTruth]:
         """Native-resolution clip and its ground truth (cameras where poses are known)."""
@@ -136,6 +162,10 @@ class RealSource:
             ok = np.isfinite(K).all((1, 2)) & np.isfinite(T).all((1, 2))
             gt = gt.replace(K=K, T_w2c=T, notes={**gt.notes, "pose_source": str(self.poses),
                                                  "posed_frames": int(ok.sum())})
+            if self.order == "poses" and ok.all():
+                o = trajectory_order(T)
+                clip = clip.replace(frames=clip.frames[o], meta={**clip.meta, "view_order": o.tolist()})
+                gt = gt.replace(K=K[o], T_w2c=T[o], notes={**gt.notes, "order": "poses (nearest-neighbour chain)"})
         return clip, gt
 
     def _poses(self, p: Path, clip: Clip):
@@ -198,15 +228,16 @@ def shared_sources(root: str | Path) -> list[RealSource]:
     """The real static scenes of ``../shared/data/real_static`` that exist under ``root``."""
     root = Path(root)
     out = []
-    cand = [
-        ("cup", root / "cup/images", root / "cup/sparse/0"),
-        ("llff_fern", root / "llff_fern/images", None),
-        ("mipnerf360_kitchen", root / "mipnerf360_kitchen/images", None),
-        ("tnt_family", root / "tnt_family/images", None),
+    cand = [  # (name, frames, poses, order): the cup views are an unordered multi-view set
+        ("cup", root / "cup/images", root / "cup/sparse/0", "poses"),
+        ("llff_fern", root / "llff_fern/images", None, "file"),
+        ("mipnerf360_kitchen", root / "mipnerf360_kitchen/images", None, "file"),
+        ("tnt_family", root / "tnt_family/images", None, "file"),
     ]
-    for name, p, poses in cand:
+    for name, p, poses, order in cand:
         if p.exists():
-            out.append(RealSource(name, str(p), str(poses) if poses and poses.exists() else None))
+            has = poses is not None and poses.exists()
+            out.append(RealSource(name, str(p), str(poses) if has else None, order=order if has else "file"))
     re10k = root / "realestate10k"
     if re10k.exists():
         for v in sorted(re10k.glob("*.mp4")):

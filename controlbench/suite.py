@@ -213,7 +213,8 @@ def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job],
                 for k in range(n):
                     cid = f"real__{_slug(src.name)}__{k:04d}"
                     real_jobs.append(Job(cid, "public_real", "real",
-                                         {"source": src.name, "path": src.path, "poses": src.poses, "k": k,
+                                         {"source": src.name, "path": src.path, "poses": src.poses,
+                                          "order": src.order, "k": k,
                                           "count": n, "strides": rr["strides"], "seed": rr["seed"] + si, **fmt}))
     pools = {"procedural": base_jobs, "real": real_jobs, "all": real_jobs + base_jobs}
     ctrl_jobs: list[Job] = []
@@ -237,8 +238,8 @@ def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job],
 
 
 @functools.lru_cache(maxsize=4)
-def _load_source(path: str, poses: str | None):
-    return RealSource(Path(path).name, path, poses).load()
+def _load_source(path: str, poses: str | None, order: str = "file"):
+    return RealSource(Path(path).name, path, poses, order=order).load()
 
 
 @functools.lru_cache(maxsize=8)
@@ -247,7 +248,7 @@ def _base_frames(kind: str, params_json: str):
     if kind == "procedural":
         path = PathSpec(p["path"], p["speed"], p["n_frames"], seed=p["seed"])
         return render_clip(p["scene"], p["seed"], path, RenderSpec(p["size"], p["ss"]))
-    clip, gt = _load_source(p["path"], p["poses"])
+    clip, gt = _load_source(p["path"], p["poses"], p.get("order", "file"))
     runs = sample_subtrajectories(clip.n_frames, p["count"], p["seed"], tuple(p["strides"]), p["n_frames"])
     fmt = FairFormat(p["n_frames"], p["fps"], p["size"], "uniform")
     frames, g = subtrajectory_clip(clip, gt, runs[p["k"]], fmt)

@@ -99,12 +99,15 @@ def _zoom(frames, gt, p, rng):
     z = 1.0 + p["strength"] * np.linspace(0, 1, T)  # zoom factor per frame
     cx, cy = w / 2.0, h / 2.0
     jj, ii = _grid(h, w)
-    out = []
+    out, depths = [], []
     for zt in z:
         # output pixel centre x+0.5 sees base at c + (x+0.5-c)/z
         mx = cx + (jj + 0.5 - cx) / zt - 0.5
         my = cy + (ii + 0.5 - cy) / zt - 0.5
         out.append(_remap(base, mx, my))
+        if gt.depth is not None:  # a zoom does not change which surface point a pixel sees
+            depths.append(cv2.remap(gt.depth[k].astype(np.float32), mx.astype(np.float32), my.astype(np.float32), cv2.INTER_NEAREST,
+                                    borderMode=cv2.BORDER_REPLICATE))
     flows, valids = [], []
     for t in range(T - 1):
         r = z[t + 1] / z[t]
@@ -121,8 +124,7 @@ def _zoom(frames, gt, p, rng):
         K[:, 1, 1] *= z
         # A digital zoom is exactly a fixed camera with growing focal length (no parallax).
         new = new.replace(K=K, T_w2c=np.repeat(gt.T_w2c[k][None], T, 0),
-                          depth=None)
-        new.notes["depth"] = "undefined: zoomed depth is not resampled"
+                          depth=np.stack(depths) if depths else None)
     return np.stack(out), new
 
 

@@ -147,6 +147,7 @@ class Profiler:
                            colors=z["colors"], backend=meta["backend"], provenance=meta["provenance"],
                            evidence=meta["evidence"])
         kw = dict(self.preset.camera_config)
+        kw.setdefault("max_points", self.preset.max_init_points)  # A6: at most 120k points
         if self.preset.camera == "vggt":
             kw.setdefault("weights_dir", self.weights_dir)
         be = get_camera_backend(self.preset.camera, **kw)
@@ -184,7 +185,7 @@ class Profiler:
         if len(pts) < self.preset.min_init_points:
             from geot2v.splat.gaussians import scene_extent
 
-            ext = scene_extent(cams.T_w2c)
+            ext = scene_extent(cams.T_w2c, pts if len(pts) else None)
             n_add = self.preset.min_init_points - len(pts)
             rp, rc = random_points_in_frusta(cams.K, cams.T_w2c, n_add, 0.3 * ext, 6.0 * ext, frames.shape[2], cfg.seed)
             pts, cols = np.concatenate([pts, rp]), np.concatenate([cols, rc])

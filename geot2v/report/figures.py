@@ -90,7 +90,8 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
         ang = np.degrees(np.arccos(np.clip((u[1:] * u[:-1]).sum(1), -1, 1)))
         ax.plot(np.arange(1, len(ang) + 1), np.cumsum(ang), marker="o", color="tab:orange")
     ax.axhline(360, color="k", ls="--", lw=1)
-    ax.set_title(f"cumulative turn {traj.get('turn_deg', float('nan')):.0f} deg", fontsize=9)
+    turn = traj.get("turn_deg")
+    ax.set_title(f"cumulative turn {float('nan') if turn is None else turn:.0f} deg", fontsize=9)
     ax = fig.add_subplot(gs[3])
     if frames is not None:
         idx = np.round(np.linspace(0, len(frames) - 1, 7)).astype(int)

@@ -66,12 +66,23 @@ def random_points_in_frusta(K: np.ndarray, T_w2c: np.ndarray, n: int, near: floa
     return Xw.astype(np.float32), rng.integers(60, 200, (n, 3)).astype(np.uint8)
 
 
-def scene_extent(T_w2c: np.ndarray) -> float:
-    """3DGS's camera extent: 1.1 x the largest distance of a camera centre from their mean."""
+def scene_extent(T_w2c: np.ndarray, points: np.ndarray | None = None) -> float:
+    """3DGS's camera extent: 1.1 x the largest distance of a camera centre from their mean.
+
+    When the cameras (nearly) coincide (frozen, zoom), that is no scale at all; the extent then
+    falls back to the median distance of the points from the cameras, or 1.0 without points.
+    """
     from geot2v.geometry import camera_centers
 
     c = camera_centers(T_w2c[:, :3])
-    return float(1.1 * max(np.linalg.norm(c - c.mean(0), axis=1).max(), 1e-6)) if len(c) else 1.0
+    if not len(c):
+        return 1.0
+    e = 1.1 * float(np.linalg.norm(c - c.mean(0), axis=1).max())
+    if points is not None and len(points):
+        pd = float(np.median(np.linalg.norm(np.asarray(points) - c.mean(0), axis=1)))
+        if e < 1e-3 * pd:
+            return pd
+    return e if e > 1e-9 else 1.0
 
 
 def sigma(x):

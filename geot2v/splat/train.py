@@ -214,7 +214,7 @@ class Trainer:
         imgs = torch.as_tensor(frames, device=dev).float().div_(255.0)
         Ks = torch.as_tensor(K, dtype=torch.float32, device=dev)
         Vs = torch.as_tensor(T_w2c[:, :3, :4], dtype=torch.float32, device=dev)
-        extent = scene_extent(T_w2c[train_idx])
+        extent = scene_extent(T_w2c[train_idx], points)
         params = init_gaussians(points, colors, c.sh_degree, device=dev)
         opt = self._setup(params, extent)
         field = None
@@ -261,6 +261,8 @@ class Trainer:
             l1 = (pred - gt).abs().mean()
             ssim = ssim_map(pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], window).mean()
             loss = (1 - c.lambda_dssim) * l1 + c.lambda_dssim * (1 - ssim)
+            if not loss.requires_grad:  # no Gaussian visible from this camera: nothing to learn here
+                continue
             loss.backward()
             with torch.no_grad():
                 if it < c.densify_until:

@@ -1,0 +1,234 @@
+"""Metric-direction expectations as data, and ``controlbench validate``.
+
+Expectations live in ``specs/expectations.toml`` (versioned). ``run_validation`` profiles every
+clip of a built suite through the same panel runner as model panels (resumable, parallel),
+evaluates each expectation with paired effect sizes and seeded bootstrap confidence intervals,
+and writes ``validation.json``, an A4-style table and one figure per metric. The exit status is
+non-zero when a required expectation fails. ``validation.json`` records the preset and backends
+it was obtained with: the panel report checks it before it claims validated metrics.
+"""
+
+from __future__ import annotations
+
+import operator
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from geot2v.errors import InputError, SpecError
+
+EXPECTATIONS_FILE = Path(__file__).parent / "specs" / "expectations.toml"
+_OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq}
+_KEYS = {"id", "family", "metric", "kind", "op", "value", "direction", "rate", "required", "claim", "cameras"}
+
+
+@dataclass(frozen=True)
+class Expectation:
+    id: str
+    family: str
+    metric: str
+    kind: str  # absolute | paired | describe
+    claim: str
+    op: str = ""
+    value: float = float("nan")
+    direction: str = ""
+    rate: float = 1.0
+    required: bool = False
+    cameras: str = ""  # evaluated only when the preset's camera backend matches (e.g. oracle)
+
+
+def load_expectations(path=EXPECTATIONS_FILE) -> list[Expectation]:
+    data = tomllib.loads(Path(path).read_text())
+    if data.get("version") != 1:
+        raise SpecError("version", f"expectations version must be 1, got {data.get('version')!r}", str(path))
+    out = []
+    for i, e in enumerate(data.get("expect", [])):
+        unknown = set(e) - _KEYS
+        if unknown:
+            raise SpecError(f"expect[{i}].{sorted(unknown)[0]}", "unknown key", str(path))
+        ex = Expectation(**e)
+        if ex.kind not in ("absolute", "paired", "describe"):
+            raise SpecError(f"expect[{i}].kind", f"unknown kind {ex.kind!r}", str(path))
+        if ex.kind == "absolute" and ex.op not in _OPS:
+            raise SpecError(f"expect[{i}].op", f"unknown op {ex.op!r}", str(path))
+        if ex.kind == "paired" and ex.direction not in ("higher", "lower"):
+            raise SpecError(f"expect[{i}].direction", "must be higher or lower", str(path))
+        out.append(ex)
+    return out
+
+
+def _boot_median_ci(x: np.ndarray, seed: int = 0, n: int = 2000) -> tuple[float, float]:
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    m = np.median(x[rng.integers(0, len(x), (n, len(x)))], axis=1)
+    return float(np.quantile(m, 0.025)), float(np.quantile(m, 0.975))
+
+
+def _column(df, metric: str):
+    """A metric column; booleans (active) and status flags (low_evidence, ...) as 0/1."""
+    if metric == "active":
+        return df["active"].astype(float)
+    if metric in ("low_evidence", "under_acquired", "failed_camera_diagnostic", "camera_untrusted"):
+        return df["flags"].astype(str).str.split(",").map(lambda f: float(metric in f))
+    return df[metric]
+
+
+def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int = 0) -> list[dict]:
+    """Evaluate every expectation on a collected ControlBench panel table."""
+    import pandas as pd
+
+    res = []
+    for ex in expectations:
+        g = df[df["family"] == ex.family]
+        r = {**asdict(ex), "n": int(len(g)), "n_evaluable": 0, "pass_rate": float("nan"), "effect_median": float("nan"),
+             "ci_lo": float("nan"), "ci_hi": float("nan"), "status": "", "note": ""}
+        needs_other = ex.cameras == "estimated" and camera_backend == "oracle"
+        if needs_other or (ex.cameras and ex.cameras not in ("estimated", camera_backend)):
+            r.update(status="skipped", note=f"needs {ex.cameras} cameras; this run used {camera_backend}")
+            res.append(r)
+            continue
+        vals = pd.to_numeric(_column(g, ex.metric), errors="coerce").values
+        if ex.kind == "paired":
+            col = _column(df, ex.metric).set_axis(df["clip_id"])
+            bvals = pd.to_numeric(g["base_clip_id"].map(lambda b: col.get(b, np.nan)), errors="coerce").values
+            d = vals - bvals
+            ok = np.isfinite(d)
+            r["n_evaluable"] = int(ok.sum())
+            if ok.any():
+                sign = 1 if ex.direction == "higher" else -1
+                r["pass_rate"] = float(np.mean(sign * d[ok] > 0))
+                r["effect_median"] = float(np.median(d[ok]))
+                sd = float(np.std(d[ok], ddof=1)) if ok.sum() > 1 else float("nan")
+                r["effect_d"] = float(np.mean(d[ok]) / sd) if sd and np.isfinite(sd) and sd > 0 else float("nan")
+                r["ci_lo"], r["ci_hi"] = _boot_median_ci(d[ok], seed)
+                r["control_median"], r["source_median"] = float(np.median(vals[ok])), float(np.median(bvals[ok]))
+        else:
+            ok = np.isfinite(vals)
+            r["n_evaluable"] = int(ok.sum())
+            if ok.any():
+                r["effect_median"] = float(np.median(vals[ok]))
+                r["ci_lo"], r["ci_hi"] = _boot_median_ci(vals[ok], seed)
+                if ex.kind == "absolute":
+                    # a clip whose metric could not be computed counts as a failure, not a pass
+                    r["pass_rate"] = float(np.mean([_OPS[ex.op](v, ex.value) if np.isfinite(v) else False for v in vals]))
+        if ex.kind == "describe":
+            r["status"] = "described"
+        elif r["n"] == 0:
+            r["status"] = "no_clips"
+        elif r["n_evaluable"] == 0:
+            r["status"] = "not_evaluable"
+        else:
+            r["status"] = "pass" if r["pass_rate"] >= ex.rate else "fail"
+        res.append(r)
+    return res
+
+
+def _a4_markdown(t) -> str:
+    lines = ["| Family | n | Flow ↑ | MedGS err ↓ | CEMR ↑ | SF gap ↓ | Active % |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for _, r in t.iterrows():
+        lines.append(f"| {r['family']} | {r['n']} | {r['flow']:.2f} | {r['e_med']:.3f} | {r['cemr']:.2f} | "
+                     f"{r['sf_gap']:.3f} | {r['active_pct']:.0f} |")
+    return "\n".join(lines)
+
+
+def _figures(df, out: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geot2v.io.atomic import atomic_path
+    from geot2v.metrics import METRICS
+
+    fams = sorted(df["family"].unique())
+    paths = []
+    for m in ("flow", "e_med", "cemr", "sf_gap", "turn", "e_deform"):
+        fig, ax = plt.subplots(figsize=(max(5, 0.9 * len(fams)), 3))
+        data = [np.asarray(df[df["family"] == f][m], float) for f in fams]
+        for i, d in enumerate(data):
+            d = d[np.isfinite(d)]
+            ax.scatter(np.full(len(d), i) + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), d, s=12, alpha=0.7)
+            if len(d):
+                ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
+        ax.set_xticks(range(len(fams)), fams, rotation=30, ha="right", fontsize=8)
+        info = METRICS.get(m)
+        ax.set_title(f"{info.label if info else m} {info.arrow if info else ''} by family", fontsize=9)
+        fig.tight_layout()
+        p = out / f"family_{m}.png"
+        with atomic_path(p, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=90, format="png")
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: int = 1, weights_dir=None,
+                   limit: int | None = None, expectations_file=EXPECTATIONS_FILE, camera: str | None = None) -> int:
+    import pandas as pd
+
+    from geot2v.io.atomic import read_json, write_bytes, write_json
+    from geot2v.panel.manifest import manifest_from_layout, write_manifest
+    from geot2v.panel.run import run_panel
+    from geot2v.presets import get_preset
+
+    suite_dir, out = Path(suite_dir), Path(out)
+    exps = load_expectations(expectations_file)
+    rows = manifest_from_layout(suite=suite_dir)
+    if limit:
+        kept, count = [], {}
+        for r in rows:
+            count[r["family"]] = count.get(r["family"], 0) + 1
+            if count[r["family"]] <= limit:
+                kept.append(r)
+        ids = {r["clip_id"] for r in kept}
+        kept += [r for r in rows if r["clip_id"] not in ids and any(k["base_clip_id"] == r["clip_id"] for k in kept)]
+        rows = kept
+    out.mkdir(parents=True, exist_ok=True)
+    write_manifest(rows, out / "manifest.csv")
+    summary = run_panel(out / "manifest.csv", preset=preset, out=out, workers=workers, weights_dir=weights_dir,
+                        camera=camera)
+    df = pd.read_parquet(out / "panel.parquet")
+    p = get_preset(preset)
+    cam = camera or p.camera
+    results = evaluate(exps, df, cam)
+    from controlbench.suite import load_spec  # noqa: F401  (suite provenance below)
+
+    from geot2v.panel.aggregate import table_a4
+
+    t = table_a4(df)
+    failed_required = [r["id"] for r in results if r["required"] and r["status"] != "pass" and r["status"] != "skipped"]
+    run_meta = read_json(out / "run.json")
+    report = {
+        "preset": preset, "backends": {"camera": cam, "flow": p.flow, "distance": p.primary},
+        "config_hash": run_meta["config_hash"], "suite": str(suite_dir),
+        "suite_spec": read_json(suite_dir / "suite.json") if (suite_dir / "suite.json").exists() else None,
+        "expectations_file": str(expectations_file), "n_clips": int(len(df)), "panel": summary,
+        "passed": not failed_required, "failed_required": failed_required, "expectations": results,
+        "table_a4": t.to_dict(orient="records"),
+    }
+    write_json(out / "validation.json", report)
+    md = [f"# ControlBench validation ({preset} preset: cameras {cam}, flow {p.flow}, distance {p.primary})", "",
+          f"Suite: `{suite_dir}` ({len(df)} clips). Required expectations: "
+          + ("all pass." if not failed_required else f"**failed: {', '.join(failed_required)}**"), "",
+          "## Table A4 (medians per family)", "", _a4_markdown(t), "", "## Expectations", "",
+          "| id | claim | n | pass rate | required rate | median effect [95% CI] | status |",
+          "|---|---|---:|---:|---:|---|---|"]
+    for r in results:
+        pr = "" if not np.isfinite(r["pass_rate"]) else f"{r['pass_rate']:.2f}"
+        eff = "" if not np.isfinite(r["effect_median"]) else f"{r['effect_median']:.4g} [{r['ci_lo']:.3g}, {r['ci_hi']:.3g}]"
+        md.append(f"| {r['id']} | {r['claim']} | {r['n_evaluable']}/{r['n']} | {pr} | "
+                  f"{r['rate'] if r['kind'] != 'describe' else '-'} | {eff} | {r['status']}{' (' + r['note'] + ')' if r['note'] else ''} |")
+    figs = _figures(df, out)
+    md += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
+    write_bytes(out / "validation.md", ("\n".join(md) + "\n").encode())
+    write_bytes(out / "table_a4.md", (_a4_markdown(t) + "\n").encode())
+    t.to_csv(out / "table_a4.csv", index=False)
+    for r in results:
+        print(f"{r['status']:>13s}  {r['id']:32s} rate={r['pass_rate']:.2f} (need {r['rate']}) n={r['n_evaluable']}/{r['n']}"
+              if r["kind"] != "describe" else f"{r['status']:>13s}  {r['id']:32s} median={r['effect_median']:.3g}")
+    print(f"wrote {out / 'validation.json'} and {out / 'validation.md'}")
+    return 0 if not failed_required else 1

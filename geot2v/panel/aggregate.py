@@ -1,0 +1,200 @@
+"""Aggregate tables of the paper, as pure functions of the panel table (a pandas DataFrame).
+
+Table 1 (active-only medians), A3 (full set), A2 (prompt categories, slow/fast), A4 (ControlBench
+families), A8 (prompt-family compliance), A12 (metric relationships, GeCo quartiles), A15
+(non-exclusive failure breakdown); plus bootstrap confidence intervals of model medians and rank
+stability across seeds, which the paper does not report.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy.stats import spearmanr
+
+from geot2v.trajectory import FLOW_THRESHOLD
+
+PROFILE_COLS = ["e_med", "cemr", "sf_gap", "e_deform"]
+
+
+def _median(s: pd.Series) -> float:
+    s = pd.to_numeric(s, errors="coerce").dropna()
+    return float(s.median()) if len(s) else float("nan")
+
+
+def bootstrap_ci(values, n_boot: int = 2000, seed: int = 0, alpha: float = 0.05, groups=None) -> tuple[float, float]:
+    """Percentile CI of the median; resamples whole groups (e.g. prompts) when ``groups`` is given."""
+    v = np.asarray(pd.to_numeric(pd.Series(values), errors="coerce"), float)
+    ok = np.isfinite(v)
+    if ok.sum() < 2:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    if groups is None:
+        v = v[ok]
+        meds = np.median(v[rng.integers(0, len(v), (n_boot, len(v)))], axis=1)
+    else:
+        g = np.asarray(groups)[ok]
+        v = v[ok]
+        uniq = np.unique(g)
+        idx = {u: np.flatnonzero(g == u) for u in uniq}
+        meds = []
+        for _ in range(n_boot):
+            pick = rng.choice(uniq, len(uniq))
+            meds.append(np.median(np.concatenate([v[idx[u]] for u in pick])))
+        meds = np.asarray(meds)
+    return float(np.quantile(meds, alpha / 2)), float(np.quantile(meds, 1 - alpha / 2))
+
+
+def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame:
+    """Per model: under-acquired %, active n, medians over active clips (+ bootstrap CIs over prompts)."""
+    rows = []
+    for key, g in df.groupby(by, sort=True):
+        act = g[g["active"].astype(bool)]
+        r = {by: key, "n": len(g), "under_acq_pct": 100.0 * (1 - len(act) / len(g)) if len(g) else np.nan,
+             "active_n": len(act)}
+        for c in PROFILE_COLS:
+            r[c] = _median(act[c])
+            if ci:
+                grp = act["prompt_id"] if "prompt_id" in act and act["prompt_id"].astype(str).str.len().gt(0).all() else None
+                lo, hi = bootstrap_ci(act[c], groups=grp)
+                r[f"{c}_ci_lo"], r[f"{c}_ci_hi"] = lo, hi
+        rows.append(r)
+    return pd.DataFrame(rows)
+
+
+def table_a3(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
+    """Full set (no active filter): n, medians of flow, turn and the profile metrics."""
+    rows = []
+    for key, g in df.groupby(by, sort=True):
+        rows.append({by: key, "n": len(g), "flow": _median(g["flow"]), "turn": _median(g["turn"]),
+                     **{c: _median(g[c]) for c in PROFILE_COLS}})
+    return pd.DataFrame(rows)
+
+
+def table_a2(df: pd.DataFrame) -> pd.DataFrame:
+    """Prompt categories and slow/fast groups: clips and medians."""
+    rows = []
+    for col, label in (("category", "{}"), ("speed", "{} prompts")):
+        if col not in df:
+            continue
+        for key, g in df[df[col].astype(str) != ""].groupby(col, sort=True):
+            rows.append({"group": label.format(key), "clips": len(g), "flow": _median(g["flow"]), "turn": _median(g["turn"]),
+                         "e_med": _median(g["e_med"]), "cemr": _median(g["cemr"]), "sf_gap": _median(g["sf_gap"])})
+    return pd.DataFrame(rows)
+
+
+def table_a4(df: pd.DataFrame) -> pd.DataFrame:
+    """ControlBench families: n and medians of flow, E_med, CEMR, Delta_stat."""
+    rows = []
+    for key, g in df.groupby("family", sort=True):
+        rows.append({"family": key, "n": len(g), "flow": _median(g["flow"]), "e_med": _median(g["e_med"]),
+                     "cemr": _median(g["cemr"]), "sf_gap": _median(g["sf_gap"]),
+                     "active_pct": 100 * float(g["active"].astype(bool).mean())})
+    return pd.DataFrame(rows)
+
+
+def table_a8(df: pd.DataFrame) -> pd.DataFrame:
+    """Prompt-family compliance from the estimated trajectories."""
+    d = df[df["prompt_family"].astype(str) != ""]
+    rows = []
+    for key, g in d.groupby("prompt_family", sort=True):
+        comp = g["family_compliant"].astype(str)
+        valid = comp.isin(["True", "False"])
+        low_err = pd.to_numeric(g["e_med"], errors="coerce") <= pd.to_numeric(df["e_med"], errors="coerce").quantile(0.25)
+        c = comp == "True"
+        rows.append({"family": key, "prompts": g["prompt_id"].nunique() if "prompt_id" in g else np.nan,
+                     "clips": len(g), "active_pct": 100 * float(g["active"].astype(bool).mean()),
+                     "traj_comp_pct": 100 * float(c[valid].mean()) if valid.any() else np.nan,
+                     "low_err_among_comp_pct": 100 * float(low_err[c].mean()) if c.any() else np.nan,
+                     "low_err_among_noncomp_pct": 100 * float(low_err[valid & ~c].mean()) if (valid & ~c).any() else np.nan,
+                     "med_trans": _median(g["trans"]), "med_rot": _median(g["rot"]),
+                     "low_motion_pct": 100 * float((pd.to_numeric(g["flow"], errors="coerce") < FLOW_THRESHOLD).mean())})
+    return pd.DataFrame(rows)
+
+
+def _spearman(a, b) -> tuple[float, int]:
+    a, b = pd.to_numeric(pd.Series(a), errors="coerce").values, pd.to_numeric(pd.Series(b), errors="coerce").values
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3 or np.ptp(a[ok]) == 0 or np.ptp(b[ok]) == 0:
+        return float("nan"), int(ok.sum())
+    return float(spearmanr(a[ok], b[ok])[0]), int(ok.sum())
+
+
+def stress_rank(df: pd.DataFrame) -> pd.Series:
+    """Equal-weight rank average of E_med, -CEMR and Delta_stat (higher = more stress)."""
+    r = [pd.to_numeric(df[c], errors="coerce").rank(pct=True) for c in ("e_med", "sf_gap")]
+    r.append((-pd.to_numeric(df["cemr"], errors="coerce")).rank(pct=True))
+    return sum(r) / 3
+
+
+def table_a12(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
+    """Model-level Spearman between metric medians; GeCo sample-level rows when scores exist."""
+    med = table_a3(df, by)
+    rows = []
+    for a, b in (("flow", "e_med"), ("flow", "cemr"), ("e_med", "cemr"), ("e_med", "sf_gap"), ("cemr", "sf_gap")):
+        rho, n = _spearman(med[a], med[b])
+        rows.append({"comparison": f"{a} vs {b}", "statistic": "model Spearman rho", "value": rho, "n": n})
+    geco = pd.to_numeric(df.get("geco_fused", pd.Series(dtype=float)), errors="coerce")
+    if geco.notna().sum() >= 4:
+        d = df[geco.notna()].copy()
+        d["geco"] = geco[geco.notna()]
+        d["stress"] = stress_rank(d)
+        for c in ("e_med", "cemr", "sf_gap", "stress"):
+            rho, n = _spearman(d["geco"], d[c])
+            rows.append({"comparison": f"GeCo fused vs {c}", "statistic": "sample Spearman rho", "value": rho, "n": n})
+        q = len(d) // 4
+        low_geco = d["geco"].rank(method="first") <= q
+        high_geco = d["geco"].rank(method="first", ascending=False) <= q
+        worst = {c: (pd.to_numeric(d[c], errors="coerce").rank(method="first", ascending=(c == "cemr")) <= q)
+                 for c in ("e_med", "cemr", "sf_gap")}
+        best = {c: (pd.to_numeric(d[c], errors="coerce").rank(method="first", ascending=(c != "cemr")) <= q)
+                for c in ("e_med", "cemr", "sf_gap")}
+        any_worst = worst["e_med"] | worst["cemr"] | worst["sf_gap"]
+        worst_stress = d["stress"].rank(method="first", ascending=False) <= q
+        all_good = best["e_med"] & best["cemr"] & best["sf_gap"]
+        rows += [
+            {"comparison": "low GeCo with any worst-quartile diagnostic", "statistic": "count",
+             "value": f"{int((low_geco & any_worst).sum())}/{int(low_geco.sum())}", "n": len(d)},
+            {"comparison": "low GeCo with worst-quartile combined stress", "statistic": "count",
+             "value": f"{int((low_geco & worst_stress).sum())}/{int(low_geco.sum())}", "n": len(d)},
+            {"comparison": "high GeCo with all-three-good diagnostics", "statistic": "count",
+             "value": f"{int((high_geco & all_good).sum())}/{int(high_geco.sum())}", "n": len(d)},
+        ]
+    return pd.DataFrame(rows)
+
+
+def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
+    """Non-exclusive failure breakdown: per model, clips that fail the gate or sit in the panel's
+    worst quartile of E_med, CEMR, Delta_stat, deformation energy (and GeCo when present)."""
+    q = {c: pd.to_numeric(df[c], errors="coerce").quantile(0.25 if c == "cemr" else 0.75) for c in
+         ("e_med", "cemr", "sf_gap", "e_deform")}
+    geco = pd.to_numeric(df.get("geco_fused", pd.Series(np.nan, index=df.index)), errors="coerce")
+    gq = geco.quantile(0.75) if geco.notna().any() else np.nan
+    rows = []
+    for key, g in df.groupby(by, sort=True):
+        num = lambda c: pd.to_numeric(g[c], errors="coerce")
+        cols = {"active_fail": int((~g["active"].astype(bool)).sum()),
+                "med_err": int((num("e_med") >= q["e_med"]).sum()),
+                "cemr": int((num("cemr") <= q["cemr"]).sum()),
+                "sf_gap": int((num("sf_gap") >= q["sf_gap"]).sum()),
+                "deform": int((num("e_deform") >= q["e_deform"]).sum())}
+        if np.isfinite(gq):
+            cols["geco"] = int((geco[g.index] >= gq).sum())
+        top = sorted((k for k in cols if k != "active_fail"), key=lambda k: -cols[k])[:2]
+        rows.append({by: key, **cols, "dominant": ", ".join(top)})
+    return pd.DataFrame(rows)
+
+
+def rank_stability(df: pd.DataFrame, metric: str = "e_med", by: str = "model") -> pd.DataFrame:
+    """Spearman correlation of per-seed model rankings (active-clip medians) for each seed pair."""
+    if "seed" not in df or df["seed"].nunique() < 2:
+        return pd.DataFrame(columns=["seed_a", "seed_b", "rho", "n_models"])
+    act = df[df["active"].astype(bool)]
+    per = act.groupby(["seed", by])[metric].median().unstack(0)
+    seeds = list(per.columns)
+    rows = []
+    for i in range(len(seeds)):
+        for j in range(i + 1, len(seeds)):
+            rho, n = _spearman(per[seeds[i]], per[seeds[j]])
+            rows.append({"seed_a": seeds[i], "seed_b": seeds[j], "rho": rho, "n_models": n})
+    return pd.DataFrame(rows)

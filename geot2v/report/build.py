@@ -1,0 +1,270 @@
+"""``geot2v report RUN --out REPORT``: markdown, self-contained HTML, PNG figures and one CSV
+per table, all rendered from ``RUN/panel.parquet`` (compile, then render).
+
+The report's first lines state the preset, backends and weight hashes, and whether a passing
+metric-semantics validation (``controlbench validate``) vouches for that preset and backend set.
+Without one, the first line says the report is NOT VALIDATED.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from geot2v.errors import InputError
+from geot2v.io.atomic import read_json, safe_join, write_bytes
+from geot2v.metrics import METRICS
+from geot2v.panel import aggregate as A
+
+_LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
+           "clips": ("Clips", "none"), "traj_comp_pct": ("Traj. comp. (%)", "higher"),
+           "active_pct": ("Active (%)", "higher"), "low_motion_pct": ("Low motion (%)", "lower"),
+           "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none")}
+
+
+def _header(col: str) -> str:
+    base = col.replace("_ci_lo", "").replace("_ci_hi", "")
+    if base in METRICS:
+        m = METRICS[base]
+        suffix = " CI lo" if col.endswith("_ci_lo") else " CI hi" if col.endswith("_ci_hi") else ""
+        return f"{m.label}{suffix} {m.arrow}".strip()
+    if col in _LABELS:
+        lab, d = _LABELS[col]
+        return f"{lab} {'↑' if d == 'higher' else '↓' if d == 'lower' else ''}".strip()
+    return col
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        if not np.isfinite(v):
+            return "–"
+        return f"{v:.3f}" if abs(v) < 100 else f"{v:.0f}"
+    return str(v)
+
+
+def to_markdown(t: pd.DataFrame) -> str:
+    if t.empty:
+        return "_(no rows)_"
+    cols = list(t.columns)
+    out = ["| " + " | ".join(_header(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, r in t.iterrows():
+        out.append("| " + " | ".join(_fmt(r[c]) for c in cols) + " |")
+    return "\n".join(out)
+
+
+def to_html(t: pd.DataFrame) -> str:
+    if t.empty:
+        return "<p><em>(no rows)</em></p>"
+    h = "<table><thead><tr>" + "".join(f"<th>{_header(c)}</th>" for c in t.columns) + "</tr></thead><tbody>"
+    for _, r in t.iterrows():
+        h += "<tr>" + "".join(f"<td>{_fmt(r[c])}</td>" for c in t.columns) + "</tr>"
+    return h + "</tbody></table>"
+
+
+def validation_status(df: pd.DataFrame, validation) -> tuple[bool, str]:
+    presets = sorted(set(df["preset"].astype(str)) - {""})
+    cams = sorted(set(df["camera_backend"].astype(str)) - {""})
+    flows = sorted(set(df["flow_backend"].astype(str)) - {""})
+    if not validation:
+        return False, "NOT VALIDATED: no metric-semantics validation was given (controlbench validate ... then --validation)"
+    v = read_json(validation)
+    ok_match = ([v.get("preset")] == presets and [v["backends"]["camera"]] == cams and [v["backends"]["flow"]] == flows)
+    if not ok_match:
+        return False, (f"NOT VALIDATED: the validation run used preset {v.get('preset')} / {v.get('backends')}, "
+                       f"this panel used {presets} / cameras {cams} / flow {flows}")
+    if not v.get("passed"):
+        return False, f"NOT VALIDATED: validation failed required expectations {v.get('failed_required')}"
+    return True, f"Metric semantics validated for preset {v['preset']} ({validation})"
+
+
+def _figure_metric_by_group(df, metric, by, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geot2v.io.atomic import atomic_path
+
+    groups = sorted(df[by].astype(str).unique())
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(groups)), 3.2))
+    for i, g in enumerate(groups):
+        d = pd.to_numeric(df[df[by].astype(str) == g][metric], errors="coerce").dropna().values
+        ax.scatter(i + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), d, s=10, alpha=0.7)
+        if len(d):
+            ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
+    ax.set_xticks(range(len(groups)), groups, rotation=30, ha="right", fontsize=7)
+    m = METRICS.get(metric)
+    ax.set_title(f"{m.label if m else metric} {m.arrow if m else ''}", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+
+
+def _figure_geco(df, path) -> bool:
+    geco = pd.to_numeric(df.get("geco_fused", pd.Series(dtype=float)), errors="coerce")
+    if geco.notna().sum() < 4:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from geot2v.io.atomic import atomic_path
+
+    d = df[geco.notna()].copy()
+    d["geco"] = geco[geco.notna()]
+    d["stress"] = A.stress_rank(d)
+    fig, axs = plt.subplots(1, 2, figsize=(9, 3.5))
+    low = d["geco"] <= d["geco"].quantile(0.25)
+    worst = d["stress"] >= d["stress"].quantile(0.75)
+    axs[0].scatter(d["geco"], d["e_med"], s=8, c=np.where(low & worst, "c", "0.5"))
+    axs[0].set_xlabel("GeCo fused")
+    axs[0].set_ylabel("MedianGS error")
+    axs[1].scatter(d["geco"].rank(pct=True), d["stress"], s=8, c=np.where(low & worst, "c", "0.5"))
+    axs[1].set_xlabel("GeCo rank")
+    axs[1].set_ylabel("combined reconstruction stress")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return True
+
+
+def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6) -> list[Path]:
+    """Per prompt: frames / MedianGS renders / |difference| for each model (from the stage cache)."""
+    import cv2
+
+    from geot2v.io.images import grid, heat, label, write_png
+
+    paths = []
+    ok = df[df["ok"].astype(bool)]
+    key = "prompt_id" if "prompt_id" in ok else "clip_id"
+    for pid, g in list(ok.groupby(key))[:max_rows]:
+        rows = []
+        for _, r in g.iterrows():
+            cdir = safe_join(run / "clips", r["clip_id"])
+            st = sorted((cdir / "stages").glob("static-*.npz"))
+            ing = read_json(cdir / "profile.json")
+            if not st:
+                continue
+            med = np.load(st[0])["median"]
+            from geot2v.clip import FairFormat
+            from geot2v.io.video import load_fair
+
+            size = med.shape[1]
+            frames = load_fair(r["path"], FairFormat(size=size)).frames
+            idx = np.round(np.linspace(0, len(frames) - 1, 6)).astype(int)
+            t = lambda im: cv2.resize(im, (96, 96), interpolation=cv2.INTER_NEAREST)
+            diff = np.abs(frames.astype(int) - med.astype(int)).mean(-1)
+            rows.append([label(t(frames[i]), f"{r.get('model', '')}"[:14]) for i in idx])
+            rows.append([label(t(med[i]), "MedianGS") for i in idx])
+            rows.append([label(t(heat(diff[i], 64)), "|diff|") for i in idx])
+            del ing
+        if rows:
+            p = out / f"gallery_{str(pid).replace('/', '_')[:40]}.png"
+            write_png(p, grid(rows))
+            paths.append(p)
+    return paths
+
+
+def build_report(run, out, validation=None) -> Path:
+    run, out = Path(run), Path(out)
+    pp = run / "panel.parquet"
+    if not pp.exists():
+        raise InputError(pp, "no panel.parquet (run 'geot2v panel collect RUN' first)")
+    df = pd.read_parquet(pp)
+    out.mkdir(parents=True, exist_ok=True)
+    validated, vline = validation_status(df, validation)
+    presets = ", ".join(sorted(set(df["preset"].astype(str)) - {""})) or "?"
+    backends = f"cameras {', '.join(sorted(set(df['camera_backend'].astype(str)) - {''}))}; flow " \
+               f"{', '.join(sorted(set(df['flow_backend'].astype(str)) - {''}))}; rasterizer " \
+               f"{', '.join(sorted(set(df['rasterizer'].astype(str)) - {''}))}; distance " \
+               f"{', '.join(sorted(set(df['distance'].astype(str)) - {''}))}"
+    weights = sorted(set(df["weights"].astype(str)) - {"", "{}"}) or ["none (no pretrained weights used)"]
+    is_cb = df["model"].astype(str).str.startswith("controlbench:")
+    models, cb = df[~is_cb], df[is_cb]
+    tables: dict[str, pd.DataFrame] = {}
+    if len(models):
+        tables["table1_active_profile"] = A.table1(models)
+        tables["tableA3_full_set"] = A.table_a3(models)
+        tables["tableA2_categories"] = A.table_a2(models)
+        tables["tableA12_relationships"] = A.table_a12(models)
+        tables["tableA15_failures"] = A.table_a15(models)
+        if (models["prompt_family"].astype(str) != "").any():
+            tables["tableA8_prompt_families"] = A.table_a8(models)
+        rs = A.rank_stability(models)
+        if len(rs):
+            tables["rank_stability_seeds"] = rs
+    if len(cb):
+        tables["tableA4_controlbench"] = A.table_a4(cb)
+    status = df.groupby("model")["ok"].agg(["count", "sum"]).reset_index().rename(columns={"count": "clips", "sum": "completed"})
+    status["failed"] = status["clips"] - status["completed"]
+    tables["completion"] = status
+    for name, t in tables.items():
+        t.to_csv(out / f"{name}.csv", index=False)
+    figs = []
+    for metric in ("flow", "turn", "e_med", "cemr", "sf_gap", "e_deform"):
+        p = out / f"fig_{metric}_by_model.png"
+        _figure_metric_by_group(df, metric, "model", p)
+        figs.append(p)
+    if _figure_geco(models, out / "fig_geco_vs_reconstruction.png"):
+        figs.append(out / "fig_geco_vs_reconstruction.png")
+    # CEMR contact sheets and A1 trajectory panels of selected clips (the median-error active clip per model)
+    from geot2v.io.video import load_fair
+    from geot2v.report.figures import trajectory_figure
+
+    sel = []
+    for _, g in df[df["ok"].astype(bool)].groupby("model"):
+        g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
+        sel.append(g.iloc[len(g) // 2])
+    for r in sel[:12]:
+        cdir = safe_join(run / "clips", r["clip_id"])
+        cs = cdir / "contact_sheet.png"
+        tag = r["clip_id"].replace("/", "_")[:60]
+        if cs.exists():
+            dst = out / f"cemr_{tag}.png"
+            write_bytes(dst, cs.read_bytes())
+            figs.append(dst)
+        prof = read_json(cdir / "profile.json")
+        if prof.get("trajectory"):
+            try:
+                from geot2v.clip import FairFormat
+
+                frames = load_fair(r["path"], FairFormat(size=64)).frames
+            except Exception:
+                frames = None
+            dst = out / f"traj_{tag}.png"
+            trajectory_figure(dst, prof["trajectory"], frames, title=r["clip_id"])
+            figs.append(dst)
+    figs += _gallery(run, df, out)
+    run_meta = read_json(run / "run.json") if (run / "run.json").exists() else {}
+    head = [f"**{vline}**", "", f"- preset: {presets}", f"- backends: {backends}",
+            f"- weights: {'; '.join(weights)}", f"- run: `{run}` (git {run_meta.get('git', '?')[:12]}, "
+            f"{len(df)} clips, {int(df['ok'].sum())} completed)", ""]
+    md = ["# GeoT2V-Bench report", ""] + head
+    md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
+           "↑/↓ mark the better direction; descriptors carry none.", ""]
+    for name, t in tables.items():
+        md += [f"## {name}", "", to_markdown(t), ""]
+    md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
+    write_bytes(out / "report.md", ("\n".join(md) + "\n").encode())
+    html = ["<!doctype html><html><head><meta charset='utf-8'><title>GeoT2V-Bench report</title><style>"
+            "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
+            "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:100%}</style></head><body>",
+            f"<h1>GeoT2V-Bench report</h1><p><b>{vline}</b></p><ul><li>preset: {presets}</li><li>backends: {backends}</li>"
+            f"<li>weights: {'; '.join(weights)}</li><li>{len(df)} clips, {int(df['ok'].sum())} completed</li></ul>"]
+    for name, t in tables.items():
+        html.append(f"<h2>{name}</h2>{to_html(t)}")
+    html.append("<h2>Figures</h2>")
+    for p in figs:
+        html.append(f"<h3>{p.stem}</h3><img src='data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}'>")
+    html.append("</body></html>")
+    write_bytes(out / "index.html", "\n".join(html).encode())
+    (out / "report.json").write_text(json.dumps({"validated": validated, "validation_line": vline,
+                                                 "tables": list(tables)}, indent=2))
+    return out / "report.md"
