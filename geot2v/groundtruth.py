@@ -5,7 +5,8 @@ repaint keeps the cameras but its rigid flow no longer describes the pixels). ``
 
 Conventions: ``K`` (T,3,3) pixels; ``T_w2c`` (T,3,4) OpenCV world-to-camera; ``depth`` (T,H,W)
 camera z (inf where the ray hits nothing); ``flow`` (T-1,H,W,2) rigid flow from frame t to t+1
-in pixels (dx, dy); ``flow_valid`` (T-1,H,W) True where the point is visible in both frames.
+in pixels (dx, dy); ``flow_valid`` (T-1,H,W) True where the point is visible in both frames; ``points`` (N,3) and
+``point_colors`` (N,3) optional world points (a reference model's sparse points).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from geot2v.errors import InputError
 
-_FIELDS = ("K", "T_w2c", "depth", "flow", "flow_valid")
+_FIELDS = ("K", "T_w2c", "depth", "flow", "flow_valid", "points", "point_colors")
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,8 @@ class GroundTruth:
     depth: np.ndarray | None = None
     flow: np.ndarray | None = None
     flow_valid: np.ndarray | None = None
+    points: np.ndarray | None = None  # (N,3) world points, e.g. a COLMAP model's sparse points
+    point_colors: np.ndarray | None = None  # (N,3) uint8
     notes: dict = field(default_factory=dict)
 
     @property
@@ -46,6 +49,7 @@ class GroundTruth:
             kw["flow"], kw["flow_valid"] = self.flow[idx[:-1]], self.flow_valid[idx[:-1]]
         else:
             kw["flow"] = kw["flow_valid"] = None
+        kw["points"], kw["point_colors"] = self.points, self.point_colors
         notes = dict(self.notes)
         if self.flow is not None and kw["flow"] is None:
             notes["flow"] = "undefined after non-consecutive frame selection"

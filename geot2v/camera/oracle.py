@@ -28,7 +28,10 @@ class OracleCameras:
             raise StageFailed("cameras", f"oracle: {len(K)} cameras for {len(frames)} frames")
         status = ["registered" if np.isfinite(K[i]).all() and np.isfinite(T[i]).all() else "unposed"
                   for i in range(len(K))]
-        if gt.depth is not None:
+        if gt.points is not None and len(gt.points):
+            pts = np.asarray(gt.points, np.float32)
+            cols = np.asarray(gt.point_colors if gt.point_colors is not None else np.full((len(pts), 3), 128), np.uint8)
+        elif gt.depth is not None:
             pts, cols = backproject_depth(frames, K, T, gt.depth)
         else:
             pts, cols = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)

@@ -60,6 +60,7 @@ class TrainConfig:
     rasterizer: str = "torch"  # torch | gsplat
     seed: int = 0
     deterministic: bool = True  # torch deterministic algorithms during the fit (CPU: bit-identical reruns)
+    tf32: bool = False  # TF32 matmuls for the deformation MLP on CUDA (measured before enabling by default)
 
 
 def expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int, delay_mult: float = 1.0,
@@ -198,11 +199,14 @@ class Trainer:
         and scatter reductions are otherwise thread-order dependent)."""
         was = torch.are_deterministic_algorithms_enabled()
         was_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+        was_tf32 = torch.backends.cuda.matmul.allow_tf32
         torch.use_deterministic_algorithms(self.cfg.deterministic, warn_only=True)
+        torch.backends.cuda.matmul.allow_tf32 = self.cfg.tf32
         try:
             return self._fit(frames, K, T_w2c, points, colors, train_idx, progress)
         finally:
             torch.use_deterministic_algorithms(was, warn_only=was_warn)
+            torch.backends.cuda.matmul.allow_tf32 = was_tf32
 
     def _fit(self, frames, K, T_w2c, points, colors, train_idx, progress) -> GaussianFit:
         c = self.cfg

@@ -1,0 +1,84 @@
+"""GPU benchmark: our DeformableGS fit and whole profile on the anchor clip (issues 4 and 8).
+
+Runs the offline preset's Gaussian stages at full A6 settings (10k iterations, 256^2) on
+``synth_orbit49`` with the anchor's own cameras and sparse points (its COLMAP model), so the fit
+is comparable with the reference trainer's 125.6-138.8 s loop, 39.2 dB / 0.0051 (H200). Prints a
+table and writes JSON (with the card's name) to ``--json``.
+
+    python benchmarks/bench_gpu_fit.py --clip PATH/synth_orbit49 --rasterizer gsplat --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+ANCHOR = {"card": "NVIDIA H200", "loop_s": [138.8, 125.6], "warmup_ms_it": [7.95, 6.00], "deform_ms_it": [16.42, 15.37],
+          "final_gaussians": [82565, 82435], "peak_gib": 1.20, "psnr": [39.26, 39.22], "l1": [0.00505, 0.00506]}
+
+
+def main(argv=None):
+    import torch
+
+    from geot2v.io.atomic import write_json
+    from geot2v.io.colmap_model import groundtruth_from_model
+    from geot2v.io.video import list_frames
+    from geot2v.presets import get_preset
+    from geot2v.profile import Profiler
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--clip", required=True)
+    ap.add_argument("--rasterizer", default="gsplat")
+    ap.add_argument("--iterations", type=int, default=10_000)
+    ap.add_argument("--tf32", action="store_true")
+    ap.add_argument("--work", default="/tmp/bench_fit")
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--label", default="")
+    a = ap.parse_args(argv)
+    clip = Path(a.clip)
+    names = [p.name for p in list_frames(clip / "images")]
+    gt = groundtruth_from_model(clip / "sparse" / "0", names)
+    work = Path(a.work) / (a.label or a.rasterizer)
+    gt.save(work / "gt.npz")
+    p = get_preset("offline")
+    train = dataclasses.replace(p.train, iterations=a.iterations, tf32=a.tf32)
+    preset = p.replace(camera="oracle", rasterizer=a.rasterizer, train=train, lpips="off")
+    cuda = torch.cuda.is_available()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    prof = Profiler(preset, out=work).run(clip / "images", gt_path=work / "gt.npz", clip_id="synth_orbit49")
+    wall = time.perf_counter() - t0
+    st = prof["status"]
+    fit = prof.get("fit") or {}
+    ft = fit.get("timings", {})
+    warm_its = min(train.warmup, train.iterations)
+    deform_its = max(0, train.iterations - train.warmup)
+    m = prof["metrics"]
+    res = {
+        "label": a.label or a.rasterizer, "card": torch.cuda.get_device_name(0) if cuda else "cpu", "torch": torch.__version__,
+        "rasterizer": prof["provenance"]["backends"]["rasterizer"], "tf32": a.tf32, "iterations": train.iterations,
+        "ok": st["ok"], "reason": st["reason"],
+        "warmup_ms_it": 1000 * ft.get("warmup_s", float("nan")) / max(warm_its, 1),
+        "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,
+        "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "whole_profile_s": wall,
+        "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"), "final_gaussians": fit.get("n_gaussians"),
+        "psnr_fit_all_frames": m.get("e_fit_psnr"), "l1_fit_all_frames": m.get("e_fit_l1"),
+        "psnr_med": m.get("e_med_psnr"), "cemr": m.get("cemr"), "sf_gap_dssim": m.get("sf_gap"),
+        "anchor": ANCHOR,
+    }
+    out = Path(a.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    prev = json.loads(out.read_text()) if out.exists() else []
+    write_json(out, prev + [res])
+    print(f"| {res['label']} | {res['card']} | {res['warmup_ms_it']:.2f} | {res['deform_ms_it'] or float('nan'):.2f} | "
+          f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
+          f"{res['psnr_fit_all_frames'] or float('nan'):.2f} | {res['l1_fit_all_frames'] or float('nan'):.4f} |")
+    return 0 if st["ok"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+"""GPU tier (run on the device machine: pytest -m gpu): gsplat against the PyTorch reference.
+
+Tolerance table (why): gsplat computes footprints per 16x16 tile with its own 3-sigma bound and
+evaluates in float32, so pixels at footprint edges differ slightly from the reference.
+"""
+
+import pytest
+import torch
+
+TOL = {
+    "rgb_mean_abs": 2e-3,  # mean |gsplat - reference| over pixels
+    "rgb_max_abs": 6e-2,  # worst pixel (footprint-edge effects)
+    "alpha_mean_abs": 2e-3,
+    "grad_cosine": 0.98,  # cosine similarity of gradients w.r.t. means, colours, opacities, scales
+    "grad_norm_rel": 0.1,
+}
+
+pytestmark = pytest.mark.gpu
+
+
+def _scene(n=3000, seed=0, device="cuda"):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * 0.6
+    means[:, 2] += 3.5
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.rand(n, 3, generator=g) * 0.04 + 0.01
+    opac = torch.rand(n, generator=g) * 0.8 + 0.1
+    colors = torch.rand(n, 3, generator=g)
+    V = torch.eye(4)[:3]
+    K = torch.tensor([[120.0, 0, 64], [0, 120, 64], [0, 0, 1]])
+    return [t.to(device) for t in (means, quats, scales, opac, colors, V, K)]
+
+
+def test_gsplat_matches_reference_forward_and_gradients():
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    pytest.importorskip("gsplat")
+    from geot2v.splat.raster_torch import rasterize
+    from geot2v.splat.render import _render_gsplat
+
+    outs, grads = {}, {}
+    for name in ("torch", "gsplat"):
+        means, quats, scales, opac, colors, V, K = _scene()
+        leaves = [means, scales, opac, colors]
+        for t in leaves:
+            t.requires_grad_(True)
+        fn = rasterize if name == "torch" else _render_gsplat
+        o = fn(means, quats, scales, opac, colors, V, K, 128, 128)
+        w = torch.linspace(0, 1, 128 * 128 * 3, device="cuda").reshape(128, 128, 3)
+        (o["rgb"] * w).sum().backward()
+        outs[name] = (o["rgb"].detach(), o["alpha"].detach())
+        grads[name] = [t.grad.detach().flatten() for t in leaves]
+    d = (outs["gsplat"][0] - outs["torch"][0]).abs()
+    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (d.mean().item(), d.max().item())
+    assert (outs["gsplat"][1] - outs["torch"][1]).abs().mean() < TOL["alpha_mean_abs"]
+    for a, b in zip(grads["torch"], grads["gsplat"]):
+        cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
+        assert cos > TOL["grad_cosine"], cos.item()
+        assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]

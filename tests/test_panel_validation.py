@@ -1,0 +1,183 @@
+"""Panels, validation and reports, end to end at smoke scale.
+
+One session fixture builds the smoke suite and validates it (which profiles every clip as a
+panel); the semantic checks of the profiling core read that run, so each clip is fitted once.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from geot2v.errors import InputError
+from geot2v.panel.manifest import read_manifest, write_manifest
+
+TIME_COLS = ("time_total_s",)
+
+
+@pytest.fixture(scope="session")
+def validated(tmp_path_factory):
+    from controlbench.expectations import run_validation
+    from controlbench.suite import build_suite, load_spec
+
+    root = tmp_path_factory.mktemp("smoke")
+    build_suite(load_spec("smoke"), root / "suite", progress=False)
+    rc = run_validation(root / "suite", preset="smoke", out=root / "validate", workers=2)
+    return root, rc
+
+
+def _by_family(root):
+    df = pd.read_parquet(root / "validate" / "panel.parquet")
+    return df, {f: g for f, g in df.groupby("family")}
+
+
+def test_smoke_suite_validates(validated):
+    root, rc = validated
+    v = json.loads((root / "validate" / "validation.json").read_text())
+    assert rc == 0 and v["passed"], v["failed_required"]
+    assert v["preset"] == "smoke" and v["backends"]["camera"] == "oracle"
+    assert (root / "validate" / "validation.md").exists() and (root / "validate" / "family_cemr.png").exists()
+
+
+def test_semantics_static_scene_with_oracle_cameras(validated):
+    df, fam = _by_family(validated[0])
+    s = fam["procedural_static"]
+    assert s["ok"].all() and s["active"].all()
+    assert (s["cemr"] > 0.5).all()  # the static render explains the motion
+    assert (s["sf_gap"].abs() < 0.02).all()  # flexible fit is no easier than the static proxy
+    assert (s["e_med"] < 0.2).all()
+
+
+def test_semantics_controls_against_their_source(validated):
+    df, fam = _by_family(validated[0])
+    ids = df.set_index("clip_id")
+    for family, metric in (("texture_repaint", "e_med"), ("tps_warp", "sf_gap"), ("lateral_warp", "e_med")):
+        for _, r in fam[family].iterrows():
+            assert r[metric] > ids.loc[r["base_clip_id"], metric], (family, metric)
+
+
+def test_semantics_frozen(validated):
+    df, fam = _by_family(validated[0])
+    f = fam["frozen"].iloc[0]
+    assert f["flow"] < 0.26 and not f["active"] and "low_evidence" in f["flags"]
+    assert f["cemr"] < 0  # no motion evidence: CEMR is a low-evidence warning, never a good score
+
+
+def test_report_states_validation_first(validated, tmp_path):
+    from geot2v.report.build import build_report
+
+    root, _ = validated
+    rep = build_report(root / "validate", tmp_path / "r", validation=root / "validate" / "validation.json")
+    lines = rep.read_text().splitlines()
+    assert lines[2].startswith("**Metric semantics validated for preset smoke")
+    assert (tmp_path / "r" / "index.html").stat().st_size > 10_000
+    assert (tmp_path / "r" / "tableA4_controlbench.csv").exists()
+    rep2 = build_report(root / "validate", tmp_path / "r2")
+    assert "NOT VALIDATED" in rep2.read_text().splitlines()[2]
+
+
+def test_profile_json_schema(validated):
+    from geot2v.io.atomic import read_json
+
+    root, _ = validated
+    clip = next((root / "validate" / "clips" / "controlbench").iterdir())
+    p = read_json(clip / "profile.json")
+    for k in ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "ssim_med"):
+        assert k in p["metrics"]
+    assert set(p["status"]) >= {"ok", "completed", "failed_stage", "reason", "flags", "notes"}
+    assert set(p["provenance"]) >= {"preset", "backends", "versions", "weights", "config_hash", "seed", "git"}
+    assert len(p["per_frame"]["e_med_dssim"]) == 49 and len(p["per_frame"]["flow_magnitude"]) == 48
+    assert (clip / "contact_sheet.png").exists() and (clip / "gaussians.ply").exists()
+    assert (clip / "colmap" / "images.txt").exists()
+
+
+def _subset_manifest(root, out, n=3):
+    rows, _ = read_manifest(root / "validate" / "manifest.csv")
+    keep = [r for r in rows if r["family"] in ("procedural_static", "frozen")][:n]
+    write_manifest(keep, out)
+    return keep
+
+
+def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
+    root, _ = validated
+    man = tmp_path / "m.csv"
+    keep = _subset_manifest(root, man)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "geot2v.cli", "panel", "run", str(man), "--preset", "smoke", "--out", str(run),
+           "--workers", "1"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while time.time() - t0 < 300:
+        done = list(run.glob("clips/**/profile.json"))
+        if done:
+            break
+        time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)  # kill the runner and the clip in flight
+    proc.wait()
+    assert 1 <= len(list(run.glob("clips/**/profile.json"))) < len(keep)
+    from geot2v.panel.run import run_panel
+
+    summary = run_panel(man, preset="smoke", out=run, workers=1)
+    assert summary["skipped_done"] >= 1 and summary["not_ok"] == 0
+    resumed = pd.read_parquet(run / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
+    full = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
+    full = full.loc[resumed.index, resumed.columns]
+    pd.testing.assert_frame_equal(resumed, full, check_dtype=False)
+
+
+def test_bad_manifest_rows_are_recorded(tmp_path):
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path,model,seed\n"
+                   "a,/nonexistent/a.mp4,m,0\n"
+                   "a,/nonexistent/b.mp4,m,0\n"
+                   ",,m,0\n"
+                   "c,/x.mp4,m,zero\n")
+    good, bad = read_manifest(man)
+    assert [g["clip_id"] for g in good] == ["a"]
+    reasons = " ".join(b["reason"] for b in bad)
+    assert "duplicate" in reasons and "empty path" in reasons and "not an integer" in reasons
+    from geot2v.panel.run import run_panel
+
+    s = run_panel(man, preset="smoke", out=tmp_path / "run")
+    assert s["rejected_rows"] == 3 and s["not_ok"] == 1
+    df = pd.read_parquet(tmp_path / "run" / "panel.parquet")
+    assert df.loc[0, "failed_stage"] == "ingest" and "no such file" in df.loc[0, "reason"]
+
+
+def test_ids_cannot_escape_the_run(tmp_path):
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path\n../../evil,/x.mp4\n")
+    from geot2v.panel.run import run_panel
+
+    with pytest.raises(InputError, match="escapes"):
+        run_panel(man, preset="smoke", out=tmp_path / "run")
+    assert not (tmp_path / "evil").exists()
+
+
+def test_ray_executor_on_one_machine(validated, tmp_path):
+    pytest.importorskip("ray")
+    from geot2v.panel.run import run_panel
+
+    root, _ = validated
+    man = tmp_path / "m.csv"
+    _subset_manifest(root, man, n=1)
+    s = run_panel(man, preset="smoke", out=tmp_path / "run", executor="ray")
+    assert s["ran"] == 1 and s["not_ok"] == 0
+    a = pd.read_parquet(tmp_path / "run" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
+    b = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
+    pd.testing.assert_frame_equal(a, b.loc[a.index, a.columns], check_dtype=False)
+
+
+def test_manifest_from_shared_layout(shared_data, tmp_path):
+    from geot2v.panel.manifest import manifest_from_layout
+
+    rows = manifest_from_layout(shared_data / "generated", prompts_tsv=shared_data / "MANIFEST.tsv")
+    assert len(rows) == 18 and {r["model"] for r in rows} >= {"cogvideox-2b", "open-sora-1.1"}
+    cog = [r for r in rows if r["model"] == "cogvideox-2b"]
+    assert all(r["prompt"] for r in cog)
