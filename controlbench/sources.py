@@ -16,24 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from geot2v.clip import Clip, FairFormat, spatial_fair, temporal_indices
+from geot2v.clip import Clip, FairFormat, fair_intrinsics, spatial_fair, temporal_indices
 from geot2v.errors import InputError
 from geot2v.groundtruth import GroundTruth
 from geot2v.io.video import list_frames, read_clip
-
-
-def fair_intrinsics(K: np.ndarray, src_hw: tuple[int, int], size: int) -> np.ndarray:
-    """Intrinsics after 'shorter side to ``size``, centre crop ``size`` x ``size``'."""
-    h, w = src_hw
-    s = size / min(h, w)
-    nh, nw = max(size, int(round(h * s))), max(size, int(round(w * s)))
-    sx, sy = nw / w, nh / h
-    K = np.array(K, np.float64, copy=True)
-    K[..., 0, :] *= sx
-    K[..., 1, :] *= sy
-    K[..., 0, 2] -= (nw - size) // 2
-    K[..., 1, 2] -= (nh - size) // 2
-    return K
 
 
 # ----------------------------------------------------------------------------- pose readers

@@ -44,7 +44,7 @@ def _cameras(a) -> int:
     if a.gt:
         from geot2v.groundtruth import GroundTruth
 
-        gt = GroundTruth.load(a.gt)
+        gt = GroundTruth.load(a.gt).to_fair(clip.meta["fair_format"])
     kw = {"weights_dir": a.weights_dir} if a.backend == "vggt" else {}
     cams = get_camera_backend(a.backend, **kw).estimate(clip.frames, out / "work", gt=gt)
     write_npz(out / "cameras.npz", K=cams.K, T=cams.T_w2c, points=cams.points, colors=cams.colors)

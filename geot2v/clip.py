@@ -123,6 +123,20 @@ def resize_short_side(frame: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(frame, (nw, nh), interpolation=interp)
 
 
+def fair_intrinsics(K: np.ndarray, src_hw: tuple[int, int], size: int) -> np.ndarray:
+    """Intrinsics after 'shorter side to ``size``, centre crop ``size`` x ``size``' (exactly the
+    pixel mapping of :func:`spatial_fair`, including its rounding)."""
+    h, w = src_hw
+    s = size / min(h, w)
+    nh, nw = max(size, int(round(h * s))), max(size, int(round(w * s)))
+    K = np.array(K, np.float64, copy=True)
+    K[..., 0, :] *= nw / w
+    K[..., 1, :] *= nh / h
+    K[..., 0, 2] -= (nw - size) // 2
+    K[..., 1, 2] -= (nh - size) // 2
+    return K
+
+
 def center_crop(frame: np.ndarray, size: int) -> np.ndarray:
     h, w = frame.shape[:2]
     y0, x0 = (h - size) // 2, (w - size) // 2

@@ -55,6 +55,28 @@ class GroundTruth:
             notes["flow"] = "undefined after non-consecutive frame selection"
         return GroundTruth(notes=notes, **kw)
 
+    def to_fair(self, fair_meta: dict) -> "GroundTruth":
+        """Ground truth of the fair-format clip: the same source frames (``source_indices``), the
+        intrinsics mapped through the resize and crop, depth resampled (nearest)."""
+        from geot2v.clip import fair_intrinsics
+
+        g = self.select(fair_meta["source_indices"])
+        src_hw, size = tuple(fair_meta["source_hw"]), int(fair_meta["size"])
+        if src_hw == (size, size):
+            return g
+        import cv2
+
+        K = None if g.K is None else fair_intrinsics(g.K, src_hw, size)
+        depth = None
+        if g.depth is not None:
+            s = size / min(src_hw)
+            nh, nw = max(size, int(round(src_hw[0] * s))), max(size, int(round(src_hw[1] * s)))
+            y0, x0 = (nh - size) // 2, (nw - size) // 2
+            depth = np.stack([cv2.resize(d, (nw, nh), interpolation=cv2.INTER_NEAREST)[y0:y0 + size, x0:x0 + size]
+                              for d in g.depth])
+        return g.replace(K=K, depth=depth, flow=None, flow_valid=None,
+                         notes={**g.notes, "flow": "not resampled to the fair format"})
+
     def save(self, path) -> None:
         from geot2v.io.atomic import canonical_json, write_npz
 

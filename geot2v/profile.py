@@ -112,7 +112,11 @@ class Profiler:
         if gt_path:
             from geot2v.groundtruth import GroundTruth
 
-            gt = _rescale_gt(GroundTruth.load(gt_path), clip.frames.shape[1])
+            gt = GroundTruth.load(gt_path)
+            n_src = clip.meta["fair_format"]["source_n_frames"]
+            if gt.K is not None and len(gt.K) != n_src:
+                raise StageFailed("ingest", f"ground truth {gt_path} has {len(gt.K)} cameras for {n_src} frames")
+            gt = gt.to_fair(clip.meta["fair_format"])
         return clip, gt
 
     def _flow(self, frames, key):
@@ -399,26 +403,6 @@ class Profiler:
         cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
                            fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
         write_ply(self.out / "gaussians.ply", fit)
-
-
-def _rescale_gt(gt, size: int):
-    """Ground truth built at another resolution: rescale intrinsics, resize depth."""
-    if gt.K is None or gt.depth is None and gt.K is None:
-        return gt
-    src = gt.depth.shape[-1] if gt.depth is not None else None
-    if src is None:
-        src = int(round(2 * gt.K[0, 0, 2]))
-    if src == size:
-        return gt
-    import cv2
-
-    s = size / src
-    K = gt.K.copy()
-    K[:, :2] *= s
-    depth = None
-    if gt.depth is not None:
-        depth = np.stack([cv2.resize(d, (size, size), interpolation=cv2.INTER_NEAREST) for d in gt.depth])
-    return gt.replace(K=K, depth=depth, flow=None, flow_valid=None)
 
 
 def _empty_profile(pr: Preset, prof: Profiler, source, clip_id, prompt) -> dict:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from controlbench.sources import (RealSource, fair_intrinsics, read_llff_poses, sample_subtrajectories,
-                                  shared_sources, subtrajectory_clip)
+from controlbench.sources import RealSource, read_llff_poses, sample_subtrajectories, shared_sources, subtrajectory_clip
+from geot2v.clip import fair_intrinsics
 from geot2v.geometry import camera_centers, rotation_angle_deg, umeyama_sim3
 
 
@@ -41,12 +41,18 @@ def test_shared_sources_load_with_poses(shared_data):
     files = list_frames(Path(srcs["cup"].path))
     names = sorted(f.name for f in files)
     order = [names.index(f.name) for f in files]
-    T2 = T2[order]
+    T2 = T2[order][np.array(clip.meta["view_order"])]  # the cup views are reordered along their path
     c1, c2 = camera_centers(gt.T_w2c), camera_centers(T2)
     s, R, t = umeyama_sim3(c2, c1)
     assert np.abs(s * c2 @ R.T + t - c1).max() < 1e-6 * np.abs(c1).max()
     rel = lambda Rs: np.einsum("nij,nkj->nik", Rs[1:], Rs[:-1])
     assert rotation_angle_deg(rel(gt.T_w2c[:, :, :3]), rel(T2[:, :, :3])).max() < 1e-4
+    # pose ordering makes a path: the mean step between consecutive views shrinks
+    from geot2v.geometry import camera_centers as cc
+
+    raw = cc(read_llff_poses(shared_data / "real_static/cup/poses_bounds.npy", clip.hw)[1][order])
+    step = lambda c: np.linalg.norm(np.diff(c, axis=0), axis=1).mean()
+    assert step(c1) < 0.8 * step(raw)
 
     re = next(s for n, s in srcs.items() if n.startswith("re10k_"))
     c, g = re.load()
