@@ -25,7 +25,7 @@ from geot2v.io.video import list_frames, read_clip
 # ----------------------------------------------------------------------------- pose readers
 def read_colmap_poses(model_dir: str | Path, names: list[str]):
     """(K (N,3,3), T (N,3,4), hw) for image ``names`` from a COLMAP model; NaN where absent."""
-    import pycolmap
+    from geot2v._pycolmap import pycolmap
 
     model_dir = Path(model_dir)
     try:

@@ -136,3 +136,15 @@ def test_confidence_rule():
     assert confidence(0.5, 0.5, 1.0, 2000, 8.0)[0] == 0.5
     assert confidence(1.0, 3.5, 1.0, 2000, 8.0)[0] == 0.0
     assert confidence(1.0, 0.5, 3.0, 2000, 8.0)[0] == 0.25
+
+
+def test_pycolmap_import_order_does_not_break_png_writing(tmp_path):
+    """pycolmap and OpenCV bundle zlib/libpng: geot2v._pycolmap loads cv2 first (a subprocess,
+    because the failure mode is an abort)."""
+    import subprocess
+    import sys
+
+    code = ("from geot2v._pycolmap import pycolmap\nimport cv2, numpy as np\n"
+            f"cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((32, 32, 3), np.uint8)); print('ok')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-500:]

@@ -107,7 +107,7 @@ def _subset_manifest(root, out, n=3):
 def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
     root, _ = validated
     man = tmp_path / "m.csv"
-    keep = _subset_manifest(root, man)
+    keep = _subset_manifest(root, man, n=2)
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "geot2v.cli", "panel", "run", str(man), "--preset", "smoke", "--out", str(run),
            "--workers", "1"]

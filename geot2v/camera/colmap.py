@@ -123,13 +123,13 @@ class ColmapCameras:
 
     @property
     def version(self) -> str:
-        import pycolmap
+        from geot2v._pycolmap import pycolmap
 
         return f"pycolmap-{pycolmap.__version__}"
 
     # ------------------------------------------------------------------ pipeline pieces
     def _options(self, f0: float, w: int, h: int):
-        import pycolmap
+        from geot2v._pycolmap import pycolmap
 
         c = self.cfg
         reader = pycolmap.ImageReaderOptions()
@@ -145,7 +145,7 @@ class ColmapCameras:
         return reader, ext, match
 
     def _map(self, db: Path, img_dir: Path, out: Path):
-        import pycolmap
+        from geot2v._pycolmap import pycolmap
 
         c = self.cfg
         if c.mapper == "global":
@@ -171,7 +171,7 @@ class ColmapCameras:
 
     def _final_ba(self, rec, f0: float) -> dict:
         """Bundle adjustment; the focal is refined only if it stays plausible."""
-        import pycolmap
+        from geot2v._pycolmap import pycolmap
 
         info = {"focal_prior": f0}
         before = rec.compute_mean_reprojection_error()
@@ -203,7 +203,7 @@ class ColmapCameras:
 
     def _register_late(self, rec, db: Path, names: list[str], missing: list[int]) -> list[int]:
         """Absolute pose for unregistered frames from their matches to registered frames."""
-        import pycolmap
+        from geot2v._pycolmap import pycolmap
 
         done = []
         database = pycolmap.Database.open(str(db)) if hasattr(pycolmap.Database, "open") else pycolmap.Database(str(db))
@@ -244,10 +244,8 @@ class ColmapCameras:
 
     # ------------------------------------------------------------------------ estimate
     def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
-        import pycolmap
+        from geot2v._pycolmap import pycolmap
 
-        if hasattr(pycolmap, "logging"):
-            pycolmap.logging.minloglevel = 2  # COLMAP's own progress log is noise in a panel
 
         c = self.cfg
         workdir = Path(workdir)
