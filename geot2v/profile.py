@@ -428,6 +428,8 @@ def _empty_profile(pr: Preset, prof: Profiler, source, clip_id, prompt) -> dict:
             "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
                          **_pkg_versions()},
             "weights": dict(prof.weight_hashes), "seed": pr.train.seed, "git": git_hash(), "device": prof.device,
+            # CPU results are bit-identical for the same seed *and* thread count (reduction order)
+            "torch_threads": torch.get_num_threads(),
         },
     }
 

@@ -107,10 +107,11 @@ def _subset_manifest(root, out, n=3):
 def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
     root, _ = validated
     man = tmp_path / "m.csv"
-    keep = _subset_manifest(root, man, n=2)
+    keep = _subset_manifest(root, man, n=3)
     run = tmp_path / "run"
+    # two workers, as in the validation run: bit-identical CPU results need the same thread count
     cmd = [sys.executable, "-m", "geot2v.cli", "panel", "run", str(man), "--preset", "smoke", "--out", str(run),
-           "--workers", "1"]
+           "--workers", "2"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.time()
     while time.time() - t0 < 300:
@@ -123,7 +124,7 @@ def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
     assert 1 <= len(list(run.glob("clips/**/profile.json"))) < len(keep)
     from geot2v.panel.run import run_panel
 
-    summary = run_panel(man, preset="smoke", out=run, workers=1)
+    summary = run_panel(man, preset="smoke", out=run, workers=2)
     assert summary["skipped_done"] >= 1 and summary["not_ok"] == 0
     resumed = pd.read_parquet(run / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
     full = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
