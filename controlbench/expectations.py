@@ -200,20 +200,25 @@ def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: in
     from geot2v.panel.aggregate import table_a4
 
     t = table_a4(df)
-    failed_required = [r["id"] for r in results if r["required"] and r["status"] != "pass" and r["status"] != "skipped"]
+    # a family the suite does not contain (e.g. no real data on this machine) cannot be judged:
+    # it is listed as not evaluated; a clip whose metric could not be computed still fails
+    failed_required = [r["id"] for r in results if r["required"] and r["status"] in ("fail", "not_evaluable")]
+    not_evaluated = [r["id"] for r in results if r["status"] in ("no_clips", "skipped")]
     run_meta = read_json(out / "run.json")
     report = {
         "preset": preset, "backends": {"camera": cam, "flow": p.flow, "distance": p.primary},
         "config_hash": run_meta["config_hash"], "suite": str(suite_dir),
         "suite_spec": read_json(suite_dir / "suite.json") if (suite_dir / "suite.json").exists() else None,
         "expectations_file": str(expectations_file), "n_clips": int(len(df)), "panel": summary,
-        "passed": not failed_required, "failed_required": failed_required, "expectations": results,
+        "passed": not failed_required, "failed_required": failed_required, "not_evaluated": not_evaluated,
+        "expectations": results,
         "table_a4": t.to_dict(orient="records"),
     }
     write_json(out / "validation.json", report)
     md = [f"# ControlBench validation ({preset} preset: cameras {cam}, flow {p.flow}, distance {p.primary})", "",
           f"Suite: `{suite_dir}` ({len(df)} clips). Required expectations: "
-          + ("all pass." if not failed_required else f"**failed: {', '.join(failed_required)}**"), "",
+          + ("all pass." if not failed_required else f"**failed: {', '.join(failed_required)}**")
+          + (f" Not evaluated here: {', '.join(not_evaluated)}." if not_evaluated else ""), "",
           "## Table A4 (medians per family)", "", _a4_markdown(t), "", "## Expectations", "",
           "| id | claim | n | pass rate | required rate | median effect [95% CI] | status |",
           "|---|---|---:|---:|---:|---|---|"]

@@ -26,8 +26,11 @@ def validated(tmp_path_factory):
     from controlbench.expectations import run_validation
     from controlbench.suite import build_suite, load_spec
 
+    from tests.conftest import DATA
+
     root = tmp_path_factory.mktemp("smoke")
-    build_suite(load_spec("smoke"), root / "suite", progress=False)
+    real = DATA / "real_static"
+    build_suite(load_spec("smoke"), root / "suite", real_root=str(real) if real.exists() else None, progress=False)
     rc = run_validation(root / "suite", preset="smoke", out=root / "validate", workers=2)
     return root, rc
 

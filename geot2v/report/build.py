@@ -78,7 +78,8 @@ def validation_status(df: pd.DataFrame, validation) -> tuple[bool, str]:
                        f"this panel used {presets} / cameras {cams} / flow {flows}")
     if not v.get("passed"):
         return False, f"NOT VALIDATED: validation failed required expectations {v.get('failed_required')}"
-    return True, f"Metric semantics validated for preset {v['preset']} ({validation})"
+    extra = f"; not evaluated: {', '.join(v['not_evaluated'])}" if v.get("not_evaluated") else ""
+    return True, f"Metric semantics validated for preset {v['preset']} ({validation}{extra})"
 
 
 def _figure_metric_by_group(df, metric, by, path):
