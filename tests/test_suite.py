@@ -143,3 +143,20 @@ def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
 
     sheets = preview_suite(tmp_path)
     assert len(sheets) == len(fams) and all(p.stat().st_size > 1000 for p in sheets)
+
+
+@pytest.mark.realdata
+def test_default_preset_plans_paper_proportions(shared_data):
+    from collections import Counter
+
+    from controlbench.suite import plan_jobs
+
+    jobs, notes = plan_jobs(load_spec("default"), real_root=str(shared_data / "real_static"))
+    c = Counter(j.family for j in jobs)
+    assert c["public_real"] == 1000 and c["procedural_static"] == 50
+    for fam in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"):
+        assert c[fam] == 100
+    assert c["occlusion_swap"] == c["shuffled"] == 20 and not notes
+    srcs = Counter(j.params["source"] for j in jobs if j.family == "public_real")
+    assert len(srcs) == 9 and max(srcs.values()) - min(srcs.values()) <= 1  # spread over every source
+    assert len({j.clip_id for j in jobs}) == len(jobs)

@@ -63,11 +63,15 @@ def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame
 
 
 def table_a3(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
-    """Full set (no active filter): n, medians of flow, turn and the profile metrics."""
+    """Full set (no active filter): n, medians of flow, turn and the profile metrics, with the
+    camera evidence beside the trajectory descriptors (posed fraction, confidence, untrusted %)."""
     rows = []
     for key, g in df.groupby(by, sort=True):
+        untrusted = g["flags"].astype(str).str.contains("camera_untrusted|failed_camera_diagnostic")
         rows.append({by: key, "n": len(g), "flow": _median(g["flow"]), "turn": _median(g["turn"]),
-                     **{c: _median(g[c]) for c in PROFILE_COLS}})
+                     **{c: _median(g[c]) for c in PROFILE_COLS},
+                     "frac_posed": _median(g["frac_posed"]), "camera_confidence": _median(g["camera_confidence"]),
+                     "camera_untrusted_pct": 100 * float(untrusted.mean()) if len(g) else float("nan")})
     return pd.DataFrame(rows)
 
 

@@ -23,7 +23,8 @@ from geot2v.panel import aggregate as A
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
            "clips": ("Clips", "none"), "traj_comp_pct": ("Traj. comp. (%)", "higher"),
            "active_pct": ("Active (%)", "higher"), "low_motion_pct": ("Low motion (%)", "lower"),
-           "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none")}
+           "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none"),
+           "frac_posed": ("Posed frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower")}
 
 
 def _header(col: str) -> str:
