@@ -136,33 +136,12 @@ def _a4_markdown(t) -> str:
 
 
 def _figures(df, out: Path):
-    import matplotlib
+    from geot2v.report.figures import metric_by_group
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from geot2v.io.atomic import atomic_path
-    from geot2v.metrics import METRICS
-
-    fams = sorted(df["family"].unique())
     paths = []
     for m in ("flow", "e_med", "cemr", "sf_gap", "turn", "e_deform"):
-        fig, ax = plt.subplots(figsize=(max(5, 0.9 * len(fams)), 3))
-        data = [np.asarray(df[df["family"] == f][m], float) for f in fams]
-        for i, d in enumerate(data):
-            d = d[np.isfinite(d)]
-            ax.scatter(np.full(len(d), i) + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), d, s=12, alpha=0.7)
-            if len(d):
-                ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
-        ax.set_xticks(range(len(fams)), fams, rotation=30, ha="right", fontsize=8)
-        info = METRICS.get(m)
-        ax.set_title(f"{info.label if info else m} {info.arrow if info else ''} by family", fontsize=9)
-        fig.tight_layout()
-        p = out / f"family_{m}.png"
-        with atomic_path(p, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=90, format="png")
-        plt.close(fig)
-        paths.append(p)
+        metric_by_group(df, m, "family", out / f"family_{m}.png")
+        paths.append(out / f"family_{m}.png")
     return paths
 
 

@@ -25,28 +25,10 @@ from geot2v.io.video import list_frames, read_clip
 # ----------------------------------------------------------------------------- pose readers
 def read_colmap_poses(model_dir: str | Path, names: list[str]):
     """(K (N,3,3), T (N,3,4), hw) for image ``names`` from a COLMAP model; NaN where absent."""
-    from geot2v._pycolmap import pycolmap
+    from geot2v.io.colmap_model import read_colmap_model
 
-    model_dir = Path(model_dir)
-    try:
-        rec = pycolmap.Reconstruction(str(model_dir))
-    except Exception as e:
-        raise InputError(model_dir, f"cannot read COLMAP model ({e})") from None
-    by_name = {im.name: im for im in rec.images.values()}
-    K = np.full((len(names), 3, 3), np.nan)
-    T = np.full((len(names), 3, 4), np.nan)
-    hw = None
-    for i, n in enumerate(names):
-        im = by_name.get(n)
-        if im is None or not im.has_pose:
-            continue
-        cam = rec.cameras[im.camera_id]
-        Kc = np.array(cam.calibration_matrix(), np.float64)
-        # COLMAP's principal point is in the +0.5 pixel-centre convention already.
-        K[i] = Kc
-        T[i] = np.array(im.cam_from_world().matrix())
-        hw = (cam.height, cam.width)
-    return K, T, hw
+    cams = read_colmap_model(model_dir, len(names), names)
+    return cams.K, cams.T_w2c, cams.provenance.get("hw")
 
 
 def read_llff_poses(path: str | Path, image_hw: tuple[int, int]):

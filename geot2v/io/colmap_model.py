@@ -51,6 +51,7 @@ def read_colmap_model(model_dir, n_frames: int | None = None, names=None) -> Cam
         raise InputError(model_dir, f"cannot read COLMAP model ({e})") from None
     ims = {im.name: im for im in rec.images.values()}
     names = names or sorted(ims)
+    hw = None
     n = n_frames or len(names)
     K = np.full((n, 3, 3), np.nan)
     T = np.full((n, 3, 4), np.nan)
@@ -59,13 +60,15 @@ def read_colmap_model(model_dir, n_frames: int | None = None, names=None) -> Cam
         im = ims.get(nm)
         if im is None or not im.has_pose:
             continue
-        K[i] = rec.cameras[im.camera_id].calibration_matrix()
+        cam = rec.cameras[im.camera_id]
+        K[i] = cam.calibration_matrix()
         T[i] = im.cam_from_world().matrix()
         status[i] = "registered"
+        hw = (cam.height, cam.width)
     pts = np.array([p.xyz for p in rec.points3D.values()], np.float32).reshape(-1, 3)
     cols = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
     return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap-model",
-                   provenance={"model_dir": str(model_dir)})
+                   provenance={"model_dir": str(model_dir), "hw": hw})
 
 
 def groundtruth_from_model(model_dir, names: list[str]):

@@ -19,6 +19,7 @@ from geot2v.errors import InputError
 from geot2v.io.atomic import read_json, safe_join, write_bytes
 from geot2v.metrics import METRICS
 from geot2v.panel import aggregate as A
+from geot2v.report.figures import metric_by_group
 
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
            "clips": ("Clips", "none"), "traj_comp_pct": ("Traj. comp. (%)", "higher"),
@@ -81,30 +82,6 @@ def validation_status(df: pd.DataFrame, validation) -> tuple[bool, str]:
         return False, f"NOT VALIDATED: validation failed required expectations {v.get('failed_required')}"
     extra = f"; not evaluated: {', '.join(v['not_evaluated'])}" if v.get("not_evaluated") else ""
     return True, f"Metric semantics validated for preset {v['preset']} ({validation}{extra})"
-
-
-def _figure_metric_by_group(df, metric, by, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from geot2v.io.atomic import atomic_path
-
-    groups = sorted(df[by].astype(str).unique())
-    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(groups)), 3.2))
-    for i, g in enumerate(groups):
-        d = pd.to_numeric(df[df[by].astype(str) == g][metric], errors="coerce").dropna().values
-        ax.scatter(i + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), d, s=10, alpha=0.7)
-        if len(d):
-            ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
-    ax.set_xticks(range(len(groups)), groups, rotation=30, ha="right", fontsize=7)
-    m = METRICS.get(metric)
-    ax.set_title(f"{m.label if m else metric} {m.arrow if m else ''}", fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
 
 
 def _figure_geco(df, path) -> bool:
@@ -212,7 +189,7 @@ def build_report(run, out, validation=None) -> Path:
     figs = []
     for metric in ("flow", "turn", "e_med", "cemr", "sf_gap", "e_deform"):
         p = out / f"fig_{metric}_by_model.png"
-        _figure_metric_by_group(df, metric, "model", p)
+        metric_by_group(df, metric, "model", p)
         figs.append(p)
     if _figure_geco(models, out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")

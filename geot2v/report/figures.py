@@ -102,3 +102,31 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
+
+
+def metric_by_group(df, metric: str, by: str, path):
+    """Strip plot of one metric per group (model, family) with the group medians; the metric
+    metadata supplies the label and the better-direction arrow."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from geot2v.io.atomic import atomic_path
+    from geot2v.metrics import METRICS
+
+    groups = sorted(df[by].astype(str).unique())
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(groups)), 3.2))
+    for i, g in enumerate(groups):
+        d = pd.to_numeric(df[df[by].astype(str) == g][metric], errors="coerce").dropna().values
+        ax.scatter(i + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), d, s=10, alpha=0.7)
+        if len(d):
+            ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
+    ax.set_xticks(range(len(groups)), groups, rotation=30, ha="right", fontsize=7)
+    m = METRICS.get(metric)
+    ax.set_title(f"{m.label if m else metric} {m.arrow if m else ''} by {by}", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
