@@ -33,3 +33,12 @@ def small_lateral():
 
 def rng(seed=0):
     return np.random.default_rng(seed)
+
+
+def backward_warp(img_next, flow):
+    """Frame t reconstructed from frame t+1 and the forward flow t -> t+1 (bilinear)."""
+    import cv2
+
+    h, w = flow.shape[:2]
+    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(np.asarray(img_next, np.float32), jj + flow[..., 0], ii + flow[..., 1], cv2.INTER_LINEAR)

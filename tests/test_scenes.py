@@ -7,12 +7,7 @@ import pytest
 from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, PathSpec, RenderSpec, build_scene, camera_path, render_clip
 from geot2v.errors import SpecError
 from geot2v.geometry import camera_centers
-
-
-def backward_warp(img_next, flow):
-    h, w = flow.shape[:2]
-    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return cv2.remap(img_next.astype(np.float32), jj + flow[..., 0], ii + flow[..., 1], cv2.INTER_LINEAR)
+from tests.conftest import backward_warp
 
 
 @pytest.mark.parametrize("kind", SCENE_KINDS)

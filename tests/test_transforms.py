@@ -6,6 +6,7 @@ import pytest
 
 from controlbench.transforms import CONTROLS, apply_control, tps_eval, tps_fit
 from geot2v.errors import SpecError
+from tests.conftest import backward_warp
 
 
 def homography_residual(a, b):
@@ -75,24 +76,16 @@ def test_zoom_gt_is_a_focal_change(small_orbit):
     assert np.allclose(g.K[-1, 0, 0] / g.K[0, 0, 0], 1.5)
     assert np.allclose(g.T_w2c, gt.T_w2c[0])
     # the analytic GT flow explains the zoomed frames
-    h, w = out.shape[1:3]
-    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     t = 20
-    warped = cv2.remap(out[t + 1].astype(np.float32), jj + g.flow[t, ..., 0], ii + g.flow[t, ..., 1], cv2.INTER_LINEAR)
-    v = g.flow_valid[t]
-    assert np.abs(warped - out[t])[v].mean() < 4
+    assert np.abs(backward_warp(out[t + 1], g.flow[t]) - out[t])[g.flow_valid[t]].mean() < 4
 
 
 def test_lateral_gt_flow(small_orbit):
     frames, gt = small_orbit
     out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
     assert np.allclose(g.T_w2c, gt.T_w2c[0]) and "image-space" in g.notes["cameras"]
-    h, w = out.shape[1:3]
-    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     t = 10
-    warped = cv2.remap(out[t + 1].astype(np.float32), jj + g.flow[t, ..., 0], ii + g.flow[t, ..., 1], cv2.INTER_LINEAR)
-    v = g.flow_valid[t]
-    assert np.abs(warped - out[t])[v].mean() < 4
+    assert np.abs(backward_warp(out[t + 1], g.flow[t]) - out[t])[g.flow_valid[t]].mean() < 4
 
 
 def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):
