@@ -247,6 +247,8 @@ class Profiler:
             f_orig = float(np.mean(fl["pair_mean_mag"]))
             prof["metrics"]["flow"] = f_orig
             prof["per_frame"]["flow_magnitude"] = fl["pair_mean_mag"].tolist()
+            if not f_orig >= pr.gate.flow_threshold:  # evidence is a property of the video, known now
+                status["flags"].append("low_evidence")
             status["completed"].append("flow")
 
             stage = "cameras"
@@ -277,8 +279,6 @@ class Profiler:
                 prof["prompt_family"] = family_compliance(fam, cams.T_w2c, traj).as_dict()
             if not gate.active:
                 status["flags"].append("under_acquired")
-            if not gate.flow_ok:
-                status["flags"].append("low_evidence")
             if not traj.ok:
                 status["flags"].append("failed_camera_diagnostic")
             if cams.evidence.get("camera_confidence", 1.0) < 0.5:
