@@ -18,7 +18,8 @@ import pytest
 from geot2v.errors import InputError
 from geot2v.panel.manifest import read_manifest, write_manifest
 
-TIME_COLS = ("time_total_s",)
+# provenance of *when and from which commit* a clip ran, not of what it measured
+TIME_COLS = ("time_total_s", "git")
 
 
 @pytest.fixture(scope="session")
