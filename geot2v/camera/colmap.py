@@ -196,7 +196,6 @@ class ColmapCameras:
                 info.update(focal_refined=True, focal_ratio=ratio)
                 return info | {"reproj_before": before, "reproj_after": err}
             info.update(focal_refined=False, focal_rejected_ratio=ratio)
-            rec = snapshot  # noqa: F841  (restore below)
             return info | {"restore": snapshot, "reproj_before": before}
         run(False)
         return info | {"focal_refined": False, "reproj_before": before, "reproj_after": rec.compute_mean_reprojection_error()}
