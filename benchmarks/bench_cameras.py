@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -174,15 +175,14 @@ def main(argv=None):
             for p in sorted(Path(a.generated).glob("*/*")):
                 if p.suffix.lower() in VIDEO_EXT | ANIM_EXT:
                     futs.append(ex.submit(run_generated, str(p)))
-        for f in futs:
+        for f in as_completed(futs):  # the JSON is rewritten after every clip: a killed run keeps what finished
             try:
                 rows.append(f.result())
             except Exception as e:
                 rows.append({"kind": "error", "error": f"{type(e).__name__}: {e}"})
-    summary = summarise([r for r in rows if r["kind"] != "error"])
-    import os
-
-    write_json(a.json, {"rows": rows, "summary": summary, "cpu_count": os.cpu_count(), "num_threads_per_colmap": 1})
+            summary = summarise([r for r in rows if r["kind"] != "error"])
+            write_json(a.json, {"rows": rows, "summary": summary, "cpu_count": os.cpu_count(), "num_threads_per_colmap": 1,
+                                "complete": len(rows) == len(futs)})
     print(json.dumps(summary, indent=1))
     for r in rows:
         if r["kind"] == "procedural":

@@ -5,7 +5,8 @@ boundary: grayscale is replicated to RGB, RGBA is composited over black (the ren
 background), 16-bit images are scaled to 8 bits. Anything that cannot be decoded is an
 :class:`InputError` naming the file.
 
-Supported: mp4 / webm / mov / mkv / avi (PyAV), GIF and animated WebP (Pillow), folders of
+Supported: mp4 / webm / mov / mkv / avi (PyAV; OpenCV's FFmpeg reader where PyAV is not installed,
+recorded as ``meta["reader"]``), GIF and animated WebP (Pillow), folders of
 PNG / JPEG frames (sorted by name; fps from the caller, default 8).
 """
 
@@ -107,6 +108,35 @@ def _read_av(path: Path, resize_short: int | None) -> Clip:
     return _finish(frames, fps, src, sha256_file(path), meta)
 
 
+def _read_opencv(path: Path, resize_short: int | None) -> Clip:
+    """The same containers through OpenCV's FFmpeg backend (no PyAV needed; e.g. GPU machines)."""
+    src = str(path)
+    cap = cv2.VideoCapture(src, cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        raise InputError(src, "cannot open video (OpenCV/FFmpeg)")
+    frames: list[np.ndarray] = []
+    try:
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        while True:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            img = np.ascontiguousarray(bgr[:, :, ::-1])
+            _check_size(img.shape[0], img.shape[1], src)
+            orig_hw = img.shape[:2]
+            if resize_short:
+                img = resize_short_side(img, resize_short)
+            frames.append(img)
+    finally:
+        cap.release()
+    if not frames:
+        raise InputError(src, "cannot decode video (OpenCV/FFmpeg decoded no frame)")
+    if fps <= 0:
+        raise InputError(src, "video stream has no frame rate")
+    meta = {"reader": "opencv", "original_hw": list(orig_hw), "truncated": None}
+    return _finish(frames, fps, src, sha256_file(path), meta)
+
+
 def _read_pillow(path: Path, resize_short: int | None) -> Clip:
     from PIL import Image, ImageSequence, UnidentifiedImageError
 
@@ -191,6 +221,10 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
     if p.stat().st_size == 0:
         raise InputError(p, "empty file")
     if ext in VIDEO_EXT:
+        try:
+            import av  # noqa: F401
+        except ImportError:
+            return _read_opencv(p, resize_short)
         return _read_av(p, resize_short)
     if ext in ANIM_EXT:
         return _read_pillow(p, resize_short)
