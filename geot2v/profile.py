@@ -28,6 +28,7 @@ from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
+REFERENCE_SIZE = 256  # A5: the gate's flow threshold is in px/frame at 256^2
 STAGE_VERSION = {"ingest": 1, "flow": 1, "cameras": 1, "trajectory": 1, "fit": 1, "static": 1, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
 
@@ -244,9 +245,13 @@ class Profiler:
             fk = self.cache.key("flow", {"clip": in_key}, {"flow": pr.flow, "cfg": pr.flow_config})
             fl = self._flow(frames, fk)
             timings["flow_s"] = time.perf_counter() - t
-            f_orig = float(np.mean(fl["pair_mean_mag"]))
+            # F_orig is defined in px/frame at 256^2 (A5): a preset working at another size reports its
+            # measured flow in those units (flow in pixels scales linearly with the frame size)
+            unit = REFERENCE_SIZE / pr.fmt.size
+            f_orig = unit * float(np.mean(fl["pair_mean_mag"]))
             prof["metrics"]["flow"] = f_orig
-            prof["per_frame"]["flow_magnitude"] = fl["pair_mean_mag"].tolist()
+            prof["per_frame"]["flow_magnitude"] = (unit * fl["pair_mean_mag"]).tolist()
+            prof["provenance"]["flow_units"] = {"px_at": REFERENCE_SIZE, "measured_at": pr.fmt.size, "scale": unit}
             if not f_orig >= pr.gate.flow_threshold:  # evidence is a property of the video, known now
                 status["flags"].append("low_evidence")
             status["completed"].append("flow")

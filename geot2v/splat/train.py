@@ -122,7 +122,8 @@ class Trainer:
             {"params": [params["scales"]], "lr": c.scaling_lr, "name": "scales"},
             {"params": [params["quats"]], "lr": c.rotation_lr, "name": "quats"},
         ]
-        return torch.optim.Adam(groups, lr=0.0, eps=c.adam_eps)
+        # one fused kernel for all groups on CUDA (same update rule as the per-tensor loop)
+        return torch.optim.Adam(groups, lr=0.0, eps=c.adam_eps, fused=params["means"].is_cuda or None)
 
     @staticmethod
     def _replace(opt, params, name, new_tensor, keep=None, extra=0):
@@ -225,7 +226,8 @@ class Trainer:
         dopt = None
         if c.deform:
             field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs).to(dev)
-            dopt = torch.optim.Adam(field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale, eps=c.adam_eps)
+            dopt = torch.optim.Adam(field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale, eps=c.adam_eps,
+                                    fused=str(dev).startswith("cuda") or None)
         window = gaussian_window(device=dev)
         stats = self._fresh_stats(len(params["means"]))
         stack: list[int] = []
@@ -269,15 +271,16 @@ class Trainer:
                 continue
             loss.backward()
             with torch.no_grad():
-                if it < c.densify_until:
-                    vis = out["radii"] > 0
+                if it < c.densify_until:  # masked arithmetic, not boolean indexing: no host sync per step
+                    radii = out["radii"].float()
+                    vis = radii > 0
                     g2 = out.get("_means2d_full", means2d).grad
                     if g2 is not None:
                         g2 = g2.reshape(-1, 2)
                         g_ndc = torch.stack([g2[:, 0] * W * 0.5, g2[:, 1] * H * 0.5], -1).norm(dim=-1)
-                        stats["grad"][vis] += g_ndc[vis]
-                        stats["count"][vis] += 1
-                    stats["max_radii"][vis] = torch.maximum(stats["max_radii"][vis], out["radii"][vis].float())
+                        stats["grad"] += torch.where(vis, g_ndc, 0.0)
+                        stats["count"] += vis
+                    torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
                 opt.step()
                 opt.zero_grad(set_to_none=True)
                 if dopt is not None:
