@@ -182,9 +182,13 @@ def sample_subtrajectories(n_src: int, count: int, seed: int, strides=(1, 2), le
 
 
 def subtrajectory_clip(clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFormat = FairFormat()):
-    """Fair-format frames and ground truth for source frames ``idx`` (in order)."""
-    tid, how = temporal_indices(len(idx), clip.fps, FairFormat(cfg.n_frames, cfg.fps, cfg.size, "uniform"), clip.source)
-    src_idx = np.asarray(idx)[tid]
+    """Fair-size frames and ground truth for source frames ``idx`` (in order), each frame once.
+
+    A run shorter than the fair format stays short: the profile's fair format spreads it over 49
+    frames and records which frames repeat, so that no metric mistakes a repeated frame for a
+    frozen moment (baking the repeats into the clip would hide them).
+    """
+    src_idx = np.asarray(idx)
     frames = np.stack([spatial_fair(clip.frames[i], cfg.size) for i in src_idx])
     g = GroundTruth(notes={**gt.notes, "source_indices": src_idx.tolist()})
     if gt.has_cameras:

@@ -29,7 +29,7 @@ from geot2v.presets import Preset, get_preset
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
 REFERENCE_SIZE = 256  # A5: the gate's flow threshold is in px/frame at 256^2
-STAGE_VERSION = {"ingest": 1, "flow": 1, "cameras": 1, "trajectory": 1, "fit": 1, "static": 1, "metrics": 1}
+STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 1, "trajectory": 1, "fit": 1, "static": 1, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
 
 
@@ -120,7 +120,7 @@ class Profiler:
             gt = gt.to_fair(clip.meta["fair_format"])
         return clip, gt
 
-    def _flow(self, frames, key):
+    def _flow(self, frames, key, source_indices=None):
         from geot2v.flow import get_flow_backend
         from geot2v.metrics.flow import cemr_pairs
 
@@ -129,7 +129,7 @@ class Profiler:
             z = np.load(p)
             return {k: z[k] for k in z.files}
         fb = get_flow_backend(self.preset.flow, **self.preset.flow_config)
-        pairs = cemr_pairs(len(frames))
+        pairs = cemr_pairs(len(frames), source_indices=source_indices)
         mags, sel = [], {}
         for i in range(len(frames) - 1):
             f = fb(frames[i], frames[i + 1])
@@ -243,7 +243,7 @@ class Profiler:
             stage = "flow"
             t = time.perf_counter()
             fk = self.cache.key("flow", {"clip": in_key}, {"flow": pr.flow, "cfg": pr.flow_config})
-            fl = self._flow(frames, fk)
+            fl = self._flow(frames, fk, clip.meta["fair_format"].get("source_indices"))
             timings["flow_s"] = time.perf_counter() - t
             # F_orig is defined in px/frame at 256^2 (A5): a preset working at another size reports its
             # measured flow in those units (flow in pixels scales linearly with the frame size)

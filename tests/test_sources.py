@@ -58,7 +58,16 @@ def test_shared_sources_load_with_poses(shared_data):
     c, g = re.load()
     assert c.n_frames == 25 and g.K.shape == (25, 3, 3) and np.isclose(g.K[0, 0, 2], c.hw[1] / 2)
     frames, gf = subtrajectory_clip(c, g, np.arange(25))
-    assert frames.shape == (49, 256, 256, 3) and gf.K.shape == (49, 3, 3)
+    # a short run stays short (each frame once); the profile's fair format spreads it over 49 frames
+    assert frames.shape == (25, 256, 256, 3) and gf.K.shape == (25, 3, 3)
+    from geot2v.clip import FairFormat, to_fair_format
+    from geot2v.io.video import clip_from_frames
+    from geot2v.metrics.flow import cemr_pairs
+
+    fair = to_fair_format(clip_from_frames(frames, 8.0, "run"), FairFormat())
+    src = fair.meta["fair_format"]["source_indices"]
+    assert fair.n_frames == 49 and sorted(set(src)) == list(range(25))
+    assert all(src[i] != src[i + 1] for i in cemr_pairs(49, source_indices=src))
     # 576x320 resizes to 461x256 (odd width), so the crop centre is half a pixel off 128
     assert np.isclose(gf.K[0, 0, 2], 128.5) and np.isclose(gf.K[0, 1, 2], 128)
 

@@ -137,7 +137,9 @@ def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
     assert {"public_real", "procedural_static", "frozen", "tps_warp", "shuffled"} <= fams
     real = [r for r in rows if r["family"] == "public_real"][0]
     gt = GroundTruth.load(tmp_path / real["gt_path"])
-    assert gt.has_cameras and gt.K.shape == (49, 3, 3)
+    # one camera per clip frame; a short source gives a short clip (the profile's fair format spreads it)
+    n = int(real["n_frames"])
+    assert 2 <= n <= 49 and gt.has_cameras and gt.K.shape == (n, 3, 3)
 
     from controlbench.preview import preview_suite
 

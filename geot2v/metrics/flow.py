@@ -36,13 +36,31 @@ def endpoint_error(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = 
     return float(e.mean()) if e.size else float("nan")
 
 
-def cemr_pairs(n_frames: int, n_pairs: int = 3) -> list[int]:
+def cemr_pairs(n_frames: int, n_pairs: int = 3, source_indices=None) -> list[int]:
     """Start indices of the uniformly sampled adjacent pairs: (0,1), (23,24), (47,48) for 49.
+
+    ``source_indices`` (the fair format's source frame of each frame) matters only for clips
+    shorter than the fair format, which it spreads over 49 frames by repeating source frames: a
+    nominal pair that shows one source frame twice has no motion to explain, so it moves to the
+    nearest pair of two different source frames (our extension; the paper's 49-frame clips never
+    repeat). Content is never looked at: a frozen video's frames are distinct source frames, so it
+    keeps its pairs and collapses as it should.
 
     >>> cemr_pairs(49)
     [0, 23, 47]
+    >>> cemr_pairs(5, source_indices=[0, 0, 1, 1, 2])
+    [1, 3]
     """
-    return sorted(set(np.floor(np.linspace(0, n_frames - 2, n_pairs)).astype(int).tolist()))
+    nominal = np.floor(np.linspace(0, n_frames - 2, n_pairs)).astype(int).tolist()
+    if source_indices is None:
+        return sorted(set(nominal))
+    src = np.asarray(source_indices)
+    if len(src) != n_frames:
+        raise ValueError(f"source_indices has {len(src)} entries for {n_frames} frames")
+    moving = np.flatnonzero(src[1:] != src[:-1])
+    if len(moving) == 0:  # one source frame throughout: keep the nominal pairs (CEMR's 0/0 rule applies)
+        return sorted(set(nominal))
+    return sorted({int(moving[np.argmin(np.abs(moving - i))]) for i in nominal})
 
 
 def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS) -> float:
