@@ -10,7 +10,8 @@ with their counts, strengths and seeds. ``build_suite`` turns it into a director
     OUT/manifest.parquet      one row per clip
 
 Every clip is a deterministic function of (spec, source, seed). Rebuilding skips clips whose
-record matches the job key and whose files still hash to the recorded values.
+record matches the job key and whose files still hash to the recorded values. The key holds
+``BUILDER_VERSION``, bumped whenever the builder's output for the same spec changes.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
 PRESETS = ("smoke", "default", "paper")
 
+BUILDER_VERSION = 2  # 2: real sub-trajectories keep each frame once (short runs are no longer padded)
 _TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
 _FORMAT_KEYS = {"n_frames", "fps", "size"}
 _RENDER_KEYS = {"ss"}
@@ -173,7 +175,7 @@ class Job:
 
     @property
     def key(self) -> str:
-        return hash_obj({"v": SPEC_VERSION, "family": self.family, "params": self.params})
+        return hash_obj({"v": SPEC_VERSION, "builder": BUILDER_VERSION, "family": self.family, "params": self.params})
 
 
 def _slug(s: str) -> str:

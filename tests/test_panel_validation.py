@@ -186,3 +186,18 @@ def test_manifest_from_shared_layout(shared_data, tmp_path):
     assert len(rows) == 18 and {r["model"] for r in rows} >= {"cogvideox-2b", "open-sora-1.1"}
     cog = [r for r in rows if r["model"] == "cogvideox-2b"]
     assert all(r["prompt"] for r in cog)
+
+
+def test_resume_redoes_a_clip_replaced_under_the_same_id(tmp_path):
+    from geot2v.io.atomic import write_json
+    from geot2v.io.video import input_sha256, write_png_folder
+    from geot2v.panel.run import _done
+
+    src = tmp_path / "clip"
+    write_png_folder(src, np.zeros((3, 8, 8, 3), np.uint8))
+    cdir = tmp_path / "run" / "c"
+    write_json(cdir / "profile.json", {"provenance": {"config_hash": "h"}, "status": {},
+                                       "input": {"sha256": input_sha256(src)}})
+    assert _done(cdir, "h", src) and not _done(cdir, "other", src)
+    write_png_folder(src, np.full((3, 8, 8, 3), 7, np.uint8))  # new content, same id
+    assert not _done(cdir, "h", src)

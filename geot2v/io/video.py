@@ -204,6 +204,19 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
     return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, h.hexdigest(), meta)
 
 
+def input_sha256(path: str | os.PathLike) -> str | None:
+    """The ``Clip.sha256`` that :func:`read_clip` gives this input, without decoding it (None if absent)."""
+    p = Path(path)
+    if p.is_dir():
+        import hashlib
+
+        h = hashlib.sha256()
+        for f in list_frames(p):
+            h.update(f.read_bytes())
+        return h.hexdigest()
+    return sha256_file(p) if p.is_file() else None
+
+
 def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: int | None = None) -> Clip:
     """Read a video file, animated image or frame folder into a Clip (native frame rate).
 

@@ -40,7 +40,9 @@ def preset_hash(preset: str, camera: str | None) -> str:
     return hash_obj(asdict(p))
 
 
-def _done(clip_dir: Path, phash: str) -> bool:
+def _done(clip_dir: Path, phash: str, source=None) -> bool:
+    """A finished profile of the same preset config and, when ``source`` is given, of the same input
+    bytes (a clip replaced under the same id is redone, not silently kept)."""
     p = clip_dir / "profile.json"
     if not p.exists():
         return False
@@ -48,7 +50,15 @@ def _done(clip_dir: Path, phash: str) -> bool:
         prof = read_json(p)
     except InputError:
         return False
-    return prof.get("provenance", {}).get("config_hash") == phash and not prof.get("status", {}).get("retry")
+    if prof.get("provenance", {}).get("config_hash") != phash or prof.get("status", {}).get("retry"):
+        return False
+    if source is not None:
+        from geot2v.io.video import input_sha256
+
+        recorded = prof.get("input", {}).get("sha256")
+        if recorded is not None and recorded != input_sha256(source):
+            return False
+    return True
 
 
 def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=None, device=None) -> dict:
@@ -213,7 +223,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
                                   "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
                                   "n_clips": len(rows)})
     write_json(out / "manifest_rows.json", rows)
-    todo = [r for r in rows if not _done(safe_join(clips_root, r["clip_id"]), phash)]
+    todo = [r for r in rows if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"])]
     bar = _Progress(len(rows), len(rows) - len(todo))
     t0 = time.perf_counter()
     try:
