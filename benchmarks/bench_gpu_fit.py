@@ -38,6 +38,9 @@ def main(argv=None):
     ap.add_argument("--json", required=True)
     ap.add_argument("--label", default="")
     a = ap.parse_args(argv)
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")  # fit progress every 1k its
     clip = Path(a.clip)
     names = [p.name for p in list_frames(clip / "images")]
     gt = groundtruth_from_model(clip / "sparse" / "0", names)

@@ -301,6 +301,10 @@ class Trainer:
                 history.append({"iteration": it, "loss": float(loss.detach()), "l1": float(l1.detach()), "n_gaussians": len(params["means"])})
                 if progress:
                     progress(it, c.iterations, history[-1])
+                if it % 1000 == 0:
+                    el = time.perf_counter() - t0
+                    log.info("fit %d/%d: %.1f s, %.2f ms/it, %d Gaussians, loss %.4f", it, c.iterations, el,
+                             1000 * el / it, len(params["means"]), history[-1]["loss"])
         total = time.perf_counter() - t0
         warm = t_warm if t_warm is not None else total
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm}
