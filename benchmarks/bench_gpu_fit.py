@@ -6,6 +6,8 @@ is comparable with the reference trainer's 125.6-138.8 s loop, 39.2 dB / 0.0051 
 table and writes JSON (with the card's name) to ``--json``.
 
     python benchmarks/bench_gpu_fit.py --clip PATH/synth_orbit49 --rasterizer gsplat --json out.json
+
+``--write-gt`` converts the clip's COLMAP model once (needs pycolmap) for ``--gt`` on a machine without it.
 """
 
 from __future__ import annotations
@@ -37,15 +39,27 @@ def main(argv=None):
     ap.add_argument("--work", default="/tmp/bench_fit")
     ap.add_argument("--json", required=True)
     ap.add_argument("--label", default="")
+    ap.add_argument("--gt", default=None, help="the clip's cameras and points as a GroundTruth npz (from --write-gt)")
+    ap.add_argument("--write-gt", default=None, help="only convert the clip's COLMAP model to this npz and exit")
     a = ap.parse_args(argv)
     import logging
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")  # fit progress every 1k its
     clip = Path(a.clip)
-    names = [p.name for p in list_frames(clip / "images")]
-    gt = groundtruth_from_model(clip / "sparse" / "0", names)
     work = Path(a.work) / (a.label or a.rasterizer)
-    gt.save(work / "gt.npz")
+    if a.gt:  # converted beforehand (--write-gt), so the GPU machine needs no pycolmap
+        from geot2v.groundtruth import GroundTruth
+
+        GroundTruth.load(a.gt).save(work / "gt.npz")
+    else:
+        names = [p.name for p in list_frames(clip / "images")]
+        groundtruth_from_model(clip / "sparse" / "0", names).save(work / "gt.npz")
+    if a.write_gt:
+        import shutil
+
+        shutil.copyfile(work / "gt.npz", a.write_gt)
+        print(f"wrote {a.write_gt}")
+        return 0
     p = get_preset("offline")
     train = dataclasses.replace(p.train, iterations=a.iterations, tf32=a.tf32)
     preset = p.replace(camera="oracle", rasterizer=a.rasterizer, train=train, lpips="off")

@@ -19,7 +19,7 @@ def _profile(a) -> int:
 
     preset = get_preset(a.preset, heldout_every=a.heldout_every)
     prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device, camera=a.camera).run(
-        a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt)
+        a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt, until=a.until)
     m = prof["metrics"]
     s = prof["status"]
     print(f"{a.clip}: {'ok' if s['ok'] else 'stopped at ' + str(s['failed_stage']) + ': ' + str(s['reason'])}")
@@ -118,7 +118,7 @@ def _panel_run(a) -> int:
 
     summary = run_panel(a.manifest, preset=a.preset, out=a.out, executor=a.executor, workers=a.workers,
                         address=a.address, weights_dir=a.weights_dir, gpus_per_clip=a.gpus_per_clip,
-                        limit=a.limit, camera=a.camera)
+                        limit=a.limit, camera=a.camera, until=a.until)
     print(json.dumps(summary))
     return 0 if summary["failed_to_run"] == 0 else 1
 
@@ -157,6 +157,7 @@ def main(argv=None) -> int:
     p.add_argument("--heldout-every", type=int, default=None, help="withhold every k-th frame from fitting")
     p.add_argument("--weights-dir", default=None)
     p.add_argument("--device", default=None)
+    p.add_argument("--until", default=None, help="stop after this stage; a rerun without it resumes from the cache")
     p.set_defaults(fn=_profile)
 
     c = sub.add_parser("cameras", help="estimate cameras of a clip into DIR")
@@ -194,6 +195,8 @@ def main(argv=None) -> int:
     r.add_argument("--gpus-per-clip", type=float, default=1.0, help="fractional GPUs per clip (packing)")
     r.add_argument("--camera", default=None)
     r.add_argument("--limit", type=int, default=None)
+    r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "
+                   "a later run without it resumes from the stage cache)")
     r.add_argument("--weights-dir", default=None)
     r.set_defaults(fn=_panel_run)
     co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import geot2v
-from geot2v.errors import BackendUnavailable, GeoT2VError, StageFailed, WeightsMissing
+from geot2v.errors import BackendUnavailable, GeoT2VError, SpecError, StageFailed, WeightsMissing
 from geot2v.io.atomic import atomic_path, hash_obj, read_json, write_json, write_npz
 from geot2v.presets import Preset, get_preset
 
@@ -39,6 +39,10 @@ def git_hash() -> str:
                               cwd=Path(__file__).parent).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+class _Stopped(Exception):
+    """Raised after the stage named by ``Profiler.run(until=...)``."""
 
 
 class StageCache:
@@ -118,6 +122,10 @@ class Profiler:
             if gt.K is not None and len(gt.K) != n_src:
                 raise StageFailed("ingest", f"ground truth {gt_path} has {len(gt.K)} cameras for {n_src} frames")
             gt = gt.to_fair(clip.meta["fair_format"])
+            if gt.depth is not None and gt.depth.shape[1:3] != clip.frames.shape[1:3]:
+                raise StageFailed("ingest", f"ground truth {gt_path} has {gt.depth.shape[2]}x{gt.depth.shape[1]} depth maps "
+                                  f"for {clip.frames.shape[2]}x{clip.frames.shape[1]} fair-format frames (render it at the "
+                                  "preset's size)")
         return clip, gt
 
     def _flow(self, frames, key, source_indices=None):
@@ -222,8 +230,15 @@ class Profiler:
         return res
 
     # ----------------------------------------------------------------------- run
-    def run(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None) -> dict:
-        """Profile one clip; always returns (and writes) a profile dict, even on failure."""
+    def run(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None,
+            until: str | None = None) -> dict:
+        """Profile one clip; always returns (and writes) a profile dict, even on failure.
+
+        ``until``: stop after that stage (e.g. ``cameras`` on a CPU machine, the rest later on a GPU
+        one). The stopped profile is marked ``retry`` and not ok; a later run resumes from the cache.
+        """
+        if until is not None and until not in STAGES[:-1]:
+            raise SpecError("until", f"cannot stop after {until!r} (stages: {', '.join(STAGES[:-1])})")
         t_all = time.perf_counter()
         pr = self.preset
         prof = _empty_profile(pr, self, source, clip_id, prompt)
@@ -239,6 +254,8 @@ class Profiler:
                                  reader=clip.meta.get("reader"), gt_path=str(gt_path) if gt_path else None)
             in_key = hash_obj({"sha": clip.sha256, "fmt": asdict(pr.fmt)})
             status["completed"].append("ingest")
+            if until == "ingest":
+                raise _Stopped(until)
 
             stage = "flow"
             t = time.perf_counter()
@@ -255,6 +272,8 @@ class Profiler:
             if not f_orig >= pr.gate.flow_threshold:  # evidence is a property of the video, known now
                 status["flags"].append("low_evidence")
             status["completed"].append("flow")
+            if until == "flow":
+                raise _Stopped(until)
 
             stage = "cameras"
             t = time.perf_counter()
@@ -269,6 +288,8 @@ class Profiler:
                 raise StageFailed("cameras", cams.provenance.get("error")
                                   or f"{int((~cams.posed).sum())} of {cams.n_frames} frames have no pose")
             status["completed"].append("cameras")
+            if until == "cameras":
+                raise _Stopped(until)
 
             stage = "trajectory"
             from geot2v.trajectory import active_gate, family_compliance, prompt_family, trajectory_descriptors
@@ -289,6 +310,8 @@ class Profiler:
             if cams.evidence.get("camera_confidence", 1.0) < 0.5:
                 status["flags"].append("camera_untrusted")
             status["completed"].append("trajectory")
+            if until == "trajectory":
+                raise _Stopped(until)
 
             stage = "fit"
             t = time.perf_counter()
@@ -303,6 +326,8 @@ class Profiler:
             prof["fit"] = {k: fit_meta[k] for k in ("history", "timings", "n_init_points", "notes", "train_frames")}
             prof["fit"]["n_gaussians"] = int(len(fit.params["means"]))
             status["completed"].append("fit")
+            if until == "fit":
+                raise _Stopped(until)
 
             stage = "static"
             t = time.perf_counter()
@@ -310,6 +335,8 @@ class Profiler:
             rend = self._static(fit, cams, sk, frames.shape[1:3])
             timings["static_s"] = time.perf_counter() - t
             status["completed"].append("static")
+            if until == "static":
+                raise _Stopped(until)
 
             stage = "metrics"
             t = time.perf_counter()
@@ -317,6 +344,11 @@ class Profiler:
             timings["metrics_s"] = time.perf_counter() - t
             status["completed"].append("metrics")
             self._write_artifacts(frames, rend, fl, fit, prof)
+        except _Stopped as e:
+            status["stopped_after"] = str(e)
+            status["retry"] = True
+            status["reason"] = f"stopped after the {e} stage (until={e}); a later run resumes from the stage cache"
+            status["skipped"] = [s for s in STAGES if s not in status["completed"]]
         except (GeoT2VError, RuntimeError, ValueError, OSError) as e:
             if isinstance(e, (WeightsMissing, BackendUnavailable)):
                 raise
@@ -328,7 +360,7 @@ class Profiler:
             status["skipped"] = [s for s in STAGES if s not in status["completed"] and s != stage]
             log.warning("profile of %s stopped at %s: %s", source, stage, reason)
         timings["total_s"] = time.perf_counter() - t_all
-        status["ok"] = status["failed_stage"] is None
+        status["ok"] = status["failed_stage"] is None and "stopped_after" not in status
         write_json(self.out / "profile.json", prof)
         return prof
 

@@ -50,3 +50,28 @@ def test_fixture_gt_roundtrip():
 
     gt = GroundTruth.load(FIX / "gt.npz")
     assert gt.K.shape == (13, 3, 3) and gt.flow is None and np.isfinite(gt.T_w2c).all()
+
+
+def test_profile_until_stops_and_resumes(tmp_path):
+    """--until cameras stops after that stage (marked retry, not ok); a rerun finishes from the cache."""
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from geot2v.io.video import write_png_folder
+    from geot2v.profile import Profiler
+
+    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1))
+    write_png_folder(tmp_path / "clip", frames)
+    gt.save(tmp_path / "gt.npz")
+    preset = "smoke"
+    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
+    assert bad["status"]["failed_stage"] == "ingest" and "32x32 depth maps for 64x64" in bad["status"]["reason"]
+    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 1))
+    write_png_folder(tmp_path / "clip", frames)
+    gt.save(tmp_path / "gt.npz")
+    p1 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz", until="cameras")
+    st = p1["status"]
+    assert not st["ok"] and st["retry"] and st["stopped_after"] == "cameras"
+    assert st["completed"] == ["ingest", "flow", "cameras"] and "fit" in st["skipped"]
+    cached = sorted(p.name.split("-")[0] for p in (tmp_path / "out" / "stages").iterdir())
+    assert "cameras" in cached and "fit" not in cached
+    p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
+    assert p2["status"]["ok"] and p2["metrics"]["flow"] == p1["metrics"]["flow"]

@@ -61,13 +61,14 @@ def _done(clip_dir: Path, phash: str, source=None) -> bool:
     return True
 
 
-def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=None, device=None) -> dict:
+def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=None, device=None, until=None) -> dict:
     """Profile one manifest row (the unit of work of every executor). Never raises."""
     from geot2v.profile import Profiler
 
     try:
         prof = Profiler(preset, out=clip_dir, weights_dir=weights_dir, camera=camera, device=device).run(
-            row["path"], gt_path=row.get("gt_path") or None, prompt=row.get("prompt") or None, clip_id=row["clip_id"])
+            row["path"], gt_path=row.get("gt_path") or None, prompt=row.get("prompt") or None, clip_id=row["clip_id"],
+            until=until)
         return {"clip_id": row["clip_id"], "ok": prof["status"]["ok"], "reason": prof["status"]["reason"]}
     except Exception as e:  # a backend that raises past the profile's own handling
         _write_failure(Path(clip_dir), row, preset, camera, f"{type(e).__name__}: {e}", "profile")
@@ -95,7 +96,7 @@ def _gpu_count() -> int:
         return 0
 
 
-def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s):
+def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s, until=None):
     """Each clip in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
     n_gpus = _gpu_count()
     pending = list(todo)
@@ -115,7 +116,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
             if n_gpus:
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
             job = json.dumps({"row": row, "preset": preset, "clip_dir": str(clip_dir), "weights_dir": weights_dir,
-                              "camera": camera})
+                              "camera": camera, "until": until})
             proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
             proc.stdin.write(job)
@@ -148,7 +149,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
     return results
 
 
-def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar):
+def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until=None):
     try:
         import ray
     except ImportError as e:
@@ -162,7 +163,8 @@ def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, came
     try:
         gpus = ray.cluster_resources().get("GPU", 0)
         remote = ray.remote(num_cpus=1, num_gpus=gpus_per_clip if gpus else 0, max_retries=0)(profile_one)
-        refs = {remote.remote(r, preset, str(safe_join(clips_root, r["clip_id"])), weights_dir, camera): r for r in todo}
+        refs = {remote.remote(r, preset, str(safe_join(clips_root, r["clip_id"])), weights_dir, camera, None, until): r
+                for r in todo}
         results = []
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
@@ -200,7 +202,9 @@ class _Progress:
 
 def run_panel(manifest, preset: str = "offline", out="run", executor: str = "local", workers: int = 1,
               address=None, weights_dir=None, gpus_per_clip: float = 1.0, limit=None, camera=None,
-              timeout_s: float | None = None, collect_after: bool = True) -> dict:
+              timeout_s: float | None = None, collect_after: bool = True, until: str | None = None) -> dict:
+    """Profile every manifest row into ``out/clips/<id>/`` (resumable); ``until`` stops each clip
+    after that stage (CPU stages on one machine, GPU stages later on another)."""
     from geot2v.presets import get_preset
     from geot2v.profile import check_preset_ready, git_hash
 
@@ -228,9 +232,9 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     t0 = time.perf_counter()
     try:
         if executor == "local":
-            results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s)
+            results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s, until)
         elif executor == "ray":
-            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar)
+            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until)
         else:
             raise InputError(executor, "executor must be local or ray")
     finally:
