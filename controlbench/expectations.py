@@ -77,6 +77,9 @@ def _column(df, metric: str):
     return df[metric]
 
 
+_CAMERA_FREE = {"flow", "low_evidence"}  # measured before the camera stage
+
+
 def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int = 0) -> list[dict]:
     """Evaluate every expectation on a collected ControlBench panel table."""
     import pandas as pd
@@ -91,6 +94,13 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
             r.update(status="skipped", note=f"needs {ex.cameras} cameras; this run used {camera_backend}")
             res.append(r)
             continue
+        if camera_backend == "oracle" and "gt_cameras" in g and ex.metric not in _CAMERA_FREE:
+            # out of scope, not failures: oracle cameras exist only where the source has reference poses
+            n_out = int((~g["gt_cameras"].astype(bool)).sum())
+            g = g[g["gt_cameras"].astype(bool)]
+            if n_out:
+                r["note"] = f"{n_out} clip(s) without reference cameras are out of scope for oracle cameras"
+            r["n"] = int(len(g))
         vals = pd.to_numeric(_column(g, ex.metric), errors="coerce").values
         if ex.kind == "paired":
             col = _column(df, ex.metric).set_axis(df["clip_id"])
@@ -173,8 +183,12 @@ def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: in
     df = pd.read_parquet(out / "panel.parquet")
     p = get_preset(preset)
     cam = camera or p.camera
+    from controlbench.suite import read_manifest
+
+    # which clips carry reference cameras: without them the oracle backend has nothing to return
+    has_cams = {r["clip_id"]: {"K", "T_w2c"} <= set(str(r.get("gt_fields", "")).split(",")) for r in read_manifest(suite_dir)}
+    df["gt_cameras"] = df["clip_id"].map(lambda c: has_cams.get(c.split("/", 1)[-1], has_cams.get(c, True)))
     results = evaluate(exps, df, cam)
-    from controlbench.suite import load_spec  # noqa: F401  (suite provenance below)
 
     from geot2v.panel.aggregate import table_a4
 
