@@ -75,6 +75,21 @@ def test_cemr_closed_forms():
     assert cemr_pairs(49) == [0, 23, 47] and mean_flow_magnitude(np.zeros((1, 2, 2, 2))) == 0
 
 
+def test_cemr_pairs_avoid_fair_format_repeats():
+    from geot2v.clip import FairFormat, temporal_indices
+
+    assert cemr_pairs(49, source_indices=list(range(49))) == [0, 23, 47]  # distinct frames: the paper's pairs
+    for n_src in (13, 16, 25, 48):
+        src, how = temporal_indices(n_src, 8.0, FairFormat())
+        assert how == "uniform" and len(src) == 49
+        pairs = cemr_pairs(49, source_indices=src)
+        assert len(pairs) == 3 and all(src[i + 1] != src[i] for i in pairs)
+        assert pairs[0] <= 2 and pairs[-1] >= 45  # still spread from the start to the end
+    assert cemr_pairs(49, source_indices=[0] * 49) == [0, 23, 47]  # one source frame: the 0/0 rule applies
+    with pytest.raises(ValueError):
+        cemr_pairs(49, source_indices=[0, 1])
+
+
 def test_colmap_text_roundtrip_is_exact(tmp_path, small_orbit):
     from geot2v.io.colmap_model import read_colmap_model, write_colmap_text
 
