@@ -196,3 +196,11 @@ def test_ply_is_standard(tmp_path, small_orbit):
     n_rest = 3 * ((fit.config.sh_degree + 1) ** 2 - 1)
     assert props[:6] == ["x", "y", "z", "nx", "ny", "nz"] and props[-1] == "rot_3"
     assert sum(p.startswith("f_rest_") for p in props) == n_rest
+
+
+def test_opacity_reset_caps_opacity(small_orbit):
+    """A6 / 3DGS: every 3,000 iterations opacities are capped at 0.01 (here every 20, the last step)."""
+    frames, gt = small_orbit
+    fit, _ = _fit(frames[:9], gt.select(range(9)), iterations=20, warmup=20, densify_until=0, opacity_reset_every=20)
+    op = torch.sigmoid(fit.params["opacities"])
+    assert op.max() <= 0.01 + 1e-6 and op.min() > 0

@@ -292,9 +292,8 @@ class Trainer:
                 if it % c.opacity_reset_every == 0:
                     newop = torch.minimum(params["opacities"].detach(), torch.logit(torch.tensor(0.01, device=dev)))
                     self._replace(opt, params, "opacities", newop)
-                    opt.state[params["opacities"]] = {} if params["opacities"] not in opt.state else opt.state[params["opacities"]]
                     st = opt.state.get(params["opacities"])
-                    if st:
+                    if st:  # as in 3DGS, the reset opacities start again from zero Adam moments
                         st["exp_avg"].zero_()
                         st["exp_avg_sq"].zero_()
             if it % 100 == 0 or it == c.iterations:
