@@ -162,7 +162,8 @@ def to_fair_format(clip: Clip, cfg: FairFormat = FairFormat()) -> Clip:
         "temporal_applied": how,
         "source_indices": idx.tolist(),
         "n_unique_source_frames": int(len(np.unique(idx))),
-        "source_hw": list(clip.hw),
+        # the size before a reader's resize-on-decode: ground-truth intrinsics map from it
+        "source_hw": list(clip.meta.get("original_hw") or clip.hw),
         "source_fps": clip.fps,
         "source_n_frames": clip.n_frames,
     }

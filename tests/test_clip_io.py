@@ -166,3 +166,18 @@ def test_load_fair_of_short_clip(tmp_path):
     assert c.frames.shape == (49, 256, 256, 3)
     assert c.meta["fair_format"]["temporal_applied"] == "uniform"
     assert c.meta["fair_format"]["n_unique_source_frames"] == 5
+
+
+def test_ground_truth_follows_a_resize_on_decode(tmp_path):
+    """A clip read at a smaller fair size (resized while decoding) maps its GT intrinsics from the
+    original frame size, not from the already-resized frames."""
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from geot2v.clip import FairFormat
+    from geot2v.io.video import load_fair, write_png_folder
+
+    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "slow", 49, seed=0), RenderSpec(64, 1))
+    write_png_folder(tmp_path / "c", frames)
+    clip = load_fair(tmp_path / "c", FairFormat(size=32))
+    assert clip.meta["fair_format"]["source_hw"] == [64, 64]
+    g = gt.to_fair(clip.meta["fair_format"])
+    assert np.allclose(g.K[:, :2], gt.K[:, :2] * 0.5) and g.depth.shape == (49, 32, 32)

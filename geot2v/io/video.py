@@ -137,11 +137,17 @@ def _read_opencv(path: Path, resize_short: int | None) -> Clip:
     return _finish(frames, fps, src, sha256_file(path), meta)
 
 
+def _original_hw(sizes: set) -> dict:
+    """``original_hw``: the decoded size before any resize (the fair format maps intrinsics from it)."""
+    return {"original_hw": list(next(iter(sizes)))} if len(sizes) == 1 else {}
+
+
 def _read_pillow(path: Path, resize_short: int | None) -> Clip:
     from PIL import Image, ImageSequence, UnidentifiedImageError
 
     src = str(path)
     frames, durations = [], []
+    orig_hw: set = set()
     try:
         with Image.open(path) as im:
             for fr in ImageSequence.Iterator(im):
@@ -149,6 +155,7 @@ def _read_pillow(path: Path, resize_short: int | None) -> Clip:
                 durations.append(fr.info.get("duration", 0) or 0)
                 img = to_rgb8(np.asarray(rgba), src)
                 _check_size(img.shape[0], img.shape[1], src)
+                orig_hw.add(img.shape[:2])
                 if resize_short:
                     img = resize_short_side(img, resize_short)
                 frames.append(img)
@@ -160,7 +167,7 @@ def _read_pillow(path: Path, resize_short: int | None) -> Clip:
     d = [x for x in durations if x > 0]
     fps_assumed = not d
     fps = 1000.0 / float(np.mean(d)) if d else DEFAULT_FOLDER_FPS
-    meta = {"reader": "pillow", "fps_assumed": fps_assumed}
+    meta = {"reader": "pillow", "fps_assumed": fps_assumed, **_original_hw(orig_hw)}
     return _finish(frames, fps, src, sha256_file(path), meta)
 
 
@@ -185,6 +192,7 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
 
     h = hashlib.sha256()
     frames = []
+    orig_hw: set = set()
     for p in files:
         data = p.read_bytes()
         h.update(data)
@@ -197,10 +205,11 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
             arr = arr[:, :, [2, 1, 0, 3]]
         img = to_rgb8(arr, str(p))
         _check_size(img.shape[0], img.shape[1], str(p))
+        orig_hw.add(img.shape[:2])
         if resize_short:
             img = resize_short_side(img, resize_short)
         frames.append(img)
-    meta = {"reader": "frames", "fps_assumed": fps is None, "files": [p.name for p in files]}
+    meta = {"reader": "frames", "fps_assumed": fps is None, "files": [p.name for p in files], **_original_hw(orig_hw)}
     return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, h.hexdigest(), meta)
 
 
