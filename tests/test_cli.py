@@ -58,14 +58,13 @@ def test_profile_until_stops_and_resumes(tmp_path):
     from geot2v.io.video import write_png_folder
     from geot2v.profile import Profiler
 
-    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1))
-    write_png_folder(tmp_path / "clip", frames)
-    gt.save(tmp_path / "gt.npz")
     preset = "smoke"
-    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
-    assert bad["status"]["failed_stage"] == "ingest" and "32x32 depth maps for 64x64" in bad["status"]["reason"]
+    _, gt_small = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1))
     frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 1))
     write_png_folder(tmp_path / "clip", frames)
+    gt_small.save(tmp_path / "gt_small.npz")  # a ground truth that does not belong to these frames
+    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt_small.npz")
+    assert bad["status"]["failed_stage"] == "ingest" and "32x32 depth maps for 64x64" in bad["status"]["reason"]
     gt.save(tmp_path / "gt.npz")
     p1 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz", until="cameras")
     st = p1["status"]

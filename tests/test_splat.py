@@ -204,3 +204,14 @@ def test_opacity_reset_caps_opacity(small_orbit):
     fit, _ = _fit(frames[:9], gt.select(range(9)), iterations=20, warmup=20, densify_until=0, opacity_reset_every=20)
     op = torch.sigmoid(fit.params["opacities"])
     assert op.max() <= 0.01 + 1e-6 and op.min() > 0
+
+
+def test_a_collapsed_fit_fails_with_a_reason(small_orbit):
+    """Pruning that removes (nearly) every Gaussian stops the fit with a recorded reason, never a
+    crash inside the rasterizer (seen on the GPU: 19k -> 3 Gaussians, then SIGFPE)."""
+    from geot2v.errors import StageFailed
+
+    frames, gt = small_orbit
+    with pytest.raises(StageFailed, match="collapsed"):
+        _fit(frames[:9], gt.select(range(9)), iterations=40, warmup=40, densify_from=10, densify_every=20,
+             densify_until=40, min_opacity=1.0)  # every opacity is below 1: all pruned at iteration 20

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from geot2v.errors import StageFailed
 from geot2v.metrics.image import gaussian_window, ssim_map
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
@@ -52,6 +53,8 @@ class TrainConfig:
     min_opacity: float = 0.005  # 3DGS prune threshold
     max_screen_size: float = 20.0  # 3DGS: prune screen-space giants after the first reset
     max_gaussians: int = 2_000_000  # safety bound: densification pauses beyond it
+    min_gaussians: int = 16  # a fit pruned below max(this, collapse_fraction x init) has collapsed: it fails
+    collapse_fraction: float = 0.01
     deform_depth: int = 8  # A6: 8 layers
     deform_width: int = 256  # A6: 256 wide
     xyz_freqs: int = 10  # A6: positional encoding, 10 frequencies
@@ -230,6 +233,7 @@ class Trainer:
                                     fused=str(dev).startswith("cuda") or None)
         window = gaussian_window(device=dev)
         stats = self._fresh_stats(len(params["means"]))
+        n_init = len(params["means"])
         stack: list[int] = []
         history = []
         t0 = time.perf_counter()
@@ -289,6 +293,10 @@ class Trainer:
                     dopt.zero_grad(set_to_none=True)
                 if it < c.densify_until and it > c.densify_from and it % c.densify_every == 0:
                     stats = self._densify_and_prune(opt, params, stats, extent, it > c.opacity_reset_every)
+                    n_now = len(params["means"])
+                    if n_now < max(c.min_gaussians, int(c.collapse_fraction * n_init)):
+                        raise StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n_init} at "
+                                          f"iteration {it} (pruning removed nearly all of them)")
                 if it % c.opacity_reset_every == 0:
                     newop = torch.minimum(params["opacities"].detach(), torch.logit(torch.tensor(0.01, device=dev)))
                     self._replace(opt, params, "opacities", newop)
@@ -298,6 +306,8 @@ class Trainer:
                         st["exp_avg_sq"].zero_()
             if it % 100 == 0 or it == c.iterations:
                 history.append({"iteration": it, "loss": float(loss.detach()), "l1": float(l1.detach()), "n_gaussians": len(params["means"])})
+                if not math.isfinite(history[-1]["loss"]):
+                    raise StageFailed("fit", f"the loss is {history[-1]['loss']} at iteration {it}")
                 if progress:
                     progress(it, c.iterations, history[-1])
                 if it % 1000 == 0:
