@@ -8,7 +8,7 @@ steps it prints the mean/max magnitudes of the offsets against the canonical sca
     python benchmarks/diagnostics/deform_after_reset.py --iterations 700 --warmup 300 [--no-reset] [--zero-heads]
 
 Measured (benchmarks/RESULTS.md, GPU section): with the reset |d_s| grows from 0.02 to ~3 within 25
-steps (zero-initialised heads too); with --no-reset it stays at ~0.02.
+steps (zero-initialised heads and Adam eps 1e-8 too); with --no-reset it stays at ~0.02.
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=300)
     ap.add_argument("--no-reset", action="store_true", help="no opacity reset at the end of the warm-up")
     ap.add_argument("--zero-heads", action="store_true", help="zero-initialise the three output heads")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a TrainConfig field (a Python literal), e.g. --set adam_eps=1e-8")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     clip = load_fair(a.clip, FairFormat(size=a.size))
@@ -64,6 +66,9 @@ def main(argv=None) -> int:
     cfg = dataclasses.replace(train.TrainConfig(), iterations=a.iterations, warmup=a.warmup, densify_from=100,
                               densify_every=100, densify_until=a.iterations, sh_increase_every=max(1, a.warmup // 3),
                               opacity_reset_every=10**9 if a.no_reset else a.warmup)
+    import ast
+
+    cfg = dataclasses.replace(cfg, **{k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in a.set)})
     train.Trainer(cfg).fit(clip.frames, gt.K, gt.T_w2c, gt.points, gt.point_colors,
                            progress=lambda it, n, h: print(it, h, flush=True))
     return 0
