@@ -5,6 +5,8 @@
 #
 #   bash benchmarks/device.sh setup gsplat cameras_bg gputest fit wait_bg   # carry .whl .bench_data [.gsbuild]
 #   bash benchmarks/device.sh setup gsplat panel                    # carry .whl .gen_data .panel_gen .gsbuild
+#   WHEELS=.whl_gpu PANEL_WORKERS=18 bash benchmarks/device.sh setup gsplat gputest fit panel
+#       # 2026-12-13 (H100): carry .whl_gpu .bench_data .gen_data .panel_gen (30 MiB)
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #

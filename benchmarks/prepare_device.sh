@@ -1,16 +1,27 @@
 #!/usr/bin/env bash
-# Stage what a device-machine call needs into git-ignored folders (carry them with the call):
+# Stage what a device-machine call needs into git-ignored folders (carry them with the call).
+# PYTHON: the interpreter with this package installed (default python3); PREPASS=1: also the panel pre-pass.
 #   .whl/         pycolmap and gsplat wheels for the device's Python 3.12 (it has no internet)
 #   .bench_data/  the shared anchor clip synth_orbit49 (../shared does not travel)
 #   .gen_data/    the shared generated clips and MANIFEST.tsv, for a panel run
+#   .whl_gpu/     the gsplat wheel alone (with WHEELS=.whl_gpu the call carries no pycolmap)
 #   .gsbuild/     (by hand) gsplat_cuda.so.xz returned by an earlier call's `gsplat` step
+#   .panel_gen/   (optional, ~7 min here) the generated-clip panel stopped after its CPU stages
 set -euo pipefail
 cd "$(dirname "$0")/.."
-for d in /.whl/ /.bench_data/ /.gen_data/ /.gsbuild/; do grep -qx "$d" .git/info/exclude || echo "$d" >> .git/info/exclude; done
+for d in /.whl/ /.whl_gpu/ /.bench_data/ /.gen_data/ /.gsbuild/ /.panel_gen/; do grep -qx "$d" .git/info/exclude || echo "$d" >> .git/info/exclude; done
 mkdir -p .whl .bench_data .gen_data
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
   -d .whl pycolmap==4.2.1 gsplat==1.5.3
+mkdir -p .whl_gpu && cp .whl/gsplat-*.whl .whl_gpu/
 cp -r ../shared/benchmarks/synth_orbit49 .bench_data/ && chmod -R u+w .bench_data
+"${PYTHON:-python3}" benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 --json /dev/null \
+  --write-gt .bench_data/synth_orbit49_gt.npz  # its COLMAP model as ground truth: no pycolmap on the GPU machine
 cp -r ../shared/data/generated .gen_data/ && cp ../shared/data/MANIFEST.tsv .gen_data/ && chmod -R u+w .gen_data
-du -sh .whl .bench_data .gen_data
+if [ "${PREPASS:-0}" = 1 ]; then  # the CPU stages of the generated-clip panel, resumed there
+  "${PYTHON:-python3}" -m geot2v.cli panel manifest .gen_data/generated --prompts .gen_data/MANIFEST.tsv --out .panel_gen/manifest.csv
+  "${PYTHON:-python3}" -m geot2v.cli panel run .panel_gen/manifest.csv --preset offline --out .panel_gen --workers 2 --until cameras || true
+  rm -rf .panel_gen/clips/*/*/work .panel_gen/clips/*/*/stages/flow-*  # COLMAP scratch; flow is cheap to redo
+fi
+du -sh .whl .whl_gpu .bench_data .gen_data .panel_gen 2>/dev/null
