@@ -15,6 +15,7 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
   -d .whl pycolmap==4.2.1 gsplat==1.5.3
 mkdir -p .whl_gpu && cp .whl/gsplat-*.whl .whl_gpu/
+rm -rf .bench_data/synth_orbit49 .gen_data/generated  # a second run replaces the copies, never nests them
 cp -r ../shared/benchmarks/synth_orbit49 .bench_data/ && chmod -R u+w .bench_data
 "${PYTHON:-python3}" benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 --json /dev/null \
   --write-gt .bench_data/synth_orbit49_gt.npz  # its COLMAP model as ground truth: no pycolmap on the GPU machine
