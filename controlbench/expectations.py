@@ -96,8 +96,9 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
             continue
         if camera_backend == "oracle" and "gt_cameras" in g and ex.metric not in _CAMERA_FREE:
             # out of scope, not failures: oracle cameras exist only where the source has reference poses
-            n_out = int((~g["gt_cameras"].astype(bool)).sum())
-            g = g[g["gt_cameras"].astype(bool)]
+            in_scope = g["gt_cameras"].astype(bool)
+            n_out = int((~in_scope).sum())
+            g = g[in_scope]
             if n_out:
                 r["note"] = f"{n_out} clip(s) without reference cameras are out of scope for oracle cameras"
             r["n"] = int(len(g))

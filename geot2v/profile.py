@@ -28,7 +28,6 @@ from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
-REFERENCE_SIZE = 256  # A5: the gate's flow threshold is in px/frame at 256^2
 STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 1, "trajectory": 1, "fit": 1, "static": 1, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
 
@@ -39,6 +38,12 @@ def git_hash() -> str:
                               cwd=Path(__file__).parent).stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def check_until(until: str | None) -> None:
+    """``until`` must name a stage that has a later one (a typed error, before any work)."""
+    if until is not None and until not in STAGES[:-1]:
+        raise SpecError("until", f"cannot stop after {until!r} (stages: {', '.join(STAGES[:-1])})")
 
 
 class _Stopped(Exception):
@@ -237,14 +242,19 @@ class Profiler:
         ``until``: stop after that stage (e.g. ``cameras`` on a CPU machine, the rest later on a GPU
         one). The stopped profile is marked ``retry`` and not ok; a later run resumes from the cache.
         """
-        if until is not None and until not in STAGES[:-1]:
-            raise SpecError("until", f"cannot stop after {until!r} (stages: {', '.join(STAGES[:-1])})")
+        check_until(until)
         t_all = time.perf_counter()
         pr = self.preset
         prof = _empty_profile(pr, self, source, clip_id, prompt)
         timings = prof["timings"]
         status = prof["status"]
         stage = "ingest"
+
+        def finished(name: str) -> None:  # record a completed stage; stop here if asked to
+            status["completed"].append(name)
+            if until == name:
+                raise _Stopped(name)
+
         try:
             t = time.perf_counter()
             clip, gt = self._ingest(source, gt_path, fps)
@@ -253,9 +263,7 @@ class Profiler:
             prof["input"].update(sha256=clip.sha256, fair_format=clip.meta["fair_format"],
                                  reader=clip.meta.get("reader"), gt_path=str(gt_path) if gt_path else None)
             in_key = hash_obj({"sha": clip.sha256, "fmt": asdict(pr.fmt)})
-            status["completed"].append("ingest")
-            if until == "ingest":
-                raise _Stopped(until)
+            finished("ingest")
 
             stage = "flow"
             t = time.perf_counter()
@@ -264,16 +272,16 @@ class Profiler:
             timings["flow_s"] = time.perf_counter() - t
             # F_orig is defined in px/frame at 256^2 (A5): a preset working at another size reports its
             # measured flow in those units (flow in pixels scales linearly with the frame size)
-            unit = REFERENCE_SIZE / pr.fmt.size
+            from geot2v.trajectory import FLOW_REFERENCE_SIZE
+
+            unit = FLOW_REFERENCE_SIZE / pr.fmt.size
             f_orig = unit * float(np.mean(fl["pair_mean_mag"]))
             prof["metrics"]["flow"] = f_orig
             prof["per_frame"]["flow_magnitude"] = (unit * fl["pair_mean_mag"]).tolist()
-            prof["provenance"]["flow_units"] = {"px_at": REFERENCE_SIZE, "measured_at": pr.fmt.size, "scale": unit}
+            prof["provenance"]["flow_units"] = {"px_at": FLOW_REFERENCE_SIZE, "measured_at": pr.fmt.size, "scale": unit}
             if not f_orig >= pr.gate.flow_threshold:  # evidence is a property of the video, known now
                 status["flags"].append("low_evidence")
-            status["completed"].append("flow")
-            if until == "flow":
-                raise _Stopped(until)
+            finished("flow")
 
             stage = "cameras"
             t = time.perf_counter()
@@ -287,9 +295,7 @@ class Profiler:
             if not cams.ok:
                 raise StageFailed("cameras", cams.provenance.get("error")
                                   or f"{int((~cams.posed).sum())} of {cams.n_frames} frames have no pose")
-            status["completed"].append("cameras")
-            if until == "cameras":
-                raise _Stopped(until)
+            finished("cameras")
 
             stage = "trajectory"
             from geot2v.trajectory import active_gate, family_compliance, prompt_family, trajectory_descriptors
@@ -309,9 +315,7 @@ class Profiler:
                 status["flags"].append("failed_camera_diagnostic")
             if cams.evidence.get("camera_confidence", 1.0) < 0.5:
                 status["flags"].append("camera_untrusted")
-            status["completed"].append("trajectory")
-            if until == "trajectory":
-                raise _Stopped(until)
+            finished("trajectory")
 
             stage = "fit"
             t = time.perf_counter()
@@ -325,24 +329,20 @@ class Profiler:
             timings["fit_s"] = time.perf_counter() - t
             prof["fit"] = {k: fit_meta[k] for k in ("history", "timings", "n_init_points", "notes", "train_frames")}
             prof["fit"]["n_gaussians"] = int(len(fit.params["means"]))
-            status["completed"].append("fit")
-            if until == "fit":
-                raise _Stopped(until)
+            finished("fit")
 
             stage = "static"
             t = time.perf_counter()
             sk = self.cache.key("static", {"fit": kk}, {"rast": self.rasterizer})
             rend = self._static(fit, cams, sk, frames.shape[1:3])
             timings["static_s"] = time.perf_counter() - t
-            status["completed"].append("static")
-            if until == "static":
-                raise _Stopped(until)
+            finished("static")
 
             stage = "metrics"
             t = time.perf_counter()
             self._metrics(prof, frames, rend, fl, fit, held)
             timings["metrics_s"] = time.perf_counter() - t
-            status["completed"].append("metrics")
+            finished("metrics")
             self._write_artifacts(frames, rend, fl, fit, prof)
         except _Stopped as e:
             status["stopped_after"] = str(e)

@@ -201,3 +201,14 @@ def test_resume_redoes_a_clip_replaced_under_the_same_id(tmp_path):
     assert _done(cdir, "h", src) and not _done(cdir, "other", src)
     write_png_folder(src, np.full((3, 8, 8, 3), 7, np.uint8))  # new content, same id
     assert not _done(cdir, "h", src)
+
+
+def test_unknown_until_stage_fails_before_any_clip(tmp_path):
+    from geot2v.errors import SpecError
+    from geot2v.panel.run import run_panel
+
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path\na,/nonexistent/a.mp4\n")
+    with pytest.raises(SpecError, match="cannot stop after 'metrics'"):
+        run_panel(man, preset="smoke", out=tmp_path / "run", until="metrics")
+    assert not list((tmp_path / "run").glob("clips/**/profile.json"))

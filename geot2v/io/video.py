@@ -188,14 +188,10 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
     files = list_frames(path)
     if not files:
         raise InputError(src, f"no {'/'.join(sorted(FRAME_EXT))} frames in folder")
-    import hashlib
-
-    h = hashlib.sha256()
     frames = []
     orig_hw: set = set()
-    for p in files:
-        data = p.read_bytes()
-        h.update(data)
+    blobs = [p.read_bytes() for p in files]
+    for p, data in zip(files, blobs):
         arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if arr is None:
             raise InputError(p, "cannot decode image (corrupt or truncated)")
@@ -210,19 +206,24 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
             img = resize_short_side(img, resize_short)
         frames.append(img)
     meta = {"reader": "frames", "fps_assumed": fps is None, "files": [p.name for p in files], **_original_hw(orig_hw)}
-    return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, h.hexdigest(), meta)
+    return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, _folder_sha256(blobs), meta)
+
+
+def _folder_sha256(blobs) -> str:
+    """A frame folder's identity: sha256 of its frame files' bytes, in natural order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for b in blobs:
+        h.update(b)
+    return h.hexdigest()
 
 
 def input_sha256(path: str | os.PathLike) -> str | None:
     """The ``Clip.sha256`` that :func:`read_clip` gives this input, without decoding it (None if absent)."""
     p = Path(path)
     if p.is_dir():
-        import hashlib
-
-        h = hashlib.sha256()
-        for f in list_frames(p):
-            h.update(f.read_bytes())
-        return h.hexdigest()
+        return _folder_sha256(f.read_bytes() for f in list_frames(p))
     return sha256_file(p) if p.is_file() else None
 
 

@@ -206,7 +206,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     """Profile every manifest row into ``out/clips/<id>/`` (resumable); ``until`` stops each clip
     after that stage (CPU stages on one machine, GPU stages later on another)."""
     from geot2v.presets import get_preset
-    from geot2v.profile import check_preset_ready, git_hash
+    from geot2v.profile import check_preset_ready, check_until, git_hash
 
     out = Path(out)
     clips_root = out / "clips"
@@ -214,6 +214,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     rows, rejected = read_manifest(manifest)
     get_preset(preset)
     check_preset_ready(get_preset(preset), weights_dir)  # fail up front, not once per clip
+    check_until(until)
     for r in rows:
         safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work
     if limit:

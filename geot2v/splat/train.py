@@ -66,6 +66,11 @@ class TrainConfig:
     tf32: bool = False  # TF32 matmuls for the deformation MLP on CUDA (measured before enabling by default)
 
 
+def _fused(t: torch.Tensor):
+    """Adam's fused kernel on CUDA (the same update rule as the per-tensor loop); default elsewhere."""
+    return True if t.is_cuda else None
+
+
 def expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int, delay_mult: float = 1.0,
              delay_steps: int = 0) -> float:
     """Log-linear decay from ``lr_init`` to ``lr_final`` over ``max_steps`` (3DGS schedule)."""
@@ -125,8 +130,7 @@ class Trainer:
             {"params": [params["scales"]], "lr": c.scaling_lr, "name": "scales"},
             {"params": [params["quats"]], "lr": c.rotation_lr, "name": "quats"},
         ]
-        # one fused kernel for all groups on CUDA (same update rule as the per-tensor loop)
-        return torch.optim.Adam(groups, lr=0.0, eps=c.adam_eps, fused=params["means"].is_cuda or None)
+        return torch.optim.Adam(groups, lr=0.0, eps=c.adam_eps, fused=_fused(params["means"]))
 
     @staticmethod
     def _replace(opt, params, name, new_tensor, keep=None, extra=0):
@@ -230,7 +234,7 @@ class Trainer:
         if c.deform:
             field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs).to(dev)
             dopt = torch.optim.Adam(field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale, eps=c.adam_eps,
-                                    fused=str(dev).startswith("cuda") or None)
+                                    fused=_fused(params["means"]))
         window = gaussian_window(device=dev)
         stats = self._fresh_stats(len(params["means"]))
         n_init = len(params["means"])
