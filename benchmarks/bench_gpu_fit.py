@@ -13,6 +13,7 @@ table and writes JSON (with the card's name) to ``--json``.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import json
 import time
@@ -41,6 +42,8 @@ def main(argv=None):
     ap.add_argument("--label", default="")
     ap.add_argument("--gt", default=None, help="the clip's cameras and points as a GroundTruth npz (from --write-gt)")
     ap.add_argument("--write-gt", default=None, help="only convert the clip's COLMAP model to this npz and exit")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a TrainConfig field (a Python literal), e.g. --set densify_grad_threshold=2e-4")
     a = ap.parse_args(argv)
     import logging
 
@@ -61,7 +64,8 @@ def main(argv=None):
         print(f"wrote {a.write_gt}")
         return 0
     p = get_preset("offline")
-    train = dataclasses.replace(p.train, iterations=a.iterations, tf32=a.tf32)
+    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in a.set)}
+    train = dataclasses.replace(p.train, iterations=a.iterations, tf32=a.tf32, **overrides)
     preset = p.replace(camera="oracle", rasterizer=a.rasterizer, train=train, lpips="off")
     cuda = torch.cuda.is_available()
     if cuda:
@@ -78,6 +82,7 @@ def main(argv=None):
     res = {
         "label": a.label or a.rasterizer, "card": torch.cuda.get_device_name(0) if cuda else "cpu", "torch": torch.__version__,
         "rasterizer": prof["provenance"]["backends"]["rasterizer"], "tf32": a.tf32, "iterations": train.iterations,
+        "overrides": overrides,
         "ok": st["ok"], "reason": st["reason"],
         "warmup_ms_it": 1000 * ft.get("warmup_s", float("nan")) / max(warm_its, 1),
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,

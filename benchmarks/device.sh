@@ -64,6 +64,17 @@ fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own
   cp /tmp/bench_fit/gsplat-fp32/profile.json "$OUT/fit_profile.json" 2>/dev/null
 }
 
+components() {  # where one iteration's time goes (synthetic Gaussians, CUDA events)
+  timeout "$(left 15)" python3 benchmarks/bench_gpu_components.py --json "$OUT/gpu_components.json"
+}
+
+fit_variant() {  # the anchor fit again with FIT_VARIANT_ARGS (e.g. --tf32), same call, same card
+  local gt=""
+  [ -f .bench_data/synth_orbit49_gt.npz ] && gt="--gt .bench_data/synth_orbit49_gt.npz"
+  timeout "$(left 15)" python3 benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 $gt --rasterizer gsplat \
+    --json "$OUT/fit.json" --label "${FIT_VARIANT_LABEL:-variant}" ${FIT_VARIANT_ARGS:-}
+}
+
 cameras() {  # CPU: COLMAP on every procedural scene x path x speed; bounded so the call returns in time
   OMP_NUM_THREADS=1 timeout "$(left 10)" python3 benchmarks/bench_cameras.py --procedural --workers "${CAM_WORKERS:-14}" \
     --json "$OUT/cameras_procedural.json" > "$OUT/cameras_procedural.log" 2>&1

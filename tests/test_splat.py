@@ -215,3 +215,20 @@ def test_a_collapsed_fit_fails_with_a_reason(small_orbit):
     with pytest.raises(StageFailed, match="collapsed"):
         _fit(frames[:9], gt.select(range(9)), iterations=40, warmup=40, densify_from=10, densify_every=20,
              densify_until=40, min_opacity=1.0)  # every opacity is below 1: all pruned at iteration 20
+
+
+def test_deformation_start_at_the_opacity_reset_keeps_the_scene(small_orbit):
+    """A6 starts the deformation field and resets the opacities at the same iteration (3,000). The
+    field's scale offsets then spike for ~20 steps (benchmarks/RESULTS.md); the reference trainer
+    survives that because its screen-size prune never fires (3DGS zeroes the radius statistic before
+    reading it). With that prune active, the same schedule loses most of the scene; as in the
+    reference (our default), it keeps it."""
+    frames, gt = small_orbit
+    sched = dict(iterations=80, warmup=40, opacity_reset_every=40, densify_from=10, densify_every=10, densify_until=80)
+    kept, n0 = [], None
+    for screen in (None, 20.0):
+        fit, cams = _fit(frames[:9], gt.select(range(9)), max_screen_size=screen, **sched)
+        n0 = len(cams.points)
+        kept.append(len(fit.params["means"]) / n0)
+    assert kept[0] > 0.5, kept
+    assert kept[1] < 0.5 * kept[0], kept

@@ -40,7 +40,8 @@ class TrainConfig:
     feature_lr: float = 2.5e-3  # A6: feature DC
     feature_rest_lr: float = 1.25e-4  # A6: feature rest (= DC / 20)
     opacity_lr: float = 5e-2  # A6
-    scaling_lr: float = 1e-3  # A6
+    scaling_lr: float = 1e-3  # A6; the reference trainer multiplies it by spatial_lr_scale too (5e-3 in effect)
+    scaling_lr_spatial: bool = True  # follow the reference there (gaussian_model.training_setup)
     rotation_lr: float = 1e-3  # A6
     adam_eps: float = 1e-15  # A6
     lambda_dssim: float = 0.2  # A6: (1 - 0.2) L1 + 0.2 (1 - SSIM)
@@ -51,7 +52,12 @@ class TrainConfig:
     percent_dense: float = 0.01  # A6
     opacity_reset_every: int = 3_000  # A6
     min_opacity: float = 0.005  # 3DGS prune threshold
-    max_screen_size: float = 20.0  # 3DGS: prune screen-space giants after the first reset
+    # 3DGS prunes Gaussians wider than 20 px on screen after the first reset, but its densification zeroes the
+    # max-radius statistic before the prune reads it, so in the reference trainer this prune never fires (and
+    # its published results depend on that: graphdeco-inria/gaussian-splatting#123, #544). Enabled here it
+    # prunes the whole scene at the first densification after the deformation starts, while the field's
+    # scale offsets briefly spike after the opacity reset (benchmarks/RESULTS.md). None = the reference.
+    max_screen_size: float | None = None
     max_gaussians: int = 2_000_000  # safety bound: densification pauses beyond it
     min_gaussians: int = 16  # a fit pruned below max(this, collapse_fraction x init) has collapsed: it fails
     collapse_fraction: float = 0.01
@@ -127,7 +133,8 @@ class Trainer:
             {"params": [params["sh0"]], "lr": c.feature_lr, "name": "sh0"},
             {"params": [params["shN"]], "lr": c.feature_rest_lr, "name": "shN"},
             {"params": [params["opacities"]], "lr": c.opacity_lr, "name": "opacities"},
-            {"params": [params["scales"]], "lr": c.scaling_lr, "name": "scales"},
+            {"params": [params["scales"]], "lr": c.scaling_lr * (c.spatial_lr_scale if c.scaling_lr_spatial else 1.0),
+             "name": "scales"},
             {"params": [params["quats"]], "lr": c.rotation_lr, "name": "quats"},
         ]
         return torch.optim.Adam(groups, lr=0.0, eps=c.adam_eps, fused=_fused(params["means"]))
@@ -187,8 +194,9 @@ class Trainer:
         op = torch.sigmoid(params["opacities"].detach())
         prune = prune_split | (op < c.min_opacity)
         if prune_big:
-            radii = torch.cat([stats["max_radii"], torch.zeros(n_new, device=grads.device)])
-            prune |= radii > c.max_screen_size
+            if c.max_screen_size:
+                radii = torch.cat([stats["max_radii"], torch.zeros(n_new, device=grads.device)])
+                prune |= radii > c.max_screen_size
             prune |= torch.exp(params["scales"].detach()).max(1).values > 0.1 * extent
         keep = ~prune
         if prune.any():
@@ -255,7 +263,7 @@ class Trainer:
             if not stack:
                 stack = list(rng.permutation(train_idx))
             t = int(stack.pop())
-            use_deform = field is not None and it > c.warmup
+            use_deform = field is not None and it >= c.warmup
             if use_deform and t_warm is None:
                 t_warm = time.perf_counter() - t0
             if use_deform:
@@ -288,13 +296,8 @@ class Trainer:
                         g_ndc = torch.stack([g2[:, 0] * W * 0.5, g2[:, 1] * H * 0.5], -1).norm(dim=-1)
                         stats["grad"] += torch.where(vis, g_ndc, 0.0)
                         stats["count"] += vis
-                    torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
-                opt.step()
-                opt.zero_grad(set_to_none=True)
-                if dopt is not None:
-                    if use_deform:
-                        dopt.step()
-                    dopt.zero_grad(set_to_none=True)
+                    if c.max_screen_size:
+                        torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
                 if it < c.densify_until and it > c.densify_from and it % c.densify_every == 0:
                     stats = self._densify_and_prune(opt, params, stats, extent, it > c.opacity_reset_every)
                     n_now = len(params["means"])
@@ -308,6 +311,14 @@ class Trainer:
                     if st:  # as in 3DGS, the reset opacities start again from zero Adam moments
                         st["exp_avg"].zero_()
                         st["exp_avg_sq"].zero_()
+                # the optimizer steps come last, as in the reference trainer: on a densify or reset
+                # iteration the replaced Gaussian tensors carry no gradient and skip this step
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+                if dopt is not None:
+                    if use_deform:
+                        dopt.step()
+                    dopt.zero_grad(set_to_none=True)
             if it % 100 == 0 or it == c.iterations:
                 history.append({"iteration": it, "loss": float(loss.detach()), "l1": float(l1.detach()), "n_gaussians": len(params["means"])})
                 if not math.isfinite(history[-1]["loss"]):

@@ -1,0 +1,127 @@
+"""GPU benchmark: where one DeformableGS iteration spends its time (issue 8).
+
+Times the pieces of one training iteration in isolation with CUDA events, at the anchor's size
+(256^2) and at Gaussian counts around the anchor's (20k, 80k): the deformation MLP forward +
+backward (fp32, TF32, bf16 autocast), the rasterizer forward + backward, the L1 + SSIM loss, and
+the fused Adam step over all Gaussian parameters. Synthetic inputs (random Gaussians in front of
+one camera): the point is cost, not quality. Prints a table and writes JSON with the card's name.
+
+    python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _time(fn, reps: int, warm: int = 5) -> float:
+    """Median milliseconds of ``fn`` over ``reps`` runs, timed with CUDA events (wall clock on the CPU)."""
+    import time
+
+    import torch
+
+    for _ in range(warm):
+        fn()
+    out = []
+    if not torch.cuda.is_available():
+        for _ in range(reps):
+            t = time.perf_counter()
+            fn()
+            out.append(1000 * (time.perf_counter() - t))
+        return sorted(out)[len(out) // 2]
+    torch.cuda.synchronize()
+    for _ in range(reps):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        fn()
+        b.record()
+        torch.cuda.synchronize()
+        out.append(a.elapsed_time(b))
+    out.sort()
+    return out[len(out) // 2]
+
+
+def main(argv=None) -> int:
+    import torch
+
+    from geot2v.io.atomic import write_json
+    from geot2v.metrics.image import gaussian_window, ssim_map
+    from geot2v.splat.deform import DeformField
+    from geot2v.splat.render import render
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", default="20000,80000")
+    ap.add_argument("--reps", type=int, default=50)
+    ap.add_argument("--rasterizer", default="gsplat")
+    ap.add_argument("--json", required=True)
+    a = ap.parse_args(argv)
+    dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
+    H = W = 256
+    K = torch.tensor([[222.2, 0, 128], [0, 222.2, 128], [0, 0, 1]], device=dev)
+    V = torch.eye(4, device=dev)[:3]
+    gt = torch.rand(H, W, 3, device=dev)
+    window = gaussian_window(device=dev)
+    rows = []
+    for n in (int(s) for s in a.sizes.split(",")):
+        g = torch.Generator(device=dev).manual_seed(0)
+        means = (torch.rand(n, 3, device=dev, generator=g) - 0.5) * torch.tensor([4.0, 4.0, 2.0], device=dev)
+        means[:, 2] += 5.0
+        P = {
+            "means": means.requires_grad_(),
+            "quats": torch.randn(n, 4, device=dev, generator=g).requires_grad_(),
+            "scales": torch.full((n, 3), -3.5, device=dev).requires_grad_(),
+            "opacities": torch.zeros(n, device=dev).requires_grad_(),
+            "sh": (0.3 * torch.randn(n, 16, 3, device=dev, generator=g)).requires_grad_(),
+        }
+        field = DeformField().to(dev)
+        tau = torch.full((n, 1), 0.5, device=dev)
+
+        def mlp(mode):
+            def run():
+                with torch.autocast(dev, dtype=torch.bfloat16, enabled=mode == "bf16"):
+                    dx, dq, ds = field(P["means"], tau)
+                (dx.float().sum() + dq.float().sum() + ds.float().sum()).backward()
+            return run
+
+        def raster():
+            out = render(P["means"], P["quats"], torch.exp(P["scales"]), torch.sigmoid(P["opacities"]), P["sh"], 3, V, K, W, H,
+                         backend=a.rasterizer)
+            out["rgb"].sum().backward()
+
+        pred = torch.rand(H, W, 3, device=dev, requires_grad=True)
+
+        def loss():
+            l1 = (pred - gt).abs().mean()
+            s = ssim_map(pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], window).mean()
+            (0.8 * l1 + 0.2 * (1 - s)).backward()
+
+        for p in P.values():
+            p.grad = torch.zeros_like(p)
+        opt = torch.optim.Adam(list(P.values()), lr=1e-4, eps=1e-15, fused=dev == "cuda")
+        res = {"n_gaussians": n}
+        was = torch.backends.cuda.matmul.allow_tf32
+        for mode in ("fp32", "tf32", "bf16"):
+            torch.backends.cuda.matmul.allow_tf32 = mode == "tf32"
+            res[f"mlp_{mode}_ms"] = _time(mlp(mode), a.reps)
+        torch.backends.cuda.matmul.allow_tf32 = was
+        res["raster_ms"] = _time(raster, a.reps)
+        res["loss_ms"] = _time(loss, a.reps)
+        res["adam_ms"] = _time(opt.step, a.reps)
+        rows.append(res)
+    card = torch.cuda.get_device_name(0) if dev == "cuda" else "cpu"
+    cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "loss_ms", "adam_ms"]
+    print(f"card: {card}, torch {torch.__version__}, rasterizer {a.rasterizer}, {H}x{W}")
+    print("| " + " | ".join(cols) + " |")
+    for r in rows:
+        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+    out = Path(a.json)
+    prev = json.loads(out.read_text()) if out.exists() else []
+    write_json(out, prev + [{"card": card, "torch": torch.__version__, "rasterizer": a.rasterizer, "size": [H, W],
+                             "reps": a.reps, "rows": rows}])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
