@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--rasterizer", default="gsplat")
     ap.add_argument("--json", required=True)
+    ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
     H = W = 256
@@ -90,6 +91,15 @@ def main(argv=None) -> int:
                          backend=a.rasterizer)
             out["rgb"].sum().backward()
 
+        def raster_gsplat_sh():  # the same scene with SH evaluated inside gsplat (one fused kernel)
+            from gsplat import rasterization
+
+            vm = torch.eye(4, device=dev)
+            img, _, _ = rasterization(P["means"], P["quats"], torch.exp(P["scales"]), torch.sigmoid(P["opacities"]),
+                                      P["sh"], vm[None], K[None], W, H, sh_degree=3, near_plane=0.01, eps2d=0.3,
+                                      render_mode="RGB+ED", packed=False)
+            img[..., :3].sum().backward()
+
         pred = torch.rand(H, W, 3, device=dev, requires_grad=True)
 
         def loss():
@@ -107,15 +117,37 @@ def main(argv=None) -> int:
             res[f"mlp_{mode}_ms"] = _time(mlp(mode), a.reps)
         torch.backends.cuda.matmul.allow_tf32 = was
         res["raster_ms"] = _time(raster, a.reps)
+        if a.rasterizer == "gsplat":
+            res["raster_gsplat_sh_ms"] = _time(raster_gsplat_sh, a.reps)
         res["loss_ms"] = _time(loss, a.reps)
         res["adam_ms"] = _time(opt.step, a.reps)
         rows.append(res)
+        if a.trace and dev == "cuda":  # one synthetic iteration (MLP, render, loss, Adam) under the profiler
+            from torch.profiler import ProfilerActivity, profile
+
+            def iteration():
+                mlp("fp32")()
+                raster()
+                loss()
+                opt.step()
+
+            for _ in range(3):
+                iteration()
+            torch.cuda.synchronize()
+            with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+                for _ in range(10):
+                    iteration()
+                torch.cuda.synchronize()
+            table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
+            Path(a.trace).with_suffix(f".{n}.txt").write_text(table)
+            print(table[:4000])
     card = torch.cuda.get_device_name(0) if dev == "cuda" else "cpu"
-    cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "loss_ms", "adam_ms"]
+    cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "raster_gsplat_sh_ms", "loss_ms",
+            "adam_ms"]
     print(f"card: {card}, torch {torch.__version__}, rasterizer {a.rasterizer}, {H}x{W}")
     print("| " + " | ".join(cols) + " |")
     for r in rows:
-        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
+        print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols) + " |")
     out = Path(a.json)
     prev = json.loads(out.read_text()) if out.exists() else []
     write_json(out, prev + [{"card": card, "torch": torch.__version__, "rasterizer": a.rasterizer, "size": [H, W],

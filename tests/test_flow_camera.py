@@ -163,3 +163,27 @@ def test_pycolmap_import_order_does_not_break_png_writing(tmp_path):
             f"cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((32, 32, 3), np.uint8)); print('ok')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-500:]
+
+
+def test_separable_ssim_equals_the_2d_window_definition():
+    """SSIM filters with the 11x11 Gaussian window (sigma 1.5, zero "same" padding); the separable
+    implementation must equal the direct 2-D convolution to float64 precision."""
+    import torch
+    import torch.nn.functional as F
+
+    from geot2v.metrics.image import gaussian_window, ssim_map
+
+    g = gaussian_window(dtype=torch.float64)
+    w = (g[:, None] * g[None, :]).expand(3, 1, 11, 11)
+    a = torch.rand(2, 3, 23, 19, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    b = (a + 0.1 * torch.randn(a.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))).clamp(0, 1)
+
+    def blur(x):
+        return F.conv2d(x, w, padding=5, groups=3)
+
+    mu_a, mu_b = blur(a), blur(b)
+    va, vb, cov = blur(a * a) - mu_a**2, blur(b * b) - mu_b**2, blur(a * b) - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    direct = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a**2 + mu_b**2 + c1) * (va + vb + c2))
+    assert torch.allclose(ssim_map(a, b, g), direct, atol=1e-12)
+    assert torch.allclose(ssim_map(a, a), torch.ones_like(a), atol=1e-6)

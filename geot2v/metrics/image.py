@@ -26,21 +26,29 @@ def _to_nchw(x) -> torch.Tensor:
 
 
 def gaussian_window(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.float32) -> torch.Tensor:
+    """The normalised 1-D Gaussian taps (size,); the 2-D window is their outer product."""
     g = torch.exp(-((torch.arange(size, dtype=dtype, device=device) - size // 2) ** 2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :])[None, None]
+    return g / g.sum()
+
+
+def _blur(x: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """Per-channel "same" zero-padded filtering with the separable window (rows, then columns):
+    identical to the 2-D convolution with ``outer(taps, taps)``, 22 taps instead of 121."""
+    c, k = x.shape[1], taps.numel()
+    x = F.conv2d(x, taps.reshape(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, k // 2), groups=c)
+    return F.conv2d(x, taps.reshape(1, 1, k, 1).expand(c, 1, k, 1), padding=(k // 2, 0), groups=c)
 
 
 def ssim_map(a: torch.Tensor, b: torch.Tensor, window: torch.Tensor | None = None) -> torch.Tensor:
-    """SSIM map of NCHW float tensors in [0, 1] (differentiable)."""
+    """SSIM map of NCHW float tensors in [0, 1] (differentiable); ``window``: the 1-D taps of
+    :func:`gaussian_window`. The five local moments are filtered in one batched pass."""
     c = a.shape[1]
-    w = (window if window is not None else gaussian_window(device=a.device, dtype=a.dtype)).expand(c, 1, -1, -1)
-    pad = w.shape[-1] // 2
-    mu_a = F.conv2d(a, w, padding=pad, groups=c)
-    mu_b = F.conv2d(b, w, padding=pad, groups=c)
-    saa = F.conv2d(a * a, w, padding=pad, groups=c) - mu_a**2
-    sbb = F.conv2d(b * b, w, padding=pad, groups=c) - mu_b**2
-    sab = F.conv2d(a * b, w, padding=pad, groups=c) - mu_a * mu_b
+    taps = window if window is not None else gaussian_window(device=a.device, dtype=a.dtype)
+    m = _blur(torch.cat([a, b, a * a, b * b, a * b], 1), taps)
+    mu_a, mu_b = m[:, :c], m[:, c : 2 * c]
+    saa = m[:, 2 * c : 3 * c] - mu_a**2
+    sbb = m[:, 3 * c : 4 * c] - mu_b**2
+    sab = m[:, 4 * c :] - mu_a * mu_b
     c1, c2 = 0.01**2, 0.03**2
     return ((2 * mu_a * mu_b + c1) * (2 * sab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (saa + sbb + c2))
 
