@@ -7,6 +7,7 @@
 #   bash benchmarks/device.sh setup gsplat panel                    # carry .whl .gen_data .panel_gen .gsbuild
 #   WHEELS=.whl_gpu PANEL_WORKERS=18 bash benchmarks/device.sh setup gsplat gputest fit panel
 #       # 2026-12-13 (H100): carry .whl_gpu .bench_data .gen_data .panel_gen (30 MiB)
+#   CLIP=.gen_data/generated/M/x.gif CLIP_OUT=.panel_gen/clips/M/x_0 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest clip
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
@@ -52,8 +53,16 @@ gsplat() {
   [ -n "$so" ] && xz -T16 -6 -c "$so" > "$OUT/gsplat_cuda.so.xz" && ls -la "$so" "$OUT/gsplat_cuda.so.xz"
 }
 
-gputest() {
-  timeout "$(left 30)" python3 -m pytest -q -m gpu tests/test_gpu.py -p no:cacheprovider 2>&1 | tee "$OUT/gputest.log"
+gputest() {  # the fast path held to the reference; the steps after it run only if it passes
+  timeout "$(left 30)" python3 -m pytest -q -m gpu tests/test_gpu.py -p no:cacheprovider 2>&1 | tee "$OUT/gputest.log" \
+    || { log "GPU tests failed: stopping"; exit 1; }
+}
+
+clip() {  # one real clip's whole offline profile at full settings, resumed in a carried pre-pass folder
+  # CLIP=video CLIP_OUT=folder holding the CPU pre-pass (`geot2v profile ... --until cameras`)
+  timeout "$(left 10)" python3 -m geot2v.cli profile "$CLIP" --preset offline --out "$CLIP_OUT"
+  log "clip exit $?"
+  mkdir -p "$OUT/clip" && cp "$CLIP_OUT"/profile.json "$CLIP_OUT"/contact_sheet.png "$OUT/clip/" 2>/dev/null
 }
 
 fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own cameras

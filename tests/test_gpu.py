@@ -57,3 +57,34 @@ def test_gsplat_matches_reference_forward_and_gradients():
         cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
         assert cos > TOL["grad_cosine"], cos.item()
         assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]
+
+
+def test_gsplat_sh_path_matches_reference_colours():
+    """The training call: ``render`` with SH coefficients (degree 3). gsplat evaluates them in its
+    fused kernel, the reference in PyTorch; images and gradients (means, SH, opacities, scales)
+    within the same tolerance table."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    pytest.importorskip("gsplat")
+    from geot2v.splat.render import render
+
+    outs, grads = {}, {}
+    for name in ("torch", "gsplat"):
+        means, quats, scales, opac, _, V, K = _scene()
+        g = torch.Generator().manual_seed(1)
+        sh = (0.3 * torch.randn(len(means), 16, 3, generator=g)).cuda()
+        sh[:, 0] += 0.8
+        leaves = [means, sh, opac, scales]
+        for t in leaves:
+            t.requires_grad_(True)
+        o = render(means, quats, scales, opac, sh, 3, V, K, 128, 128, backend=name)
+        w = torch.linspace(0, 1, 128 * 128 * 3, device="cuda").reshape(128, 128, 3)
+        (o["rgb"] * w).sum().backward()
+        outs[name] = o["rgb"].detach()
+        grads[name] = [t.grad.detach().flatten() for t in leaves]
+    d = (outs["gsplat"] - outs["torch"]).abs()
+    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (d.mean().item(), d.max().item())
+    for a, b in zip(grads["torch"], grads["gsplat"]):
+        cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
+        assert cos > TOL["grad_cosine"], cos.item()
+        assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]

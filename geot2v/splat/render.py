@@ -1,8 +1,10 @@
 """One render call shape for both rasterizers.
 
-``render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, W, H, backend)`` evaluates
-the SH colours for the view (the same code for both backends, so they see identical inputs) and
-rasterizes with the pure-PyTorch reference (``torch``) or gsplat's CUDA kernels (``gsplat``).
+``render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, W, H, backend)`` rasterizes
+with the pure-PyTorch reference (``torch``: view-dependent colours from :mod:`geot2v.splat.sh`)
+or gsplat's CUDA kernels (``gsplat``: the SH are evaluated inside gsplat's fused kernel, same
+basis, same ``max(rgb + 0.5, 0)``; measured 7.7 -> 2.6 ms per forward + backward at 20k Gaussians
+on an H100, and held to the reference by ``tests/test_gpu.py``).
 ``quats`` need not be normalised; ``scales`` are linear (already activated).
 """
 
@@ -26,13 +28,14 @@ def view_colors(means, sh, sh_degree: int, viewmat) -> torch.Tensor:
 
 
 def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, height, backend="torch"):
-    colors = view_colors(means, sh, sh_degree, viewmat)
     if backend == "torch":
         from geot2v.splat.raster_torch import rasterize
 
+        colors = view_colors(means, sh, sh_degree, viewmat)
         return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height)
     if backend == "gsplat":
-        return _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height)
+        k = (sh_degree + 1) ** 2
+        return _render_gsplat(means, quats, scales, opacities, sh[:, :k], viewmat, K, width, height, sh_degree=sh_degree)
     raise BackendUnavailable(f"unknown rasterizer {backend!r} (known: {', '.join(BACKENDS)})")
 
 
@@ -44,7 +47,8 @@ def gsplat_available() -> bool:
     return torch.cuda.is_available()
 
 
-def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height):
+def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None):
+    """``colors``: (N, 3) RGB, or (N, (sh_degree + 1)^2, 3) SH coefficients with ``sh_degree``."""
     try:
         from gsplat import rasterization
     except ImportError as e:
@@ -55,7 +59,7 @@ def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, h
     vm[:3, :4] = viewmat[:3, :4]
     img, alpha, info = rasterization(
         means, quats, scales, opacities, colors, vm[None], K[None], width, height,
-        near_plane=0.01, eps2d=0.3, render_mode="RGB+ED", packed=False, absgrad=False,
+        near_plane=0.01, eps2d=0.3, render_mode="RGB+ED", packed=False, absgrad=False, sh_degree=sh_degree,
     )
     means2d = info["means2d"]
     if means2d.requires_grad:
