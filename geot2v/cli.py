@@ -95,6 +95,26 @@ def _trajectory(a) -> int:
     return 0
 
 
+def _schema(a) -> int:
+    """Print the profile.json JSON Schema, or check profile files against it (exit 1 on a violation)."""
+    import json
+
+    from geot2v.io.atomic import read_json
+    from geot2v.schema import PROFILE_SCHEMA, validate
+
+    if not a.files:
+        print(json.dumps(PROFILE_SCHEMA, indent=2))
+        return 0
+    bad = 0
+    for f in a.files:
+        errors = validate(read_json(Path(f)))
+        bad += bool(errors)
+        print(f"{f}: " + ("valid" if not errors else f"{len(errors)} violation(s)"))
+        for e in errors[:20]:
+            print("  " + e)
+    return 1 if bad else 0
+
+
 def _weights(a) -> int:
     from geot2v.weights import weights_status
 
@@ -176,6 +196,10 @@ def main(argv=None) -> int:
     w = sub.add_parser("weights", help="list which pretrained weights are present")
     w.add_argument("--weights-dir", default=None)
     w.set_defaults(fn=_weights)
+
+    sc = sub.add_parser("schema", help="print the profile.json JSON Schema, or check profile files against it")
+    sc.add_argument("files", nargs="*")
+    sc.set_defaults(fn=_schema)
 
     pn = sub.add_parser("panel", help="panels: manifest, run, collect")
     ps = pn.add_subparsers(dest="panel_cmd", required=True)

@@ -33,9 +33,17 @@ STAGES = tuple(STAGE_VERSION)
 
 
 def git_hash() -> str:
+    """HEAD of the checkout this package runs from, with ``-dirty`` when tracked files differ from it
+    (a copied working tree, as on the device machine, is then not mistaken for that commit)."""
+    here = Path(__file__).parent
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=here).stdout.strip()
+        if not head:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=10, cwd=here).stdout.strip()
+        return head + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
@@ -448,7 +456,7 @@ def _empty_profile(pr: Preset, prof: Profiler, source, clip_id, prompt) -> dict:
     return {
         "schema_version": PROFILE_SCHEMA_VERSION,
         "clip_id": clip_id or Path(str(source)).stem,
-        "input": {"source": str(source)},
+        "input": {"source": str(source), "sha256": None},  # filled once the input is read
         "prompt": prompt,
         "metrics": {k: float("nan") for k in ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform",
                                               "psnr_med", "psnr_fit", "ssim_med", "ssim_fit", "path_per_step",

@@ -29,6 +29,9 @@ def test_profile_of_missing_file_exits_nonzero(tmp_path):
     prof = json.loads((tmp_path / "o" / "profile.json").read_text())
     assert prof["status"]["failed_stage"] == "ingest" and "no such file" in prof["status"]["reason"]
     assert all(v is None for v in prof["metrics"].values())  # NaN (written as null), never a number
+    from geot2v.schema import validate
+
+    assert validate(prof) == []
 
 
 def test_paper_preset_fails_up_front_naming_the_file(tmp_path, monkeypatch, capsys):
@@ -74,3 +77,8 @@ def test_profile_until_stops_and_resumes(tmp_path):
     assert "cameras" in cached and "fit" not in cached
     p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
     assert p2["status"]["ok"] and p2["metrics"]["flow"] == p1["metrics"]["flow"]
+    from geot2v.io.atomic import read_json
+    from geot2v.schema import validate
+
+    for d in ("bad", "out"):
+        assert validate(read_json(tmp_path / d / "profile.json")) == []

@@ -89,7 +89,11 @@ def test_report_states_validation_first(validated, tmp_path):
 def test_profile_json_schema(validated):
     from geot2v.io.atomic import read_json
 
+    from geot2v.schema import validate
+
     root, _ = validated
+    profiles = sorted((root / "validate" / "clips").rglob("profile.json"))
+    assert profiles and all(validate(read_json(f)) == [] for f in profiles), [validate(read_json(f)) for f in profiles]
     clip = next((root / "validate" / "clips" / "controlbench").iterdir())
     p = read_json(clip / "profile.json")
     for k in ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "ssim_med"):
@@ -212,3 +216,19 @@ def test_unknown_until_stage_fails_before_any_clip(tmp_path):
     with pytest.raises(SpecError, match="cannot stop after 'metrics'"):
         run_panel(man, preset="smoke", out=tmp_path / "run", until="metrics")
     assert not list((tmp_path / "run").glob("clips/**/profile.json"))
+
+
+def test_schema_catches_violations_and_failure_records_conform(tmp_path):
+    from geot2v.io.atomic import read_json
+    from geot2v.panel.run import _write_failure
+    from geot2v.schema import validate
+
+    _write_failure(tmp_path / "c", {"clip_id": "m/c", "path": "/x.mp4"}, "smoke", None, "Killed: worker died", "profile")
+    rec = read_json(tmp_path / "c" / "profile.json")
+    assert validate(rec) == []
+    bad = dict(rec, metrics={k: v for k, v in rec["metrics"].items() if k != "cemr"} | {"flow": "fast"})
+    bad["status"] = dict(rec["status"], ok="no")
+    errs = validate(bad)
+    assert "$.metrics: missing required key 'cemr'" in errs
+    assert any(e.startswith("$.metrics.flow: expected number or null") for e in errs)
+    assert any(e.startswith("$.status.ok: expected boolean") for e in errs)

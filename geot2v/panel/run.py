@@ -76,12 +76,22 @@ def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=
 
 
 def _write_failure(clip_dir: Path, row: dict, preset: str, camera, reason: str, stage: str, retry=False):
+    import geot2v
+    from geot2v.presets import get_preset
+    from geot2v.profile import PROFILE_SCHEMA_VERSION, git_hash
+    from geot2v.schema import METRIC_FIELDS
+
     clip_dir.mkdir(parents=True, exist_ok=True)
+    # the same schema as a profile (geot2v/schema.py): every metric present and null
     write_json(clip_dir / "profile.json", {
-        "schema_version": 1, "clip_id": row["clip_id"], "input": {"source": row.get("path")}, "metrics": {},
+        "schema_version": PROFILE_SCHEMA_VERSION, "clip_id": row["clip_id"],
+        "input": {"source": str(row.get("path")), "sha256": None},
+        "metrics": dict.fromkeys(METRIC_FIELDS), "per_frame": {}, "timings": {}, "gate": None,
         "status": {"ok": False, "failed_stage": stage, "reason": reason, "completed": [], "flags": [],
                    "notes": [], "retry": retry},
-        "provenance": {"preset": preset, "config_hash": preset_hash(preset, camera)},
+        "provenance": {"preset": preset, "config_hash": preset_hash(preset, camera), "backends": {},
+                       "versions": {"geot2v": geot2v.__version__}, "weights": {}, "seed": get_preset(preset).train.seed,
+                       "git": git_hash()},
     })
 
 
