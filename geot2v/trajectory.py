@@ -92,8 +92,11 @@ def cumulative_turn_deg(points: np.ndarray) -> float:
     if np.any(n < EPS * max(1.0, n.max(initial=0))):
         return float("nan")
     u = d / n[:, None]
-    cosang = np.clip(np.einsum("ij,ij->i", u[1:], u[:-1]), -1, 1)
-    return float(np.degrees(np.arccos(cosang)).sum())
+    # atan2(|u x v|, u . v), not arccos(u . v): arccos is ill-conditioned near 1 and turns every
+    # straight joint into ~1e-8 rad of rounding noise (found by the similarity-invariance property)
+    cross = np.linalg.norm(np.cross(u[:-1], u[1:]), axis=1)
+    dot = np.einsum("ij,ij->i", u[1:], u[:-1])
+    return float(np.degrees(np.arctan2(cross, dot)).sum())
 
 
 @dataclass(frozen=True)

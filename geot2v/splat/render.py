@@ -34,8 +34,9 @@ def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, he
         colors = view_colors(means, sh, sh_degree, viewmat)
         return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height)
     if backend == "gsplat":
-        k = (sh_degree + 1) ** 2
-        return _render_gsplat(means, quats, scales, opacities, sh[:, :k], viewmat, K, width, height, sh_degree=sh_degree)
+        # all coefficients, contiguous: gsplat reads the first (sh_degree + 1)^2 of them
+        return _render_gsplat(means, quats, scales, opacities, sh.contiguous(), viewmat, K, width, height,
+                              sh_degree=sh_degree)
     raise BackendUnavailable(f"unknown rasterizer {backend!r} (known: {', '.join(BACKENDS)})")
 
 
@@ -48,7 +49,7 @@ def gsplat_available() -> bool:
 
 
 def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None):
-    """``colors``: (N, 3) RGB, or (N, (sh_degree + 1)^2, 3) SH coefficients with ``sh_degree``."""
+    """``colors``: (N, 3) RGB, or (N, K >= (sh_degree + 1)^2, 3) SH coefficients with ``sh_degree``."""
     try:
         from gsplat import rasterization
     except ImportError as e:

@@ -110,3 +110,16 @@ def test_gate_thresholds_are_config():
     assert active_gate(0.27, tr).active and not active_gate(0.25, tr).active
     assert not active_gate(0.27, tr, GateConfig(turn_threshold=100)).active
     assert "cumulative turn" in active_gate(0.27, tr, GateConfig(turn_threshold=100)).reasons[0]
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 10_000), st.integers(3, 200))
+def test_straight_paths_do_not_turn(seed, n):
+    """Collinear points in any direction and at any spacing: Theta_s = 0 to rounding (an arccos of
+    the chord cosines would add ~1e-6 degrees per joint)."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=3)
+    pts = rng.normal(0, 10, 3) + np.sort(rng.uniform(0, 5, n))[:, None] * d
+    pts = pts[np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]]
+    if len(pts) >= 3:
+        assert cumulative_turn_deg(pts) < 1e-7
