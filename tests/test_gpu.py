@@ -88,3 +88,51 @@ def test_gsplat_sh_path_matches_reference_colours():
         cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
         assert cos > TOL["grad_cosine"], cos.item()
         assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]
+
+
+FIT_TOL = {
+    "psnr_db": 1.0,  # all-frame PSNR of the flexible fit, fast path vs the CPU reference (same seed)
+    "gaussians_rel": 0.35,  # final Gaussian count (densification follows the gradients, not bit-exact)
+}
+
+
+def test_gpu_fit_matches_cpu_reference_fit(small_orbit):
+    """The whole fast path (CUDA, gsplat with SH in its kernel, fused Adam) against the CPU
+    reference (PyTorch rasterizer) on the same frames, cameras and seed, at a small schedule
+    with deformation: metrics within FIT_TOL, so speed never silently changes the numbers."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    pytest.importorskip("gsplat")
+    import dataclasses
+
+    import numpy as np
+
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.metrics.image import psnr_per_frame
+    from geot2v.splat.deform import deformed
+    from geot2v.splat.render import render
+    from geot2v.splat.train import Trainer, TrainConfig
+
+    frames, gt = small_orbit
+    frames, gt = frames[:9], gt.select(range(9))
+    cams = OracleCameras(max_points=800).estimate(frames, None, gt)
+    base = dataclasses.replace(TrainConfig(), iterations=200, warmup=100, densify_from=40, densify_every=40,
+                               densify_until=160, opacity_reset_every=100, sh_degree=1, sh_increase_every=60)
+    res = {}
+    for name, dev, rast in (("reference", "cpu", "torch"), ("fast", "cuda", "gsplat")):
+        fit = Trainer(dataclasses.replace(base, rasterizer=rast), device=dev).fit(
+            frames, cams.K, cams.T_w2c, cams.points, cams.colors)
+        renders = []
+        with torch.no_grad():
+            for t in range(len(frames)):
+                m, q, s = deformed(fit.params, *fit.offsets(fit.tau(t)))
+                sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
+                V = torch.as_tensor(cams.T_w2c[t, :3], dtype=torch.float32, device=dev)
+                K = torch.as_tensor(cams.K[t], dtype=torch.float32, device=dev)
+                o = render(m, q, s, torch.sigmoid(fit.params["opacities"]), sh, base.sh_degree, V, K,
+                           frames.shape[2], frames.shape[1], backend=rast)
+                renders.append(o["rgb"].clamp(0, 1).cpu().numpy())
+        res[name] = (float(np.mean(psnr_per_frame(frames, np.stack(renders)))), len(fit.params["means"]))
+    (p_ref, n_ref), (p_fast, n_fast) = res["reference"], res["fast"]
+    assert abs(p_fast - p_ref) < FIT_TOL["psnr_db"], res
+    assert abs(n_fast / n_ref - 1) < FIT_TOL["gaussians_rel"], res
