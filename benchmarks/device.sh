@@ -5,7 +5,7 @@
 #
 #   bash benchmarks/device.sh setup gsplat cameras_bg gputest fit wait_bg   # carry .whl .bench_data [.gsbuild]
 #   bash benchmarks/device.sh setup gsplat panel                    # carry .whl .gen_data .panel_gen .gsbuild
-#   WHEELS=.whl_gpu PANEL_WORKERS=18 bash benchmarks/device.sh setup gsplat gputest fit panel
+#   WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest fit panel
 #       # 2026-12-13 (H100): carry .whl_gpu .bench_data .gen_data .panel_gen (30 MiB)
 #   CLIP=.gen_data/generated/M/x.gif CLIP_OUT=.panel_gen/clips/M/x_0 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest clip
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
@@ -99,7 +99,7 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
   mkdir -p "$run"
   python3 -m geot2v.cli panel manifest .gen_data/generated --prompts .gen_data/MANIFEST.tsv --out "$run/manifest_device.csv" \
     && timeout "$(left 25)" python3 -m geot2v.cli panel run "$run/manifest_device.csv" --preset offline --out "$run" \
-      --workers "${PANEL_WORKERS:-8}"
+      --workers "${PANEL_WORKERS:-1}"  # 8 processes on one GPU measured slower than 1 (RESULTS.md)
   log "panel exit $?"
   python3 -m geot2v.cli panel collect "$run" || true
   tar --exclude=stages --exclude=work -czf "$OUT/panel_run.tgz" "$run" && ls -la "$OUT/panel_run.tgz"

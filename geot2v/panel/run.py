@@ -7,9 +7,10 @@
   status that says so; the rest of the panel goes on.
 * Safe: clip ids go through :func:`safe_join`, so a manifest can never write outside RUN.
 * Local executor: N worker slots; with GPUs, slot k is pinned to GPU ``k % n_gpus`` through
-  ``CUDA_VISIBLE_DEVICES`` (several slots per GPU pack clips onto it). Ray executor: one task per
-  clip requesting ``gpus_per_clip`` (fractional for packing) on a cluster (``--address``) or a
-  local ``ray.init()``; the same per-clip function runs in both.
+  ``CUDA_VISIBLE_DEVICES`` (several slots per GPU share it by time-slicing, which measured no
+  gain for full-settings fits). Ray executor: one task per clip requesting ``gpus_per_clip``
+  (fractional for packing) on a cluster (``--address``) or a local ``ray.init()``; the same
+  per-clip function runs in both.
 """
 
 from __future__ import annotations
@@ -109,6 +110,9 @@ def _gpu_count() -> int:
 def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s, until=None):
     """Each clip in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
     n_gpus = _gpu_count()
+    if n_gpus and workers > n_gpus and until is None:
+        log.warning("%d workers on %d GPU(s): processes sharing a GPU time-slice it; 8 full-settings fits on one "
+                    "H200 finished none in 330 s against ~167 s for one alone (benchmarks/RESULTS.md)", workers, n_gpus)
     pending = list(todo)
     running: dict[int, tuple] = {}
     results = []
