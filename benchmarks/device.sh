@@ -11,6 +11,9 @@
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
+# After a call with `panel`: `tar xzf <files_at>/panel_run.tgz` in the repository root merges the finished
+# clips into .panel_gen (stage caches stay local), so the next call resumes with the clips still to do.
+#
 # gsplat compiles its CUDA code on first use (minutes). `gsplat` saves the built extension as
 # $OUT/gsplat_cuda.so.xz; copied into .gsbuild/ and carried, a later call loads it without compiling.
 set -uo pipefail
