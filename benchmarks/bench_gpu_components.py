@@ -2,7 +2,10 @@
 
 Times the pieces of one training iteration in isolation with CUDA events, at the anchor's size
 (256^2) and at Gaussian counts around the anchor's (20k, 80k): the deformation MLP forward +
-backward (fp32, TF32, bf16 autocast), the rasterizer forward + backward, the L1 + SSIM loss, and
+backward (fp32, TF32, bf16 autocast), the rasterizer forward + backward (``raster_ms``: the
+``render`` call the trainer makes; with gsplat also ``raster_sh_in_torch_ms``, the first version's
+call with SH evaluated in PyTorch; rows from before 49d6c46 have ``raster_ms`` = that call and
+``raster_gsplat_sh_ms`` = SH inside gsplat), the L1 + SSIM loss, and
 the fused Adam step over all Gaussian parameters. Synthetic inputs (random Gaussians in front of
 one camera): the point is cost, not quality. Prints a table and writes JSON with the card's name.
 
@@ -49,7 +52,7 @@ def main(argv=None) -> int:
     from geot2v.io.atomic import write_json
     from geot2v.metrics.image import gaussian_window, ssim_map
     from geot2v.splat.deform import DeformField
-    from geot2v.splat.render import render
+    from geot2v.splat.render import _render_gsplat, render, view_colors
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="20000,80000")
@@ -91,14 +94,10 @@ def main(argv=None) -> int:
                          backend=a.rasterizer)
             out["rgb"].sum().backward()
 
-        def raster_gsplat_sh():  # the same scene with SH evaluated inside gsplat (one fused kernel)
-            from gsplat import rasterization
-
-            vm = torch.eye(4, device=dev)
-            img, _, _ = rasterization(P["means"], P["quats"], torch.exp(P["scales"]), torch.sigmoid(P["opacities"]),
-                                      P["sh"], vm[None], K[None], W, H, sh_degree=3, near_plane=0.01, eps2d=0.3,
-                                      render_mode="RGB+ED", packed=False)
-            img[..., :3].sum().backward()
+        def raster_sh_in_torch():  # the first version's gsplat call: SH evaluated in PyTorch, RGB to gsplat
+            out = _render_gsplat(P["means"], P["quats"], torch.exp(P["scales"]), torch.sigmoid(P["opacities"]),
+                                 view_colors(P["means"], P["sh"], 3, V), V, K, W, H)
+            out["rgb"].sum().backward()
 
         pred = torch.rand(H, W, 3, device=dev, requires_grad=True)
 
@@ -118,7 +117,7 @@ def main(argv=None) -> int:
         torch.backends.cuda.matmul.allow_tf32 = was
         res["raster_ms"] = _time(raster, a.reps)
         if a.rasterizer == "gsplat":
-            res["raster_gsplat_sh_ms"] = _time(raster_gsplat_sh, a.reps)
+            res["raster_sh_in_torch_ms"] = _time(raster_sh_in_torch, a.reps)
         res["loss_ms"] = _time(loss, a.reps)
         res["adam_ms"] = _time(opt.step, a.reps)
         rows.append(res)
@@ -142,7 +141,7 @@ def main(argv=None) -> int:
             Path(a.trace).with_suffix(f".{n}.txt").write_text(table)
             print(table[:4000])
     card = torch.cuda.get_device_name(0) if dev == "cuda" else "cpu"
-    cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "raster_gsplat_sh_ms", "loss_ms",
+    cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "raster_sh_in_torch_ms", "loss_ms",
             "adam_ms"]
     print(f"card: {card}, torch {torch.__version__}, rasterizer {a.rasterizer}, {H}x{W}")
     print("| " + " | ".join(cols) + " |")

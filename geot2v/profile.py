@@ -253,7 +253,7 @@ class Profiler:
         check_until(until)
         t_all = time.perf_counter()
         pr = self.preset
-        prof = _empty_profile(pr, self, source, clip_id, prompt)
+        prof = empty_profile(pr, source, clip_id, prompt, self.rasterizer, self.weight_hashes, self.device)
         timings = prof["timings"]
         status = prof["status"]
         stage = "ingest"
@@ -450,17 +450,21 @@ class Profiler:
         write_ply(self.out / "gaussians.ply", fit)
 
 
-def _empty_profile(pr: Preset, prof: Profiler, source, clip_id, prompt) -> dict:
+def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str | None = None,
+                  weight_hashes: dict | None = None, device: str | None = None) -> dict:
+    """A profile before any stage ran (every metric NaN, status not ok): the one skeleton behind both
+    the Profiler's records and the panel's records of clips whose worker died (``geot2v/schema.py``)."""
     import torch
+
+    from geot2v.schema import METRIC_FIELDS
 
     return {
         "schema_version": PROFILE_SCHEMA_VERSION,
         "clip_id": clip_id or Path(str(source)).stem,
         "input": {"source": str(source), "sha256": None},  # filled once the input is read
         "prompt": prompt,
-        "metrics": {k: float("nan") for k in ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform",
-                                              "psnr_med", "psnr_fit", "ssim_med", "ssim_fit", "path_per_step",
-                                              "jitter", "hfov_range", "camera_confidence")},
+        "metrics": dict.fromkeys(METRIC_FIELDS + ("psnr_fit", "ssim_fit", "path_per_step", "jitter", "hfov_range"),
+                                 float("nan")),
         "per_frame": {},
         "status": {"ok": False, "completed": [], "failed_stage": None, "reason": None, "skipped": [], "flags": [],
                    "notes": []},
@@ -469,10 +473,11 @@ def _empty_profile(pr: Preset, prof: Profiler, source, clip_id, prompt) -> dict:
         "provenance": {
             "preset": pr.name, "preset_config": json.loads(json.dumps(asdict(pr), default=str)),
             "config_hash": hash_obj(asdict(pr)),
-            "backends": {"camera": pr.camera, "flow": pr.flow, "rasterizer": prof.rasterizer, "distance": pr.primary},
+            "backends": {"camera": pr.camera, "flow": pr.flow, "rasterizer": rasterizer or pr.rasterizer,
+                         "distance": pr.primary},
             "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
                          **_pkg_versions()},
-            "weights": dict(prof.weight_hashes), "seed": pr.train.seed, "git": git_hash(), "device": prof.device,
+            "weights": dict(weight_hashes or {}), "seed": pr.train.seed, "git": git_hash(), "device": device,
             # CPU results are bit-identical for the same seed *and* thread count (reduction order)
             "torch_threads": torch.get_num_threads(),
         },

@@ -31,44 +31,56 @@ def _scene(n=3000, seed=0, device="cuda"):
     return [t.to(device) for t in (means, quats, scales, opac, colors, V, K)]
 
 
-def test_gsplat_matches_reference_forward_and_gradients():
+def _require_gsplat():
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
     pytest.importorskip("gsplat")
+
+
+def _backward(out, leaves):
+    """Back-propagate a fixed pixel weighting of the image; the image and the leaves' gradients."""
+    H, W = out["rgb"].shape[:2]
+    w = torch.linspace(0, 1, H * W * 3, device="cuda").reshape(H, W, 3)
+    (out["rgb"] * w).sum().backward()
+    return out["rgb"].detach(), [t.grad.detach().flatten() for t in leaves]
+
+
+def _assert_within_tol(ref, fast):
+    """``(image, gradients)`` of gsplat against the reference, by the tolerance table."""
+    d = (fast[0] - ref[0]).abs()
+    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (d.mean().item(), d.max().item())
+    for a, b in zip(ref[1], fast[1]):
+        cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
+        assert cos > TOL["grad_cosine"], cos.item()
+        assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]
+
+
+def test_gsplat_matches_reference_forward_and_gradients():
+    _require_gsplat()
     from geot2v.splat.raster_torch import rasterize
     from geot2v.splat.render import _render_gsplat
 
-    outs, grads = {}, {}
-    for name in ("torch", "gsplat"):
+    res, alphas = {}, {}
+    for name, fn in (("torch", rasterize), ("gsplat", _render_gsplat)):
         means, quats, scales, opac, colors, V, K = _scene()
         leaves = [means, scales, opac, colors]
         for t in leaves:
             t.requires_grad_(True)
-        fn = rasterize if name == "torch" else _render_gsplat
         o = fn(means, quats, scales, opac, colors, V, K, 128, 128)
-        w = torch.linspace(0, 1, 128 * 128 * 3, device="cuda").reshape(128, 128, 3)
-        (o["rgb"] * w).sum().backward()
-        outs[name] = (o["rgb"].detach(), o["alpha"].detach())
-        grads[name] = [t.grad.detach().flatten() for t in leaves]
-    d = (outs["gsplat"][0] - outs["torch"][0]).abs()
-    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (d.mean().item(), d.max().item())
-    assert (outs["gsplat"][1] - outs["torch"][1]).abs().mean() < TOL["alpha_mean_abs"]
-    for a, b in zip(grads["torch"], grads["gsplat"]):
-        cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
-        assert cos > TOL["grad_cosine"], cos.item()
-        assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]
+        alphas[name] = o["alpha"].detach()
+        res[name] = _backward(o, leaves)
+    _assert_within_tol(res["torch"], res["gsplat"])
+    assert (alphas["gsplat"] - alphas["torch"]).abs().mean() < TOL["alpha_mean_abs"]
 
 
 def test_gsplat_sh_path_matches_reference_colours():
     """The training call: ``render`` with SH coefficients (degree 3). gsplat evaluates them in its
     fused kernel, the reference in PyTorch; images and gradients (means, SH, opacities, scales)
     within the same tolerance table."""
-    if not torch.cuda.is_available():
-        pytest.skip("no CUDA device")
-    pytest.importorskip("gsplat")
+    _require_gsplat()
     from geot2v.splat.render import render
 
-    outs, grads = {}, {}
+    res = {}
     for name in ("torch", "gsplat"):
         means, quats, scales, opac, _, V, K = _scene()
         g = torch.Generator().manual_seed(1)
@@ -77,17 +89,8 @@ def test_gsplat_sh_path_matches_reference_colours():
         leaves = [means, sh, opac, scales]
         for t in leaves:
             t.requires_grad_(True)
-        o = render(means, quats, scales, opac, sh, 3, V, K, 128, 128, backend=name)
-        w = torch.linspace(0, 1, 128 * 128 * 3, device="cuda").reshape(128, 128, 3)
-        (o["rgb"] * w).sum().backward()
-        outs[name] = o["rgb"].detach()
-        grads[name] = [t.grad.detach().flatten() for t in leaves]
-    d = (outs["gsplat"] - outs["torch"]).abs()
-    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (d.mean().item(), d.max().item())
-    for a, b in zip(grads["torch"], grads["gsplat"]):
-        cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
-        assert cos > TOL["grad_cosine"], cos.item()
-        assert abs(a.norm() / b.norm() - 1) < TOL["grad_norm_rel"]
+        res[name] = _backward(render(means, quats, scales, opac, sh, 3, V, K, 128, 128, backend=name), leaves)
+    _assert_within_tol(res["torch"], res["gsplat"])
 
 
 FIT_TOL = {
@@ -100,9 +103,7 @@ def test_gpu_fit_matches_cpu_reference_fit(small_orbit):
     """The whole fast path (CUDA, gsplat with SH in its kernel, fused Adam) against the CPU
     reference (PyTorch rasterizer) on the same frames, cameras and seed, at a small schedule
     with deformation: metrics within FIT_TOL, so speed never silently changes the numbers."""
-    if not torch.cuda.is_available():
-        pytest.skip("no CUDA device")
-    pytest.importorskip("gsplat")
+    _require_gsplat()
     import dataclasses
 
     import numpy as np

@@ -30,15 +30,18 @@ from geot2v.panel.manifest import read_manifest
 log = logging.getLogger(__name__)
 
 
-def preset_hash(preset: str, camera: str | None) -> str:
-    from dataclasses import asdict
-
+def _preset(preset: str, camera: str | None):
+    """The preset a panel runs: ``preset`` with the ``--camera`` override, if any."""
     from geot2v.presets import get_preset
 
     p = get_preset(preset)
-    if camera:
-        p = p.replace(camera=camera)
-    return hash_obj(asdict(p))
+    return p.replace(camera=camera) if camera else p
+
+
+def preset_hash(preset: str, camera: str | None) -> str:
+    from dataclasses import asdict
+
+    return hash_obj(asdict(_preset(preset, camera)))
 
 
 def _done(clip_dir: Path, phash: str, source=None) -> bool:
@@ -77,23 +80,12 @@ def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=
 
 
 def _write_failure(clip_dir: Path, row: dict, preset: str, camera, reason: str, stage: str, retry=False):
-    import geot2v
-    from geot2v.presets import get_preset
-    from geot2v.profile import PROFILE_SCHEMA_VERSION, git_hash
-    from geot2v.schema import METRIC_FIELDS
+    from geot2v.profile import empty_profile
 
+    prof = empty_profile(_preset(preset, camera), row.get("path"), row["clip_id"], row.get("prompt") or None)
+    prof["status"].update(failed_stage=stage, reason=reason, retry=retry)
     clip_dir.mkdir(parents=True, exist_ok=True)
-    # the same schema as a profile (geot2v/schema.py): every metric present and null
-    write_json(clip_dir / "profile.json", {
-        "schema_version": PROFILE_SCHEMA_VERSION, "clip_id": row["clip_id"],
-        "input": {"source": str(row.get("path")), "sha256": None},
-        "metrics": dict.fromkeys(METRIC_FIELDS), "per_frame": {}, "timings": {}, "gate": None,
-        "status": {"ok": False, "failed_stage": stage, "reason": reason, "completed": [], "flags": [],
-                   "notes": [], "retry": retry},
-        "provenance": {"preset": preset, "config_hash": preset_hash(preset, camera), "backends": {},
-                       "versions": {"geot2v": geot2v.__version__}, "weights": {}, "seed": get_preset(preset).train.seed,
-                       "git": git_hash()},
-    })
+    write_json(clip_dir / "profile.json", prof)
 
 
 def _gpu_count() -> int:
