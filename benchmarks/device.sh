@@ -72,8 +72,8 @@ fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own
   local gt=""
   [ -f .bench_data/synth_orbit49_gt.npz ] && gt="--gt .bench_data/synth_orbit49_gt.npz"  # no pycolmap needed then
   timeout "$(left 15)" python3 benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 $gt --rasterizer gsplat \
-    --json "$OUT/fit.json" --label gsplat-fp32 ${FIT_ARGS:-}
-  cp /tmp/bench_fit/gsplat-fp32/profile.json "$OUT/fit_profile.json" 2>/dev/null
+    --json "$OUT/fit.json" --label "${FIT_LABEL:-gsplat-fp32}" ${FIT_ARGS:-}
+  cp "/tmp/bench_fit/${FIT_LABEL:-gsplat-fp32}/profile.json" "$OUT/fit_profile.json" 2>/dev/null
 }
 
 components() {  # where one iteration's time goes (synthetic Gaussians, CUDA events)
