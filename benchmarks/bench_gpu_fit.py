@@ -6,6 +6,11 @@ is comparable with the reference trainer's 125.6-138.8 s loop, 39.2 dB / 0.0051 
 table and writes JSON (with the card's name) to ``--json``.
 
     python benchmarks/bench_gpu_fit.py --clip PATH/synth_orbit49 --rasterizer gsplat --json out.json
+    python benchmarks/bench_gpu_fit.py ... --pack 8      # 8 copies of the clip profiled as one pack
+
+``--pack K`` profiles K copies of the clip together (``geot2v.profile.profile_pack``: one batched
+training loop for the K fits, every other stage per clip, one after another) and reports clips per
+GPU-hour for the whole profile and for the fit alone.
 
 ``--write-gt`` converts the clip's COLMAP model once (needs pycolmap) for ``--gt`` on a machine without it.
 """
@@ -30,13 +35,14 @@ def main(argv=None):
     from geot2v.io.colmap_model import groundtruth_from_model
     from geot2v.io.video import list_frames
     from geot2v.presets import get_preset
-    from geot2v.profile import Profiler
+    from geot2v.profile import Profiler, profile_pack
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--clip", required=True)
     ap.add_argument("--rasterizer", default="gsplat")
     ap.add_argument("--iterations", type=int, default=10_000)
     ap.add_argument("--tf32", action="store_true")
+    ap.add_argument("--pack", type=int, default=1, help="profile this many copies of the clip as one pack")
     ap.add_argument("--work", default="/tmp/bench_fit")
     ap.add_argument("--json", required=True)
     ap.add_argument("--label", default="")
@@ -71,8 +77,16 @@ def main(argv=None):
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
-    prof = Profiler(preset, out=work).run(clip / "images", gt_path=work / "gt.npz", clip_id="synth_orbit49")
+    items = []
+    for k in range(a.pack):
+        pr = Profiler(preset, out=work if a.pack == 1 else work / f"copy{k}")
+        items.append((pr, pr.steps(clip / "images", gt_path=work / "gt.npz", clip_id=f"synth_orbit49_{k}")))
+    profs = profile_pack(items)
     wall = time.perf_counter() - t0
+    for p in profs:
+        if isinstance(p, BaseException):
+            raise p
+    prof = profs[0]
     st = prof["status"]
     fit = prof.get("fit") or {}
     ft = fit.get("timings", {})
@@ -82,24 +96,31 @@ def main(argv=None):
     res = {
         "label": a.label or a.rasterizer, "card": torch.cuda.get_device_name(0) if cuda else "cpu", "torch": torch.__version__,
         "rasterizer": prof["provenance"]["backends"]["rasterizer"], "tf32": a.tf32, "iterations": train.iterations,
-        "overrides": overrides,
-        "ok": st["ok"], "reason": st["reason"],
+        "overrides": overrides, "git": prof["provenance"]["git"], "clips_in_pack": a.pack,
+        "ok": all(p["status"]["ok"] for p in profs), "reason": st["reason"],
         "warmup_ms_it": 1000 * ft.get("warmup_s", float("nan")) / max(warm_its, 1),
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,
         "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "whole_profile_s": wall,
+        "clips_per_gpu_hour": 3600 * a.pack / wall,
+        "clips_per_gpu_hour_fit_only": 3600 * a.pack / ft["fit_s"] if ft.get("fit_s") else None,
         "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"), "final_gaussians": fit.get("n_gaussians"),
         "psnr_fit_all_frames": m.get("e_fit_psnr"), "l1_fit_all_frames": m.get("e_fit_l1"),
         "psnr_med": m.get("e_med_psnr"), "cemr": m.get("cemr"), "sf_gap_dssim": m.get("sf_gap"),
+        "per_copy": [{"psnr_fit": p["metrics"].get("e_fit_psnr"), "psnr_med": p["metrics"].get("e_med_psnr"),
+                      "cemr": p["metrics"].get("cemr"), "sf_gap": p["metrics"].get("sf_gap"),
+                      "gaussians": (p.get("fit") or {}).get("n_gaussians"), "ok": p["status"]["ok"]} for p in profs],
         "anchor": ANCHOR,
     }
     out = Path(a.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     prev = json.loads(out.read_text()) if out.exists() else []
     write_json(out, prev + [res])
-    print(f"| {res['label']} | {res['card']} | {res['warmup_ms_it']:.2f} | {res['deform_ms_it'] or float('nan'):.2f} | "
-          f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
+    print("| label | card | clips in pack | warm-up ms/it | deform ms/it | fit s | whole s | clips/GPU-h | peak GiB | "
+          "Gaussians | PSNR | L1 |")
+    print(f"| {res['label']} | {res['card']} | {a.pack} | {res['warmup_ms_it']:.2f} | {res['deform_ms_it'] or float('nan'):.2f} | "
+          f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
           f"{res['psnr_fit_all_frames'] or float('nan'):.2f} | {res['l1_fit_all_frames'] or float('nan'):.4f} |")
-    return 0 if st["ok"] else 1
+    return 0 if res["ok"] else 1
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@
 #   WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest fit panel
 #       # 2026-12-13 (H100): carry .whl_gpu .bench_data .gen_data .panel_gen (30 MiB)
 #   CLIP=.gen_data/generated/M/x.gif CLIP_OUT=.panel_gen/clips/M/x_0 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest clip
+#   PANEL_PACK=9 PANEL_WORKERS=2 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest_bg panel wait_bg
+#   PACK=8 PACK_ARGS=--tf32 ... fit fit_pack   # one clip alone, then 8 copies as one pack, same call and card
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
@@ -61,6 +63,11 @@ gputest() {  # the fast path held to the reference; the steps after it run only 
     || { log "GPU tests failed: stopping"; exit 1; }
 }
 
+gputest_bg() {  # the same tests beside the next steps (their results are judged from gputest.log afterwards)
+  ( timeout "$(left 30)" python3 -m pytest -q -m gpu tests/test_gpu.py -p no:cacheprovider > "$OUT/gputest.log" 2>&1
+    log "GPU tests exit $?"; tail -3 "$OUT/gputest.log" ) &
+}
+
 clip() {  # one real clip's whole offline profile at full settings, resumed in a carried pre-pass folder
   # CLIP=video CLIP_OUT=folder holding the CPU pre-pass (`geot2v profile ... --until cameras`)
   timeout "$(left 10)" python3 -m geot2v.cli profile "$CLIP" --preset offline --out "$CLIP_OUT"
@@ -87,6 +94,13 @@ fit_variant() {  # the anchor fit again with FIT_VARIANT_ARGS (e.g. --tf32), sam
     --json "$OUT/fit.json" --label "${FIT_VARIANT_LABEL:-variant}" ${FIT_VARIANT_ARGS:-}
 }
 
+fit_pack() {  # PACK copies of the anchor clip profiled as one pack (clips per GPU-hour), same card as `fit`
+  local gt=""
+  [ -f .bench_data/synth_orbit49_gt.npz ] && gt="--gt .bench_data/synth_orbit49_gt.npz"
+  timeout "$(left 15)" python3 benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 $gt --rasterizer gsplat \
+    --json "$OUT/fit.json" --label "pack${PACK:-8}${PACK_LABEL:-}" --pack "${PACK:-8}" ${PACK_ARGS:-}
+}
+
 cameras() {  # CPU: COLMAP on every procedural scene x path x speed; bounded so the call returns in time
   OMP_NUM_THREADS=1 timeout "$(left 10)" python3 benchmarks/bench_cameras.py --procedural --workers "${CAM_WORKERS:-14}" \
     --json "$OUT/cameras_procedural.json" > "$OUT/cameras_procedural.log" 2>&1
@@ -102,7 +116,7 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
   mkdir -p "$run"
   python3 -m geot2v.cli panel manifest .gen_data/generated --prompts .gen_data/MANIFEST.tsv --out "$run/manifest_device.csv" \
     && timeout "$(left 25)" python3 -m geot2v.cli panel run "$run/manifest_device.csv" --preset offline --out "$run" \
-      --workers "${PANEL_WORKERS:-1}"  # 8 processes on one GPU measured slower than 1 (RESULTS.md)
+      --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}"  # PANEL_PACK clips per process fit as one pack
   log "panel exit $?"
   python3 -m geot2v.cli panel collect "$run" || true
   tar --exclude=stages --exclude=work -czf "$OUT/panel_run.tgz" "$run" && ls -la "$OUT/panel_run.tgz"

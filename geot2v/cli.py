@@ -138,7 +138,7 @@ def _panel_run(a) -> int:
 
     summary = run_panel(a.manifest, preset=a.preset, out=a.out, executor=a.executor, workers=a.workers,
                         address=a.address, weights_dir=a.weights_dir, gpus_per_clip=a.gpus_per_clip,
-                        limit=a.limit, camera=a.camera, until=a.until)
+                        limit=a.limit, camera=a.camera, until=a.until, pack=a.pack)
     print(json.dumps(summary))
     return 0 if summary["failed_to_run"] == 0 else 1
 
@@ -216,7 +216,10 @@ def main(argv=None) -> int:
     r.add_argument("--executor", default="local", choices=["local", "ray"])
     r.add_argument("--workers", type=int, default=1)
     r.add_argument("--address", default=None, help="Ray cluster address (default: start one locally)")
-    r.add_argument("--gpus-per-clip", type=float, default=1.0, help="fractional GPUs per clip (packing)")
+    r.add_argument("--pack", type=int, default=1, help="clips per process (or Ray task) whose fits train together "
+                   "in one batched loop (one config, one frame size); on a GPU this is how several clips share it")
+    r.add_argument("--gpus-per-clip", type=float, default=1.0, help="GPUs each process / Ray task requests "
+                   "(fractional: several packs share a GPU)")
     r.add_argument("--camera", default=None)
     r.add_argument("--limit", type=int, default=None)
     r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "

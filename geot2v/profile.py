@@ -16,7 +16,7 @@ import platform
 import subprocess
 import time
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
-STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 1, "trajectory": 2, "fit": 2, "static": 1, "metrics": 1}
+STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 1, "trajectory": 2, "fit": 3, "static": 1, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
 
 
@@ -186,13 +186,15 @@ class Profiler:
         return cams
 
     def _fit(self, frames, cams, key, train_idx):
+        """The fit stage: from the cache, or a :class:`FitRequest` yielded to whoever drives this
+        profile (alone, or packed with other clips' requests), which sends the fit back."""
         import dataclasses
 
         import torch
 
         from geot2v.splat.deform import DeformField
         from geot2v.splat.gaussians import random_points_in_frusta
-        from geot2v.splat.train import GaussianFit, Trainer
+        from geot2v.splat.train import FitJob, GaussianFit
 
         cfg = dataclasses.replace(self.preset.train, rasterizer=self.rasterizer)
         p = self.cache.path("fit", key, "pt")
@@ -216,8 +218,8 @@ class Profiler:
             rp, rc = random_points_in_frusta(cams.K, cams.T_w2c, n_add, 0.3 * ext, 6.0 * ext, frames.shape[2], cfg.seed)
             pts, cols = np.concatenate([pts, rp]), np.concatenate([cols, rc])
             notes["init"] = f"{n_add} random frustum points supplement {len(cams.points)} backend points"
-        fit = Trainer(cfg, self.device).fit(frames, cams.K, cams.T_w2c, pts, cols, train_idx=train_idx,
-                                            progress=self.progress)
+        fit = yield FitRequest(FitJob(frames, cams.K, cams.T_w2c, pts, cols, train_idx), cfg, self.device,
+                               self.progress)
         with atomic_path(p, suffix=".pt") as tmp:
             torch.save(fit.state_dict(), tmp)
         meta = {"n_frames": fit.n_frames, "deform_active": fit.deform_active, "history": fit.history,
@@ -250,6 +252,16 @@ class Profiler:
         ``until``: stop after that stage (e.g. ``cameras`` on a CPU machine, the rest later on a GPU
         one). The stopped profile is marked ``retry`` and not ok; a later run resumes from the cache.
         """
+        res = profile_pack([(self, self.steps(source, gt_path, fps, prompt, clip_id, until))])[0]
+        if isinstance(res, BaseException):
+            raise res
+        return res
+
+    def steps(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None,
+              until: str | None = None):
+        """:meth:`run` as a generator: it yields one :class:`FitRequest` when its fit stage needs the
+        trainer (not when the fit is cached), expects the :class:`GaussianFit` sent back (or the
+        :class:`StageFailed` thrown in), and returns the profile. :func:`profile_pack` drives several."""
         check_until(until)
         t_all = time.perf_counter()
         pr = self.preset
@@ -333,7 +345,7 @@ class Profiler:
             kk = self.cache.key("fit", {"clip": in_key, "cams": ck},
                                 {"train": asdict(pr.train), "rast": self.rasterizer, "held": held,
                                  "init": [pr.max_init_points, pr.min_init_points]})
-            fit, fit_meta = self._fit(frames, cams, kk, train_idx)
+            fit, fit_meta = yield from self._fit(frames, cams, kk, train_idx)
             timings["fit_s"] = time.perf_counter() - t
             prof["fit"] = {k: fit_meta[k] for k in ("history", "timings", "n_init_points", "notes", "train_frames")}
             prof["fit"]["n_gaussians"] = int(len(fit.params["means"]))
@@ -448,6 +460,61 @@ class Profiler:
         cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
                            fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
         write_ply(self.out / "gaussians.ply", fit)
+
+
+@dataclass
+class FitRequest:
+    """A clip's fit stage asking for the trainer: its job, config, device and progress callback."""
+
+    job: object  # splat.train.FitJob
+    cfg: object  # splat.train.TrainConfig
+    device: str
+    progress: object = None
+
+    def pack_key(self):
+        """Requests with equal keys can be fitted in one pack (one config, device and frame size)."""
+        return (hash_obj(asdict(self.cfg)), self.device, self.job.frames.shape[1:3])
+
+
+def profile_pack(items: list) -> list:
+    """Drive several clips' :meth:`Profiler.steps` generators: each runs its stages up to the fit;
+    the fits that have to be trained go to the trainer together, one pack per (config, device,
+    frame size) (``Trainer.fit_pack``: one training loop, batched kernels), and each clip then
+    finishes its own later stages. One clip's failure, at any stage, is that clip's profile only.
+    Returns, in the order of ``items`` ((profiler, generator) pairs), each clip's profile, or the
+    exception that a profile does not record itself (a missing weight or backend)."""
+    from geot2v.splat.train import Trainer
+
+    results: list = [None] * len(items)
+    waiting: dict = {}
+    for i, (_, gen) in enumerate(items):
+        try:
+            req = next(gen)
+        except StopIteration as done:
+            results[i] = done.value
+            continue
+        except Exception as e:  # noqa: BLE001 - handed to the caller, the other clips go on
+            results[i] = e
+            continue
+        waiting.setdefault(req.pack_key(), []).append((i, req))
+    for group in waiting.values():
+        cfg, device = group[0][1].cfg, group[0][1].device
+        progress = group[0][1].progress if len(group) == 1 else None
+        try:
+            fits = Trainer(cfg, device).fit_pack([req.job for _, req in group], progress)
+        except (RuntimeError, ValueError) as e:  # the pack as a whole (e.g. out of memory): each clip says so
+            reason = f"the packed fit of {len(group)} clip(s) failed: {type(e).__name__}: {e}"
+            fits = [StageFailed("fit", reason)] * len(group)
+        for (i, _), fit in zip(group, fits):
+            gen = items[i][1]
+            try:
+                gen.throw(fit) if isinstance(fit, Exception) else gen.send(fit)
+                results[i] = RuntimeError("a profile asked for a second fit")
+            except StopIteration as done:
+                results[i] = done.value
+            except Exception as e:  # noqa: BLE001
+                results[i] = e
+    return results
 
 
 def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str | None = None,

@@ -99,41 +99,113 @@ FIT_TOL = {
 }
 
 
+def _fit_psnr(fit, frames, cams, dev, rast) -> float:
+    """All-frame PSNR of a fit's flexible renders."""
+    import numpy as np
+
+    from geot2v.metrics.image import psnr_per_frame
+    from geot2v.splat.deform import deformed
+    from geot2v.splat.render import render
+
+    renders = []
+    with torch.no_grad():
+        for t in range(len(frames)):
+            m, q, s = deformed(fit.params, *fit.offsets(fit.tau(t)))
+            sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
+            V = torch.as_tensor(cams.T_w2c[t, :3], dtype=torch.float32, device=dev)
+            K = torch.as_tensor(cams.K[t], dtype=torch.float32, device=dev)
+            o = render(m, q, s, torch.sigmoid(fit.params["opacities"]), sh, fit.config.sh_degree, V, K,
+                       frames.shape[2], frames.shape[1], backend=rast)
+            renders.append(o["rgb"].clamp(0, 1).cpu().numpy())
+    return float(np.mean(psnr_per_frame(frames, np.stack(renders))))
+
+
+def _small_schedule(**kw):
+    import dataclasses
+
+    from geot2v.splat.train import TrainConfig
+
+    return dataclasses.replace(TrainConfig(), iterations=200, warmup=100, densify_from=40, densify_every=40,
+                               densify_until=160, opacity_reset_every=100, sh_degree=1, sh_increase_every=60, **kw)
+
+
 def test_gpu_fit_matches_cpu_reference_fit(small_orbit):
     """The whole fast path (CUDA, gsplat with SH in its kernel, fused Adam) against the CPU
     reference (PyTorch rasterizer) on the same frames, cameras and seed, at a small schedule
     with deformation: metrics within FIT_TOL, so speed never silently changes the numbers."""
     _require_gsplat()
-    import dataclasses
-
-    import numpy as np
-
     from geot2v.camera.oracle import OracleCameras
-    from geot2v.metrics.image import psnr_per_frame
-    from geot2v.splat.deform import deformed
-    from geot2v.splat.render import render
-    from geot2v.splat.train import Trainer, TrainConfig
+    from geot2v.splat.train import Trainer
 
     frames, gt = small_orbit
     frames, gt = frames[:9], gt.select(range(9))
     cams = OracleCameras(max_points=800).estimate(frames, None, gt)
-    base = dataclasses.replace(TrainConfig(), iterations=200, warmup=100, densify_from=40, densify_every=40,
-                               densify_until=160, opacity_reset_every=100, sh_degree=1, sh_increase_every=60)
     res = {}
     for name, dev, rast in (("reference", "cpu", "torch"), ("fast", "cuda", "gsplat")):
-        fit = Trainer(dataclasses.replace(base, rasterizer=rast), device=dev).fit(
-            frames, cams.K, cams.T_w2c, cams.points, cams.colors)
-        renders = []
-        with torch.no_grad():
-            for t in range(len(frames)):
-                m, q, s = deformed(fit.params, *fit.offsets(fit.tau(t)))
-                sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
-                V = torch.as_tensor(cams.T_w2c[t, :3], dtype=torch.float32, device=dev)
-                K = torch.as_tensor(cams.K[t], dtype=torch.float32, device=dev)
-                o = render(m, q, s, torch.sigmoid(fit.params["opacities"]), sh, base.sh_degree, V, K,
-                           frames.shape[2], frames.shape[1], backend=rast)
-                renders.append(o["rgb"].clamp(0, 1).cpu().numpy())
-        res[name] = (float(np.mean(psnr_per_frame(frames, np.stack(renders)))), len(fit.params["means"]))
+        fit = Trainer(_small_schedule(rasterizer=rast), device=dev).fit(frames, cams.K, cams.T_w2c, cams.points,
+                                                                         cams.colors)
+        res[name] = (_fit_psnr(fit, frames, cams, dev, rast), len(fit.params["means"]))
     (p_ref, n_ref), (p_fast, n_fast) = res["reference"], res["fast"]
     assert abs(p_fast - p_ref) < FIT_TOL["psnr_db"], res
     assert abs(n_fast / n_ref - 1) < FIT_TOL["gaussians_rel"], res
+
+
+def test_gsplat_pack_render_matches_single_renders():
+    """render_pack: two scenes of different sizes, padded, in one gsplat launch, equal the two
+    single renders (images, gradients of the real rows); padding rows get no gradient."""
+    _require_gsplat()
+    from geot2v.splat.render import render, render_pack
+    from geot2v.splat.train import _padded
+
+    scenes = [_scene(3000, seed=0), _scene(2000, seed=1)]
+    sh = [(0.3 * torch.randn(len(sc[0]), 4, 3, generator=torch.Generator().manual_seed(k))).cuda()
+          for k, sc in enumerate(scenes)]
+    single = []
+    for (means, quats, scales, opac, _, V, K), c in zip(scenes, sh):
+        leaves = [t.clone().requires_grad_(True) for t in (means, c, opac)]
+        single.append(_backward(render(leaves[0], quats, scales, leaves[2], leaves[1], 1, V, K, 128, 128, "gsplat"),
+                                leaves))
+    names = ("means", "quats", "scales", "opacities")
+    packed = {n: _padded(n, [sc[i] for sc in scenes]) for i, n in enumerate(names)}
+    psh = _padded("sh0", sh)
+    leaves = [packed["means"].requires_grad_(True), psh.requires_grad_(True), packed["opacities"].requires_grad_(True)]
+    opac = leaves[2].clamp_min(0)  # padding rows: opacity 0
+    out = render_pack(leaves[0], packed["quats"], packed["scales"], opac, leaves[1], 1,
+                      torch.stack([sc[5] for sc in scenes]), torch.stack([sc[6] for sc in scenes]), [3000, 2000],
+                      128, 128, backend="gsplat")
+    H, W = 128, 128
+    w = torch.linspace(0, 1, H * W * 3, device="cuda").reshape(H, W, 3)
+    (out["rgb"] * w).sum().backward()
+    for b, n in enumerate((3000, 2000)):
+        img, grads = single[b]
+        assert (out["rgb"][b].detach() - img).abs().max() < 1e-5
+        for leaf, g in zip(leaves, grads):
+            pg = leaf.grad[b, :n].flatten()
+            assert torch.nn.functional.cosine_similarity(pg, g, dim=0) > 0.9999
+        assert all(leaf.grad[b, n:].abs().max() == 0 for leaf in leaves if n < leaf.shape[1])
+    assert (out["radii"][1, 2000:] == 0).all()
+
+
+def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
+    """Two clips fitted as one pack on the GPU, in fp32 and with TF32 matmuls in the MLP, against
+    each clip fitted alone in fp32: all-frame PSNR within FIT_TOL (packing and TF32 may not move
+    the numbers)."""
+    _require_gsplat()
+    import dataclasses
+
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.splat.train import FitJob, Trainer
+
+    jobs, cams = [], []
+    for frames, gt in (small_orbit, small_lateral):
+        frames, gt = frames[:9], gt.select(range(min(9, len(frames))))
+        c = OracleCameras(max_points=800).estimate(frames, None, gt)
+        jobs.append(FitJob(frames, c.K, c.T_w2c, c.points, c.colors))
+        cams.append(c)
+    cfg = _small_schedule(rasterizer="gsplat")
+    alone = [_fit_psnr(Trainer(cfg, "cuda").fit_pack([j])[0], j.frames, c, "cuda", "gsplat") for j, c in zip(jobs, cams)]
+    for tf32 in (False, True):
+        packed = Trainer(dataclasses.replace(cfg, tf32=tf32), "cuda").fit_pack(jobs)
+        for a, f, j, c in zip(alone, packed, jobs, cams):
+            p = _fit_psnr(f, j.frames, c, "cuda", "gsplat")
+            assert abs(p - a) < FIT_TOL["psnr_db"], (tf32, p, a)

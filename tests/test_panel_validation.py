@@ -140,6 +140,30 @@ def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
     pd.testing.assert_frame_equal(resumed, full, check_dtype=False)
 
 
+def test_packed_panel_matches_the_unpacked_one(validated, tmp_path):
+    """``--pack 2``: two clips' fits train in one batched loop; every clip's profile stays its own
+    (status, flags, gate) and its metrics match the clip profiled alone to float rounding, which
+    densification may amplify a little (tests/test_splat.py)."""
+    from geot2v.io.atomic import read_json
+    from geot2v.panel.run import run_panel
+
+    root, _ = validated
+    man = tmp_path / "m.csv"
+    keep = _subset_manifest(root, man, n=2)
+    s = run_panel(man, preset="smoke", out=tmp_path / "run", pack=2)
+    assert s["ran"] == 2 and s["not_ok"] == 0
+    a = pd.read_parquet(tmp_path / "run" / "panel.parquet").set_index("clip_id")
+    b = pd.read_parquet(root / "validate" / "panel.parquet").set_index("clip_id").loc[a.index]
+    for col in ("ok", "active", "flags", "failed_stage"):
+        if col in a:
+            assert a[col].astype(str).tolist() == b[col].astype(str).tolist(), col
+    for col, tol in (("flow", 1e-9), ("turn", 1e-9), ("e_fit", 0.01), ("e_med", 0.01), ("cemr", 0.05)):
+        assert np.allclose(a[col], b[col], atol=tol, equal_nan=True), (col, a[col].tolist(), b[col].tolist())
+    for r in keep:
+        prof = read_json(tmp_path / "run" / "clips" / r["clip_id"] / "profile.json")
+        assert prof["fit"]["timings"]["clips_in_pack"] == 2
+
+
 def test_bad_manifest_rows_are_recorded(tmp_path):
     man = tmp_path / "m.csv"
     man.write_text("clip_id,path,model,seed\n"

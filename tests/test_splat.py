@@ -100,7 +100,9 @@ def test_deform_field_shapes_and_skip():
 
     f = DeformField()
     assert f.in_dim == 63 + 21  # xyz: 3 + 3*2*10, t: 1 + 1*2*10 (A6: 10 frequencies, raw included)
-    assert len(f.layers) == 8 and f.layers[5].in_features == 256 + 84 and f.layers[4].in_features == 256
+    assert len(f.weights) == 8 + 1  # 8 hidden layers + the three heads as one (256 x 10) layer
+    assert f.weights[5].shape == (1, 256 + 84, 256) and f.weights[4].shape == (1, 256, 256)  # skip at layer 4
+    assert f.weights[-1].shape == (1, 256, 10)
     x = torch.randn(7, 3, requires_grad=True)
     d_xyz, d_rot, d_s = f(x, torch.rand(7, 1))
     assert d_xyz.shape == (7, 3) and d_rot.shape == (7, 4) and d_s.shape == (7, 3)
@@ -232,3 +234,91 @@ def test_deformation_start_at_the_opacity_reset_keeps_the_scene(small_orbit):
         kept.append(len(fit.params["means"]) / n0)
     assert kept[0] > 0.5, kept
     assert kept[1] < 0.5 * kept[0], kept
+
+
+def test_packed_field_is_independent_fields():
+    """A field of B clips is B MLPs: clip b's output depends only on its own weights and input, and
+    its initialisation only on its own seed (not on the pack it is in)."""
+    from geot2v.splat.deform import DeformField
+
+    pack = DeformField(4, 32, batch=3, seeds=[5, 0, 5])
+    alone = DeformField(4, 32, batch=1, seeds=[0])
+    x, t = torch.randn(3, 11, 3), torch.rand(3, 1, 1)
+    out = pack(x, t)
+    ref = alone(x[1], t[1].expand(11, 1))
+    for o, r in zip(out, ref):
+        assert torch.allclose(o[1], r, atol=1e-6)
+    assert torch.equal(pack(x, t)[0][0], pack(x[[0, 0, 0]], t[[0, 0, 0]])[0][2])  # seeds 5 and 5: same MLP
+    sel = pack.select(1)
+    assert all(torch.equal(a, b) for a, b in zip(sel(x[1], t[1].expand(11, 1)), alone(x[1], t[1].expand(11, 1))))
+    # the output layer is the three heads: d_mu 3, d_q 4, d_s 3
+    assert [o.shape[-1] for o in out] == [3, 4, 3]
+
+
+def _jobs(small_orbit, small_lateral):
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.splat.train import FitJob
+
+    out = []
+    for (frames, gt), n in ((small_orbit, 800), (small_lateral, 500)):
+        frames, gt = frames[:9], gt.select(range(min(9, len(frames))))
+        cams = OracleCameras(max_points=n).estimate(frames, None, gt)
+        out.append(FitJob(frames, cams.K, cams.T_w2c, cams.points, cams.colors))
+    return out
+
+
+def _pack_cfg(**kw):
+    from geot2v.splat.train import TrainConfig
+
+    base = dict(iterations=60, warmup=30, densify_from=10, densify_every=20, densify_until=50, sh_degree=1,
+                sh_increase_every=30, deform_width=32, deform_depth=4)
+    return dataclasses.replace(TrainConfig(), **(base | kw))
+
+
+def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
+    """Packing changes no clip's fit. Without densification (fixed shapes; warm-up and deformation
+    steps): the largest clip, which needs no padding, bit-identical; the padded one to float
+    rounding (CPU kernels vectorise differently at other lengths). With densification, whose
+    thresholds may amplify that rounding a little: the same loss and size within 1-2%."""
+    from geot2v.splat.train import Trainer
+
+    jobs = _jobs(small_orbit, small_lateral)
+    tr = Trainer(_pack_cfg(iterations=34, warmup=30, densify_from=100))
+    alone = [tr.fit_pack([j])[0] for j in jobs]
+    packed = tr.fit_pack(jobs)
+    assert len(jobs[0].points) > len(jobs[1].points)
+    for a, p, exact in zip(alone, packed, (True, False)):
+        # Adam (eps 1e-15) turns rounding-sized gradient differences into step-sized ones: 1e-4 after 34 steps
+        same = torch.equal if exact else (lambda u, v: torch.allclose(u, v, rtol=1e-3, atol=5e-4))
+        assert all(same(a.params[k], p.params[k]) for k in a.params)
+        assert all(same(u, v) for u, v in zip(a.field.state_dict().values(), p.field.state_dict().values()))
+        assert p.timings["clips_in_pack"] == 2
+    tr = Trainer(_pack_cfg())
+    alone = [tr.fit_pack([j])[0] for j in jobs]
+    packed = tr.fit_pack(jobs)
+    for a, p in zip(alone, packed):
+        assert abs(len(a.params["means"]) / len(p.params["means"]) - 1) < 0.02
+        assert abs(a.history[-1]["loss"] / p.history[-1]["loss"] - 1) < 0.01, (a.history[-1], p.history[-1])
+
+
+def test_a_failing_clip_leaves_the_rest_of_its_pack(small_orbit):
+    """A clip whose fit collapses is reported as failed and leaves the pack; the other clip carries
+    on to exactly the fit it gets alone (it is the larger one, so it was never padded)."""
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.errors import StageFailed
+    from geot2v.splat.train import FitJob, Trainer
+
+    frames, gt = small_orbit
+    cams = OracleCameras(max_points=800).estimate(frames, None, gt)
+    good = FitJob(frames, cams.K, cams.T_w2c, cams.points, cams.colors)
+    # 20 points tens of units apart: their initial scales exceed 0.1 x the scene extent, so the first
+    # prune after the opacity reset removes every one of them
+    far = np.random.default_rng(0).uniform(-40, 40, (20, 3)).astype(np.float32)
+    bad = FitJob(frames[:9], cams.K[:9], cams.T_w2c[:9], far, np.full((20, 3), 128, np.uint8))
+    tr = Trainer(_pack_cfg(iterations=25, warmup=30, densify_from=10, densify_every=10, densify_until=25,
+                           opacity_reset_every=15))
+    res = tr.fit_pack([bad, good])
+    assert isinstance(res[0], StageFailed) and "collapsed" in str(res[0].reason) and "of 20 at iteration 20" in str(res[0].reason)
+    alone = tr.fit_pack([good])[0]
+    assert all(torch.equal(alone.params[k], res[1].params[k]) for k in alone.params)
+    assert res[1].history == alone.history

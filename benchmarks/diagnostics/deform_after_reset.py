@@ -45,9 +45,9 @@ def main(argv=None) -> int:
 
         def zero_heads(self, *args, **kw):
             make(self, *args, **kw)
-            for head in (self.head_xyz, self.head_rot, self.head_scale):
-                torch.nn.init.zeros_(head.weight)
-                torch.nn.init.zeros_(head.bias)
+            with torch.no_grad():  # the output layer holds the three heads
+                self.weights[-1].zero_()
+                self.biases[-1].zero_()
 
         train.DeformField.__init__ = zero_heads
 

@@ -2,9 +2,11 @@
 
 * Resumable: a clip whose ``profile.json`` exists for the same preset config hash is not redone;
   a killed run picks up where it stopped (and within a clip, the stage cache resumes).
-* Isolated: each clip runs in its own process (a child of this one locally, a task under Ray).
-  A clip that raises, crashes its backend or kills its worker gets a ``profile.json`` with the
-  status that says so; the rest of the panel goes on.
+* Isolated: each pack of clips (``--pack K``, default 1) runs in its own process (a child of this
+  one locally, a task under Ray); the fits of a pack train together in one batched loop
+  (``Trainer.fit_pack``), every other stage and every failure stays per clip. A clip that raises,
+  crashes its backend or kills its worker gets a ``profile.json`` with the status that says so;
+  the rest of the panel goes on.
 * Safe: clip ids go through :func:`safe_join`, so a manifest can never write outside RUN.
 * Local executor: N worker slots; with GPUs, slot k is pinned to GPU ``k % n_gpus`` through
   ``CUDA_VISIBLE_DEVICES`` (several slots per GPU share it by time-slicing, which measured no
@@ -65,18 +67,32 @@ def _done(clip_dir: Path, phash: str, source=None) -> bool:
     return True
 
 
-def profile_one(row: dict, preset: str, clip_dir: str, weights_dir=None, camera=None, device=None, until=None) -> dict:
-    """Profile one manifest row (the unit of work of every executor). Never raises."""
-    from geot2v.profile import Profiler
+def profile_rows(rows: list[dict], preset: str, clip_dirs: list[str], weights_dir=None, camera=None, device=None,
+                 until=None) -> list[dict]:
+    """Profile manifest rows together (the unit of work of every executor: one process or Ray task).
+    Their fits train as one pack (``geot2v.profile.profile_pack``); every other stage is per clip.
+    Never raises: a clip that fails past the profile's own handling gets a failure record."""
+    from geot2v.profile import Profiler, profile_pack
 
-    try:
-        prof = Profiler(preset, out=clip_dir, weights_dir=weights_dir, camera=camera, device=device).run(
-            row["path"], gt_path=row.get("gt_path") or None, prompt=row.get("prompt") or None, clip_id=row["clip_id"],
-            until=until)
-        return {"clip_id": row["clip_id"], "ok": prof["status"]["ok"], "reason": prof["status"]["reason"]}
-    except Exception as e:  # a backend that raises past the profile's own handling
-        _write_failure(Path(clip_dir), row, preset, camera, f"{type(e).__name__}: {e}", "profile")
-        return {"clip_id": row["clip_id"], "ok": False, "reason": str(e)}
+    items, slots, out = [], [], [None] * len(rows)
+    for k, (row, clip_dir) in enumerate(zip(rows, clip_dirs)):
+        try:
+            prof = Profiler(preset, out=clip_dir, weights_dir=weights_dir, camera=camera, device=device)
+            items.append((prof, prof.steps(row["path"], gt_path=row.get("gt_path") or None,
+                                           prompt=row.get("prompt") or None, clip_id=row["clip_id"], until=until)))
+            slots.append(k)
+        except Exception as e:  # noqa: BLE001 - recorded for this clip
+            out[k] = e
+    for k, res in zip(slots, profile_pack(items)):
+        out[k] = res
+    results = []
+    for row, clip_dir, res in zip(rows, clip_dirs, out):
+        if isinstance(res, BaseException):  # a backend that raised past the profile's own handling
+            _write_failure(Path(clip_dir), row, preset, camera, f"{type(res).__name__}: {res}", "profile")
+            results.append({"clip_id": row["clip_id"], "ok": False, "reason": str(res)})
+        else:
+            results.append({"clip_id": row["clip_id"], "ok": res["status"]["ok"], "reason": res["status"]["reason"]})
+    return results
 
 
 def _write_failure(clip_dir: Path, row: dict, preset: str, camera, reason: str, stage: str, retry=False):
@@ -99,21 +115,27 @@ def _gpu_count() -> int:
         return 0
 
 
-def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s, until=None):
-    """Each clip in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
+def _packs(todo: list[dict], pack: int) -> list[list[dict]]:
+    pack = max(1, int(pack))
+    return [todo[i : i + pack] for i in range(0, len(todo), pack)]
+
+
+def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s, until=None, pack=1):
+    """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
     n_gpus = _gpu_count()
     if n_gpus and workers > n_gpus and until is None:
         log.warning("%d workers on %d GPU(s): processes sharing a GPU time-slice it; 8 full-settings fits on one "
-                    "H200 finished none in 330 s against ~167 s for one alone (benchmarks/RESULTS.md)", workers, n_gpus)
-    pending = list(todo)
+                    "H200 finished none in 330 s against ~167 s for one alone (benchmarks/RESULTS.md); --pack "
+                    "fits several clips in one process instead", workers, n_gpus)
+    pending = _packs(todo, pack)
     running: dict[int, tuple] = {}
     results = []
     while pending or running:
         free = [s for s in range(workers) if s not in running]
         while pending and free:
             slot = free.pop(0)
-            row = pending.pop(0)
-            clip_dir = safe_join(clips_root, row["clip_id"])
+            rows = pending.pop(0)
+            clip_dirs = [safe_join(clips_root, r["clip_id"]) for r in rows]
             env = dict(os.environ)
             # concurrent children must not oversubscribe the cores (OpenMP spin-waits cost ~10x here)
             threads = str(max(1, (os.cpu_count() or 1) // workers))
@@ -121,41 +143,52 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 env.setdefault(var, threads)
             if n_gpus:
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
-            job = json.dumps({"row": row, "preset": preset, "clip_dir": str(clip_dir), "weights_dir": weights_dir,
-                              "camera": camera, "until": until})
+            job = json.dumps({"rows": rows, "preset": preset, "clip_dirs": [str(d) for d in clip_dirs],
+                              "weights_dir": weights_dir, "camera": camera, "until": until})
             proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
             proc.stdin.write(job)
             proc.stdin.close()
-            running[slot] = (proc, row, clip_dir, time.monotonic())
+            running[slot] = (proc, rows, clip_dirs, time.monotonic())
         time.sleep(0.2)
-        for slot, (proc, row, clip_dir, t0) in list(running.items()):
+        for slot, (proc, rows, clip_dirs, t0) in list(running.items()):
             rc = proc.poll()
-            if rc is None and timeout_s and time.monotonic() - t0 > timeout_s:
+            timed_out = rc is None and timeout_s and time.monotonic() - t0 > timeout_s
+            if timed_out:
                 proc.kill()
                 rc = proc.wait()
-                _write_failure(clip_dir, row, preset, camera, f"timed out after {timeout_s} s", "profile")
             if rc is None:
                 continue
             out = proc.stdout.read()
             err = proc.stderr.read()
             del running[slot]
+            res = None
             if rc == 0:
                 try:
                     res = json.loads(out.strip().splitlines()[-1])
                 except (ValueError, IndexError):
-                    res = {"clip_id": row["clip_id"], "ok": False, "reason": "worker printed no result"}
-            else:
-                reason = f"worker exited with code {rc}" + (f": {err.strip().splitlines()[-1]}" if err.strip() else "")
-                if not (clip_dir / "profile.json").exists() or not _done(clip_dir, preset_hash(preset, camera)):
-                    _write_failure(clip_dir, row, preset, camera, reason, "worker")
-                res = {"clip_id": row["clip_id"], "ok": False, "reason": reason}
-            results.append(res)
-            bar.update(res)
+                    res = None
+            if res is None or len(res) != len(rows):
+                if timed_out:
+                    reason = f"timed out after {timeout_s} s"
+                elif rc == 0:
+                    reason = "worker printed no result"
+                else:
+                    reason = f"worker exited with code {rc}" + (f": {err.strip().splitlines()[-1]}" if err.strip() else "")
+                res = []
+                for row, clip_dir in zip(rows, clip_dirs):
+                    if not _done(clip_dir, preset_hash(preset, camera)):  # a clip of the pack may have finished
+                        _write_failure(clip_dir, row, preset, camera, reason, "worker")
+                        res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
+                    else:
+                        res.append({"clip_id": row["clip_id"], "ok": True, "reason": None})
+            for r in res:
+                results.append(r)
+                bar.update(r)
     return results
 
 
-def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until=None):
+def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until=None, pack=1):
     try:
         import ray
     except ImportError as e:
@@ -168,22 +201,27 @@ def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, came
         started = True
     try:
         gpus = ray.cluster_resources().get("GPU", 0)
-        remote = ray.remote(num_cpus=1, num_gpus=gpus_per_clip if gpus else 0, max_retries=0)(profile_one)
-        refs = {remote.remote(r, preset, str(safe_join(clips_root, r["clip_id"])), weights_dir, camera, None, until): r
-                for r in todo}
+        remote = ray.remote(num_cpus=1, num_gpus=gpus_per_clip if gpus else 0, max_retries=0)(profile_rows)
+        refs = {}
+        for rows in _packs(todo, pack):
+            dirs = [str(safe_join(clips_root, r["clip_id"])) for r in rows]
+            refs[remote.remote(rows, preset, dirs, weights_dir, camera, None, until)] = rows
         results = []
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
-                row = refs.pop(ref)
+                rows = refs.pop(ref)
                 try:
                     res = ray.get(ref)
                 except Exception as e:  # the worker died: record it, keep going
                     reason = f"ray task failed: {type(e).__name__}: {e}"
-                    _write_failure(safe_join(clips_root, row["clip_id"]), row, preset, camera, reason, "worker")
-                    res = {"clip_id": row["clip_id"], "ok": False, "reason": reason}
-                results.append(res)
-                bar.update(res)
+                    res = []
+                    for row in rows:
+                        _write_failure(safe_join(clips_root, row["clip_id"]), row, preset, camera, reason, "worker")
+                        res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
+                for r in res:
+                    results.append(r)
+                    bar.update(r)
         return results
     finally:
         if started:
@@ -208,9 +246,11 @@ class _Progress:
 
 def run_panel(manifest, preset: str = "offline", out="run", executor: str = "local", workers: int = 1,
               address=None, weights_dir=None, gpus_per_clip: float = 1.0, limit=None, camera=None,
-              timeout_s: float | None = None, collect_after: bool = True, until: str | None = None) -> dict:
+              timeout_s: float | None = None, collect_after: bool = True, until: str | None = None,
+              pack: int = 1) -> dict:
     """Profile every manifest row into ``out/clips/<id>/`` (resumable); ``until`` stops each clip
-    after that stage (CPU stages on one machine, GPU stages later on another)."""
+    after that stage (CPU stages on one machine, GPU stages later on another); ``pack`` clips per
+    process (or Ray task) have their fits trained together (one batched training loop)."""
     from geot2v.presets import get_preset
     from geot2v.profile import check_preset_ready, check_until, git_hash
 
@@ -230,7 +270,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
 
     write_json(out / "run.json", {"preset": preset, "camera_override": camera, "config_hash": phash,
                                   "manifest": str(manifest), "manifest_sha256": sha256_file(manifest),
-                                  "executor": executor, "workers": workers, "gpus_per_clip": gpus_per_clip,
+                                  "executor": executor, "workers": workers, "pack": pack, "gpus_per_clip": gpus_per_clip,
                                   "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
                                   "n_clips": len(rows)})
     write_json(out / "manifest_rows.json", rows)
@@ -239,9 +279,10 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     t0 = time.perf_counter()
     try:
         if executor == "local":
-            results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s, until)
+            results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s, until,
+                                 pack)
         elif executor == "ray":
-            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until)
+            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until, pack)
         else:
             raise InputError(executor, "executor must be local or ray")
     finally:

@@ -1,12 +1,19 @@
-"""The DeformableGS deformation field (Yang et al. 2024), A6 settings.
+"""The DeformableGS deformation field (Yang et al. 2024), A6 settings, for one clip or a pack of them.
 
 An MLP of ``depth`` x ``width`` (A6: 8 x 256) with ReLU and the input concatenated again after
 layer ``depth // 2`` (A6: skip at layer 4), fed with positional encodings of the canonical
 position (10 frequencies, raw input included) and of normalised time tau = t / (T - 1)
-(10 frequencies, raw input included). Three linear heads give (d_mu (3), d_q (4), d_s (3)).
+(10 frequencies, raw input included). Three linear heads give (d_mu (3), d_q (4), d_s (3)); they
+are stored as one (width x 10) layer, which is the same function as three separate heads.
 The canonical positions are detached at the MLP input. Applied as
 ``mu = mu0 + d_mu``, ``q = normalize(q0) + d_q`` (renormalised by the renderer),
 ``s = exp(s0) + d_s``.
+
+A field holds ``batch`` independent MLPs, one per clip of a pack: every layer is one stacked
+weight (batch x fan_in x fan_out) applied with a batched matmul, so B clips cost the kernel
+launches of one. Clip b's weights are initialised from its own seeded generator (nn.Linear's
+default law, U(+-1/sqrt(fan_in)) for weights and biases), so a clip's initial field does not
+depend on which pack it is fitted in.
 """
 
 from __future__ import annotations
@@ -15,6 +22,8 @@ import math
 
 import torch
 import torch.nn as nn
+
+HEAD_DIMS = (3, 4, 3)  # d_mu, d_q, d_s
 
 
 def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
@@ -25,35 +34,68 @@ def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
 
 
 class DeformField(nn.Module):
-    def __init__(self, depth: int = 8, width: int = 256, xyz_freqs: int = 10, t_freqs: int = 10):
+    def __init__(self, depth: int = 8, width: int = 256, xyz_freqs: int = 10, t_freqs: int = 10, batch: int = 1,
+                 seeds: list[int] | None = None):
         super().__init__()
+        self.depth, self.width, self.batch = depth, width, batch
         self.xyz_freqs, self.t_freqs = xyz_freqs, t_freqs
         self.in_dim = 3 * (1 + 2 * xyz_freqs) + 1 * (1 + 2 * t_freqs)
         self.skip = depth // 2
-        layers = []
-        for i in range(depth):
-            fan_in = self.in_dim if i == 0 else width + (self.in_dim if i == self.skip + 1 else 0)
-            layers.append(nn.Linear(fan_in, width))
-        self.layers = nn.ModuleList(layers)
-        self.head_xyz = nn.Linear(width, 3)
-        self.head_rot = nn.Linear(width, 4)
-        self.head_scale = nn.Linear(width, 3)
+        self.fan_in = [self.in_dim if i == 0 else width + (self.in_dim if i == self.skip + 1 else 0)
+                       for i in range(depth)] + [width]
+        fan_out = [width] * depth + [sum(HEAD_DIMS)]
+        self.weights = nn.ParameterList([nn.Parameter(torch.empty(batch, i, o)) for i, o in zip(self.fan_in, fan_out)])
+        self.biases = nn.ParameterList([nn.Parameter(torch.empty(batch, o)) for o in fan_out])
+        self.reset_parameters(seeds)
+
+    @torch.no_grad()
+    def reset_parameters(self, seeds: list[int] | None = None) -> None:
+        seeds = list(seeds) if seeds is not None else [None] * self.batch
+        for b, seed in enumerate(seeds):
+            g = torch.Generator().manual_seed(seed) if seed is not None else None
+            for w, bias, fan_in in zip(self.weights, self.biases, self.fan_in):
+                bound = 1 / math.sqrt(fan_in)
+                w[b].copy_(torch.rand(w.shape[1:], generator=g).mul_(2 * bound).sub_(bound))
+                bias[b].copy_(torch.rand(bias.shape[1:], generator=g).mul_(2 * bound).sub_(bound))
+
+    @property
+    def heads(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The output layer's (weight, bias): columns 0-2 d_mu, 3-6 d_q, 7-9 d_s."""
+        return self.weights[-1], self.biases[-1]
 
     def forward(self, xyz: torch.Tensor, tau: torch.Tensor):
+        """``xyz`` (B, N, 3) and ``tau`` (B, N, 1) or (B, 1, 1); a single clip may pass (N, 3), (N, 1)."""
+        single = xyz.ndim == 2
+        if single:
+            xyz, tau = xyz[None], tau[None]
+        tau = tau.expand(xyz.shape[:-1] + (1,))
         x = torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)], -1)
         h = x
-        for i, layer in enumerate(self.layers):
-            h = torch.relu(layer(h))
+        for i in range(self.depth):
+            h = torch.relu(torch.baddbmm(self.biases[i][:, None], h, self.weights[i]))
             if i == self.skip:
                 h = torch.cat([x, h], -1)
-        return self.head_xyz(h), self.head_rot(h), self.head_scale(h)
+        out = torch.baddbmm(self.biases[-1][:, None], h, self.weights[-1])
+        d_xyz, d_rot, d_scale = out.split(HEAD_DIMS, -1)
+        return (d_xyz[0], d_rot[0], d_scale[0]) if single else (d_xyz, d_rot, d_scale)
 
     def offsets(self, xyz: torch.Tensor, tau: float, chunk: int = 1 << 20):
+        """One clip's offsets (a single-clip field) at time ``tau`` for (N, 3) canonical positions."""
+        if self.batch != 1:
+            raise ValueError(f"offsets() is for a single-clip field; this one packs {self.batch} clips (select(b))")
         t = torch.full((len(xyz), 1), float(tau), device=xyz.device, dtype=xyz.dtype)
         if len(xyz) <= chunk:
             return self(xyz, t)
         parts = [self(xyz[i : i + chunk], t[i : i + chunk]) for i in range(0, len(xyz), chunk)]
         return tuple(torch.cat(p) for p in zip(*parts))
+
+    def select(self, b: int) -> DeformField:
+        """Clip ``b``'s MLP as a single-clip field (a detached copy)."""
+        one = DeformField(self.depth, self.width, self.xyz_freqs, self.t_freqs, batch=1, seeds=[0])
+        with torch.no_grad():
+            for dst, src in zip(list(one.weights) + list(one.biases), list(self.weights) + list(self.biases)):
+                dst.copy_(src[b : b + 1])
+        return one.to(self.weights[0].device)
 
 
 def deformed(params: dict, d_xyz, d_rot, d_scale):

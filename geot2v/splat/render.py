@@ -1,11 +1,15 @@
-"""One render call shape for both rasterizers.
+"""One render call shape for both rasterizers, for one scene or a pack of scenes.
 
 ``render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, W, H, backend)`` rasterizes
-with the pure-PyTorch reference (``torch``: view-dependent colours from :mod:`geot2v.splat.sh`)
-or gsplat's CUDA kernels (``gsplat``: the SH are evaluated inside gsplat's fused kernel, same
-basis, same ``max(rgb + 0.5, 0)``; measured 7.7 -> 2.6 ms per forward + backward at 20k Gaussians
-on an H100, and held to the reference by ``tests/test_gpu.py``).
+one scene with the pure-PyTorch reference (``torch``: view-dependent colours from
+:mod:`geot2v.splat.sh`) or gsplat's CUDA kernels (``gsplat``: the SH are evaluated inside gsplat's
+fused kernel, same basis, same ``max(rgb + 0.5, 0)``; measured 7.7 -> 2.6 ms per forward +
+backward at 20k Gaussians on an H100, and held to the reference by ``tests/test_gpu.py``).
 ``quats`` need not be normalised; ``scales`` are linear (already activated).
+
+``render_pack`` draws B scenes, one camera each, from padded (B, N, ...) tensors: with gsplat in
+one launch over gsplat's batch dimension (padding rows carry opacity 0, which gsplat culls in
+its projection, so they cost nothing and receive no gradient); with the reference, scene by scene.
 """
 
 from __future__ import annotations
@@ -28,16 +32,46 @@ def view_colors(means, sh, sh_degree: int, viewmat) -> torch.Tensor:
 
 
 def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, height, backend="torch"):
+    """One scene, one camera: ``rgb`` (H, W, 3), ``alpha``, ``depth``, ``means2d``, ``radii``, ``visible``."""
     if backend == "torch":
         from geot2v.splat.raster_torch import rasterize
 
         colors = view_colors(means, sh, sh_degree, viewmat)
         return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height)
     if backend == "gsplat":
-        # all coefficients, contiguous: gsplat reads the first (sh_degree + 1)^2 of them
-        return _render_gsplat(means, quats, scales, opacities, sh.contiguous(), viewmat, K, width, height,
-                              sh_degree=sh_degree)
+        return _render_gsplat(means, quats, scales, opacities, sh, viewmat, K, width, height, sh_degree)
     raise BackendUnavailable(f"unknown rasterizer {backend!r} (known: {', '.join(BACKENDS)})")
+
+
+def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, counts, width, height,
+                backend="torch") -> dict:
+    """B scenes in padded tensors (B, N, ...), scene b's first ``counts[b]`` rows real, one camera each
+    (``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3)). Returns ``rgb`` (B, H, W, 3), ``radii`` (B, N) (0 on
+    padding) and ``screen_grad()``: after backward, d loss / d (projected centre in pixels), (B, N, 2)."""
+    if backend == "gsplat":
+        out = _rasterize_gsplat(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree)
+        return {"rgb": out["rgb"], "radii": out["radii"], "screen_grad": out["screen_grad"]}
+    if backend != "torch":
+        raise BackendUnavailable(f"unknown rasterizer {backend!r} (known: {', '.join(BACKENDS)})")
+    B, N = means.shape[:2]
+    rgbs, radii, m2ds = [], torch.zeros(B, N, device=means.device), []
+    for b, n in enumerate(counts):
+        o = render(means[b, :n], quats[b, :n], scales[b, :n], opacities[b, :n], sh[b, :n], sh_degree, viewmats[b],
+                   Ks[b], width, height, "torch")
+        rgbs.append(o["rgb"])
+        radii[b, :n] = o["radii"].float()
+        if o["means2d"].requires_grad:
+            o["means2d"].retain_grad()
+        m2ds.append(o["means2d"])
+
+    def screen_grad():
+        g = torch.zeros(B, N, 2, device=means.device)
+        for b, (n, m) in enumerate(zip(counts, m2ds)):
+            if m.grad is not None:
+                g[b, :n] = m.grad
+        return g
+
+    return {"rgb": torch.stack(rgbs), "radii": radii, "screen_grad": screen_grad}
 
 
 def gsplat_available() -> bool:
@@ -48,26 +82,39 @@ def gsplat_available() -> bool:
     return torch.cuda.is_available()
 
 
-def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None):
-    """``colors``: (N, 3) RGB, or (N, K >= (sh_degree + 1)^2, 3) SH coefficients with ``sh_degree``."""
+def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None) -> dict:
+    """gsplat over a leading scene dimension B, one camera per scene: ``colors`` (B, N, 3) RGB or
+    (B, N, K, 3) SH coefficients with K >= (sh_degree + 1)^2 (gsplat reads the first ones),
+    ``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3)."""
     try:
         from gsplat import rasterization
     except ImportError as e:
         raise BackendUnavailable(f"the gsplat rasterizer needs the 'gpu' extra (pip install '.[gpu]'): {e}") from None
     if not means.is_cuda:
         raise BackendUnavailable("the gsplat rasterizer needs CUDA tensors")
-    vm = torch.eye(4, device=means.device, dtype=means.dtype)
-    vm[:3, :4] = viewmat[:3, :4]
+    B = means.shape[0]
+    vm = torch.eye(4, device=means.device, dtype=means.dtype).repeat(B, 1, 1)
+    vm[:, :3, :4] = viewmats[:, :3, :4]
     img, alpha, info = rasterization(
-        means, quats, scales, opacities, colors, vm[None], K[None], width, height,
+        means, quats, scales, opacities, colors.contiguous(), vm[:, None], Ks[:, None], width, height,
         near_plane=0.01, eps2d=0.3, render_mode="RGB+ED", packed=False, absgrad=False, sh_degree=sh_degree,
     )
-    means2d = info["means2d"]
-    if means2d.requires_grad:
-        means2d.retain_grad()
-    radii = info["radii"][0]
-    if radii.ndim == 2:  # gsplat >= 1.5 returns per-axis radii
+    means2d = info["means2d"][:, 0]  # (B, N, 2), a view of gsplat's (B, C=1, N, 2)
+    if info["means2d"].requires_grad:
+        info["means2d"].retain_grad()
+    radii = info["radii"][:, 0]
+    if radii.ndim == 3:  # gsplat >= 1.5 returns per-axis radii
         radii = radii.max(-1).values
-    return {"rgb": img[0, ..., :3], "alpha": alpha[0, ..., 0], "depth": img[0, ..., 3],
-            "means2d": means2d[0] if means2d.ndim == 3 else means2d, "radii": radii.float(),
-            "visible": radii > 0, "_means2d_full": means2d}
+    full = info["means2d"]
+    return {"rgb": img[:, 0, ..., :3], "alpha": alpha[:, 0, ..., 0], "depth": img[:, 0, ..., 3],
+            "means2d": means2d.detach(), "radii": radii.float(),
+            "screen_grad": lambda: full.grad[:, 0] if full.grad is not None else torch.zeros_like(means2d)}
+
+
+def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None) -> dict:
+    """One scene through gsplat: ``colors`` (N, 3) RGB, or (N, K, 3) SH coefficients with ``sh_degree``."""
+    out = _rasterize_gsplat(means[None], quats[None], scales[None], opacities[None], colors[None], viewmat[None],
+                            K[None], width, height, sh_degree)
+    radii = out["radii"][0]
+    return {"rgb": out["rgb"][0], "alpha": out["alpha"][0], "depth": out["depth"][0], "means2d": out["means2d"][0],
+            "radii": radii, "visible": radii > 0}

@@ -1,7 +1,17 @@
-"""DeformableGS trainer (Yang et al. 2024) with the paper's fixed settings (Table A6).
+"""DeformableGS trainer (Yang et al. 2024) with the paper's fixed settings (Table A6), for one clip
+or a pack of clips fitted together on one device.
 
 All settings are fields of :class:`TrainConfig`; presets change them with ``dataclasses.replace``.
-Optimizer state lives in :class:`Trainer`, never in the config.
+Optimizer state lives in the trainer, never in the config.
+
+Packing (``Trainer.fit_pack``): B clips' Gaussians live in padded (B, N, ...) parameters, their
+deformation MLPs in one stacked field (batched matmuls) and their renders in one rasterizer call,
+so a training iteration of B clips costs about the kernel launches of one; the loop was measured
+host-bound (benchmarks/RESULTS.md). Every per-clip quantity stays per clip: its camera order, its
+densification, its Adam moments (Adam is elementwise, so one optimizer over stacked tensors is B
+independent ones), its split noise generator and its failure. A clip's fit therefore does not
+depend on the pack it ran in, up to floating-point reduction order (``tests/test_splat.py``).
+A single fit is a pack of one: there is one training loop.
 """
 
 from __future__ import annotations
@@ -11,6 +21,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -19,7 +30,8 @@ from geot2v.errors import StageFailed
 from geot2v.metrics.image import gaussian_window, ssim_map
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
-from geot2v.splat.render import render
+from geot2v.splat.raster_torch import quat_to_rotmat
+from geot2v.splat.render import render_pack
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +103,18 @@ def expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int, delay_m
 
 
 @dataclass
+class FitJob:
+    """One clip's inputs to a fit: uint8 frames (T, H, W, 3), cameras, initial points."""
+
+    frames: np.ndarray
+    K: np.ndarray
+    T_w2c: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+    train_idx: list[int] | None = None
+
+
+@dataclass
 class GaussianFit:
     params: dict
     field: DeformField | None
@@ -118,220 +142,339 @@ class GaussianFit:
         return sd
 
 
+# what a padding row holds: opacity 0 after the sigmoid (gsplat culls it in its projection, so it is
+# neither drawn nor given a gradient, and Adam leaves a zero-gradient row where it is)
+_PAD = {"means": 0.0, "quats": 0.0, "scales": 0.0, "opacities": -1e4, "sh0": 0.0, "shN": 0.0}
+
+
+def _padded(name: str, rows: list[torch.Tensor], fill: float | None = None) -> torch.Tensor:
+    """Stack per-clip (n_b, ...) tensors into (B, max n_b, ...), padding rows filled for ``name``."""
+    n = max(len(r) for r in rows)
+    out = rows[0].new_full((len(rows), n) + rows[0].shape[1:], _PAD[name] if fill is None else fill)
+    if name == "quats" and fill is None:
+        out[..., 0] = 1.0
+    for b, r in enumerate(rows):
+        out[b, : len(r)] = r
+    return out
+
+
+class _Pack:
+    """B clips' Gaussians as padded (B, N, ...) parameters under one Adam optimizer (six groups)."""
+
+    def __init__(self, clips: list[dict], cfg: TrainConfig):
+        self.cfg = cfg
+        self.counts = [len(c["means"]) for c in clips]
+        self.params = {k: torch.nn.Parameter(_padded(k, [c[k] for c in clips])) for k in PARAM_NAMES}
+        c = cfg
+        lrs = {"means": c.position_lr_init * c.spatial_lr_scale, "sh0": c.feature_lr, "shN": c.feature_rest_lr,
+               "opacities": c.opacity_lr, "scales": c.scaling_lr * (c.spatial_lr_scale if c.scaling_lr_spatial else 1.0),
+               "quats": c.rotation_lr}
+        self.opt = torch.optim.Adam([{"params": [self.params[k]], "lr": lrs[k], "name": k} for k in PARAM_NAMES],
+                                    lr=0.0, eps=c.adam_eps, fused=_fused(self.params["means"]))
+
+    def group(self, name: str) -> dict:
+        return next(g for g in self.opt.param_groups if g["name"] == name)
+
+    def clip(self, b: int) -> tuple[dict, dict]:
+        """Clip ``b``'s parameters and Adam moments (exp_avg, exp_avg_sq) as (n_b, ...) views."""
+        n = self.counts[b]
+        p = {k: v.detach()[b, :n] for k, v in self.params.items()}
+        m = {}
+        for k, v in self.params.items():
+            st = self.opt.state.get(v)
+            m[k] = (st["exp_avg"][b, :n], st["exp_avg_sq"][b, :n]) if st else None
+        return p, m
+
+    def relayout(self, clips: list[tuple[dict, dict]]) -> None:
+        """New parameters from per-clip (params, moments): the optimizer keeps each row's moments and
+        step count; the new tensors carry no gradient, so this iteration's Gaussian step is skipped,
+        as in the reference trainer (its densification always replaces the parameters)."""
+        self.counts = [len(p["means"]) for p, _ in clips]
+        for k in PARAM_NAMES:
+            old = self.params[k]
+            state = self.opt.state.pop(old, None)
+            new = torch.nn.Parameter(_padded(k, [p[k] for p, _ in clips]))
+            if state is not None:
+                for j, name in enumerate(("exp_avg", "exp_avg_sq")):
+                    rows = [m[k][j] if m[k] is not None else torch.zeros_like(p[k]) for p, m in clips]
+                    state[name] = _padded(k, rows, fill=0.0)
+                self.opt.state[new] = state
+            self.group(k)["params"][0] = new
+            self.params[k] = new
+
+    def reset_opacities(self, cap: float) -> None:
+        """3DGS's opacity reset: every opacity capped at ``cap``, its Adam moments restarted from zero."""
+        old = self.params["opacities"]
+        new = torch.nn.Parameter(torch.minimum(old.detach(), torch.logit(torch.tensor(cap, device=old.device))))
+        state = self.opt.state.pop(old, None)
+        if state is not None:
+            state["exp_avg"].zero_()
+            state["exp_avg_sq"].zero_()
+            self.opt.state[new] = state
+        self.group("opacities")["params"][0] = new
+        self.params["opacities"] = new
+
+
+def _select_rows(opt: torch.optim.Optimizer, keep: torch.Tensor) -> list:
+    """Keep rows ``keep`` (batch dim 0) of every parameter of ``opt`` and of its Adam moments; the new
+    parameters in the optimizer's order."""
+    out = []
+    for g in opt.param_groups:
+        for i, old in enumerate(g["params"]):
+            new = torch.nn.Parameter(old.detach()[keep])
+            state = opt.state.pop(old, None)
+            if state is not None:
+                state["exp_avg"], state["exp_avg_sq"] = state["exp_avg"][keep], state["exp_avg_sq"][keep]
+                opt.state[new] = state
+            g["params"][i] = new
+            out.append(new)
+    return out
+
+
+def densify_and_prune(p: dict, m: dict, grads: torch.Tensor, max_radii: torch.Tensor | None, extent: float,
+                      cfg: TrainConfig, prune_big: bool, gen: torch.Generator | None) -> tuple[dict, dict]:
+    """One clip's 3DGS densification (clone small / split large Gaussians whose mean screen-space
+    gradient is >= the threshold) and pruning (low opacity; after the first reset, world-size
+    giants), on its parameters ``p`` and Adam moments ``m`` (new rows start from zero moments)."""
+    c = cfg
+    scales = torch.exp(p["scales"])
+    big = scales.max(1).values > c.percent_dense * extent
+    hot = grads >= c.densify_grad_threshold
+    n0 = len(grads)
+    n_new = 0
+    prune_split = torch.zeros(n0, dtype=torch.bool, device=grads.device)
+    if n0 < c.max_gaussians:
+        clone, split = hot & ~big, hot & big
+        new = {k: [p[k][clone]] for k in PARAM_NAMES}
+        if split.any():  # two samples from each large Gaussian, scales shrunk by 1 / (0.8 * 2)
+            s = scales[split].repeat(2, 1)
+            samples = torch.randn(s.shape, generator=gen, device=s.device) * s
+            R = quat_to_rotmat(p["quats"][split]).repeat(2, 1, 1)
+            new["means"].append((R @ samples[..., None])[..., 0] + p["means"][split].repeat(2, 1))
+            new["scales"].append(torch.log(s / 1.6))
+            for k in ("quats", "opacities", "sh0", "shN"):
+                v = p[k][split]
+                new[k].append(v.repeat((2,) + (1,) * (v.ndim - 1)))
+        n_new = int(clone.sum() + 2 * split.sum())
+        if n_new:
+            p = {k: torch.cat([p[k]] + new[k]) for k in PARAM_NAMES}
+            m = {k: None if m[k] is None else tuple(torch.cat([v, v.new_zeros((n_new,) + v.shape[1:])]) for v in m[k])
+                 for k in PARAM_NAMES}
+            prune_split = torch.cat([split, torch.zeros(n_new, dtype=torch.bool, device=split.device)])
+        else:
+            prune_split = split
+    prune = prune_split | (torch.sigmoid(p["opacities"]) < c.min_opacity)
+    if prune_big:
+        if c.max_screen_size and max_radii is not None:
+            prune |= torch.cat([max_radii, max_radii.new_zeros(n_new)]) > c.max_screen_size
+        prune |= torch.exp(p["scales"]).max(1).values > 0.1 * extent
+    keep = ~prune
+    p = {k: v[keep] for k, v in p.items()}
+    m = {k: None if v is None else (v[0][keep], v[1][keep]) for k, v in m.items()}
+    return p, m
+
+
+def _camera_sequence(train_idx: list[int], iterations: int, seed: int) -> np.ndarray:
+    """The frame of each iteration: the reference's random pick without replacement, epoch by epoch."""
+    rng = np.random.default_rng(seed)
+    seq, stack = [], []
+    for _ in range(iterations):
+        if not stack:
+            stack = list(rng.permutation(train_idx))
+        seq.append(int(stack.pop()))
+    return np.asarray(seq, dtype=np.int64)
+
+
 class Trainer:
-    """Fits Gaussians (+ deformation field) to frames along fixed cameras."""
+    """Fits Gaussians (+ deformation field) to frames along fixed cameras, one clip or a pack."""
 
     def __init__(self, cfg: TrainConfig, device: str = "cpu"):
         self.cfg = cfg
         self.device = device
 
-    # ----------------------------------------------------------------- optimizer surgery
-    def _setup(self, params, extent):
-        c = self.cfg
-        groups = [
-            {"params": [params["means"]], "lr": c.position_lr_init * c.spatial_lr_scale, "name": "means"},
-            {"params": [params["sh0"]], "lr": c.feature_lr, "name": "sh0"},
-            {"params": [params["shN"]], "lr": c.feature_rest_lr, "name": "shN"},
-            {"params": [params["opacities"]], "lr": c.opacity_lr, "name": "opacities"},
-            {"params": [params["scales"]], "lr": c.scaling_lr * (c.spatial_lr_scale if c.scaling_lr_spatial else 1.0),
-             "name": "scales"},
-            {"params": [params["quats"]], "lr": c.rotation_lr, "name": "quats"},
-        ]
-        return torch.optim.Adam(groups, lr=0.0, eps=c.adam_eps, fused=_fused(params["means"]))
-
-    @staticmethod
-    def _replace(opt, params, name, new_tensor, keep=None, extra=0):
-        """Swap a parameter in the optimizer, keeping Adam moments of kept rows (+zeros for new)."""
-        group = next(g for g in opt.param_groups if g["name"] == name)
-        old = group["params"][0]
-        state = opt.state.pop(old, None)
-        p = torch.nn.Parameter(new_tensor.contiguous())
-        if state is not None:
-            for k in ("exp_avg", "exp_avg_sq"):
-                v = state[k] if keep is None else state[k][keep]
-                if extra:
-                    v = torch.cat([v, torch.zeros((extra,) + v.shape[1:], device=v.device, dtype=v.dtype)])
-                state[k] = v
-            opt.state[p] = state
-        group["params"][0] = p
-        params[name] = p
-
-    def _densify_and_prune(self, opt, params, stats, extent, prune_big: bool):
-        c = self.cfg
-        grads = stats["grad"] / stats["count"].clamp_min(1)
-        grads[stats["count"] == 0] = 0
-        scales = torch.exp(params["scales"].detach())
-        big = scales.max(1).values > c.percent_dense * extent
-        hot = grads >= c.densify_grad_threshold
-        n0 = len(grads)
-        if n0 < c.max_gaussians:
-            clone = hot & ~big
-            split = hot & big
-            new = {k: [] for k in PARAM_NAMES}
-            for k in PARAM_NAMES:
-                new[k].append(params[k].detach()[clone])
-            # split: two samples drawn from each large Gaussian, scales shrunk by 1 / (0.8 * 2)
-            if split.any():
-                from geot2v.splat.raster_torch import quat_to_rotmat
-
-                s = scales[split].repeat(2, 1)
-                samples = torch.randn_like(s, generator=None) * s
-                R = quat_to_rotmat(params["quats"].detach()[split]).repeat(2, 1, 1)
-                means = (R @ samples[..., None])[..., 0] + params["means"].detach()[split].repeat(2, 1)
-                new["means"].append(means)
-                new["scales"].append(torch.log(s / 1.6))
-                for k in ("quats", "opacities", "sh0", "shN"):
-                    v = params[k].detach()[split]
-                    new[k].append(v.repeat((2,) + (1,) * (v.ndim - 1)))
-            n_new = int(clone.sum() + 2 * split.sum())
-            if n_new:
-                for k in PARAM_NAMES:
-                    self._replace(opt, params, k, torch.cat([params[k].detach()] + new[k]), extra=n_new)
-            prune_split = torch.cat([split, torch.zeros(n_new, dtype=torch.bool, device=split.device)])
-        else:
-            prune_split = torch.zeros(n0, dtype=torch.bool, device=grads.device)
-            n_new = 0
-        op = torch.sigmoid(params["opacities"].detach())
-        prune = prune_split | (op < c.min_opacity)
-        if prune_big:
-            if c.max_screen_size:
-                radii = torch.cat([stats["max_radii"], torch.zeros(n_new, device=grads.device)])
-                prune |= radii > c.max_screen_size
-            prune |= torch.exp(params["scales"].detach()).max(1).values > 0.1 * extent
-        keep = ~prune
-        if prune.any():
-            for k in PARAM_NAMES:
-                self._replace(opt, params, k, params[k].detach()[keep], keep=keep)
-        return self._fresh_stats(len(params["means"]))
-
-    def _fresh_stats(self, n):
-        d = self.device
-        return {"grad": torch.zeros(n, device=d), "count": torch.zeros(n, device=d), "max_radii": torch.zeros(n, device=d)}
-
-    # ------------------------------------------------------------------------------ fit
     def fit(self, frames: np.ndarray, K: np.ndarray, T_w2c: np.ndarray, points: np.ndarray, colors: np.ndarray,
             train_idx: list[int] | None = None, progress=None) -> GaussianFit:
-        """Fit; with ``deterministic`` the same seed gives bit-identical results on the CPU (index_add
-        and scatter reductions are otherwise thread-order dependent)."""
+        """Fit one clip (a pack of one); raises :class:`StageFailed` when the fit fails. With
+        ``deterministic`` the same seed gives bit-identical results on the CPU."""
+        res = self.fit_pack([FitJob(frames, K, T_w2c, points, colors, train_idx)], progress)[0]
+        if isinstance(res, Exception):
+            raise res
+        return res
+
+    def fit_pack(self, jobs: list[FitJob], progress: Callable | None = None) -> list[GaussianFit | StageFailed]:
+        """Fit several clips together (same frame size); one result per job: its fit, or the
+        :class:`StageFailed` that stopped it (the other clips go on)."""
+        if not jobs:
+            return []
+        sizes = {j.frames.shape[1:3] for j in jobs}
+        if len(sizes) > 1:
+            raise ValueError(f"a pack needs one frame size, got {sorted(sizes)}")
         was = torch.are_deterministic_algorithms_enabled()
         was_warn = torch.is_deterministic_algorithms_warn_only_enabled()
         was_tf32 = torch.backends.cuda.matmul.allow_tf32
         torch.use_deterministic_algorithms(self.cfg.deterministic, warn_only=True)
         torch.backends.cuda.matmul.allow_tf32 = self.cfg.tf32
         try:
-            return self._fit(frames, K, T_w2c, points, colors, train_idx, progress)
+            return self._fit_pack(jobs, progress)
         finally:
             torch.use_deterministic_algorithms(was, warn_only=was_warn)
             torch.backends.cuda.matmul.allow_tf32 = was_tf32
 
-    def _fit(self, frames, K, T_w2c, points, colors, train_idx, progress) -> GaussianFit:
+    def _fit_pack(self, jobs: list[FitJob], progress) -> list:
         c = self.cfg
         dev = self.device
-        torch.manual_seed(c.seed)
-        rng = np.random.default_rng(c.seed)
-        n_frames, H, W = frames.shape[:3]
-        train_idx = list(range(n_frames)) if train_idx is None else list(train_idx)
-        imgs = torch.as_tensor(frames, device=dev).float().div_(255.0)
-        Ks = torch.as_tensor(K, dtype=torch.float32, device=dev)
-        Vs = torch.as_tensor(T_w2c[:, :3, :4], dtype=torch.float32, device=dev)
-        extent = scene_extent(T_w2c[train_idx], points)
-        params = init_gaussians(points, colors, c.sh_degree, device=dev)
-        opt = self._setup(params, extent)
-        field = None
-        dopt = None
+        B0 = len(jobs)
+        H, W = jobs[0].frames.shape[1:3]
+        train = [list(range(len(j.frames))) if j.train_idx is None else list(j.train_idx) for j in jobs]
+        n_frames = [len(j.frames) for j in jobs]
+        first = np.cumsum([0] + n_frames[:-1])  # each clip's frames in the concatenated tensors below
+        imgs = torch.as_tensor(np.concatenate([j.frames for j in jobs]), device=dev)  # uint8, converted per step
+        Vs = torch.as_tensor(np.concatenate([j.T_w2c[:, :3, :4] for j in jobs]), dtype=torch.float32, device=dev)
+        Ks = torch.as_tensor(np.concatenate([j.K for j in jobs]), dtype=torch.float32, device=dev)
+        taus = torch.as_tensor(np.concatenate([np.arange(n) / max(n - 1, 1) for n in n_frames]), dtype=torch.float32,
+                               device=dev)
+        # every iteration's frame of every clip, fixed up front: no host work or transfer per step
+        seq = torch.as_tensor(np.stack([first[b] + _camera_sequence(train[b], c.iterations, c.seed)
+                                        for b in range(B0)], 1), device=dev)  # (iterations, B0)
+        extents = [scene_extent(j.T_w2c[train[b]], j.points) for b, j in enumerate(jobs)]
+        init = [init_gaussians(j.points, j.colors, c.sh_degree, device=dev) for j in jobs]
+        n_init = [len(g["means"]) for g in init]
+        pack = _Pack([{k: v.detach() for k, v in g.items()} for g in init], c)
+        del init
+        gens = []
+        for _ in jobs:
+            g = torch.Generator(device=dev)
+            g.manual_seed(c.seed)
+            gens.append(g)
+        field = dopt = None
         if c.deform:
-            field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs).to(dev)
+            field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs, batch=B0,
+                                seeds=[c.seed] * B0).to(dev)
             dopt = torch.optim.Adam(field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale, eps=c.adam_eps,
-                                    fused=_fused(params["means"]))
+                                    fused=_fused(pack.params["means"]))
         window = gaussian_window(device=dev)
-        stats = self._fresh_stats(len(params["means"]))
-        n_init = len(params["means"])
-        stack: list[int] = []
-        history = []
+        slots = list(range(B0))  # the job behind each row of the pack
+        results: list = [None] * B0
+        history: list[list] = [[] for _ in jobs]
+        fail: dict[int, StageFailed] = {}  # pack row -> why its clip stops (removed at the next relayout)
+        stats = self._fresh_stats(pack)
+        seq_rows = seq
         t0 = time.perf_counter()
         t_warm = None
+
+        def drop_failed():
+            nonlocal slots, seq_rows, stats, field
+            keep = [b for b in range(len(slots)) if b not in fail]
+            for b, err in fail.items():
+                results[slots[b]] = err
+            fail.clear()
+            clips = [pack.clip(b) for b in keep]
+            slots = [slots[b] for b in keep]
+            if clips:
+                pack.relayout(clips)
+                idx = torch.as_tensor(keep, device=dev)
+                seq_rows = seq[:, slots]
+                if field is not None:
+                    new = _select_rows(dopt, idx)
+                    nw = len(field.weights)
+                    for i in range(nw):
+                        field.weights[i] = new[i]
+                        field.biases[i] = new[nw + i]
+                    field.batch = len(slots)
+                stats = self._fresh_stats(pack)
+
         for it in range(1, c.iterations + 1):
-            lr = expon_lr(it, c.position_lr_init * c.spatial_lr_scale, c.position_lr_final * c.spatial_lr_scale,
-                          c.position_lr_max_steps, c.position_lr_delay_mult, c.position_lr_delay_steps)
-            next(g for g in opt.param_groups if g["name"] == "means")["lr"] = lr
+            if not slots:
+                break
+            pack.group("means")["lr"] = expon_lr(it, c.position_lr_init * c.spatial_lr_scale,
+                                                 c.position_lr_final * c.spatial_lr_scale, c.position_lr_max_steps,
+                                                 c.position_lr_delay_mult, c.position_lr_delay_steps)
             if dopt is not None:
                 dlr = expon_lr(it, c.position_lr_init * c.spatial_lr_scale, c.position_lr_final, c.deform_lr_max_steps,
                                c.position_lr_delay_mult, c.position_lr_delay_steps)
                 for g in dopt.param_groups:
                     g["lr"] = dlr
             sh_deg = min(c.sh_degree, (it - 1) // c.sh_increase_every)
-            if not stack:
-                stack = list(rng.permutation(train_idx))
-            t = int(stack.pop())
-            use_deform = field is not None and it >= c.warmup
+            frame = seq_rows[it - 1]  # (B,) indices into the concatenated frames
+            use_deform = field is not None and it >= c.warmup  # the reference's `iteration < warm_up` test
             if use_deform and t_warm is None:
                 t_warm = time.perf_counter() - t0
+            P = pack.params
             if use_deform:
-                tau = torch.full((len(params["means"]), 1), t / max(n_frames - 1, 1), device=dev)
-                d_xyz, d_rot, d_scale = field(params["means"], tau)
-                means, quats, scales = deformed(params, d_xyz, d_rot, d_scale)
+                d_xyz, d_rot, d_scale = field(P["means"], taus[frame][:, None, None])
+                means, quats, scales = deformed(P, d_xyz, d_rot, d_scale)
             else:
-                means, quats, scales = params["means"], params["quats"], torch.exp(params["scales"])
-            sh = torch.cat([params["sh0"], params["shN"]], 1)
-            out = render(means, quats, scales, torch.sigmoid(params["opacities"]), sh, sh_deg, Vs[t], Ks[t], W, H,
-                         backend=c.rasterizer)
-            means2d = out["means2d"]
-            if means2d.requires_grad and c.rasterizer == "torch":
-                means2d.retain_grad()
-            gt = imgs[t]
+                means, quats, scales = P["means"], P["quats"], torch.exp(P["scales"])
+            out = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
+                              sh_deg, Vs[frame], Ks[frame], pack.counts, W, H, backend=c.rasterizer)
             pred = out["rgb"]
-            l1 = (pred - gt).abs().mean()
-            ssim = ssim_map(pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], window).mean()
-            loss = (1 - c.lambda_dssim) * l1 + c.lambda_dssim * (1 - ssim)
-            if not loss.requires_grad:  # no Gaussian visible from this camera: nothing to learn here
+            if not pred.requires_grad:  # no Gaussian visible from any camera: nothing to learn here
                 continue
-            loss.backward()
+            gt = imgs[frame].float().div_(255.0)
+            l1 = (pred - gt).abs().mean((1, 2, 3))
+            ssim = ssim_map(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
+            loss = (1 - c.lambda_dssim) * l1 + c.lambda_dssim * (1 - ssim)  # (B,): the clips' own losses
+            loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
             with torch.no_grad():
                 if it < c.densify_until:  # masked arithmetic, not boolean indexing: no host sync per step
-                    radii = out["radii"].float()
+                    radii = out["radii"]
                     vis = radii > 0
-                    g2 = out.get("_means2d_full", means2d).grad
-                    if g2 is not None:
-                        g2 = g2.reshape(-1, 2)
-                        g_ndc = torch.stack([g2[:, 0] * W * 0.5, g2[:, 1] * H * 0.5], -1).norm(dim=-1)
-                        stats["grad"] += torch.where(vis, g_ndc, 0.0)
-                        stats["count"] += vis
+                    g2 = out["screen_grad"]()
+                    g_ndc = torch.stack([g2[..., 0] * W * 0.5, g2[..., 1] * H * 0.5], -1).norm(dim=-1)
+                    stats["grad"] += torch.where(vis, g_ndc, 0.0)
+                    stats["count"] += vis
                     if c.max_screen_size:
                         torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
                 if it < c.densify_until and it > c.densify_from and it % c.densify_every == 0:
-                    stats = self._densify_and_prune(opt, params, stats, extent, it > c.opacity_reset_every)
-                    n_now = len(params["means"])
-                    if n_now < max(c.min_gaussians, int(c.collapse_fraction * n_init)):
-                        raise StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n_init} at "
-                                          f"iteration {it} (pruning removed nearly all of them)")
+                    clips = []
+                    for b in range(len(slots)):
+                        n = pack.counts[b]
+                        grads = stats["grad"][b, :n] / stats["count"][b, :n].clamp_min(1)
+                        p, m = pack.clip(b)
+                        p, m = densify_and_prune(p, m, grads, stats["max_radii"][b, :n], extents[slots[b]], c,
+                                                 it > c.opacity_reset_every, gens[slots[b]])
+                        n_now, n0 = len(p["means"]), n_init[slots[b]]
+                        if n_now < max(c.min_gaussians, int(c.collapse_fraction * n0)):
+                            fail[b] = StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n0} at "
+                                                  f"iteration {it} (pruning removed nearly all of them)")
+                        clips.append((p, m))
+                    pack.relayout(clips)
+                    stats = self._fresh_stats(pack)
                 if it % c.opacity_reset_every == 0:
-                    newop = torch.minimum(params["opacities"].detach(), torch.logit(torch.tensor(0.01, device=dev)))
-                    self._replace(opt, params, "opacities", newop)
-                    st = opt.state.get(params["opacities"])
-                    if st:  # as in 3DGS, the reset opacities start again from zero Adam moments
-                        st["exp_avg"].zero_()
-                        st["exp_avg_sq"].zero_()
+                    pack.reset_opacities(0.01)
                 # the optimizer steps come last, as in the reference trainer: on a densify or reset
                 # iteration the replaced Gaussian tensors carry no gradient and skip this step
-                opt.step()
-                opt.zero_grad(set_to_none=True)
+                pack.opt.step()
+                pack.opt.zero_grad(set_to_none=True)
                 if dopt is not None:
                     if use_deform:
                         dopt.step()
                     dopt.zero_grad(set_to_none=True)
             if it % 100 == 0 or it == c.iterations:
-                history.append({"iteration": it, "loss": float(loss.detach()), "l1": float(l1.detach()), "n_gaussians": len(params["means"])})
-                if not math.isfinite(history[-1]["loss"]):
-                    raise StageFailed("fit", f"the loss is {history[-1]['loss']} at iteration {it}")
+                lv, l1v = loss.detach().cpu().tolist(), l1.detach().cpu().tolist()  # one sync per 100 steps
+                for b, job in enumerate(slots):
+                    history[job].append({"iteration": it, "loss": lv[b], "l1": l1v[b], "n_gaussians": pack.counts[b]})
+                    if not math.isfinite(lv[b]) and b not in fail:
+                        fail[b] = StageFailed("fit", f"the loss is {lv[b]} at iteration {it}")
                 if progress:
-                    progress(it, c.iterations, history[-1])
+                    progress(it, c.iterations, history[slots[0]][-1] | {"clips_in_pack": len(slots)})
                 if it % 1000 == 0:
                     el = time.perf_counter() - t0
-                    log.info("fit %d/%d: %.1f s, %.2f ms/it, %d Gaussians, loss %.4f", it, c.iterations, el,
-                             1000 * el / it, len(params["means"]), history[-1]["loss"])
+                    log.info("fit %d/%d: %.1f s, %.2f ms/it, %d clip(s), %d Gaussians, loss %.4f", it, c.iterations, el,
+                             1000 * el / it, len(slots), sum(pack.counts), float(np.mean(lv)))
+            if fail:
+                drop_failed()
         total = time.perf_counter() - t0
         warm = t_warm if t_warm is not None else total
-        timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm}
-        return GaussianFit(params={k: v.detach() for k, v in params.items()}, field=field, config=c, n_frames=n_frames,
-                           deform_active=bool(c.deform and c.iterations > c.warmup), history=history, timings=timings,
-                           train_frames=train_idx)
+        timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
+        for b, job in enumerate(slots):
+            p, _ = pack.clip(b)
+            results[job] = GaussianFit(
+                params={k: v.clone() for k, v in p.items()}, field=field.select(b) if field is not None else None,
+                config=c, n_frames=n_frames[job], deform_active=bool(c.deform and c.iterations >= c.warmup),
+                history=history[job], timings=dict(timings), train_frames=train[job])
+        return results
+
+    def _fresh_stats(self, pack: _Pack) -> dict:
+        shape = pack.params["means"].shape[:2]
+        return {k: torch.zeros(shape, device=self.device) for k in ("grad", "count", "max_radii")}
