@@ -125,8 +125,11 @@ def _small_schedule(**kw):
 
     from geot2v.splat.train import TrainConfig
 
+    # no opacity reset: compressed to 200 iterations, a reset at the deformation start makes the field's
+    # scale offsets run away (benchmarks/RESULTS.md, "Root cause"), and the fit then draws nothing;
+    # on the GPU (session 4) both paths ended at the same empty image, which compares nothing
     return dataclasses.replace(TrainConfig(), iterations=200, warmup=100, densify_from=40, densify_every=40,
-                               densify_until=160, opacity_reset_every=100, sh_degree=1, sh_increase_every=60, **kw)
+                               densify_until=160, opacity_reset_every=10**6, sh_degree=1, sh_increase_every=60, **kw)
 
 
 def test_gpu_fit_matches_cpu_reference_fit(small_orbit):

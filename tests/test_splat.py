@@ -322,3 +322,22 @@ def test_a_failing_clip_leaves_the_rest_of_its_pack(small_orbit):
     alone = tr.fit_pack([good])[0]
     assert all(torch.equal(alone.params[k], res[1].params[k]) for k in alone.params)
     assert res[1].history == alone.history
+
+
+def test_a_fit_that_draws_nothing_fails_with_a_reason(small_lateral):
+    """Gaussians that no training camera sees get no gradient and can never come back: after 100
+    such iterations the fit stops with a recorded reason (it used to run on, skipping every step,
+    and return an empty scene as if it were a fit)."""
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.errors import StageFailed
+    from geot2v.geometry import camera_centers
+    from geot2v.splat.train import Trainer
+
+    frames, gt = small_lateral
+    cams = OracleCameras(max_points=300).estimate(frames, None, gt)
+    R = cams.T_w2c[0, :3, :3]
+    behind = camera_centers(cams.T_w2c[:1, :3])[0] - 5.0 * R[2]  # 5 units behind the first camera
+    pts = (behind + np.random.default_rng(0).normal(0, 0.2, (300, 3))).astype(np.float32)
+    cfg = _pack_cfg(iterations=120, warmup=1000, densify_from=1000)
+    with pytest.raises(StageFailed, match="no Gaussian was visible"):
+        Trainer(cfg).fit(frames, cams.K, cams.T_w2c, pts, cams.colors[:300])

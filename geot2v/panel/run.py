@@ -130,6 +130,9 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
     pending = _packs(todo, pack)
     running: dict[int, tuple] = {}
     results = []
+    logs = Path(clips_root).parent / "logs"  # each worker's stderr (fit progress, warnings), kept
+    logs.mkdir(parents=True, exist_ok=True)
+    n_started = 0
     while pending or running:
         free = [s for s in range(workers) if s not in running]
         while pending and free:
@@ -145,13 +148,18 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
             job = json.dumps({"rows": rows, "preset": preset, "clip_dirs": [str(d) for d in clip_dirs],
                               "weights_dir": weights_dir, "camera": camera, "until": until})
-            proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+            n_started += 1
+            log_path = logs / f"worker-{os.getpid()}-{n_started:05d}.log"
+            with open(log_path, "w") as lf:
+                lf.write("clips: " + " ".join(r["clip_id"] for r in rows) + "\n")
+                lf.flush()
+                proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, stderr=lf, env=env, text=True)
             proc.stdin.write(job)
             proc.stdin.close()
-            running[slot] = (proc, rows, clip_dirs, time.monotonic())
+            running[slot] = (proc, rows, clip_dirs, time.monotonic(), log_path)
         time.sleep(0.2)
-        for slot, (proc, rows, clip_dirs, t0) in list(running.items()):
+        for slot, (proc, rows, clip_dirs, t0, log_path) in list(running.items()):
             rc = proc.poll()
             timed_out = rc is None and timeout_s and time.monotonic() - t0 > timeout_s
             if timed_out:
@@ -160,7 +168,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
             if rc is None:
                 continue
             out = proc.stdout.read()
-            err = proc.stderr.read()
+            err = log_path.read_text(errors="replace").strip()
             del running[slot]
             res = None
             if rc == 0:
@@ -174,7 +182,8 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 elif rc == 0:
                     reason = "worker printed no result"
                 else:
-                    reason = f"worker exited with code {rc}" + (f": {err.strip().splitlines()[-1]}" if err.strip() else "")
+                    reason = f"worker exited with code {rc}" + (f": {err.splitlines()[-1]}" if err else "") + \
+                        f" (log: {log_path})"
                 res = []
                 for row, clip_dir in zip(rows, clip_dirs):
                     if not _done(clip_dir, preset_hash(preset, camera)):  # a clip of the pack may have finished

@@ -358,12 +358,13 @@ class Trainer:
         history: list[list] = [[] for _ in jobs]
         fail: dict[int, StageFailed] = {}  # pack row -> why its clip stops (removed at the next relayout)
         stats = self._fresh_stats(pack)
+        seen = torch.zeros(B0, device=dev)  # iterations since the last check in which each clip drew something
         seq_rows = seq
         t0 = time.perf_counter()
         t_warm = None
 
         def drop_failed():
-            nonlocal slots, seq_rows, stats, field
+            nonlocal slots, seq_rows, stats, field, seen
             keep = [b for b in range(len(slots)) if b not in fail]
             for b, err in fail.items():
                 results[slots[b]] = err
@@ -382,6 +383,7 @@ class Trainer:
                         field.biases[i] = new[nw + i]
                     field.batch = len(slots)
                 stats = self._fresh_stats(pack)
+                seen = seen[idx]
 
         for it in range(1, c.iterations + 1):
             if not slots:
@@ -408,54 +410,60 @@ class Trainer:
             out = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
                               sh_deg, Vs[frame], Ks[frame], pack.counts, W, H, backend=c.rasterizer)
             pred = out["rgb"]
-            if not pred.requires_grad:  # no Gaussian visible from any camera: nothing to learn here
-                continue
+            seen += (out["radii"] > 0).any(1)
             gt = imgs[frame].float().div_(255.0)
             l1 = (pred - gt).abs().mean((1, 2, 3))
             ssim = ssim_map(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
             loss = (1 - c.lambda_dssim) * l1 + c.lambda_dssim * (1 - ssim)  # (B,): the clips' own losses
-            loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
-            with torch.no_grad():
-                if it < c.densify_until:  # masked arithmetic, not boolean indexing: no host sync per step
-                    radii = out["radii"]
-                    vis = radii > 0
-                    g2 = out["screen_grad"]()
-                    g_ndc = torch.stack([g2[..., 0] * W * 0.5, g2[..., 1] * H * 0.5], -1).norm(dim=-1)
-                    stats["grad"] += torch.where(vis, g_ndc, 0.0)
-                    stats["count"] += vis
-                    if c.max_screen_size:
-                        torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
-                if it < c.densify_until and it > c.densify_from and it % c.densify_every == 0:
-                    clips = []
-                    for b in range(len(slots)):
-                        n = pack.counts[b]
-                        grads = stats["grad"][b, :n] / stats["count"][b, :n].clamp_min(1)
-                        p, m = pack.clip(b)
-                        p, m = densify_and_prune(p, m, grads, stats["max_radii"][b, :n], extents[slots[b]], c,
-                                                 it > c.opacity_reset_every, gens[slots[b]])
-                        n_now, n0 = len(p["means"]), n_init[slots[b]]
-                        if n_now < max(c.min_gaussians, int(c.collapse_fraction * n0)):
-                            fail[b] = StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n0} at "
-                                                  f"iteration {it} (pruning removed nearly all of them)")
-                        clips.append((p, m))
-                    pack.relayout(clips)
-                    stats = self._fresh_stats(pack)
-                if it % c.opacity_reset_every == 0:
-                    pack.reset_opacities(0.01)
-                # the optimizer steps come last, as in the reference trainer: on a densify or reset
-                # iteration the replaced Gaussian tensors carry no gradient and skip this step
-                pack.opt.step()
-                pack.opt.zero_grad(set_to_none=True)
-                if dopt is not None:
-                    if use_deform:
-                        dopt.step()
-                    dopt.zero_grad(set_to_none=True)
+            if pred.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
+                loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
+                with torch.no_grad():
+                    if it < c.densify_until:  # masked arithmetic, not boolean indexing: no host sync per step
+                        radii = out["radii"]
+                        vis = radii > 0
+                        g2 = out["screen_grad"]()
+                        g_ndc = torch.stack([g2[..., 0] * W * 0.5, g2[..., 1] * H * 0.5], -1).norm(dim=-1)
+                        stats["grad"] += torch.where(vis, g_ndc, 0.0)
+                        stats["count"] += vis
+                        if c.max_screen_size:
+                            torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
+                    if it < c.densify_until and it > c.densify_from and it % c.densify_every == 0:
+                        clips = []
+                        for b in range(len(slots)):
+                            n = pack.counts[b]
+                            grads = stats["grad"][b, :n] / stats["count"][b, :n].clamp_min(1)
+                            p, m = pack.clip(b)
+                            p, m = densify_and_prune(p, m, grads, stats["max_radii"][b, :n], extents[slots[b]], c,
+                                                     it > c.opacity_reset_every, gens[slots[b]])
+                            n_now, n0 = len(p["means"]), n_init[slots[b]]
+                            if n_now < max(c.min_gaussians, int(c.collapse_fraction * n0)):
+                                fail[b] = StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n0} at "
+                                                      f"iteration {it} (pruning removed nearly all of them)")
+                            clips.append((p, m))
+                        pack.relayout(clips)
+                        stats = self._fresh_stats(pack)
+                    if it % c.opacity_reset_every == 0:
+                        pack.reset_opacities(0.01)
+                    # the optimizer steps come last, as in the reference trainer: on a densify or reset
+                    # iteration the replaced Gaussian tensors carry no gradient and skip this step
+                    pack.opt.step()
+                    pack.opt.zero_grad(set_to_none=True)
+                    if dopt is not None:
+                        if use_deform:
+                            dopt.step()
+                        dopt.zero_grad(set_to_none=True)
             if it % 100 == 0 or it == c.iterations:
                 lv, l1v = loss.detach().cpu().tolist(), l1.detach().cpu().tolist()  # one sync per 100 steps
+                seen_v = seen.cpu().tolist()
                 for b, job in enumerate(slots):
                     history[job].append({"iteration": it, "loss": lv[b], "l1": l1v[b], "n_gaussians": pack.counts[b]})
                     if not math.isfinite(lv[b]) and b not in fail:
                         fail[b] = StageFailed("fit", f"the loss is {lv[b]} at iteration {it}")
+                    elif it % 100 == 0 and seen_v[b] == 0 and b not in fail:  # nothing drawn, so nothing can recover
+                        fail[b] = StageFailed("fit", f"no Gaussian was visible from the training cameras in any of "
+                                              f"the 100 iterations up to {it} (the scene left the views or "
+                                              f"degenerated; last loss {lv[b]:.4g})")
+                seen.zero_()
                 if progress:
                     progress(it, c.iterations, history[slots[0]][-1] | {"clips_in_pack": len(slots)})
                 if it % 1000 == 0:
