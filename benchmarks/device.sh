@@ -60,7 +60,7 @@ gsplat() {
 
 gputest() {  # the fast path held to the reference; the steps after it run only if it passes
   timeout "$(left 30)" python3 -m pytest -q -m gpu tests/test_gpu.py -p no:cacheprovider 2>&1 | tee "$OUT/gputest.log" \
-    || { log "GPU tests failed: stopping"; exit 1; }
+    || { log "GPU tests failed"; [ "${GPUTEST_FATAL:-1}" = 1 ] && { log "stopping"; exit 1; }; }
 }
 
 gputest_bg() {  # the same tests beside the next steps (their results are judged from gputest.log afterwards)
