@@ -8,8 +8,11 @@ call with SH evaluated in PyTorch; rows from before 49d6c46 have ``raster_ms`` =
 ``raster_gsplat_sh_ms`` = SH inside gsplat), the L1 + SSIM loss, and
 the fused Adam step over all Gaussian parameters. Synthetic inputs (random Gaussians in front of
 one camera): the point is cost, not quality. Prints a table and writes JSON with the card's name.
+``--packs 1,4,8`` also times the packed pieces (``Trainer.fit_pack``) for B copies of the first
+size: the stacked MLP (fp32, TF32), one ``render_pack`` call over the B scenes and the batched
+loss, per pack and per clip, so the scaling with B is visible without whole fits.
 
-    python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json
+    python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json --packs 1,4,8
 """
 
 from __future__ import annotations
@@ -59,6 +62,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--rasterizer", default="gsplat")
     ap.add_argument("--json", required=True)
+    ap.add_argument("--packs", default="", help="pack sizes B to time the packed pieces at, e.g. 1,4,8")
     ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
@@ -140,6 +144,7 @@ def main(argv=None) -> int:
             table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
             Path(a.trace).with_suffix(f".{n}.txt").write_text(table)
             print(table[:4000])
+    pack_rows = _packed(a, dev, K, V, window) if a.packs else []
     card = torch.cuda.get_device_name(0) if dev == "cuda" else "cpu"
     cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "raster_sh_in_torch_ms", "loss_ms",
             "adam_ms"]
@@ -149,9 +154,66 @@ def main(argv=None) -> int:
         print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols) + " |")
     out = Path(a.json)
     prev = json.loads(out.read_text()) if out.exists() else []
+    if pack_rows:
+        pcols = ["pack", "n_gaussians_per_clip", "mlp_fp32_ms", "mlp_tf32_ms", "raster_ms", "loss_ms"]
+        print("| " + " | ".join(pcols) + " | per clip: mlp fp32 / tf32 / raster / loss ms |")
+        for r in pack_rows:
+            per = " / ".join(f"{r[c] / r['pack']:.3f}" for c in pcols[2:])
+            print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in pcols) + f" | {per} |")
     write_json(out, prev + [{"card": card, "torch": torch.__version__, "rasterizer": a.rasterizer, "size": [H, W],
-                             "reps": a.reps, "rows": rows}])
+                             "reps": a.reps, "rows": rows, "pack_rows": pack_rows}])
     return 0
+
+
+def _packed(a, dev, K, V, window) -> list[dict]:
+    """Packed pieces for B copies of one synthetic scene of the first ``--sizes`` count."""
+    import torch
+
+    from geot2v.metrics.image import ssim_map
+    from geot2v.splat.deform import DeformField
+    from geot2v.splat.render import render_pack
+
+    H = W = 256
+    n = int(a.sizes.split(",")[0])
+    out = []
+    for B in (int(s) for s in a.packs.split(",")):
+        g = torch.Generator(device=dev).manual_seed(0)
+        means = (torch.rand(n, 3, device=dev, generator=g) - 0.5) * torch.tensor([4.0, 4.0, 2.0], device=dev)
+        means[:, 2] += 5.0
+        means = means.repeat(B, 1, 1).requires_grad_()
+        quats = torch.randn(n, 4, device=dev, generator=g).repeat(B, 1, 1)
+        scales = torch.full((B, n, 3), 0.03, device=dev)
+        opac = torch.full((B, n), 0.5, device=dev).requires_grad_()
+        sh = (0.3 * torch.randn(n, 16, 3, device=dev, generator=g)).repeat(B, 1, 1, 1).requires_grad_()
+        field = DeformField(batch=B, seeds=list(range(B))).to(dev)
+        tau = torch.full((B, 1, 1), 0.5, device=dev)
+        Vs, Ks = V.repeat(B, 1, 1), K.repeat(B, 1, 1)
+        gt = torch.rand(B, 3, H, W, device=dev)
+        pred = torch.rand(B, 3, H, W, device=dev, requires_grad=True)
+
+        def mlp():
+            dx, dq, ds = field(means, tau)
+            (dx.sum() + dq.sum() + ds.sum()).backward()
+
+        def raster():
+            o = render_pack(means, quats, scales, opac, sh, 3, Vs, Ks, [n] * B, W, H, backend=a.rasterizer)
+            o["rgb"].sum().backward()
+
+        def loss():
+            l1 = (pred - gt).abs().mean((1, 2, 3))
+            ssim = ssim_map(pred, gt, window).mean((1, 2, 3))
+            (0.8 * l1 + 0.2 * (1 - ssim)).sum().backward()
+
+        res = {"pack": B, "n_gaussians_per_clip": n}
+        was = torch.backends.cuda.matmul.allow_tf32
+        for mode in ("fp32", "tf32"):
+            torch.backends.cuda.matmul.allow_tf32 = mode == "tf32"
+            res[f"mlp_{mode}_ms"] = _time(mlp, a.reps)
+        torch.backends.cuda.matmul.allow_tf32 = was
+        res["raster_ms"] = _time(raster, a.reps)
+        res["loss_ms"] = _time(loss, a.reps)
+        out.append(res)
+    return out
 
 
 if __name__ == "__main__":
