@@ -9,7 +9,7 @@ through full smoke-preset profiles.
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from controlbench.scenes import PathSpec, RenderSpec, render_clip
@@ -40,16 +40,20 @@ def _rigid_cemr(frames, gt_src):
     return cemr(f_obs, f_rig)[0]
 
 
-def _static_residual(frames, gt_src):
-    """Photometric residual of frame t+1 warped back by the source's rigid flow (static error)."""
+def _static_residual(frames, gt_src, sigma: float = 1.5):
+    """Photometric residual of frame t+1 warped back by the source's rigid flow (static error),
+    measured after a Gaussian low-pass (``sigma`` px). At 64^2 the bilinear warp of a busy texture
+    aliases; on appearance_stress that error (~13 grey levels) was as large as a half-strength
+    repaint's change and hypothesis found a draw where darkening the texture lowered it
+    (seed 988: 12.84 vs 12.93 unfiltered, ratio 1.08 after the low-pass; 16 other draws 1.05-3.1)."""
     h, w = frames.shape[1:3]
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     errs = []
     for i in PAIRS:
         f = gt_src.flow[i]
-        warped = cv2.remap(frames[i + 1].astype(np.float32), jj + f[..., 0], ii + f[..., 1], cv2.INTER_LINEAR)
-        v = gt_src.flow_valid[i]
-        errs.append(np.abs(warped - frames[i].astype(np.float32))[v].mean())
+        nxt, cur = (cv2.GaussianBlur(x.astype(np.float32), (0, 0), sigma) for x in (frames[i + 1], frames[i]))
+        warped = cv2.remap(nxt, jj + f[..., 0], ii + f[..., 1], cv2.INTER_LINEAR)
+        errs.append(np.abs(warped - cur)[gt_src.flow_valid[i]].mean())
     return float(np.mean(errs))
 
 
@@ -68,6 +72,7 @@ def test_frozen_collapses_flow_and_gate(kind, fam, seed):
 
 @CHEAP
 @given(scene_kinds, st.sampled_from(["orbit", "dolly", "lateral"]), seeds, st.floats(0.4, 1.0))
+@example("appearance_stress", "orbit", 988, 0.5)  # the draw that broke the unfiltered residual
 def test_repaint_raises_static_residual(kind, fam, seed, strength):
     frames, gt = _clip(kind, fam, seed)
     out, _ = apply_control("texture_repaint", frames, gt, {"strength": strength, "area": 0.4}, seed=seed)
