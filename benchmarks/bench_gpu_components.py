@@ -49,6 +49,18 @@ def _time(fn, reps: int, warm: int = 5) -> float:
     return out[len(out) // 2]
 
 
+def _synthetic(n: int, dev: str) -> dict:
+    """``n`` raw Gaussians (log-scales, opacity logits, degree-3 SH) in front of an identity camera."""
+    import torch
+
+    g = torch.Generator(device=dev).manual_seed(0)
+    means = (torch.rand(n, 3, device=dev, generator=g) - 0.5) * torch.tensor([4.0, 4.0, 2.0], device=dev)
+    means[:, 2] += 5.0
+    return {"means": means, "quats": torch.randn(n, 4, device=dev, generator=g),
+            "scales": torch.full((n, 3), -3.5, device=dev), "opacities": torch.zeros(n, device=dev),
+            "sh": 0.3 * torch.randn(n, 16, 3, device=dev, generator=g)}
+
+
 def main(argv=None) -> int:
     import torch
 
@@ -73,16 +85,7 @@ def main(argv=None) -> int:
     window = gaussian_window(device=dev)
     rows = []
     for n in (int(s) for s in a.sizes.split(",")):
-        g = torch.Generator(device=dev).manual_seed(0)
-        means = (torch.rand(n, 3, device=dev, generator=g) - 0.5) * torch.tensor([4.0, 4.0, 2.0], device=dev)
-        means[:, 2] += 5.0
-        P = {
-            "means": means.requires_grad_(),
-            "quats": torch.randn(n, 4, device=dev, generator=g).requires_grad_(),
-            "scales": torch.full((n, 3), -3.5, device=dev).requires_grad_(),
-            "opacities": torch.zeros(n, device=dev).requires_grad_(),
-            "sh": (0.3 * torch.randn(n, 16, 3, device=dev, generator=g)).requires_grad_(),
-        }
+        P = {k: v.requires_grad_() for k, v in _synthetic(n, dev).items()}
         field = DeformField().to(dev)
         tau = torch.full((n, 1), 0.5, device=dev)
 
@@ -177,14 +180,9 @@ def _packed(a, dev, K, V, window) -> list[dict]:
     n = int(a.sizes.split(",")[0])
     out = []
     for B in (int(s) for s in a.packs.split(",")):
-        g = torch.Generator(device=dev).manual_seed(0)
-        means = (torch.rand(n, 3, device=dev, generator=g) - 0.5) * torch.tensor([4.0, 4.0, 2.0], device=dev)
-        means[:, 2] += 5.0
-        means = means.repeat(B, 1, 1).requires_grad_()
-        quats = torch.randn(n, 4, device=dev, generator=g).repeat(B, 1, 1)
-        scales = torch.full((B, n, 3), 0.03, device=dev)
-        opac = torch.full((B, n), 0.5, device=dev).requires_grad_()
-        sh = (0.3 * torch.randn(n, 16, 3, device=dev, generator=g)).repeat(B, 1, 1, 1).requires_grad_()
+        S = {k: v.repeat((B,) + (1,) * v.ndim) for k, v in _synthetic(n, dev).items()}  # B copies, activated below
+        means, quats, sh = S["means"].requires_grad_(), S["quats"], S["sh"].requires_grad_()
+        scales, opac = torch.exp(S["scales"]), torch.sigmoid(S["opacities"]).requires_grad_()
         field = DeformField(batch=B, seeds=list(range(B))).to(dev)
         tau = torch.full((B, 1, 1), 0.5, device=dev)
         Vs, Ks = V.repeat(B, 1, 1), K.repeat(B, 1, 1)

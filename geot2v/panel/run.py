@@ -10,9 +10,9 @@
 * Safe: clip ids go through :func:`safe_join`, so a manifest can never write outside RUN.
 * Local executor: N worker slots; with GPUs, slot k is pinned to GPU ``k % n_gpus`` through
   ``CUDA_VISIBLE_DEVICES`` (several slots per GPU share it by time-slicing, which measured no
-  gain for full-settings fits). Ray executor: one task per clip requesting ``gpus_per_clip``
-  (fractional for packing) on a cluster (``--address``) or a local ``ray.init()``; the same
-  per-clip function runs in both.
+  gain for full-settings fits; ``--pack`` is the way to share one). Ray executor: one task per
+  pack requesting ``gpus_per_clip`` (fractional: several tasks per GPU) on a cluster
+  (``--address``) or a local ``ray.init()``; the same function (``profile_rows``) runs in both.
 """
 
 from __future__ import annotations
@@ -175,7 +175,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 try:
                     res = json.loads(out.strip().splitlines()[-1])
                 except (ValueError, IndexError):
-                    res = None
+                    pass
             if res is None or len(res) != len(rows):
                 if timed_out:
                     reason = f"timed out after {timeout_s} s"

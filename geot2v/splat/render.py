@@ -51,13 +51,11 @@ def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, co
     if backend == "gsplat":
         out = _rasterize_gsplat(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree)
         return {"rgb": out["rgb"], "radii": out["radii"], "screen_grad": out["screen_grad"]}
-    if backend != "torch":
-        raise BackendUnavailable(f"unknown rasterizer {backend!r} (known: {', '.join(BACKENDS)})")
     B, N = means.shape[:2]
     rgbs, radii, m2ds = [], torch.zeros(B, N, device=means.device), []
     for b, n in enumerate(counts):
         o = render(means[b, :n], quats[b, :n], scales[b, :n], opacities[b, :n], sh[b, :n], sh_degree, viewmats[b],
-                   Ks[b], width, height, "torch")
+                   Ks[b], width, height, backend)  # the reference; render names an unknown backend
         rgbs.append(o["rgb"])
         radii[b, :n] = o["radii"].float()
         if o["means2d"].requires_grad:

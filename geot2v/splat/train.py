@@ -162,7 +162,6 @@ class _Pack:
     """B clips' Gaussians as padded (B, N, ...) parameters under one Adam optimizer (six groups)."""
 
     def __init__(self, clips: list[dict], cfg: TrainConfig):
-        self.cfg = cfg
         self.counts = [len(c["means"]) for c in clips]
         self.params = {k: torch.nn.Parameter(_padded(k, [c[k] for c in clips])) for k in PARAM_NAMES}
         c = cfg
@@ -191,44 +190,37 @@ class _Pack:
         as in the reference trainer (its densification always replaces the parameters)."""
         self.counts = [len(p["means"]) for p, _ in clips]
         for k in PARAM_NAMES:
-            old = self.params[k]
-            state = self.opt.state.pop(old, None)
-            new = torch.nn.Parameter(_padded(k, [p[k] for p, _ in clips]))
-            if state is not None:
-                for j, name in enumerate(("exp_avg", "exp_avg_sq")):
-                    rows = [m[k][j] if m[k] is not None else torch.zeros_like(p[k]) for p, m in clips]
-                    state[name] = _padded(k, rows, fill=0.0)
-                self.opt.state[new] = state
-            self.group(k)["params"][0] = new
-            self.params[k] = new
+            def moments(j, _old, k=k):
+                return _padded(k, [m[k][j] if m[k] is not None else torch.zeros_like(p[k]) for p, m in clips], fill=0.0)
+
+            self.params[k] = _swap(self.opt, self.group(k), 0, _padded(k, [p[k] for p, _ in clips]), moments)
 
     def reset_opacities(self, cap: float) -> None:
         """3DGS's opacity reset: every opacity capped at ``cap``, its Adam moments restarted from zero."""
-        old = self.params["opacities"]
-        new = torch.nn.Parameter(torch.minimum(old.detach(), torch.logit(torch.tensor(cap, device=old.device))))
-        state = self.opt.state.pop(old, None)
-        if state is not None:
-            state["exp_avg"].zero_()
-            state["exp_avg_sq"].zero_()
-            self.opt.state[new] = state
-        self.group("opacities")["params"][0] = new
-        self.params["opacities"] = new
+        old = self.params["opacities"].detach()
+        capped = torch.minimum(old, torch.logit(torch.tensor(cap, device=old.device)))
+        self.params["opacities"] = _swap(self.opt, self.group("opacities"), 0, capped, lambda _j, v: v.zero_())
+
+
+def _swap(opt: torch.optim.Optimizer, group: dict, i: int, new: torch.Tensor, moments) -> torch.nn.Parameter:
+    """Put ``new`` as a fresh parameter in place of ``group``'s i-th one; its Adam moments (j = 0:
+    exp_avg, 1: exp_avg_sq) become ``moments(j, old_moment)``, its step count stays. The one home of
+    optimizer surgery: densification, the opacity reset and dropping a clip from a pack."""
+    p = torch.nn.Parameter(new)
+    state = opt.state.pop(group["params"][i], None)
+    if state is not None:
+        for j, name in enumerate(("exp_avg", "exp_avg_sq")):
+            state[name] = moments(j, state[name])
+        opt.state[p] = state
+    group["params"][i] = p
+    return p
 
 
 def _select_rows(opt: torch.optim.Optimizer, keep: torch.Tensor) -> list:
     """Keep rows ``keep`` (batch dim 0) of every parameter of ``opt`` and of its Adam moments; the new
     parameters in the optimizer's order."""
-    out = []
-    for g in opt.param_groups:
-        for i, old in enumerate(g["params"]):
-            new = torch.nn.Parameter(old.detach()[keep])
-            state = opt.state.pop(old, None)
-            if state is not None:
-                state["exp_avg"], state["exp_avg_sq"] = state["exp_avg"][keep], state["exp_avg_sq"][keep]
-                opt.state[new] = state
-            g["params"][i] = new
-            out.append(new)
-    return out
+    return [_swap(opt, g, i, old.detach()[keep], lambda _j, v: v[keep])
+            for g in opt.param_groups for i, old in enumerate(g["params"])]
 
 
 def densify_and_prune(p: dict, m: dict, grads: torch.Tensor, max_radii: torch.Tensor | None, extent: float,
