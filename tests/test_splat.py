@@ -341,3 +341,31 @@ def test_a_fit_that_draws_nothing_fails_with_a_reason(small_lateral):
     cfg = _pack_cfg(iterations=120, warmup=1000, densify_from=1000)
     with pytest.raises(StageFailed, match="no Gaussian was visible"):
         Trainer(cfg).fit(frames, cams.K, cams.T_w2c, pts, cams.colors[:300])
+
+
+def test_a_clip_dropped_between_densifications_leaves_the_others_statistics(small_orbit, small_lateral):
+    """A clip that fails at a visibility check (iteration 100) between two densifications (60, 120)
+    leaves the pack; the other clip's gradient statistics since 60 are kept, so its fit stays the
+    fit it gets alone."""
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.errors import StageFailed
+    from geot2v.geometry import camera_centers
+    from geot2v.splat.train import FitJob, Trainer
+
+    frames, gt = small_orbit
+    cams = OracleCameras(max_points=800).estimate(frames, None, gt)
+    good = FitJob(frames, cams.K, cams.T_w2c, cams.points, cams.colors)
+    lf, lgt = small_lateral
+    lc = OracleCameras(max_points=300).estimate(lf, None, lgt)
+    behind = camera_centers(lc.T_w2c[:1, :3])[0] - 5.0 * lc.T_w2c[0, :3, :3][2]
+    pts = (behind + np.random.default_rng(0).normal(0, 0.2, (300, 3))).astype(np.float32)
+    bad = FitJob(lf, lc.K, lc.T_w2c, pts, lc.colors[:300])
+    tr = Trainer(_pack_cfg(iterations=130, warmup=1000, densify_from=10, densify_every=60, densify_until=130))
+    res = tr.fit_pack([bad, good])
+    assert isinstance(res[0], StageFailed) and "up to 100" in str(res[0].reason)
+    alone = tr.fit_pack([good])[0]
+    # the same densification (resetting the survivor's statistics at the drop gave 1,534 Gaussians
+    # instead of 1,652), and the same values to rounding (the second row of a pack is not vector-
+    # aligned like a clip alone: ~1e-5 here)
+    assert len(alone.params["means"]) == len(res[1].params["means"])
+    assert all(torch.allclose(alone.params[k], res[1].params[k], rtol=1e-3, atol=1e-4) for k in alone.params)

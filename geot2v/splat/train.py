@@ -374,7 +374,8 @@ class Trainer:
                         field.weights[i] = new[i]
                         field.biases[i] = new[nw + i]
                     field.batch = len(slots)
-                stats = self._fresh_stats(pack)
+                n = pack.params["means"].shape[1]  # the survivors' rows are unchanged, only re-padded
+                stats = {k: v[idx, :n] for k, v in stats.items()}
                 seen = seen[idx]
 
         for it in range(1, c.iterations + 1):
