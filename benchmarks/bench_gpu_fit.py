@@ -51,6 +51,8 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a TrainConfig field (a Python literal), e.g. --set densify_grad_threshold=2e-4")
     a = ap.parse_args(argv)
+    if a.pack < 1:
+        ap.error(f"--pack must be at least 1 (got {a.pack})")
     import logging
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")  # fit progress every 1k its

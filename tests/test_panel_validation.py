@@ -256,3 +256,16 @@ def test_schema_catches_violations_and_failure_records_conform(tmp_path):
     assert "$.metrics: missing required key 'cemr'" in errs
     assert any(e.startswith("$.metrics.flow: expected number or null") for e in errs)
     assert any(e.startswith("$.status.ok: expected boolean") for e in errs)
+
+
+def test_bad_panel_options_fail_before_any_output(tmp_path):
+    from geot2v.errors import SpecError
+    from geot2v.panel.run import run_panel
+
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path\na,/x.mp4\n")
+    with pytest.raises(SpecError, match="pack"):
+        run_panel(man, preset="smoke", out=tmp_path / "run", pack=0)
+    with pytest.raises(InputError, match="executor"):
+        run_panel(man, preset="smoke", out=tmp_path / "run", executor="slurm")
+    assert not (tmp_path / "run").exists()

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from geot2v.errors import InputError
+from geot2v.errors import InputError, SpecError
 from geot2v.io.atomic import hash_obj, read_json, safe_join, sha256_file, write_json
 from geot2v.panel.manifest import read_manifest
 
@@ -116,7 +116,6 @@ def _gpu_count() -> int:
 
 
 def _packs(todo: list[dict], pack: int) -> list[list[dict]]:
-    pack = max(1, int(pack))
     return [todo[i : i + pack] for i in range(0, len(todo), pack)]
 
 
@@ -263,15 +262,19 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     from geot2v.presets import get_preset
     from geot2v.profile import check_preset_ready, check_until, git_hash
 
+    if executor not in ("local", "ray"):
+        raise InputError(executor, "executor must be local or ray")
+    if int(pack) < 1:
+        raise SpecError("pack", f"must be at least 1 (got {pack})")
     out = Path(out)
     clips_root = out / "clips"
-    clips_root.mkdir(parents=True, exist_ok=True)
     rows, rejected = read_manifest(manifest)
     get_preset(preset)
     check_preset_ready(get_preset(preset), weights_dir)  # fail up front, not once per clip
     check_until(until)
     for r in rows:
-        safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work
+        safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work (and before any output)
+    clips_root.mkdir(parents=True, exist_ok=True)
     if limit:
         rows = rows[:limit]
     phash = preset_hash(preset, camera)
@@ -290,10 +293,8 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
         if executor == "local":
             results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s, until,
                                  pack)
-        elif executor == "ray":
-            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until, pack)
         else:
-            raise InputError(executor, "executor must be local or ray")
+            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until, pack)
     finally:
         bar.close()
     summary = {"clips": len(rows), "ran": len(results), "skipped_done": len(rows) - len(todo),
