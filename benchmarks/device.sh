@@ -120,7 +120,7 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
       --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}"  # PANEL_PACK clips per process fit as one pack
   log "panel exit $?"
   python3 -m geot2v.cli panel collect "$run" || true
-  tar --exclude=stages --exclude=work -czf "$OUT/panel_run.tgz" "$run" && ls -la "$OUT/panel_run.tgz"
+  tar --exclude=stages --exclude=work --exclude=gaussians.ply -czf "$OUT/panel_run.tgz" "$run" && ls -la "$OUT/panel_run.tgz"
 }
 
 for step in "$@"; do

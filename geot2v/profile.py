@@ -454,11 +454,13 @@ class Profiler:
                 log.warning("could not write COLMAP model: %s", e)
 
     def _write_artifacts(self, frames, rend, fl, fit, prof):
+        from geot2v.io.atomic import write_npz
         from geot2v.io.ply import write_ply
-        from geot2v.report.figures import cemr_contact_sheet
+        from geot2v.report.figures import cemr_contact_sheet, previews
 
         cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
                            fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
+        write_npz(self.out / "previews.npz", **previews(frames, rend["flexible"], rend["median"]))
         write_ply(self.out / "gaussians.ply", fit)
 
 

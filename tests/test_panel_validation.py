@@ -82,6 +82,7 @@ def test_report_states_validation_first(validated, tmp_path):
     assert lines[2].startswith("**Metric semantics validated for preset smoke")
     assert (tmp_path / "r" / "index.html").stat().st_size > 10_000
     assert (tmp_path / "r" / "tableA4_controlbench.csv").exists()
+    assert list((tmp_path / "r").glob("gallery_*.png")) and "without `previews.npz`" not in rep.read_text()
     rep2 = build_report(root / "validate", tmp_path / "r2")
     assert "NOT VALIDATED" in rep2.read_text().splitlines()[2]
 
@@ -103,6 +104,13 @@ def test_profile_json_schema(validated):
     assert len(p["per_frame"]["e_med_dssim"]) == 49 and len(p["per_frame"]["flow_magnitude"]) == 48
     assert (clip / "contact_sheet.png").exists() and (clip / "gaussians.ply").exists()
     assert (clip / "colmap" / "images.txt").exists()
+    z = np.load(clip / "previews.npz")
+    assert list(z["index"]) == [0, 10, 19, 29, 38, 48]
+    assert z["frames"].shape == z["median"].shape == z["flexible"].shape == (6, 128, 128, 3)
+    assert z["median"].dtype == np.uint8
+    frozen = next(c for c in (root / "validate" / "clips" / "controlbench").iterdir() if "frozen" in c.name)
+    f = np.load(frozen / "previews.npz")["frames"].astype(int)
+    assert np.abs(f - f[0]).max() <= 3 and f.std() > 10  # one repeated input frame (video codec noise), not a blank
 
 
 def _subset_manifest(root, out, n=3):
@@ -269,3 +277,20 @@ def test_bad_panel_options_fail_before_any_output(tmp_path):
     with pytest.raises(InputError, match="executor"):
         run_panel(man, preset="smoke", out=tmp_path / "run", executor="slurm")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_timed_out_worker_is_recorded_and_redone_on_resume(tmp_path):
+    """A worker killed at its timeout leaves a `worker` failure marked retry; the next run tries
+    the clip again (here it then fails for good at ingest: the file does not exist)."""
+    from geot2v.io.atomic import read_json
+    from geot2v.panel.run import run_panel
+
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path,model\nm/a,/nonexistent/a.mp4,m\n")
+    s = run_panel(man, preset="smoke", out=tmp_path / "run", timeout_s=0.3)
+    st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
+    assert s["not_ok"] == 1 and st["failed_stage"] == "worker" and st["retry"]
+    assert "timed out after 0.3 s" in st["reason"]
+    s2 = run_panel(man, preset="smoke", out=tmp_path / "run")
+    st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
+    assert s2["skipped_done"] == 0 and st["failed_stage"] == "ingest" and not st.get("retry")

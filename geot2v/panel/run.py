@@ -6,7 +6,8 @@
   one locally, a task under Ray); the fits of a pack train together in one batched loop
   (``Trainer.fit_pack``), every other stage and every failure stays per clip. A clip that raises,
   crashes its backend or kills its worker gets a ``profile.json`` with the status that says so;
-  the rest of the panel goes on.
+  the rest of the panel goes on. A worker that died or timed out is marked ``retry`` (the clip is
+  tried again on resume); a clip that failed inside its profile is final.
 * Safe: clip ids go through :func:`safe_join`, so a manifest can never write outside RUN.
 * Local executor: N worker slots; with GPUs, slot k is pinned to GPU ``k % n_gpus`` through
   ``CUDA_VISIBLE_DEVICES`` (several slots per GPU share it by time-slicing, which measured no
@@ -186,7 +187,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 res = []
                 for row, clip_dir in zip(rows, clip_dirs):
                     if not _done(clip_dir, preset_hash(preset, camera)):  # a clip of the pack may have finished
-                        _write_failure(clip_dir, row, preset, camera, reason, "worker")
+                        _write_failure(clip_dir, row, preset, camera, reason, "worker", retry=True)
                         res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
                     else:
                         res.append({"clip_id": row["clip_id"], "ok": True, "reason": None})
@@ -225,7 +226,8 @@ def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, came
                     reason = f"ray task failed: {type(e).__name__}: {e}"
                     res = []
                     for row in rows:
-                        _write_failure(safe_join(clips_root, row["clip_id"]), row, preset, camera, reason, "worker")
+                        _write_failure(safe_join(clips_root, row["clip_id"]), row, preset, camera, reason, "worker",
+                                       retry=True)
                         res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
                 for r in res:
                     results.append(r)

@@ -114,41 +114,32 @@ def _figure_geco(df, path) -> bool:
     return True
 
 
-def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6) -> list[Path]:
-    """Per prompt: frames / MedianGS renders / |difference| for each model (from the stage cache)."""
-    import cv2
-
+def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6) -> tuple[list[Path], list[str]]:
+    """Per prompt: frames / MedianGS renders / |difference| for each model, from the clips'
+    ``previews.npz``. Returns the figures and the clip ids that had no previews (the report names them)."""
     from geot2v.io.images import grid, heat, label, write_png
 
-    paths = []
+    paths, missing = [], []
     ok = df[df["ok"].astype(bool)]
     key = "prompt_id" if "prompt_id" in ok else "clip_id"
     for pid, g in list(ok.groupby(key))[:max_rows]:
         rows = []
         for _, r in g.iterrows():
-            cdir = safe_join(run / "clips", r["clip_id"])
-            st = sorted((cdir / "stages").glob("static-*.npz"))
-            ing = read_json(cdir / "profile.json")
-            if not st:
+            pv = safe_join(run / "clips", r["clip_id"]) / "previews.npz"
+            if not pv.exists():
+                missing.append(str(r["clip_id"]))
                 continue
-            med = np.load(st[0])["median"]
-            from geot2v.clip import FairFormat
-            from geot2v.io.video import load_fair
-
-            size = med.shape[1]
-            frames = load_fair(r["path"], FairFormat(size=size)).frames
-            idx = np.round(np.linspace(0, len(frames) - 1, 6)).astype(int)
-            t = lambda im: cv2.resize(im, (96, 96), interpolation=cv2.INTER_NEAREST)
+            z = np.load(pv)
+            frames, med, idx = z["frames"], z["median"], z["index"]
             diff = np.abs(frames.astype(int) - med.astype(int)).mean(-1)
-            rows.append([label(t(frames[i]), f"{r.get('model', '')}"[:14]) for i in idx])
-            rows.append([label(t(med[i]), "MedianGS") for i in idx])
-            rows.append([label(t(heat(diff[i], 64)), "|diff|") for i in idx])
-            del ing
+            rows.append([label(frames[k], f"{r.get('model', '')}"[:14] + f" {i}") for k, i in enumerate(idx)])
+            rows.append([label(med[k], "MedianGS") for k in range(len(idx))])
+            rows.append([label(heat(diff[k], 64), "|diff|") for k in range(len(idx))])
         if rows:
             p = out / f"gallery_{str(pid).replace('/', '_')[:40]}.png"
             write_png(p, grid(rows))
             paths.append(p)
-    return paths
+    return paths, missing
 
 
 def build_report(run, out, validation=None) -> Path:
@@ -220,7 +211,8 @@ def build_report(run, out, validation=None) -> Path:
             dst = out / f"traj_{tag}.png"
             trajectory_figure(dst, prof["trajectory"], frames, title=r["clip_id"])
             figs.append(dst)
-    figs += _gallery(run, df, out)
+    gal, no_previews = _gallery(run, df, out)
+    figs += gal
     run_meta = read_json(run / "run.json") if (run / "run.json").exists() else {}
     head = [f"**{vline}**", "", f"- preset: {presets}", f"- backends: {backends}",
             f"- weights: {'; '.join(weights)}", f"- run: `{run}` (git {run_meta.get('git', '?')[:12]}, "
@@ -231,6 +223,9 @@ def build_report(run, out, validation=None) -> Path:
     for name, t in tables.items():
         md += [f"## {name}", "", to_markdown(t), ""]
     md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
+    if no_previews:
+        md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
+               f"the previews existed): {', '.join(no_previews[:10])}{' ...' if len(no_previews) > 10 else ''}"]
     write_bytes(out / "report.md", ("\n".join(md) + "\n").encode())
     html = ["<!doctype html><html><head><meta charset='utf-8'><title>GeoT2V-Bench report</title><style>"
             "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"

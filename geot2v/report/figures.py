@@ -14,10 +14,25 @@ def _tile(img, size=128):
     return cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_NEAREST)
 
 
+def preview_indices(n_frames: int, n_cols: int = 6) -> np.ndarray:
+    """The evenly spaced frames a clip's contact sheet and previews show (first and last included)."""
+    return np.round(np.linspace(0, n_frames - 1, n_cols)).astype(int)
+
+
+def previews(frames, flexible, median, n_cols: int = 6, size: int = 128) -> dict:
+    """The clip's preview frames for reports (``previews.npz`` beside ``profile.json``): the
+    :func:`preview_indices` frames of the input, the DeformableGS and the MedianGS renders, resized
+    to ``size``² (area filter), uint8; small enough to travel with a panel's results."""
+    idx = preview_indices(len(frames), n_cols)
+    r = lambda v: np.stack([cv2.resize(np.ascontiguousarray(v[i]), (size, size), interpolation=cv2.INTER_AREA)
+                            for i in idx])
+    return {"index": idx, "frames": r(frames), "flexible": r(flexible), "median": r(median)}
+
+
 def cemr_contact_sheet(path, frames, flexible, median, f_orig, f_med, pairs, metrics, n_cols: int = 6, size=128):
     """Rows: frames / DeformableGS render / MedianGS render / |frame - MedianGS|; then for each
     CEMR pair: input flow, MedianGS-render flow, flow-error heatmap, all on one shared scale."""
-    idx = np.round(np.linspace(0, len(frames) - 1, n_cols)).astype(int)
+    idx = preview_indices(len(frames), n_cols)
     diff = np.abs(frames.astype(np.int16) - median.astype(np.int16)).astype(np.uint8)
     dmax = max(1, int(np.percentile(diff, 99.5)))
     rows = [
