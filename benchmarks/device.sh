@@ -120,6 +120,8 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
       --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}"  # PANEL_PACK clips per process fit as one pack
   log "panel exit $?"
   python3 -m geot2v.cli panel collect "$run" || true
+  grep -h "fit [0-9]*/" "$run"/logs/worker-*.log 2>/dev/null | tail -20
+  python3 benchmarks/panel_throughput.py "$run" --json "$OUT/gpu_panel.json" || true
   tar --exclude=stages --exclude=work --exclude=gaussians.ply -czf "$OUT/panel_run.tgz" "$run" && ls -la "$OUT/panel_run.tgz"
 }
 

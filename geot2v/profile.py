@@ -547,10 +547,20 @@ def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str
             "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
                          **_pkg_versions()},
             "weights": dict(weight_hashes or {}), "seed": pr.train.seed, "git": git_hash(), "device": device,
+            "device_name": _device_name(device),
             # CPU results are bit-identical for the same seed *and* thread count (reduction order)
             "torch_threads": torch.get_num_threads(),
         },
     }
+
+
+def _device_name(device) -> str:
+    """The accelerator's name (e.g. "NVIDIA H200") for timings to be read against, or the CPU's architecture."""
+    import torch
+
+    if device is not None and str(device).startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"cpu ({platform.machine()})"
 
 
 def _pkg_versions() -> dict:
