@@ -79,6 +79,30 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, n
     return s, R, t
 
 
+def to_reference_frame(T_w2c: np.ndarray, points: np.ndarray, ref: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
+    """Re-express a reconstruction in the frame of camera ``ref`` with the median distance of its
+    points to that camera scaled to 1 (VGGT's output convention: first camera as world, unit scene
+    scale; the median rather than the mean, so a few far outliers of a sparse SfM model do not set
+    the scale). A similarity, so every projection is unchanged. Returns (T_w2c', points', s), with
+    x' = s T_ref x. Without points the scale is 1.
+
+    >>> T = np.stack([np.eye(4), np.eye(4)]); T[1, :3, 3] = [-2., 0, 0]
+    >>> T2, P2, s = to_reference_frame(T, np.array([[0., 0, 10], [0, 1, 10], [0, 0, 30]]))
+    >>> round(s, 4), (np.round(camera_centers(T2)[1], 4) + 0.0).tolist()
+    (0.0995, [0.199, 0.0, 0.0])
+    """
+    T4 = np.zeros(T_w2c.shape[:-2] + (4, 4))
+    T4[..., :3, :] = T_w2c[..., :3, :]
+    T4[..., 3, 3] = 1.0
+    R, t = T4[ref, :3, :3], T4[ref, :3, 3]
+    T4 = T4 @ np.linalg.inv(T4[ref])  # unposed (NaN) rows stay NaN
+    P = points.reshape(-1, 3) @ R.T + t
+    med = float(np.median(np.linalg.norm(P, axis=1))) if len(P) else 0.0
+    s = 1.0 / med if med > 0 else 1.0
+    T4[..., :3, 3] *= s
+    return T4[..., : T_w2c.shape[-2], :].astype(T_w2c.dtype), (P * s).astype(points.dtype), s
+
+
 def project(K: np.ndarray, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project world points X (N,3) -> pixel coords (N,2) and camera depth z (N,)."""
     Xc = X @ T[:3, :3].T + T[:3, 3]

@@ -28,7 +28,7 @@ from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
-STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 1, "trajectory": 2, "fit": 3, "static": 1, "metrics": 1}
+STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 2, "trajectory": 2, "fit": 3, "static": 1, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
 
 

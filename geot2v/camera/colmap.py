@@ -13,7 +13,9 @@ Recipe (measured on real clips; see docs/DESIGN.md and issue notes):
 5. frames left unregistered are registered late by absolute pose estimation against the model
    (2D-3D correspondences through their verified matches), else filled by a documented, flagged
    rule: slerp/lerp between the nearest posed neighbours (``interpolated``), or the nearest
-   pose at the ends (``held``). Nothing is filled silently: ``frame_status`` says what happened.
+   pose at the ends (``held``). Nothing is filled silently: ``frame_status`` says what happened;
+6. the model is re-expressed in VGGT's output convention (world = first posed camera, median
+   point distance 1; ``world_frame``), since the fit's A6 settings assume that scene scale.
 
 Deterministic: one thread, fixed seeds. A failed reconstruction is a record with every frame
 ``unposed`` and the reason in ``provenance['error']``, never an exception.
@@ -31,7 +33,7 @@ import numpy as np
 
 from geot2v.camera import Cameras, subsample_points
 from geot2v.errors import SpecError
-from geot2v.geometry import focal_from_fov
+from geot2v.geometry import focal_from_fov, to_reference_frame
 
 log = logging.getLogger(__name__)
 
@@ -50,12 +52,18 @@ class ColmapConfig:
     register_late: bool = True
     fill: str = "interpolate"  # interpolate | none
     max_points: int = 120_000
+    # "first_camera": the model re-expressed as VGGT returns its output (world = first posed camera,
+    # median point distance 1), so the DeformableGS settings of A6 (fixed spatial lr scale 5, no
+    # scene normalisation) meet the scene scale they meet in the paper; "colmap": COLMAP's own
+    # arbitrary frame (measured: a generated clip's points at ~10^4 units)
+    world_frame: str = "first_camera"
     seed: int = 0
     num_threads: int = 1
 
     def __post_init__(self):
         for f, allowed in (("mapper", ("global", "incremental")), ("matching", ("sequential", "exhaustive")),
-                           ("camera_mode", ("single", "per_frame")), ("fill", ("interpolate", "none"))):
+                           ("camera_mode", ("single", "per_frame")), ("fill", ("interpolate", "none")),
+                           ("world_frame", ("first_camera", "colmap"))):
             if getattr(self, f) not in allowed:
                 raise SpecError(f"colmap.{f}", f"must be one of {allowed}, got {getattr(self, f)!r}")
         if not 10 <= self.fov_prior_deg <= 150:
@@ -324,6 +332,11 @@ class ColmapCameras:
         pts = np.array([p.xyz for p in rec.points3D.values()], np.float32).reshape(-1, 3)
         cols = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
         pts, cols = subsample_points(pts, cols, c.max_points, c.seed)
+        if c.world_frame == "first_camera" and n_sfm:
+            ref = next(i for i, s in enumerate(status) if s != "unposed")
+            T, pts, scale = to_reference_frame(T, pts, ref)
+            prov["world_frame"] = {"rule": "first posed camera, median point distance 1", "frame": ref,
+                                   "scale": scale}
         reproj = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
         track = float(rec.compute_mean_track_length()) if rec.num_points3D() else float("nan")
         fr = float(np.median(K[[i for i, s in enumerate(status) if s != "unposed"], 0, 0]) / f0) if n_sfm else float("nan")
