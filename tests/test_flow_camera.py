@@ -208,3 +208,23 @@ def test_reference_frame_keeps_every_projection():
         uv, z = project(K, T[i], pts)
         uv2, z2 = project(K, T2[i], P2)
         assert np.allclose(uv, uv2, atol=1e-6) and np.allclose(z * s, z2)
+
+
+def test_colmap_backend_on_a_procedural_orbit(tmp_path):
+    """The offline backend end to end on a short rendered orbit with exact cameras: every frame
+    posed, relative rotations within 2 degrees of the truth, and the model in VGGT's convention
+    (first camera at the origin, median point distance 1)."""
+    pytest.importorskip("pycolmap")
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from geot2v.camera.colmap import ColmapCameras
+    from geot2v.geometry import rotation_angle_deg
+
+    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 16, seed=0), RenderSpec(128, 1))
+    cams = ColmapCameras().estimate(frames, tmp_path / "work")
+    assert cams.posed.all(), cams.frame_status
+    assert np.allclose(cams.T_w2c[0][:3, :4], np.eye(4)[:3], atol=1e-6)
+    assert np.isclose(np.median(np.linalg.norm(cams.points, axis=1)), 1.0, rtol=1e-4)
+    assert cams.provenance["world_frame"]["frame"] == 0
+    R, Rg = cams.T_w2c[:, :3, :3], gt.T_w2c[:, :3, :3]
+    rel = rotation_angle_deg(R[1:] @ np.swapaxes(R[:-1], 1, 2), Rg[1:] @ np.swapaxes(Rg[:-1], 1, 2))
+    assert rel.max() < 2.0, rel
