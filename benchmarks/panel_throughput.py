@@ -51,6 +51,7 @@ def pack_rows(run: Path) -> list[dict]:
             "after_fit_s": after, "gpu_stages_s": gpu_s,
             "cpu_prepass_s_in_this_run": sum(x.get("flow_s", 0.0) + x.get("cameras_s", 0.0) for x in t),
             "clips_per_gpu_hour": 3600 * len(profs) / gpu_s,
+            "peak_gpu_gib": profs[0]["fit"]["timings"].get("peak_gpu_gib"),
             "final_gaussians": gaussians, "median_final_gaussians": statistics.median(gaussians),
             "n_init_points": [p["fit"]["n_init_points"] for p in profs],
         })

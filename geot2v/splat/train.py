@@ -352,6 +352,9 @@ class Trainer:
         stats = self._fresh_stats(pack)
         seen = torch.zeros(B0, device=dev)  # iterations since the last check in which each clip drew something
         seq_rows = seq
+        cuda = torch.device(dev).type == "cuda"
+        if cuda:
+            torch.cuda.reset_peak_memory_stats(dev)
         t0 = time.perf_counter()
         t_warm = None
 
@@ -468,6 +471,8 @@ class Trainer:
         total = time.perf_counter() - t0
         warm = t_warm if t_warm is not None else total
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
+        if cuda:  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips together
+            timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
         for b, job in enumerate(slots):
             p, _ = pack.clip(b)
             results[job] = GaussianFit(
