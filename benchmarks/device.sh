@@ -10,6 +10,9 @@
 #   CLIP=.gen_data/generated/M/x.gif CLIP_OUT=.panel_gen/clips/M/x_0 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest clip
 #   PANEL_PACK=9 PANEL_WORKERS=2 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest_bg panel wait_bg
 #   PACK=8 PACK_ARGS=--tf32 ... fit fit_pack   # one clip alone, then 8 copies as one pack, same call and card
+#   PANEL_PACK=3 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat panel
+#       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
+#       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
