@@ -267,6 +267,15 @@ def _jobs(small_orbit, small_lateral):
     return out
 
 
+def _behind_first_camera(T_w2c, n: int = 300) -> np.ndarray:
+    """``n`` points in a blob 5 units behind the first camera (along its optical axis): a scene no
+    camera of a forward-moving clip ever sees."""
+    from geot2v.geometry import camera_centers
+
+    behind = camera_centers(T_w2c[:1, :3])[0] - 5.0 * T_w2c[0, :3, :3][2]
+    return (behind + np.random.default_rng(0).normal(0, 0.2, (n, 3))).astype(np.float32)
+
+
 def _pack_cfg(**kw):
     from geot2v.splat.train import TrainConfig
 
@@ -330,14 +339,11 @@ def test_a_fit_that_draws_nothing_fails_with_a_reason(small_lateral):
     and return an empty scene as if it were a fit)."""
     from geot2v.camera.oracle import OracleCameras
     from geot2v.errors import StageFailed
-    from geot2v.geometry import camera_centers
     from geot2v.splat.train import Trainer
 
     frames, gt = small_lateral
     cams = OracleCameras(max_points=300).estimate(frames, None, gt)
-    R = cams.T_w2c[0, :3, :3]
-    behind = camera_centers(cams.T_w2c[:1, :3])[0] - 5.0 * R[2]  # 5 units behind the first camera
-    pts = (behind + np.random.default_rng(0).normal(0, 0.2, (300, 3))).astype(np.float32)
+    pts = _behind_first_camera(cams.T_w2c)
     cfg = _pack_cfg(iterations=120, warmup=1000, densify_from=1000)
     with pytest.raises(StageFailed, match="no Gaussian was visible"):
         Trainer(cfg).fit(frames, cams.K, cams.T_w2c, pts, cams.colors[:300])
@@ -349,7 +355,6 @@ def test_a_clip_dropped_between_densifications_leaves_the_others_statistics(smal
     fit it gets alone."""
     from geot2v.camera.oracle import OracleCameras
     from geot2v.errors import StageFailed
-    from geot2v.geometry import camera_centers
     from geot2v.splat.train import FitJob, Trainer
 
     frames, gt = small_orbit
@@ -357,9 +362,7 @@ def test_a_clip_dropped_between_densifications_leaves_the_others_statistics(smal
     good = FitJob(frames, cams.K, cams.T_w2c, cams.points, cams.colors)
     lf, lgt = small_lateral
     lc = OracleCameras(max_points=300).estimate(lf, None, lgt)
-    behind = camera_centers(lc.T_w2c[:1, :3])[0] - 5.0 * lc.T_w2c[0, :3, :3][2]
-    pts = (behind + np.random.default_rng(0).normal(0, 0.2, (300, 3))).astype(np.float32)
-    bad = FitJob(lf, lc.K, lc.T_w2c, pts, lc.colors[:300])
+    bad = FitJob(lf, lc.K, lc.T_w2c, _behind_first_camera(lc.T_w2c), lc.colors[:300])
     tr = Trainer(_pack_cfg(iterations=130, warmup=1000, densify_from=10, densify_every=60, densify_until=130))
     res = tr.fit_pack([bad, good])
     assert isinstance(res[0], StageFailed) and "up to 100" in str(res[0].reason)
