@@ -8,16 +8,30 @@ clips per GPU-hour of the pack's GPU stages, and writes the rows as JSON.
     python benchmarks/panel_throughput.py RUN --json benchmarks/gpu_panel.json
 
 Only clips whose profile finished on a GPU count; the camera stages of a CPU pre-pass
-(``--until cameras``) are cache hits here and are reported apart.
+(``--until cameras``) are cache hits here and are reported apart. Every pack also gets its fit
+progress per 1,000 iterations from its log (ms/it over each interval, the pack's Gaussians at its
+end), so a pack stopped before it finished still says where its time went.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 from pathlib import Path
 
-GPU_STAGES = ("fit_s", "static_s", "metrics_s")
+# the trainer's progress line (geot2v.splat.train, every 1,000 iterations)
+PROGRESS = re.compile(r"fit (\d+)/\d+: ([\d.]+) s, [\d.]+ ms/it, \d+ clip\(s\), (\d+) Gaussians")
+
+
+def intervals(log_text: str) -> list[dict]:
+    """ms/it over each logged interval of a pack's fit and the pack's Gaussians at its end."""
+    out, prev_it, prev_s = [], 0, 0.0
+    for it, s, n in ((int(a), float(b), int(c)) for a, b, c in PROGRESS.findall(log_text)):
+        out.append({"iterations": f"{prev_it + 1}-{it}", "ms_per_it": 1000 * (s - prev_s) / (it - prev_it),
+                    "gaussians_at_end": n})
+        prev_it, prev_s = it, s
+    return out
 
 
 def pack_rows(run: Path) -> list[dict]:
@@ -25,10 +39,12 @@ def pack_rows(run: Path) -> list[dict]:
 
     rows = []
     for log in sorted((run / "logs").glob("worker-*.log")):
-        first = log.read_text(errors="replace").splitlines()[:1]
+        text = log.read_text(errors="replace")
+        first = text.splitlines()[:1]
         if not first or not first[0].startswith("clips: "):
             continue
         ids = first[0][len("clips: "):].split()
+        progress = intervals(text)
         profs = []
         for cid in ids:
             p = safe_join(run / "clips", cid) / "profile.json"
@@ -36,7 +52,7 @@ def pack_rows(run: Path) -> list[dict]:
             if prof and prof["status"].get("ok") and (prof.get("provenance", {}).get("device") or "").startswith("cuda"):
                 profs.append(prof)
         if not profs:
-            rows.append({"log": log.name, "clips": ids, "finished": 0})
+            rows.append({"log": log.name, "clips": ids, "finished": 0, "fit_progress": progress})
             continue
         t = [p["timings"] for p in profs]
         fit_s = max(p["fit"]["timings"]["fit_s"] for p in profs)  # one loop shared by the pack
@@ -54,6 +70,7 @@ def pack_rows(run: Path) -> list[dict]:
             "peak_gpu_gib": profs[0]["fit"]["timings"].get("peak_gpu_gib"),
             "final_gaussians": gaussians, "median_final_gaussians": statistics.median(gaussians),
             "n_init_points": [p["fit"]["n_init_points"] for p in profs],
+            "fit_progress": progress,
         })
     return rows
 
@@ -74,6 +91,10 @@ def main(argv=None):
             continue
         print(f"| {r['log']} | {r['card']} | {len(r['clips'])} ({r['finished']}) | {r['fit_s']:.1f} | "
               f"{r['after_fit_s']:.1f} | {r['clips_per_gpu_hour']:.1f} | {r['median_final_gaussians']:,.0f} |")
+    for r in rows:
+        if r["fit_progress"]:
+            print(f"{r['log']}: " + ", ".join(f"{x['iterations']} {x['ms_per_it']:.1f} ms/it ({x['gaussians_at_end']:,} G)"
+                                              for x in r["fit_progress"]))
     if a.json:
         write_json(a.json, {"run": str(a.run), "packs": rows})
 
