@@ -11,6 +11,8 @@
 #   PANEL_PACK=9 PANEL_WORKERS=2 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest_bg panel wait_bg
 #   PACK=8 PACK_ARGS=--tf32 ... fit fit_pack   # one clip alone, then 8 copies as one pack, same call and card
 #   PANEL_PACK=3 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat panel
+#   CLIP=... CLIP_OUT=.panel_gen/clips/M/x_0 PANEL_PACK=3 PANEL_LIMIT=3 ... setup gsplat clip panel
+#       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
 #       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
 #       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
@@ -120,7 +122,9 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
   mkdir -p "$run"
   python3 -m geot2v.cli panel manifest .gen_data/generated --prompts .gen_data/MANIFEST.tsv --out "$run/manifest_device.csv" \
     && timeout "$(left 25)" python3 -m geot2v.cli panel run "$run/manifest_device.csv" --preset offline --out "$run" \
-      --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}"  # PANEL_PACK clips per process fit as one pack
+      --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}" ${PANEL_LIMIT:+--limit "$PANEL_LIMIT"}
+  # PANEL_PACK clips per process fit as one pack; PANEL_LIMIT: only the manifest's first rows (those not
+  # done yet run), so a call starts no pack it cannot finish before its limit
   log "panel exit $?"
   python3 -m geot2v.cli panel collect "$run" || true
   grep -h "fit [0-9]*/" "$run"/logs/worker-*.log 2>/dev/null | tail -20
