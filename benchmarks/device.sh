@@ -78,6 +78,7 @@ clip() {  # one real clip's whole offline profile at full settings, resumed in a
   timeout "$(left 10)" python3 -m geot2v.cli profile "$CLIP" --preset offline --out "$CLIP_OUT"
   log "clip exit $?"
   mkdir -p "$OUT/clip" && cp "$CLIP_OUT"/profile.json "$CLIP_OUT"/contact_sheet.png "$OUT/clip/" 2>/dev/null
+  python3 benchmarks/profile_summary.py "$CLIP_OUT/profile.json" --json "$OUT/clip/summary.json" || true
 }
 
 fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own cameras

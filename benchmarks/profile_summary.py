@@ -1,0 +1,67 @@
+"""Per-stage wall time, fit speed, peak memory and headline metrics of finished profiles.
+
+    python benchmarks/profile_summary.py RUN/clips/M/x_0/profile.json [...] [--json OUT.json] [--note TEXT]
+
+Reads only what ``geot2v profile`` wrote (``profile.json``), so a profile returned from the GPU machine
+summarises the same way as one made here. Prints one Markdown row per profile and, with ``--json``,
+writes the rows (plus ``--note``, e.g. how the camera stage was run) as a list.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from geot2v.io.atomic import write_json
+
+HEADLINE = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_fit", "psnr_med", "camera_confidence")
+
+
+def summarise(path: Path) -> dict:
+    prof = json.loads(path.read_text())
+    fit = prof.get("fit") or {}
+    t = fit.get("timings") or {}
+    cfg = prof["provenance"]["preset_config"]["train"]
+    warm_its = min(cfg["warmup"], cfg["iterations"]) if cfg["deform"] else cfg["iterations"]
+    deform_its = cfg["iterations"] - warm_its
+    per_it = {"warmup": 1e3 * t["warmup_s"] / warm_its if t.get("warmup_s") and warm_its else math.nan,
+              "deform": 1e3 * t["deform_s"] / deform_its if t.get("deform_s") and deform_its else math.nan}
+    hist = fit.get("history") or []
+    return {
+        "clip": prof["input"]["source"], "clip_id": prof["clip_id"],
+        "card": prof["provenance"].get("device_name"), "rasterizer": prof["provenance"]["backends"].get("rasterizer"),
+        "git": prof["provenance"].get("git"), "preset": prof["provenance"]["preset"],
+        "iterations": cfg["iterations"], "size": prof["input"]["fair_format"]["size"], "tf32": cfg.get("tf32"),
+        "stage_s": prof.get("timings", {}), "fit_timings": t, "fit_ms_per_it": per_it,
+        "peak_gpu_gib": t.get("peak_gpu_gib", math.nan), "clips_in_pack": t.get("clips_in_pack", 1),
+        "n_init_points": fit.get("n_init_points"), "final_gaussians": fit.get("n_gaussians"),
+        "gaussians_every_1000": [h["n_gaussians"] for h in hist if h["iteration"] % 1000 == 0],
+        "metrics": {k: prof["metrics"].get(k) for k in HEADLINE}, "status_ok": prof["status"]["ok"],
+    }
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("profiles", nargs="+", type=Path)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--note", default=None, help="recorded with every row (how the run was made)")
+    args = ap.parse_args(argv)
+    rows = [summarise(p) for p in args.profiles]
+    print("| clip | card | pack | whole s | fit s | warm-up ms/it | deform ms/it | peak GiB | Gaussians | "
+          "PSNR fit/med | CEMR | Δ_stat | E_deform |")
+    print("|" + "---|" * 13)
+    for r in rows:
+        m = r["metrics"]
+        print(f"| {r['clip_id']} | {r['card']} | {r['clips_in_pack']} | {r['stage_s'].get('total_s', math.nan):.1f} | "
+              f"{r['stage_s'].get('fit_s', math.nan):.1f} | {r['fit_ms_per_it']['warmup']:.1f} | "
+              f"{r['fit_ms_per_it']['deform']:.1f} | {r['peak_gpu_gib']:.2f} | {r['final_gaussians']} | "
+              f"{m['psnr_fit']:.2f}/{m['psnr_med']:.2f} | {m['cemr']:.3f} | {m['sf_gap']:.4f} | {m['e_deform']:.4g} |")
+    if args.json:
+        for r in rows:
+            r["note"] = args.note
+        write_json(args.json, rows if len(rows) > 1 else rows[0])
+
+
+if __name__ == "__main__":
+    main()
