@@ -22,6 +22,21 @@ def _median(s: pd.Series) -> float:
     return float(s.median()) if len(s) else float("nan")
 
 
+def gated(df: pd.DataFrame) -> pd.Series:
+    """Clips with a gate decision (tables of older runs without the column: all of them)."""
+    return df["gated"].astype(bool) if "gated" in df else pd.Series(True, index=df.index)
+
+
+def active(df: pd.DataFrame) -> pd.Series:
+    return df["active"].astype(bool) & gated(df)
+
+
+def active_pct(df: pd.DataFrame) -> float:
+    """Percent active among the clips the gate decided on (NaN when it decided on none)."""
+    n = int(gated(df).sum())
+    return 100.0 * float(active(df).sum()) / n if n else float("nan")
+
+
 def bootstrap_ci(values, n_boot: int = 2000, seed: int = 0, alpha: float = 0.05, groups=None) -> tuple[float, float]:
     """Percentile CI of the median; resamples whole groups (e.g. prompts) when ``groups`` is given."""
     v = np.asarray(pd.to_numeric(pd.Series(values), errors="coerce"), float)
@@ -49,8 +64,8 @@ def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame
     """Per model: under-acquired %, active n, medians over active clips (+ bootstrap CIs over prompts)."""
     rows = []
     for key, g in df.groupby(by, sort=True):
-        act = g[g["active"].astype(bool)]
-        r = {by: key, "n": len(g), "under_acq_pct": 100.0 * (1 - len(act) / len(g)) if len(g) else np.nan,
+        act = g[active(g)]
+        r = {by: key, "n": len(g), "gated_n": int(gated(g).sum()), "under_acq_pct": 100.0 - active_pct(g),
              "active_n": len(act)}
         for c in PROFILE_COLS:
             r[c] = _median(act[c])
@@ -93,7 +108,7 @@ def table_a4(df: pd.DataFrame) -> pd.DataFrame:
     for key, g in df.groupby("family", sort=True):
         rows.append({"family": key, "n": len(g), "flow": _median(g["flow"]), "e_med": _median(g["e_med"]),
                      "cemr": _median(g["cemr"]), "sf_gap": _median(g["sf_gap"]),
-                     "active_pct": 100 * float(g["active"].astype(bool).mean())})
+                     "active_pct": active_pct(g)})
     return pd.DataFrame(rows)
 
 
@@ -107,7 +122,7 @@ def table_a8(df: pd.DataFrame) -> pd.DataFrame:
         low_err = pd.to_numeric(g["e_med"], errors="coerce") <= pd.to_numeric(df["e_med"], errors="coerce").quantile(0.25)
         c = comp == "True"
         rows.append({"family": key, "prompts": g["prompt_id"].nunique() if "prompt_id" in g else np.nan,
-                     "clips": len(g), "active_pct": 100 * float(g["active"].astype(bool).mean()),
+                     "clips": len(g), "active_pct": active_pct(g),
                      "traj_comp_pct": 100 * float(c[valid].mean()) if valid.any() else np.nan,
                      "low_err_among_comp_pct": 100 * float(low_err[c].mean()) if c.any() else np.nan,
                      "low_err_among_noncomp_pct": 100 * float(low_err[valid & ~c].mean()) if (valid & ~c).any() else np.nan,
@@ -177,7 +192,7 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     rows = []
     for key, g in df.groupby(by, sort=True):
         num = lambda c: pd.to_numeric(g[c], errors="coerce")
-        cols = {"active_fail": int((~g["active"].astype(bool)).sum()),
+        cols = {"active_fail": int((gated(g) & ~active(g)).sum()),
                 "med_err": int((num("e_med") >= q["e_med"]).sum()),
                 "cemr": int((num("cemr") <= q["cemr"]).sum()),
                 "sf_gap": int((num("sf_gap") >= q["sf_gap"]).sum()),
@@ -193,7 +208,7 @@ def rank_stability(df: pd.DataFrame, metric: str = "e_med", by: str = "model") -
     """Spearman correlation of per-seed model rankings (active-clip medians) for each seed pair."""
     if "seed" not in df or df["seed"].nunique() < 2:
         return pd.DataFrame(columns=["seed_a", "seed_b", "rho", "n_models"])
-    act = df[df["active"].astype(bool)]
+    act = df[active(df)]
     per = act.groupby(["seed", by])[metric].median().unstack(0)
     seeds = list(per.columns)
     rows = []

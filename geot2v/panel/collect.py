@@ -40,6 +40,9 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["failed_stage"] = str(st.get("failed_stage") or "")
     row["reason"] = str(st.get("reason") or "")
     row["flags"] = ",".join(st.get("flags", []))
+    # a clip the gate never saw (not run yet, stopped before the trajectory stage, failed earlier) is
+    # neither active nor under-acquired: the tables count it as not gated
+    row["gated"] = bool(prof.get("gate"))
     row["active"] = bool(gate.get("active", False))
     row["gate_reasons"] = "; ".join(gate.get("reasons", []))
     row["frac_registered"] = _f(cams.get("frac_registered"))

@@ -22,6 +22,7 @@ from geot2v.panel import aggregate as A
 from geot2v.report.figures import metric_by_group
 
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
+           "gated_n": ("Gated n", "none"),
            "clips": ("Clips", "none"), "traj_comp_pct": ("Traj. comp. (%)", "higher"),
            "active_pct": ("Active (%)", "higher"), "low_motion_pct": ("Low motion (%)", "lower"),
            "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none"),

@@ -1,0 +1,43 @@
+"""Panel tables as pure functions of the panel table: closed-form checks on hand-made rows."""
+import numpy as np
+import pandas as pd
+import pytest
+
+from geot2v.panel import aggregate as A
+from geot2v.panel.collect import profile_row
+
+
+def _rows():
+    # model a: two active clips, one the gate rejected, one it never saw (stopped before the trajectory)
+    base = {"prompt_id": "p", "flags": "", "frac_posed": 1.0, "camera_confidence": 1.0, "flow": 1.0, "turn": 90.0,
+            "cemr": 0.5, "sf_gap": 0.01, "e_deform": 0.1}
+    return pd.DataFrame([
+        {**base, "model": "a", "gated": True, "active": True, "e_med": 0.1},
+        {**base, "model": "a", "gated": True, "active": True, "e_med": 0.3},
+        {**base, "model": "a", "gated": True, "active": False, "e_med": 0.9},
+        {**base, "model": "a", "gated": False, "active": False, "e_med": np.nan},
+        {**base, "model": "b", "gated": False, "active": False, "e_med": np.nan},
+    ])
+
+
+def test_under_acquired_counts_only_clips_the_gate_decided_on():
+    t = A.table1(_rows(), ci=False).set_index("model")
+    assert t.loc["a", "n"] == 4 and t.loc["a", "gated_n"] == 3 and t.loc["a", "active_n"] == 2
+    assert t.loc["a", "under_acq_pct"] == pytest.approx(100 / 3)
+    assert t.loc["a", "e_med"] == pytest.approx(0.2)  # median over the active clips only
+    assert np.isnan(t.loc["b", "under_acq_pct"]) and t.loc["b", "active_n"] == 0  # no decision, no percentage
+    f = A.table_a15(_rows()).set_index("model")
+    assert f.loc["a", "active_fail"] == 1 and f.loc["b", "active_fail"] == 0
+
+
+def test_tables_of_older_runs_without_the_gated_column_count_every_clip():
+    t = A.table1(_rows().drop(columns="gated"), ci=False).set_index("model")
+    assert t.loc["a", "gated_n"] == 4 and t.loc["a", "under_acq_pct"] == pytest.approx(50.0)
+
+
+def test_collected_row_of_a_profile_stopped_before_the_gate_is_not_gated():
+    stopped = {"status": {"ok": False, "stopped_after": "cameras"}, "gate": None, "metrics": {}}
+    gated = {"status": {"ok": True}, "gate": {"active": False, "reasons": ["low flow"]}, "metrics": {}}
+    assert not profile_row(stopped, {"clip_id": "x"})["gated"]
+    row = profile_row(gated, {"clip_id": "y"})
+    assert row["gated"] and not row["active"] and row["gate_reasons"] == "low flow"
