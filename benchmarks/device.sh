@@ -18,8 +18,9 @@
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
-# After a call with `panel`: `tar xzf <files_at>/panel_run.tgz` in the repository root merges the finished
-# clips into .panel_gen (stage caches stay local), so the next call resumes with the clips still to do.
+# After a call with `panel`: `cat <files_at>/panel_run.tgz* | tar xz` in the repository root merges the clips
+# that call finished into .panel_gen (stage caches stay local), so the next call resumes with the rest. Do it
+# before the next call: a carried folder replaces the device's copy, and one not carried is removed there.
 #
 # gsplat compiles its CUDA code on first use (minutes). `gsplat` saves the built extension as
 # $OUT/gsplat_cuda.so.xz; copied into .gsbuild/ and carried, a later call loads it without compiling.
@@ -79,6 +80,8 @@ clip() {  # one real clip's whole offline profile at full settings, resumed in a
   log "clip exit $?"
   mkdir -p "$OUT/clip" && cp "$CLIP_OUT"/profile.json "$CLIP_OUT"/contact_sheet.png "$OUT/clip/" 2>/dev/null
   python3 benchmarks/profile_summary.py "$CLIP_OUT/profile.json" --json "$OUT/clip/summary.json" || true
+  # the clip's folder as a panel keeps it (previews.npz for the report's galleries): `tar xzf clip.tgz` here
+  tar --exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap -czf "$OUT/clip/clip.tgz" "$CLIP_OUT"
 }
 
 fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own cameras
@@ -130,7 +133,15 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
   python3 -m geot2v.cli panel collect "$run" || true
   grep -h "fit [0-9]*/" "$run"/logs/worker-*.log 2>/dev/null | tail -20
   python3 benchmarks/panel_throughput.py "$run" --json "$OUT/gpu_panel.json" || true
-  tar --exclude=stages --exclude=work --exclude=gaussians.ply -czf "$OUT/panel_run.tgz" "$run" && ls -la "$OUT/panel_run.tgz"
+  # only what this call finished (plus the run's tables and logs): a file back from $OUT is at most 16 MiB,
+  # and a whole run folder outgrew that at 13 clips (session 6 lost a pack of five so)
+  find "$run/clips" -name profile.json -newer "$run/manifest_device.csv" -printf '%h\n' > /tmp/panel_new.txt
+  tar --exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap -czf "$OUT/panel_run.tgz" \
+    -T /tmp/panel_new.txt "$run"/logs "$run"/panel.parquet "$run"/run.json "$run"/manifest_rows.json 2>/dev/null
+  if [ "$(stat -c %s "$OUT/panel_run.tgz")" -gt $((15 * 2**20)) ]; then  # `cat panel_run.tgz.* | tar xz` here
+    split -b 15m -d "$OUT/panel_run.tgz" "$OUT/panel_run.tgz." && rm "$OUT/panel_run.tgz"
+  fi
+  log "panel returns $(wc -l < /tmp/panel_new.txt) finished clip(s)"; ls -la "$OUT"/panel_run.tgz*
 }
 
 for step in "$@"; do
