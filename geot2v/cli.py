@@ -221,7 +221,8 @@ def main(argv=None) -> int:
     r.add_argument("--gpus-per-clip", type=float, default=1.0, help="GPUs each process / Ray task requests "
                    "(fractional: several packs share a GPU)")
     r.add_argument("--camera", default=None)
-    r.add_argument("--limit", type=int, default=None)
+    r.add_argument("--limit", type=int, default=None,
+                   help="profile only the manifest's first N rows this time (the run still records all of them)")
     r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "
                    "a later run without it resumes from the stage cache)")
     r.add_argument("--weights-dir", default=None)

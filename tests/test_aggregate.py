@@ -30,6 +30,15 @@ def test_under_acquired_counts_only_clips_the_gate_decided_on():
     assert f.loc["a", "active_fail"] == 1 and f.loc["b", "active_fail"] == 0
 
 
+def test_rank_stability_leaves_out_seed_pairs_without_three_shared_models():
+    df = pd.DataFrame({"model": list("abcab"), "seed": [1, 1, 1, 2, 2], "e_med": [0.1, 0.2, 0.3, 0.1, 0.2],
+                       "active": True, "gated": True})
+    assert A.rank_stability(df).empty
+    df = pd.concat([df, pd.DataFrame({"model": ["c"], "seed": [2], "e_med": [0.3], "active": [True], "gated": [True]})])
+    r = A.rank_stability(df)
+    assert len(r) == 1 and r["rho"].iloc[0] == pytest.approx(1.0) and r["n_models"].iloc[0] == 3
+
+
 def test_tables_of_older_runs_without_the_gated_column_count_every_clip():
     t = A.table1(_rows().drop(columns="gated"), ci=False).set_index("model")
     assert t.loc["a", "gated_n"] == 4 and t.loc["a", "under_acq_pct"] == pytest.approx(50.0)
@@ -38,6 +47,8 @@ def test_tables_of_older_runs_without_the_gated_column_count_every_clip():
 def test_collected_row_of_a_profile_stopped_before_the_gate_is_not_gated():
     stopped = {"status": {"ok": False, "stopped_after": "cameras"}, "gate": None, "metrics": {}}
     gated = {"status": {"ok": True}, "gate": {"active": False, "reasons": ["low flow"]}, "metrics": {}}
+    failed = {"status": {"ok": False, "failed_stage": "cameras"}, "gate": None, "metrics": {}}
     assert not profile_row(stopped, {"clip_id": "x"})["gated"]
+    assert profile_row(stopped, {"clip_id": "x"})["pending"] and not profile_row(failed, {"clip_id": "z"})["pending"]
     row = profile_row(gated, {"clip_id": "y"})
     assert row["gated"] and not row["active"] and row["gate_reasons"] == "low flow"

@@ -294,3 +294,26 @@ def test_a_timed_out_worker_is_recorded_and_redone_on_resume(tmp_path):
     s2 = run_panel(man, preset="smoke", out=tmp_path / "run")
     st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
     assert s2["skipped_done"] == 0 and st["failed_stage"] == "ingest" and not st.get("retry")
+
+
+def test_a_limited_run_records_the_whole_manifest_and_a_later_run_resumes_it(tmp_path):
+    """``--limit N`` profiles the first N rows only; the run (and collect) still hold every row, the
+    rest as not run, and a run without the limit does the rest without redoing the first."""
+    from geot2v.io.atomic import read_json
+    from geot2v.io.video import write_png_folder
+    from geot2v.panel.run import run_panel
+
+    rows = []
+    for i in range(3):
+        write_png_folder(tmp_path / f"v{i}", np.full((4, 16, 16, 3), 40 * i, np.uint8))
+        rows.append(f"m/c{i},{tmp_path / f'v{i}'},m")
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path,model\n" + "\n".join(rows) + "\n")
+    s = run_panel(man, preset="smoke", out=tmp_path / "run", limit=1, until="ingest")
+    assert s["clips"] == 1 and s["ran"] == 1
+    assert len(read_json(tmp_path / "run" / "manifest_rows.json")) == 3
+    df = pd.read_parquet(tmp_path / "run" / "panel.parquet").set_index("clip_id")
+    assert len(df) == 3 and (df.loc[["m/c1", "m/c2"], "failed_stage"] == "not_run").all()
+    assert df.loc["m/c0", "failed_stage"] != "not_run" and not df["gated"].any()
+    s2 = run_panel(man, preset="smoke", out=tmp_path / "run", until="ingest")
+    assert s2["clips"] == 3 and s2["ran"] == 3  # stopped clips are redone (resumed from their stage cache)

@@ -205,7 +205,8 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
 
 
 def rank_stability(df: pd.DataFrame, metric: str = "e_med", by: str = "model") -> pd.DataFrame:
-    """Spearman correlation of per-seed model rankings (active-clip medians) for each seed pair."""
+    """Spearman correlation of per-seed model rankings (active-clip medians) for each seed pair that
+    shares at least three models (fewer give no ranking to compare; such pairs are left out)."""
     if "seed" not in df or df["seed"].nunique() < 2:
         return pd.DataFrame(columns=["seed_a", "seed_b", "rho", "n_models"])
     act = df[active(df)]
@@ -215,5 +216,6 @@ def rank_stability(df: pd.DataFrame, metric: str = "e_med", by: str = "model") -
     for i in range(len(seeds)):
         for j in range(i + 1, len(seeds)):
             rho, n = _spearman(per[seeds[i]], per[seeds[j]])
-            rows.append({"seed_a": seeds[i], "seed_b": seeds[j], "rho": rho, "n_models": n})
-    return pd.DataFrame(rows)
+            if n >= 3:
+                rows.append({"seed_a": seeds[i], "seed_b": seeds[j], "rho": rho, "n_models": n})
+    return pd.DataFrame(rows, columns=["seed_a", "seed_b", "rho", "n_models"])

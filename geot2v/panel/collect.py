@@ -38,6 +38,10 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["distance"] = str(m.get("distance", ""))
     row["ok"] = bool(st.get("ok"))
     row["failed_stage"] = str(st.get("failed_stage") or "")
+    # not finished yet rather than failed: never run, stopped after a stage (--until), or a worker that
+    # died or timed out (a resumed run redoes all three)
+    row["pending"] = not row["ok"] and bool(st.get("stopped_after") or st.get("retry")
+                                             or st.get("failed_stage") == "not_run")
     row["reason"] = str(st.get("reason") or "")
     row["flags"] = ",".join(st.get("flags", []))
     # a clip the gate never saw (not run yet, stopped before the trajectory stage, failed earlier) is

@@ -277,8 +277,9 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     for r in rows:
         safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work (and before any output)
     clips_root.mkdir(parents=True, exist_ok=True)
-    if limit:
-        rows = rows[:limit]
+    # ``limit``: only the manifest's first rows are profiled this time; the run still records the whole
+    # manifest, so a later run with a larger limit (or none) resumes it and collect lists every clip
+    eligible = rows[:limit] if limit else rows
     phash = preset_hash(preset, camera)
     import geot2v
 
@@ -288,8 +289,8 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
                                   "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
                                   "n_clips": len(rows)})
     write_json(out / "manifest_rows.json", rows)
-    todo = [r for r in rows if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"])]
-    bar = _Progress(len(rows), len(rows) - len(todo))
+    todo = [r for r in eligible if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"])]
+    bar = _Progress(len(eligible), len(eligible) - len(todo))
     t0 = time.perf_counter()
     try:
         if executor == "local":
@@ -299,7 +300,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
             results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until, pack)
     finally:
         bar.close()
-    summary = {"clips": len(rows), "ran": len(results), "skipped_done": len(rows) - len(todo),
+    summary = {"clips": len(eligible), "ran": len(results), "skipped_done": len(eligible) - len(todo),
                "failed_to_run": sum(1 for r in results if not r["ok"] and "worker" in str(r.get("reason", ""))),
                "not_ok": sum(1 for r in results if not r["ok"]), "rejected_rows": len(rejected),
                "wall_s": time.perf_counter() - t0}

@@ -152,10 +152,12 @@ def build_report(run, out, validation=None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     validated, vline = validation_status(df, validation)
     presets = ", ".join(sorted(set(df["preset"].astype(str)) - {""})) or "?"
-    backends = f"cameras {', '.join(sorted(set(df['camera_backend'].astype(str)) - {''}))}; flow " \
-               f"{', '.join(sorted(set(df['flow_backend'].astype(str)) - {''}))}; rasterizer " \
-               f"{', '.join(sorted(set(df['rasterizer'].astype(str)) - {''}))}; distance " \
-               f"{', '.join(sorted(set(df['distance'].astype(str)) - {''}))}"
+    done = df[df["ok"].astype(bool)] if df["ok"].astype(bool).any() else df  # what the numbers came from
+
+    def used(col):
+        return ", ".join(sorted(set(done[col].astype(str)) - {""}))
+    backends = (f"cameras {used('camera_backend')}; flow {used('flow_backend')}; rasterizer {used('rasterizer')}; "
+                f"distance {used('distance')}")
     weights = sorted(set(df["weights"].astype(str)) - {"", "{}"}) or ["none (no pretrained weights used)"]
     is_cb = df["model"].astype(str).str.startswith("controlbench:")
     models, cb = df[~is_cb], df[is_cb]
@@ -173,8 +175,10 @@ def build_report(run, out, validation=None) -> Path:
             tables["rank_stability_seeds"] = rs
     if len(cb):
         tables["tableA4_controlbench"] = A.table_a4(cb)
-    status = df.groupby("model")["ok"].agg(["count", "sum"]).reset_index().rename(columns={"count": "clips", "sum": "completed"})
-    status["failed"] = status["clips"] - status["completed"]
+    pending = df["pending"].astype(bool) if "pending" in df else pd.Series(False, index=df.index)
+    status = df.assign(pending=pending).groupby("model").agg(
+        clips=("ok", "size"), completed=("ok", "sum"), pending=("pending", "sum")).reset_index()
+    status["failed"] = status["clips"] - status["completed"] - status["pending"]
     tables["completion"] = status
     for name, t in tables.items():
         t.to_csv(out / f"{name}.csv", index=False)
