@@ -8,7 +8,8 @@ clips per GPU-hour of the pack's GPU stages, and writes the rows as JSON.
     python benchmarks/panel_throughput.py RUN --json benchmarks/gpu_panel.json
 
 Only clips whose profile finished on a GPU count; the camera stages of a CPU pre-pass
-(``--until cameras``) are cache hits here and are reported apart. Every pack also gets its fit
+(``--until cameras``) are cache hits here and are reported apart, and the pre-pass's own logs
+(no fit in them) are left out. Every pack also gets its fit
 progress per 1,000 iterations from its log (ms/it over each interval, the pack's Gaussians at its
 end), so a pack stopped before it finished still says where its time went.
 """
@@ -45,6 +46,8 @@ def pack_rows(run: Path) -> list[dict]:
             continue
         ids = first[0][len("clips: "):].split()
         progress = intervals(text)
+        if not progress:  # no fit ran in this process: a CPU pre-pass (--until cameras), or a pack that
+            continue      # died before its first 1,000 iterations; its clips' fits are another log's
         profs = []
         for cid in ids:
             p = safe_join(run / "clips", cid) / "profile.json"

@@ -52,3 +52,12 @@ def test_collected_row_of_a_profile_stopped_before_the_gate_is_not_gated():
     assert profile_row(stopped, {"clip_id": "x"})["pending"] and not profile_row(failed, {"clip_id": "z"})["pending"]
     row = profile_row(gated, {"clip_id": "y"})
     assert row["gated"] and not row["active"] and row["gate_reasons"] == "low flow"
+
+
+def test_bootstrap_ci_over_prompts_needs_two_prompts():
+    v = [0.1, 0.2, 0.3, 0.4]
+    assert all(np.isnan(A.bootstrap_ci(v, groups=["p"] * 4)))
+    lo, hi = A.bootstrap_ci(v, groups=["p", "p", "q", "q"])
+    assert 0.1 <= lo <= hi <= 0.4 and hi > lo
+    lo, hi = A.bootstrap_ci(v)  # clips resampled
+    assert 0.1 <= lo < hi <= 0.4

@@ -82,7 +82,7 @@ def test_report_states_validation_first(validated, tmp_path):
     assert lines[2].startswith("**Metric semantics validated for preset smoke")
     assert (tmp_path / "r" / "index.html").stat().st_size > 10_000
     assert (tmp_path / "r" / "tableA4_controlbench.csv").exists()
-    assert list((tmp_path / "r").glob("gallery_*.png")) and "without `previews.npz`" not in rep.read_text()
+    assert list((tmp_path / "r").glob("gallery_*.jpg")) and "without `previews.npz`" not in rep.read_text()
     rep2 = build_report(root / "validate", tmp_path / "r2")
     assert "NOT VALIDATED" in rep2.read_text().splitlines()[2]
 

@@ -1,6 +1,8 @@
-"""Small image helpers for contact sheets and galleries (PNG out, labels drawn with OpenCV)."""
+"""Small image helpers for contact sheets and galleries (PNG or JPEG out, labels drawn with OpenCV)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -29,11 +31,20 @@ def grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
     return out
 
 
-def write_png(path, rgb: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
+def write_image(path, rgb: np.ndarray, jpeg_quality: int = 90) -> None:
+    """An RGB image, PNG or JPEG by the path's suffix (JPEG for photographic sheets: ~10x smaller)."""
+    ext = Path(path).suffix.lower()
+    if ext not in (".png", ".jpg", ".jpeg"):
+        raise ValueError(f"{path}: write_image writes .png or .jpg, not {ext!r}")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext != ".png" else []
+    ok, buf = cv2.imencode(ext, np.ascontiguousarray(rgb[:, :, ::-1]), params)
     if not ok:
-        raise RuntimeError("PNG encoding failed")
+        raise RuntimeError(f"{path}: {ext} encoding failed")
     write_bytes(path, buf.tobytes())
+
+
+def write_png(path, rgb: np.ndarray) -> None:
+    write_image(path, rgb)
 
 
 def flow_to_rgb(flow: np.ndarray, max_mag: float) -> np.ndarray:

@@ -38,7 +38,9 @@ def active_pct(df: pd.DataFrame) -> float:
 
 
 def bootstrap_ci(values, n_boot: int = 2000, seed: int = 0, alpha: float = 0.05, groups=None) -> tuple[float, float]:
-    """Percentile CI of the median; resamples whole groups (e.g. prompts) when ``groups`` is given."""
+    """Percentile CI of the median; resamples whole groups (e.g. prompts) when ``groups`` is given.
+    NaN when there is nothing to resample: fewer than two values, or fewer than two groups (seeds
+    of one prompt only give a zero-width interval that says nothing about prompt variation)."""
     v = np.asarray(pd.to_numeric(pd.Series(values), errors="coerce"), float)
     ok = np.isfinite(v)
     if ok.sum() < 2:
@@ -51,6 +53,8 @@ def bootstrap_ci(values, n_boot: int = 2000, seed: int = 0, alpha: float = 0.05,
         g = np.asarray(groups)[ok]
         v = v[ok]
         uniq = np.unique(g)
+        if len(uniq) < 2:
+            return float("nan"), float("nan")
         idx = {u: np.flatnonzero(g == u) for u in uniq}
         meds = []
         for _ in range(n_boot):

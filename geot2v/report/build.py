@@ -12,11 +12,13 @@ import base64
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 
 from geot2v.errors import InputError
 from geot2v.io.atomic import read_json, safe_join, write_bytes
+from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
 from geot2v.panel import aggregate as A
 from geot2v.report.figures import metric_by_group
@@ -115,17 +117,19 @@ def _figure_geco(df, path) -> bool:
     return True
 
 
-def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6) -> tuple[list[Path], list[str]]:
-    """Per prompt: frames / MedianGS renders / |difference| for each model, from the clips'
-    ``previews.npz``. Returns the figures and the clip ids that had no previews (the report names them)."""
-    from geot2v.io.images import grid, heat, label, write_png
+def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6,
+             max_clips: int = 4) -> tuple[list[Path], list[str]]:
+    """Per prompt (at most ``max_rows`` prompts): frames / MedianGS renders / |difference| for up to
+    ``max_clips`` clips, from the clips' ``previews.npz``, as JPEG. Returns the figures and the clip ids
+    that had no previews (the report names them)."""
+    from geot2v.io.images import grid, heat, label
 
     paths, missing = [], []
     ok = df[df["ok"].astype(bool)]
     key = "prompt_id" if "prompt_id" in ok else "clip_id"
     for pid, g in list(ok.groupby(key))[:max_rows]:
         rows = []
-        for _, r in g.iterrows():
+        for _, r in g.sort_values("clip_id").head(max_clips).iterrows():
             pv = safe_join(run / "clips", r["clip_id"]) / "previews.npz"
             if not pv.exists():
                 missing.append(str(r["clip_id"]))
@@ -137,8 +141,8 @@ def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6) -> tuple
             rows.append([label(med[k], "MedianGS") for k in range(len(idx))])
             rows.append([label(heat(diff[k], 64), "|diff|") for k in range(len(idx))])
         if rows:
-            p = out / f"gallery_{str(pid).replace('/', '_')[:40]}.png"
-            write_png(p, grid(rows))
+            p = out / f"gallery_{str(pid).replace('/', '_')[:40]}.jpg"
+            write_image(p, grid(rows))
             paths.append(p)
     return paths, missing
 
@@ -201,9 +205,9 @@ def build_report(run, out, validation=None) -> Path:
         cdir = safe_join(run / "clips", r["clip_id"])
         cs = cdir / "contact_sheet.png"
         tag = r["clip_id"].replace("/", "_")[:60]
-        if cs.exists():
-            dst = out / f"cemr_{tag}.png"
-            write_bytes(dst, cs.read_bytes())
+        if cs.exists():  # re-encoded as JPEG: a 49-frame contact sheet is ~1 MB as PNG
+            dst = out / f"cemr_{tag}.jpg"
+            write_image(dst, cv2.imdecode(np.frombuffer(cs.read_bytes(), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1])
             figs.append(dst)
         prof = read_json(cdir / "profile.json")
         if prof.get("trajectory"):
@@ -241,7 +245,8 @@ def build_report(run, out, validation=None) -> Path:
         html.append(f"<h2>{name}</h2>{to_html(t)}")
     html.append("<h2>Figures</h2>")
     for p in figs:
-        html.append(f"<h3>{p.stem}</h3><img src='data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}'>")
+        mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"
+        html.append(f"<h3>{p.stem}</h3><img src='data:{mime};base64,{base64.b64encode(p.read_bytes()).decode()}'>")
     html.append("</body></html>")
     write_bytes(out / "index.html", "\n".join(html).encode())
     (out / "report.json").write_text(json.dumps({"validated": validated, "validation_line": vline,
