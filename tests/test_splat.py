@@ -255,6 +255,33 @@ def test_packed_field_is_independent_fields():
     assert [o.shape[-1] for o in out] == [3, 4, 3]
 
 
+def test_packed_field_over_each_clips_own_rows_equals_the_batched_path():
+    """With unequal clips (much padding) the field runs each clip's MLP over its real rows only:
+    the same offsets and weight gradients as the batched matmul over the padded tensor, zero
+    offsets on padding rows, and the batched path itself when padding is small."""
+    from geot2v.splat.deform import DeformField
+
+    torch.manual_seed(0)
+    f = DeformField(4, 32, batch=3, seeds=[1, 2, 3]).double()
+    counts = [40, 7, 23]
+    x, t = torch.randn(3, 40, 3, dtype=torch.float64), torch.rand(3, 1, 1, dtype=torch.float64)
+    w = torch.randn(3, 40, 10, dtype=torch.float64)
+    valid = (torch.arange(40)[None] < torch.tensor(counts)[:, None])[..., None]
+
+    def run(**kw):
+        f.zero_grad()
+        out = torch.cat(f(x, t, **kw), -1)
+        (out * w * valid).sum().backward()
+        return out, [p.grad.clone() for p in f.parameters()]
+
+    batched, g_batched = run()
+    ragged, g_ragged = run(counts=counts)
+    assert torch.allclose(ragged * valid, batched * valid, atol=1e-12)
+    assert torch.equal(ragged * ~valid, torch.zeros_like(ragged))
+    assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g_ragged, g_batched))
+    assert torch.equal(f(x, t, counts=[40, 40, 38])[0], f(x, t)[0])  # little padding: one batched path
+
+
 def _jobs(small_orbit, small_lateral):
     from geot2v.camera.oracle import OracleCameras
     from geot2v.splat.train import FitJob

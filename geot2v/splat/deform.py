@@ -11,7 +11,9 @@ The canonical positions are detached at the MLP input. Applied as
 
 A field holds ``batch`` independent MLPs, one per clip of a pack: every layer is one stacked
 weight (batch x fan_in x fan_out) applied with a batched matmul, so B clips cost the kernel
-launches of one. Clip b's weights are initialised from its own seeded generator (nn.Linear's
+launches of one. A pack's Gaussians are padded to its largest clip; when the padding is large
+(clips of unequal size) each clip's MLP runs over its own rows only (``counts``), which costs B
+launches per layer instead of one but no arithmetic on padding rows. Clip b's weights are initialised from its own seeded generator (nn.Linear's
 default law, U(+-1/sqrt(fan_in)) for weights and biases), so a clip's initial field does not
 depend on which pack it is fitted in.
 """
@@ -63,21 +65,39 @@ class DeformField(nn.Module):
         """The output layer's (weight, bias): columns 0-2 d_mu, 3-6 d_q, 7-9 d_s."""
         return self.weights[-1], self.biases[-1]
 
-    def forward(self, xyz: torch.Tensor, tau: torch.Tensor):
-        """``xyz`` (B, N, 3) and ``tau`` (B, N, 1) or (B, 1, 1); a single clip may pass (N, 3), (N, 1)."""
+    # padded rows above this fraction of the real ones make the per-clip path (B launches per layer)
+    # cheaper than one batched matmul over the padding
+    RAGGED_ABOVE = 0.15
+
+    def forward(self, xyz: torch.Tensor, tau: torch.Tensor, counts: list[int] | None = None):
+        """``xyz`` (B, N, 3) and ``tau`` (B, N, 1) or (B, 1, 1); a single clip may pass (N, 3), (N, 1).
+        ``counts``: each clip's real rows (the rest is padding); offsets of padding rows are then 0."""
         single = xyz.ndim == 2
         if single:
             xyz, tau = xyz[None], tau[None]
         tau = tau.expand(xyz.shape[:-1] + (1,))
         x = torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)], -1)
-        h = x
-        for i in range(self.depth):
-            h = torch.relu(torch.baddbmm(self.biases[i][:, None], h, self.weights[i]))
-            if i == self.skip:
-                h = torch.cat([x, h], -1)
-        out = torch.baddbmm(self.biases[-1][:, None], h, self.weights[-1])
+        B, N = x.shape[:2]
+        if counts is not None and B > 1 and B * N > (1 + self.RAGGED_ABOVE) * sum(counts):
+            out = torch.stack([torch.nn.functional.pad(self._mlp(x[b, :n], b), (0, 0, 0, N - n))
+                               for b, n in enumerate(counts)])
+        else:
+            out = self._mlp(x)
         d_xyz, d_rot, d_scale = out.split(HEAD_DIMS, -1)
         return (d_xyz[0], d_rot[0], d_scale[0]) if single else (d_xyz, d_rot, d_scale)
+
+    def _mlp(self, x: torch.Tensor, b: int | None = None) -> torch.Tensor:
+        """All clips' MLPs over (B, N, in_dim) (batched matmuls), or clip ``b``'s over its (n, in_dim)."""
+        def layer(i, h):
+            if b is None:
+                return torch.baddbmm(self.biases[i][:, None], h, self.weights[i])
+            return torch.addmm(self.biases[i][b], h, self.weights[i][b])
+        h = x
+        for i in range(self.depth):
+            h = torch.relu(layer(i, h))
+            if i == self.skip:
+                h = torch.cat([x, h], -1)
+        return layer(self.depth, h)
 
     def offsets(self, xyz: torch.Tensor, tau: float, chunk: int = 1 << 20):
         """One clip's offsets (a single-clip field) at time ``tau`` for (N, 3) canonical positions."""

@@ -399,7 +399,7 @@ class Trainer:
                 t_warm = time.perf_counter() - t0
             P = pack.params
             if use_deform:
-                d_xyz, d_rot, d_scale = field(P["means"], taus[frame][:, None, None])
+                d_xyz, d_rot, d_scale = field(P["means"], taus[frame][:, None, None], counts=pack.counts)
                 means, quats, scales = deformed(P, d_xyz, d_rot, d_scale)
             else:
                 means, quats, scales = P["means"], P["quats"], torch.exp(P["scales"])
