@@ -120,10 +120,23 @@ cameras() {  # CPU: COLMAP on every procedural scene x path x speed; bounded so 
 cameras_bg() { cameras & }  # the same, in the background (CPU) while the GPU steps run
 wait_bg() { wait; }
 
+return_new() {  # RUN NAME: the clips this call finished in RUN (+ its tables and logs) as $OUT/NAME.tgz
+  # a file back from $OUT is at most 16 MiB, and a whole run folder outgrew that at 13 clips (session 6
+  # lost a pack of five so); `cat NAME.tgz* | tar xz` in the repository root merges it
+  local run=$1 name=$2
+  find "$run/clips" -name profile.json -newer "$run/manifest_stamp" -printf '%h\n' > "/tmp/$name.txt"
+  tar --exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap -czf "$OUT/$name.tgz" \
+    -T "/tmp/$name.txt" "$run"/logs "$run"/*.parquet "$run"/*.json "$run"/*.md 2>/dev/null
+  if [ "$(stat -c %s "$OUT/$name.tgz")" -gt $((15 * 2**20)) ]; then
+    split -b 15m -d "$OUT/$name.tgz" "$OUT/$name.tgz." && rm "$OUT/$name.tgz"
+  fi
+  log "$name returns $(wc -l < "/tmp/$name.txt") finished clip(s)"; ls -la "$OUT/$name".tgz*
+}
+
 panel() {  # the shared generated clips at full offline settings, resumed in the carried run folder
   # .panel_gen holds a CPU pre-pass (`panel run --until cameras`): its camera stage caches hit here
   local run=${PANEL_RUN:-.panel_gen}
-  mkdir -p "$run"
+  mkdir -p "$run" && touch "$run/manifest_stamp"  # what finishes after this comes back
   python3 -m geot2v.cli panel manifest .gen_data/generated --prompts .gen_data/MANIFEST.tsv --out "$run/manifest_device.csv" \
     && timeout "$(left 25)" python3 -m geot2v.cli panel run "$run/manifest_device.csv" --preset offline --out "$run" \
       --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}" ${PANEL_LIMIT:+--limit "$PANEL_LIMIT"}
@@ -133,15 +146,17 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
   python3 -m geot2v.cli panel collect "$run" || true
   grep -h "fit [0-9]*/" "$run"/logs/worker-*.log 2>/dev/null | tail -20
   python3 benchmarks/panel_throughput.py "$run" --json "$OUT/gpu_panel.json" || true
-  # only what this call finished (plus the run's tables and logs): a file back from $OUT is at most 16 MiB,
-  # and a whole run folder outgrew that at 13 clips (session 6 lost a pack of five so)
-  find "$run/clips" -name profile.json -newer "$run/manifest_device.csv" -printf '%h\n' > /tmp/panel_new.txt
-  tar --exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap -czf "$OUT/panel_run.tgz" \
-    -T /tmp/panel_new.txt "$run"/logs "$run"/panel.parquet "$run"/run.json "$run"/manifest_rows.json 2>/dev/null
-  if [ "$(stat -c %s "$OUT/panel_run.tgz")" -gt $((15 * 2**20)) ]; then  # `cat panel_run.tgz.* | tar xz` here
-    split -b 15m -d "$OUT/panel_run.tgz" "$OUT/panel_run.tgz." && rm "$OUT/panel_run.tgz"
-  fi
-  log "panel returns $(wc -l < /tmp/panel_new.txt) finished clip(s)"; ls -la "$OUT"/panel_run.tgz*
+  return_new "$run" panel_run
+}
+
+validate() {  # ControlBench gpu-check at the offline preset, resumed in the carried .val_gpu (VALIDATE=1 prepare)
+  # VAL_FIRST=N: only the suite manifest's first N clips this call (a call starts no pack it cannot finish)
+  touch .val_gpu/validate/manifest_stamp
+  timeout "$(left 25)" python3 -m controlbench.cli validate .val_gpu/suite --preset offline --out .val_gpu/validate \
+    --workers 1 --pack "${VAL_PACK:-6}" ${VAL_FIRST:+--first "$VAL_FIRST"}
+  log "validate exit $?"
+  python3 benchmarks/panel_throughput.py .val_gpu/validate --json "$OUT/gpu_validate.json" || true
+  return_new .val_gpu/validate validate_run
 }
 
 for step in "$@"; do

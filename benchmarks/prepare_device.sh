@@ -7,9 +7,10 @@
 #   .whl_gpu/     the gsplat wheel alone (with WHEELS=.whl_gpu the call carries no pycolmap)
 #   .gsbuild/     (by hand) gsplat_cuda.so.xz returned by an earlier call's `gsplat` step
 #   .panel_gen/   (optional, ~7 min here) the generated-clip panel stopped after its CPU stages
+#   .val_gpu/     (VALIDATE=1) the gpu-check ControlBench suite and its validation stopped after cameras
 set -euo pipefail
 cd "$(dirname "$0")/.."
-for d in /.whl/ /.whl_gpu/ /.bench_data/ /.gen_data/ /.gsbuild/ /.panel_gen/; do grep -qx "$d" .git/info/exclude || echo "$d" >> .git/info/exclude; done
+for d in /.whl/ /.whl_gpu/ /.bench_data/ /.gen_data/ /.gsbuild/ /.panel_gen/ /.val_gpu/; do grep -qx "$d" .git/info/exclude || echo "$d" >> .git/info/exclude; done
 mkdir -p .whl .bench_data .gen_data
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
@@ -25,4 +26,20 @@ if [ "${PREPASS:-0}" = 1 ]; then  # the CPU stages of the generated-clip panel, 
   "${PYTHON:-python3}" -m geot2v.cli panel run .panel_gen/manifest.csv --preset offline --out .panel_gen --workers 2 --until cameras || true
   rm -rf .panel_gen/clips/*/*/work .panel_gen/clips/*/*/stages/flow-*  # COLMAP scratch; flow is cheap to redo
 fi
-du -sh .whl .whl_gpu .bench_data .gen_data .panel_gen 2>/dev/null
+if [ "${VALIDATE:-0}" = 1 ]; then  # ControlBench's gpu-check suite for the offline preset, CPU stages done here
+  # .val_gpu/suite: the suite, its ground truth cut to cameras and points (the offline preset reads no
+  # depth or flow, and at 256² those are ~170 MB); .val_gpu/validate: the panel stopped after cameras
+  [ -d .val_gpu/suite ] || "${PYTHON:-python3}" -m controlbench.cli build gpu-check --out .val_gpu/suite --workers 2 --quiet
+  "${PYTHON:-python3}" - <<'PY'
+import glob
+import numpy as np
+from geot2v.io.atomic import write_npz
+for f in glob.glob(".val_gpu/suite/gt/*.npz"):
+    z = np.load(f)
+    if {"depth", "flow", "flow_valid"} & set(z.files):
+        write_npz(f, **{k: z[k] for k in z.files if k not in ("depth", "flow", "flow_valid")})
+PY
+  "${PYTHON:-python3}" -m controlbench.cli validate .val_gpu/suite --preset offline --out .val_gpu/validate --workers 2 --until cameras
+  rm -rf .val_gpu/validate/clips/*/work .val_gpu/validate/clips/*/stages/flow-*
+fi
+du -sh .whl .whl_gpu .bench_data .gen_data .panel_gen .val_gpu 2>/dev/null

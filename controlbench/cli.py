@@ -49,7 +49,7 @@ def _validate(a) -> int:
     from controlbench.expectations import run_validation
 
     return run_validation(a.suite, preset=a.preset, out=a.out, workers=a.workers, weights_dir=a.weights_dir,
-                          limit=a.limit)
+                          limit=a.limit, pack=a.pack, until=a.until, first=a.first)
 
 
 def _demo(a) -> int:
@@ -100,6 +100,13 @@ def main(argv=None) -> int:
     v.add_argument("--workers", type=int, default=1)
     v.add_argument("--weights-dir", default=None)
     v.add_argument("--limit", type=int, default=None, help="profile at most N clips per family")
+    v.add_argument("--first", type=int, default=None,
+                   help="profile only the first N clips of the validation's manifest this time (resumable; "
+                        "judging waits until every clip is done)")
+    v.add_argument("--pack", type=int, default=1, help="clips whose fits train together (as `geot2v panel run`)")
+    v.add_argument("--until", default=None,
+                   help="profile every clip up to this stage and stop without judging (e.g. cameras on a CPU "
+                        "machine; the same command without it resumes from the stage cache and judges)")
     v.set_defaults(fn=_validate)
     d = sub.add_parser("demo", help="the main job: build the smoke suite, validate it, write the report")
     d.add_argument("--out", default="runs/demo")

@@ -157,7 +157,11 @@ def _figures(df, out: Path):
 
 
 def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: int = 1, weights_dir=None,
-                   limit: int | None = None, expectations_file=EXPECTATIONS_FILE, camera: str | None = None) -> int:
+                   limit: int | None = None, expectations_file=EXPECTATIONS_FILE, camera: str | None = None,
+                   pack: int = 1, until: str | None = None, first: int | None = None) -> int:
+    """Profile the suite as a panel into ``out`` (resumable) and judge every expectation; returns 0 when
+    all required ones hold. ``until`` stops every clip after that stage and ``first`` profiles only
+    the manifest's first N clips: both return 0 without judging (a later run resumes and judges)."""
     import pandas as pd
 
     from geot2v.io.atomic import read_json, write_bytes, write_json
@@ -180,7 +184,11 @@ def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: in
     out.mkdir(parents=True, exist_ok=True)
     write_manifest(rows, out / "manifest.csv")
     summary = run_panel(out / "manifest.csv", preset=preset, out=out, workers=workers, weights_dir=weights_dir,
-                        camera=camera)
+                        camera=camera, pack=pack, until=until, limit=first)
+    if until or (first and first < len(rows)):  # nothing to judge yet: clips left on purpose
+        print(f"profiled {summary['clips']} of {len(rows)} clips{f' up to the {until} stage' if until else ''} "
+              f"into {out}; run again without --until/--first to finish and judge them")
+        return 0
     df = pd.read_parquet(out / "panel.parquet")
     p = get_preset(preset)
     cam = camera or p.camera

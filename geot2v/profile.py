@@ -9,6 +9,7 @@ records why in the profile status and the later stages mark themselves skipped.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -46,6 +47,17 @@ def git_hash() -> str:
         return head + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def code_sha256(root: Path | None = None) -> str:
+    """Hash of the package's Python sources (paths and bytes; first 16 hex digits): names the code that
+    ran where ``git`` cannot, e.g. a copied tree whose ``.git`` is stale. Compare with the value at a
+    commit: ``python -c "from geot2v.profile import code_sha256; print(code_sha256())"``."""
+    root = Path(root) if root is not None else Path(__file__).parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
 
 
 def check_until(until: str | None) -> None:
@@ -546,8 +558,8 @@ def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str
                          "distance": pr.primary},
             "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
                          **_pkg_versions()},
-            "weights": dict(weight_hashes or {}), "seed": pr.train.seed, "git": git_hash(), "device": device,
-            "device_name": _device_name(device),
+            "weights": dict(weight_hashes or {}), "seed": pr.train.seed, "git": git_hash(), "code_sha256": code_sha256(),
+            "device": device, "device_name": _device_name(device),
             # CPU results are bit-identical for the same seed *and* thread count (reduction order)
             "torch_threads": torch.get_num_threads(),
         },

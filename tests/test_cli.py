@@ -82,3 +82,21 @@ def test_profile_until_stops_and_resumes(tmp_path):
 
     for d in ("bad", "out"):
         assert validate(read_json(tmp_path / d / "profile.json")) == []
+
+
+def test_code_hash_names_the_sources_that_ran(tmp_path):
+    """Provenance's code_sha256 is a function of the package's Python sources alone: the same for a
+    copy, different after a one-byte edit (a copied tree with a stale .git still says what ran)."""
+    import shutil
+    from pathlib import Path
+
+    import geot2v
+    from geot2v.profile import code_sha256
+
+    src = Path(geot2v.__file__).parent
+    copy = tmp_path / "geot2v"
+    shutil.copytree(src, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    assert code_sha256(copy) == code_sha256() and len(code_sha256()) == 16
+    f = copy / "metrics" / "__init__.py"
+    f.write_text(f.read_text() + "\n")
+    assert code_sha256(copy) != code_sha256()

@@ -317,3 +317,17 @@ def test_a_limited_run_records_the_whole_manifest_and_a_later_run_resumes_it(tmp
     assert df.loc["m/c0", "failed_stage"] != "not_run" and not df["gated"].any()
     s2 = run_panel(man, preset="smoke", out=tmp_path / "run", until="ingest")
     assert s2["clips"] == 3 and s2["ran"] == 3  # stopped clips are redone (resumed from their stage cache)
+
+
+def test_validation_stopped_early_judges_nothing_and_resumes(validated, tmp_path):
+    """``validate --until STAGE`` / ``--first N`` profile part of the suite and write no verdict; the
+    full command later resumes that run (the CPU-then-GPU workflow of the offline preset)."""
+    from controlbench.expectations import run_validation
+    from geot2v.io.atomic import read_json
+
+    root, _ = validated
+    out = tmp_path / "v"
+    assert run_validation(root / "suite", preset="smoke", out=out, first=2, until="ingest") == 0
+    assert not (out / "validation.json").exists()
+    rows = read_json(out / "manifest_rows.json")
+    assert len(rows) > 2 and len(list(out.glob("clips/**/profile.json"))) == 2
