@@ -21,7 +21,8 @@ from geot2v.errors import InputError, SpecError
 
 EXPECTATIONS_FILE = Path(__file__).parent / "specs" / "expectations.toml"
 _OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq}
-_KEYS = {"id", "family", "metric", "kind", "op", "value", "direction", "rate", "required", "claim", "cameras"}
+_KEYS = {"id", "family", "metric", "kind", "op", "value", "direction", "rate", "required", "claim", "cameras",
+         "camera_failure"}
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,9 @@ class Expectation:
     rate: float = 1.0
     required: bool = False
     cameras: str = ""  # evaluated only when the preset's camera backend matches (e.g. oracle)
+    # a clip whose camera stage failed has no value; it counts as a failure ("fail"), or, where no
+    # recoverable camera path is itself the expected outcome (a frozen clip under COLMAP), as a pass
+    camera_failure: str = "fail"
 
 
 def load_expectations(path=EXPECTATIONS_FILE) -> list[Expectation]:
@@ -55,6 +59,8 @@ def load_expectations(path=EXPECTATIONS_FILE) -> list[Expectation]:
             raise SpecError(f"expect[{i}].op", f"unknown op {ex.op!r}", str(path))
         if ex.kind == "paired" and ex.direction not in ("higher", "lower"):
             raise SpecError(f"expect[{i}].direction", "must be higher or lower", str(path))
+        if ex.camera_failure not in ("fail", "pass"):
+            raise SpecError(f"expect[{i}].camera_failure", "must be fail or pass", str(path))
         out.append(ex)
     return out
 
@@ -119,13 +125,21 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
                 r["control_median"], r["source_median"] = float(np.median(vals[ok])), float(np.median(bvals[ok]))
         else:
             ok = np.isfinite(vals)
-            r["n_evaluable"] = int(ok.sum())
+            cam_failed = (g["failed_stage"].astype(str) == "cameras").values if "failed_stage" in g else np.zeros(len(g), bool)
+            passes_failed = ex.kind == "absolute" and ex.camera_failure == "pass" and ex.metric not in _CAMERA_FREE
+            judged = ok | (cam_failed & passes_failed)
+            r["n_evaluable"] = int(judged.sum())
+            if passes_failed and (cam_failed & ~ok).any():
+                r["note"] = (r["note"] + "; " if r["note"] else "") + \
+                    f"{int((cam_failed & ~ok).sum())} clip(s) without recoverable cameras count as passing"
             if ok.any():
                 r["effect_median"] = float(np.median(vals[ok]))
                 r["ci_lo"], r["ci_hi"] = _boot_median_ci(vals[ok], seed)
-                if ex.kind == "absolute":
-                    # a clip whose metric could not be computed counts as a failure, not a pass
-                    r["pass_rate"] = float(np.mean([_OPS[ex.op](v, ex.value) if np.isfinite(v) else False for v in vals]))
+            if judged.any() and ex.kind == "absolute":
+                # a clip whose metric could not be computed counts as a failure, not a pass (unless its
+                # camera stage failed where that is the expected outcome: camera_failure = "pass")
+                r["pass_rate"] = float(np.mean([_OPS[ex.op](v, ex.value) if np.isfinite(v) else bool(cf and passes_failed)
+                                                for v, cf in zip(vals, cam_failed)]))
         if ex.kind == "describe":
             r["status"] = "described"
         elif r["n"] == 0:
