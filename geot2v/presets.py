@@ -46,6 +46,10 @@ class Preset:
     deform_energy_max_gaussians: int = 50_000  # A6
     deform_energy_chunk: int = 32_768  # A6
     heldout_every: int = 0  # >0: withhold every k-th frame from fitting, evaluate on them
+    # estimated cameras (not the oracle) from frames at this size when it exceeds fmt.size, intrinsics
+    # then scaled to fmt.size: COLMAP finds too few features at 64^2 (75 points, confidence 0.25 on a
+    # shared generated clip) for a small CPU preset to say anything about a real clip
+    camera_size: int = 0
 
     def replace(self, **kw) -> "Preset":
         return dataclasses.replace(self, **kw)
@@ -61,7 +65,7 @@ PRESETS = {
                     train=dataclasses.replace(TrainConfig(), iterations=240, warmup=120, densify_from=40,
                                               densify_every=40, densify_until=200, sh_degree=1,
                                               sh_increase_every=80, deform_width=64, deform_depth=4),
-                    max_init_points=2_500, min_init_points=300),
+                    max_init_points=2_500, min_init_points=300, camera_size=256),
 }
 
 

@@ -174,7 +174,11 @@ class Profiler:
         write_npz(p, **res)
         return res
 
-    def _cameras(self, frames, gt, key):
+    def _cameras(self, frames, gt, key, source=None, fps=None, size=None):
+        """Cameras of the fair-format ``frames``; estimated from the clip read at ``size`` when that is
+        larger (the same centre crop, so only the intrinsics scale, up to the rounding of the crop)."""
+        import dataclasses
+
         from geot2v.camera import Cameras, get_camera_backend
 
         p = self.cache.path("cameras", key, "npz")
@@ -189,7 +193,17 @@ class Profiler:
         if self.preset.camera == "vggt":
             kw.setdefault("weights_dir", self.weights_dir)
         be = get_camera_backend(self.preset.camera, **kw)
-        cams = be.estimate(frames, self.out / "work" / "cameras", gt=gt)
+        from geot2v.io.video import load_fair
+
+        n = frames.shape[1]
+        if size and size != n:
+            big = load_fair(source, dataclasses.replace(self.preset.fmt, size=size), fps=fps).frames
+            cams = be.estimate(big, self.out / "work" / "cameras", gt=gt)
+            K = cams.K.copy()
+            K[:, :2] *= n / size
+            cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": size, "used_at": n})
+        else:
+            cams = be.estimate(frames, self.out / "work" / "cameras", gt=gt)
         from geot2v.io.atomic import canonical_json
 
         meta = {"frame_status": cams.frame_status, "backend": cams.backend, "provenance": cams.provenance,
@@ -318,8 +332,10 @@ class Profiler:
             stage = "cameras"
             t = time.perf_counter()
             gt_key = hash_obj(str(gt_path)) if gt_path else None
-            ck = self.cache.key("cameras", {"clip": in_key, "gt": gt_key}, {"camera": pr.camera, "cfg": pr.camera_config})
-            cams = self._cameras(frames, gt, ck)
+            cam_size = pr.camera_size if pr.camera != "oracle" and pr.camera_size > pr.fmt.size else pr.fmt.size
+            ck = self.cache.key("cameras", {"clip": in_key, "gt": gt_key},
+                                {"camera": pr.camera, "cfg": pr.camera_config, "size": cam_size})
+            cams = self._cameras(frames, gt, ck, source=source, fps=fps, size=cam_size)
             timings["cameras_s"] = time.perf_counter() - t
             prof["cameras"] = cams.summary()
             prof["metrics"]["camera_confidence"] = cams.evidence.get("camera_confidence", float("nan"))
