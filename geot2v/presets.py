@@ -64,7 +64,8 @@ PRESETS = {
                     lpips="off", fmt=FairFormat(size=64),
                     train=dataclasses.replace(TrainConfig(), iterations=240, warmup=120, densify_from=40,
                                               densify_every=40, densify_until=200, sh_degree=1,
-                                              sh_increase_every=80, deform_width=64, deform_depth=4),
+                                              sh_increase_every=80, deform_width=64, deform_depth=4,
+                                              deform_out_scale=0.0),
                     max_init_points=2_500, min_init_points=300, camera_size=256),
 }
 

@@ -255,6 +255,19 @@ def test_packed_field_is_independent_fields():
     assert [o.shape[-1] for o in out] == [3, 4, 3]
 
 
+def test_a_field_with_zero_output_scale_starts_as_the_identity_and_still_learns():
+    from geot2v.splat.deform import DeformField
+
+    f = DeformField(4, 32, out_scale=0.0)
+    x, t = torch.randn(20, 3), torch.rand(20, 1)
+    out = f(x, t)
+    assert all(torch.equal(o, torch.zeros_like(o)) for o in out)
+    sum(o.square().sum() + o.sum() for o in out).backward()
+    assert f.weights[-1].grad.abs().sum() > 0 and f.biases[-1].grad.abs().sum() > 0
+    ref = DeformField(4, 32)  # the default law: nonzero offsets from the start
+    assert float(torch.cat(ref(x, t), -1).detach().abs().mean()) > 1e-3
+
+
 def test_packed_field_over_each_clips_own_rows_equals_the_batched_path():
     """With unequal clips (much padding) the field runs each clip's MLP over its real rows only:
     the same offsets and weight gradients as the batched matmul over the padded tensor, zero

@@ -37,7 +37,7 @@ def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
 
 class DeformField(nn.Module):
     def __init__(self, depth: int = 8, width: int = 256, xyz_freqs: int = 10, t_freqs: int = 10, batch: int = 1,
-                 seeds: list[int] | None = None):
+                 seeds: list[int] | None = None, out_scale: float = 1.0):
         super().__init__()
         self.depth, self.width, self.batch = depth, width, batch
         self.xyz_freqs, self.t_freqs = xyz_freqs, t_freqs
@@ -48,10 +48,11 @@ class DeformField(nn.Module):
         fan_out = [width] * depth + [sum(HEAD_DIMS)]
         self.weights = nn.ParameterList([nn.Parameter(torch.empty(batch, i, o)) for i, o in zip(self.fan_in, fan_out)])
         self.biases = nn.ParameterList([nn.Parameter(torch.empty(batch, o)) for o in fan_out])
-        self.reset_parameters(seeds)
+        self.reset_parameters(seeds, out_scale)
 
     @torch.no_grad()
-    def reset_parameters(self, seeds: list[int] | None = None) -> None:
+    def reset_parameters(self, seeds: list[int] | None = None, out_scale: float = 1.0) -> None:
+        """nn.Linear's default law per clip from its seed; the output layer (the heads) times ``out_scale``."""
         seeds = list(seeds) if seeds is not None else [None] * self.batch
         for b, seed in enumerate(seeds):
             g = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -59,6 +60,9 @@ class DeformField(nn.Module):
                 bound = 1 / math.sqrt(fan_in)
                 w[b].copy_(torch.rand(w.shape[1:], generator=g).mul_(2 * bound).sub_(bound))
                 bias[b].copy_(torch.rand(bias.shape[1:], generator=g).mul_(2 * bound).sub_(bound))
+        if out_scale != 1.0:
+            self.weights[-1].mul_(out_scale)
+            self.biases[-1].mul_(out_scale)
 
     @property
     def heads(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -77,6 +77,11 @@ class TrainConfig:
     deform_width: int = 256  # A6: 256 wide
     xyz_freqs: int = 10  # A6: positional encoding, 10 frequencies
     t_freqs: int = 10  # A6
+    # the output layer's initial weights and biases times this: 1 is nn.Linear's default law (the
+    # reference's); its offsets (~0.04-0.07 in a scene of median depth 1, d_s added to the activated
+    # scales) blur every Gaussian when the deformation starts, which A6's 7,000 deformation
+    # iterations undo and a short CPU schedule does not (0: the field starts as the identity)
+    deform_out_scale: float = 1.0
     deform: bool = True  # False: a direct static 3DGS fit (A5-figure baseline)
     rasterizer: str = "torch"  # torch | gsplat
     seed: int = 0
@@ -341,7 +346,7 @@ class Trainer:
         field = dopt = None
         if c.deform:
             field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs, batch=B0,
-                                seeds=[c.seed] * B0).to(dev)
+                                seeds=[c.seed] * B0, out_scale=c.deform_out_scale).to(dev)
             dopt = torch.optim.Adam(field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale, eps=c.adam_eps,
                                     fused=_fused(pack.params["means"]))
         window = gaussian_window(device=dev)
