@@ -70,6 +70,19 @@ PRESETS = {
 }
 
 
+# fields added after results were cached, with the value that reproduces the behaviour before them:
+# at that value they stay out of every hash (config_hash, stage keys), so earlier runs still resume
+_LATER_FIELDS = {"camera_size": 0, "deform_out_scale": 1.0}
+
+
+def config_dict(obj) -> dict:
+    """``asdict`` of a preset or config as it enters hashes: later fields at their neutral value left out."""
+    def strip(d):
+        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items()
+                if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
+    return strip(dataclasses.asdict(obj))
+
+
 def get_preset(name: str, **overrides) -> Preset:
     if name not in PRESETS:
         import difflib

@@ -25,7 +25,7 @@ import numpy as np
 import geot2v
 from geot2v.errors import BackendUnavailable, GeoT2VError, SpecError, StageFailed, WeightsMissing
 from geot2v.io.atomic import atomic_path, hash_obj, read_json, write_json, write_npz
-from geot2v.presets import Preset, get_preset
+from geot2v.presets import Preset, config_dict, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
@@ -334,7 +334,8 @@ class Profiler:
             gt_key = hash_obj(str(gt_path)) if gt_path else None
             cam_size = pr.camera_size if pr.camera != "oracle" and pr.camera_size > pr.fmt.size else pr.fmt.size
             ck = self.cache.key("cameras", {"clip": in_key, "gt": gt_key},
-                                {"camera": pr.camera, "cfg": pr.camera_config, "size": cam_size})
+                                {"camera": pr.camera, "cfg": pr.camera_config,
+                                 **({"size": cam_size} if cam_size != pr.fmt.size else {})})
             cams = self._cameras(frames, gt, ck, source=source, fps=fps, size=cam_size)
             timings["cameras_s"] = time.perf_counter() - t
             prof["cameras"] = cams.summary()
@@ -371,7 +372,7 @@ class Profiler:
             held = [i for i in range(n) if pr.heldout_every and i % pr.heldout_every == 0]
             train_idx = [i for i in range(n) if i not in held]
             kk = self.cache.key("fit", {"clip": in_key, "cams": ck},
-                                {"train": asdict(pr.train), "rast": self.rasterizer, "held": held,
+                                {"train": config_dict(pr.train), "rast": self.rasterizer, "held": held,
                                  "init": [pr.max_init_points, pr.min_init_points]})
             fit, fit_meta = yield from self._fit(frames, cams, kk, train_idx)
             timings["fit_s"] = time.perf_counter() - t
@@ -569,7 +570,7 @@ def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str
         "timings": {},
         "provenance": {
             "preset": pr.name, "preset_config": json.loads(json.dumps(asdict(pr), default=str)),
-            "config_hash": hash_obj(asdict(pr)),
+            "config_hash": hash_obj(config_dict(pr)),
             "backends": {"camera": pr.camera, "flow": pr.flow, "rasterizer": rasterizer or pr.rasterizer,
                          "distance": pr.primary},
             "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),

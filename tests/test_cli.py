@@ -100,3 +100,21 @@ def test_code_hash_names_the_sources_that_ran(tmp_path):
     f = copy / "metrics" / "__init__.py"
     f.write_text(f.read_text() + "\n")
     assert code_sha256(copy) != code_sha256()
+
+
+def test_fields_added_later_stay_out_of_hashes_at_their_neutral_value():
+    """A config field added after results were cached leaves every hash unchanged at the value that
+    reproduces the old behaviour (so earlier runs resume), and changes it at any other value."""
+    import dataclasses
+
+    from geot2v.io.atomic import hash_obj
+    from geot2v.presets import _LATER_FIELDS, config_dict, get_preset
+
+    p = get_preset("offline")
+    old = dataclasses.asdict(p)
+    old.pop("camera_size")
+    old["train"].pop("deform_out_scale")
+    assert set(_LATER_FIELDS) == {"camera_size", "deform_out_scale"}
+    assert hash_obj(config_dict(p)) == hash_obj(old)
+    other = p.replace(train=dataclasses.replace(p.train, deform_out_scale=0.5))
+    assert hash_obj(config_dict(other)) != hash_obj(old) and config_dict(other)["train"]["deform_out_scale"] == 0.5

@@ -42,9 +42,9 @@ def _preset(preset: str, camera: str | None):
 
 
 def preset_hash(preset: str, camera: str | None) -> str:
-    from dataclasses import asdict
+    from geot2v.presets import config_dict
 
-    return hash_obj(asdict(_preset(preset, camera)))
+    return hash_obj(config_dict(_preset(preset, camera)))
 
 
 def _done(clip_dir: Path, phash: str, source=None) -> bool:
