@@ -9,6 +9,7 @@ records why in the profile status and the later stages mark themselves skipped.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -52,8 +53,17 @@ def git_hash() -> str:
 def code_sha256(root: Path | None = None) -> str:
     """Hash of the package's Python sources (paths and bytes; first 16 hex digits): names the code that
     ran where ``git`` cannot, e.g. a copied tree whose ``.git`` is stale. Compare with the value at a
-    commit: ``python -c "from geot2v.profile import code_sha256; print(code_sha256())"``."""
-    root = Path(root) if root is not None else Path(__file__).parent
+    commit: ``python -c "from geot2v.profile import code_sha256; print(code_sha256())"``. The running
+    package's own hash is computed once per process (every profile records it)."""
+    return _own_code_sha256() if root is None else _sources_sha256(Path(root))
+
+
+@functools.lru_cache(maxsize=1)
+def _own_code_sha256() -> str:
+    return _sources_sha256(Path(__file__).parent)
+
+
+def _sources_sha256(root: Path) -> str:
     h = hashlib.sha256()
     for f in sorted(root.rglob("*.py")):
         h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
