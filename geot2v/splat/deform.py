@@ -13,8 +13,9 @@ A field holds ``batch`` independent MLPs, one per clip of a pack: every layer is
 weight (batch x fan_in x fan_out) applied with a batched matmul, so B clips cost the kernel
 launches of one. A pack's Gaussians are padded to its largest clip; when the padding is large
 (clips of unequal size) each clip's MLP runs over its own rows only (``counts``), which costs B
-launches per layer instead of one but no arithmetic on padding rows. Clip b's weights are initialised from its own seeded generator (nn.Linear's
-default law, U(+-1/sqrt(fan_in)) for weights and biases), so a clip's initial field does not
+launches per layer instead of one but no arithmetic on padding rows. Clip b's weights are
+initialised from its own seeded generator (nn.Linear's default law, U(+-1/sqrt(fan_in)) for
+weights and biases; the output layer times ``out_scale``), so a clip's initial field does not
 depend on which pack it is fitted in.
 """
 
