@@ -30,6 +30,9 @@ OUT=${OUT:-/tmp/device_out}
 mkdir -p "$OUT"
 DEADLINE=${DEADLINE:-580}  # seconds after the start by which every step has returned (the call's limit is 600)
 log() { echo "[$(date +%T) +${SECONDS}s] $*"; }
+# what a returned clip folder leaves behind: the stage cache, scratch, the PLY and the COLMAP model
+# (the CPU pre-pass keeps the last two here)
+KEEP_BACK=(--exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap)
 left() { echo $(( DEADLINE - SECONDS - ${1:-0} )); }  # seconds left, keeping $1 in reserve
 
 setup() {
@@ -81,7 +84,7 @@ clip() {  # one real clip's whole offline profile at full settings, resumed in a
   mkdir -p "$OUT/clip" && cp "$CLIP_OUT"/profile.json "$CLIP_OUT"/contact_sheet.png "$OUT/clip/" 2>/dev/null
   python3 benchmarks/profile_summary.py "$CLIP_OUT/profile.json" --json "$OUT/clip/summary.json" || true
   # the clip's folder as a panel keeps it (previews.npz for the report's galleries): `tar xzf clip.tgz` here
-  tar --exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap -czf "$OUT/clip/clip.tgz" "$CLIP_OUT"
+  tar "${KEEP_BACK[@]}" -czf "$OUT/clip/clip.tgz" "$CLIP_OUT"
 }
 
 fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own cameras
@@ -125,7 +128,7 @@ return_new() {  # RUN NAME: the clips this call finished in RUN (+ its tables an
   # lost a pack of five so); `cat NAME.tgz* | tar xz` in the repository root merges it
   local run=$1 name=$2
   find "$run/clips" -name profile.json -newer "$run/manifest_stamp" -printf '%h\n' > "/tmp/$name.txt"
-  tar --exclude=stages --exclude=work --exclude=gaussians.ply --exclude=colmap -czf "$OUT/$name.tgz" \
+  tar "${KEEP_BACK[@]}" -czf "$OUT/$name.tgz" \
     -T "/tmp/$name.txt" "$run"/logs "$run"/*.parquet "$run"/*.json "$run"/*.md 2>/dev/null
   if [ "$(stat -c %s "$OUT/$name.tgz")" -gt $((15 * 2**20)) ]; then
     split -b 15m -d "$OUT/$name.tgz" "$OUT/$name.tgz." && rm "$OUT/$name.tgz"

@@ -32,14 +32,13 @@ if [ "${VALIDATE:-0}" = 1 ]; then  # ControlBench's gpu-check suite for the offl
   [ -d .val_gpu/suite ] || "${PYTHON:-python3}" -m controlbench.cli build gpu-check --out .val_gpu/suite --workers 2 --quiet
   "${PYTHON:-python3}" - <<'PY'
 import glob
-import numpy as np
-from geot2v.io.atomic import write_npz
+from geot2v.groundtruth import GroundTruth
 for f in glob.glob(".val_gpu/suite/gt/*.npz"):
-    z = np.load(f)
-    if {"depth", "flow", "flow_valid"} & set(z.files):
-        write_npz(f, **{k: z[k] for k in z.files if k not in ("depth", "flow", "flow_valid")})
+    g = GroundTruth.load(f)
+    if g.depth is not None or g.flow is not None:
+        g.replace(depth=None, flow=None, flow_valid=None).save(f)
 PY
   "${PYTHON:-python3}" -m controlbench.cli validate .val_gpu/suite --preset offline --out .val_gpu/validate --workers 2 --until cameras
-  rm -rf .val_gpu/validate/clips/*/work .val_gpu/validate/clips/*/stages/flow-*
+  rm -rf .val_gpu/validate/clips/*/*/work .val_gpu/validate/clips/*/*/stages/flow-*  # clips/controlbench/<id>/
 fi
 du -sh .whl .whl_gpu .bench_data .gen_data .panel_gen .val_gpu 2>/dev/null
