@@ -190,6 +190,7 @@ class Profiler:
         import dataclasses
 
         from geot2v.camera import Cameras, get_camera_backend
+        from geot2v.io.video import load_fair
 
         p = self.cache.path("cameras", key, "npz")
         if p.exists():
@@ -203,8 +204,6 @@ class Profiler:
         if self.preset.camera == "vggt":
             kw.setdefault("weights_dir", self.weights_dir)
         be = get_camera_backend(self.preset.camera, **kw)
-        from geot2v.io.video import load_fair
-
         n = frames.shape[1]
         if size and size != n:
             big = load_fair(source, dataclasses.replace(self.preset.fmt, size=size), fps=fps).frames
