@@ -9,17 +9,24 @@ writes the rows (plus ``--note``, e.g. how the camera stage was run) as a list.
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import sys
 from pathlib import Path
 
-from geot2v.io.atomic import write_json
+from geot2v.errors import GeoT2VError, InputError
+from geot2v.io.atomic import read_json, write_json
 
 HEADLINE = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_fit", "psnr_med", "camera_confidence")
 
 
 def summarise(path: Path) -> dict:
-    prof = json.loads(path.read_text())
+    try:
+        return _summarise(read_json(path))
+    except (KeyError, TypeError) as e:
+        raise InputError(path, f"not a geot2v profile.json (missing {e})") from None
+
+
+def _summarise(prof: dict) -> dict:
     fit = prof.get("fit") or {}
     t = fit.get("timings") or {}
     cfg = prof["provenance"]["preset_config"]["train"]
@@ -47,7 +54,11 @@ def main(argv=None) -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--note", default=None, help="recorded with every row (how the run was made)")
     args = ap.parse_args(argv)
-    rows = [summarise(p) for p in args.profiles]
+    try:
+        rows = [summarise(p) for p in args.profiles]  # every file read before anything is written
+    except GeoT2VError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     print("| clip | card | pack | whole s | fit s | warm-up ms/it | deform ms/it | peak GiB | Gaussians | "
           "PSNR fit/med | CEMR | Δ_stat | E_deform |")
     print("|" + "---|" * 13)
