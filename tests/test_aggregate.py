@@ -61,3 +61,14 @@ def test_bootstrap_ci_over_prompts_needs_two_prompts():
     assert 0.1 <= lo <= hi <= 0.4 and hi > lo
     lo, hi = A.bootstrap_ci(v)  # clips resampled
     assert 0.1 <= lo < hi <= 0.4
+
+
+def test_report_names_the_code_and_settings_of_finished_clips():
+    from geot2v.report.build import _versions_line
+
+    one = pd.DataFrame({"config_hash": ["ed9f2e987127eec5"] * 3,
+                        "git": ["c1e8d78c7b63aa", "c1e8d78c7b63bb", "5b4b4dc242ee83a5-dirty"]})
+    line = _versions_line(one)
+    assert line == "config ed9f2e987127eec5 (3); code 5b4b4dc242ee-dirty (1), c1e8d78c7b63 (2)"
+    mixed = one.assign(config_hash=["ed9f2e987127eec5", "ed9f2e987127eec5", "0123456789abcdef"])
+    assert _versions_line(mixed).startswith("MIXED SETTINGS: config 0123456789abcdef (1), ed9f2e987127eec5 (2)")

@@ -147,6 +147,22 @@ def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6,
     return paths, missing
 
 
+def _versions_line(done: pd.DataFrame) -> str:
+    """Which code and settings the finished clips came from: a resumed panel can mix code versions, and
+    a mix of config hashes means its numbers are not one preset's (said first, in capitals)."""
+    def counts(col, short):
+        if col not in done:
+            return "?"
+        c = done[col].astype(str).map(short).value_counts()
+        return ", ".join(f"{k} ({v})" for k, v in sorted(c.items()))
+
+    def commit(h):  # 12 hex digits, keeping the mark of uncommitted changes
+        return h.removesuffix("-dirty")[:12] + ("-dirty" if h.endswith("-dirty") else "")
+    hashes = set(done["config_hash"].astype(str)) if "config_hash" in done else set()
+    mixed = "MIXED SETTINGS: " if len(hashes) > 1 else ""
+    return f"{mixed}config {counts('config_hash', lambda h: h[:16])}; code {counts('git', commit)}"
+
+
 def build_report(run, out, validation=None) -> Path:
     run, out = Path(run), Path(out)
     pp = run / "panel.parquet"
@@ -163,6 +179,7 @@ def build_report(run, out, validation=None) -> Path:
     backends = (f"cameras {used('camera_backend')}; flow {used('flow_backend')}; rasterizer {used('rasterizer')}; "
                 f"distance {used('distance')}")
     weights = sorted(set(df["weights"].astype(str)) - {"", "{}"}) or ["none (no pretrained weights used)"]
+    code = _versions_line(done)
     is_cb = df["model"].astype(str).str.startswith("controlbench:")
     models, cb = df[~is_cb], df[is_cb]
     tables: dict[str, pd.DataFrame] = {}
@@ -225,7 +242,7 @@ def build_report(run, out, validation=None) -> Path:
     run_meta = read_json(run / "run.json") if (run / "run.json").exists() else {}
     head = [f"**{vline}**", "", f"- preset: {presets}", f"- backends: {backends}",
             f"- weights: {'; '.join(weights)}", f"- run: `{run}` (git {run_meta.get('git', '?')[:12]}, "
-            f"{len(df)} clips, {int(df['ok'].sum())} completed)", ""]
+            f"{len(df)} clips, {int(df['ok'].sum())} completed)", f"- completed clips profiled by: {code}", ""]
     md = ["# GeoT2V-Bench report", ""] + head
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
            "↑/↓ mark the better direction; descriptors carry none.", ""]
@@ -240,7 +257,8 @@ def build_report(run, out, validation=None) -> Path:
             "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
             "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:100%}</style></head><body>",
             f"<h1>GeoT2V-Bench report</h1><p><b>{vline}</b></p><ul><li>preset: {presets}</li><li>backends: {backends}</li>"
-            f"<li>weights: {'; '.join(weights)}</li><li>{len(df)} clips, {int(df['ok'].sum())} completed</li></ul>"]
+            f"<li>weights: {'; '.join(weights)}</li><li>{len(df)} clips, {int(df['ok'].sum())} completed</li>"
+            f"<li>completed clips profiled by: {code}</li></ul>"]
     for name, t in tables.items():
         html.append(f"<h2>{name}</h2>{to_html(t)}")
     html.append("<h2>Figures</h2>")
