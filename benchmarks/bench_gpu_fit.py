@@ -18,7 +18,6 @@ GPU-hour for the whole profile and for the fit alone.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import time
@@ -34,7 +33,7 @@ def main(argv=None):
     from geot2v.io.atomic import write_json
     from geot2v.io.colmap_model import groundtruth_from_model
     from geot2v.io.video import list_frames
-    from geot2v.presets import get_preset
+    from geot2v.presets import get_preset, preset_spec
     from geot2v.profile import Profiler, profile_pack
 
     ap = argparse.ArgumentParser()
@@ -49,7 +48,8 @@ def main(argv=None):
     ap.add_argument("--gt", default=None, help="the clip's cameras and points as a GroundTruth npz (from --write-gt)")
     ap.add_argument("--write-gt", default=None, help="only convert the clip's COLMAP model to this npz and exit")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a TrainConfig field (a Python literal), e.g. --set densify_grad_threshold=2e-4")
+                    help="a preset setting as geot2v profile --set (bare names are TrainConfig fields), e.g. "
+                         "--set densify_grad_threshold=2e-4")
     a = ap.parse_args(argv)
     if a.pack < 1:
         ap.error(f"--pack must be at least 1 (got {a.pack})")
@@ -71,10 +71,13 @@ def main(argv=None):
         shutil.copyfile(work / "gt.npz", a.write_gt)
         print(f"wrote {a.write_gt}")
         return 0
-    p = get_preset("offline")
-    overrides = {k: ast.literal_eval(v) for k, v in (kv.split("=", 1) for kv in a.set)}
-    train = dataclasses.replace(p.train, iterations=a.iterations, tf32=a.tf32, **overrides)
-    preset = p.replace(camera="oracle", rasterizer=a.rasterizer, train=train, lpips="off")
+    base = get_preset("offline")
+    settings = [kv if "." in kv.split("=", 1)[0] else f"train.{kv}" for kv in a.set]
+    p = get_preset(preset_spec("offline", settings + [f"train.iterations={a.iterations}", f"train.tf32={a.tf32}"]))
+    train = p.train
+    overrides = {f.name: getattr(train, f.name) for f in dataclasses.fields(train)
+                 if f.name not in ("iterations", "tf32") and getattr(train, f.name) != getattr(base.train, f.name)}
+    preset = p.replace(camera="oracle", rasterizer=a.rasterizer, lpips="off")
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
@@ -98,7 +101,7 @@ def main(argv=None):
     res = {
         "label": a.label or a.rasterizer, "card": torch.cuda.get_device_name(0) if cuda else "cpu", "torch": torch.__version__,
         "rasterizer": prof["provenance"]["backends"]["rasterizer"], "tf32": a.tf32, "iterations": train.iterations,
-        "overrides": overrides, "git": prof["provenance"]["git"], "clips_in_pack": a.pack,
+        "preset": preset.name, "overrides": overrides, "git": prof["provenance"]["git"], "clips_in_pack": a.pack,
         "ok": all(p["status"]["ok"] for p in profs), "reason": st["reason"],
         "warmup_ms_it": 1000 * ft.get("warmup_s", float("nan")) / max(warm_its, 1),
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,

@@ -142,9 +142,11 @@ panel() {  # the shared generated clips at full offline settings, resumed in the
   mkdir -p "$run" && touch "$run/manifest_stamp"  # what finishes after this comes back
   python3 -m geot2v.cli panel manifest .gen_data/generated --prompts .gen_data/MANIFEST.tsv --out "$run/manifest_device.csv" \
     && timeout "$(left 25)" python3 -m geot2v.cli panel run "$run/manifest_device.csv" --preset offline --out "$run" \
-      --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}" ${PANEL_LIMIT:+--limit "$PANEL_LIMIT"}
+      --workers "${PANEL_WORKERS:-1}" --pack "${PANEL_PACK:-1}" ${PANEL_LIMIT:+--limit "$PANEL_LIMIT"} \
+      ${PANEL_SET:+--set "$PANEL_SET"}
   # PANEL_PACK clips per process fit as one pack; PANEL_LIMIT: only the manifest's first rows (those not
-  # done yet run), so a call starts no pack it cannot finish before its limit
+  # done yet run), so a call starts no pack it cannot finish before its limit; PANEL_SET: one preset
+  # setting (e.g. train.tf32=true: a preset of its own, so the fp32 clips of the run are redone)
   log "panel exit $?"
   python3 -m geot2v.cli panel collect "$run" || true
   grep -h "fit [0-9]*/" "$run"/logs/worker-*.log 2>/dev/null | tail -20
@@ -156,7 +158,7 @@ validate() {  # ControlBench gpu-check at the offline preset, resumed in the car
   # VAL_FIRST=N: only the suite manifest's first N clips this call (a call starts no pack it cannot finish)
   touch .val_gpu/validate/manifest_stamp
   timeout "$(left 25)" python3 -m controlbench.cli validate .val_gpu/suite --preset offline --out .val_gpu/validate \
-    --workers 1 --pack "${VAL_PACK:-6}" ${VAL_FIRST:+--first "$VAL_FIRST"}
+    --workers 1 --pack "${VAL_PACK:-6}" ${VAL_FIRST:+--first "$VAL_FIRST"} ${VAL_SET:+--set "$VAL_SET"}
   log "validate exit $?"
   python3 benchmarks/panel_throughput.py .val_gpu/validate --json "$OUT/gpu_validate.json" || true
   return_new .val_gpu/validate validate_run

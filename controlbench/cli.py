@@ -6,6 +6,8 @@ import argparse
 import logging
 import sys
 
+from geot2v.cli import preset_arguments, preset_name
+
 
 def _build(a) -> int:
     from controlbench.suite import build_suite, load_spec
@@ -48,7 +50,7 @@ def _preview(a) -> int:
 def _validate(a) -> int:
     from controlbench.expectations import run_validation
 
-    return run_validation(a.suite, preset=a.preset, out=a.out, workers=a.workers, weights_dir=a.weights_dir,
+    return run_validation(a.suite, preset=preset_name(a), out=a.out, workers=a.workers, weights_dir=a.weights_dir,
                           limit=a.limit, pack=a.pack, until=a.until, first=a.first)
 
 
@@ -67,7 +69,7 @@ def _demo(a) -> int:
     rows = build_suite(spec, out / "suite", real_root=a.real_root, progress=not a.quiet)
     print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
     preview_suite(out / "suite")
-    rc = run_validation(out / "suite", preset=a.preset, out=out / "validate", workers=a.workers)
+    rc = run_validation(out / "suite", preset=preset_name(a), out=out / "validate", workers=a.workers)
     print(f"[2/3] validation {'passed' if rc == 0 else 'FAILED'}: {out / 'validate' / 'validation.md'}")
     rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json")
     print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
@@ -95,7 +97,7 @@ def main(argv=None) -> int:
     p.set_defaults(fn=_preview)
     v = sub.add_parser("validate", help="profile a built suite and check every metric expectation")
     v.add_argument("suite")
-    v.add_argument("--preset", default="smoke")
+    preset_arguments(v, "smoke")
     v.add_argument("--out", required=True)
     v.add_argument("--workers", type=int, default=1)
     v.add_argument("--weights-dir", default=None)
@@ -111,7 +113,7 @@ def main(argv=None) -> int:
     d = sub.add_parser("demo", help="the main job: build the smoke suite, validate it, write the report")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--spec", default="smoke")
-    d.add_argument("--preset", default="smoke")
+    preset_arguments(d, "smoke")
     d.add_argument("--workers", type=int, default=2)
     d.add_argument("--real-root", default=None)
     d.add_argument("--quiet", action="store_true")

@@ -13,11 +13,25 @@ import sys
 from pathlib import Path
 
 
+def preset_arguments(p, default: str) -> None:
+    """``--preset NAME`` and repeatable ``--set FIELD=VALUE`` (one preset name results: presets.preset_spec)."""
+    p.add_argument("--preset", default=default, help="paper | offline | smoke")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                   help="change one preset setting, recorded in the preset's name and config hash (repeatable): "
+                        "e.g. --set train.tf32=true (TF32 deformation MLP), --set train.densify_grad_threshold=2e-4")
+
+
+def preset_name(a, *extra) -> str:
+    from geot2v.presets import preset_spec
+
+    return preset_spec(a.preset, list(a.settings) + [x for x in extra if x])
+
+
 def _profile(a) -> int:
     from geot2v.presets import get_preset
     from geot2v.profile import Profiler
 
-    preset = get_preset(a.preset, heldout_every=a.heldout_every)
+    preset = get_preset(preset_name(a, a.heldout_every and f"heldout_every={a.heldout_every}"))
     prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device, camera=a.camera).run(
         a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt, until=a.until)
     m = prof["metrics"]
@@ -136,7 +150,7 @@ def _panel_manifest(a) -> int:
 def _panel_run(a) -> int:
     from geot2v.panel.run import run_panel
 
-    summary = run_panel(a.manifest, preset=a.preset, out=a.out, executor=a.executor, workers=a.workers,
+    summary = run_panel(a.manifest, preset=preset_name(a), out=a.out, executor=a.executor, workers=a.workers,
                         address=a.address, weights_dir=a.weights_dir, gpus_per_clip=a.gpus_per_clip,
                         limit=a.limit, camera=a.camera, until=a.until, pack=a.pack)
     print(json.dumps(summary))
@@ -168,7 +182,7 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("profile", help="profile one clip into DIR/profile.json")
     p.add_argument("clip")
-    p.add_argument("--preset", default="offline", help="paper | offline | smoke")
+    preset_arguments(p, "offline")
     p.add_argument("--out", required=True)
     p.add_argument("--gt", default=None, help="ground-truth npz (ControlBench) for the oracle backend")
     p.add_argument("--camera", default=None, help="override the preset's camera backend")
@@ -211,7 +225,7 @@ def main(argv=None) -> int:
     m.set_defaults(fn=_panel_manifest)
     r = ps.add_parser("run", help="profile every clip of a manifest into RUN/clips/<id>/ (resumable)")
     r.add_argument("manifest")
-    r.add_argument("--preset", default="offline")
+    preset_arguments(r, "offline")
     r.add_argument("--out", required=True)
     r.add_argument("--executor", default="local", choices=["local", "ray"])
     r.add_argument("--workers", type=int, default=1)

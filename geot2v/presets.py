@@ -84,11 +84,94 @@ def config_dict(obj) -> dict:
 
 
 def get_preset(name: str, **overrides) -> Preset:
-    if name not in PRESETS:
+    """A named preset, or one with settings changed: ``"offline:train.tf32=True"`` (see
+    :func:`preset_spec`). The name travels as this string through panels, workers and Ray tasks, is
+    recorded (canonical) in every profile, and a validation vouches only for the same name."""
+    base, _, settings = name.partition(":")
+    p = _base_preset(base)
+    if settings:
+        kv = _parse_settings(settings.split(","))
+        p = _apply(p, kv).replace(name=preset_spec(name))
+    return p.replace(**{k: v for k, v in overrides.items() if v is not None}) if overrides else p
+
+
+def preset_spec(name: str, settings=()) -> str:
+    """The canonical name of preset ``name`` with ``FIELD=VALUE`` settings (``--set``): e.g.
+    ``preset_spec("offline", ["train.tf32=true"]) == "offline:train.tf32=True"``. FIELD is a scalar
+    field of :class:`Preset` or, dotted, of its ``train`` / ``gate`` / ``fmt`` configs; VALUE a Python
+    literal (``true``/``false`` too). Settings equal to the preset's own values drop out and the
+    rest are sorted, so equal settings give equal names (and equal config hashes)."""
+    base, _, old = name.partition(":")
+    kv = _parse_settings([x for x in old.split(",") if x] + list(settings))
+    p = _base_preset(base)
+    changed = _apply(p, kv)
+    keep = {k: _field(changed, k) for k in kv if _field(changed, k) != _field(p, k)}
+    return base + (":" + ",".join(f"{k}={_literal(keep[k])}" for k in sorted(keep)) if keep else "")
+
+
+def _literal(v) -> str:  # a setting's value as written in a name: bare words stay bare
+    bare = isinstance(v, str) and v.isidentifier() and v.lower() not in ("true", "false", "none")
+    return v if bare else repr(v)
+
+
+def _base_preset(base: str) -> Preset:
+    if base not in PRESETS:
         import difflib
 
-        near = difflib.get_close_matches(name, PRESETS, n=1)
-        raise SpecError("preset", f"unknown preset {name!r}" + (f"; did you mean {near[0]}?" if near else "")
+        near = difflib.get_close_matches(base, PRESETS, n=1)
+        raise SpecError("preset", f"unknown preset {base!r}" + (f"; did you mean {near[0]}?" if near else "")
                         + f" (known: {', '.join(PRESETS)})")
-    p = PRESETS[name]
-    return p.replace(**{k: v for k, v in overrides.items() if v is not None}) if overrides else p
+    return PRESETS[base]
+
+
+def _parse_settings(items) -> dict:
+    import ast
+
+    kv = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        key, raw = key.strip(), raw.strip()
+        if not eq or not key:
+            raise SpecError("preset setting", f"{item!r} is not FIELD=VALUE")
+        if raw.lower() in ("true", "false"):
+            kv[key] = raw.lower() == "true"
+            continue
+        try:
+            kv[key] = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            kv[key] = raw  # a bare word is a string
+    return kv
+
+
+def _field(p: Preset, key: str):
+    head, _, leaf = key.partition(".")
+    return getattr(getattr(p, head), leaf) if leaf else getattr(p, head)
+
+
+def _apply(p: Preset, kv: dict) -> Preset:
+    """``p`` with scalar fields set, each checked against the field's type."""
+    nested: dict[str, dict] = {}
+    top: dict = {}
+    for key, value in kv.items():
+        head, _, leaf = key.partition(".")
+        owner = getattr(p, head, None) if leaf else p
+        fname = leaf or head
+        known = {f.name for f in dataclasses.fields(owner)} if dataclasses.is_dataclass(owner) else set()
+        if fname not in known or "." in leaf or key in ("name", "description"):
+            raise SpecError("preset setting", f"{key!r} is not a settable field of preset {p.name!r}"
+                            + (f" (fields of {head}: {', '.join(sorted(known))})" if leaf and known else ""))
+        old = getattr(owner, fname)
+        if isinstance(old, bool) or isinstance(value, bool):
+            ok = isinstance(old, bool) and isinstance(value, bool)
+        elif isinstance(old, float):
+            ok = isinstance(value, (int, float))
+            value = float(value) if ok else value
+        else:
+            ok = type(old) in (int, str) and type(value) is type(old)
+        if not ok:
+            raise SpecError("preset setting", f"{key}={value!r}: expected {type(old).__name__} (the preset has "
+                            f"{old!r}); only scalar fields can be set")
+        (nested.setdefault(head, {}) if leaf else top)[fname] = value
+    for head, fields in nested.items():
+        top[head] = dataclasses.replace(getattr(p, head), **fields)
+    return p.replace(**top)

@@ -14,8 +14,10 @@ import hashlib
 import json
 import logging
 import math
+import os
 import platform
 import subprocess
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass
@@ -32,6 +34,10 @@ log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
 STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 2, "trajectory": 2, "fit": 3, "static": 1, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
+_START = object()  # _advance: start a generator rather than send it a fit
+# camera backends use every core themselves (COLMAP's mapper, VGGT on the GPU): the clips of a pack
+# estimate theirs one at a time, whatever the threads of profile_pack
+_ESTIMATE_LOCK = threading.Lock()
 
 
 def git_hash() -> str:
@@ -207,12 +213,14 @@ class Profiler:
         n = frames.shape[1]
         if size and size != n:
             big = load_fair(source, dataclasses.replace(self.preset.fmt, size=size), fps=fps).frames
-            cams = be.estimate(big, self.out / "work" / "cameras", gt=gt)
+            with _ESTIMATE_LOCK:
+                cams = be.estimate(big, self.out / "work" / "cameras", gt=gt)
             K = cams.K.copy()
             K[:, :2] *= n / size
             cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": size, "used_at": n})
         else:
-            cams = be.estimate(frames, self.out / "work" / "cameras", gt=gt)
+            with _ESTIMATE_LOCK:
+                cams = be.estimate(frames, self.out / "work" / "cameras", gt=gt)
         from geot2v.io.atomic import canonical_json
 
         meta = {"frame_status": cams.frame_status, "backend": cams.backend, "provenance": cams.provenance,
@@ -516,45 +524,62 @@ class FitRequest:
         return (hash_obj(asdict(self.cfg)), self.device, self.job.frames.shape[1:3])
 
 
-def profile_pack(items: list) -> list:
+def profile_pack(items: list, threads: int | None = None) -> list:
     """Drive several clips' :meth:`Profiler.steps` generators: each runs its stages up to the fit;
     the fits that have to be trained go to the trainer together, one pack per (config, device,
     frame size) (``Trainer.fit_pack``: one training loop, batched kernels), and each clip then
     finishes its own later stages. One clip's failure, at any stage, is that clip's profile only.
     Returns, in the order of ``items`` ((profiler, generator) pairs), each clip's profile, or the
-    exception that a profile does not record itself (a missing weight or backend)."""
+    exception that a profile does not record itself (a missing weight or backend).
+
+    The clips' own stages before and after the fit are independent of each other and run on
+    ``threads`` threads (default: one per clip up to the CPU count); decoding, Farneback, the
+    metrics and the artifacts' encoding release the GIL, and GPU renders queue on the device.
+    Camera estimation (COLMAP, VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from geot2v.splat.train import Trainer
 
-    results: list = [None] * len(items)
-    waiting: dict = {}
-    for i, (_, gen) in enumerate(items):
-        try:
-            req = next(gen)
-        except StopIteration as done:
-            results[i] = done.value
-            continue
-        except Exception as e:  # noqa: BLE001 - handed to the caller, the other clips go on
-            results[i] = e
-            continue
-        waiting.setdefault(req.pack_key(), []).append((i, req))
-    for group in waiting.values():
-        cfg, device = group[0][1].cfg, group[0][1].device
-        progress = group[0][1].progress if len(group) == 1 else None
-        try:
-            fits = Trainer(cfg, device).fit_pack([req.job for _, req in group], progress)
-        except (RuntimeError, ValueError) as e:  # the pack as a whole (e.g. out of memory): each clip says so
-            reason = f"the packed fit of {len(group)} clip(s) failed: {type(e).__name__}: {e}"
-            fits = [StageFailed("fit", reason)] * len(group)
-        for (i, _), fit in zip(group, fits):
-            gen = items[i][1]
+    n = len(items)
+    threads = max(1, min(n, threads or os.cpu_count() or 1))
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="clip") if threads > 1 else None
+    run = pool.map if pool else map
+    try:
+        results: list = [None] * n
+        waiting: dict = {}
+        for i, step in enumerate(run(_advance, [gen for _, gen in items])):
+            if isinstance(step, FitRequest):
+                waiting.setdefault(step.pack_key(), []).append((i, step))
+            else:
+                results[i] = step
+        for group in waiting.values():
+            cfg, device = group[0][1].cfg, group[0][1].device
+            progress = group[0][1].progress if len(group) == 1 else None
             try:
-                gen.throw(fit) if isinstance(fit, Exception) else gen.send(fit)
-                results[i] = RuntimeError("a profile asked for a second fit")
-            except StopIteration as done:
-                results[i] = done.value
-            except Exception as e:  # noqa: BLE001
-                results[i] = e
-    return results
+                fits = Trainer(cfg, device).fit_pack([req.job for _, req in group], progress)
+            except (RuntimeError, ValueError) as e:  # the pack as a whole (e.g. out of memory): each clip says so
+                reason = f"the packed fit of {len(group)} clip(s) failed: {type(e).__name__}: {e}"
+                fits = [StageFailed("fit", reason)] * len(group)
+            done = run(_advance, [items[i][1] for i, _ in group], fits)
+            for (i, _), step in zip(group, done):
+                results[i] = RuntimeError("a profile asked for a second fit") if isinstance(step, FitRequest) else step
+        return results
+    finally:
+        if pool:
+            pool.shutdown()
+
+
+def _advance(gen, fit=_START):
+    """One step of a clip's :meth:`Profiler.steps`: started, or sent its fit (or the fit's failure).
+    Returns the next :class:`FitRequest`, the finished profile, or the exception it raised."""
+    try:
+        if fit is _START:
+            return next(gen)
+        return gen.throw(fit) if isinstance(fit, BaseException) else gen.send(fit)
+    except StopIteration as done:
+        return done.value
+    except Exception as e:  # noqa: BLE001 - handed to the caller, the other clips go on
+        return e
 
 
 def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str | None = None,

@@ -412,3 +412,26 @@ def test_a_clip_dropped_between_densifications_leaves_the_others_statistics(smal
     # aligned like a clip alone: ~1e-5 here)
     assert len(alone.params["means"]) == len(res[1].params["means"])
     assert all(torch.allclose(alone.params[k], res[1].params[k], rtol=1e-3, atol=1e-4) for k in alone.params)
+
+
+def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
+    """profile_pack's per-clip stages (here: generators that finish before any fit) run on several
+    threads; results keep the order of the items, and a clip that raises is that clip's result only."""
+    import threading
+
+    from geot2v.profile import profile_pack
+
+    seen, barrier = [], threading.Barrier(3, timeout=10)
+
+    def clip(k):
+        barrier.wait()  # all three are in flight at once, or this times out (BrokenBarrierError)
+        seen.append(threading.current_thread().name)
+        if k == 1:
+            raise ValueError("clip 1 is broken")
+        return {"clip": k}
+        yield  # a generator, as Profiler.steps
+
+    res = profile_pack([(None, clip(k)) for k in range(3)], threads=3)
+    assert res[0] == {"clip": 0} and res[2] == {"clip": 2}
+    assert isinstance(res[1], ValueError) and "broken" in str(res[1])
+    assert len(set(seen)) == 3

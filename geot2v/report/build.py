@@ -81,6 +81,10 @@ def validation_status(df: pd.DataFrame, validation) -> tuple[bool, str]:
     if not ok_match:
         return False, (f"NOT VALIDATED: the validation run used preset {v.get('preset')} / {v.get('backends')}, "
                        f"this panel used {presets} / cameras {cams} / flow {flows}")
+    hashes = sorted(set(df["config_hash"].astype(str)) - {""}) if "config_hash" in df else []
+    if v.get("config_hash") and hashes and hashes != [v["config_hash"]]:  # same name, other settings
+        return False, (f"NOT VALIDATED: the validation ran with config {v['config_hash']}, this panel with "
+                       f"{', '.join(hashes)}")
     if not v.get("passed"):
         return False, f"NOT VALIDATED: validation failed required expectations {v.get('failed_required')}"
     extra = f"; not evaluated: {', '.join(v['not_evaluated'])}" if v.get("not_evaluated") else ""
