@@ -14,7 +14,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import platform
 import subprocess
 import threading
@@ -533,15 +532,18 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     exception that a profile does not record itself (a missing weight or backend).
 
     The clips' own stages before and after the fit are independent of each other and run on
-    ``threads`` threads (default: one per clip up to the CPU count); decoding, Farneback, the
+    ``threads`` threads (default: one per clip, at most the process's torch threads, which a panel
+    worker gets as its share of the cores); decoding, Farneback, the
     metrics and the artifacts' encoding release the GIL, and GPU renders queue on the device.
     Camera estimation (COLMAP, VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
     from concurrent.futures import ThreadPoolExecutor
 
+    import torch
+
     from geot2v.splat.train import Trainer
 
     n = len(items)
-    threads = max(1, min(n, threads or os.cpu_count() or 1))
+    threads = max(1, min(n, threads or torch.get_num_threads()))
     pool = ThreadPoolExecutor(threads, thread_name_prefix="clip") if threads > 1 else None
     run = pool.map if pool else map
     try:
