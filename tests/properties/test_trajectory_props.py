@@ -115,11 +115,15 @@ def test_gate_thresholds_are_config():
 @settings(max_examples=50, deadline=None)
 @given(st.integers(0, 10_000), st.integers(3, 200))
 def test_straight_paths_do_not_turn(seed, n):
-    """Collinear points in any direction and at any spacing: Theta_s = 0 to rounding (an arccos of
-    the chord cosines would add ~1e-6 degrees per joint)."""
+    """Collinear points in any direction and at any spacing: Theta_s = 0 to rounding. Stored points
+    sit off their line by ~eps * |p|, which tilts a chord of length c by ~eps * |p| / c, so the
+    rounding bound is eps * max|p| * sum(2 / c) (the worst of 12k draws reaches 0.84 of it; an
+    arccos of the chord cosines would add ~1e-6 degrees per joint whatever the spacing)."""
     rng = np.random.default_rng(seed)
     d = rng.normal(size=3)
     pts = rng.normal(0, 10, 3) + np.sort(rng.uniform(0, 5, n))[:, None] * d
     pts = pts[np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]]
     if len(pts) >= 3:
-        assert cumulative_turn_deg(pts) < 1e-7
+        chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        rounding = np.degrees(np.finfo(float).eps * np.abs(pts).max() * (2 / chords).sum())
+        assert cumulative_turn_deg(pts) <= 2 * rounding
