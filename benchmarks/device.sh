@@ -21,6 +21,8 @@
 # After a call with `panel`: `cat <files_at>/panel_run.tgz* | tar xz` in the repository root merges the clips
 # that call finished into .panel_gen (stage caches stay local), so the next call resumes with the rest. Do it
 # before the next call: a carried folder replaces the device's copy, and one not carried is removed there.
+# A run folder outgrows the 64 MiB carry as clips finish: `bash benchmarks/carry.sh hold RUN` before a call
+# (finished clips keep only profile.json), merge, then `bash benchmarks/carry.sh restore RUN`.
 #
 # gsplat compiles its CUDA code on first use (minutes). `gsplat` saves the built extension as
 # $OUT/gsplat_cuda.so.xz; copied into .gsbuild/ and carried, a later call loads it without compiling.
