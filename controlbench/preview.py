@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from controlbench.suite import read_manifest
-from geot2v.io.images import grid, label, write_png
+from geot2v.io.images import grid, label, write_image
 from geot2v.io.video import read_clip
 
 
@@ -31,6 +31,6 @@ def preview_suite(suite_dir: str | Path, out_dir: str | Path | None = None, per_
             name = label(np.full((tile, tile, 3), 240, np.uint8), row["clip_id"][:40])
             sheet_rows.append([name] + tiles)
         p = out_dir / f"{fam}.png"
-        write_png(p, grid(sheet_rows))
+        write_image(p, grid(sheet_rows))
         written.append(p)
     return written

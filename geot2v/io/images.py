@@ -43,10 +43,6 @@ def write_image(path, rgb: np.ndarray, jpeg_quality: int = 90) -> None:
     write_bytes(path, buf.tobytes())
 
 
-def write_png(path, rgb: np.ndarray) -> None:
-    write_image(path, rgb)
-
-
 def flow_to_rgb(flow: np.ndarray, max_mag: float) -> np.ndarray:
     """Colour-code flow (H,W,2): hue = direction, value = magnitude / max_mag (shared scale)."""
     mag, ang = cv2.cartToPolar(flow[..., 0].astype(np.float32), flow[..., 1].astype(np.float32))

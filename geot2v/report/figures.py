@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geot2v.io.images import flow_to_rgb, grid, heat, label, write_png
+from geot2v.io.images import flow_to_rgb, grid, heat, label, write_image
 
 
 def _tile(img, size=128):
@@ -59,7 +59,7 @@ def cemr_contact_sheet(path, frames, flexible, median, f_orig, f_med, pairs, met
     img = grid(rows)
     banner = np.full((22, img.shape[1], 3), 255, np.uint8)
     cv2.putText(banner, txt, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    write_png(path, np.concatenate([banner, img], 0))
+    write_image(path, np.concatenate([banner, img], 0))
 
 
 def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title: str = ""):
