@@ -210,16 +210,14 @@ class Profiler:
             kw.setdefault("weights_dir", self.weights_dir)
         be = get_camera_backend(self.preset.camera, **kw)
         n = frames.shape[1]
-        if size and size != n:
-            big = load_fair(source, dataclasses.replace(self.preset.fmt, size=size), fps=fps).frames
-            with _ESTIMATE_LOCK:
-                cams = be.estimate(big, self.out / "work" / "cameras", gt=gt)
+        larger = bool(size) and size != n
+        src = load_fair(source, dataclasses.replace(self.preset.fmt, size=size), fps=fps).frames if larger else frames
+        with _ESTIMATE_LOCK:
+            cams = be.estimate(src, self.out / "work" / "cameras", gt=gt)
+        if larger:
             K = cams.K.copy()
             K[:, :2] *= n / size
             cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": size, "used_at": n})
-        else:
-            with _ESTIMATE_LOCK:
-                cams = be.estimate(frames, self.out / "work" / "cameras", gt=gt)
         from geot2v.io.atomic import canonical_json
 
         meta = {"frame_status": cams.frame_status, "backend": cams.backend, "provenance": cams.provenance,
