@@ -87,11 +87,7 @@ def get_preset(name: str, **overrides) -> Preset:
     """A named preset, or one with settings changed: ``"offline:train.tf32=True"`` (see
     :func:`preset_spec`). The name travels as this string through panels, workers and Ray tasks, is
     recorded (canonical) in every profile, and a validation vouches only for the same name."""
-    base, _, settings = name.partition(":")
-    p = _base_preset(base)
-    if settings:
-        kv = _parse_settings(settings.split(","))
-        p = _apply(p, kv).replace(name=preset_spec(name))
+    p = _resolve(name)
     return p.replace(**{k: v for k, v in overrides.items() if v is not None}) if overrides else p
 
 
@@ -101,12 +97,20 @@ def preset_spec(name: str, settings=()) -> str:
     field of :class:`Preset` or, dotted, of its ``train`` / ``gate`` / ``fmt`` configs; VALUE a Python
     literal (``true``/``false`` too). Settings equal to the preset's own values drop out and the
     rest are sorted, so equal settings give equal names (and equal config hashes)."""
+    return _resolve(name, settings).name
+
+
+def _resolve(name: str, settings=()) -> Preset:
+    """The preset ``name`` (``base[:settings]``) with ``settings`` applied, named canonically."""
     base, _, old = name.partition(":")
     kv = _parse_settings([x for x in old.split(",") if x] + list(settings))
     p = _base_preset(base)
+    if not kv:
+        return p
     changed = _apply(p, kv)
     keep = {k: _field(changed, k) for k in kv if _field(changed, k) != _field(p, k)}
-    return base + (":" + ",".join(f"{k}={_literal(keep[k])}" for k in sorted(keep)) if keep else "")
+    spec = ",".join(f"{k}={_literal(keep[k])}" for k in sorted(keep))
+    return changed.replace(name=f"{base}:{spec}" if spec else base)
 
 
 def _literal(v) -> str:  # a setting's value as written in a name: bare words stay bare
