@@ -15,6 +15,7 @@ cmd=${1:?hold or restore}; run=${2:?run folder}
 held=".held/${run#./}"
 case $cmd in
   hold)
+    [ -d "$run/clips" ] || { echo "carry.sh: $run has no clips/ folder: not a panel or validation run" >&2; exit 2; }
     n=0
     while IFS= read -r prof; do
       dir=$(dirname "$prof")
