@@ -8,11 +8,13 @@ call with SH evaluated in PyTorch; rows from before 49d6c46 have ``raster_ms`` =
 ``raster_gsplat_sh_ms`` = SH inside gsplat), the L1 + SSIM loss, and
 the fused Adam step over all Gaussian parameters. Synthetic inputs (random Gaussians in front of
 one camera): the point is cost, not quality. Prints a table and writes JSON with the card's name.
-``--packs 1,4,8`` also times the packed pieces (``Trainer.fit_pack``) for B copies of the first
-size: the stacked MLP (fp32, TF32), one ``render_pack`` call over the B scenes and the batched
-loss, per pack and per clip, so the scaling with B is visible without whole fits.
+``--packs 1,4,16`` also times the packed pieces (``Trainer.fit_pack``) for B copies of one scene of
+``--pack-gaussians`` per clip: the stacked MLP in fp32 / TF32 / bf16 (batched matmuls, the trainer's
+layout; clip by clip; clip by clip with bias + ReLU fused into the matmul), one ``render_pack`` call
+over the B scenes, the batched loss, Adam, and whole iterations with a profiler table each, per
+pack and per clip, so the scaling with B is visible without whole fits.
 
-    python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json --packs 1,4,8
+    python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json --packs 1,4,16 --trace t
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rasterizer", default="gsplat")
     ap.add_argument("--json", required=True)
     ap.add_argument("--packs", default="", help="pack sizes B to time the packed pieces at, e.g. 1,4,8")
+    ap.add_argument("--pack-gaussians", type=int, default=25_000, help="Gaussians per clip of the packed pieces")
     ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
@@ -84,7 +87,7 @@ def main(argv=None) -> int:
     gt = torch.rand(H, W, 3, device=dev)
     window = gaussian_window(device=dev)
     rows = []
-    for n in (int(s) for s in a.sizes.split(",")):
+    for n in (int(s) for s in a.sizes.split(",") if s):  # --sizes "" : the packed pieces only
         P = {k: v.requires_grad_() for k, v in _synthetic(n, dev).items()}
         field = DeformField().to(dev)
         tau = torch.full((n, 1), 0.5, device=dev)
@@ -158,60 +161,176 @@ def main(argv=None) -> int:
     out = Path(a.json)
     prev = json.loads(out.read_text()) if out.exists() else []
     if pack_rows:
-        pcols = ["pack", "n_gaussians_per_clip", "mlp_fp32_ms", "mlp_tf32_ms", "raster_ms", "loss_ms"]
-        print("| " + " | ".join(pcols) + " | per clip: mlp fp32 / tf32 / raster / loss ms |")
+        print("| pack | Gaussians per clip | piece | ms per pack | ms per clip |")
         for r in pack_rows:
-            per = " / ".join(f"{r[c] / r['pack']:.3f}" for c in pcols[2:])
-            print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r[c], float) else str(r[c]) for c in pcols) + f" | {per} |")
+            for c in (k for k in r if k.endswith("_ms")):
+                print(f"| {r['pack']} | {r['n_gaussians_per_clip']} | {c[:-3]} | {r[c]:.3f} | {r[c] / r['pack']:.3f} |")
     write_json(out, prev + [{"card": card, "torch": torch.__version__, "rasterizer": a.rasterizer, "size": [H, W],
                              "reps": a.reps, "rows": rows, "pack_rows": pack_rows}])
     return 0
 
 
+class _FusedLinearReLU:
+    """relu(x @ w + b) with the ReLU in cuBLAS's epilogue (``torch._addmm_activation``), as an autograd
+    function (the op has no derivative of its own): a candidate for the deformation MLP's hidden layers,
+    measured here before it goes anywhere near the trainer."""
+
+    @staticmethod
+    def apply(x, w, b):
+        import torch
+
+        class F(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, x, w, b):
+                y = torch._addmm_activation(b, x, w)
+                ctx.save_for_backward(x, w, y)
+                return y
+
+            @staticmethod
+            def backward(ctx, g):
+                x, w, y = ctx.saved_tensors
+                g = torch.ops.aten.threshold_backward(g, y, 0)
+                return g @ w.T, x.T @ g, g.sum(0)
+
+        return F.apply(x, w, b)
+
+
+def _mlp_variant(field, x, variant: str):
+    """The stacked field's function over (B, N, in_dim) computed clip by clip ("clip": addmm per clip and
+    layer, cuBLAS picks its own split of the long reduction in the weight gradients) or with the bias +
+    ReLU fused into the matmul ("fused"); the trainer's own path is ``field(...)`` (batched matmuls)."""
+    import torch
+
+    outs = []
+    for b in range(x.shape[0]):
+        h0 = h = x[b]
+        for i in range(field.depth):
+            w, bias = field.weights[i][b], field.biases[i][b]
+            if variant == "fused" and torch.is_autocast_enabled(h.device.type):
+                dt = torch.get_autocast_dtype(h.device.type)
+                with torch.autocast(h.device.type, enabled=False):
+                    h = _FusedLinearReLU.apply(h.to(dt), w.to(dt), bias.to(dt))
+            elif variant == "fused":
+                h = _FusedLinearReLU.apply(h, w, bias)
+            else:
+                h = torch.relu(torch.addmm(bias, h, w))
+            if i == field.skip:
+                h = torch.cat([h0.to(h.dtype), h], -1)
+        outs.append(torch.addmm(field.biases[-1][b], h, field.weights[-1][b]))
+    return torch.stack(outs)
+
+
 def _packed(a, dev, K, V, window) -> list[dict]:
-    """Packed pieces for B copies of one synthetic scene of the first ``--sizes`` count."""
+    """Packed pieces for B copies of one synthetic scene of ``--pack-gaussians`` Gaussians per clip (the
+    anchor clip's TF32 pack of 16 ran at ~25k per clip): the deformation MLP forward + backward in
+    every precision and layout, one ``render_pack`` over the B scenes, the batched loss, the fused Adam
+    step over the pack's Gaussian parameters, and whole iterations (MLP, deformation, render, loss,
+    backward, both Adam steps) in TF32 and bf16; with ``--trace``, a torch-profiler table of each
+    whole iteration sorted by GPU time (TRACE.pack<B>_<mode>.txt)."""
     import torch
 
     from geot2v.metrics.image import ssim_map
-    from geot2v.splat.deform import DeformField
+    from geot2v.splat.deform import DeformField, deformed, positional_encoding
     from geot2v.splat.render import render_pack
 
     H = W = 256
-    n = int(a.sizes.split(",")[0])
+    n = a.pack_gaussians
     out = []
     for B in (int(s) for s in a.packs.split(",")):
-        S = {k: v.repeat((B,) + (1,) * v.ndim) for k, v in _synthetic(n, dev).items()}  # B copies, activated below
-        means, quats, sh = S["means"].requires_grad_(), S["quats"], S["sh"].requires_grad_()
-        scales, opac = torch.exp(S["scales"]), torch.sigmoid(S["opacities"]).requires_grad_()
+        syn = _synthetic(n, dev)
+        P = {"means": syn["means"], "quats": syn["quats"], "scales": syn["scales"], "opacities": syn["opacities"],
+             "sh0": syn["sh"][:, :1], "shN": syn["sh"][:, 1:]}
+        P = {k: torch.nn.Parameter(v.repeat((B,) + (1,) * v.ndim).contiguous()) for k, v in P.items()}
         field = DeformField(batch=B, seeds=list(range(B))).to(dev)
+        opt = torch.optim.Adam([{"params": [v]} for v in P.values()], lr=1e-4, eps=1e-15, fused=dev == "cuda")
+        dopt = torch.optim.Adam(field.parameters(), lr=1e-4, eps=1e-15, fused=dev == "cuda")
         tau = torch.full((B, 1, 1), 0.5, device=dev)
         Vs, Ks = V.repeat(B, 1, 1), K.repeat(B, 1, 1)
-        gt = torch.rand(B, 3, H, W, device=dev)
+        gt = torch.rand(B, H, W, 3, device=dev)
         pred = torch.rand(B, 3, H, W, device=dev, requires_grad=True)
+        counts = [n] * B
 
-        def mlp():
-            dx, dq, ds = field(means, tau)
-            (dx.sum() + dq.sum() + ds.sum()).backward()
+        def mlp(mode, layout="bmm"):
+            def run():
+                with torch.autocast(dev, dtype=torch.bfloat16, enabled=mode == "bf16"):
+                    if layout == "bmm":
+                        dx, dq, ds = field(P["means"], tau)
+                    else:
+                        x = torch.cat([positional_encoding(P["means"].detach(), field.xyz_freqs),
+                                       positional_encoding(tau.expand(B, n, 1), field.t_freqs)], -1)
+                        dx, dq, ds = _mlp_variant(field, x, layout).split((3, 4, 3), -1)
+                (dx.float().sum() + dq.float().sum() + ds.float().sum()).backward()
+            return run
 
         def raster():
-            o = render_pack(means, quats, scales, opac, sh, 3, Vs, Ks, [n] * B, W, H, backend=a.rasterizer)
+            o = render_pack(P["means"], P["quats"], torch.exp(P["scales"]), torch.sigmoid(P["opacities"]),
+                            torch.cat([P["sh0"], P["shN"]], 2), 3, Vs, Ks, counts, W, H, backend=a.rasterizer)
             o["rgb"].sum().backward()
 
         def loss():
-            l1 = (pred - gt).abs().mean((1, 2, 3))
-            ssim = ssim_map(pred, gt, window).mean((1, 2, 3))
+            l1 = (pred - gt.permute(0, 3, 1, 2)).abs().mean((1, 2, 3))
+            ssim = ssim_map(pred, gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
             (0.8 * l1 + 0.2 * (1 - ssim)).sum().backward()
+
+        def iteration(mode):
+            def run():  # the trainer's deformation iteration, densification statistics left out
+                with torch.autocast(dev, dtype=torch.bfloat16, enabled=mode == "bf16"):
+                    d = field(P["means"], tau, counts=counts)
+                means, quats, scales = deformed(P, *(t.float() for t in d))
+                o = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
+                                3, Vs, Ks, counts, W, H, backend=a.rasterizer)
+                p = o["rgb"]
+                l1 = (p - gt).abs().mean((1, 2, 3))
+                ssim = ssim_map(p.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
+                (0.8 * l1 + 0.2 * (1 - ssim)).sum().backward()
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+                dopt.step()
+                dopt.zero_grad(set_to_none=True)
+            return run
 
         res = {"pack": B, "n_gaussians_per_clip": n}
         was = torch.backends.cuda.matmul.allow_tf32
-        for mode in ("fp32", "tf32"):
-            torch.backends.cuda.matmul.allow_tf32 = mode == "tf32"
-            res[f"mlp_{mode}_ms"] = _time(mlp, a.reps)
-        torch.backends.cuda.matmul.allow_tf32 = was
-        res["raster_ms"] = _time(raster, a.reps)
-        res["loss_ms"] = _time(loss, a.reps)
+        try:
+            for mode in ("fp32", "tf32", "bf16"):
+                torch.backends.cuda.matmul.allow_tf32 = mode == "tf32"
+                for layout in ("bmm", "clip", "fused"):
+                    key = f"mlp_{mode}_ms" if layout == "bmm" else f"mlp_{layout}_{mode}_ms"
+                    res[key] = _time(mlp(mode, layout), a.reps)
+                    field.zero_grad(set_to_none=True)
+            torch.backends.cuda.matmul.allow_tf32 = True
+            res["raster_ms"] = _time(raster, a.reps)
+            res["loss_ms"] = _time(loss, a.reps)
+            for v in P.values():
+                v.grad = torch.zeros_like(v)
+            res["adam_ms"] = _time(opt.step, a.reps)
+            for mode in ("tf32", "bf16"):
+                res[f"iteration_{mode}_ms"] = _time(iteration(mode), a.reps)
+                if a.trace and dev == "cuda":
+                    res[f"trace_{mode}"] = _trace(iteration(mode), f"{a.trace}.pack{B}_{mode}.txt")
+        finally:
+            torch.backends.cuda.matmul.allow_tf32 = was
         out.append(res)
+        print({k: round(v, 3) if isinstance(v, float) else v for k, v in res.items() if not k.startswith("trace")})
     return out
+
+
+def _trace(fn, path: str, iters: int = 5) -> str:
+    """A torch-profiler table of ``iters`` runs of ``fn``, sorted by GPU time, written to ``path``."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    for _ in range(3):
+        fn()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        for _ in range(iters):
+            fn()
+        torch.cuda.synchronize()
+    table = prof.key_averages().table(sort_by="self_device_time_total", row_limit=40, max_name_column_width=90)
+    Path(path).write_text(table)
+    print(table[:6000])
+    return path
 
 
 if __name__ == "__main__":

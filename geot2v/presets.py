@@ -72,7 +72,7 @@ PRESETS = {
 
 # fields added after results were cached, with the value that reproduces the behaviour before them:
 # at that value they stay out of every hash (config_hash, stage keys), so earlier runs still resume
-_LATER_FIELDS = {"camera_size": 0, "deform_out_scale": 1.0}
+_LATER_FIELDS = {"camera_size": 0, "deform_out_scale": 1.0, "bf16": False}
 
 
 def config_dict(obj) -> dict:

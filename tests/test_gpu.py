@@ -190,9 +190,9 @@ def test_gsplat_pack_render_matches_single_renders():
 
 
 def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
-    """Two clips fitted as one pack on the GPU, in fp32 and with TF32 matmuls in the MLP, against
-    each clip fitted alone in fp32: all-frame PSNR within FIT_TOL (packing and TF32 may not move
-    the numbers)."""
+    """Two clips fitted as one pack on the GPU, in fp32, with TF32 matmuls in the MLP and with the MLP
+    under bf16 autocast, against each clip fitted alone in fp32: all-frame PSNR within FIT_TOL
+    (packing and the MLP's precision may not move the numbers)."""
     _require_gsplat()
     import dataclasses
 
@@ -207,8 +207,8 @@ def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
         cams.append(c)
     cfg = _small_schedule(rasterizer="gsplat")
     alone = [_fit_psnr(Trainer(cfg, "cuda").fit_pack([j])[0], j.frames, c, "cuda", "gsplat") for j, c in zip(jobs, cams)]
-    for tf32 in (False, True):
-        packed = Trainer(dataclasses.replace(cfg, tf32=tf32), "cuda").fit_pack(jobs)
+    for precision in ({}, {"tf32": True}, {"bf16": True}):
+        packed = Trainer(dataclasses.replace(cfg, **precision), "cuda").fit_pack(jobs)
         for a, f, j, c in zip(alone, packed, jobs, cams):
             p = _fit_psnr(f, j.frames, c, "cuda", "gsplat")
-            assert abs(p - a) < FIT_TOL["psnr_db"], (tf32, p, a)
+            assert abs(p - a) < FIT_TOL["psnr_db"], (precision, p, a)

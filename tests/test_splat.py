@@ -350,6 +350,22 @@ def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
         assert abs(a.history[-1]["loss"] / p.history[-1]["loss"] - 1) < 0.01, (a.history[-1], p.history[-1])
 
 
+def test_a_bf16_mlp_fit_stays_near_the_fp32_fit(small_orbit, small_lateral):
+    """``bf16`` runs the deformation MLP under bf16 autocast (here on the CPU): the fit really
+    changes (not bit-identical to fp32), its parameters and field stay fp32, and its loss and
+    size stay within 2% of the fp32 fit's."""
+    from geot2v.splat.train import Trainer
+
+    jobs = _jobs(small_orbit, small_lateral)
+    fp32 = Trainer(_pack_cfg()).fit_pack(jobs)
+    bf16 = Trainer(_pack_cfg(bf16=True)).fit_pack(jobs)
+    for a, b in zip(fp32, bf16):
+        assert not all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), b.field.state_dict().values()))
+        assert all(v.dtype == torch.float32 for v in list(b.params.values()) + list(b.field.state_dict().values()))
+        assert abs(len(a.params["means"]) / len(b.params["means"]) - 1) < 0.02
+        assert abs(a.history[-1]["loss"] / b.history[-1]["loss"] - 1) < 0.02, (a.history[-1], b.history[-1])
+
+
 def test_a_failing_clip_leaves_the_rest_of_its_pack(small_orbit):
     """A clip whose fit collapses is reported as failed and leaves the pack; the other clip carries
     on to exactly the fit it gets alone (it is the larger one, so it was never padded)."""

@@ -87,6 +87,9 @@ class TrainConfig:
     seed: int = 0
     deterministic: bool = True  # torch deterministic algorithms during the fit (CPU: bit-identical reruns)
     tf32: bool = False  # TF32 matmuls for the deformation MLP on CUDA (measured before enabling by default)
+    # the deformation MLP under bf16 autocast during the fit (matmuls and activations in bf16, weights, Adam
+    # and offsets fp32; the fitted field is evaluated in fp32 afterwards): half the MLP's memory traffic
+    bf16: bool = False
 
 
 def _fused(t: torch.Tensor):
@@ -404,8 +407,9 @@ class Trainer:
                 t_warm = time.perf_counter() - t0
             P = pack.params
             if use_deform:
-                d_xyz, d_rot, d_scale = field(P["means"], taus[frame][:, None, None], counts=pack.counts)
-                means, quats, scales = deformed(P, d_xyz, d_rot, d_scale)
+                with torch.autocast(torch.device(dev).type, dtype=torch.bfloat16, enabled=c.bf16):
+                    d = field(P["means"], taus[frame][:, None, None], counts=pack.counts)
+                means, quats, scales = deformed(P, *(t.float() for t in d))
             else:
                 means, quats, scales = P["means"], P["quats"], torch.exp(P["scales"])
             out = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
