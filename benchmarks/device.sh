@@ -10,6 +10,10 @@
 #   CLIP=.gen_data/generated/M/x.gif CLIP_OUT=.panel_gen/clips/M/x_0 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest clip
 #   PANEL_PACK=9 PANEL_WORKERS=2 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest_bg panel wait_bg
 #   PACK=8 PACK_ARGS=--tf32 ... fit fit_pack   # one clip alone, then 8 copies as one pack, same call and card
+#   PACKS=1,16 PACK=8 PACK_VARIANTS="bf16=--set train.bf16=True;tf32=--tf32" WHEELS=.whl_gpu \
+#     bash benchmarks/device.sh setup gsplat components fit_pack_variants   # carry .whl_gpu .gsbuild .bench_data
+#       # session 8's plan (~6 min; no machine came): the packed MLP in every precision and layout with
+#       # profiler tables of whole pack iterations, then a bf16 pack and its TF32 baseline in the same call
 #   PANEL_PACK=3 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat panel
 #   CLIP=... CLIP_OUT=.panel_gen/clips/M/x_0 PANEL_PACK=3 PANEL_LIMIT=3 ... setup gsplat clip panel
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
@@ -114,6 +118,17 @@ fit_pack() {  # PACK copies of the anchor clip profiled as one pack (clips per G
   [ -f .bench_data/synth_orbit49_gt.npz ] && gt="--gt .bench_data/synth_orbit49_gt.npz"
   timeout "$(left 15)" python3 benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 $gt --rasterizer gsplat \
     --json "$OUT/fit.json" --label "pack${PACK:-8}${PACK_LABEL:-}" --pack "${PACK:-8}" ${PACK_ARGS:-}
+}
+
+fit_pack_variants() {  # the same pack of PACK copies once per variant, one after another in this call:
+  # PACK_VARIANTS="tf32=--tf32;bf16=--set train.bf16=True" (NAME=bench_gpu_fit arguments; label packPACK-NAME-s8)
+  local v name
+  IFS=';' read -ra vs <<< "${PACK_VARIANTS:?NAME=ARGS;NAME=ARGS}"
+  for v in "${vs[@]}"; do
+    name=${v%%=*}
+    PACK_LABEL="-$name${PACK_SUFFIX:--s8}" PACK_ARGS="${v#*=}" fit_pack > "$OUT/pack${PACK:-8}_$name.log" 2>&1
+    log "pack ${PACK:-8} $name exit $?"; tail -3 "$OUT/pack${PACK:-8}_$name.log"
+  done
 }
 
 cameras() {  # CPU: COLMAP on every procedural scene x path x speed; bounded so the call returns in time
