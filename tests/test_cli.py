@@ -114,10 +114,12 @@ def test_fields_added_later_stay_out_of_hashes_at_their_neutral_value():
     old = dataclasses.asdict(p)
     old.pop("camera_size")
     old["train"].pop("deform_out_scale")
-    assert set(_LATER_FIELDS) == {"camera_size", "deform_out_scale"}
+    old["train"].pop("bf16")
+    assert set(_LATER_FIELDS) == {"camera_size", "deform_out_scale", "bf16"}
     assert hash_obj(config_dict(p)) == hash_obj(old)
-    other = p.replace(train=dataclasses.replace(p.train, deform_out_scale=0.5))
-    assert hash_obj(config_dict(other)) != hash_obj(old) and config_dict(other)["train"]["deform_out_scale"] == 0.5
+    for field, value in (("deform_out_scale", 0.5), ("bf16", True)):
+        other = p.replace(train=dataclasses.replace(p.train, **{field: value}))
+        assert hash_obj(config_dict(other)) != hash_obj(old) and config_dict(other)["train"][field] == value
 
 
 def test_preset_settings_give_one_canonical_name():
