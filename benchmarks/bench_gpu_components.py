@@ -20,6 +20,7 @@ pack and per clip, so the scaling with B is visible without whole fits.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -170,29 +171,27 @@ def main(argv=None) -> int:
     return 0
 
 
-class _FusedLinearReLU:
-    """relu(x @ w + b) with the ReLU in cuBLAS's epilogue (``torch._addmm_activation``), as an autograd
+@functools.cache
+def _fused_linear_relu():
+    """relu(x @ w + b) with the ReLU in cuBLAS's epilogue (``torch._addmm_activation``) as an autograd
     function (the op has no derivative of its own): a candidate for the deformation MLP's hidden layers,
-    measured here before it goes anywhere near the trainer."""
+    measured here before it goes anywhere near the trainer. Built once (torch is imported lazily)."""
+    import torch
 
-    @staticmethod
-    def apply(x, w, b):
-        import torch
+    class FusedLinearReLU(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x, w, b):
+            y = torch._addmm_activation(b, x, w)
+            ctx.save_for_backward(x, w, y)
+            return y
 
-        class F(torch.autograd.Function):
-            @staticmethod
-            def forward(ctx, x, w, b):
-                y = torch._addmm_activation(b, x, w)
-                ctx.save_for_backward(x, w, y)
-                return y
+        @staticmethod
+        def backward(ctx, g):
+            x, w, y = ctx.saved_tensors
+            g = torch.ops.aten.threshold_backward(g, y, 0)
+            return g @ w.T, x.T @ g, g.sum(0)
 
-            @staticmethod
-            def backward(ctx, g):
-                x, w, y = ctx.saved_tensors
-                g = torch.ops.aten.threshold_backward(g, y, 0)
-                return g @ w.T, x.T @ g, g.sum(0)
-
-        return F.apply(x, w, b)
+    return FusedLinearReLU
 
 
 def _mlp_variant(field, x, variant: str):
@@ -209,9 +208,9 @@ def _mlp_variant(field, x, variant: str):
             if variant == "fused" and torch.is_autocast_enabled(h.device.type):
                 dt = torch.get_autocast_dtype(h.device.type)
                 with torch.autocast(h.device.type, enabled=False):
-                    h = _FusedLinearReLU.apply(h.to(dt), w.to(dt), bias.to(dt))
+                    h = _fused_linear_relu().apply(h.to(dt), w.to(dt), bias.to(dt))
             elif variant == "fused":
-                h = _FusedLinearReLU.apply(h, w, bias)
+                h = _fused_linear_relu().apply(h, w, bias)
             else:
                 h = torch.relu(torch.addmm(bias, h, w))
             if i == field.skip:

@@ -324,6 +324,41 @@ def _pack_cfg(**kw):
     return dataclasses.replace(TrainConfig(), **(base | kw))
 
 
+def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
+    """``bench_gpu_components.py`` times the packed MLP clip by clip and with bias + ReLU fused into
+    the matmul (its own autograd function); a timing means something only if the function is the
+    field's: the same outputs and weight gradients as the batched path, in float64."""
+    import importlib.util
+    from pathlib import Path
+
+    from geot2v.splat.deform import DeformField, positional_encoding
+
+    path = Path(__file__).parents[1] / "benchmarks" / "bench_gpu_components.py"
+    spec = importlib.util.spec_from_file_location("bench_gpu_components", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    torch.manual_seed(0)
+    f = DeformField(4, 32, batch=2, seeds=[1, 2]).double()
+    xyz, tau = torch.randn(2, 30, 3, dtype=torch.float64), torch.rand(2, 1, 1, dtype=torch.float64)
+    w = torch.randn(2, 30, 10, dtype=torch.float64)
+
+    def run(layout):
+        f.zero_grad()
+        if layout == "bmm":
+            out = torch.cat(f(xyz, tau), -1)
+        else:
+            x = torch.cat([positional_encoding(xyz, f.xyz_freqs), positional_encoding(tau.expand(2, 30, 1), f.t_freqs)], -1)
+            out = bench._mlp_variant(f, x, layout)
+        (out * w).sum().backward()
+        return out, [p.grad.clone() for p in f.parameters()]
+
+    ref, g_ref = run("bmm")
+    for layout in ("clip", "fused"):
+        out, g = run(layout)
+        assert torch.allclose(out, ref, atol=1e-12), layout
+        assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g, g_ref)), layout
+
+
 def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
     """Packing changes no clip's fit. Without densification (fixed shapes; warm-up and deformation
     steps): the largest clip, which needs no padding, bit-identical; the padded one to float
