@@ -88,7 +88,8 @@ class TrainConfig:
     deterministic: bool = True  # torch deterministic algorithms during the fit (CPU: bit-identical reruns)
     tf32: bool = False  # TF32 matmuls for the deformation MLP on CUDA (measured before enabling by default)
     # the deformation MLP under bf16 autocast during the fit (matmuls and activations in bf16, weights, Adam
-    # and offsets fp32; the fitted field is evaluated in fp32 afterwards): half the MLP's memory traffic
+    # and offsets fp32; the fitted field is evaluated in fp32 afterwards): halves the MLP's activation traffic,
+    # which bounds packed fits (prediction in benchmarks/RESULTS.md, not yet measured on a GPU)
     bf16: bool = False
 
 
