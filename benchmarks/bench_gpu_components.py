@@ -195,24 +195,25 @@ def _fused_linear_relu():
 
 
 def _mlp_variant(field, x, variant: str):
-    """The stacked field's function over (B, N, in_dim) computed clip by clip ("clip": addmm per clip and
-    layer, cuBLAS picks its own split of the long reduction in the weight gradients) or with the bias +
-    ReLU fused into the matmul ("fused"); the trainer's own path is ``field(...)`` (batched matmuls)."""
+    """The stacked field's function over (B, N, in_dim) inputs (``field.encode``) clip by clip: "clip" is
+    the trainer's own per-clip path (``field._mlp(x_b, b)``, addmm per clip and layer: cuBLAS picks its
+    own split of the long reduction in the weight gradients), "fused" the same with bias + ReLU fused
+    into the matmul; the trainer's batched path is ``field(...)``."""
     import torch
 
+    if variant == "clip":
+        return torch.stack([field._mlp(x[b], b) for b in range(x.shape[0])])
     outs = []
     for b in range(x.shape[0]):
         h0 = h = x[b]
         for i in range(field.depth):
             w, bias = field.weights[i][b], field.biases[i][b]
-            if variant == "fused" and torch.is_autocast_enabled(h.device.type):
+            if torch.is_autocast_enabled(h.device.type):
                 dt = torch.get_autocast_dtype(h.device.type)
                 with torch.autocast(h.device.type, enabled=False):
                     h = _fused_linear_relu().apply(h.to(dt), w.to(dt), bias.to(dt))
-            elif variant == "fused":
-                h = _fused_linear_relu().apply(h, w, bias)
             else:
-                h = torch.relu(torch.addmm(bias, h, w))
+                h = _fused_linear_relu().apply(h, w, bias)
             if i == field.skip:
                 h = torch.cat([h0.to(h.dtype), h], -1)
         outs.append(torch.addmm(field.biases[-1][b], h, field.weights[-1][b]))
@@ -229,7 +230,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
     import torch
 
     from geot2v.metrics.image import ssim_map
-    from geot2v.splat.deform import DeformField, deformed, positional_encoding
+    from geot2v.splat.deform import DeformField, deformed
     from geot2v.splat.render import render_pack
 
     H = W = 256
@@ -255,9 +256,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                     if layout == "bmm":
                         dx, dq, ds = field(P["means"], tau)
                     else:
-                        x = torch.cat([positional_encoding(P["means"].detach(), field.xyz_freqs),
-                                       positional_encoding(tau.expand(B, n, 1), field.t_freqs)], -1)
-                        dx, dq, ds = _mlp_variant(field, x, layout).split((3, 4, 3), -1)
+                        dx, dq, ds = _mlp_variant(field, field.encode(P["means"], tau), layout).split((3, 4, 3), -1)
                 (dx.float().sum() + dq.float().sum() + ds.float().sum()).backward()
             return run
 

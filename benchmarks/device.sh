@@ -122,7 +122,7 @@ fit_pack() {  # PACK copies of the anchor clip profiled as one pack (clips per G
 
 fit_pack_variants() {  # the same pack of PACK copies once per variant, one after another in this call:
   # PACK_VARIANTS="tf32=--tf32;bf16=--set train.bf16=True" (NAME=bench_gpu_fit arguments; label packPACK-NAME-s8)
-  local v name
+  local v name vs
   IFS=';' read -ra vs <<< "${PACK_VARIANTS:?NAME=ARGS;NAME=ARGS}"
   for v in "${vs[@]}"; do
     name=${v%%=*}

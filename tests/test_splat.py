@@ -331,7 +331,7 @@ def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
     import importlib.util
     from pathlib import Path
 
-    from geot2v.splat.deform import DeformField, positional_encoding
+    from geot2v.splat.deform import DeformField
 
     path = Path(__file__).parents[1] / "benchmarks" / "bench_gpu_components.py"
     spec = importlib.util.spec_from_file_location("bench_gpu_components", path)
@@ -347,8 +347,7 @@ def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
         if layout == "bmm":
             out = torch.cat(f(xyz, tau), -1)
         else:
-            x = torch.cat([positional_encoding(xyz, f.xyz_freqs), positional_encoding(tau.expand(2, 30, 1), f.t_freqs)], -1)
-            out = bench._mlp_variant(f, x, layout)
+            out = bench._mlp_variant(f, f.encode(xyz, tau), layout)
         (out * w).sum().backward()
         return out, [p.grad.clone() for p in f.parameters()]
 

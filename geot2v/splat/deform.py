@@ -80,8 +80,7 @@ class DeformField(nn.Module):
         single = xyz.ndim == 2
         if single:
             xyz, tau = xyz[None], tau[None]
-        tau = tau.expand(xyz.shape[:-1] + (1,))
-        x = torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)], -1)
+        x = self.encode(xyz, tau)
         B, N = x.shape[:2]
         if counts is not None and B > 1 and B * N > (1 + self.RAGGED_ABOVE) * sum(counts):
             out = torch.stack([torch.nn.functional.pad(self._mlp(x[b, :n], b), (0, 0, 0, N - n))
@@ -90,6 +89,11 @@ class DeformField(nn.Module):
             out = self._mlp(x)
         d_xyz, d_rot, d_scale = out.split(HEAD_DIMS, -1)
         return (d_xyz[0], d_rot[0], d_scale[0]) if single else (d_xyz, d_rot, d_scale)
+
+    def encode(self, xyz: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """The MLP's input for (B, N, 3) positions (detached) and (B, N | 1, 1) times: (B, N, in_dim)."""
+        tau = tau.expand(xyz.shape[:-1] + (1,))
+        return torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)], -1)
 
     def _mlp(self, x: torch.Tensor, b: int | None = None) -> torch.Tensor:
         """All clips' MLPs over (B, N, in_dim) (batched matmuls), or clip ``b``'s over its (n, in_dim)."""

@@ -361,7 +361,8 @@ class Trainer:
         stats = self._fresh_stats(pack)
         seen = torch.zeros(B0, device=dev)  # iterations since the last check in which each clip drew something
         seq_rows = seq
-        cuda = torch.device(dev).type == "cuda"
+        dev_type = torch.device(dev).type
+        cuda = dev_type == "cuda"
         if cuda:
             torch.cuda.reset_peak_memory_stats(dev)
         t0 = time.perf_counter()
@@ -408,7 +409,7 @@ class Trainer:
                 t_warm = time.perf_counter() - t0
             P = pack.params
             if use_deform:
-                with torch.autocast(torch.device(dev).type, dtype=torch.bfloat16, enabled=c.bf16):
+                with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=c.bf16):
                     d = field(P["means"], taus[frame][:, None, None], counts=pack.counts)
                 means, quats, scales = deformed(P, *(t.float() for t in d))
             else:
