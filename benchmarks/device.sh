@@ -103,7 +103,7 @@ fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own
 
 components() {  # where one iteration's time goes (synthetic Gaussians, CUDA events)
   timeout "$(left 15)" python3 benchmarks/bench_gpu_components.py --json "$OUT/gpu_components.json" --trace "$OUT/gpu_trace" \
-    --packs "${PACKS:-1,4,8,16}"
+    --packs "${PACKS:-1,4,8,16}" ${COMP_ARGS:-}  # COMP_ARGS=--sizes= leaves out the single-clip rows
 }
 
 fit_variant() {  # the anchor fit again with FIT_VARIANT_ARGS (e.g. --tf32), same call, same card

@@ -295,6 +295,34 @@ def test_packed_field_over_each_clips_own_rows_equals_the_batched_path():
     assert torch.equal(f(x, t, counts=[40, 40, 38])[0], f(x, t)[0])  # little padding: one batched path
 
 
+def test_the_per_clip_mlp_is_chosen_where_it_is_the_cheaper(monkeypatch):
+    """The per-clip layout is taken when the padding's arithmetic outweighs its extra launches: on the CPU
+    by the padding's fraction, on CUDA by padding rows per clip against the measured break-even of the
+    matmul precision (bf16 tolerates the most padding, fp32 the least)."""
+    from geot2v.splat.deform import DeformField
+
+    f = DeformField(2, 8, batch=2)
+    near = [30_000] + [25_000] * 15  # a pack of 16 copies that drifted apart: 4,688 padding rows per clip
+    far = [90_000] + [20_000] * 4  # clips of unequal size: 56,000 per clip
+    assert not f.per_clip([25_000] * 16, 25_000, "cuda") and not f.per_clip([10], 20, "cuda")  # none, or one clip
+    assert f.per_clip(near, 30_000, "cpu") and not f.per_clip([40, 40, 38], 40, "cpu")
+    was = torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        assert f.per_clip(near, 30_000, "cuda")  # fp32: 3,000 rows per clip
+        torch.backends.cuda.matmul.allow_tf32 = True
+        assert not f.per_clip(near, 30_000, "cuda") and f.per_clip(far, 90_000, "cuda")  # TF32: 15,000
+        monkeypatch.setattr(torch, "is_autocast_enabled", lambda *a: True)
+        monkeypatch.setattr(torch, "get_autocast_dtype", lambda *a: torch.bfloat16)
+        assert not f.per_clip(near, 30_000, "cuda") and f.per_clip(far, 90_000, "cuda")  # bf16: 48,000
+        assert not f.per_clip([60_000] + [20_000] * 4, 60_000, "cuda")  # 40,000 per clip: batched in bf16 only
+        torch.backends.cuda.matmul.allow_tf32 = False
+        monkeypatch.setattr(torch, "is_autocast_enabled", lambda *a: False)
+        assert f.per_clip([60_000] + [20_000] * 4, 60_000, "cuda")
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = was
+
+
 def _jobs(small_orbit, small_lateral):
     from geot2v.camera.oracle import OracleCameras
     from geot2v.splat.train import FitJob

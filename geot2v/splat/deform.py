@@ -11,9 +11,9 @@ The canonical positions are detached at the MLP input. Applied as
 
 A field holds ``batch`` independent MLPs, one per clip of a pack: every layer is one stacked
 weight (batch x fan_in x fan_out) applied with a batched matmul, so B clips cost the kernel
-launches of one. A pack's Gaussians are padded to its largest clip; when the padding is large
-(clips of unequal size) each clip's MLP runs over its own rows only (``counts``), which costs B
-launches per layer instead of one but no arithmetic on padding rows. Clip b's weights are
+launches of one. A pack's Gaussians are padded to its largest clip; when the padding costs more than the
+launches it saves (clips of unequal size; ``per_clip``) each clip's MLP runs over its own rows only
+(``counts``), which costs B launches per layer instead of one but no arithmetic on padding rows. Clip b's weights are
 initialised from its own seeded generator (nn.Linear's default law, U(+-1/sqrt(fan_in)) for
 weights and biases; the output layer times ``out_scale``), so a clip's initial field does not
 depend on which pack it is fitted in.
@@ -44,6 +44,7 @@ class DeformField(nn.Module):
         self.xyz_freqs, self.t_freqs = xyz_freqs, t_freqs
         self.in_dim = 3 * (1 + 2 * xyz_freqs) + 1 * (1 + 2 * t_freqs)
         self.skip = depth // 2
+        self.last_path = "batched"  # the layout of the last forward (the fit's log reports it)
         self.fan_in = [self.in_dim if i == 0 else width + (self.in_dim if i == self.skip + 1 else 0)
                        for i in range(depth)] + [width]
         fan_out = [width] * depth + [sum(HEAD_DIMS)]
@@ -70,9 +71,14 @@ class DeformField(nn.Module):
         """The output layer's (weight, bias): columns 0-2 d_mu, 3-6 d_q, 7-9 d_s."""
         return self.weights[-1], self.biases[-1]
 
-    # padded rows above this fraction of the real ones make the per-clip path (B launches per layer)
-    # cheaper than one batched matmul over the padding
+    # When each clip's MLP runs over its own rows (B launches per layer) instead of one batched matmul
+    # over the padded tensor. On the CPU launches are cheap: padding above this fraction of the real rows.
     RAGGED_ABOVE = 0.15
+    # On CUDA the per-clip path costs launches (and small, less efficient GEMMs), the batched one arithmetic
+    # on padding: padding rows per clip above which the per-clip path is the cheaper, by matmul precision.
+    # From bench_gpu_components, H100, a pack of 16 x 25k Gaussians, batched vs per clip (session 9):
+    # fp32 41.8 vs 46.6 ms, TF32 20.8 vs 33.0, bf16 13.9 vs 40.5, i.e. 25k x (per clip / batched - 1).
+    CUDA_PAD_ROWS_PER_CLIP = {"fp32": 3_000, "tf32": 15_000, "bf16": 48_000}
 
     def forward(self, xyz: torch.Tensor, tau: torch.Tensor, counts: list[int] | None = None):
         """``xyz`` (B, N, 3) and ``tau`` (B, N, 1) or (B, 1, 1); a single clip may pass (N, 3), (N, 1).
@@ -82,13 +88,29 @@ class DeformField(nn.Module):
             xyz, tau = xyz[None], tau[None]
         x = self.encode(xyz, tau)
         B, N = x.shape[:2]
-        if counts is not None and B > 1 and B * N > (1 + self.RAGGED_ABOVE) * sum(counts):
+        self.last_path = "per-clip" if counts is not None and self.per_clip(counts, N, x.device) else "batched"
+        if self.last_path == "per-clip":
             out = torch.stack([torch.nn.functional.pad(self._mlp(x[b, :n], b), (0, 0, 0, N - n))
                                for b, n in enumerate(counts)])
         else:
             out = self._mlp(x)
         d_xyz, d_rot, d_scale = out.split(HEAD_DIMS, -1)
         return (d_xyz[0], d_rot[0], d_scale[0]) if single else (d_xyz, d_rot, d_scale)
+
+    def per_clip(self, counts: list[int], n_rows: int, device: torch.device | str) -> bool:
+        """Whether a pack padded to ``n_rows`` with real rows ``counts`` runs each clip's MLP over its own
+        rows (the precision is read from the current autocast and TF32 settings)."""
+        B, padding = len(counts), len(counts) * n_rows - sum(counts)
+        if B < 2 or padding <= 0:
+            return False
+        dev = torch.device(device).type
+        if dev != "cuda":
+            return padding > self.RAGGED_ABOVE * sum(counts)
+        if torch.is_autocast_enabled(dev) and torch.get_autocast_dtype(dev) in (torch.bfloat16, torch.float16):
+            precision = "bf16"
+        else:
+            precision = "tf32" if torch.backends.cuda.matmul.allow_tf32 else "fp32"
+        return padding > B * self.CUDA_PAD_ROWS_PER_CLIP[precision]
 
     def encode(self, xyz: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The MLP's input for (B, N, 3) positions (detached) and (B, N | 1, 1) times: (B, N, in_dim)."""

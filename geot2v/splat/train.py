@@ -475,8 +475,10 @@ class Trainer:
                     progress(it, c.iterations, history[slots[0]][-1] | {"clips_in_pack": len(slots)})
                 if it % 1000 == 0:
                     el = time.perf_counter() - t0
-                    log.info("fit %d/%d: %.1f s, %.2f ms/it, %d clip(s), %d Gaussians, loss %.4f", it, c.iterations, el,
-                             1000 * el / it, len(slots), sum(pack.counts), float(np.mean(lv)))
+                    n_pad = len(slots) * pack.params["means"].shape[1] / max(sum(pack.counts), 1) - 1
+                    log.info("fit %d/%d: %.1f s, %.2f ms/it, %d clip(s), %d Gaussians (padding %.0f %%), loss %.4f%s",
+                             it, c.iterations, el, 1000 * el / it, len(slots), sum(pack.counts), 100 * n_pad,
+                             float(np.mean(lv)), f", {field.last_path} MLP" if use_deform else "")
             if fail:
                 drop_failed()
         total = time.perf_counter() - t0
