@@ -89,7 +89,8 @@ class TrainConfig:
     tf32: bool = False  # TF32 matmuls for the deformation MLP on CUDA (measured before enabling by default)
     # the deformation MLP under bf16 autocast during the fit (matmuls and activations in bf16, weights, Adam
     # and offsets fp32; the fitted field is evaluated in fp32 afterwards): halves the MLP's activation traffic,
-    # which bounds packed fits (prediction in benchmarks/RESULTS.md, not yet measured on a GPU)
+    # which bounds packed fits (H100, pack of 16, with TF32: 29.4 -> 22.8 ms per deformation iteration,
+    # benchmarks/RESULTS.md session 9)
     bf16: bool = False
 
 
