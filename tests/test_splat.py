@@ -187,6 +187,31 @@ def test_median_is_robust_where_mean_is_not(small_orbit):
     assert torch.allclose(collapse(fit, "mean")["means"], fit.params["means"] + 1 / 9)
 
 
+def test_views_rendered_in_chunks_are_the_views_rendered_one_by_one(small_orbit):
+    """render_views draws its cameras through render_pack a chunk at a time: the same images as one
+    render call per camera, for a static geometry and a per-frame (flexible) one, with a last chunk
+    shorter than the others."""
+    from geot2v.splat.render import render
+    from geot2v.splat.static import collapse, flexible, render_views
+
+    frames, gt = small_orbit
+    fit, _ = _fit(frames[:9], gt.select(range(9)))
+    K, T = gt.K[:9], gt.T_w2c[:9]
+    H, W = frames.shape[1:3]
+    sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
+    op = torch.sigmoid(fit.params["opacities"])
+    for geometry in (collapse(fit, "median"), lambda t: flexible(fit, t)):
+        chunked = render_views(fit, geometry, K, T, (H, W), chunk=4)
+        for t in range(9):
+            g = geometry(t) if callable(geometry) else geometry
+            with torch.no_grad():
+                one = render(g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree,
+                             torch.as_tensor(T[t, :3, :4], dtype=torch.float32), torch.as_tensor(K[t], dtype=torch.float32),
+                             W, H)["rgb"].clamp(0, 1).numpy()
+            assert np.array_equal(chunked[t], one), t
+        assert chunked.shape == (9, H, W, 3) and chunked.dtype == np.float32
+
+
 def test_ply_is_standard(tmp_path, small_orbit):
     from geot2v.io.ply import read_ply_header, write_ply
 

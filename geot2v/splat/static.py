@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from geot2v.splat.deform import deformed
-from geot2v.splat.render import render
+from geot2v.splat.render import render_pack
 from geot2v.splat.train import GaussianFit
 
 AGGREGATES = ("median", "mean")
@@ -39,21 +39,28 @@ def flexible(fit: GaussianFit, t: int) -> dict:
 
 
 def render_views(fit: GaussianFit, geometry, K: np.ndarray, T_w2c: np.ndarray, size: tuple[int, int],
-                 backend: str = "torch") -> np.ndarray:
+                 backend: str = "torch", chunk: int = 8) -> np.ndarray:
     """Render every camera; ``geometry`` is a dict (static) or a callable t -> dict (flexible).
 
-    Returns float32 (T, H, W, 3) in [0, 1].
+    The views go through ``render_pack`` ``chunk`` at a time (gsplat: one launch and one copy to the host
+    per chunk instead of per view; the reference still draws view by view). Returns float32 (T, H, W, 3)
+    in [0, 1].
     """
     H, W = size
     dev = fit.params["means"].device
+    n = len(fit.params["means"])
     sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
     op = torch.sigmoid(fit.params["opacities"])
     Ks = torch.as_tensor(K, dtype=torch.float32, device=dev)
     Vs = torch.as_tensor(T_w2c[:, :3, :4], dtype=torch.float32, device=dev)
     out = []
     with torch.no_grad():
-        for t in range(len(K)):
-            g = geometry(t) if callable(geometry) else geometry
-            r = render(g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree, Vs[t], Ks[t], W, H, backend)
+        for s in range(0, len(K), chunk):
+            views = range(s, min(s + chunk, len(K)))
+            gs = [geometry(t) if callable(geometry) else geometry for t in views]
+            B = len(gs)
+            r = render_pack(*(torch.stack([g[k] for g in gs]) for k in ("means", "quats", "scales")),
+                            op.expand(B, n).contiguous(), sh.expand((B,) + sh.shape).contiguous(), fit.config.sh_degree,
+                            Vs[s : s + B], Ks[s : s + B], [n] * B, W, H, backend)
             out.append(r["rgb"].clamp(0, 1).cpu().numpy())
-    return np.stack(out).astype(np.float32)
+    return np.concatenate(out).astype(np.float32)
