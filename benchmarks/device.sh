@@ -12,8 +12,11 @@
 #   PACK=8 PACK_ARGS=--tf32 ... fit fit_pack   # one clip alone, then 8 copies as one pack, same call and card
 #   PACKS=1,16 PACK=8 PACK_VARIANTS="bf16=--set train.bf16=True;tf32=--tf32" WHEELS=.whl_gpu \
 #     bash benchmarks/device.sh setup gsplat components fit_pack_variants   # carry .whl_gpu .gsbuild .bench_data
-#       # session 8's plan (~6 min; no machine came): the packed MLP in every precision and layout with
-#       # profiler tables of whole pack iterations, then a bf16 pack and its TF32 baseline in the same call
+#       # ran in session 9 (H100, PACKS=16 COMP_ARGS=--sizes= PACK=16): packed MLP rows and traces, then the
+#       # bf16 pack of 16 (240 clips/GPU-hour); a call of ~6 min is at risk of being taken back: keep calls short
+#   PACK=16 PACK_SUFFIX=-s10 PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" WHEELS=.whl_gpu \
+#     bash benchmarks/device.sh setup gsplat fit_pack_variants   # carry .whl_gpu .gsbuild .bench_data (~270 s)
+#       # the next step: the chunked after-fit renders' effect on the pack of 16 (its after-fit 41.8 s in session 9)
 #   PANEL_PACK=3 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat panel
 #   CLIP=... CLIP_OUT=.panel_gen/clips/M/x_0 PANEL_PACK=3 PANEL_LIMIT=3 ... setup gsplat clip panel
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
