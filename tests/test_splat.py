@@ -205,10 +205,9 @@ def test_views_rendered_in_chunks_are_the_views_rendered_one_by_one(small_orbit)
         for t in range(9):
             g = geometry(t) if callable(geometry) else geometry
             with torch.no_grad():
-                one = render(g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree,
-                             torch.as_tensor(T[t, :3, :4], dtype=torch.float32), torch.as_tensor(K[t], dtype=torch.float32),
-                             W, H)["rgb"].clamp(0, 1).numpy()
-            assert np.array_equal(chunked[t], one), t
+                V1, K1 = (torch.as_tensor(a, dtype=torch.float32) for a in (T[t, :3, :4], K[t]))
+                one = render(g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree, V1, K1, W, H)["rgb"]
+            assert np.array_equal(chunked[t], one.clamp(0, 1).numpy()), t
         assert chunked.shape == (9, H, W, 3) and chunked.dtype == np.float32
 
 
@@ -340,7 +339,7 @@ def test_the_per_clip_mlp_is_chosen_where_it_is_the_cheaper(monkeypatch):
         monkeypatch.setattr(torch, "is_autocast_enabled", lambda *a: True)
         monkeypatch.setattr(torch, "get_autocast_dtype", lambda *a: torch.bfloat16)
         assert not f.per_clip(near, 30_000, "cuda") and f.per_clip(far, 90_000, "cuda")  # bf16: 48,000
-        assert not f.per_clip([60_000] + [20_000] * 4, 60_000, "cuda")  # 40,000 per clip: batched in bf16 only
+        assert not f.per_clip([60_000] + [20_000] * 4, 60_000, "cuda")  # 32,000 per clip: batched in bf16 only
         torch.backends.cuda.matmul.allow_tf32 = False
         monkeypatch.setattr(torch, "is_autocast_enabled", lambda *a: False)
         assert f.per_clip([60_000] + [20_000] * 4, 60_000, "cuda")

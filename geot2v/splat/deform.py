@@ -11,10 +11,10 @@ The canonical positions are detached at the MLP input. Applied as
 
 A field holds ``batch`` independent MLPs, one per clip of a pack: every layer is one stacked
 weight (batch x fan_in x fan_out) applied with a batched matmul, so B clips cost the kernel
-launches of one. A pack's Gaussians are padded to its largest clip; when the padding costs more than the
-launches it saves (clips of unequal size; ``per_clip``) each clip's MLP runs over its own rows only
-(``counts``), which costs B launches per layer instead of one but no arithmetic on padding rows. Clip b's weights are
-initialised from its own seeded generator (nn.Linear's default law, U(+-1/sqrt(fan_in)) for
+launches of one. A pack's Gaussians are padded to its largest clip; when the padding costs more
+than the launches it saves (clips of unequal size; ``per_clip``) each clip's MLP runs over its own
+rows only (``counts``), which costs B launches per layer instead of one but no arithmetic on padding
+rows. Clip b's weights are initialised from its own seeded generator (nn.Linear's default law, U(+-1/sqrt(fan_in)) for
 weights and biases; the output layer times ``out_scale``), so a clip's initial field does not
 depend on which pack it is fitted in.
 """
