@@ -431,7 +431,7 @@ class Profiler:
     def _metrics(self, prof, frames, rend, fl, fit, held):
         from geot2v.flow import get_flow_backend
         from geot2v.metrics.flow import cemr
-        from geot2v.metrics.image import DISTANCES
+        from geot2v.metrics.image import DISTANCES, per_frame_errors
         from geot2v.splat.deform import deformation_energy
 
         pr = self.preset
@@ -453,10 +453,9 @@ class Profiler:
         if lp is not None:
             dists["lpips"] = lp.per_frame
         v = frames[eval_idx]
-        for name, fn in dists.items():
-            e_fit = np.asarray(fn(v, rend["flexible"][eval_idx]), np.float64)
-            e_med = np.asarray(fn(v, rend["median"][eval_idx]), np.float64)
-            e_mean = np.asarray(fn(v, rend["mean"][eval_idx]), np.float64)
+        errs = {k: per_frame_errors(v, rend[k][eval_idx], dists) for k in ("flexible", "median", "mean")}
+        for name in dists:
+            e_fit, e_med, e_mean = errs["flexible"][name], errs["median"][name], errs["mean"][name]
             m[f"e_fit_{name}"] = float(np.mean(e_fit))
             m[f"e_med_{name}"] = float(np.mean(e_med))
             m[f"e_mean_{name}"] = float(np.mean(e_mean))

@@ -189,6 +189,27 @@ def test_separable_ssim_equals_the_2d_window_definition():
     assert torch.allclose(ssim_map(a, a), torch.ones_like(a), atol=1e-6)
 
 
+def test_per_frame_errors_compute_ssim_once_and_equal_each_distance(monkeypatch):
+    """The metrics stage's errors are each distance's own per-frame values, bit for bit (an extra
+    distance such as LPIPS included, the order kept), with SSIM computed once for both SSIM and DSSIM."""
+    from geot2v.metrics import image
+
+    rng = np.random.default_rng(0)
+    v, r = rng.integers(0, 256, (3, 20, 24, 3), dtype=np.uint8), rng.integers(0, 256, (3, 20, 24, 3), dtype=np.uint8)
+    extra = lambda a, b: np.arange(len(a), dtype=np.float32)  # noqa: E731  (stands for LPIPS)
+    dists = dict(image.DISTANCES) | {"lpips": extra}
+    expected = {k: np.asarray(f(v, r), np.float64) for k, f in dists.items()}
+    calls = []
+    ssim_map = image.ssim_map
+    monkeypatch.setattr(image, "ssim_map", lambda *a, **k: calls.append(1) or ssim_map(*a, **k))
+    got = image.per_frame_errors(v, r, dists)
+    assert list(got) == list(dists) and len(calls) == 1
+    assert all(np.array_equal(got[k], expected[k]) and got[k].dtype == np.float64 for k in dists)
+    calls.clear()
+    only = image.per_frame_errors(v, r, {"dssim": image.dssim_per_frame})  # DSSIM alone still works
+    assert np.array_equal(only["dssim"], expected["dssim"]) and len(calls) == 1
+
+
 def test_reference_frame_keeps_every_projection():
     """The VGGT-convention re-expression of a reconstruction (world = camera ref, median point
     distance 1) is a similarity: every pixel projection is unchanged, unposed rows stay NaN."""

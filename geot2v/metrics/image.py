@@ -87,3 +87,21 @@ def psnr_per_frame(video, render) -> np.ndarray:
 
 
 DISTANCES = {"dssim": dssim_per_frame, "l1": l1_per_frame, "psnr": psnr_per_frame, "ssim": ssim_per_frame}
+
+
+def per_frame_errors(video, render, distances: dict | None = None) -> dict[str, np.ndarray]:
+    """Each distance of ``distances`` (name -> per-frame function; default DISTANCES) per frame, float64.
+    Where SSIM and DSSIM are both asked for, SSIM is computed once and DSSIM derived from it by the
+    same arithmetic as :func:`dssim_per_frame` (bit-identical, half the SSIM work).
+
+    >>> x = np.random.default_rng(0).random((2, 16, 16, 3)); y = x * 0.9
+    >>> e = per_frame_errors(x, y)
+    >>> bool(np.array_equal(e["dssim"], dssim_per_frame(x, y))) and list(e) == list(DISTANCES)
+    True
+    """
+    distances = DISTANCES if distances is None else distances
+    ssim_name = next((k for k, f in distances.items() if f is ssim_per_frame), None)
+    out = {k: np.asarray(f(video, render), np.float64) for k, f in distances.items()
+           if not (f is dssim_per_frame and ssim_name)}
+    return {k: out[k] if k in out else (1.0 - out[ssim_name]) / 2.0 for k in distances}
+
