@@ -64,8 +64,12 @@ def ssim_per_frame(video, render) -> np.ndarray:
         return ssim_map(_to_nchw(video), _to_nchw(render)).mean((1, 2, 3)).numpy().astype(np.float64)
 
 
+def _dssim(ssim: np.ndarray) -> np.ndarray:
+    return (1.0 - ssim) / 2.0
+
+
 def dssim_per_frame(video, render) -> np.ndarray:
-    return (1.0 - ssim_per_frame(video, render)) / 2.0
+    return _dssim(ssim_per_frame(video, render))
 
 
 def l1_per_frame(video, render) -> np.ndarray:
@@ -92,7 +96,7 @@ DISTANCES = {"dssim": dssim_per_frame, "l1": l1_per_frame, "psnr": psnr_per_fram
 def per_frame_errors(video, render, distances: dict | None = None) -> dict[str, np.ndarray]:
     """Each distance of ``distances`` (name -> per-frame function; default DISTANCES) per frame, float64.
     Where SSIM and DSSIM are both asked for, SSIM is computed once and DSSIM derived from it by the
-    same arithmetic as :func:`dssim_per_frame` (bit-identical, half the SSIM work).
+    same function as :func:`dssim_per_frame` (bit-identical, half the SSIM work).
 
     >>> x = np.random.default_rng(0).random((2, 16, 16, 3)); y = x * 0.9
     >>> e = per_frame_errors(x, y)
@@ -103,5 +107,4 @@ def per_frame_errors(video, render, distances: dict | None = None) -> dict[str, 
     ssim_name = next((k for k, f in distances.items() if f is ssim_per_frame), None)
     out = {k: np.asarray(f(video, render), np.float64) for k, f in distances.items()
            if not (f is dssim_per_frame and ssim_name)}
-    return {k: out[k] if k in out else (1.0 - out[ssim_name]) / 2.0 for k in distances}
-
+    return {k: out[k] if k in out else _dssim(out[ssim_name]) for k in distances}

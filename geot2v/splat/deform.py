@@ -14,9 +14,9 @@ weight (batch x fan_in x fan_out) applied with a batched matmul, so B clips cost
 launches of one. A pack's Gaussians are padded to its largest clip; when the padding costs more
 than the launches it saves (clips of unequal size; ``per_clip``) each clip's MLP runs over its own
 rows only (``counts``), which costs B launches per layer instead of one but no arithmetic on padding
-rows. Clip b's weights are initialised from its own seeded generator (nn.Linear's default law, U(+-1/sqrt(fan_in)) for
-weights and biases; the output layer times ``out_scale``), so a clip's initial field does not
-depend on which pack it is fitted in.
+rows. Clip b's weights are initialised from its own seeded generator (nn.Linear's default law,
+U(+-1/sqrt(fan_in)) for weights and biases; the output layer times ``out_scale``), so a clip's
+initial field does not depend on which pack it is fitted in.
 """
 
 from __future__ import annotations
@@ -115,7 +115,8 @@ class DeformField(nn.Module):
     def encode(self, xyz: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The MLP's input for (B, N, 3) positions (detached) and (B, N | 1, 1) times: (B, N, in_dim)."""
         tau = tau.expand(xyz.shape[:-1] + (1,))
-        return torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)], -1)
+        return torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs),
+                          positional_encoding(tau, self.t_freqs)], -1)
 
     def _mlp(self, x: torch.Tensor, b: int | None = None) -> torch.Tensor:
         """All clips' MLPs over (B, N, in_dim) (batched matmuls), or clip ``b``'s over its (n, in_dim)."""

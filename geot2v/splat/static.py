@@ -55,12 +55,16 @@ def render_views(fit: GaussianFit, geometry, K: np.ndarray, T_w2c: np.ndarray, s
     Vs = torch.as_tensor(T_w2c[:, :3, :4], dtype=torch.float32, device=dev)
     out = []
     with torch.no_grad():
+        # the view-independent parameters, one copy per view of a chunk, laid out once (a shorter last
+        # chunk slices them)
+        c = min(chunk, len(K))
+        op_b, sh_b = op.expand(c, n).contiguous(), sh.expand((c,) + sh.shape).contiguous()
         for s in range(0, len(K), chunk):
             views = range(s, min(s + chunk, len(K)))
             gs = [geometry(t) if callable(geometry) else geometry for t in views]
             B = len(gs)
             r = render_pack(*(torch.stack([g[k] for g in gs]) for k in ("means", "quats", "scales")),
-                            op.expand(B, n).contiguous(), sh.expand((B,) + sh.shape).contiguous(), fit.config.sh_degree,
-                            Vs[s : s + B], Ks[s : s + B], [n] * B, W, H, backend)
+                            op_b[:B], sh_b[:B], fit.config.sh_degree, Vs[s : s + B], Ks[s : s + B], [n] * B, W, H,
+                            backend)
             out.append(r["rgb"].clamp(0, 1).cpu().numpy())
     return np.concatenate(out).astype(np.float32)
