@@ -11,8 +11,9 @@ one camera): the point is cost, not quality. Prints a table and writes JSON with
 ``--packs 1,4,16`` also times the packed pieces (``Trainer.fit_pack``) for B copies of one scene of
 ``--pack-gaussians`` per clip: the stacked MLP in fp32 / TF32 / bf16 (batched matmuls, the trainer's
 layout; clip by clip; clip by clip with bias + ReLU fused into the matmul), one ``render_pack`` call
-over the B scenes, the batched loss, Adam, and whole iterations with a profiler table each, per
-pack and per clip, so the scaling with B is visible without whole fits.
+over the B scenes, the batched loss (SSIM's blur as banded matmuls, the trainer's, and as cuDNN
+grouped convolutions, ``loss_conv_ms``, its path before session 10), Adam, and whole iterations
+with a profiler table each, per pack and per clip, so the scaling with B is visible without whole fits.
 
     python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json --packs 1,4,16 --trace t
 """
@@ -20,6 +21,7 @@ pack and per clip, so the scaling with B is visible without whole fits.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 from pathlib import Path
@@ -299,6 +301,8 @@ def _packed(a, dev, K, V, window) -> list[dict]:
             torch.backends.cuda.matmul.allow_tf32 = True
             res["raster_ms"] = _time(raster, a.reps)
             res["loss_ms"] = _time(loss, a.reps)
+            with _conv_ssim():  # before session 10: the blur as cuDNN grouped convolutions
+                res["loss_conv_ms"] = _time(loss, a.reps)
             for v in P.values():
                 v.grad = torch.zeros_like(v)
             res["adam_ms"] = _time(opt.step, a.reps)
@@ -311,6 +315,19 @@ def _packed(a, dev, K, V, window) -> list[dict]:
         out.append(res)
         print({k: round(v, 3) if isinstance(v, float) else v for k, v in res.items() if not k.startswith("trace")})
     return out
+
+
+@contextlib.contextmanager
+def _conv_ssim():
+    """SSIM's blur as the grouped convolutions (the CPU's path, CUDA's before session 10) inside."""
+    from geot2v.metrics import image
+
+    blur = image._blur
+    image._blur = image.conv_blur
+    try:
+        yield
+    finally:
+        image._blur = blur
 
 
 def _trace(fn, path: str, iters: int = 5) -> str:

@@ -453,7 +453,7 @@ class Profiler:
         if lp is not None:
             dists["lpips"] = lp.per_frame
         v = frames[eval_idx]
-        errs = {k: per_frame_errors(v, rend[k][eval_idx], dists) for k in ("flexible", "median", "mean")}
+        errs = {k: per_frame_errors(v, rend[k][eval_idx], dists, self.device) for k in ("flexible", "median", "mean")}
         for name in dists:
             e_fit, e_med, e_mean = errs["flexible"][name], errs["median"][name], errs["mean"][name]
             m[f"e_fit_{name}"] = float(np.mean(e_fit))
@@ -532,6 +532,9 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     ``threads`` threads (default: one per clip, at most the process's torch threads, which a panel
     worker gets as its share of the cores); decoding, Farneback, the
     metrics and the artifacts' encoding release the GIL, and GPU renders queue on the device.
+    While they run, each thread's torch and OpenCV kernels get its share of the cores (``cores //
+    threads``), not all of them each (16 clips' metrics on 16 threads had taken 26x their time alone,
+    benchmarks/RESULTS.md, session 9); the fit between the two phases gets every core back.
     Camera estimation (COLMAP, VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -540,9 +543,24 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     from geot2v.splat.train import Trainer
 
     n = len(items)
-    threads = max(1, min(n, threads or torch.get_num_threads()))
+    cores = torch.get_num_threads()
+    threads = max(1, min(n, threads or cores))
     pool = ThreadPoolExecutor(threads, thread_name_prefix="clip") if threads > 1 else None
-    run = pool.map if pool else map
+    share = max(1, cores // threads)
+
+    def run(fn, *its):  # one phase of the clips' own stages, each thread on its share of the cores
+        if pool is None:
+            return list(map(fn, *its))
+        import cv2
+
+        cv_threads = cv2.getNumThreads()
+        cv2.setNumThreads(share)
+        try:
+            return list(pool.map(functools.partial(_on_threads, share, fn), *its))
+        finally:
+            torch.set_num_threads(cores)  # the workers' setting is process-wide for MKL: the fit gets all
+            cv2.setNumThreads(cv_threads)
+
     try:
         results: list = [None] * n
         waiting: dict = {}
@@ -566,6 +584,14 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     finally:
         if pool:
             pool.shutdown()
+
+
+def _on_threads(n: int, fn, *args):
+    """``fn(*args)`` with this thread's torch kernels on ``n`` threads (profile_pack's workers)."""
+    import torch
+
+    torch.set_num_threads(n)
+    return fn(*args)
 
 
 def _advance(gen, fit=_START):

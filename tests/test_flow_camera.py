@@ -189,6 +189,37 @@ def test_separable_ssim_equals_the_2d_window_definition():
     assert torch.allclose(ssim_map(a, a), torch.ones_like(a), atol=1e-6)
 
 
+def test_the_banded_blur_is_the_grouped_convolution_and_its_adjoint():
+    """SSIM's CUDA blur (two banded matmuls) equals the CPU's grouped convolutions for any taps (here
+    asymmetric, so a transposed band would show), any frame shape and a channels-last input, its
+    gradient is the convolution's adjoint, and it leaves the global TF32 setting as it found it."""
+    import torch
+
+    from geot2v.metrics.image import band_blur, band_matrix, conv_blur
+
+    gen = torch.Generator().manual_seed(0)
+    taps = torch.rand(7, dtype=torch.float64, generator=gen)
+    m = band_matrix(taps, 9)
+    assert m[4, 1] == taps[0] and m[4, 7] == taps[6] and m[0, 3] == taps[6] and m[0, 4] == 0 and m[8, 4] == 0
+    x = torch.rand(2, 3, 13, 17, dtype=torch.float64, generator=gen)
+    assert torch.allclose(band_blur(x, taps), conv_blur(x, taps), atol=1e-12)
+    nhwc = torch.rand(2, 13, 17, 3, dtype=torch.float64, generator=gen).permute(0, 3, 1, 2)
+    assert torch.allclose(band_blur(nhwc, taps), conv_blur(nhwc, taps), atol=1e-12)
+    was = torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = True
+        xg = x[:1, :2, :6, :5].clone().requires_grad_()
+        assert torch.autograd.gradcheck(lambda t: band_blur(t, taps), (xg,))
+        g = torch.rand(x.shape, dtype=torch.float64, generator=gen)
+        a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+        (band_blur(a, taps) * g).sum().backward()
+        (conv_blur(b, taps) * g).sum().backward()
+        assert torch.allclose(a.grad, b.grad, atol=1e-12)
+        assert torch.backends.cuda.matmul.allow_tf32 is True
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = was
+
+
 def test_per_frame_errors_compute_ssim_once_and_equal_each_distance(monkeypatch):
     """The metrics stage's errors are each distance's own per-frame values, bit for bit (an extra
     distance such as LPIPS included, the order kept), with SSIM computed once for both SSIM and DSSIM."""

@@ -212,3 +212,37 @@ def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
         for a, f, j, c in zip(alone, packed, jobs, cams):
             p = _fit_psnr(f, j.frames, c, "cuda", "gsplat")
             assert abs(p - a) < FIT_TOL["psnr_db"], (precision, p, a)
+
+
+def test_cuda_ssim_and_image_errors_match_the_cpu():
+    """SSIM's CUDA blur (banded matmuls, IEEE fp32 even while a TF32 pack fit has TF32 on) against the
+    CPU's grouped convolutions: the loss's SSIM and its gradient, and the metrics stage's per-frame
+    errors computed on the GPU from the same uint8 frames, to float32 rounding."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    import numpy as np
+
+    from geot2v.metrics.image import per_frame_errors, ssim_map
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(4, 3, 256, 256, generator=g)
+    b = (a + 0.05 * torch.randn(a.shape, generator=g)).clamp(0, 1)
+    was = torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = True
+        res = {}
+        for dev in ("cpu", "cuda"):
+            x = a.to(dev).requires_grad_()
+            s = ssim_map(x, b.to(dev)).mean((1, 2, 3))
+            s.sum().backward()
+            res[dev] = (s.detach().cpu(), x.grad.cpu())
+        assert torch.backends.cuda.matmul.allow_tf32 is True
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = was
+    assert (res["cuda"][0] - res["cpu"][0]).abs().max() < 1e-6
+    assert (res["cuda"][1] - res["cpu"][1]).abs().max() < 1e-6 * res["cpu"][1].abs().max()
+    rng = np.random.default_rng(0)
+    v = rng.integers(0, 256, (7, 256, 256, 3), dtype=np.uint8)
+    r = np.clip(v.astype(int) + rng.integers(-20, 21, v.shape), 0, 255).astype(np.uint8)
+    cpu, gpu = per_frame_errors(v, r), per_frame_errors(v, r, device="cuda")
+    assert all(np.allclose(gpu[k], cpu[k], rtol=1e-5, atol=1e-6) for k in cpu), {k: gpu[k] - cpu[k] for k in cpu}

@@ -516,6 +516,31 @@ def test_a_clip_dropped_between_densifications_leaves_the_others_statistics(smal
     assert all(torch.allclose(alone.params[k], res[1].params[k], rtol=1e-3, atol=1e-4) for k in alone.params)
 
 
+def test_profile_pack_gives_each_clip_thread_its_share_of_the_cores():
+    """While the clips' own stages run on threads, each thread's torch and OpenCV kernels use its share
+    of the cores (not every core each); afterwards the process has all of them back."""
+    import cv2
+    import torch
+
+    from geot2v.profile import profile_pack
+
+    was, cv_was = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        torch.set_num_threads(4)
+        cv2.setNumThreads(4)
+
+        def clip(k):
+            return {"torch": torch.get_num_threads(), "cv2": cv2.getNumThreads()}
+            yield  # a generator, as Profiler.steps
+
+        assert profile_pack([(None, clip(k)) for k in range(2)]) == [{"torch": 2, "cv2": 2}] * 2
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (4, 4)
+        assert profile_pack([(None, clip(0))]) == [{"torch": 4, "cv2": 4}]  # one clip: no threads, every core
+    finally:
+        torch.set_num_threads(was)
+        cv2.setNumThreads(cv_was)
+
+
 def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
     """profile_pack's per-clip stages (here: generators that finish before any fit) run on several
     threads; results keep the order of the items, and a clip that raises is that clip's result only."""

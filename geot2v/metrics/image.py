@@ -10,6 +10,9 @@ DSSIM = (1 - SSIM) / 2.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -33,10 +36,65 @@ def gaussian_window(size: int = 11, sigma: float = 1.5, device=None, dtype=torch
 
 def _blur(x: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     """Per-channel "same" zero-padded filtering with the separable window (rows, then columns):
-    identical to the 2-D convolution with ``outer(taps, taps)``, 22 taps instead of 121."""
+    identical to the 2-D convolution with ``outer(taps, taps)``. On the CPU two grouped convolutions
+    (:func:`conv_blur`); on CUDA two matmuls with banded matrices (:func:`band_blur`), which are
+    cheaper there than cuDNN's grouped convolutions (benchmarks/RESULTS.md, session 10)."""
+    return band_blur(x, taps) if x.is_cuda else conv_blur(x, taps)
+
+
+def conv_blur(x: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """:func:`_blur` as two grouped convolutions (22 taps instead of 121): the CPU path."""
     c, k = x.shape[1], taps.numel()
     x = F.conv2d(x, taps.reshape(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, k // 2), groups=c)
     return F.conv2d(x, taps.reshape(1, 1, k, 1).expand(c, 1, k, 1), padding=(k // 2, 0), groups=c)
+
+
+@functools.lru_cache(maxsize=16)
+def _band_index(n: int, k: int, device: torch.device) -> torch.Tensor:
+    """(n, n) indices into ``[taps, 0]``: entry (i, j) is tap j - i + k // 2, or k (the zero) off the band."""
+    i = torch.arange(n, device=device)
+    d = i[None, :] - i[:, None] + k // 2
+    return torch.where((d >= 0) & (d < k), d, k)
+
+
+def band_matrix(taps: torch.Tensor, n: int) -> torch.Tensor:
+    """The (n, n) matrix M with ``M @ x`` the zero-padded "same" correlation of x's columns with ``taps``."""
+    return F.pad(taps, (0, 1))[_band_index(n, taps.numel(), taps.device)]
+
+
+@contextlib.contextmanager
+def _ieee_fp32():
+    """fp32 matmuls in full precision inside (a TF32 pack fit enables TF32 globally for its MLP; SSIM's
+    variances are differences of blurred squares, which TF32's 10-bit mantissa would not resolve)."""
+    was = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = was
+
+
+class _BandBlur(torch.autograd.Function):
+    """Y = M_h X M_w^T over NCHW images, and its adjoint dX = M_h^T dY M_w, both in IEEE fp32."""
+
+    @staticmethod
+    def forward(ctx, x, mh, mw):
+        ctx.save_for_backward(mh, mw)
+        with _ieee_fp32():
+            return torch.matmul(mh, x.contiguous() @ mw.T)
+
+    @staticmethod
+    def backward(ctx, g):
+        mh, mw = ctx.saved_tensors
+        with _ieee_fp32():
+            return torch.matmul(mh.T, g.contiguous() @ mw), None, None
+
+
+def band_blur(x: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """:func:`_blur` as two banded matmuls (any device; the CUDA path of :func:`_blur`)."""
+    H, W = x.shape[-2:]
+    mh = band_matrix(taps.to(x.dtype), H)
+    return _BandBlur.apply(x, mh, mh if W == H else band_matrix(taps.to(x.dtype), W))
 
 
 def ssim_map(a: torch.Tensor, b: torch.Tensor, window: torch.Tensor | None = None) -> torch.Tensor:
@@ -61,7 +119,7 @@ def ssim_per_frame(video, render) -> np.ndarray:
     True
     """
     with torch.no_grad():
-        return ssim_map(_to_nchw(video), _to_nchw(render)).mean((1, 2, 3)).numpy().astype(np.float64)
+        return ssim_map(_to_nchw(video), _to_nchw(render)).mean((1, 2, 3)).cpu().numpy().astype(np.float64)
 
 
 def _dssim(ssim: np.ndarray) -> np.ndarray:
@@ -74,7 +132,7 @@ def dssim_per_frame(video, render) -> np.ndarray:
 
 def l1_per_frame(video, render) -> np.ndarray:
     a, b = _to_nchw(video), _to_nchw(render)
-    return (a - b).abs().mean((1, 2, 3)).numpy().astype(np.float64)
+    return (a - b).abs().mean((1, 2, 3)).cpu().numpy().astype(np.float64)
 
 
 def psnr_per_frame(video, render) -> np.ndarray:
@@ -85,7 +143,7 @@ def psnr_per_frame(video, render) -> np.ndarray:
     20.0
     """
     a, b = _to_nchw(video), _to_nchw(render)
-    mse = ((a - b) ** 2).mean((1, 2, 3)).double().numpy()
+    mse = ((a - b) ** 2).mean((1, 2, 3)).double().cpu().numpy()
     with np.errstate(divide="ignore"):
         return 10.0 * np.log10(1.0 / mse)
 
@@ -93,10 +151,12 @@ def psnr_per_frame(video, render) -> np.ndarray:
 DISTANCES = {"dssim": dssim_per_frame, "l1": l1_per_frame, "psnr": psnr_per_frame, "ssim": ssim_per_frame}
 
 
-def per_frame_errors(video, render, distances: dict | None = None) -> dict[str, np.ndarray]:
+def per_frame_errors(video, render, distances: dict | None = None, device=None) -> dict[str, np.ndarray]:
     """Each distance of ``distances`` (name -> per-frame function; default DISTANCES) per frame, float64.
     Where SSIM and DSSIM are both asked for, SSIM is computed once and DSSIM derived from it by the
-    same function as :func:`dssim_per_frame` (bit-identical, half the SSIM work).
+    same function as :func:`dssim_per_frame` (bit-identical, half the SSIM work). ``device``: where
+    they are computed (the inputs go there as they are, e.g. uint8; on CUDA the values agree with the
+    CPU's to float32 rounding, ``tests/test_gpu.py``); None computes where the inputs are.
 
     >>> x = np.random.default_rng(0).random((2, 16, 16, 3)); y = x * 0.9
     >>> e = per_frame_errors(x, y)
@@ -104,6 +164,9 @@ def per_frame_errors(video, render, distances: dict | None = None) -> dict[str, 
     True
     """
     distances = DISTANCES if distances is None else distances
+    if device is not None:
+        video, render = (torch.as_tensor(x if isinstance(x, torch.Tensor) else np.asarray(x)).to(device)
+                         for x in (video, render))
     ssim_name = next((k for k, f in distances.items() if f is ssim_per_frame), None)
     out = {k: np.asarray(f(video, render), np.float64) for k, f in distances.items()
            if not (f is dssim_per_frame and ssim_name)}

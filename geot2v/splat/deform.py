@@ -162,11 +162,11 @@ def deformation_energy(field: DeformField, means: torch.Tensor, n_times: int = 1
     g = torch.Generator(device="cpu").manual_seed(seed)
     idx = torch.randperm(len(means), generator=g)[:max_gaussians].to(means.device)
     x = means[idx].detach()
-    total, count = 0.0, 0
+    total, count = torch.zeros((), dtype=torch.float64, device=x.device), 0
     with torch.no_grad():
         for tau in torch.linspace(0, 1, n_times).tolist():
             for i in range(0, len(x), chunk):
                 d, _, _ = field.offsets(x[i : i + chunk], tau)
-                total += float(d.norm(dim=-1).sum())
+                total += d.norm(dim=-1).sum().double()  # on the device: one host sync, at the end
                 count += len(d)
-    return total / max(count, 1) if count else math.nan
+    return float(total) / count if count else math.nan
