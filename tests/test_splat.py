@@ -436,6 +436,30 @@ def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
         assert abs(a.history[-1]["loss"] / p.history[-1]["loss"] - 1) < 0.01, (a.history[-1], p.history[-1])
 
 
+def test_a_bf16_mlp_runs_in_bf16_throughout(monkeypatch):
+    """Under bf16 autocast the field's MLP equals the all-bf16 computation bit for bit, and its skip
+    concatenation [encoding, hidden] stays bf16 (autocast's cat would promote it to fp32: a 332-wide
+    fp32 copy of every row, and of its gradient, for nothing)."""
+    import torch
+
+    from geot2v.splat.deform import DeformField
+
+    f = DeformField(batch=2, seeds=[0, 1])
+    xyz, tau = torch.randn(2, 300, 3, generator=torch.Generator().manual_seed(0)), torch.full((2, 1, 1), 0.3)
+    cats, cat = [], torch.cat
+    monkeypatch.setattr(torch, "cat", lambda ts, *a, **k: cats.append(cat(ts, *a, **k)) or cats[-1])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = torch.cat(f(xyz, tau), -1)
+    skip = [c for c in cats if c.shape[-1] == f.in_dim + f.width]
+    assert len(skip) == 1 and skip[0].dtype == torch.bfloat16
+    x = h = f.encode(xyz, tau).bfloat16()
+    for i in range(f.depth):
+        h = torch.relu(torch.baddbmm(f.biases[i][:, None].bfloat16(), h, f.weights[i].bfloat16()))
+        if i == f.skip:
+            h = cat([x, h], -1)
+    assert torch.equal(out, torch.baddbmm(f.biases[-1][:, None].bfloat16(), h, f.weights[-1].bfloat16()))
+
+
 def test_a_bf16_mlp_fit_stays_near_the_fp32_fit(small_orbit, small_lateral):
     """``bf16`` runs the deformation MLP under bf16 autocast (here on the CPU): the fit really
     changes (not bit-identical to fp32), its parameters and field stay fp32, and its loss and

@@ -87,6 +87,12 @@ class DeformField(nn.Module):
         if single:
             xyz, tau = xyz[None], tau[None]
         x = self.encode(xyz, tau)
+        dev = x.device.type
+        if torch.is_autocast_enabled(dev):
+            # the encoding in the autocast dtype up front: every matmul would cast it so anyway, and the skip
+            # concatenation [x, h] would otherwise promote to fp32 (a 332-wide fp32 copy of every row, cast
+            # back for the next layer, and the same again for its gradient); the values are unchanged
+            x = x.to(torch.get_autocast_dtype(dev))
         B, N = x.shape[:2]
         self.last_path = "per-clip" if counts is not None and self.per_clip(counts, N, x.device) else "batched"
         if self.last_path == "per-clip":
