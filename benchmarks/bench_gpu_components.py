@@ -249,7 +249,9 @@ def _packed(a, dev, K, V, window) -> list[dict]:
         tau = torch.full((B, 1, 1), 0.5, device=dev)
         Vs, Ks = V.repeat(B, 1, 1), K.repeat(B, 1, 1)
         gt = torch.rand(B, H, W, 3, device=dev)
-        pred = torch.rand(B, 3, H, W, device=dev, requires_grad=True)
+        # in the trainer's layout: gsplat's (B, H, W, 3) images, SSIM over their NCHW views (rows before
+        # session 11 timed a contiguous NCHW prediction, which cuDNN convolves faster than these views)
+        pred = torch.rand(B, H, W, 3, device=dev, requires_grad=True)
         counts = [n] * B
 
         def mlp(mode, layout="bmm"):
@@ -268,8 +270,8 @@ def _packed(a, dev, K, V, window) -> list[dict]:
             o["rgb"].sum().backward()
 
         def loss():
-            l1 = (pred - gt.permute(0, 3, 1, 2)).abs().mean((1, 2, 3))
-            ssim = ssim_map(pred, gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
+            l1 = (pred - gt).abs().mean((1, 2, 3))
+            ssim = ssim_map(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
             (0.8 * l1 + 0.2 * (1 - ssim)).sum().backward()
 
         def iteration(mode):

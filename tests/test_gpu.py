@@ -215,9 +215,10 @@ def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
 
 
 def test_cuda_ssim_and_image_errors_match_the_cpu():
-    """SSIM's CUDA blur (banded matmuls, IEEE fp32 even while a TF32 pack fit has TF32 on) against the
-    CPU's grouped convolutions: the loss's SSIM and its gradient, and the metrics stage's per-frame
-    errors computed on the GPU from the same uint8 frames, to float32 rounding."""
+    """SSIM's CUDA blur (banded matmuls, IEEE fp32 even while a TF32 pack fit has TF32 on) is as accurate
+    as the CPU's fp32 grouped convolutions: the loss's SSIM and its gradient against a float64 reference
+    (TF32 would be ~100x further off); and the metrics stage's per-frame errors computed on the GPU from
+    the same uint8 frames equal the CPU's to float32 rounding."""
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
     import numpy as np
@@ -231,16 +232,19 @@ def test_cuda_ssim_and_image_errors_match_the_cpu():
     try:
         torch.backends.cuda.matmul.allow_tf32 = True
         res = {}
-        for dev in ("cpu", "cuda"):
-            x = a.to(dev).requires_grad_()
-            s = ssim_map(x, b.to(dev)).mean((1, 2, 3))
+        runs = (("ref", "cpu", torch.float64), ("cpu", "cpu", torch.float32), ("cuda", "cuda", torch.float32))
+        for name, dev, dt in runs:
+            x = a.to(dev, dt).detach().clone().requires_grad_()
+            s = ssim_map(x, b.to(dev, dt)).mean((1, 2, 3))
             s.sum().backward()
-            res[dev] = (s.detach().cpu(), x.grad.cpu())
+            res[name] = (s.detach().cpu().double(), x.grad.cpu().double())
         assert torch.backends.cuda.matmul.allow_tf32 is True
     finally:
         torch.backends.cuda.matmul.allow_tf32 = was
-    assert (res["cuda"][0] - res["cpu"][0]).abs().max() < 1e-6
-    assert (res["cuda"][1] - res["cpu"][1]).abs().max() < 1e-6 * res["cpu"][1].abs().max()
+    for k, what in enumerate(("ssim", "gradient")):
+        err = {d: (res[d][k] - res["ref"][k]).abs().max().item() for d in ("cpu", "cuda")}
+        scale = res["ref"][k].abs().max().item()
+        assert err["cuda"] <= 10 * max(err["cpu"], 1e-7 * scale), (what, err, scale)
     rng = np.random.default_rng(0)
     v = rng.integers(0, 256, (7, 256, 256, 3), dtype=np.uint8)
     r = np.clip(v.astype(int) + rng.integers(-20, 21, v.shape), 0, 255).astype(np.uint8)
