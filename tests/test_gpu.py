@@ -155,7 +155,8 @@ def test_gpu_fit_matches_cpu_reference_fit(small_orbit):
 
 def test_gsplat_pack_render_matches_single_renders():
     """render_pack: two scenes of different sizes, padded, in one gsplat launch, equal the two
-    single renders (images, gradients of the real rows); padding rows get no gradient."""
+    single renders (images, gradients of the real rows); padding rows get no gradient. The single
+    renders rasterise colour + expected depth, the pack colour only: the colours may not differ."""
     _require_gsplat()
     from geot2v.splat.render import render, render_pack
     from geot2v.splat.train import _padded

@@ -49,7 +49,8 @@ def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, co
     (``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3)). Returns ``rgb`` (B, H, W, 3), ``radii`` (B, N) (0 on
     padding) and ``screen_grad()``: after backward, d loss / d (projected centre in pixels), (B, N, 2)."""
     if backend == "gsplat":
-        out = _rasterize_gsplat(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree)
+        out = _rasterize_gsplat(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree,
+                                depth=False)
         return {"rgb": out["rgb"], "radii": out["radii"], "screen_grad": out["screen_grad"]}
     B, N = means.shape[:2]
     rgbs, radii, m2ds = [], torch.zeros(B, N, device=means.device), []
@@ -80,10 +81,13 @@ def gsplat_available() -> bool:
     return torch.cuda.is_available()
 
 
-def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None) -> dict:
+def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None,
+                      depth: bool = True) -> dict:
     """gsplat over a leading scene dimension B, one camera per scene: ``colors`` (B, N, 3) RGB or
     (B, N, K, 3) SH coefficients with K >= (sh_degree + 1)^2 (gsplat reads the first ones),
-    ``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3)."""
+    ``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3). ``depth=False`` rasterises the three colour channels
+    only (the trainer's and the renders' case: no fourth channel to blend and back-propagate, and a
+    contiguous image); the colours are the same either way."""
     try:
         from gsplat import rasterization
     except ImportError as e:
@@ -95,7 +99,8 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
     vm[:, :3, :4] = viewmats[:, :3, :4]
     img, alpha, info = rasterization(
         means, quats, scales, opacities, colors.contiguous(), vm[:, None], Ks[:, None], width, height,
-        near_plane=0.01, eps2d=0.3, render_mode="RGB+ED", packed=False, absgrad=False, sh_degree=sh_degree,
+        near_plane=0.01, eps2d=0.3, render_mode="RGB+ED" if depth else "RGB", packed=False, absgrad=False,
+        sh_degree=sh_degree,
     )
     means2d = info["means2d"][:, 0]  # (B, N, 2), a view of gsplat's (B, C=1, N, 2)
     if info["means2d"].requires_grad:
@@ -104,7 +109,7 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
     if radii.ndim == 3:  # gsplat >= 1.5 returns per-axis radii
         radii = radii.max(-1).values
     full = info["means2d"]
-    return {"rgb": img[:, 0, ..., :3], "alpha": alpha[:, 0, ..., 0], "depth": img[:, 0, ..., 3],
+    return {"rgb": img[:, 0, ..., :3], "alpha": alpha[:, 0, ..., 0], "depth": img[:, 0, ..., 3] if depth else None,
             "means2d": means2d.detach(), "radii": radii.float(),
             "screen_grad": lambda: full.grad[:, 0] if full.grad is not None else torch.zeros_like(means2d)}
 
