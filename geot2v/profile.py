@@ -31,7 +31,7 @@ from geot2v.presets import Preset, config_dict, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
-STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 2, "trajectory": 2, "fit": 3, "static": 1, "metrics": 1}
+STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 2, "trajectory": 2, "fit": 3, "static": 2, "metrics": 1}
 STAGES = tuple(STAGE_VERSION)
 _START = object()  # _advance: start a generator rather than send it a fit
 # camera backends use every core themselves (COLMAP's mapper, VGGT on the GPU): the clips of a pack
@@ -276,9 +276,11 @@ class Profiler:
             z = np.load(p)
             return {k: z[k] for k in z.files}
         t0 = time.perf_counter()
-        flex = render_views(fit, lambda t: flexible(fit, t), cams.K, cams.T_w2c, size, self.rasterizer)
-        med = render_views(fit, collapse(fit, "median"), cams.K, cams.T_w2c, size, self.rasterizer)
-        mean = render_views(fit, collapse(fit, "mean"), cams.K, cams.T_w2c, size, self.rasterizer)
+        offs = fit.offsets_at([fit.tau(t) for t in range(fit.n_frames)])  # every frame's, once for all three
+        flex = render_views(fit, lambda t: flexible(fit, t, offs), cams.K, cams.T_w2c, size, self.rasterizer)
+        self._median_gs = collapse(fit, "median", offsets=offs)  # also the PLY's
+        med = render_views(fit, self._median_gs, cams.K, cams.T_w2c, size, self.rasterizer)
+        mean = render_views(fit, collapse(fit, "mean", offsets=offs), cams.K, cams.T_w2c, size, self.rasterizer)
         q = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
         res = {"flexible": q(flex), "median": q(med), "mean": q(mean), "render_s": np.array(time.perf_counter() - t0)}
         write_npz(p, **res)
@@ -306,6 +308,7 @@ class Profiler:
         t_all = time.perf_counter()
         pr = self.preset
         prof = empty_profile(pr, source, clip_id, prompt, self.rasterizer, self.weight_hashes, self.device)
+        self._median_gs = None  # the MedianGS geometry, once the static stage computes it (not when cached)
         timings = prof["timings"]
         status = prof["status"]
         stage = "ingest"
@@ -503,7 +506,7 @@ class Profiler:
         cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
                            fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
         write_npz(self.out / "previews.npz", **previews(frames, rend["flexible"], rend["median"]))
-        write_ply(self.out / "gaussians.ply", fit)
+        write_ply(self.out / "gaussians.ply", fit, self._median_gs)
 
 
 @dataclass

@@ -9,10 +9,11 @@ import torch
 from geot2v.io.atomic import atomic_path
 
 
-def write_ply(path, fit) -> None:
+def write_ply(path, fit, median: dict | None = None) -> None:
+    """``median``: the fit's MedianGS geometry when already computed (``collapse(fit, "median")``)."""
     from geot2v.splat.static import collapse
 
-    g = collapse(fit, "median")
+    g = median if median is not None else collapse(fit, "median")
     p = fit.params
     n = len(p["means"])
     q = g["quats"] / g["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12)

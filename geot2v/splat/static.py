@@ -19,22 +19,25 @@ from geot2v.splat.train import GaussianFit
 AGGREGATES = ("median", "mean")
 
 
-def collapse(fit: GaussianFit, agg: str = "median", n_times: int | None = None) -> dict:
-    """Static Gaussians from the temporal median (or mean) of the deformation offsets."""
+def collapse(fit: GaussianFit, agg: str = "median", n_times: int | None = None, offsets=None) -> dict:
+    """Static Gaussians from the temporal median (or mean) of the deformation offsets at ``n_times``
+    evenly spaced times (default: the fit's frames); ``offsets``: those offsets already evaluated
+    (:meth:`GaussianFit.offsets_at`, shared by the flexible, median and mean renders of a profile)."""
     if agg not in AGGREGATES:
         raise ValueError(f"aggregate must be one of {AGGREGATES}, got {agg!r}")
     n = n_times or fit.n_frames
     with torch.no_grad():
-        offs = [fit.offsets(t / max(n - 1, 1)) for t in range(n)]
-        stacked = [torch.stack(c) for c in zip(*offs)]  # each (n_times, N, k)
-        red = [(s.median(0).values if agg == "median" else s.mean(0)) for s in stacked]
+        stacked = offsets if offsets is not None else fit.offsets_at([t / max(n - 1, 1) for t in range(n)])
+        red = [(s.median(0).values if agg == "median" else s.mean(0)) for s in stacked]  # each (n_times, N, k)
         means, quats, scales = deformed(fit.params, *red)
     return {"means": means, "quats": quats, "scales": scales}
 
 
-def flexible(fit: GaussianFit, t: int) -> dict:
+def flexible(fit: GaussianFit, t: int, offsets=None) -> dict:
+    """The deformed Gaussians of frame ``t``; ``offsets``: every frame's, from :meth:`GaussianFit.offsets_at`."""
     with torch.no_grad():
-        means, quats, scales = deformed(fit.params, *fit.offsets(fit.tau(t)))
+        d = fit.offsets(fit.tau(t)) if offsets is None else tuple(o[t] for o in offsets)
+        means, quats, scales = deformed(fit.params, *d)
     return {"means": means, "quats": quats, "scales": scales}
 
 
