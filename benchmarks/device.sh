@@ -17,8 +17,12 @@
 #   PACK=16 PACK_SUFFIX=-s10 PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" WHEELS=.whl_gpu \
 #     bash benchmarks/device.sh setup gsplat fit_pack_variants   # carry .whl_gpu .gsbuild .bench_data (~270 s)
 #       # the next step: the chunked after-fit renders' effect on the pack of 16 (its after-fit 41.8 s in session 9)
-#   session 10: (1) PACKS=16 COMP_ARGS=--sizes= ... setup gsplat components (the loss both ways: loss_conv_ms),
-#   (2) the pack of 16 as above with .gsbuild carried, (3) GPUTEST_FATAL=0 ... setup gsplat gputest fit
+#   session 10 (H100): (1) PACKS=16 COMP_ARGS=--sizes= ... setup gsplat components (the loss both ways:
+#   loss_conv_ms), (2) the pack of 16 as above with .gsbuild carried (288.5 clips/GPU-hour), (3) GPUTEST_FATAL=0
+#   ... setup gsplat gputest fit. Next, on an H200 beside the anchor, calls of <= ~300 s chained while warm:
+#   GPUTEST_FATAL=0 DEADLINE=280 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest fit
+#   PACK=16 PACK_SUFFIX=-s11 PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" DEADLINE=300 WHEELS=.whl_gpu \
+#     bash benchmarks/device.sh setup gsplat fit_pack_variants          # carry .whl_gpu .gsbuild .bench_data
 #   PANEL_PACK=3 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat panel
 #   CLIP=... CLIP_OUT=.panel_gen/clips/M/x_0 PANEL_PACK=3 PANEL_LIMIT=3 ... setup gsplat clip panel
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from geot2v.cli import main as geot2v_main
 
@@ -156,3 +157,24 @@ def test_profile_records_the_preset_settings(tmp_path):
     assert rc == 1  # stopped after ingest, not ok
     prov = read_json(tmp_path / "o" / "profile.json")["provenance"]
     assert prov["preset"] == "smoke:heldout_every=4,train.iterations=100"
+
+
+def test_write_npz_is_a_standard_npz_written_whole_or_not_at_all(tmp_path):
+    """write_npz: np.load reads back every array with its dtype and shape (JSON strings and 0-d values
+    included), the members are deflated at NPZ_LEVEL, and an array that would need pickling is refused
+    without leaving a file behind."""
+    import zipfile
+
+    from geot2v.io.atomic import NPZ_LEVEL, write_npz
+
+    arrays = {"frames": np.arange(2 * 8 * 8 * 3, dtype=np.uint8).reshape(2, 8, 8, 3), "K": np.eye(3),
+              "meta": np.array('{"backend": "colmap"}'), "render_s": np.array(1.5)}
+    write_npz(tmp_path / "a.npz", **arrays)
+    z = np.load(tmp_path / "a.npz", allow_pickle=False)
+    assert sorted(z.files) == sorted(arrays)
+    assert all(np.array_equal(z[k], v) and z[k].dtype == v.dtype and z[k].shape == v.shape for k, v in arrays.items())
+    with zipfile.ZipFile(tmp_path / "a.npz") as zf:
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED} and NPZ_LEVEL == 1
+    with pytest.raises(ValueError, match="allow_pickle"):
+        write_npz(tmp_path / "b.npz", o=np.array([{"a": 1}], dtype=object))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]

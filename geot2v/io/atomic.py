@@ -13,6 +13,7 @@ import math
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -101,10 +102,19 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
 
 
+# deflate level of write_npz: on a 49-frame 256^2 uint8 clip (the static stage's three render sets)
+# level 1 takes 0.39 s for 7.7 MiB where numpy's savez_compressed (level 6) takes 2.64 s for 5.4 MiB
+NPZ_LEVEL = 1
+
+
 def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
+    """A standard compressed ``.npz`` (``np.load`` reads it), written atomically, deflate level
+    :data:`NPZ_LEVEL`, no pickled objects."""
     with atomic_path(path, suffix=".npz") as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as zf:
+            for name, a in arrays.items():
+                with zf.open(name + ".npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 @contextlib.contextmanager
