@@ -98,6 +98,14 @@ def main(argv=None):
     warm_its = min(train.warmup, train.iterations)
     deform_its = max(0, train.iterations - train.warmup)
     m = prof["metrics"]
+    tm = prof["timings"]
+    # the first clip's stages up to its fit span the pack's start (every clip's ingest and flow, on threads)
+    # up to the loop's end; what follows is every clip's after-fit stages (renders, metrics, artifacts)
+    to_loop_end = sum(tm.get(k, 0.0) for k in ("ingest_s", "flow_s", "cameras_s", "fit_s"))
+    around = {"before_loop_s": to_loop_end - ft["fit_s"] if ft.get("fit_s") else None, "after_loop_s": wall - to_loop_end}
+    for k in ("static_s", "metrics_s"):  # each clip's, median over the pack (threads: these overlap)
+        v = sorted(p["timings"][k] for p in profs if k in p["timings"])
+        around[f"median_clip_{k}"] = v[len(v) // 2] if v else None
     res = {
         "label": a.label or a.rasterizer, "card": torch.cuda.get_device_name(0) if cuda else "cpu", "torch": torch.__version__,
         "rasterizer": prof["provenance"]["backends"]["rasterizer"], "tf32": a.tf32, "iterations": train.iterations,
@@ -105,7 +113,7 @@ def main(argv=None):
         "ok": all(p["status"]["ok"] for p in profs), "reason": st["reason"],
         "warmup_ms_it": 1000 * ft.get("warmup_s", float("nan")) / max(warm_its, 1),
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,
-        "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "whole_profile_s": wall,
+        "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "around_loop": around, "whole_profile_s": wall,
         "clips_per_gpu_hour": 3600 * a.pack / wall,
         "clips_per_gpu_hour_fit_only": 3600 * a.pack / ft["fit_s"] if ft.get("fit_s") else None,
         "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"), "final_gaussians": fit.get("n_gaussians"),
@@ -125,6 +133,7 @@ def main(argv=None):
     print(f"| {res['label']} | {res['card']} | {a.pack} | {res['warmup_ms_it']:.2f} | {res['deform_ms_it'] or float('nan'):.2f} | "
           f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
           f"{res['psnr_fit_all_frames'] or float('nan'):.2f} | {res['l1_fit_all_frames'] or float('nan'):.4f} |")
+    print("around the loop:", {k: None if v is None else round(v, 2) for k, v in around.items()})
     return 0 if res["ok"] else 1
 
 
