@@ -188,9 +188,9 @@ def test_median_is_robust_where_mean_is_not(small_orbit):
 
 
 def test_offsets_at_all_times_are_the_offsets_of_each_time(small_orbit):
-    """GaussianFit.offsets_at (several times' rows through the field per call, here split over calls
-    of three times) equals the per-time offsets stacked, and collapse and flexible built on them equal
-    the per-time path."""
+    """GaussianFit.offsets_at (several times' rows through the field per call, here in calls of just over
+    three times' rows and of one time's) equals the per-time offsets stacked, and collapse and flexible
+    built on them equal the per-time path."""
     from geot2v.splat.static import collapse, flexible
 
     frames, gt = small_orbit

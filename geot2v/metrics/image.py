@@ -18,8 +18,13 @@ import torch
 import torch.nn.functional as F
 
 
+def _as_tensor(x) -> torch.Tensor:
+    """A tensor as it is, anything else (numpy, lists) through numpy, on the CPU."""
+    return x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+
+
 def _to_nchw(x) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+    t = _as_tensor(x)
     if t.dtype == torch.uint8:
         t = t.float() / 255.0
     t = t.float()
@@ -93,8 +98,9 @@ class _BandBlur(torch.autograd.Function):
 def band_blur(x: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     """:func:`_blur` as two banded matmuls (any device; the CUDA path of :func:`_blur`)."""
     H, W = x.shape[-2:]
-    mh = band_matrix(taps.to(x.dtype), H)
-    return _BandBlur.apply(x, mh, mh if W == H else band_matrix(taps.to(x.dtype), W))
+    taps = taps.to(x.dtype)
+    mh = band_matrix(taps, H)
+    return _BandBlur.apply(x, mh, mh if W == H else band_matrix(taps, W))
 
 
 def ssim_map(a: torch.Tensor, b: torch.Tensor, window: torch.Tensor | None = None) -> torch.Tensor:
@@ -165,8 +171,7 @@ def per_frame_errors(video, render, distances: dict | None = None, device=None) 
     """
     distances = DISTANCES if distances is None else distances
     if device is not None:
-        video, render = (torch.as_tensor(x if isinstance(x, torch.Tensor) else np.asarray(x)).to(device)
-                         for x in (video, render))
+        video, render = _as_tensor(video).to(device), _as_tensor(render).to(device)
     ssim_name = next((k for k, f in distances.items() if f is ssim_per_frame), None)
     out = {k: np.asarray(f(video, render), np.float64) for k, f in distances.items()
            if not (f is dssim_per_frame and ssim_name)}

@@ -137,11 +137,15 @@ class DeformField(nn.Module):
                 h = torch.cat([x, h], -1)
         return layer(self.depth, h)
 
-    def offsets(self, xyz: torch.Tensor, tau: float, chunk: int = 1 << 20):
-        """One clip's offsets (a single-clip field) at time ``tau`` for (N, 3) canonical positions."""
+    def offsets(self, xyz: torch.Tensor, tau, chunk: int = 1 << 20):
+        """One clip's offsets (a single-clip field) for (N, 3) canonical positions at time ``tau``: one
+        float for every row, or a tensor of one time per row ((N,) or (N, 1)); ``chunk`` rows per call."""
         if self.batch != 1:
             raise ValueError(f"offsets() is for a single-clip field; this one packs {self.batch} clips (select(b))")
-        t = torch.full((len(xyz), 1), float(tau), device=xyz.device, dtype=xyz.dtype)
+        if isinstance(tau, torch.Tensor):
+            t = tau.to(device=xyz.device, dtype=xyz.dtype).reshape(len(xyz), 1)
+        else:
+            t = torch.full((len(xyz), 1), float(tau), device=xyz.device, dtype=xyz.dtype)
         if len(xyz) <= chunk:
             return self(xyz, t)
         parts = [self(xyz[i : i + chunk], t[i : i + chunk]) for i in range(0, len(xyz), chunk)]

@@ -146,22 +146,16 @@ class GaussianFit:
         return self.field.offsets(self.params["means"], tau)
 
     def offsets_at(self, taus: list[float], rows: int = 1 << 18):
-        """The offsets at every time of ``taus`` at once, each (T, N, k): the Gaussians' rows of several
-        times go through the field together (``rows`` at most per call, so T x N rows cost a few
-        launches instead of T calls); equal to stacking :meth:`offsets` per time up to float rounding."""
-        per = rows // max(len(self.params["means"]), 1)  # times per call
-        if not self.deform_active or self.field is None or per < 2:
+        """The offsets at every time of ``taus`` at once, each (T, N, k): the T x N (position, time) rows
+        go through the field ``rows`` at a time (a few calls instead of T); equal to stacking
+        :meth:`offsets` per time up to float rounding."""
+        if not self.deform_active or self.field is None:
             return tuple(torch.stack(c) for c in zip(*(self.offsets(t) for t in taus)))
         x = self.params["means"].detach()
-        n = len(x)
-        tau = torch.tensor(list(taus), dtype=x.dtype, device=x.device)
-        parts = []
+        tau = torch.tensor(list(taus), dtype=x.dtype, device=x.device).repeat_interleave(len(x))
         with torch.no_grad():
-            for i in range(0, len(tau), per):
-                k = len(tau[i : i + per])
-                d = self.field(x.repeat(k, 1), tau[i : i + k].repeat_interleave(n)[:, None])
-                parts.append([o.reshape(k, n, -1) for o in d])
-        return tuple(torch.cat(c) for c in zip(*parts))
+            d = self.field.offsets(x.repeat(len(taus), 1), tau, chunk=rows)
+        return tuple(o.reshape(len(taus), len(x), -1) for o in d)
 
     def state_dict(self) -> dict:
         sd = {f"gauss.{k}": v.detach().cpu() for k, v in self.params.items()}
