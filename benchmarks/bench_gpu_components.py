@@ -9,11 +9,13 @@ call with SH evaluated in PyTorch; rows from before 49d6c46 have ``raster_ms`` =
 the fused Adam step over all Gaussian parameters. Synthetic inputs (random Gaussians in front of
 one camera): the point is cost, not quality. Prints a table and writes JSON with the card's name.
 ``--packs 1,4,16`` also times the packed pieces (``Trainer.fit_pack``) for B copies of one scene of
-``--pack-gaussians`` per clip: the stacked MLP in fp32 / TF32 / bf16 (batched matmuls, the trainer's
-layout; clip by clip; clip by clip with bias + ReLU fused into the matmul), one ``render_pack`` call
+``--pack-gaussians`` per clip: the stacked MLP in fp32 / TF32 / bf16 (batched matmuls with the biases
+folded in, the trainer's layout; ``badd``: batched ``baddbmm``, its layout before session 11; clip by
+clip; clip by clip with bias + ReLU fused into the matmul), one ``render_pack`` call
 over the B scenes, the batched loss (SSIM's blur as banded matmuls, the trainer's, and as cuDNN
 grouped convolutions, ``loss_conv_ms``, its path before session 10), Adam, and whole iterations
-with a profiler table each, per pack and per clip, so the scaling with B is visible without whole fits.
+(and again with the ``badd`` MLP) with a profiler table each, per pack and per clip, so the scaling
+with B is visible without whole fits.
 
     python benchmarks/bench_gpu_components.py --json benchmarks/gpu_components.json --packs 1,4,16 --trace t
 """
@@ -197,14 +199,23 @@ def _fused_linear_relu():
 
 
 def _mlp_variant(field, x, variant: str):
-    """The stacked field's function over (B, N, in_dim) inputs (``field.encode``) clip by clip: "clip" is
-    the trainer's own per-clip path (``field._mlp(x_b, b)``, addmm per clip and layer: cuBLAS picks its
+    """The stacked field's function over (B, N, in_dim) inputs (``field.encode``) in other layouts: "clip"
+    is the trainer's own per-clip path (``field._mlp(x_b, b)``, addmm per clip and layer: cuBLAS picks its
     own split of the long reduction in the weight gradients), "fused" the same with bias + ReLU fused
-    into the matmul; the trainer's batched path is ``field(...)``."""
+    into the matmul, "badd" the batched path before session 11 (``baddbmm`` over the unpadded widths,
+    which first copies the broadcast bias into its output); the trainer's batched path is ``field(...)``
+    (biases folded into padded matmuls)."""
     import torch
 
     if variant == "clip":
         return torch.stack([field._mlp(x[b], b) for b in range(x.shape[0])])
+    if variant == "badd":
+        h = x
+        for i in range(field.depth):
+            h = torch.relu(torch.baddbmm(field.biases[i][:, None], h, field.weights[i]))
+            if i == field.skip:
+                h = torch.cat([x, h], -1)
+        return torch.baddbmm(field.biases[-1][:, None], h, field.weights[-1])
     outs = []
     for b in range(x.shape[0]):
         h0 = h = x[b]
@@ -260,7 +271,10 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                     if layout == "bmm":
                         dx, dq, ds = field(P["means"], tau)
                     else:
-                        dx, dq, ds = _mlp_variant(field, field.encode(P["means"], tau), layout).split((3, 4, 3), -1)
+                        x = field.encode(P["means"], tau)
+                        if torch.is_autocast_enabled(dev):  # as the trainer's forward: bf16 from the start
+                            x = x.to(torch.bfloat16)
+                        dx, dq, ds = _mlp_variant(field, x, layout).split((3, 4, 3), -1)
                 (dx.float().sum() + dq.float().sum() + ds.float().sum()).backward()
             return run
 
@@ -296,7 +310,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
         try:
             for mode in ("fp32", "tf32", "bf16"):
                 torch.backends.cuda.matmul.allow_tf32 = mode == "tf32"
-                for layout in ("bmm", "clip", "fused"):
+                for layout in ("bmm", "badd", "clip", "fused"):
                     key = f"mlp_{mode}_ms" if layout == "bmm" else f"mlp_{layout}_{mode}_ms"
                     res[key] = _time(mlp(mode, layout), a.reps)
                     field.zero_grad(set_to_none=True)
@@ -310,6 +324,8 @@ def _packed(a, dev, K, V, window) -> list[dict]:
             res["adam_ms"] = _time(opt.step, a.reps)
             for mode in ("tf32", "bf16"):
                 res[f"iteration_{mode}_ms"] = _time(iteration(mode), a.reps)
+                with _badd_field(field):  # before session 11: the batched MLP by baddbmm
+                    res[f"iteration_badd_{mode}_ms"] = _time(iteration(mode), a.reps)
                 if a.trace and dev == "cuda":
                     res[f"trace_{mode}"] = _trace(iteration(mode), f"{a.trace}.pack{B}_{mode}.txt")
         finally:
@@ -317,6 +333,19 @@ def _packed(a, dev, K, V, window) -> list[dict]:
         out.append(res)
         print({k: round(v, 3) if isinstance(v, float) else v for k, v in res.items() if not k.startswith("trace")})
     return out
+
+
+@contextlib.contextmanager
+def _badd_field(field):
+    """``field``'s batched path as it was before session 11 (``baddbmm`` over the unfolded encoding) inside."""
+    from geot2v.splat.deform import DeformField
+
+    field.encode = lambda xyz, tau, folded=False: DeformField.encode(field, xyz, tau)
+    field._mlp_folded = lambda x: _mlp_variant(field, x, "badd")
+    try:
+        yield
+    finally:
+        del field.encode, field._mlp_folded
 
 
 @contextlib.contextmanager

@@ -251,3 +251,35 @@ def test_cuda_ssim_and_image_errors_match_the_cpu():
     r = np.clip(v.astype(int) + rng.integers(-20, 21, v.shape), 0, 255).astype(np.uint8)
     cpu, gpu = per_frame_errors(v, r), per_frame_errors(v, r, device="cuda")
     assert all(np.allclose(gpu[k], cpu[k], rtol=1e-5, atol=1e-6) for k in cpu), {k: gpu[k] - cpu[k] for k in cpu}
+
+
+def test_cuda_folded_field_matches_the_cpu():
+    """The deformation field's CUDA layout (biases folded into padded batched matmuls) against the CPU's
+    per-clip addmm path in float64 at A6 size: offsets and weight gradients to float32 accuracy with TF32
+    off (ten times the CPU fp32 path's own error), and under bf16 autocast to bf16 rounding."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    from geot2v.splat.deform import DeformField
+
+    g = torch.Generator().manual_seed(0)
+    xyz, tau = torch.randn(3, 4000, 3, generator=g), torch.rand(3, 1, 1, generator=g)
+    w = torch.randn(3, 4000, 10, generator=g)
+    res = {}
+    was = torch.backends.cuda.matmul.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = False
+        for name, dev, dt, bf16 in (("ref", "cpu", torch.float64, False), ("cpu", "cpu", torch.float32, False),
+                                    ("cuda", "cuda", torch.float32, False), ("bf16", "cuda", torch.float32, True)):
+            f = DeformField(batch=3, seeds=[1, 2, 3]).to(dev, dt)
+            with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
+                out = torch.cat([o.to(dt) for o in f(xyz.to(dev, dt), tau.to(dev, dt))], -1)
+            assert f.last_path == ("batched" if dev == "cuda" else "per-clip")
+            (out * w.to(dev, dt)).sum().backward()
+            res[name] = [out.detach().cpu().double()] + [p.grad.cpu().double() for p in f.parameters()]
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = was
+    for k in range(len(res["ref"])):
+        scale = res["ref"][k].abs().max().item()
+        err = {d: (res[d][k] - res["ref"][k]).abs().max().item() for d in ("cpu", "cuda", "bf16")}
+        assert err["cuda"] <= 10 * max(err["cpu"], 1e-7 * scale), (k, err, scale)
+        assert err["bf16"] <= 0.1 * scale, (k, err, scale)

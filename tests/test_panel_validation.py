@@ -70,7 +70,13 @@ def test_semantics_frozen(validated):
     df, fam = _by_family(validated[0])
     f = fam["frozen"].iloc[0]
     assert f["flow"] < 0.26 and not f["active"] and "low_evidence" in f["flags"]
-    assert f["cemr"] < 0  # no motion evidence: CEMR is a low-evidence warning, never a good score
+    # no motion evidence: CEMR is a low-evidence warning, never a good score. With oracle cameras the static
+    # render is frozen too, so CEMR compares two noise-level flows (codec noise, ~0.005 px, against render
+    # rounding) and its sign is the noise's; "good" is the threshold static scenes are held to
+    from controlbench.expectations import load_expectations
+
+    good = next(e.value for e in load_expectations() if e.id == "procedural_static.cemr_high")
+    assert f["cemr"] < good
 
 
 def test_report_states_validation_first(validated, tmp_path):

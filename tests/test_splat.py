@@ -316,10 +316,12 @@ def test_a_field_with_zero_output_scale_starts_as_the_identity_and_still_learns(
     assert float(torch.cat(ref(x, t), -1).detach().abs().mean()) > 1e-3
 
 
-def test_packed_field_over_each_clips_own_rows_equals_the_batched_path():
-    """With unequal clips (much padding) the field runs each clip's MLP over its real rows only:
-    the same offsets and weight gradients as the batched matmul over the padded tensor, zero
-    offsets on padding rows, and the batched path itself when padding is small."""
+def test_the_folded_batched_mlp_equals_each_clips_own_mlp():
+    """The two layouts of a packed field are one function: the batched one (CUDA's: biases folded into
+    matmuls over zero-padded widths, a constant-one column carried through every layer) and the per-clip
+    one (the CPU's, and CUDA's for ragged packs: addmm over each clip's real rows) give the same offsets
+    and weight gradients in float64, the per-clip one zero offsets on padding rows; inside the folded
+    layout the constant column is exactly 1 and the padding exactly 0 after every layer."""
     from geot2v.splat.deform import DeformField
 
     torch.manual_seed(0)
@@ -329,31 +331,39 @@ def test_packed_field_over_each_clips_own_rows_equals_the_batched_path():
     w = torch.randn(3, 40, 10, dtype=torch.float64)
     valid = (torch.arange(40)[None] < torch.tensor(counts)[:, None])[..., None]
 
-    def run(**kw):
+    def run(batched):
         f.zero_grad()
-        out = torch.cat(f(x, t, **kw), -1)
+        out = f._mlp_folded(f.encode(x, t, folded=True)) if batched else torch.cat(f(x, t, counts=counts), -1)
         (out * w * valid).sum().backward()
         return out, [p.grad.clone() for p in f.parameters()]
 
-    batched, g_batched = run()
-    ragged, g_ragged = run(counts=counts)
+    batched, g_batched = run(True)
+    ragged, g_ragged = run(False)
+    assert f.last_path == "per-clip"  # the CPU's layout
     assert torch.allclose(ragged * valid, batched * valid, atol=1e-12)
     assert torch.equal(ragged * ~valid, torch.zeros_like(ragged))
     assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g_ragged, g_batched))
-    assert torch.equal(f(x, t, counts=[40, 40, 38])[0], f(x, t)[0])  # little padding: one batched path
+    assert f.encoded_dim == 88 and [s[1] for s in f._fold_shapes] == [40] * 4 + [16]  # 84 + 1 -> 88, 32 + 1 -> 40
+    h = xa = f.encode(x, t, folded=True)
+    for i, m in enumerate(f._folded(torch.float64)[:-1]):
+        h = torch.relu(torch.bmm(h, m))
+        assert torch.equal(h[..., 32], torch.ones_like(h[..., 32])) and not h[..., 33:].any()
+        if i == f.skip:
+            h = torch.cat([xa, h], -1)
 
 
 def test_the_per_clip_mlp_is_chosen_where_it_is_the_cheaper(monkeypatch):
-    """The per-clip layout is taken when the padding's arithmetic outweighs its extra launches: on the CPU
-    by the padding's fraction, on CUDA by padding rows per clip against the measured break-even of the
-    matmul precision (bf16 tolerates the most padding, fp32 the least)."""
+    """The per-clip layout is taken where it is the cheaper: always on the CPU; on CUDA when the padding's
+    arithmetic outweighs its extra launches, by padding rows per clip against the measured break-even of
+    the matmul precision (bf16 tolerates the most padding, fp32 the least)."""
     from geot2v.splat.deform import DeformField
 
     f = DeformField(2, 8, batch=2)
     near = [30_000] + [25_000] * 15  # a pack of 16 copies that drifted apart: 4,688 padding rows per clip
     far = [90_000] + [20_000] * 4  # clips of unequal size: 56,000 per clip
-    assert not f.per_clip([25_000] * 16, 25_000, "cuda") and not f.per_clip([10], 20, "cuda")  # none, or one clip
-    assert f.per_clip(near, 30_000, "cpu") and not f.per_clip([40, 40, 38], 40, "cpu")
+    assert not f.per_clip([25_000] * 16, 25_000, "cuda")  # no padding: batched
+    assert f.per_clip([10], 20, "cuda")  # one clip: addmm, the bias in cuBLAS's epilogue
+    assert all(f.per_clip(c, max(c), "cpu") for c in (near, [40, 40, 38], [10]))  # the CPU: always
     was = torch.backends.cuda.matmul.allow_tf32
     try:
         torch.backends.cuda.matmul.allow_tf32 = False
@@ -401,9 +411,10 @@ def _pack_cfg(**kw):
 
 
 def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
-    """``bench_gpu_components.py`` times the packed MLP clip by clip and with bias + ReLU fused into
-    the matmul (its own autograd function); a timing means something only if the function is the
-    field's: the same outputs and weight gradients as the batched path, in float64."""
+    """``bench_gpu_components.py`` times the packed MLP in its earlier batched layout (baddbmm), clip by
+    clip and with bias + ReLU fused into the matmul (its own autograd function); a timing means something
+    only if the function is the field's: the same outputs and weight gradients as the batched path, in
+    float64."""
     import importlib.util
     from pathlib import Path
 
@@ -420,15 +431,15 @@ def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
 
     def run(layout):
         f.zero_grad()
-        if layout == "bmm":
-            out = torch.cat(f(xyz, tau), -1)
+        if layout == "bmm":  # the trainer's batched path (on CUDA f(...) takes it for a pack without padding)
+            out = f._mlp_folded(f.encode(xyz, tau, folded=True))
         else:
             out = bench._mlp_variant(f, f.encode(xyz, tau), layout)
         (out * w).sum().backward()
         return out, [p.grad.clone() for p in f.parameters()]
 
     ref, g_ref = run("bmm")
-    for layout in ("clip", "fused"):
+    for layout in ("badd", "clip", "fused"):
         out, g = run(layout)
         assert torch.allclose(out, ref, atol=1e-12), layout
         assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g, g_ref)), layout
@@ -461,9 +472,10 @@ def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
 
 
 def test_a_bf16_mlp_runs_in_bf16_throughout(monkeypatch):
-    """Under bf16 autocast the field's MLP equals the all-bf16 computation bit for bit, and its skip
-    concatenation [encoding, hidden] stays bf16 (autocast's cat would promote it to fp32: a 332-wide
-    fp32 copy of every row, and of its gradient, for nothing)."""
+    """Under bf16 autocast the field's MLP is the all-bf16 computation: the per-clip path (the CPU's) bit
+    for bit, its skip concatenation [encoding, hidden] staying bf16 (autocast's cat would promote it to
+    fp32: a 332-wide fp32 copy of every row, and of its gradient, for nothing); the folded batched path
+    (CUDA's) in bf16 too, to bf16 rounding of the same function."""
     import torch
 
     from geot2v.splat.deform import DeformField
@@ -474,14 +486,19 @@ def test_a_bf16_mlp_runs_in_bf16_throughout(monkeypatch):
     monkeypatch.setattr(torch, "cat", lambda ts, *a, **k: cats.append(cat(ts, *a, **k)) or cats[-1])
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = torch.cat(f(xyz, tau), -1)
-    skip = [c for c in cats if c.shape[-1] == f.in_dim + f.width]
-    assert len(skip) == 1 and skip[0].dtype == torch.bfloat16
-    x = h = f.encode(xyz, tau).bfloat16()
-    for i in range(f.depth):
-        h = torch.relu(torch.baddbmm(f.biases[i][:, None].bfloat16(), h, f.weights[i].bfloat16()))
-        if i == f.skip:
-            h = cat([x, h], -1)
-    assert torch.equal(out, torch.baddbmm(f.biases[-1][:, None].bfloat16(), h, f.weights[-1].bfloat16()))
+        folded = f._mlp_folded(f.encode(xyz, tau, folded=True).bfloat16())
+    skip = [c for c in cats if c.shape[-1] in (f.in_dim + f.width, f.encoded_dim + 264)]
+    assert len(skip) == 3 and all(c.dtype == torch.bfloat16 for c in skip) and folded.dtype == torch.bfloat16  # 2 clips + 1
+    x = f.encode(xyz, tau).bfloat16()
+    for b in range(2):
+        h = x[b]
+        for i in range(f.depth):
+            h = torch.relu(torch.addmm(f.biases[i][b].bfloat16(), h, f.weights[i][b].bfloat16()))
+            if i == f.skip:
+                h = cat([x[b], h], -1)
+        assert torch.equal(out[b], torch.addmm(f.biases[-1][b].bfloat16(), h, f.weights[-1][b].bfloat16()))
+    assert torch.allclose(folded.float(), out.float(), rtol=0.05, atol=0.02)
+    assert not torch.equal(folded.float(), f._mlp_folded(f.encode(xyz, tau, folded=True)))  # really bf16
 
 
 def test_a_bf16_mlp_fit_stays_near_the_fp32_fit(small_orbit, small_lateral):

@@ -17,6 +17,18 @@ rows only (``counts``), which costs B launches per layer instead of one but no a
 rows. Clip b's weights are initialised from its own seeded generator (nn.Linear's default law,
 U(+-1/sqrt(fan_in)) for weights and biases; the output layer times ``out_scale``), so a clip's
 initial field does not depend on which pack it is fitted in.
+
+The batched path folds each layer's bias into its matmul: every layer's input carries a constant-one
+column (the encoding's is appended by ``encode(..., folded=True)``; each hidden layer's output
+regenerates it through a fixed unit column of the folded matrix, and ReLU(1) = 1), so one ``bmm`` is
+the whole affine map and the bias gradient is a row of the weight gradient. Widths are padded with
+zero columns to multiples of ``ALIGN`` elements (84 -> 88, 257 -> 264; 16-byte rows in bf16, which
+cuBLAS's aligned kernels need). ``baddbmm`` had first copied the broadcast bias into its output and
+reduced the bias gradient in a pass of its own, each over every row of every layer. The folded
+matrices are assembled from the parameters by small concatenations per forward (``_folded``; no
+index scatter, whose deterministic CUDA form sorts); parameters, checkpoints and the per-clip path
+keep the plain (fan_in x fan_out) weights and (fan_out,) biases. A single clip on CUDA takes the
+per-clip path (``addmm`` puts the bias in cuBLAS's epilogue), the CPU always does.
 """
 
 from __future__ import annotations
@@ -50,7 +62,31 @@ class DeformField(nn.Module):
         fan_out = [width] * depth + [sum(HEAD_DIMS)]
         self.weights = nn.ParameterList([nn.Parameter(torch.empty(batch, i, o)) for i, o in zip(self.fan_in, fan_out)])
         self.biases = nn.ParameterList([nn.Parameter(torch.empty(batch, o)) for o in fan_out])
+        self._build_fold(fan_out)
         self.reset_parameters(seeds, out_scale)
+
+    ALIGN = 8  # folded widths are multiples of this many elements
+
+    def _build_fold(self, fan_out: list[int]) -> None:
+        """The folded layout (see the module docstring), per layer: the real widths of its input's
+        segments (the encoding, a hidden output, or both at the skip), each followed in the folded
+        input by its constant column and zero padding; and the folded matrix's extra columns
+        (``_fold_cols<i>``: for a hidden layer the unit column that regenerates the next input's
+        constant column, zeros elsewhere). Buffers, not state: they follow ``.to()`` and stay out
+        of checkpoints."""
+        up = lambda n: -(-n // self.ALIGN) * self.ALIGN  # noqa: E731
+        self.encoded_dim = up(self.in_dim + 1)  # the width of encode(..., folded=True)
+        self._fold_segs, self._fold_shapes = [], []
+        for i, fo in enumerate(fan_out):
+            segs = [self.in_dim] if i == 0 else [self.in_dim, self.width] if i == self.skip + 1 else [self.width]
+            rows, cols = sum(up(n + 1) for n in segs), up(self.width + 1) if i < self.depth else up(fo)
+            extra = torch.zeros(1, rows, cols - fo)
+            if i < self.depth:
+                extra[0, segs[0], 0] = 1.0  # the first segment's constant column -> output column `width`
+            self.register_buffer(f"_fold_cols{i}", extra, persistent=False)
+            self._fold_segs.append(segs)
+            self._fold_shapes.append((rows, cols))
+        self.register_buffer("_fold_zero", torch.zeros(1, 1, 1), persistent=False)
 
     @torch.no_grad()
     def reset_parameters(self, seeds: list[int] | None = None, out_scale: float = 1.0) -> None:
@@ -72,8 +108,9 @@ class DeformField(nn.Module):
         return self.weights[-1], self.biases[-1]
 
     # When each clip's MLP runs over its own rows (B launches per layer) instead of one batched matmul
-    # over the padded tensor. On the CPU launches are cheap: padding above this fraction of the real rows.
-    RAGGED_ABOVE = 0.15
+    # over the padded tensor. On the CPU always: launches are cheap there, no arithmetic goes to padding,
+    # and the folded layout's padded widths cost more than they save (2 x 20k rows forward + backward on
+    # the project's CPU: per clip 0.98-1.15 s, folded 1.25-1.65 s, the earlier baddbmm 1.31-1.40 s).
     # On CUDA the per-clip path costs launches (and small, less efficient GEMMs), the batched one arithmetic
     # on padding: padding rows per clip above which the per-clip path is the cheaper, by matmul precision.
     # From bench_gpu_components, H100, a pack of 16 x 25k Gaussians, batched vs per clip (session 9):
@@ -82,24 +119,26 @@ class DeformField(nn.Module):
 
     def forward(self, xyz: torch.Tensor, tau: torch.Tensor, counts: list[int] | None = None):
         """``xyz`` (B, N, 3) and ``tau`` (B, N, 1) or (B, 1, 1); a single clip may pass (N, 3), (N, 1).
-        ``counts``: each clip's real rows (the rest is padding); offsets of padding rows are then 0."""
+        ``counts``: each clip's real rows (the rest is padding); where the per-clip path runs (``per_clip``),
+        offsets of padding rows are 0."""
         single = xyz.ndim == 2
         if single:
             xyz, tau = xyz[None], tau[None]
-        x = self.encode(xyz, tau)
+        B, N = xyz.shape[:2]
+        counts = [N] * B if counts is None else counts
+        self.last_path = "per-clip" if self.per_clip(counts, N, xyz.device) else "batched"
+        x = self.encode(xyz, tau, folded=self.last_path == "batched")
         dev = x.device.type
         if torch.is_autocast_enabled(dev):
             # the encoding in the autocast dtype up front: every matmul would cast it so anyway, and the skip
             # concatenation [x, h] would otherwise promote to fp32 (a 332-wide fp32 copy of every row, cast
             # back for the next layer, and the same again for its gradient); the values are unchanged
             x = x.to(torch.get_autocast_dtype(dev))
-        B, N = x.shape[:2]
-        self.last_path = "per-clip" if counts is not None and self.per_clip(counts, N, x.device) else "batched"
         if self.last_path == "per-clip":
             out = torch.stack([torch.nn.functional.pad(self._mlp(x[b, :n], b), (0, 0, 0, N - n))
                                for b, n in enumerate(counts)])
         else:
-            out = self._mlp(x)
+            out = self._mlp_folded(x)
         d_xyz, d_rot, d_scale = out.split(HEAD_DIMS, -1)
         return (d_xyz[0], d_rot[0], d_scale[0]) if single else (d_xyz, d_rot, d_scale)
 
@@ -107,35 +146,66 @@ class DeformField(nn.Module):
         """Whether a pack padded to ``n_rows`` with real rows ``counts`` runs each clip's MLP over its own
         rows (the precision is read from the current autocast and TF32 settings)."""
         B, padding = len(counts), len(counts) * n_rows - sum(counts)
-        if B < 2 or padding <= 0:
-            return False
         dev = torch.device(device).type
-        if dev != "cuda":
-            return padding > self.RAGGED_ABOVE * sum(counts)
+        if dev != "cuda" or B == 1:  # one clip: addmm, with the bias in cuBLAS's epilogue, is the batched path
+            return True
+        if padding <= 0:
+            return False
         if torch.is_autocast_enabled(dev) and torch.get_autocast_dtype(dev) in (torch.bfloat16, torch.float16):
             precision = "bf16"
         else:
             precision = "tf32" if torch.backends.cuda.matmul.allow_tf32 else "fp32"
         return padding > B * self.CUDA_PAD_ROWS_PER_CLIP[precision]
 
-    def encode(self, xyz: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """The MLP's input for (B, N, 3) positions (detached) and (B, N | 1, 1) times: (B, N, in_dim)."""
+    def encode(self, xyz: torch.Tensor, tau: torch.Tensor, folded: bool = False) -> torch.Tensor:
+        """The MLP's input for (B, N, 3) positions (detached) and (B, N | 1, 1) times: (B, N, in_dim);
+        ``folded``: followed by the constant-one column and zero padding, (B, N, encoded_dim)."""
         tau = tau.expand(xyz.shape[:-1] + (1,))
-        return torch.cat([positional_encoding(xyz.detach(), self.xyz_freqs),
-                          positional_encoding(tau, self.t_freqs)], -1)
+        parts = [positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)]
+        if folded:
+            pad = torch.zeros(self.encoded_dim - self.in_dim, device=xyz.device, dtype=xyz.dtype)
+            pad[0] = 1.0
+            parts.append(pad.expand(xyz.shape[:-1] + pad.shape))
+        return torch.cat(parts, -1)
 
-    def _mlp(self, x: torch.Tensor, b: int | None = None) -> torch.Tensor:
-        """All clips' MLPs over (B, N, in_dim) (batched matmuls), or clip ``b``'s over its (n, in_dim)."""
-        def layer(i, h):
-            if b is None:
-                return torch.baddbmm(self.biases[i][:, None], h, self.weights[i])
-            return torch.addmm(self.biases[i][b], h, self.weights[i][b])
+    def _folded(self, dtype: torch.dtype) -> list[torch.Tensor]:
+        """Every layer's folded (B, rows, cols) matrix in ``dtype``: rows [W_seg; b or 0; 0...] per input
+        segment, then the extra columns; two concatenations and a cast per layer, all of them small (the
+        zeros are broadcast views), and their gradients views of the matrices' gradients."""
+        mats = []
+        for i, segs in enumerate(self._fold_segs):
+            w, b = self.weights[i], self.biases[i]
+            zero = self._fold_zero.expand(self.batch, -1, w.shape[2])
+            parts, start = [], 0
+            for k, n in enumerate(segs):
+                parts += [w[:, start : start + n], b[:, None] if k == 0 else zero]
+                start += n
+                pad = -(-(n + 1) // self.ALIGN) * self.ALIGN - n - 1
+                parts += [zero.expand(-1, pad, -1)] if pad else []
+            extra = getattr(self, f"_fold_cols{i}").expand(self.batch, -1, -1)
+            mats.append(torch.cat([torch.cat(parts, 1), extra], 2).to(dtype))
+        return mats
+
+    def _mlp_folded(self, x: torch.Tensor) -> torch.Tensor:
+        """All clips' MLPs over (B, N, encoded_dim) inputs (``encode(..., folded=True)``): one batched
+        matmul and one ReLU per layer, biases folded in; (B, N, 10)."""
+        mats = self._folded(x.dtype)
         h = x
         for i in range(self.depth):
-            h = torch.relu(layer(i, h))
+            h = torch.relu(torch.bmm(h, mats[i]))
             if i == self.skip:
                 h = torch.cat([x, h], -1)
-        return layer(self.depth, h)
+        return torch.bmm(h, mats[self.depth])[..., : sum(HEAD_DIMS)]
+
+    def _mlp(self, x: torch.Tensor, b: int) -> torch.Tensor:
+        """Clip ``b``'s MLP over its (n, in_dim) rows (the per-clip path; ``addmm`` puts the bias in
+        cuBLAS's epilogue)."""
+        h = x
+        for i in range(self.depth):
+            h = torch.relu(torch.addmm(self.biases[i][b], h, self.weights[i][b]))
+            if i == self.skip:
+                h = torch.cat([x, h], -1)
+        return torch.addmm(self.biases[self.depth][b], h, self.weights[self.depth][b])
 
     def offsets(self, xyz: torch.Tensor, tau, chunk: int = 1 << 20):
         """One clip's offsets (a single-clip field) for (N, 3) canonical positions at time ``tau``: one
