@@ -135,8 +135,9 @@ class DeformField(nn.Module):
             # back for the next layer, and the same again for its gradient); the values are unchanged
             x = x.to(torch.get_autocast_dtype(dev))
         if self.last_path == "per-clip":
-            out = torch.stack([torch.nn.functional.pad(self._mlp(x[b, :n], b), (0, 0, 0, N - n))
-                               for b, n in enumerate(counts)])
+            outs = [self._mlp(x[b, :n], b) for b, n in enumerate(counts)]
+            outs = [o if n == N else torch.nn.functional.pad(o, (0, 0, 0, N - n)) for o, n in zip(outs, counts)]
+            out = outs[0][None] if B == 1 else torch.stack(outs)
         else:
             out = self._mlp_folded(x)
         d_xyz, d_rot, d_scale = out.split(HEAD_DIMS, -1)
