@@ -83,6 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", required=True)
     ap.add_argument("--packs", default="", help="pack sizes B to time the packed pieces at, e.g. 1,4,8")
     ap.add_argument("--pack-gaussians", type=int, default=25_000, help="Gaussians per clip of the packed pieces")
+    ap.add_argument("--mlp-only", action="store_true", help="of the packed pieces, only the MLP rows (no gsplat needed)")
     ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
@@ -315,6 +316,10 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                     res[key] = _time(mlp(mode, layout), a.reps)
                     field.zero_grad(set_to_none=True)
             torch.backends.cuda.matmul.allow_tf32 = True
+            if a.mlp_only:
+                out.append(res)
+                print(res)
+                continue
             res["raster_ms"] = _time(raster, a.reps)
             res["loss_ms"] = _time(loss, a.reps)
             with _conv_ssim():  # before session 10: the blur as cuDNN grouped convolutions
