@@ -28,7 +28,10 @@
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
 #       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
 #       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
-#   session 11 (one call for everything, starts being scarce; $OUT keeps 8 files: the log is one of them):
+#   session 11 found no machine in eight starts. Next, cheapest first (no gsplat build; ~1 min on the GPU):
+#   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
+#     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
+#   then, in one call (starts being scarce; $OUT keeps 8 files: the log is one of them):
 #   GPUTEST_FATAL=0 DEADLINE=560 PACKS=16 COMP_ARGS=--sizes= PACK=16 PACK_SUFFIX=-s11 \
 #     PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" FIT_LABEL=gsplat-fp32-s11 WHEELS=.whl_gpu \
 #     bash benchmarks/device.sh setup gsplat gputest components fit_pack_variants fit > $OUT/all.log 2>&1
