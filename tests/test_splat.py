@@ -350,6 +350,16 @@ def test_the_folded_batched_mlp_equals_each_clips_own_mlp():
         assert torch.equal(h[..., 32], torch.ones_like(h[..., 32])) and not h[..., 33:].any()
         if i == f.skip:
             h = torch.cat([xa, h], -1)
+    # a pack that lost a clip (the trainer swaps in its survivors' parameters): still one function
+    keep = [0, 2]
+    with torch.no_grad():
+        for ps in (f.weights, f.biases):
+            for i in range(len(ps)):
+                ps[i] = torch.nn.Parameter(ps[i][keep].clone())
+    f.batch = len(keep)
+    folded = f._mlp_folded(f.encode(x[keep], t[keep], folded=True))
+    assert torch.allclose(folded, torch.cat(f(x[keep], t[keep]), -1), atol=1e-12)
+    assert torch.allclose(folded, batched[keep], atol=1e-12)
 
 
 def test_the_per_clip_mlp_is_chosen_where_it_is_the_cheaper(monkeypatch):

@@ -87,6 +87,9 @@ class DeformField(nn.Module):
             self._fold_segs.append(segs)
             self._fold_shapes.append((rows, cols))
         self.register_buffer("_fold_zero", torch.zeros(1, 1, 1), persistent=False)
+        pad = torch.zeros(self.encoded_dim - self.in_dim)
+        pad[0] = 1.0
+        self.register_buffer("_fold_pad", pad, persistent=False)
 
     @torch.no_grad()
     def reset_parameters(self, seeds: list[int] | None = None, out_scale: float = 1.0) -> None:
@@ -164,8 +167,7 @@ class DeformField(nn.Module):
         tau = tau.expand(xyz.shape[:-1] + (1,))
         parts = [positional_encoding(xyz.detach(), self.xyz_freqs), positional_encoding(tau, self.t_freqs)]
         if folded:
-            pad = torch.zeros(self.encoded_dim - self.in_dim, device=xyz.device, dtype=xyz.dtype)
-            pad[0] = 1.0
+            pad = self._fold_pad.to(xyz.dtype)  # [1, 0, 0, 0]: the constant column and the zero padding
             parts.append(pad.expand(xyz.shape[:-1] + pad.shape))
         return torch.cat(parts, -1)
 
@@ -176,14 +178,14 @@ class DeformField(nn.Module):
         mats = []
         for i, segs in enumerate(self._fold_segs):
             w, b = self.weights[i], self.biases[i]
-            zero = self._fold_zero.expand(self.batch, -1, w.shape[2])
+            zero = self._fold_zero.expand(w.shape[0], -1, w.shape[2])
             parts, start = [], 0
             for k, n in enumerate(segs):
                 parts += [w[:, start : start + n], b[:, None] if k == 0 else zero]
                 start += n
                 pad = -(-(n + 1) // self.ALIGN) * self.ALIGN - n - 1
                 parts += [zero.expand(-1, pad, -1)] if pad else []
-            extra = getattr(self, f"_fold_cols{i}").expand(self.batch, -1, -1)
+            extra = getattr(self, f"_fold_cols{i}").expand(w.shape[0], -1, -1)
             mats.append(torch.cat([torch.cat(parts, 1), extra], 2).to(dtype))
         return mats
 
