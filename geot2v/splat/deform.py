@@ -84,7 +84,7 @@ class DeformField(nn.Module):
             if i < self.depth:
                 extra[0, segs[0], 0] = 1.0  # the first segment's constant column -> output column `width`
             self.register_buffer(f"_fold_cols{i}", extra, persistent=False)
-            self._fold_segs.append(segs)
+            self._fold_segs.append([(n, up(n + 1) - n - 1) for n in segs])  # (real width, zero rows after)
             self._fold_shapes.append((rows, cols))
         self.register_buffer("_fold_zero", torch.zeros(1, 1, 1), persistent=False)
         pad = torch.zeros(self.encoded_dim - self.in_dim)
@@ -180,11 +180,10 @@ class DeformField(nn.Module):
             w, b = self.weights[i], self.biases[i]
             zero = self._fold_zero.expand(w.shape[0], -1, w.shape[2])
             parts, start = [], 0
-            for k, n in enumerate(segs):
+            for k, (n, pad) in enumerate(segs):
                 parts += [w[:, start : start + n], b[:, None] if k == 0 else zero]
-                start += n
-                pad = -(-(n + 1) // self.ALIGN) * self.ALIGN - n - 1
                 parts += [zero.expand(-1, pad, -1)] if pad else []
+                start += n
             extra = getattr(self, f"_fold_cols{i}").expand(w.shape[0], -1, -1)
             mats.append(torch.cat([torch.cat(parts, 1), extra], 2).to(dtype))
         return mats
