@@ -343,9 +343,10 @@ def test_the_folded_batched_mlp_equals_each_clips_own_mlp():
     assert torch.allclose(ragged * valid, batched * valid, atol=1e-12)
     assert torch.equal(ragged * ~valid, torch.zeros_like(ragged))
     assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g_ragged, g_batched))
-    assert f.encoded_dim == 88 and [s[1] for s in f._fold_shapes] == [40] * 4 + [16]  # 84 + 1 -> 88, 32 + 1 -> 40
+    mats = f._folded(torch.float64)
+    assert f.encoded_dim == 88 and [m.shape[2] for m in mats] == [40] * 4 + [16]  # 84 + 1 -> 88, 32 + 1 -> 40
     h = xa = f.encode(x, t, folded=True)
-    for i, m in enumerate(f._folded(torch.float64)[:-1]):
+    for i, m in enumerate(mats[:-1]):
         h = torch.relu(torch.bmm(h, m))
         assert torch.equal(h[..., 32], torch.ones_like(h[..., 32])) and not h[..., 33:].any()
         if i == f.skip:

@@ -76,7 +76,7 @@ class DeformField(nn.Module):
         of checkpoints."""
         up = lambda n: -(-n // self.ALIGN) * self.ALIGN  # noqa: E731
         self.encoded_dim = up(self.in_dim + 1)  # the width of encode(..., folded=True)
-        self._fold_segs, self._fold_shapes = [], []
+        self._fold_segs = []
         for i, fo in enumerate(fan_out):
             segs = [self.in_dim] if i == 0 else [self.in_dim, self.width] if i == self.skip + 1 else [self.width]
             rows, cols = sum(up(n + 1) for n in segs), up(self.width + 1) if i < self.depth else up(fo)
@@ -85,7 +85,6 @@ class DeformField(nn.Module):
                 extra[0, segs[0], 0] = 1.0  # the first segment's constant column -> output column `width`
             self.register_buffer(f"_fold_cols{i}", extra, persistent=False)
             self._fold_segs.append([(n, up(n + 1) - n - 1) for n in segs])  # (real width, zero rows after)
-            self._fold_shapes.append((rows, cols))
         self.register_buffer("_fold_zero", torch.zeros(1, 1, 1), persistent=False)
         pad = torch.zeros(self.encoded_dim - self.in_dim)
         pad[0] = 1.0
