@@ -10,7 +10,9 @@ table and writes JSON (with the card's name) to ``--json``.
 
 ``--pack K`` profiles K copies of the clip together (``geot2v.profile.profile_pack``: one batched
 training loop for the K fits, every other stage per clip, one after another) and reports clips per
-GPU-hour for the whole profile and for the fit alone.
+GPU-hour for the whole profile and for the fit alone. ``--in-flight N`` runs N such packs at once, each
+in its own process (as ``panel run --workers N --pack K``), so one pack's stages before and after its
+loop overlap another's loop; it reports clips per GPU-hour over the N packs' common wall time.
 
 ``--write-gt`` converts the clip's COLMAP model once (needs pycolmap) for ``--gt`` on a machine without it.
 """
@@ -20,6 +22,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -50,9 +55,16 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="a preset setting as geot2v profile --set (bare names are TrainConfig fields), e.g. "
                          "--set densify_grad_threshold=2e-4")
+    ap.add_argument("--in-flight", type=int, default=1, metavar="N",
+                    help="run N packs at once, each in its own process, and report their common throughput")
+    argv = list(sys.argv[1:] if argv is None else argv)
     a = ap.parse_args(argv)
     if a.pack < 1:
         ap.error(f"--pack must be at least 1 (got {a.pack})")
+    if a.in_flight < 1:
+        ap.error(f"--in-flight must be at least 1 (got {a.in_flight})")
+    if a.in_flight > 1:
+        return _in_flight(a, argv)
     import logging
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")  # fit progress every 1k its
@@ -134,6 +146,55 @@ def main(argv=None):
           f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
           f"{res['psnr_fit_all_frames'] or float('nan'):.2f} | {res['l1_fit_all_frames'] or float('nan'):.4f} |")
     print("around the loop:", {k: None if v is None else round(v, 2) for k, v in around.items()})
+    return 0 if res["ok"] else 1
+
+
+def _in_flight(a, argv) -> int:
+    """``a.in_flight`` processes of this script, each one pack under its own label and work folder, started
+    together; one row for the whole (their rows inside it), appended to ``a.json``."""
+    from geot2v.io.atomic import write_json
+
+    label = a.label or a.rasterizer
+    work = Path(a.work) / label
+    work.mkdir(parents=True, exist_ok=True)
+    procs = []
+
+    def stop(signum, frame):  # a timeout's SIGTERM: take the packs down with this process
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+    t0 = time.perf_counter()
+    try:
+        for k in range(a.in_flight):  # argparse keeps an option's last value: these override the caller's
+            child = argv + ["--in-flight", "1", "--label", f"{label}-p{k}", "--json", str(work / f"p{k}.json")]
+            (work / f"p{k}.json").unlink(missing_ok=True)
+            with open(work / f"p{k}.log", "w") as log:
+                procs.append(subprocess.Popen([sys.executable, __file__, *child], stdout=log, stderr=subprocess.STDOUT))
+        codes = [p.wait() for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+    wall = time.perf_counter() - t0
+    rows = []
+    for k, code in enumerate(codes):
+        f = work / f"p{k}.json"
+        rows.append(json.loads(f.read_text())[-1] if f.exists() else {"label": f"{label}-p{k}", "ok": False})
+        rows[-1]["exit"] = code
+        print(f"--- pack {k} (exit {code}): {work / f'p{k}.log'}")
+        print("".join((work / f"p{k}.log").read_text().splitlines(keepends=True)[-3:]), end="")
+    clips = a.in_flight * a.pack
+    res = {"label": label, "card": next((r["card"] for r in rows if "card" in r), None), "in_flight": a.in_flight,
+           "clips_in_pack": a.pack, "clips": clips, "ok": all(r.get("ok") for r in rows), "wall_s": wall,
+           "clips_per_gpu_hour": 3600 * clips / wall, "packs": rows}
+    out = Path(a.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    prev = json.loads(out.read_text()) if out.exists() else []
+    write_json(out, prev + [res])
+    print("| label | card | packs in flight | clips | wall s | clips/GPU-h | each pack's whole s | PSNR |")
+    print(f"| {label} | {res['card']} | {a.in_flight} | {clips} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | "
+          + ", ".join(f"{r.get('whole_profile_s', float('nan')):.1f}" for r in rows) + " | "
+          + ", ".join(f"{r.get('psnr_fit_all_frames') or float('nan'):.2f}" for r in rows) + " |")
     return 0 if res["ok"] else 1
 
 

@@ -90,7 +90,9 @@ gsplat() {
 }
 
 gputest() {  # the fast path held to the reference; the steps after it run only if it passes
-  timeout "$(left 30)" python3 -m pytest -q -m gpu tests/test_gpu.py -p no:cacheprovider 2>&1 | tee "$OUT/gputest.log" \
+  # GPUTEST_K="folded or ssim": only the tests that -k expression selects
+  timeout "$(left 30)" python3 -m pytest -q -m gpu tests/test_gpu.py -p no:cacheprovider ${GPUTEST_K:+-k "$GPUTEST_K"} 2>&1 \
+    | tee "$OUT/gputest.log" \
     || { log "GPU tests failed"; [ "${GPUTEST_FATAL:-1}" = 1 ] && { log "stopping"; exit 1; }; }
 }
 
@@ -134,6 +136,12 @@ fit_pack() {  # PACK copies of the anchor clip profiled as one pack (clips per G
   [ -f .bench_data/synth_orbit49_gt.npz ] && gt="--gt .bench_data/synth_orbit49_gt.npz"
   timeout "$(left 15)" python3 benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 $gt --rasterizer gsplat \
     --json "$OUT/fit.json" --label "pack${PACK:-8}${PACK_LABEL:-}" --pack "${PACK:-8}" ${PACK_ARGS:-}
+}
+
+fit_pack_inflight() {  # IN_FLIGHT packs of PACK copies at once, one process each (as panel run --workers N)
+  PACK_LABEL="-x${IN_FLIGHT:-2}${PACK_SUFFIX:-}" PACK_ARGS="${PACK_ARGS:-} --in-flight ${IN_FLIGHT:-2}" fit_pack \
+    > "$OUT/pack${PACK:-8}_inflight.log" 2>&1
+  log "packs in flight exit $?"; tail -4 "$OUT/pack${PACK:-8}_inflight.log"
 }
 
 fit_pack_variants() {  # the same pack of PACK copies once per variant, one after another in this call:
