@@ -28,13 +28,16 @@
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
 #       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
 #       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
-#   session 11 found no machine in eight starts. Next, cheapest first (no gsplat build; ~1 min on the GPU):
+#   sessions 11 and 12 found no machine (eight starts each). Next, cheapest first (no gsplat build; ~1 min):
 #   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
 #     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
 #   then, in one call (starts being scarce; $OUT keeps 8 files: the log is one of them):
 #   GPUTEST_FATAL=0 DEADLINE=560 PACKS=16 COMP_ARGS=--sizes= PACK=16 PACK_SUFFIX=-s11 \
 #     PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" FIT_LABEL=gsplat-fp32-s11 WHEELS=.whl_gpu \
 #     bash benchmarks/device.sh setup gsplat gputest components fit_pack_variants fit > $OUT/all.log 2>&1
+#   (session 12's version of it, the long steps first: DEADLINE=570 COMP_ARGS="--sizes= --mlp-only --reps 30"
+#   ... setup gsplat fit_pack_variants fit components gputest; then, warm (30 s idle release: chain at once),
+#   IN_FLIGHT=2 PACK=16 PACK_ARGS="--tf32 --set train.bf16=True" ... setup fit_pack_inflight  # carry .gsbuild too)
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
