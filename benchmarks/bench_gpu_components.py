@@ -332,7 +332,8 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                 with _badd_field(field):  # before session 11: the batched MLP by baddbmm
                     res[f"iteration_badd_{mode}_ms"] = _time(iteration(mode), a.reps)
                 if a.trace and dev == "cuda":
-                    res[f"trace_{mode}"] = _trace(iteration(mode), f"{a.trace}.pack{B}_{mode}.txt")
+                    res[f"trace_{mode}"], launches, syncs = _trace(iteration(mode), f"{a.trace}.pack{B}_{mode}.txt")
+                    res[f"launches_per_it_{mode}"], res[f"syncs_per_it_{mode}"] = launches, syncs
         finally:
             torch.backends.cuda.matmul.allow_tf32 = was
         out.append(res)
@@ -366,8 +367,15 @@ def _conv_ssim():
         image._blur = blur
 
 
-def _trace(fn, path: str, iters: int = 5) -> str:
-    """A torch-profiler table of ``iters`` runs of ``fn``, sorted by GPU time, written to ``path``."""
+_LAUNCHES = ("cudaLaunchKernel", "cudaLaunchKernelExC", "cuLaunchKernel", "cuLaunchKernelEx", "cudaMemcpyAsync",
+             "cudaMemsetAsync")
+_SYNCS = ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaEventSynchronize")
+
+
+def _trace(fn, path: str, iters: int = 5) -> tuple[str, float, float]:
+    """A torch-profiler table of ``iters`` runs of ``fn``, sorted by GPU time, written to ``path``; with the
+    runs' kernel launches (and asynchronous copies / memsets) and host synchronisations per run: one clip
+    alone is bound by the host issuing these, so their count is what a single-clip speed-up must cut."""
     import torch
     from torch.profiler import ProfilerActivity, profile
 
@@ -379,9 +387,13 @@ def _trace(fn, path: str, iters: int = 5) -> str:
             fn()
         torch.cuda.synchronize()
     table = prof.key_averages().table(sort_by="self_device_time_total", row_limit=40, max_name_column_width=90)
-    Path(path).write_text(table)
+    names = [e.name for e in prof.events()]
+    launches = sum(n in _LAUNCHES for n in names) / iters
+    syncs = (sum(n in _SYNCS for n in names) - 1) / iters  # less the synchronize that ends the runs
+    Path(path).write_text(table + f"\nper run: {launches:.1f} launches, {syncs:.1f} host synchronisations\n")
     print(table[:6000])
-    return path
+    print(f"per run: {launches:.1f} launches, {syncs:.1f} host synchronisations")
+    return path, launches, syncs
 
 
 if __name__ == "__main__":

@@ -38,6 +38,8 @@
 #   (session 12's version of it, the long steps first: DEADLINE=570 COMP_ARGS="--sizes= --mlp-only --reps 30"
 #   ... setup gsplat fit_pack_variants fit components gputest; then, warm (30 s idle release: chain at once),
 #   IN_FLIGHT=2 PACK=16 PACK_ARGS="--tf32 --set train.bf16=True" ... setup fit_pack_inflight  # carry .gsbuild too)
+#   launches per iteration, one clip alone and a pack of 16 (the single-clip question): PACKS=1,16 COMP_ARGS=--sizes=
+#   ... setup gsplat components  (full rows + traces; `launches_per_it_*` in gpu_components.json)
 #   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
 #                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
 #
