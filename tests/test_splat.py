@@ -58,6 +58,22 @@ def test_rasterizer_matches_brute_force(seed):
     assert out["alpha"].max() <= 1
 
 
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_faint_and_elongated_gaussians_match_brute_force(seed):
+    """Fragments are generated only inside the box outside which alpha < 1/255 (tighter than the
+    3-sigma square for faint or elongated Gaussians): nothing that the dense reference draws is cut."""
+    means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=16, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    scales = scales * torch.tensor([4.0, 0.3, 1.0], dtype=scales.dtype)  # elongated, at random orientations
+    opac = torch.logspace(-2.5, 0, 16, dtype=opac.dtype)[torch.randperm(16, generator=g)]  # 0.003 .. 1
+    s = (means, quats, scales, opac, colors, V, K, W, H)
+    out = rasterize(*s)
+    ref_img, ref_acc = brute_force(*s)
+    assert ref_acc.sum() > 0
+    assert torch.allclose(out["rgb"], ref_img, atol=1e-9)
+    assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
+
 def test_rasterizer_gradcheck():
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
     m = means.clone().requires_grad_(True)

@@ -69,6 +69,15 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height):
     return uv, conic, torch.where(visible, radius, torch.zeros_like(radius)), z, visible
 
 
+def _fragment_alpha(f: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
+    """Gaussian exponent and alpha (capped at ``ALPHA_MAX``) of fragments at pixels (px, py), from
+    their rows of the fragment table (u, v, conic a, b, c, opacity, ...)."""
+    dx = px.to(f.dtype) + 0.5 - f[:, 0]
+    dy = py.to(f.dtype) + 0.5 - f[:, 1]
+    power = -0.5 * (f[:, 2] * dx * dx + f[:, 4] * dy * dy) - f[:, 3] * dx * dy
+    return power, (f[:, 5] * torch.exp(power)).clamp(max=ALPHA_MAX)
+
+
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
               max_fragments: int = 60_000_000):
     """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with
@@ -77,17 +86,23 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
     idx = torch.nonzero(vis, as_tuple=True)[0]
     H, W = height, width
-    rgb = torch.zeros(H * W, 3, device=dev, dtype=means.dtype)
-    acc = torch.zeros(H * W, device=dev, dtype=means.dtype)
-    dep = torch.zeros(H * W, device=dev, dtype=means.dtype)
     out = {"means2d": uv, "radii": radii, "visible": vis}
+    img = torch.zeros(H, W, 5, device=dev, dtype=means.dtype)  # colour, alpha, depth
     if idx.numel() == 0:
-        return out | {"rgb": rgb.reshape(H, W, 3), "alpha": acc.reshape(H, W), "depth": dep.reshape(H, W)}
+        return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
     u, v, r = uv[idx, 0].detach(), uv[idx, 1].detach(), radii[idx]
-    x0 = torch.floor(u - r).clamp(0, W).long()
-    x1 = torch.ceil(u + r).clamp(0, W).long()
-    y0 = torch.floor(v - r).clamp(0, H).long()
-    y1 = torch.ceil(v + r).clamp(0, H).long()
+    # the screen box: the 3-sigma square, cut to the box of the ellipse outside which alpha < 1/255
+    # (opacity * exp(-q / 2) >= 1/255 needs q = d^T cov2^-1 d <= 2 ln(255 opacity), whose bounding box
+    # has half-widths sqrt(2 ln(255 opacity) cov2_xx) and .._yy); no fragment that counts is cut
+    A, B, C = conic[idx].detach().unbind(-1)
+    q_max = 2 * torch.log((255.0 * opacities[idx].detach()).clamp_min(1.0))
+    det = (A * C - B * B).clamp_min(1e-30)
+    rx = torch.minimum(r, torch.sqrt(q_max * C / det) + 1e-3)
+    ry = torch.minimum(r, torch.sqrt(q_max * A / det) + 1e-3)
+    x0 = torch.floor(u - rx).clamp(0, W).long()
+    x1 = torch.ceil(u + rx).clamp(0, W).long()
+    y0 = torch.floor(v - ry).clamp(0, H).long()
+    y1 = torch.ceil(v + ry).clamp(0, H).long()
     bw, bh = (x1 - x0), (y1 - y0)
     n = bw * bh
     keep = n > 0
@@ -95,25 +110,29 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     total = int(n.sum())
     if total > max_fragments:
         raise RuntimeError(f"rasterize: {total} fragments exceed max_fragments={max_fragments}")
+    # fragments: every pixel of every visible Gaussian's screen box. Gathers are ``index_select`` (a
+    # contiguous row copy; the advanced-indexing kernel is several times slower on the CPU), and each
+    # per-Gaussian quantity a fragment reads sits in one table: one gather forward, one index_add backward
     g = torch.repeat_interleave(torch.arange(len(idx), device=dev), n)
-    start = torch.cumsum(n, 0) - n
-    local = torch.arange(total, device=dev) - start[g]
-    px = x0[g] + local % bw[g]
-    py = y0[g] + local // bw[g]
-    gi = idx[g]
-    dx = px.to(means.dtype) + 0.5 - uv[gi, 0]
-    dy = py.to(means.dtype) + 0.5 - uv[gi, 1]
-    cg = conic[gi]
-    power = -0.5 * (cg[:, 0] * dx * dx + cg[:, 2] * dy * dy) - cg[:, 1] * dx * dy
-    alpha = (opacities[gi] * torch.exp(power)).clamp(max=ALPHA_MAX)
-    ok = (power <= 0) & (alpha >= ALPHA_MIN)
-    gi, px, py, alpha = gi[ok], px[ok], py[ok], alpha[ok]
-    pid = py * W + px
-    # sort by depth, then (stably) by pixel: front-to-back order inside every pixel
-    o1 = torch.argsort(z[gi].detach(), stable=True)
-    o2 = torch.argsort(pid[o1], stable=True)
-    order = o1[o2]
-    gi, pid, alpha = gi[order], pid[order], alpha[order]
+    box = torch.stack([x0, y0, bw, torch.cumsum(n, 0) - n, idx], 1).index_select(0, g)
+    local = torch.arange(total, device=dev) - box[:, 3]
+    px = box[:, 0] + local % box[:, 2]
+    py = box[:, 1] + local // box[:, 2]
+    gi = box[:, 4]
+    table = torch.cat([uv, conic, opacities[:, None], colors, z[:, None]], 1)  # (N, 10)
+    with torch.no_grad():  # which fragments count (alpha >= 1/255 inside the footprint), without autograd
+        power, alpha = _fragment_alpha(table[:, :6].detach().contiguous().index_select(0, gi), px, py)
+        ok = torch.nonzero((power <= 0) & (alpha >= ALPHA_MIN), as_tuple=True)[0]
+        gi, pid = gi.index_select(0, ok), (py * W + px).index_select(0, ok)
+        # front to back inside every pixel: one sort of (pixel, depth rank) keys, where the rank orders the
+        # Gaussians by depth with ties by index (the order a stable depth sort, then a stable pixel sort gives)
+        by_depth = torch.argsort(z.detach(), stable=True)
+        rank = torch.empty_like(by_depth)
+        rank[by_depth] = torch.arange(len(by_depth), device=dev)
+        order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
+        gi, pid = gi.index_select(0, order), pid.index_select(0, order)
+    f = table.index_select(0, gi)  # the surviving fragments' quantities, differentiable, in compositing order
+    _, alpha = _fragment_alpha(f, pid % W, pid // W)
     # float64: a global running sum over millions of fragments must survive the subtraction
     # of each pixel's base value without losing the few digits that matter
     logq = torch.log1p(-alpha).double()
@@ -123,8 +142,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     seg_id = torch.cumsum(first.long(), 0) - 1
     base = (cs - logq)[first]  # cumulative sum just before each segment
     Tk = torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
-    w = alpha * Tk * (Tk.detach() >= T_MIN)
-    rgb = rgb.index_add(0, pid, w[:, None] * colors[gi])
-    acc = acc.index_add(0, pid, w)
-    dep = dep.index_add(0, pid, w * z[gi])
-    return out | {"rgb": rgb.reshape(H, W, 3), "alpha": acc.reshape(H, W), "depth": dep.reshape(H, W)}
+    w = (alpha * Tk * (Tk.detach() >= T_MIN))[:, None]
+    # colour, alpha and depth accumulated in one pass
+    vals = w * torch.cat([f[:, 6:9], torch.ones_like(w), f[:, 9:10]], 1)
+    img = img.reshape(H * W, 5).index_add(0, pid, vals).reshape(H, W, 5)
+    return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
