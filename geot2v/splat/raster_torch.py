@@ -72,10 +72,11 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height):
 def _fragment_alpha(f: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
     """Gaussian exponent and alpha (capped at ``ALPHA_MAX``) of fragments at pixels (px, py), from
     their rows of the fragment table (u, v, conic a, b, c, opacity, ...)."""
-    dx = px.to(f.dtype) + 0.5 - f[:, 0]
-    dy = py.to(f.dtype) + 0.5 - f[:, 1]
-    power = -0.5 * (f[:, 2] * dx * dx + f[:, 4] * dy * dy) - f[:, 3] * dx * dy
-    return power, (f[:, 5] * torch.exp(power)).clamp(max=ALPHA_MAX)
+    u, v, ca, cb, cc, o = f[:, :6].unbind(1)  # one backward for the six columns (a select each zero-fills)
+    dx = px.to(f.dtype) + 0.5 - u
+    dy = py.to(f.dtype) + 0.5 - v
+    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+    return power, (o * torch.exp(power)).clamp(max=ALPHA_MAX)
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
@@ -132,7 +133,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
         order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
         gi, pid = gi.index_select(0, order), pid.index_select(0, order)
     f = table.index_select(0, gi)  # the surviving fragments' quantities, differentiable, in compositing order
-    _, alpha = _fragment_alpha(f, pid % W, pid // W)
+    f_shape, f_rgb, f_z = f.split([6, 3, 1], 1)
+    _, alpha = _fragment_alpha(f_shape, pid % W, pid // W)
     # float64: a global running sum over millions of fragments must survive the subtraction
     # of each pixel's base value without losing the few digits that matter
     logq = torch.log1p(-alpha).double()
@@ -144,6 +146,6 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     Tk = torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
     w = (alpha * Tk * (Tk.detach() >= T_MIN))[:, None]
     # colour, alpha and depth accumulated in one pass
-    vals = w * torch.cat([f[:, 6:9], torch.ones_like(w), f[:, 9:10]], 1)
+    vals = w * torch.cat([f_rgb, torch.ones_like(w), f_z], 1)
     img = img.reshape(H * W, 5).index_add(0, pid, vals).reshape(H, W, 5)
     return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
