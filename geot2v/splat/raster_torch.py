@@ -1,8 +1,9 @@
 """Pure-PyTorch differentiable Gaussian rasterizer: the reference and the CPU path.
 
 Per Gaussian: EWA projection of the 3D covariance (Zwicker et al. 2001) with the 3DGS 0.3 px
-low-pass dilation, a 3-sigma screen footprint, and *fragments* only for the pixels inside that
-footprint (no dense Gaussian x pixel product). Fragments are sorted by (pixel, depth) and
+low-pass dilation, a 3-sigma screen footprint (``radii``), and *fragments* only for the pixels of
+that footprint where the Gaussian's alpha can reach 1/255 (no dense Gaussian x pixel product; the
+box of that ellipse cuts faint and elongated footprints). Fragments are sorted by (pixel, depth) and
 composited front to back with a segmented exclusive cumulative product of (1 - alpha); the
 per-fragment alpha is capped at 0.99, fragments under 1/255 are dropped and compositing stops
 once transmittance falls below 1e-4, as in 3DGS. Returns colour, alpha and expected depth on a
