@@ -157,6 +157,24 @@ def test_trainer_reduces_loss_and_is_seeded(small_orbit):
     assert fit.deform_active and fit.timings["deform_s"] > 0
 
 
+
+@pytest.mark.parametrize("before", [False, True])
+def test_a_fit_runs_deterministic_and_restores_torchs_setting(small_orbit, before):
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.splat.train import FitJob, Trainer, TrainConfig
+
+    frames, gt = small_orbit
+    cams = OracleCameras(max_points=200).estimate(frames[:5], None, gt.select(range(5)))
+    seen = []
+    cfg = dataclasses.replace(TrainConfig(), iterations=2, warmup=5, sh_degree=0, deform=False, deterministic=True)
+    torch.use_deterministic_algorithms(before)
+    try:
+        Trainer(cfg).fit_pack([FitJob(frames[:5], cams.K, cams.T_w2c, cams.points, cams.colors)],
+                              progress=lambda *a: seen.append(torch.are_deterministic_algorithms_enabled()))
+        assert seen == [True] and torch.are_deterministic_algorithms_enabled() == before
+    finally:
+        torch.use_deterministic_algorithms(False)
+
 def _initial_loss(frames, gt):
     fit, _ = _fit(frames, gt, iterations=1, warmup=0)
     return fit.history[-1]["loss"]

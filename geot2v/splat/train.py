@@ -94,6 +94,17 @@ class TrainConfig:
     bf16: bool = False
 
 
+def _set_deterministic(mode: bool, warn_only: bool) -> None:
+    """``torch.use_deterministic_algorithms`` without its import of ``torch._inductor`` (to set that
+    compiler's flag too; 1.5-3 s in every fresh worker process on the CPU, and the fit compiles nothing).
+    Falls back to the public call where this torch lacks the setter."""
+    setter = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if setter is None:
+        torch.use_deterministic_algorithms(mode, warn_only=warn_only)
+    else:
+        setter(mode, warn_only=warn_only)
+
+
 def _fused(t: torch.Tensor):
     """Adam's fused kernel on CUDA (the same update rule as the per-tensor loop); default elsewhere."""
     return True if t.is_cuda else None
@@ -326,12 +337,12 @@ class Trainer:
         was = torch.are_deterministic_algorithms_enabled()
         was_warn = torch.is_deterministic_algorithms_warn_only_enabled()
         was_tf32 = torch.backends.cuda.matmul.allow_tf32
-        torch.use_deterministic_algorithms(self.cfg.deterministic, warn_only=True)
+        _set_deterministic(self.cfg.deterministic, warn_only=True)
         torch.backends.cuda.matmul.allow_tf32 = self.cfg.tf32
         try:
             return self._fit_pack(jobs, progress)
         finally:
-            torch.use_deterministic_algorithms(was, warn_only=was_warn)
+            _set_deterministic(was, warn_only=was_warn)
             torch.backends.cuda.matmul.allow_tf32 = was_tf32
 
     def _fit_pack(self, jobs: list[FitJob], progress) -> list:
