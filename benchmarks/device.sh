@@ -28,7 +28,7 @@
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
 #       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
 #       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
-#   sessions 11 and 12 found no machine (eight and nine starts). Next, cheapest first (no gsplat build; ~1 min):
+#   sessions 11, 12 and 13 found no machine (eight, nine and ten starts). Next, cheapest first (no gsplat build; ~1 min):
 #   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
 #     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
 #   then, in one call (starts being scarce; $OUT keeps 8 files: the log is one of them):
