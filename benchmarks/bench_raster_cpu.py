@@ -46,10 +46,15 @@ def _time_view(rasterize, params, side: int, reps: int) -> float:
     return sorted(times)[len(times) // 2]
 
 
-def _load(path: str):
+def _load(ap: argparse.ArgumentParser, path: str):
+    """``rasterize`` of another raster_torch.py; a bad path is a one-line usage error."""
+    if not Path(path).is_file():
+        ap.error(f"--baseline {path}: no such file")
     spec = importlib.util.spec_from_file_location("raster_baseline", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    if not callable(getattr(mod, "rasterize", None)):
+        ap.error(f"--baseline {path}: defines no rasterize()")
     return mod.rasterize
 
 
@@ -81,7 +86,7 @@ def main(argv=None):
     ap.add_argument("--no-profile", action="store_true", help="skip the smoke profile of one clip")
     ap.add_argument("--json", required=True)
     a = ap.parse_args(argv)
-    impls = [("current", rasterize)] + ([("baseline", _load(a.baseline))] if a.baseline else [])
+    impls = [("current", rasterize)] + ([("baseline", _load(ap, a.baseline))] if a.baseline else [])
     rows = []
     print("| Gaussians | max scale | image | " + " | ".join(f"{n} ms" for n, _ in impls) + " |")
     print("|---:|---:|---|" + "---:|" * len(impls))

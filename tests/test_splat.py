@@ -58,7 +58,6 @@ def test_rasterizer_matches_brute_force(seed):
     assert out["alpha"].max() <= 1
 
 
-
 @pytest.mark.parametrize("seed", [4, 5])
 def test_faint_and_elongated_gaussians_match_brute_force(seed):
     """Fragments are generated only inside the box outside which alpha < 1/255 (tighter than the
@@ -73,6 +72,7 @@ def test_faint_and_elongated_gaussians_match_brute_force(seed):
     assert ref_acc.sum() > 0
     assert torch.allclose(out["rgb"], ref_img, atol=1e-9)
     assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
+
 
 def test_rasterizer_gradcheck():
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
@@ -157,7 +157,6 @@ def test_trainer_reduces_loss_and_is_seeded(small_orbit):
     assert fit.deform_active and fit.timings["deform_s"] > 0
 
 
-
 @pytest.mark.parametrize("before", [False, True])
 def test_a_fit_runs_deterministic_and_restores_torchs_setting(small_orbit, before):
     from geot2v.camera.oracle import OracleCameras
@@ -167,13 +166,15 @@ def test_a_fit_runs_deterministic_and_restores_torchs_setting(small_orbit, befor
     cams = OracleCameras(max_points=200).estimate(frames[:5], None, gt.select(range(5)))
     seen = []
     cfg = dataclasses.replace(TrainConfig(), iterations=2, warmup=5, sh_degree=0, deform=False, deterministic=True)
+    was, was_warn = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
     torch.use_deterministic_algorithms(before)
     try:
         Trainer(cfg).fit_pack([FitJob(frames[:5], cams.K, cams.T_w2c, cams.points, cams.colors)],
                               progress=lambda *a: seen.append(torch.are_deterministic_algorithms_enabled()))
         assert seen == [True] and torch.are_deterministic_algorithms_enabled() == before
     finally:
-        torch.use_deterministic_algorithms(False)
+        torch.use_deterministic_algorithms(was, warn_only=was_warn)
+
 
 def _initial_loss(frames, gt):
     fit, _ = _fit(frames, gt, iterations=1, warmup=0)

@@ -123,7 +123,7 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     gi = box[:, 4]
     table = torch.cat([uv, conic, opacities[:, None], colors, z[:, None]], 1)  # (N, 10)
     with torch.no_grad():  # which fragments count (alpha >= 1/255 inside the footprint), without autograd
-        power, alpha = _fragment_alpha(table[:, :6].detach().contiguous().index_select(0, gi), px, py)
+        power, alpha = _fragment_alpha(table[:, :6].contiguous().index_select(0, gi), px, py)
         ok = torch.nonzero((power <= 0) & (alpha >= ALPHA_MIN), as_tuple=True)[0]
         gi, pid = gi.index_select(0, ok), (py * W + px).index_select(0, ok)
         # front to back inside every pixel: one sort of (pixel, depth rank) keys, where the rank orders the
