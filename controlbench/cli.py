@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from geot2v.cli import preset_arguments, preset_name
+from geot2v.cli import dispatch, preset_arguments, preset_name
 
 
 def _build(a) -> int:
@@ -77,8 +76,6 @@ def _demo(a) -> int:
 
 
 def main(argv=None) -> int:
-    from geot2v.errors import GeoT2VError
-
     ap = argparse.ArgumentParser(prog="controlbench", description=__doc__)
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -118,13 +115,7 @@ def main(argv=None) -> int:
     d.add_argument("--real-root", default=None)
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=_demo)
-    a = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return a.fn(a)
-    except GeoT2VError as e:
-        print(f"controlbench: error: {e}", file=sys.stderr)
-        return 2
+    return dispatch(ap, argv)
 
 
 if __name__ == "__main__":

@@ -173,9 +173,22 @@ def _report(a) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def dispatch(ap: argparse.ArgumentParser, argv) -> int:
+    """Parse ``argv`` and run the chosen sub-command (``fn`` of its parser): logging as ``-v`` says,
+    and a :class:`GeoT2VError` as one ``PROG: error: ...`` line on stderr and exit status 2. Both
+    command lines (``geot2v``, ``controlbench``) end here."""
     from geot2v.errors import GeoT2VError
 
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return a.fn(a)
+    except GeoT2VError as e:
+        print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="geot2v", description=__doc__)
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -251,13 +264,7 @@ def main(argv=None) -> int:
     rp.add_argument("--validation", default=None, help="validation.json that must vouch for the preset")
     rp.set_defaults(fn=_report)
 
-    a = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return a.fn(a)
-    except GeoT2VError as e:
-        print(f"geot2v: error: {e}", file=sys.stderr)
-        return 2
+    return dispatch(ap, argv)
 
 
 if __name__ == "__main__":

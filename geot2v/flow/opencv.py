@@ -12,8 +12,19 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
 
 
+class _OpenCVFlow:
+    """What both OpenCV backends report about themselves: OpenCV's version and their parameters."""
+
+    @property
+    def version(self) -> str:
+        return f"opencv-{cv2.__version__}"
+
+    def config(self) -> dict:
+        return asdict(self)
+
+
 @dataclass(frozen=True)
-class Farneback:
+class Farneback(_OpenCVFlow):
     """Farneback (2003) dense flow; parameters are cv2.calcOpticalFlowFarneback's."""
 
     pyr_scale: float = 0.5
@@ -24,13 +35,6 @@ class Farneback:
     poly_sigma: float = 1.2
     name: str = "farneback"
 
-    @property
-    def version(self) -> str:
-        return f"opencv-{cv2.__version__}"
-
-    def config(self) -> dict:
-        return asdict(self)
-
     def __call__(self, img0, img1):
         f = cv2.calcOpticalFlowFarneback(_gray(img0), _gray(img1), None, self.pyr_scale, self.levels,
                                          self.winsize, self.iterations, self.poly_n, self.poly_sigma, 0)
@@ -38,18 +42,11 @@ class Farneback:
 
 
 @dataclass(frozen=True)
-class DIS:
+class DIS(_OpenCVFlow):
     """Dense Inverse Search (Kroeger et al. 2016), OpenCV preset ``medium`` by default."""
 
     preset: str = "medium"
     name: str = "dis"
-
-    @property
-    def version(self) -> str:
-        return f"opencv-{cv2.__version__}"
-
-    def config(self) -> dict:
-        return asdict(self)
 
     def __call__(self, img0, img1):
         p = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
