@@ -72,8 +72,9 @@ def main(argv=None) -> int:
     import torch
 
     from geot2v.io.atomic import write_json
-    from geot2v.metrics.image import gaussian_window, ssim_map
+    from geot2v.metrics.image import gaussian_window
     from geot2v.splat.deform import DeformField
+    from geot2v.splat.train import photometric_loss
     from geot2v.splat.render import _render_gsplat, render, view_colors
 
     ap = argparse.ArgumentParser()
@@ -85,6 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pack-gaussians", type=int, default=25_000, help="Gaussians per clip of the packed pieces")
     ap.add_argument("--mlp-only", action="store_true", help="of the packed pieces, only the MLP rows (no gsplat needed)")
     ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
+    ap.add_argument("--loss-only", action="store_true", help="only the loss rows, one clip and each --packs size, "
+                    "the trainer's loss against its form before session 14 (runs on the CPU too)")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
     H = W = 256
@@ -93,6 +96,8 @@ def main(argv=None) -> int:
     gt = torch.rand(H, W, 3, device=dev)
     window = gaussian_window(device=dev)
     rows = []
+    if a.loss_only:
+        return _loss_only(a, dev, window)
     for n in (int(s) for s in a.sizes.split(",") if s):  # --sizes "" : the packed pieces only
         P = {k: v.requires_grad_() for k, v in _synthetic(n, dev).items()}
         field = DeformField().to(dev)
@@ -115,12 +120,10 @@ def main(argv=None) -> int:
                                  view_colors(P["means"], P["sh"], 3, V), V, K, W, H)
             out["rgb"].sum().backward()
 
-        pred = torch.rand(H, W, 3, device=dev, requires_grad=True)
+        pred = torch.rand(1, H, W, 3, device=dev, requires_grad=True)
 
         def loss():
-            l1 = (pred - gt).abs().mean()
-            s = ssim_map(pred.permute(2, 0, 1)[None], gt.permute(2, 0, 1)[None], window).mean()
-            (0.8 * l1 + 0.2 * (1 - s)).backward()
+            photometric_loss(pred, gt[None], window, 0.2)[0].sum().backward()
 
         for p in P.values():
             p.grad = torch.zeros_like(p)
@@ -135,6 +138,8 @@ def main(argv=None) -> int:
         if a.rasterizer == "gsplat":
             res["raster_sh_in_torch_ms"] = _time(raster_sh_in_torch, a.reps)
         res["loss_ms"] = _time(loss, a.reps)
+        with _autograd_ssim():
+            res["loss_autograd_ms"] = _time(loss, a.reps)
         res["adam_ms"] = _time(opt.step, a.reps)
         rows.append(res)
         if a.trace and dev == "cuda":  # one synthetic iteration (MLP, render, loss, Adam) under the profiler
@@ -159,7 +164,7 @@ def main(argv=None) -> int:
     pack_rows = _packed(a, dev, K, V, window) if a.packs else []
     card = torch.cuda.get_device_name(0) if dev == "cuda" else "cpu"
     cols = ["n_gaussians", "mlp_fp32_ms", "mlp_tf32_ms", "mlp_bf16_ms", "raster_ms", "raster_sh_in_torch_ms", "loss_ms",
-            "adam_ms"]
+            "loss_autograd_ms", "adam_ms"]
     print(f"card: {card}, torch {torch.__version__}, rasterizer {a.rasterizer}, {H}x{W}")
     print("| " + " | ".join(cols) + " |")
     for r in rows:
@@ -243,9 +248,9 @@ def _packed(a, dev, K, V, window) -> list[dict]:
     whole iteration sorted by GPU time (TRACE.pack<B>_<mode>.txt)."""
     import torch
 
-    from geot2v.metrics.image import ssim_map
     from geot2v.splat.deform import DeformField, deformed
     from geot2v.splat.render import render_pack
+    from geot2v.splat.train import photometric_loss
 
     H = W = 256
     n = a.pack_gaussians
@@ -285,9 +290,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
             o["rgb"].sum().backward()
 
         def loss():
-            l1 = (pred - gt).abs().mean((1, 2, 3))
-            ssim = ssim_map(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
-            (0.8 * l1 + 0.2 * (1 - ssim)).sum().backward()
+            photometric_loss(pred, gt, window, 0.2)[0].sum().backward()
 
         def iteration(mode):
             def run():  # the trainer's deformation iteration, densification statistics left out
@@ -296,10 +299,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                 means, quats, scales = deformed(P, *(t.float() for t in d))
                 o = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
                                 3, Vs, Ks, counts, W, H, backend=a.rasterizer)
-                p = o["rgb"]
-                l1 = (p - gt).abs().mean((1, 2, 3))
-                ssim = ssim_map(p.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
-                (0.8 * l1 + 0.2 * (1 - ssim)).sum().backward()
+                photometric_loss(o["rgb"], gt, window, 0.2)[0].sum().backward()
                 opt.step()
                 opt.zero_grad(set_to_none=True)
                 dopt.step()
@@ -322,6 +322,8 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                 continue
             res["raster_ms"] = _time(raster, a.reps)
             res["loss_ms"] = _time(loss, a.reps)
+            with _autograd_ssim():  # before session 14: autograd through the SSIM map
+                res["loss_autograd_ms"] = _time(loss, a.reps)
             with _conv_ssim():  # before session 10: the blur as cuDNN grouped convolutions
                 res["loss_conv_ms"] = _time(loss, a.reps)
             for v in P.values():
@@ -352,6 +354,88 @@ def _badd_field(field):
         yield
     finally:
         del field.encode, field._mlp_folded
+
+
+def _loss_only(a, dev: str, window) -> int:
+    """The trainer's loss (forward + backward) over B (256^2) images for B = 1 and each ``--packs`` size,
+    against the loss before session 14 (autograd through the SSIM map), in the same process: milliseconds
+    and ATen operations dispatched per call (views included; a device-independent count of the host's
+    work, which bounds one clip alone on a GPU). Appends one entry to ``--json``."""
+    import collections
+
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from geot2v.io.atomic import write_json
+    from geot2v.splat.train import photometric_loss
+
+    class _Count(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.n = collections.Counter()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.n[func.overloadpacket.__name__] += 1
+            return func(*args, **(kwargs or {}))
+
+    rows = []
+    for B in sorted({1} | {int(s) for s in a.packs.split(",") if s}):
+        g = torch.Generator(device=dev).manual_seed(B)
+        gt = torch.rand(B, 256, 256, 3, device=dev, generator=g)
+        pred = (gt + 0.1 * torch.randn(gt.shape, device=dev, generator=g)).clamp(0, 1).requires_grad_()
+
+        def loss():
+            photometric_loss(pred, gt, window, 0.2)[0].sum().backward()
+
+        row = {"pack": B}
+        for name, ctx in (("loss", contextlib.nullcontext), ("loss_autograd", _autograd_ssim)):
+            with ctx():
+                row[f"{name}_ms"] = _time(loss, a.reps)
+                with _Count() as count:
+                    loss()
+                row[f"{name}_aten_ops"] = sum(count.n.values())
+        pred.grad = None
+        rows.append(row)
+        print(row)
+    card = torch.cuda.get_device_name(0) if dev == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
+    print(f"card: {card}, torch {torch.__version__}, 256x256, median of {a.reps}")
+    print("| images | loss ms | ATen ops | before session 14: ms | ATen ops |")
+    for r in rows:
+        print(f"| {r['pack']} | {r['loss_ms']:.2f} | {r['loss_aten_ops']} | {r['loss_autograd_ms']:.2f} | "
+              f"{r['loss_autograd_aten_ops']} |")
+    out = Path(a.json)
+    prev = json.loads(out.read_text()) if out.exists() else []
+    write_json(out, prev + [{"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps,
+                             "loss_rows": rows}])
+    return 0
+
+
+def _ssim_map_s13(a, b, taps):
+    """The SSIM map as sessions 10-13 computed it (the loss differentiated it by autograd): this formula,
+    kept here to time the loss as it was (``loss_autograd_ms``)."""
+    import torch
+
+    from geot2v.metrics import image
+
+    c = a.shape[1]
+    m = image._blur(torch.cat([a, b, a * a, b * b, a * b], 1), taps)
+    mu_a, mu_b = m[:, :c], m[:, c : 2 * c]
+    saa, sbb, sab = m[:, 2 * c : 3 * c] - mu_a**2, m[:, 3 * c : 4 * c] - mu_b**2, m[:, 4 * c :] - mu_a * mu_b
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mu_a * mu_b + c1) * (2 * sab + c2)) / ((mu_a**2 + mu_b**2 + c1) * (saa + sbb + c2))
+
+
+@contextlib.contextmanager
+def _autograd_ssim():
+    """The trainer's loss with its SSIM as before session 14 inside: autograd through :func:`_ssim_map_s13`."""
+    from geot2v.splat import train
+
+    closed_form = train.mean_ssim
+    train.mean_ssim = lambda a, b, w: _ssim_map_s13(a, b, w).mean((1, 2, 3))
+    try:
+        yield
+    finally:
+        train.mean_ssim = closed_form
 
 
 @contextlib.contextmanager

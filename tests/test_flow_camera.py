@@ -189,6 +189,32 @@ def test_separable_ssim_equals_the_2d_window_definition():
     assert torch.allclose(ssim_map(a, a), torch.ones_like(a), atol=1e-6)
 
 
+def test_the_losss_mean_ssim_and_its_closed_form_gradient_are_autograds():
+    """The training loss's SSIM (closed-form backward) equals the mean of the autograd-differentiated map
+    and its gradient in float64, for the Gaussian window and for asymmetric taps (whose adjoint is the
+    reversed blur), passes gradcheck, and refuses a target that requires a gradient."""
+    import torch
+
+    from geot2v.metrics.image import gaussian_window, mean_ssim, ssim_map
+
+    gen = torch.Generator().manual_seed(0)
+    a = torch.rand(3, 3, 21, 17, dtype=torch.float64, generator=gen)
+    b = (a + 0.2 * torch.randn(a.shape, dtype=torch.float64, generator=gen)).clamp(0, 1)
+    weights = torch.tensor([0.7, -1.3, 2.0], dtype=torch.float64)  # a different upstream gradient per image
+    for taps in (gaussian_window(dtype=torch.float64), torch.rand(7, dtype=torch.float64, generator=gen)):
+        x, y = a.clone().requires_grad_(), a.clone().requires_grad_()
+        ref = ssim_map(x, b, taps).mean((1, 2, 3))
+        got = mean_ssim(y, b, taps)
+        assert torch.allclose(got, ref, rtol=0, atol=1e-14)
+        (ref * weights).sum().backward()
+        (got * weights).sum().backward()
+        assert torch.allclose(y.grad, x.grad, rtol=1e-10, atol=1e-15), (y.grad - x.grad).abs().max()
+        small = a[:2, :, :6, :5].clone().requires_grad_()
+        assert torch.autograd.gradcheck(lambda t, taps=taps: mean_ssim(t, b[:2, :, :6, :5], taps), (small,))
+    with pytest.raises(ValueError, match="target"):
+        mean_ssim(a, b.clone().requires_grad_())
+
+
 def test_the_banded_blur_is_the_grouped_convolution_and_its_adjoint():
     """SSIM's CUDA blur (two banded matmuls) equals the CPU's grouped convolutions for any taps (here
     asymmetric, so a transposed band would show), any frame shape and a channels-last input, its

@@ -224,7 +224,7 @@ def test_cuda_ssim_and_image_errors_match_the_cpu():
         pytest.skip("no CUDA device")
     import numpy as np
 
-    from geot2v.metrics.image import per_frame_errors, ssim_map
+    from geot2v.metrics.image import mean_ssim, per_frame_errors
 
     g = torch.Generator().manual_seed(0)
     a = torch.rand(4, 3, 256, 256, generator=g)
@@ -236,7 +236,7 @@ def test_cuda_ssim_and_image_errors_match_the_cpu():
         runs = (("ref", "cpu", torch.float64), ("cpu", "cpu", torch.float32), ("cuda", "cuda", torch.float32))
         for name, dev, dt in runs:
             x = a.to(dev, dt).detach().clone().requires_grad_()
-            s = ssim_map(x, b.to(dev, dt)).mean((1, 2, 3))
+            s = mean_ssim(x, b.to(dev, dt))
             s.sum().backward()
             res[name] = (s.detach().cpu().double(), x.grad.cpu().double())
         assert torch.backends.cuda.matmul.allow_tf32 is True

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from geot2v.errors import StageFailed
-from geot2v.metrics.image import gaussian_window, ssim_map
+from geot2v.metrics.image import gaussian_window, mean_ssim
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
 from geot2v.splat.raster_torch import quat_to_rotmat
@@ -299,6 +299,15 @@ def densify_and_prune(p: dict, m: dict, grads: torch.Tensor, max_radii: torch.Te
     return p, m
 
 
+def photometric_loss(pred: torch.Tensor, gt: torch.Tensor, window: torch.Tensor, lambda_dssim: float):
+    """The fit's loss per image of (B, H, W, 3) renders and targets, A6: (1 - lambda) L1 + lambda (1 - SSIM),
+    with SSIM over the images' NCHW views (:func:`~geot2v.metrics.image.mean_ssim`, its gradient in closed
+    form). Returns the (B,) losses and their L1 terms."""
+    l1 = (pred - gt).abs().mean((1, 2, 3))
+    ssim = mean_ssim(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window)
+    return (1 - lambda_dssim) * l1 + lambda_dssim * (1 - ssim), l1
+
+
 def _camera_sequence(train_idx: list[int], iterations: int, seed: int) -> np.ndarray:
     """The frame of each iteration: the reference's random pick without replacement, epoch by epoch."""
     rng = np.random.default_rng(seed)
@@ -443,9 +452,7 @@ class Trainer:
             pred = out["rgb"]
             seen += (out["radii"] > 0).any(1)
             gt = imgs[frame].float().div_(255.0)
-            l1 = (pred - gt).abs().mean((1, 2, 3))
-            ssim = ssim_map(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window).mean((1, 2, 3))
-            loss = (1 - c.lambda_dssim) * l1 + c.lambda_dssim * (1 - ssim)  # (B,): the clips' own losses
+            loss, l1 = photometric_loss(pred, gt, window, c.lambda_dssim)  # (B,): the clips' own losses
             if pred.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
                 loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
                 with torch.no_grad():
