@@ -206,7 +206,7 @@ def _fused_linear_relu():
 
 def _mlp_variant(field, x, variant: str):
     """The stacked field's function over (B, N, in_dim) inputs (``field.encode``) in other layouts: "clip"
-    is the trainer's own per-clip path (``field._mlp(x_b, b)``, addmm per clip and layer: cuBLAS picks its
+    is the trainer's own per-clip path (``field._mlp(x_b, *field._per_clip()[b])``, addmm per clip and layer: cuBLAS picks its
     own split of the long reduction in the weight gradients), "fused" the same with bias + ReLU fused
     into the matmul, "badd" the batched path before session 11 (``baddbmm`` over the unpadded widths,
     which first copies the broadcast bias into its output); the trainer's batched path is ``field(...)``
@@ -214,7 +214,7 @@ def _mlp_variant(field, x, variant: str):
     import torch
 
     if variant == "clip":
-        return torch.stack([field._mlp(x[b], b) for b in range(x.shape[0])])
+        return torch.stack([field._mlp(x[b], w, bias) for b, (w, bias) in enumerate(field._per_clip())])
     if variant == "badd":
         h = x
         for i in range(field.depth):

@@ -137,7 +137,7 @@ class DeformField(nn.Module):
             # back for the next layer, and the same again for its gradient); the values are unchanged
             x = x.to(torch.get_autocast_dtype(dev))
         if self.last_path == "per-clip":
-            outs = [self._mlp(x[b, :n], b) for b, n in enumerate(counts)]
+            outs = [self._mlp(x[b, :n], w, bias) for b, (n, (w, bias)) in enumerate(zip(counts, self._per_clip()))]
             outs = [o if n == N else torch.nn.functional.pad(o, (0, 0, 0, N - n)) for o, n in zip(outs, counts)]
             out = outs[0][None] if B == 1 else torch.stack(outs)
         else:
@@ -198,15 +198,24 @@ class DeformField(nn.Module):
                 h = torch.cat([x, h], -1)
         return torch.bmm(h, mats[self.depth])[..., : sum(HEAD_DIMS)]
 
-    def _mlp(self, x: torch.Tensor, b: int) -> torch.Tensor:
-        """Clip ``b``'s MLP over its (n, in_dim) rows (the per-clip path; ``addmm`` puts the bias in
-        cuBLAS's epilogue)."""
+    def _per_clip(self) -> list[tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]]:
+        """Each clip's (weights, biases), views of the stacked parameters: ``squeeze`` for one clip,
+        ``unbind`` for several, whose backward is a view or one stack per parameter. Indexing clip b
+        instead would give every clip's gradient a zero-filled copy of the whole stacked parameter in
+        the backward pass (two kernels per clip and parameter, and B - 1 additions of those copies)."""
+        if self.weights[0].shape[0] == 1:
+            return [(tuple(w.squeeze(0) for w in self.weights), tuple(b.squeeze(0) for b in self.biases))]
+        return list(zip(zip(*(w.unbind(0) for w in self.weights)), zip(*(b.unbind(0) for b in self.biases))))
+
+    def _mlp(self, x: torch.Tensor, weights, biases) -> torch.Tensor:
+        """One clip's MLP over its (n, in_dim) rows, given its weights and biases (:meth:`_per_clip`; the
+        per-clip path: ``addmm`` puts the bias in cuBLAS's epilogue)."""
         h = x
         for i in range(self.depth):
-            h = torch.relu(torch.addmm(self.biases[i][b], h, self.weights[i][b]))
+            h = torch.relu(torch.addmm(biases[i], h, weights[i]))
             if i == self.skip:
                 h = torch.cat([x, h], -1)
-        return torch.addmm(self.biases[self.depth][b], h, self.weights[self.depth][b])
+        return torch.addmm(biases[self.depth], h, weights[self.depth])
 
     def offsets(self, xyz: torch.Tensor, tau, chunk: int = 1 << 20):
         """One clip's offsets (a single-clip field) for (N, 3) canonical positions at time ``tau``: one
