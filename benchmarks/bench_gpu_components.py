@@ -86,8 +86,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pack-gaussians", type=int, default=25_000, help="Gaussians per clip of the packed pieces")
     ap.add_argument("--mlp-only", action="store_true", help="of the packed pieces, only the MLP rows (no gsplat needed)")
     ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
-    ap.add_argument("--loss-only", action="store_true", help="only the loss rows, one clip and each --packs size, "
-                    "the trainer's loss against its form before session 14 (runs on the CPU too)")
+    ap.add_argument("--host-rows", action="store_true", help="only the loss and per-clip MLP rows against their "
+                    "forms before session 14, one clip and each --packs size (runs on the CPU too)")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
     H = W = 256
@@ -96,8 +96,8 @@ def main(argv=None) -> int:
     gt = torch.rand(H, W, 3, device=dev)
     window = gaussian_window(device=dev)
     rows = []
-    if a.loss_only:
-        return _loss_only(a, dev, window)
+    if a.host_rows:
+        return _host_rows(a, dev, window)
     for n in (int(s) for s in a.sizes.split(",") if s):  # --sizes "" : the packed pieces only
         P = {k: v.requires_grad_() for k, v in _synthetic(n, dev).items()}
         field = DeformField().to(dev)
@@ -356,17 +356,21 @@ def _badd_field(field):
         del field.encode, field._mlp_folded
 
 
-def _loss_only(a, dev: str, window) -> int:
-    """The trainer's loss (forward + backward) over B (256^2) images for B = 1 and each ``--packs`` size,
-    against the loss before session 14 (autograd through the SSIM map), in the same process: milliseconds
-    and ATen operations dispatched per call (views included; a device-independent count of the host's
-    work, which bounds one clip alone on a GPU). Appends one entry to ``--json``."""
+def _host_rows(a, dev: str, window) -> int:
+    """The two pieces of a step whose work session 14 cut, each against its former form in the same
+    process, for B = 1 and each ``--packs`` size: the trainer's loss over B 256^2 images (SSIM's gradient
+    in closed form; before: autograd through the map) and the per-clip MLP forward + backward over
+    ``--pack-gaussians`` rows per clip (each clip's weights as views; before: indexed, which the backward
+    turns into zero-filled copies of the stacked parameters). Milliseconds and ATen operations dispatched
+    per call (views included: a device-independent count of the host's work, which bounds one clip alone
+    on a GPU). Appends one entry to ``--json``; runs on the CPU too."""
     import collections
 
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from geot2v.io.atomic import write_json
+    from geot2v.splat.deform import DeformField
     from geot2v.splat.train import photometric_loss
 
     class _Count(TorchDispatchMode):
@@ -378,36 +382,63 @@ def _loss_only(a, dev: str, window) -> int:
             self.n[func.overloadpacket.__name__] += 1
             return func(*args, **(kwargs or {}))
 
+    def measure(fn, row, name):
+        row[f"{name}_ms"] = _time(fn, a.reps)
+        with _Count() as count:
+            fn()
+        row[f"{name}_aten_ops"] = sum(count.n.values())
+
     rows = []
     for B in sorted({1} | {int(s) for s in a.packs.split(",") if s}):
         g = torch.Generator(device=dev).manual_seed(B)
         gt = torch.rand(B, 256, 256, 3, device=dev, generator=g)
         pred = (gt + 0.1 * torch.randn(gt.shape, device=dev, generator=g)).clamp(0, 1).requires_grad_()
+        field = DeformField(batch=B, seeds=list(range(B))).to(dev)
+        xyz, tau = torch.randn(B, a.pack_gaussians, 3, device=dev, generator=g), torch.rand(B, 1, 1, device=dev)
+        x = field.encode(xyz, tau)
 
         def loss():
             photometric_loss(pred, gt, window, 0.2)[0].sum().backward()
 
-        row = {"pack": B}
-        for name, ctx in (("loss", contextlib.nullcontext), ("loss_autograd", _autograd_ssim)):
-            with ctx():
-                row[f"{name}_ms"] = _time(loss, a.reps)
-                with _Count() as count:
-                    loss()
-                row[f"{name}_aten_ops"] = sum(count.n.values())
-        pred.grad = None
+        def mlp():
+            field.zero_grad(set_to_none=True)
+            torch.stack([field._mlp(x[b], w, bias) for b, (w, bias) in enumerate(field._per_clip())]).sum().backward()
+
+        row = {"pack": B, "n_gaussians_per_clip": a.pack_gaussians}
+        measure(loss, row, "loss")
+        with _autograd_ssim():
+            measure(loss, row, "loss_autograd")
+        measure(mlp, row, "mlp_clip_views")
+        with _indexed_clips():
+            measure(mlp, row, "mlp_clip_indexed")
         rows.append(row)
         print(row)
     card = torch.cuda.get_device_name(0) if dev == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-    print(f"card: {card}, torch {torch.__version__}, 256x256, median of {a.reps}")
-    print("| images | loss ms | ATen ops | before session 14: ms | ATen ops |")
+    print(f"card: {card}, torch {torch.__version__}, 256x256, {a.pack_gaussians} rows per clip, median of {a.reps}")
+    print("| clips | piece | ms | ATen ops | before session 14: ms | ATen ops |")
     for r in rows:
-        print(f"| {r['pack']} | {r['loss_ms']:.2f} | {r['loss_aten_ops']} | {r['loss_autograd_ms']:.2f} | "
-              f"{r['loss_autograd_aten_ops']} |")
+        for now, before in (("loss", "loss_autograd"), ("mlp_clip_views", "mlp_clip_indexed")):
+            print(f"| {r['pack']} | {now} | {r[now + '_ms']:.2f} | {r[now + '_aten_ops']} | {r[before + '_ms']:.2f} | "
+                  f"{r[before + '_aten_ops']} |")
     out = Path(a.json)
     prev = json.loads(out.read_text()) if out.exists() else []
     write_json(out, prev + [{"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps,
-                             "loss_rows": rows}])
+                             "session": 14, "host_rows": rows}])
     return 0
+
+
+@contextlib.contextmanager
+def _indexed_clips():
+    """The per-clip MLP path as before session 14 inside: each clip's weights indexed out of the stack."""
+    from geot2v.splat.deform import DeformField
+
+    views = DeformField._per_clip
+    DeformField._per_clip = lambda f: [(tuple(w[b] for w in f.weights), tuple(bias[b] for bias in f.biases))
+                                       for b in range(f.weights[0].shape[0])]
+    try:
+        yield
+    finally:
+        DeformField._per_clip = views
 
 
 def _ssim_map_s13(a, b, taps):
