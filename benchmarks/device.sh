@@ -28,7 +28,11 @@
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
 #       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
 #       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
-#   sessions 11, 12 and 13 found no machine (eight, nine and ten starts). Next, cheapest first (no gsplat build; ~1 min):
+#   sessions 11-14 found no machine (eight, nine, ten and seven+ starts). Session 14's call (prefix: its host rows,
+#   no gsplat): PYTHONPATH=$PWD python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 30 \
+#     --json $OUT/gpu_components.json, then the one below with DEADLINE=535; with less budget DEADLINE=360 and
+#   `setup gsplat fit_pack_variants gputest` with GPUTEST_K="matches_reference or pack_render or ssim or folded".
+#   Earlier plan, cheapest first (no gsplat build; ~1 min):
 #   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
 #     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
 #   then, in one call (starts being scarce; $OUT keeps 8 files: the log is one of them):
