@@ -28,7 +28,7 @@
 #       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
 #       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
 #       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
-#   sessions 11-14 found no machine (eight, nine, ten and seven+ starts). Session 14's call (prefix: its host rows,
+#   sessions 11-14 found no machine (eight, nine, ten and eleven starts). Session 14's call (prefix: its host rows,
 #   no gsplat): PYTHONPATH=$PWD python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 30 \
 #     --json $OUT/gpu_components.json, then the one below with DEADLINE=535; with less budget DEADLINE=360 and
 #   `setup gsplat fit_pack_variants gputest` with GPUTEST_K="matches_reference or pack_render or ssim or folded".
