@@ -189,7 +189,7 @@ def test_separable_ssim_equals_the_2d_window_definition():
     assert torch.allclose(ssim_map(a, a), torch.ones_like(a), atol=1e-6)
 
 
-def test_the_losss_mean_ssim_and_its_closed_form_gradient_are_autograds():
+def test_the_loss_ssim_and_its_closed_form_gradient_equal_autograds():
     """The training loss's SSIM (closed-form backward) equals the mean of the autograd-differentiated map
     and its gradient in float64, for the Gaussian window and for asymmetric taps (whose adjoint is the
     reversed blur), passes gradcheck, and refuses a target that requires a gradient."""

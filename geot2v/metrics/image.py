@@ -133,7 +133,8 @@ class _MeanSSIM(torch.autograd.Function):
     ds/dE[ab] = 2 s / n2; the adjoint of the zero-padded blur is the blur with the taps reversed (the
     same blur for :func:`gaussian_window`'s), so the gradient is one more batched blur G' of those three
     maps: da = G'(g_mu) + 2 a G'(g_aa) + b G'(g_ab). Forward and backward dispatch 69 ATen operations
-    (views included) against autograd's 103 through :func:`ssim_map`, and save ten tensors."""
+    (views included), against 79 for autograd through :func:`ssim_map` (103 through the map as it was
+    computed before session 14), and save ten tensors."""
 
     @staticmethod
     def forward(ctx, a, b, taps):
