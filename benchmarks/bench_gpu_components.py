@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import json
 from pathlib import Path
 
 
@@ -71,7 +70,7 @@ def _synthetic(n: int, dev: str) -> dict:
 def main(argv=None) -> int:
     import torch
 
-    from geot2v.io.atomic import write_json
+    from geot2v.io.atomic import append_json
     from geot2v.metrics.image import gaussian_window
     from geot2v.splat.deform import DeformField
     from geot2v.splat.train import photometric_loss
@@ -169,15 +168,13 @@ def main(argv=None) -> int:
     print("| " + " | ".join(cols) + " |")
     for r in rows:
         print("| " + " | ".join(f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols) + " |")
-    out = Path(a.json)
-    prev = json.loads(out.read_text()) if out.exists() else []
     if pack_rows:
         print("| pack | Gaussians per clip | piece | ms per pack | ms per clip |")
         for r in pack_rows:
             for c in (k for k in r if k.endswith("_ms")):
                 print(f"| {r['pack']} | {r['n_gaussians_per_clip']} | {c[:-3]} | {r[c]:.3f} | {r[c] / r['pack']:.3f} |")
-    write_json(out, prev + [{"card": card, "torch": torch.__version__, "rasterizer": a.rasterizer, "size": [H, W],
-                             "reps": a.reps, "rows": rows, "pack_rows": pack_rows}])
+    append_json(a.json, {"card": card, "torch": torch.__version__, "rasterizer": a.rasterizer, "size": [H, W],
+                         "reps": a.reps, "rows": rows, "pack_rows": pack_rows})
     return 0
 
 
@@ -364,29 +361,25 @@ def _host_rows(a, dev: str, window) -> int:
     turns into zero-filled copies of the stacked parameters). Milliseconds and ATen operations dispatched
     per call (views included: a device-independent count of the host's work, which bounds one clip alone
     on a GPU). Appends one entry to ``--json``; runs on the CPU too."""
-    import collections
-
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    from geot2v.io.atomic import write_json
+    from geot2v.io.atomic import append_json
     from geot2v.splat.deform import DeformField
     from geot2v.splat.train import photometric_loss
 
     class _Count(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.n = collections.Counter()
+        n = 0
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            self.n[func.overloadpacket.__name__] += 1
+            self.n += 1
             return func(*args, **(kwargs or {}))
 
     def measure(fn, row, name):
         row[f"{name}_ms"] = _time(fn, a.reps)
         with _Count() as count:
             fn()
-        row[f"{name}_aten_ops"] = sum(count.n.values())
+        row[f"{name}_aten_ops"] = count.n
 
     rows = []
     for B in sorted({1} | {int(s) for s in a.packs.split(",") if s}):
@@ -402,7 +395,7 @@ def _host_rows(a, dev: str, window) -> int:
 
         def mlp():
             field.zero_grad(set_to_none=True)
-            torch.stack([field._mlp(x[b], w, bias) for b, (w, bias) in enumerate(field._per_clip())]).sum().backward()
+            _mlp_variant(field, x, "clip").sum().backward()
 
         row = {"pack": B, "n_gaussians_per_clip": a.pack_gaussians}
         measure(loss, row, "loss")
@@ -420,10 +413,8 @@ def _host_rows(a, dev: str, window) -> int:
         for now, before in (("loss", "loss_autograd"), ("mlp_clip_views", "mlp_clip_indexed")):
             print(f"| {r['pack']} | {now} | {r[now + '_ms']:.2f} | {r[now + '_aten_ops']} | {r[before + '_ms']:.2f} | "
                   f"{r[before + '_aten_ops']} |")
-    out = Path(a.json)
-    prev = json.loads(out.read_text()) if out.exists() else []
-    write_json(out, prev + [{"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps,
-                             "session": 14, "host_rows": rows}])
+    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "session": 14,
+                         "host_rows": rows})
     return 0
 
 

@@ -35,6 +35,7 @@ ANCHOR = {"card": "NVIDIA H200", "loop_s": [138.8, 125.6], "warmup_ms_it": [7.95
 def main(argv=None):
     import torch
 
+    from geot2v.io.atomic import append_json
     from geot2v.io.colmap_model import groundtruth_from_model
     from geot2v.io.video import list_frames
     from geot2v.presets import get_preset, preset_spec
@@ -135,7 +136,7 @@ def main(argv=None):
                       "gaussians": (p.get("fit") or {}).get("n_gaussians"), "ok": p["status"]["ok"]} for p in profs],
         "anchor": ANCHOR,
     }
-    _append_row(Path(a.json), res)
+    append_json(a.json, res)
     print("| label | card | clips in pack | warm-up ms/it | deform ms/it | fit s | whole s | clips/GPU-h | peak GiB | "
           "Gaussians | PSNR | L1 |")
     print(f"| {res['label']} | {res['card']} | {a.pack} | {res['warmup_ms_it']:.2f} | {res['deform_ms_it'] or float('nan'):.2f} | "
@@ -145,17 +146,11 @@ def main(argv=None):
     return 0 if res["ok"] else 1
 
 
-def _append_row(path: Path, row: dict) -> None:
-    """``row`` appended to the JSON list at ``path`` (created with its folder), written atomically."""
-    from geot2v.io.atomic import write_json
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, (json.loads(path.read_text()) if path.exists() else []) + [row])
-
-
 def _in_flight(a, argv) -> int:
     """``a.in_flight`` processes of this script, each one pack under its own label and work folder, started
     together; one row for the whole (their rows inside it), appended to ``a.json``."""
+    from geot2v.io.atomic import append_json
+
     label = a.label or a.rasterizer
     work = Path(a.work) / label
     work.mkdir(parents=True, exist_ok=True)
@@ -189,7 +184,7 @@ def _in_flight(a, argv) -> int:
     res = {"label": label, "card": next((r["card"] for r in rows if "card" in r), None), "in_flight": a.in_flight,
            "clips_in_pack": a.pack, "clips": clips, "ok": all(r.get("ok") for r in rows), "wall_s": wall,
            "clips_per_gpu_hour": 3600 * clips / wall, "packs": rows}
-    _append_row(Path(a.json), res)
+    append_json(a.json, res)
     print("| label | card | packs in flight | clips | wall s | clips/GPU-h | each pack's whole s | PSNR |")
     print(f"| {label} | {res['card']} | {a.in_flight} | {clips} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | "
           + ", ".join(f"{r.get('whole_profile_s', float('nan')):.1f}" for r in rows) + " | "

@@ -178,3 +178,20 @@ def test_write_npz_is_a_standard_npz_written_whole_or_not_at_all(tmp_path):
     with pytest.raises(ValueError, match="allow_pickle"):
         write_npz(tmp_path / "b.npz", o=np.array([{"a": 1}], dtype=object))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]
+
+
+def test_append_json_grows_a_list_and_refuses_anything_else(tmp_path):
+    """append_json (the benchmarks' result files): a missing file becomes a one-entry list, each call adds
+    one entry at the end, and a file that is not a JSON list is an InputError naming it, left unchanged."""
+    from geot2v.errors import InputError
+    from geot2v.io.atomic import append_json, read_json
+
+    path = tmp_path / "sub" / "rows.json"
+    append_json(path, {"run": 1})
+    append_json(path, {"run": 2})
+    assert read_json(path) == [{"run": 1}, {"run": 2}]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"run": 0}\n')
+    with pytest.raises(InputError, match="bad.json.*not a JSON list"):
+        append_json(bad, {"run": 3})
+    assert bad.read_text() == '{"run": 0}\n'

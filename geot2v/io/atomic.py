@@ -102,6 +102,15 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
 
 
+def append_json(path: str | os.PathLike, entry: Any) -> None:
+    """``entry`` appended to the JSON list at ``path`` (a new list where there is no file), written
+    atomically: the benchmarks' result files, one entry per run."""
+    prev = read_json(path) if Path(path).exists() else []
+    if not isinstance(prev, list):
+        raise InputError(path, f"not a JSON list (a {type(prev).__name__}); cannot append to it")
+    write_json(path, prev + [entry])
+
+
 # deflate level of write_npz: on a 49-frame 256^2 uint8 clip (the static stage's three render sets)
 # level 1 takes 0.39 s for 7.7 MiB where numpy's savez_compressed (level 6) takes 2.64 s for 5.4 MiB
 NPZ_LEVEL = 1
