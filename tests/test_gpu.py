@@ -283,3 +283,33 @@ def test_cuda_folded_field_matches_the_cpu():
         err = {d: (res[d][k] - res["ref"][k]).abs().max().item() for d in ("cpu", "cuda", "bf16")}
         assert err["cuda"] <= 10 * max(err["cpu"], 1e-7 * scale), (k, err, scale)
         assert err["bf16"] <= 0.1 * scale, (k, err, scale)
+
+
+def test_cuda_graphed_fit_matches_eager(small_orbit, small_lateral):
+    """``cuda_graphs`` (the deformed Gaussians and the loss replayed as CUDA graphs) against the eager fit
+    on the GPU, one clip alone in fp32 and a pack of two with the MLP under bf16: the same seed gives
+    Gaussian counts and all-frame PSNR within FIT_TOL (a replay runs the captured kernels on the same
+    data, but gsplat's backward accumulates with atomics, so two eager fits differ too), and the graphs
+    were really captured: the loss once, the deformation once per number of Gaussians of its phase."""
+    _require_gsplat()
+    import dataclasses
+
+    from geot2v.camera.oracle import OracleCameras
+    from geot2v.splat.train import FitJob, Trainer
+
+    jobs, cams = [], []
+    for frames, gt in (small_orbit, small_lateral):
+        frames, gt = frames[:9], gt.select(range(min(9, len(frames))))
+        c = OracleCameras(max_points=800).estimate(frames, None, gt)
+        jobs.append(FitJob(frames, c.K, c.T_w2c, c.points, c.colors))
+        cams.append(c)
+    cfg = _small_schedule(rasterizer="gsplat")
+    for run_jobs, extra in (([jobs[0]], {}), (jobs, {"bf16": True})):
+        eager = Trainer(dataclasses.replace(cfg, **extra), "cuda").fit_pack(run_jobs)
+        graphed = Trainer(dataclasses.replace(cfg, cuda_graphs=True, **extra), "cuda").fit_pack(run_jobs)
+        n = graphed[0].timings["cuda_graph_captures"]
+        assert n["loss"] == 1 and 1 <= n["deform"] <= cfg.iterations // cfg.densify_every, n
+        for e, g, j, c in zip(eager, graphed, run_jobs, cams):
+            assert abs(len(g.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"], extra
+            pe, pg = (_fit_psnr(f, j.frames, c, "cuda", "gsplat") for f in (e, g))
+            assert abs(pg - pe) < FIT_TOL["psnr_db"], (extra, pg, pe)

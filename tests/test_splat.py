@@ -673,3 +673,66 @@ def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
     assert res[0] == {"clip": 0} and res[2] == {"clip": 2}
     assert isinstance(res[1], ValueError) and "broken" in str(res[1])
     assert len(set(seen)) == 3
+
+
+def _eager_graph_capture(captures: list):
+    """A CPU stand-in for ``torch.cuda.make_graphed_callables`` with its semantics: the sample arguments
+    are the capture's static inputs (each call copies its arguments into them unless it passes the very
+    tensors), the outputs come back detached from one autograd node, and its backward returns the
+    gradients of every sample argument that requires grad (the parameters among them)."""
+
+    def make(fn, sample, num_warmup_iters=3, allow_unused_input=False):
+        captures.append(sample)
+
+        class Graphed(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, *inputs):
+                for s, x in zip(sample, inputs):
+                    if s.data_ptr() != x.data_ptr():
+                        s.copy_(x)
+                with torch.enable_grad():
+                    ctx.outs = fn(*sample)
+                return tuple(o.detach() for o in ctx.outs)
+
+            @staticmethod
+            def backward(ctx, *grads):
+                pairs = [(o, g) for o, g in zip(ctx.outs, grads) if o.requires_grad and g is not None]
+                wrt = [s for s in sample if s.requires_grad]
+                got = iter(torch.autograd.grad([o for o, _ in pairs], wrt, [g for _, g in pairs],
+                                               allow_unused=allow_unused_input))
+                return tuple(next(got) if s.requires_grad else None for s in sample)
+
+        return lambda *args: Graphed.apply(*args)
+
+    return make
+
+
+def test_the_graphed_mlp_and_loss_give_the_eager_fit(monkeypatch, small_orbit, small_lateral):
+    """``cuda_graphs`` routes the deformed Gaussians (the field's MLP and its application) and the loss
+    through :class:`GraphCache` (CUDA only; here with a CPU stand-in of the capture's semantics): the fit
+    is the eager one bit for bit, alone and as a pack (the field's and the Gaussians' parameters get
+    their gradients through the captured nodes); the loss is captured once, the deformation once per
+    number of Gaussians of the deformation phase."""
+    from geot2v.splat import train
+    from geot2v.splat.graphs import GraphCache
+
+    jobs = _jobs(small_orbit, small_lateral)
+    cfg = _pack_cfg()
+    eager = [train.Trainer(cfg).fit_pack([j])[0] for j in jobs] + [train.Trainer(cfg).fit_pack(jobs)]
+    captures: list = []
+    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
+    on_cuda = train._graph_caches
+    monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
+    assert train._graph_caches(cfg, "cpu") is None  # cuda_graphs off: eager, as above
+    cfg = dataclasses.replace(cfg, cuda_graphs=True)
+    graphed = [train.Trainer(cfg).fit_pack([j])[0] for j in jobs] + [train.Trainer(cfg).fit_pack(jobs)]
+    for a, g in zip(eager[:2] + eager[2], graphed[:2] + graphed[2]):
+        assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
+        assert all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), g.field.state_dict().values()))
+        n = g.timings["cuda_graph_captures"]
+        assert n["loss"] == 1 and n["deform"] >= 1
+    fits = graphed[:2] + graphed[2][:1]  # one per fit (a pack's clips share its timings)
+    rows = [s[0].shape[:2] for s in captures if s[0].ndim == 3]  # the deformation's captures: (B, N) of each
+    assert len(rows) == sum(f.timings["cuda_graph_captures"]["deform"] for f in fits)
+    assert len(captures) - len(rows) == len(fits)  # the loss's
+    assert all(u != v for u, v in zip(rows, rows[1:]) if u[0] == v[0])  # a capture per new size

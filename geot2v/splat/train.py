@@ -30,6 +30,7 @@ from geot2v.errors import StageFailed
 from geot2v.metrics.image import gaussian_window, mean_ssim
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
+from geot2v.splat.graphs import GraphCache
 from geot2v.splat.raster_torch import quat_to_rotmat
 from geot2v.splat.render import render_pack
 
@@ -92,6 +93,11 @@ class TrainConfig:
     # which bounds packed fits (H100, pack of 16, with TF32: 29.4 -> 22.8 ms per deformation iteration,
     # benchmarks/RESULTS.md session 9)
     bf16: bool = False
+    # on CUDA, the deformed Gaussians (the field's MLP and its application) and the loss, forward and backward,
+    # as CUDA graphs (geot2v.splat.graphs): one clip alone is bound by the host's cost per operation, and the
+    # graphs replace ~150 of a deformation iteration's operations by a few launches and copies (off until
+    # measured on a GPU, as tf32 and bf16)
+    cuda_graphs: bool = False
 
 
 def _set_deterministic(mode: bool, warn_only: bool) -> None:
@@ -319,6 +325,12 @@ def _camera_sequence(train_idx: list[int], iterations: int, seed: int) -> np.nda
     return np.asarray(seq, dtype=np.int64)
 
 
+def _graph_caches(cfg: TrainConfig, device_type: str) -> dict[str, GraphCache] | None:
+    """The fit's CUDA-graph captures where ``cuda_graphs`` applies (on CUDA): the deformed Gaussians (the
+    field's encoding, MLP and heads and their application) and the loss."""
+    return {"deform": GraphCache(), "loss": GraphCache()} if cfg.cuda_graphs and device_type == "cuda" else None
+
+
 class Trainer:
     """Fits Gaussians (+ deformation field) to frames along fixed cameras, one clip or a pack."""
 
@@ -398,6 +410,27 @@ class Trainer:
         cuda = dev_type == "cuda"
         if cuda:
             torch.cuda.reset_peak_memory_stats(dev)
+        graphs = _graph_caches(c, dev_type)
+
+        def deform_step(means, quats, log_scales, tau, counts):  # the deformed Gaussians at time tau
+            # no autocast weight cache: a CUDA graph would replay the cast copies it held at capture
+            with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=c.bf16, cache_enabled=False):
+                d = field(means, tau, counts=counts)
+            return deformed({"means": means, "quats": quats, "scales": log_scales}, *(t.float() for t in d))
+
+        def deformed_at(tau, counts):
+            P = pack.params
+            if graphs is None:
+                return deform_step(P["means"], P["quats"], P["scales"], tau, counts)
+            counts = list(counts)
+            return graphs["deform"].run(lambda m, q, s, t, *_: deform_step(m, q, s, t, counts),
+                                        (P["means"], P["quats"], P["scales"], tau, *field.parameters()),
+                                        key=tuple(counts))
+
+        def loss_of(pred, frame):  # the clips' own (B,) losses and their L1 terms (not differentiated)
+            loss, l1 = photometric_loss(pred, imgs[frame].float().div_(255.0), window, c.lambda_dssim)
+            return loss, l1.detach()
+
         t0 = time.perf_counter()
         t_warm = None
 
@@ -442,17 +475,14 @@ class Trainer:
                 t_warm = time.perf_counter() - t0
             P = pack.params
             if use_deform:
-                with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=c.bf16):
-                    d = field(P["means"], taus[frame][:, None, None], counts=pack.counts)
-                means, quats, scales = deformed(P, *(t.float() for t in d))
+                means, quats, scales = deformed_at(taus[frame][:, None, None], pack.counts)
             else:
                 means, quats, scales = P["means"], P["quats"], torch.exp(P["scales"])
             out = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
                               sh_deg, Vs[frame], Ks[frame], pack.counts, W, H, backend=c.rasterizer)
             pred = out["rgb"]
             seen += (out["radii"] > 0).any(1)
-            gt = imgs[frame].float().div_(255.0)
-            loss, l1 = photometric_loss(pred, gt, window, c.lambda_dssim)  # (B,): the clips' own losses
+            loss, l1 = loss_of(pred, frame) if graphs is None else graphs["loss"].run(loss_of, (pred, frame))
             if pred.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
                 loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
                 with torch.no_grad():
@@ -515,6 +545,8 @@ class Trainer:
         total = time.perf_counter() - t0
         warm = t_warm if t_warm is not None else total
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
+        if graphs is not None:
+            timings["cuda_graph_captures"] = {k: g.captures for k, g in graphs.items()}
         if cuda:  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips together
             timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
         for b, job in enumerate(slots):

@@ -1,0 +1,67 @@
+"""CUDA graphs for the fit's fixed-shape pieces: the deformation MLP and the loss (``TrainConfig.cuda_graphs``).
+
+One clip fitted alone is bound by the host, not the GPU: each deformation iteration dispatches a few
+hundred small operations, and the host's cost per operation sets the pace (benchmarks/RESULTS.md,
+sessions 10-14). Two pieces of an iteration have fixed shapes between densifications and no host
+synchronisation inside: the field's encoding, MLP and heads, forward and backward (~70 operations),
+and the photometric loss with the target's gather and conversion, forward and backward (~65).
+``torch.cuda.make_graphed_callables`` captures a callable's forward and its backward as two CUDA graphs
+behind one autograd node, so each piece then costs a graph launch and a few copies each way.
+
+A capture holds for the shapes, dtypes, autocast state and parameter tensors it was made with:
+:class:`GraphCache` keeps the last capture of one piece and captures again when any of those
+changes. The loss is captured once per fit; the MLP after every densification (which changes the
+number of Gaussians): a capture runs ``warmup`` forward and backward passes on a side stream, which
+compute and discard gradients (they touch no ``.grad`` and no optimizer state), and synchronises the
+device, which the densification does anyway. Replays run the captured kernels on the same data, so
+a graphed fit follows the eager one (``tests/test_gpu.py`` holds them together).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Hashable, Sequence
+
+import torch
+
+
+class GraphCache:
+    """The last CUDA-graph capture of one callable (CUDA tensors), replayed while its inputs keep their signature.
+
+    ``run(fn, args, key)`` returns ``fn(*args)``'s outputs, differentiable in ``args`` as eager
+    autograd would be. ``args`` are tensors: leaf tensors that require grad (parameters) are the
+    graph's own inputs as they are, every other argument is copied into a placeholder of the capture
+    before each replay. ``fn`` is captured when ``key`` or the arguments' signature (shapes, dtypes,
+    ``requires_grad``, the identity of the parameters) or the autocast state differ from the last
+    capture's; otherwise the last capture replays and ``fn`` is not called. ``captures`` counts them.
+    """
+
+    def __init__(self, warmup: int = 2):
+        self.warmup = warmup
+        self.captures = 0
+        self._sig: tuple | None = None
+        self._graphed: Callable | None = None
+
+    @staticmethod
+    def _is_param(t: torch.Tensor) -> bool:
+        return t.is_leaf and t.requires_grad
+
+    def _signature(self, args: Sequence[torch.Tensor], key: Hashable) -> tuple:
+        dev = args[0].device.type
+        autocast = (torch.is_autocast_enabled(dev), torch.get_autocast_dtype(dev))
+        shapes = tuple((tuple(a.shape), a.dtype, a.requires_grad, id(a) if self._is_param(a) else None) for a in args)
+        return key, autocast, torch.backends.cuda.matmul.allow_tf32, shapes
+
+    def run(self, fn: Callable, args: Sequence[torch.Tensor], key: Hashable = ()):
+        sig = self._signature(args, key)
+        if sig != self._sig:
+            self._graphed = self._sig = None  # the old capture's graphs and memory pool go first
+            sample = tuple(a if self._is_param(a) else a.detach().clone().requires_grad_(a.requires_grad)
+                           for a in args)
+            dev = args[0].device.type
+            with torch.autocast(dev, enabled=torch.is_autocast_enabled(dev), dtype=torch.get_autocast_dtype(dev),
+                                cache_enabled=False):  # make_graphed_callables refuses autocast's weight cache
+                self._graphed = torch.cuda.make_graphed_callables(fn, sample, num_warmup_iters=self.warmup,
+                                                                  allow_unused_input=True)
+            self._sig = sig
+            self.captures += 1
+        return self._graphed(*args)
