@@ -125,6 +125,8 @@ def main(argv=None):
         "ok": all(p["status"]["ok"] for p in profs), "reason": st["reason"],
         "warmup_ms_it": 1000 * ft.get("warmup_s", float("nan")) / max(warm_its, 1),
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,
+        "cuda_graphs": train.cuda_graphs, "graph_captures": {k[len("cuda_graph_captures_"):]: v for k, v in ft.items()
+                                                              if k.startswith("cuda_graph_captures_")},
         "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "around_loop": around, "whole_profile_s": wall,
         "clips_per_gpu_hour": 3600 * a.pack / wall,
         "clips_per_gpu_hour_fit_only": 3600 * a.pack / ft["fit_s"] if ft.get("fit_s") else None,

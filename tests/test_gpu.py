@@ -307,7 +307,7 @@ def test_cuda_graphed_fit_matches_eager(small_orbit, small_lateral):
     for run_jobs, extra in (([jobs[0]], {}), (jobs, {"bf16": True})):
         eager = Trainer(dataclasses.replace(cfg, **extra), "cuda").fit_pack(run_jobs)
         graphed = Trainer(dataclasses.replace(cfg, cuda_graphs=True, **extra), "cuda").fit_pack(run_jobs)
-        n = graphed[0].timings["cuda_graph_captures"]
+        n = {k: graphed[0].timings[f"cuda_graph_captures_{k}"] for k in ("loss", "deform")}
         assert n["loss"] == 1 and 1 <= n["deform"] <= cfg.iterations // cfg.densify_every, n
         for e, g, j, c in zip(eager, graphed, run_jobs, cams):
             assert abs(len(g.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"], extra

@@ -729,10 +729,9 @@ def test_the_graphed_mlp_and_loss_give_the_eager_fit(monkeypatch, small_orbit, s
     for a, g in zip(eager[:2] + eager[2], graphed[:2] + graphed[2]):
         assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
         assert all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), g.field.state_dict().values()))
-        n = g.timings["cuda_graph_captures"]
-        assert n["loss"] == 1 and n["deform"] >= 1
+        assert g.timings["cuda_graph_captures_loss"] == 1 and g.timings["cuda_graph_captures_deform"] >= 1
     fits = graphed[:2] + graphed[2][:1]  # one per fit (a pack's clips share its timings)
     rows = [s[0].shape[:2] for s in captures if s[0].ndim == 3]  # the deformation's captures: (B, N) of each
-    assert len(rows) == sum(f.timings["cuda_graph_captures"]["deform"] for f in fits)
+    assert len(rows) == sum(f.timings["cuda_graph_captures_deform"] for f in fits)
     assert len(captures) - len(rows) == len(fits)  # the loss's
     assert all(u != v for u, v in zip(rows, rows[1:]) if u[0] == v[0])  # a capture per new size

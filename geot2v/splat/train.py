@@ -546,7 +546,7 @@ class Trainer:
         warm = t_warm if t_warm is not None else total
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
         if graphs is not None:
-            timings["cuda_graph_captures"] = {k: g.captures for k, g in graphs.items()}
+            timings |= {f"cuda_graph_captures_{k}": g.captures for k, g in graphs.items()}
         if cuda:  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips together
             timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
         for b, job in enumerate(slots):
