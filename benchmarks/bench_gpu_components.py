@@ -360,7 +360,9 @@ def _host_rows(a, dev: str, window) -> int:
     ``--pack-gaussians`` rows per clip (each clip's weights as views; before: indexed, which the backward
     turns into zero-filled copies of the stacked parameters). Milliseconds and ATen operations dispatched
     per call (views included: a device-independent count of the host's work, which bounds one clip alone
-    on a GPU). Appends one entry to ``--json``; runs on the CPU too."""
+    on a GPU). On CUDA also the field (encoding, MLP and heads) and the loss replayed as CUDA graphs
+    (``GraphCache``, as ``TrainConfig.cuda_graphs``) against eager (session 15). Appends one entry to
+    ``--json``; runs on the CPU too (without the graphed rows)."""
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -404,6 +406,30 @@ def _host_rows(a, dev: str, window) -> int:
         measure(mlp, row, "mlp_clip_views")
         with _indexed_clips():
             measure(mlp, row, "mlp_clip_indexed")
+        # session 15: the field (encoding, MLP, heads) and the loss as the trainer's cuda_graphs replays them
+        counts, params = [a.pack_gaussians] * B, tuple(field.parameters())
+
+        def field_eager():
+            field.zero_grad(set_to_none=True)
+            sum(o.sum() for o in field(xyz, tau, counts=counts)).backward()
+
+        measure(field_eager, row, "field_eager")
+        if dev == "cuda":
+            from geot2v.splat.graphs import GraphCache
+
+            graphs = {"field": GraphCache(), "loss": GraphCache()}
+
+            def field_graphed():
+                field.zero_grad(set_to_none=True)
+                out = graphs["field"].run(lambda p, t, *_: field(p, t, counts=counts), (xyz, tau, *params))
+                sum(o.sum() for o in out).backward()
+
+            def loss_graphed():
+                graphs["loss"].run(lambda p, t: photometric_loss(p, t, window, 0.2), (pred, gt))[0].sum().backward()
+
+            measure(field_graphed, row, "field_graphed")
+            measure(loss_graphed, row, "loss_graphed")
+            row["graph_captures"] = {k: g.captures for k, g in graphs.items()}  # 1 each: replays were timed
         rows.append(row)
         print(row)
     card = torch.cuda.get_device_name(0) if dev == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
@@ -413,7 +439,13 @@ def _host_rows(a, dev: str, window) -> int:
         for now, before in (("loss", "loss_autograd"), ("mlp_clip_views", "mlp_clip_indexed")):
             print(f"| {r['pack']} | {now} | {r[now + '_ms']:.2f} | {r[now + '_aten_ops']} | {r[before + '_ms']:.2f} | "
                   f"{r[before + '_aten_ops']} |")
-    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "session": 14,
+    if dev == "cuda":
+        print("| clips | piece | graphed ms | ATen ops on the host | eager ms | ATen ops |")
+        for r in rows:
+            for graphed, eager in (("field_graphed", "field_eager"), ("loss_graphed", "loss")):
+                print(f"| {r['pack']} | {graphed} | {r[graphed + '_ms']:.2f} | {r[graphed + '_aten_ops']} | "
+                      f"{r[eager + '_ms']:.2f} | {r[eager + '_aten_ops']} |")
+    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "session": 15,
                          "host_rows": rows})
     return 0
 
