@@ -32,6 +32,13 @@
 #   no gsplat): PYTHONPATH=$PWD python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 30 \
 #     --json $OUT/gpu_components.json, then the one below with DEADLINE=535; with less budget DEADLINE=360 and
 #   `setup gsplat fit_pack_variants gputest` with GPUTEST_K="matches_reference or pack_render or ssim or folded".
+#   Session 15's call (cuda_graphs measured against eager on one host; the host rows' graphed rows first):
+#   PYTHONPATH=$PWD timeout 45 python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 20 \
+#     --json $OUT/gpu_components.json > $OUT/host_rows.log 2>&1; then with DEADLINE=545 FIT_LABEL=gsplat-fp32-s15
+#   FIT_VARIANT_LABEL=gsplat-fp32-graphs-s15 FIT_VARIANT_ARGS="--set train.cuda_graphs=True" PACK=16 PACK_SUFFIX=-s15
+#   PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" GPUTEST_FATAL=0
+#   GPUTEST_K="graphed or ssim or folded or matches_reference or pack_render" WHEELS=.whl_gpu
+#     bash benchmarks/device.sh setup gsplat fit fit_variant fit_pack_variants gputest   # carry .whl_gpu .bench_data
 #   Earlier plan, cheapest first (no gsplat build; ~1 min):
 #   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
 #     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
