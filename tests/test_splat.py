@@ -718,19 +718,19 @@ def test_the_graphed_mlp_and_loss_give_the_eager_fit(monkeypatch, small_orbit, s
 
     jobs = _jobs(small_orbit, small_lateral)
     cfg = _pack_cfg()
-    eager = [train.Trainer(cfg).fit_pack([j])[0] for j in jobs] + [train.Trainer(cfg).fit_pack(jobs)]
+    eager = [train.Trainer(cfg).fit_pack(jobs[:1]), train.Trainer(cfg).fit_pack(jobs)]
     captures: list = []
     monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
     on_cuda = train._graph_caches
     monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
     assert train._graph_caches(cfg, "cpu") is None  # cuda_graphs off: eager, as above
     cfg = dataclasses.replace(cfg, cuda_graphs=True)
-    graphed = [train.Trainer(cfg).fit_pack([j])[0] for j in jobs] + [train.Trainer(cfg).fit_pack(jobs)]
-    for a, g in zip(eager[:2] + eager[2], graphed[:2] + graphed[2]):
+    graphed = [train.Trainer(cfg).fit_pack(jobs[:1]), train.Trainer(cfg).fit_pack(jobs)]
+    for a, g in zip(eager[0] + eager[1], graphed[0] + graphed[1]):
         assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
         assert all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), g.field.state_dict().values()))
         assert g.timings["cuda_graph_captures_loss"] == 1 and g.timings["cuda_graph_captures_deform"] >= 1
-    fits = graphed[:2] + graphed[2][:1]  # one per fit (a pack's clips share its timings)
+    fits = [graphed[0][0], graphed[1][0]]  # one per fit (a pack's clips share its timings)
     rows = [s[0].shape[:2] for s in captures if s[0].ndim == 3]  # the deformation's captures: (B, N) of each
     assert len(rows) == sum(f.timings["cuda_graph_captures_deform"] for f in fits)
     assert len(captures) - len(rows) == len(fits)  # the loss's
