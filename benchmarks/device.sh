@@ -32,7 +32,8 @@
 #   no gsplat): PYTHONPATH=$PWD python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 30 \
 #     --json $OUT/gpu_components.json, then the one below with DEADLINE=535; with less budget DEADLINE=360 and
 #   `setup gsplat fit_pack_variants gputest` with GPUTEST_K="matches_reference or pack_render or ssim or folded".
-#   Session 15's call (cuda_graphs measured against eager on one host; the host rows' graphed rows first):
+#   Session 15's call (sixteen starts found no machine; not run): cuda_graphs against eager on one host, the
+#   host rows' graphed rows first:
 #   PYTHONPATH=$PWD timeout 45 python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 20 \
 #     --json $OUT/gpu_components.json > $OUT/host_rows.log 2>&1; then with DEADLINE=545 FIT_LABEL=gsplat-fp32-s15
 #   FIT_VARIANT_LABEL=gsplat-fp32-graphs-s15 FIT_VARIANT_ARGS="--set train.cuda_graphs=True" PACK=16 PACK_SUFFIX=-s15
