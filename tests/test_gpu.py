@@ -190,15 +190,10 @@ def test_gsplat_pack_render_matches_single_renders():
     assert (out["radii"][1, 2000:] == 0).all()
 
 
-def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
-    """Two clips fitted as one pack on the GPU, in fp32, with TF32 matmuls in the MLP and with the MLP
-    under bf16 autocast, against each clip fitted alone in fp32: all-frame PSNR within FIT_TOL
-    (packing and the MLP's precision may not move the numbers)."""
-    _require_gsplat()
-    import dataclasses
-
+def _two_clip_jobs(small_orbit, small_lateral):
+    """The first 9 frames of the two fixture clips with oracle cameras: their fit jobs and cameras."""
     from geot2v.camera.oracle import OracleCameras
-    from geot2v.splat.train import FitJob, Trainer
+    from geot2v.splat.train import FitJob
 
     jobs, cams = [], []
     for frames, gt in (small_orbit, small_lateral):
@@ -206,6 +201,19 @@ def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
         c = OracleCameras(max_points=800).estimate(frames, None, gt)
         jobs.append(FitJob(frames, c.K, c.T_w2c, c.points, c.colors))
         cams.append(c)
+    return jobs, cams
+
+
+def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
+    """Two clips fitted as one pack on the GPU, in fp32, with TF32 matmuls in the MLP and with the MLP
+    under bf16 autocast, against each clip fitted alone in fp32: all-frame PSNR within FIT_TOL
+    (packing and the MLP's precision may not move the numbers)."""
+    _require_gsplat()
+    import dataclasses
+
+    from geot2v.splat.train import Trainer
+
+    jobs, cams = _two_clip_jobs(small_orbit, small_lateral)
     cfg = _small_schedule(rasterizer="gsplat")
     alone = [_fit_psnr(Trainer(cfg, "cuda").fit_pack([j])[0], j.frames, c, "cuda", "gsplat") for j, c in zip(jobs, cams)]
     for precision in ({}, {"tf32": True}, {"bf16": True}):
@@ -294,15 +302,9 @@ def test_cuda_graphed_fit_matches_eager(small_orbit, small_lateral):
     _require_gsplat()
     import dataclasses
 
-    from geot2v.camera.oracle import OracleCameras
-    from geot2v.splat.train import FitJob, Trainer
+    from geot2v.splat.train import Trainer
 
-    jobs, cams = [], []
-    for frames, gt in (small_orbit, small_lateral):
-        frames, gt = frames[:9], gt.select(range(min(9, len(frames))))
-        c = OracleCameras(max_points=800).estimate(frames, None, gt)
-        jobs.append(FitJob(frames, c.K, c.T_w2c, c.points, c.colors))
-        cams.append(c)
+    jobs, cams = _two_clip_jobs(small_orbit, small_lateral)
     cfg = _small_schedule(rasterizer="gsplat")
     for run_jobs, extra in (([jobs[0]], {}), (jobs, {"bf16": True})):
         eager = Trainer(dataclasses.replace(cfg, **extra), "cuda").fit_pack(run_jobs)
