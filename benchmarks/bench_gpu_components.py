@@ -429,6 +429,10 @@ def _host_rows(a, dev: str, window) -> int:
 
             measure(field_graphed, row, "field_graphed")
             measure(loss_graphed, row, "loss_graphed")
+            try:  # new in session 16 and first run on a GPU there: its failure keeps the rows above
+                row |= _render_rows(measure, B, a.pack_gaussians, graphs)
+            except Exception as e:  # noqa: BLE001 - recorded in the row and printed
+                row["render_rows_error"] = f"{type(e).__name__}: {e}"
             row["graph_captures"] = {k: g.captures for k, g in graphs.items()}  # 1 each: replays were timed
         rows.append(row)
         print(row)
@@ -442,15 +446,67 @@ def _host_rows(a, dev: str, window) -> int:
     if dev == "cuda":
         print("| clips | piece | graphed ms | ATen ops on the host | eager ms | ATen ops |")
         for r in rows:
-            for graphed, eager in (("field_graphed", "field_eager"), ("loss_graphed", "loss")):
+            for graphed, eager in (("field_graphed", "field_eager"), ("loss_graphed", "loss"),
+                                   ("render_fixed_graphed", "render_fixed"), ("render_fixed", "render_gsplat")):
+                if graphed + "_ms" not in r:
+                    continue
                 print(f"| {r['pack']} | {graphed} | {r[graphed + '_ms']:.2f} | {r[graphed + '_aten_ops']} | "
                       f"{r[eager + '_ms']:.2f} | {r[eager + '_aten_ops']} |")
-    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "session": 15,
+    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "session": 16,
                          "host_rows": rows})
     return 0
 
 
 @contextlib.contextmanager
+def _render_rows(measure, B: int, n: int, graphs: dict) -> dict:
+    """Session 16: B scenes of ``n`` Gaussians (degree-3 SH) rendered at 256^2, forward + backward, three
+    ways: gsplat's ``rasterization`` (its tile intersection reads the pair count back to the host), the
+    same kernels with the fixed-capacity tile lists (``render_pack(isect_capacity=...)``: no host
+    synchronisation) and that call replayed as a CUDA graph. The capacity is 1.5x the scenes' pair count."""
+    import torch
+
+    from geot2v.splat.render import render_pack
+
+    dev = "cuda"
+    scenes = [_synthetic(n, dev) for _ in range(B)]
+    P = {k: torch.stack([s[k] for s in scenes]) for k in scenes[0]}
+    P["scales"], P["opacities"] = torch.exp(P["scales"]), torch.sigmoid(P["opacities"])
+    P = {k: v.requires_grad_() for k, v in P.items()}
+    V = torch.eye(4, device=dev)[:3].repeat(B, 1, 1)
+    K = torch.tensor([[222.2, 0, 128], [0, 222.2, 128], [0, 0, 1]], device=dev).repeat(B, 1, 1)
+    args = (P["means"], P["quats"], P["scales"], P["opacities"], P["sh"])
+
+    def draw(m, q, s, o, sh, capacity=None):
+        return render_pack(m, q, s, o, sh, 3, V, K, [n] * B, 256, 256, backend="gsplat", isect_capacity=capacity)
+
+    needed = int(draw(*args, capacity=1)["isect_needed"])
+    cap = int(1.5 * needed)
+
+    def run(capacity):
+        def f():
+            for p in args:
+                p.grad = None
+            draw(*args, capacity=capacity)["rgb"].sum().backward()
+        return f
+
+    def graphed():
+        for p in args:
+            p.grad = None
+        graphs["render"].run(lambda *t: draw(*t, capacity=cap)["rgb"], args, key=cap).sum().backward()
+
+    from geot2v.splat.graphs import GraphCache
+
+    graphs["render"] = GraphCache()
+    row = {"isect_pairs": needed, "isect_capacity": cap}
+    measure(run(None), row, "render_gsplat")
+    measure(run(cap), row, "render_fixed")
+    measure(graphed, row, "render_fixed_graphed")
+    with torch.no_grad():
+        ref, fixed = draw(*args)["rgb"], draw(*args, capacity=cap)["rgb"]
+    row["render_fixed_max_abs_diff"] = float((ref - fixed).abs().max())
+    return row
+
+
 def _indexed_clips():
     """The per-clip MLP path as before session 14 inside: each clip's weights indexed out of the stack."""
     from geot2v.splat.deform import DeformField

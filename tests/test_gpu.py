@@ -315,3 +315,84 @@ def test_cuda_graphed_fit_matches_eager(small_orbit, small_lateral):
             assert abs(len(g.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"], extra
             pe, pg = (_fit_psnr(f, j.frames, c, "cuda", "gsplat") for f in (e, g))
             assert abs(pg - pe) < FIT_TOL["psnr_db"], (extra, pg, pe)
+
+
+def _projected_pack(B=2, n=3000, size=128):
+    """gsplat's projection of B random scenes (one camera each): means2d, radii, depths as (B * 1, n, ...)."""
+    from gsplat.cuda._wrapper import fully_fused_projection
+
+    scenes = [_scene(n, seed=b) for b in range(B)]
+    means, quats, scales, opac = (torch.stack([s[i] for s in scenes]) for i in range(4))
+    vm = torch.eye(4, device="cuda").repeat(B, 1, 1, 1)
+    vm[:, 0, :3, :4] = torch.stack([s[5] for s in scenes])
+    K = torch.stack([s[6] for s in scenes])[:, None]
+    radii, m2d, depths, _, _ = fully_fused_projection(means, None, quats, scales, vm, K, size, size, eps2d=0.3,
+                                                      packed=False, near_plane=0.01, opacities=opac)
+    return m2d.reshape(B, n, 2), radii.reshape(B, n, 2), depths.reshape(B, n)
+
+
+def test_fixed_capacity_tile_lists_are_gsplats():
+    """geot2v.splat.isect against gsplat's own isect_tiles + isect_offset_encode on a projected pack of two
+    scenes: every tile's Gaussians, in order, bit for bit, and the same pair count."""
+    _require_gsplat()
+    from gsplat.cuda._wrapper import isect_offset_encode, isect_tiles
+
+    from geot2v.splat.isect import TileLists, isect_tiles_fixed
+
+    m2d, radii, depths = _projected_pack()
+    tiles_per_gauss, isect_ids, flatten_ids = isect_tiles(m2d, radii, depths, 16, 8, 8, packed=False)
+    theirs = TileLists(isect_offset_encode(isect_ids, 2, 8, 8).reshape(2, 8, 8), flatten_ids, None)
+    need = len(flatten_ids)
+    for cap in (need, need + 1000):
+        ours = isect_tiles_fixed(m2d, radii, depths, 16, 8, 8, cap)
+        assert int(ours.needed) == need == int(tiles_per_gauss.sum())
+        assert ours.runs() == theirs.runs()
+
+
+def test_fixed_capacity_render_is_gsplats_and_graphs():
+    """render_pack with ``isect_capacity`` (gsplat's kernels, our tile lists, no host sync) against gsplat's
+    rasterization on a pack of two SH scenes: images and gradients (means, SH, opacities, scales, screen
+    positions) equal up to float rounding (the camera centre is -R^T t here, gsplat inverts the matrix); the
+    same call captured as a CUDA graph and replayed gives the eager call's image and gradients."""
+    _require_gsplat()
+    from geot2v.splat.graphs import GraphCache
+    from geot2v.splat.render import render_pack
+
+    scenes = [_scene(3000, seed=b) for b in range(2)]
+    g = torch.Generator().manual_seed(5)
+    base = {"means": torch.stack([s[0] for s in scenes]), "quats": torch.stack([s[1] for s in scenes]),
+            "scales": torch.stack([s[2] for s in scenes]), "opac": torch.stack([s[3] for s in scenes]),
+            "sh": (0.3 * torch.randn(2, 3000, 16, 3, generator=g)).cuda()}
+    V, K = torch.stack([s[5] for s in scenes]), torch.stack([s[6] for s in scenes])
+    w = torch.linspace(0, 1, 2 * 128 * 128 * 3, device="cuda").reshape(2, 128, 128, 3)
+
+    def run(capacity=None, graph=None, leaves=None):
+        leaves = leaves or {k: v.clone().requires_grad_(k != "quats") for k, v in base.items()}
+        for v in leaves.values():
+            v.grad = None
+        args = tuple(leaves.values())
+
+        def draw(m, q, s, o, sh):
+            out = render_pack(m, q, s, o, sh, 3, V, K, [3000, 3000], 128, 128, "gsplat", isect_capacity=capacity)
+            return out["rgb"], out["radii"]
+
+        if graph is None:
+            rgb, radii = draw(*args)
+        else:
+            rgb, radii = graph.run(draw, args)
+        (rgb * w).sum().backward()
+        return rgb.detach(), radii, [leaves[k].grad for k in ("means", "sh", "opac", "scales")]
+
+    ref = run()
+    out = render_pack(*base.values(), 3, V, K, [3000, 3000], 128, 128, "gsplat", isect_capacity=1)
+    cap = int(1.2 * int(out["isect_needed"]))
+    fixed = run(cap)
+    graph, leaves = GraphCache(), {k: v.clone().requires_grad_(k != "quats") for k, v in base.items()}
+    graphed = [run(cap, graph, leaves) for _ in range(3)][-1]  # the capture, then replays
+    assert graph.captures == 1
+    for a, b, tol in ((ref, fixed, 1e-4), (fixed, graphed, 1e-6)):
+        assert (a[0] - b[0]).abs().max() < tol
+        assert torch.equal(a[1], b[1])
+        for ga, gb in zip(a[2], b[2]):
+            assert torch.nn.functional.cosine_similarity(ga.flatten(), gb.flatten(), dim=0) > 0.9999
+            assert abs(ga.norm() / gb.norm() - 1) < 1e-3

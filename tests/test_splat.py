@@ -735,3 +735,66 @@ def test_the_graphed_mlp_and_loss_give_the_eager_fit(monkeypatch, small_orbit, s
     assert len(rows) == sum(f.timings["cuda_graph_captures_deform"] for f in fits)
     assert len(captures) - len(rows) == len(fits)  # the loss's
     assert all(u != v for u, v in zip(rows, rows[1:]) if u[0] == v[0])  # a capture per new size
+
+
+def _tile_lists_brute_force(means2d, radii, depths, tile_size, tile_width, tile_height):
+    """The definition: per image, per tile (row-major), the flattened indices of the Gaussians whose tile box
+    (gsplat's: floor/ceil of (centre -/+ radius) / tile size, clamped) covers it, nearest first, ties by index."""
+    I, N = depths.shape
+    lists = []
+    for i in range(I):
+        per_tile = [[] for _ in range(tile_width * tile_height)]
+        for n in sorted(range(N), key=lambda n: (float(depths[i, n]), n)):
+            if (radii[i, n] <= 0).any():
+                continue
+            (cx, cy), (rx, ry) = (means2d[i, n] / tile_size).tolist(), (radii[i, n].float() / tile_size).tolist()
+            xs = range(max(0, math.floor(cx - rx)), min(tile_width, math.ceil(cx + rx)))
+            for ty in range(max(0, math.floor(cy - ry)), min(tile_height, math.ceil(cy + ry))):
+                for tx in xs:
+                    per_tile[ty * tile_width + tx].append(i * N + n)
+        lists.append(per_tile)
+    return lists
+
+
+def _projected(I=3, N=150, W=100, H=70, seed=0):
+    """Projected Gaussians as gsplat's projection gives them: centres partly off screen, integer per-axis radii
+    (some 0: culled), positive depths with ties."""
+    g = torch.Generator().manual_seed(seed)
+    m = torch.rand(I, N, 2, generator=g) * torch.tensor([W + 60.0, H + 60.0]) - 30
+    r = (torch.rand(I, N, 2, generator=g) * 40).int()
+    r[torch.rand(I, N, generator=g) < 0.2] = 0
+    d = torch.rand(I, N, generator=g) * 5 + 0.1
+    d[:, : N // 5] = 1.5
+    return m, r, d, -(-W // 16), -(-H // 16)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fixed_capacity_tile_lists_are_the_definition(seed):
+    from geot2v.splat.isect import isect_tiles_fixed
+
+    m, r, d, tw, th = _projected(seed=seed)
+    ref = _tile_lists_brute_force(m, r, d, 16, tw, th)
+    need = sum(len(t) for img in ref for t in img)
+    for cap in (need, need + 1, 2 * need):  # no padding, one slot of it, half the buffer
+        lists = isect_tiles_fixed(m, r, d, 16, tw, th, cap)
+        assert int(lists.needed) == need
+        assert lists.runs() == ref
+        assert lists.offsets.dtype == lists.flatten_ids.dtype == torch.int32
+
+
+def test_fixed_capacity_tile_lists_report_an_overflow_and_keep_the_first_pairs():
+    from geot2v.splat.isect import isect_tiles_fixed
+
+    m, r, d, tw, th = _projected()
+    ref = _tile_lists_brute_force(m, r, d, 16, tw, th)
+    need = sum(len(t) for img in ref for t in img)
+    lists = isect_tiles_fixed(m, r, d, 16, tw, th, need // 2)
+    assert int(lists.needed) == need > len(lists.flatten_ids)
+    N = m.shape[1]
+    last = int(lists.flatten_ids.max())  # the pairs kept are those of the Gaussians up to some flat index
+    for img, ref_img in zip(lists.runs(), ref):
+        for run, ref_run in zip(img, ref_img):
+            assert run == [k for k in ref_run if k < last] or run == [k for k in ref_run if k <= last]
+    assert 0 < last < m.shape[0] * N - 1
+    empty = isect_tiles_fixed(m[:, :0], r[:, :0], d[:, :0], 16, tw, th, 8)
+    assert int(empty.needed) == 0 and all(t == [] for img in empty.runs() for t in img)

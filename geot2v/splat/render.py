@@ -44,14 +44,18 @@ def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, he
 
 
 def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, counts, width, height,
-                backend="torch") -> dict:
+                backend="torch", isect_capacity: int | None = None) -> dict:
     """B scenes in padded tensors (B, N, ...), scene b's first ``counts[b]`` rows real, one camera each
     (``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3)). Returns ``rgb`` (B, H, W, 3), ``radii`` (B, N) (0 on
-    padding) and ``screen_grad()``: after backward, d loss / d (projected centre in pixels), (B, N, 2)."""
+    padding) and ``screen_grad()``: after backward, d loss / d (projected centre in pixels), (B, N, 2).
+    With gsplat, ``isect_capacity`` builds the tile lists into buffers of that many (Gaussian, tile) pairs
+    without a host synchronisation (:mod:`geot2v.splat.isect`); then ``isect_needed`` (0-d, on the device)
+    is how many the images had (> the capacity: some were dropped)."""
     if backend == "gsplat":
         out = _rasterize_gsplat(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree,
-                                depth=False)
-        return {"rgb": out["rgb"], "radii": out["radii"], "screen_grad": out["screen_grad"]}
+                                depth=False, isect_capacity=isect_capacity)
+        return {"rgb": out["rgb"], "radii": out["radii"], "screen_grad": out["screen_grad"],
+                "isect_needed": out["isect_needed"]}
     B, N = means.shape[:2]
     rgbs, radii, m2ds = [], torch.zeros(B, N, device=means.device), []
     for b, n in enumerate(counts):
@@ -70,7 +74,7 @@ def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, co
                 g[b, :n] = m.grad
         return g
 
-    return {"rgb": torch.stack(rgbs), "radii": radii, "screen_grad": screen_grad}
+    return {"rgb": torch.stack(rgbs), "radii": radii, "screen_grad": screen_grad, "isect_needed": None}
 
 
 def gsplat_available() -> bool:
@@ -82,12 +86,12 @@ def gsplat_available() -> bool:
 
 
 def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None,
-                      depth: bool = True) -> dict:
+                      depth: bool = True, isect_capacity: int | None = None) -> dict:
     """gsplat over a leading scene dimension B, one camera per scene: ``colors`` (B, N, 3) RGB or
     (B, N, K, 3) SH coefficients with K >= (sh_degree + 1)^2 (gsplat reads the first ones),
     ``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3). ``depth=False`` rasterises the three colour channels
     only (the trainer's and the renders' case: no fourth channel to blend and back-propagate, and a
-    contiguous image); the colours are the same either way."""
+    contiguous image); the colours are the same either way. ``isect_capacity``: see :func:`render_pack`."""
     try:
         from gsplat import rasterization
     except ImportError as e:
@@ -97,11 +101,17 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
     B = means.shape[0]
     vm = torch.eye(4, device=means.device, dtype=means.dtype).repeat(B, 1, 1)
     vm[:, :3, :4] = viewmats[:, :3, :4]
-    img, alpha, info = rasterization(
-        means, quats, scales, opacities, colors.contiguous(), vm[:, None], Ks[:, None], width, height,
-        near_plane=0.01, eps2d=0.3, render_mode="RGB+ED" if depth else "RGB", packed=False, absgrad=False,
-        sh_degree=sh_degree,
-    )
+    needed = None
+    if isect_capacity is None:
+        img, alpha, info = rasterization(
+            means, quats, scales, opacities, colors.contiguous(), vm[:, None], Ks[:, None], width, height,
+            near_plane=0.01, eps2d=0.3, render_mode="RGB+ED" if depth else "RGB", packed=False, absgrad=False,
+            sh_degree=sh_degree,
+        )
+    else:
+        img, alpha, info = _rasterization_fixed(means, quats, scales, opacities, colors, vm[:, None], Ks[:, None],
+                                                width, height, sh_degree, depth, isect_capacity)
+        needed = info["isect_needed"]
     means2d = info["means2d"][:, 0]  # (B, N, 2), a view of gsplat's (B, C=1, N, 2)
     if info["means2d"].requires_grad:
         info["means2d"].retain_grad()
@@ -110,8 +120,42 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
         radii = radii.max(-1).values
     full = info["means2d"]
     return {"rgb": img[:, 0, ..., :3], "alpha": alpha[:, 0, ..., 0], "depth": img[:, 0, ..., 3] if depth else None,
-            "means2d": means2d.detach(), "radii": radii.float(),
+            "means2d": means2d.detach(), "radii": radii.float(), "isect_needed": needed,
             "screen_grad": lambda: full.grad[:, 0] if full.grad is not None else torch.zeros_like(means2d)}
+
+
+def _rasterization_fixed(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, depth,
+                         capacity, tile_size: int = 16):
+    """gsplat's ``rasterization`` for our case (unpacked, pinhole, no compensation) from its own kernels,
+    with the tile lists of :func:`geot2v.splat.isect.isect_tiles_fixed` and the camera centres in closed
+    form instead of a matrix inverse: nothing in it waits for the device, so it can run ahead of the GPU
+    and be captured as a CUDA graph. Returns gsplat's (image, alpha, info) for one camera per scene."""
+    from gsplat.cuda._wrapper import fully_fused_projection, rasterize_to_pixels, spherical_harmonics
+
+    from geot2v.splat.isect import isect_tiles_fixed
+
+    B, C, N = means.shape[0], viewmats.shape[1], means.shape[1]
+    radii, means2d, depths, conics, _ = fully_fused_projection(
+        means, None, quats, scales, viewmats, Ks, width, height, eps2d=0.3, packed=False, near_plane=0.01,
+        opacities=opacities)
+    R, t = viewmats[..., :3, :3], viewmats[..., :3, 3:]
+    campos = -(R.transpose(-1, -2) @ t)[..., 0]  # (B, C, 3): the centre of a rigid world-to-camera map
+    if sh_degree is None:
+        rgb = colors[:, None].expand(B, C, N, colors.shape[-1])
+    else:
+        dirs = means[:, None] - campos[:, :, None]
+        shs = colors[:, None].expand(B, C, *colors.shape[1:])
+        rgb = torch.clamp_min(spherical_harmonics(sh_degree, dirs, shs, masks=(radii > 0).all(-1)) + 0.5, 0.0)
+    if depth:
+        rgb = torch.cat([rgb, depths[..., None]], -1)
+    tw, th = -(-width // tile_size), -(-height // tile_size)
+    lists = isect_tiles_fixed(means2d.reshape(B * C, N, 2), radii.reshape(B * C, N, 2), depths.reshape(B * C, N),
+                              tile_size, tw, th, capacity)
+    img, alpha = rasterize_to_pixels(means2d, conics, rgb, opacities[:, None].expand(B, C, N), width, height,
+                                     tile_size, lists.offsets.reshape(B, C, th, tw), lists.flatten_ids, packed=False)
+    if depth:  # the expected depth, as gsplat's "RGB+ED"
+        img = torch.cat([img[..., :-1], img[..., -1:] / alpha.clamp(min=1e-10)], -1)
+    return img, alpha, {"means2d": means2d, "radii": radii, "isect_needed": lists.needed}
 
 
 def _render_gsplat(means, quats, scales, opacities, colors, viewmat, K, width, height, sh_degree=None) -> dict:
