@@ -457,7 +457,6 @@ def _host_rows(a, dev: str, window) -> int:
     return 0
 
 
-@contextlib.contextmanager
 def _render_rows(measure, B: int, n: int, graphs: dict) -> dict:
     """Session 16: B scenes of ``n`` Gaussians (degree-3 SH) rendered at 256^2, forward + backward, three
     ways: gsplat's ``rasterization`` (its tile intersection reads the pair count back to the host), the
@@ -507,6 +506,7 @@ def _render_rows(measure, B: int, n: int, graphs: dict) -> dict:
     return row
 
 
+@contextlib.contextmanager
 def _indexed_clips():
     """The per-clip MLP path as before session 14 inside: each clip's weights indexed out of the stack."""
     from geot2v.splat.deform import DeformField
