@@ -81,11 +81,14 @@ def _fragment_alpha(f: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
-              max_fragments: int = 60_000_000):
+              max_fragments: int = 60_000_000, screen_probe: torch.Tensor | None = None):
     """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with
-    ``rgb`` (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,)."""
+    ``rgb`` (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,).
+    ``screen_probe``: zeros (N, 2) added to the projected centres, so that its gradient is theirs."""
     dev = means.device
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
+    if screen_probe is not None:
+        uv = uv + screen_probe
     idx = torch.nonzero(vis, as_tuple=True)[0]
     H, W = height, width
     out = {"means2d": uv, "radii": radii, "visible": vis}

@@ -31,43 +31,54 @@ def view_colors(means, sh, sh_degree: int, viewmat) -> torch.Tensor:
     return torch.clamp(eval_sh(sh_degree, sh[:, :k], dirs) + 0.5, min=0.0)
 
 
-def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, height, backend="torch"):
-    """One scene, one camera: ``rgb`` (H, W, 3), ``alpha``, ``depth``, ``means2d``, ``radii``, ``visible``."""
+def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, height, backend="torch",
+           screen_probe=None):
+    """One scene, one camera: ``rgb`` (H, W, 3), ``alpha``, ``depth``, ``means2d``, ``radii``, ``visible``.
+    ``screen_probe`` (reference only): see :func:`render_pack`."""
     if backend == "torch":
         from geot2v.splat.raster_torch import rasterize
 
         colors = view_colors(means, sh, sh_degree, viewmat)
-        return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height)
+        return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, screen_probe=screen_probe)
+    if screen_probe is not None:
+        raise ValueError("a screen probe goes through render_pack on gsplat")
     if backend == "gsplat":
         return _render_gsplat(means, quats, scales, opacities, sh, viewmat, K, width, height, sh_degree)
     raise BackendUnavailable(f"unknown rasterizer {backend!r} (known: {', '.join(BACKENDS)})")
 
 
 def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, counts, width, height,
-                backend="torch", isect_capacity: int | None = None) -> dict:
+                backend="torch", isect_capacity: int | None = None, screen_probe: torch.Tensor | None = None) -> dict:
     """B scenes in padded tensors (B, N, ...), scene b's first ``counts[b]`` rows real, one camera each
     (``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3)). Returns ``rgb`` (B, H, W, 3), ``radii`` (B, N) (0 on
     padding) and ``screen_grad()``: after backward, d loss / d (projected centre in pixels), (B, N, 2).
     With gsplat, ``isect_capacity`` builds the tile lists into buffers of that many (Gaussian, tile) pairs
     without a host synchronisation (:mod:`geot2v.splat.isect`); then ``isect_needed`` (0-d, on the device)
-    is how many the images had (> the capacity: some were dropped)."""
+    is how many the images had (> the capacity: some were dropped). ``screen_probe``, zeros (B, N, 2) that
+    require grad, is added to the projected centres: its gradient is theirs, also where the render runs
+    inside a CUDA graph, which keeps no intermediate's gradient (gsplat: with ``isect_capacity`` only)."""
     if backend == "gsplat":
+        if screen_probe is not None and isect_capacity is None:
+            raise ValueError("gsplat takes a screen probe with the fixed-capacity tile lists (isect_capacity)")
         out = _rasterize_gsplat(means, quats, scales, opacities, sh, viewmats, Ks, width, height, sh_degree,
-                                depth=False, isect_capacity=isect_capacity)
+                                depth=False, isect_capacity=isect_capacity, screen_probe=screen_probe)
         return {"rgb": out["rgb"], "radii": out["radii"], "screen_grad": out["screen_grad"],
                 "isect_needed": out["isect_needed"]}
     B, N = means.shape[:2]
     rgbs, radii, m2ds = [], torch.zeros(B, N, device=means.device), []
     for b, n in enumerate(counts):
         o = render(means[b, :n], quats[b, :n], scales[b, :n], opacities[b, :n], sh[b, :n], sh_degree, viewmats[b],
-                   Ks[b], width, height, backend)  # the reference; render names an unknown backend
+                   Ks[b], width, height, backend,  # the reference; render names an unknown backend
+                   screen_probe=None if screen_probe is None else screen_probe[b, :n])
         rgbs.append(o["rgb"])
         radii[b, :n] = o["radii"].float()
-        if o["means2d"].requires_grad:
+        if screen_probe is None and o["means2d"].requires_grad:
             o["means2d"].retain_grad()
         m2ds.append(o["means2d"])
 
     def screen_grad():
+        if screen_probe is not None:
+            return screen_probe.grad if screen_probe.grad is not None else torch.zeros_like(screen_probe)
         g = torch.zeros(B, N, 2, device=means.device)
         for b, (n, m) in enumerate(zip(counts, m2ds)):
             if m.grad is not None:
@@ -86,12 +97,13 @@ def gsplat_available() -> bool:
 
 
 def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree=None,
-                      depth: bool = True, isect_capacity: int | None = None) -> dict:
+                      depth: bool = True, isect_capacity: int | None = None, screen_probe=None) -> dict:
     """gsplat over a leading scene dimension B, one camera per scene: ``colors`` (B, N, 3) RGB or
     (B, N, K, 3) SH coefficients with K >= (sh_degree + 1)^2 (gsplat reads the first ones),
     ``viewmats`` (B, 3|4, 4), ``Ks`` (B, 3, 3). ``depth=False`` rasterises the three colour channels
     only (the trainer's and the renders' case: no fourth channel to blend and back-propagate, and a
-    contiguous image); the colours are the same either way. ``isect_capacity``: see :func:`render_pack`."""
+    contiguous image); the colours are the same either way. ``isect_capacity``, ``screen_probe``: see
+    :func:`render_pack`."""
     try:
         from gsplat import rasterization
     except ImportError as e:
@@ -110,22 +122,28 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
         )
     else:
         img, alpha, info = _rasterization_fixed(means, quats, scales, opacities, colors, vm[:, None], Ks[:, None],
-                                                width, height, sh_degree, depth, isect_capacity)
+                                                width, height, sh_degree, depth, isect_capacity, screen_probe)
         needed = info["isect_needed"]
-    means2d = info["means2d"][:, 0]  # (B, N, 2), a view of gsplat's (B, C=1, N, 2)
-    if info["means2d"].requires_grad:
-        info["means2d"].retain_grad()
+    full = info["means2d"]  # (B, C=1, N, 2)
+    means2d = full[:, 0]
+    if screen_probe is not None:
+        def screen_grad():
+            return screen_probe.grad if screen_probe.grad is not None else torch.zeros_like(screen_probe)
+    else:
+        if full.requires_grad:
+            full.retain_grad()
+
+        def screen_grad():
+            return full.grad[:, 0] if full.grad is not None else torch.zeros_like(means2d)
     radii = info["radii"][:, 0]
     if radii.ndim == 3:  # gsplat >= 1.5 returns per-axis radii
         radii = radii.max(-1).values
-    full = info["means2d"]
     return {"rgb": img[:, 0, ..., :3], "alpha": alpha[:, 0, ..., 0], "depth": img[:, 0, ..., 3] if depth else None,
-            "means2d": means2d.detach(), "radii": radii.float(), "isect_needed": needed,
-            "screen_grad": lambda: full.grad[:, 0] if full.grad is not None else torch.zeros_like(means2d)}
+            "means2d": means2d.detach(), "radii": radii.float(), "isect_needed": needed, "screen_grad": screen_grad}
 
 
 def _rasterization_fixed(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, depth,
-                         capacity, tile_size: int = 16):
+                         capacity, screen_probe=None, tile_size: int = 16):
     """gsplat's ``rasterization`` for our case (unpacked, pinhole, no compensation) from its own kernels,
     with the tile lists of :func:`geot2v.splat.isect.isect_tiles_fixed` and the camera centres in closed
     form instead of a matrix inverse: nothing in it waits for the device, so it can run ahead of the GPU
@@ -151,7 +169,8 @@ def _rasterization_fixed(means, quats, scales, opacities, colors, viewmats, Ks, 
     tw, th = -(-width // tile_size), -(-height // tile_size)
     lists = isect_tiles_fixed(means2d.reshape(B * C, N, 2), radii.reshape(B * C, N, 2), depths.reshape(B * C, N),
                               tile_size, tw, th, capacity)
-    img, alpha = rasterize_to_pixels(means2d, conics, rgb, opacities[:, None].expand(B, C, N), width, height,
+    centres = means2d if screen_probe is None else means2d + screen_probe[:, None]
+    img, alpha = rasterize_to_pixels(centres, conics, rgb, opacities[:, None].expand(B, C, N), width, height,
                                      tile_size, lists.offsets.reshape(B, C, th, tw), lists.flatten_ids, packed=False)
     if depth:  # the expected depth, as gsplat's "RGB+ED"
         img = torch.cat([img[..., :-1], img[..., -1:] / alpha.clamp(min=1e-10)], -1)
