@@ -127,6 +127,7 @@ def main(argv=None):
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,
         "cuda_graphs": train.cuda_graphs, "graph_captures": {k[len("cuda_graph_captures_"):]: v for k, v in ft.items()
                                                               if k.startswith("cuda_graph_captures_")},
+        "fixed_isect": train.fixed_isect, "isect": {k: v for k, v in ft.items() if k.startswith("isect_")},
         "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "around_loop": around, "whole_profile_s": wall,
         "clips_per_gpu_hour": 3600 * a.pack / wall,
         "clips_per_gpu_hour_fit_only": 3600 * a.pack / ft["fit_s"] if ft.get("fit_s") else None,

@@ -148,6 +148,18 @@ fit_variant() {  # the anchor fit again with FIT_VARIANT_ARGS (e.g. --tf32), sam
     --json "$OUT/fit.json" --label "${FIT_VARIANT_LABEL:-variant}" ${FIT_VARIANT_ARGS:-}
 }
 
+fit_variants() {  # the anchor fit once per variant, one after another in this call, beside `fit` (same card):
+  # FIT_VARIANTS="graphs=--set train.cuda_graphs=True;step=--set train.cuda_graphs=True --set train.fixed_isect=True"
+  # (NAME=bench_gpu_fit arguments; label gsplat-fp32-NAME-FIT_SUFFIX)
+  local v name vs
+  IFS=';' read -ra vs <<< "${FIT_VARIANTS:?NAME=ARGS;NAME=ARGS}"
+  for v in "${vs[@]}"; do
+    name=${v%%=*}
+    FIT_VARIANT_LABEL="gsplat-fp32-$name${FIT_SUFFIX:-}" FIT_VARIANT_ARGS="${v#*=}" fit_variant 2>&1 | tail -25
+    log "fit $name exit ${PIPESTATUS[0]}"  # to this step's output: $OUT brings back 8 files
+  done
+}
+
 fit_pack() {  # PACK copies of the anchor clip profiled as one pack (clips per GPU-hour), same card as `fit`
   local gt=""
   [ -f .bench_data/synth_orbit49_gt.npz ] && gt="--gt .bench_data/synth_orbit49_gt.npz"

@@ -396,3 +396,32 @@ def test_fixed_capacity_render_is_gsplats_and_graphs():
         for ga, gb in zip(a[2], b[2]):
             assert torch.nn.functional.cosine_similarity(ga.flatten(), gb.flatten(), dim=0) > 0.9999
             assert abs(ga.norm() / gb.norm() - 1) < 1e-3
+
+
+def test_fixed_isect_and_graphed_step_fits_match_eager(small_orbit, small_lateral):
+    """``fixed_isect`` (no host sync inside an iteration) alone, and with ``cuda_graphs`` (the whole forward and
+    backward one captured graph), against the eager fit with gsplat's own tile lists: one clip alone in fp32,
+    and the graphed step on a pack of two with the MLP under bf16. Gaussian counts and all-frame PSNR within
+    FIT_TOL; no render overflowed its capacity; the step really was captured."""
+    _require_gsplat()
+    import dataclasses
+
+    from geot2v.splat.train import Trainer
+
+    jobs, cams = _two_clip_jobs(small_orbit, small_lateral)
+    cfg = _small_schedule(rasterizer="gsplat")
+    eager = {}
+    for run_jobs, extra in (([jobs[0]], {"fixed_isect": True}), ([jobs[0]], {"fixed_isect": True, "cuda_graphs": True}),
+                            (jobs, {"fixed_isect": True, "cuda_graphs": True, "bf16": True})):
+        base = dataclasses.replace(cfg, bf16=extra.get("bf16", False))
+        key = (len(run_jobs), base.bf16)
+        if key not in eager:
+            eager[key] = Trainer(base, "cuda").fit_pack(run_jobs)
+        fast = Trainer(dataclasses.replace(base, **extra), "cuda").fit_pack(run_jobs)
+        t = fast[0].timings
+        assert t["isect_overflow_windows"] == 0 and 0 < t["isect_pairs_peak"] <= t["isect_capacity"], t
+        assert t.get("cuda_graph_captures_step", 0) >= (1 if extra.get("cuda_graphs") else 0), t
+        for e, f, j, c in zip(eager[key], fast, run_jobs, cams):
+            assert abs(len(f.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"], extra
+            pe, pf = (_fit_psnr(x, j.frames, c, "cuda", "gsplat") for x in (e, f))
+            assert abs(pf - pe) < FIT_TOL["psnr_db"], (extra, pf, pe)

@@ -737,6 +737,38 @@ def test_the_graphed_mlp_and_loss_give_the_eager_fit(monkeypatch, small_orbit, s
     assert all(u != v for u, v in zip(rows, rows[1:]) if u[0] == v[0])  # a capture per new size
 
 
+def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_lateral):
+    """``cuda_graphs`` with ``fixed_isect``: the whole forward (deformed Gaussians, render, loss) is one
+    captured piece, and the densification reads the screen gradient from the render's probe instead of
+    the projected centres' retained gradient (the CPU stand-in of the capture, the reference rasterizer):
+    a pack of two fits as the eager pack bit for bit; the step is captured again exactly where its
+    shapes or its path change (densification, opacity reset, SH band, deformation start)."""
+    from geot2v.splat import train
+
+    jobs = _jobs(small_orbit, small_lateral)
+    cfg = _pack_cfg()
+    eager = train.Trainer(cfg).fit_pack(jobs)
+    captures: list = []
+    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
+    on_cuda = train._graph_caches
+    monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
+    cfg = dataclasses.replace(cfg, cuda_graphs=True, fixed_isect=True)
+    assert set(train._graph_caches(cfg, "cpu")) == {"step"}
+    graphed = train.Trainer(cfg).fit_pack(jobs)
+    for a, g in zip(eager, graphed):
+        assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
+        assert all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), g.field.state_dict().values()))
+    c = cfg  # the iterations whose step differs from the one before: new parameters after a densification
+    # or an opacity reset, a new SH band, the deformation's start
+    renewed = [it + 1 for it in range(1, c.iterations) if (c.densify_from < it < c.densify_until and
+                                                           it % c.densify_every == 0) or it % c.opacity_reset_every == 0]
+    bands = [it for it in range(2, c.iterations + 1) if min(c.sh_degree, (it - 1) // c.sh_increase_every) !=
+             min(c.sh_degree, (it - 2) // c.sh_increase_every)]
+    changes = set(renewed) | set(bands) | {c.warmup}
+    assert len(changes) >= 4  # the schedule exercises each kind
+    assert graphed[0].timings["cuda_graph_captures_step"] == len(captures) == 1 + len(changes)
+
+
 def _tile_lists_brute_force(means2d, radii, depths, tile_size, tile_width, tile_height):
     """The definition: per image, per tile (row-major), the flattened indices of the Gaussians whose tile box
     (gsplat's: floor/ceil of (centre -/+ radius) / tile size, clamped) covers it, nearest first, ties by index."""
@@ -798,3 +830,21 @@ def test_fixed_capacity_tile_lists_report_an_overflow_and_keep_the_first_pairs()
     assert 0 < last < m.shape[0] * N - 1
     empty = isect_tiles_fixed(m[:, :0], r[:, :0], d[:, :0], 16, tw, th, 8)
     assert int(empty.needed) == 0 and all(t == [] for img in empty.runs() for t in img)
+
+
+def test_the_tile_capacity_follows_the_peak_pair_count():
+    """isect.Capacity: per-Gaussian start, the window's peak kept on the device, growth to headroom x peak
+    scaled by the Gaussians' growth (rounded up to the quantum), shrinking only below half, overflows counted."""
+    from geot2v.splat.isect import Capacity
+
+    cap = Capacity(1000, per_gaussian=10, headroom=1.5, quantum=100)
+    assert cap.value == 10_000 and not cap.update(1000)  # nothing observed: nothing changes
+    for n in (3000, 9000, 4000):
+        cap.observe(torch.tensor(n))
+    assert not cap.update(2000) and cap.value == 27_000  # 1.5 x 9000 x (2000 / 1000)
+    cap.observe(torch.tensor(10_000))
+    assert not cap.update(2000) and cap.value == 27_000  # 15,000 is not under half
+    cap.observe(torch.tensor(30_000))
+    assert cap.update(2000) and cap.overflows == 1 and cap.value == 45_000 and cap.peak_seen == 30_000
+    cap.observe(torch.tensor(101))
+    assert not cap.update(2000) and cap.value == 200  # 151.5 rounded up to the quantum

@@ -31,6 +31,7 @@ from geot2v.metrics.image import gaussian_window, mean_ssim
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
 from geot2v.splat.graphs import GraphCache
+from geot2v.splat.isect import Capacity
 from geot2v.splat.raster_torch import quat_to_rotmat
 from geot2v.splat.render import render_pack
 
@@ -98,6 +99,10 @@ class TrainConfig:
     # graphs replace ~150 of a deformation iteration's operations by a few launches and copies (off until
     # measured on a GPU, as tf32 and bf16)
     cuda_graphs: bool = False
+    # gsplat's tile lists in buffers of a fixed capacity (geot2v.splat.isect), resized only where the fit
+    # synchronises anyway: no host synchronisation inside an iteration, so the host can run ahead of the GPU,
+    # and with cuda_graphs the whole forward and backward (deformation, render, loss) is one captured graph
+    fixed_isect: bool = False
 
 
 def _set_deterministic(mode: bool, warn_only: bool) -> None:
@@ -326,9 +331,12 @@ def _camera_sequence(train_idx: list[int], iterations: int, seed: int) -> np.nda
 
 
 def _graph_caches(cfg: TrainConfig, device_type: str) -> dict[str, GraphCache] | None:
-    """The fit's CUDA-graph captures where ``cuda_graphs`` applies (on CUDA): the deformed Gaussians (the
-    field's encoding, MLP and heads and their application) and the loss."""
-    return {"deform": GraphCache(), "loss": GraphCache()} if cfg.cuda_graphs and device_type == "cuda" else None
+    """The fit's CUDA-graph captures where ``cuda_graphs`` applies (on CUDA): with ``fixed_isect`` one
+    piece, the step (deformed Gaussians, render and loss, forward and backward); else two, the deformed
+    Gaussians (the field's encoding, MLP and heads and their application) and the loss."""
+    if not (cfg.cuda_graphs and device_type == "cuda"):
+        return None
+    return {"step": GraphCache()} if cfg.fixed_isect else {"deform": GraphCache(), "loss": GraphCache()}
 
 
 class Trainer:
@@ -411,6 +419,8 @@ class Trainer:
         if cuda:
             torch.cuda.reset_peak_memory_stats(dev)
         graphs = _graph_caches(c, dev_type)
+        capacity = Capacity(sum(pack.counts)) if c.fixed_isect and c.rasterizer == "gsplat" else None
+        probe = None  # the screen probe of the graphed step (render_pack), (B, N, 2)
 
         def deform_step(means, quats, log_scales, tau, counts):  # the deformed Gaussians at time tau
             # no autocast weight cache: a CUDA graph would replay the cast copies it held at capture
@@ -418,18 +428,36 @@ class Trainer:
                 d = field(means, tau, counts=counts)
             return deformed({"means": means, "quats": quats, "scales": log_scales}, *(t.float() for t in d))
 
-        def deformed_at(tau, counts):
-            P = pack.params
-            if graphs is None:
-                return deform_step(P["means"], P["quats"], P["scales"], tau, counts)
+        def deformed_at(means, quats, log_scales, tau, counts):
+            if graphs is None or "deform" not in graphs:
+                return deform_step(means, quats, log_scales, tau, counts)
             counts = list(counts)
             return graphs["deform"].run(lambda m, q, s, t, *_: deform_step(m, q, s, t, counts),
-                                        (P["means"], P["quats"], P["scales"], tau, *field.parameters()),
-                                        key=tuple(counts))
+                                        (means, quats, log_scales, tau, *field.parameters()), key=tuple(counts))
 
         def loss_of(pred, frame):  # the clips' own (B,) losses and their L1 terms (not differentiated)
             loss, l1 = photometric_loss(pred, imgs[frame].float().div_(255.0), window, c.lambda_dssim)
             return loss, l1.detach()
+
+        def forward(means, quats, log_scales, opacities, sh0, shN, frame, probe, *_field, use_deform, sh_deg, counts,
+                    capacity):
+            """One iteration's forward from the raw parameters: the (B,) losses, their L1 terms, the radii,
+            the tile lists' pair count (gsplat with ``fixed_isect``; else 0) and the screen gradient's getter."""
+            if use_deform:
+                means, quats, scales = deformed_at(means, quats, log_scales, taus[frame][:, None, None], counts)
+            else:
+                scales = torch.exp(log_scales)
+            out = render_pack(means, quats, scales, torch.sigmoid(opacities), torch.cat([sh0, shN], 2), sh_deg,
+                              Vs[frame], Ks[frame], counts, W, H, backend=c.rasterizer, isect_capacity=capacity,
+                              screen_probe=probe)
+            if graphs is not None and "loss" in graphs:
+                loss, l1 = graphs["loss"].run(loss_of, (out["rgb"], frame))
+            else:
+                loss, l1 = loss_of(out["rgb"], frame)
+            needed = out["isect_needed"]
+            if needed is None:
+                needed = torch.zeros((), dtype=torch.long, device=loss.device)
+            return loss, l1, out["radii"], needed, out["screen_grad"]
 
         t0 = time.perf_counter()
         t_warm = None
@@ -474,22 +502,29 @@ class Trainer:
             if use_deform and t_warm is None:
                 t_warm = time.perf_counter() - t0
             P = pack.params
-            if use_deform:
-                means, quats, scales = deformed_at(taus[frame][:, None, None], pack.counts)
+            args = (P["means"], P["quats"], P["scales"], P["opacities"], P["sh0"], P["shN"], frame)
+            opts = {"use_deform": use_deform, "sh_deg": sh_deg, "counts": list(pack.counts),
+                    "capacity": None if capacity is None else capacity.value}
+            if graphs is not None and "step" in graphs:  # the whole forward and backward as one graph
+                if probe is None or probe.shape != P["means"].shape[:2] + (2,):
+                    probe = torch.zeros(P["means"].shape[:2] + (2,), device=dev, requires_grad=True)
+                loss, l1, radii, needed = graphs["step"].run(
+                    lambda *a: forward(*a, **opts)[:4], args + (probe, *(field.parameters() if use_deform else ())),
+                    key=tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in opts.items()))
+
+                def screen_grad():
+                    return probe.grad if probe.grad is not None else torch.zeros_like(probe)
             else:
-                means, quats, scales = P["means"], P["quats"], torch.exp(P["scales"])
-            out = render_pack(means, quats, scales, torch.sigmoid(P["opacities"]), torch.cat([P["sh0"], P["shN"]], 2),
-                              sh_deg, Vs[frame], Ks[frame], pack.counts, W, H, backend=c.rasterizer)
-            pred = out["rgb"]
-            seen += (out["radii"] > 0).any(1)
-            loss, l1 = loss_of(pred, frame) if graphs is None else graphs["loss"].run(loss_of, (pred, frame))
-            if pred.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
+                loss, l1, radii, needed, screen_grad = forward(*args, None, **opts)
+            if capacity is not None:
+                capacity.observe(needed)
+            seen += (radii > 0).any(1)
+            if loss.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
                 loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
                 with torch.no_grad():
                     if it < c.densify_until:  # masked arithmetic, not boolean indexing: no host sync per step
-                        radii = out["radii"]
                         vis = radii > 0
-                        g2 = out["screen_grad"]()
+                        g2 = screen_grad()
                         g_ndc = torch.stack([g2[..., 0] * W * 0.5, g2[..., 1] * H * 0.5], -1).norm(dim=-1)
                         stats["grad"] += torch.where(vis, g_ndc, 0.0)
                         stats["count"] += vis
@@ -516,6 +551,8 @@ class Trainer:
                     # iteration the replaced Gaussian tensors carry no gradient and skip this step
                     pack.opt.step()
                     pack.opt.zero_grad(set_to_none=True)
+                    if probe is not None:
+                        probe.grad = None
                     if dopt is not None:
                         if use_deform:
                             dopt.step()
@@ -532,6 +569,12 @@ class Trainer:
                                               f"the 100 iterations up to {it} (the scene left the views or "
                                               f"degenerated; last loss {lv[b]:.4g})")
                 seen.zero_()
+                if capacity is not None:
+                    was = capacity.value
+                    if capacity.update(sum(pack.counts)):
+                        log.warning("fit: a render in the 100 iterations up to %d needed more than the %d tile pairs of "
+                                    "the fixed capacity and dropped some; the capacity is %d from now on", it, was,
+                                    capacity.value)
                 if progress:
                     progress(it, c.iterations, history[slots[0]][-1] | {"clips_in_pack": len(slots)})
                 if it % 1000 == 0:
@@ -547,6 +590,9 @@ class Trainer:
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
         if graphs is not None:
             timings |= {f"cuda_graph_captures_{k}": g.captures for k, g in graphs.items()}
+        if capacity is not None:
+            timings |= {"isect_capacity": capacity.value, "isect_pairs_peak": capacity.peak_seen,
+                        "isect_overflow_windows": capacity.overflows}
         if cuda:  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips together
             timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
         for b, job in enumerate(slots):
