@@ -69,6 +69,7 @@ def tile_boxes(means2d: torch.Tensor, radii: torch.Tensor, tile_size: int, tile_
     return lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]
 
 
+@torch.no_grad()
 def isect_tiles_fixed(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, tile_size: int,
                       tile_width: int, tile_height: int, capacity: int) -> TileLists:
     """The tile lists of I images' projected Gaussians, ``means2d`` (I, N, 2), ``radii`` (I, N, 2)
