@@ -58,15 +58,16 @@ def _bits(n: int) -> int:
 
 
 def tile_boxes(means2d: torch.Tensor, radii: torch.Tensor, tile_size: int, tile_width: int, tile_height: int):
-    """Each Gaussian's tiles [x0, x1) x [y0, y1) (int64, (..., N) each), empty where a radius is 0."""
-    r = radii.float() / tile_size
-    c = means2d.float() / tile_size
-    lo, hi = torch.floor(c - r), torch.ceil(c + r)
-    lim = torch.tensor([tile_width, tile_height], dtype=lo.dtype, device=lo.device)
-    lo = torch.minimum(lo.clamp_min(0), lim).long()
-    hi = torch.minimum(hi.clamp_min(0), lim).long()
-    hi = torch.where((radii > 0).all(-1, keepdim=True), hi, lo)
-    return lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1]
+    """Each Gaussian's tiles [x0, x1) x [y0, y1) (int64, (..., N) each), empty where a radius is 0.
+    (Scalar bounds only: a tensor made from host values is a copy, which a CUDA graph capture refuses.)"""
+    drawn = (radii > 0).all(-1)
+    box = []
+    for axis, limit in ((0, tile_width), (1, tile_height)):
+        c, r = means2d[..., axis].float() / tile_size, radii[..., axis].float() / tile_size
+        lo = torch.floor(c - r).clamp(0, limit).long()
+        hi = torch.ceil(c + r).clamp(0, limit).long()
+        box += [lo, torch.where(drawn, hi, lo)]
+    return tuple(box)
 
 
 @torch.no_grad()
