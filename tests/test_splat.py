@@ -675,11 +675,36 @@ def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
     assert len(set(seen)) == 3
 
 
-def _eager_graph_capture(captures: list):
+class _NoHostSync:
+    """A dispatch mode that fails on the operations a CUDA graph capture refuses or that read the device
+    from the host: a scalar read (``.item()``, ``int()``, ``bool()``), ``nonzero`` and the shapes it
+    decides (boolean indexing, ``masked_select``, ``unique``), and a tensor made from host values
+    (``torch.tensor``, a host-to-device copy on CUDA)."""
+
+    REFUSED = {"aten._local_scalar_dense.default", "aten.nonzero.default", "aten.lift_fresh.default",
+               "aten.masked_select.default", "aten._unique2.default", "aten.unique_dim.default"}
+
+    def __new__(cls, checking: bool = True):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                name = str(func)
+                bool_index = name.startswith(("aten.index.", "aten.index_put")) and any(
+                    isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] or []) if i is not None)
+                if checking and (name in cls.REFUSED or bool_index):
+                    raise AssertionError(f"{name} inside a captured piece: a CUDA graph cannot hold it")
+                return func(*args, **(kwargs or {}))
+
+        return Mode()
+
+
+def _eager_graph_capture(captures: list, check_sync: bool = True):
     """A CPU stand-in for ``torch.cuda.make_graphed_callables`` with its semantics: the sample arguments
     are the capture's static inputs (each call copies its arguments into them unless it passes the very
     tensors), the outputs come back detached from one autograd node, and its backward returns the
-    gradients of every sample argument that requires grad (the parameters among them)."""
+    gradients of every sample argument that requires grad (the parameters among them). With
+    ``check_sync`` the captured callable runs under :class:`_NoHostSync`, as a capture would refuse."""
 
     def make(fn, sample, num_warmup_iters=3, allow_unused_input=False):
         captures.append(sample)
@@ -690,7 +715,7 @@ def _eager_graph_capture(captures: list):
                 for s, x in zip(sample, inputs):
                     if s.data_ptr() != x.data_ptr():
                         s.copy_(x)
-                with torch.enable_grad():
+                with torch.enable_grad(), _NoHostSync(check_sync):
                     ctx.outs = fn(*sample)
                 return tuple(o.detach() for o in ctx.outs)
 
@@ -749,7 +774,9 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_la
     cfg = _pack_cfg()
     eager = train.Trainer(cfg).fit_pack(jobs)
     captures: list = []
-    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
+    # the reference rasterizer inside the step sizes its fragments on the host: on the GPU the step holds
+    # gsplat's kernels and the tile lists, which test_the_tile_lists_need_no_host_sync checks
+    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures, check_sync=False))
     on_cuda = train._graph_caches
     monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
     cfg = dataclasses.replace(cfg, cuda_graphs=True, fixed_isect=True)
@@ -848,3 +875,18 @@ def test_the_tile_capacity_follows_the_peak_pair_count():
     assert cap.update(2000) and cap.overflows == 1 and cap.value == 45_000 and cap.peak_seen == 30_000
     cap.observe(torch.tensor(101))
     assert not cap.update(2000) and cap.value == 200  # 151.5 rounded up to the quantum
+
+
+def test_the_tile_lists_need_no_host_sync():
+    """isect_tiles_fixed (and its boxes) under the check a CUDA graph capture makes; the check itself fails
+    on what gsplat's own intersection does (reading the pair count back to size its buffers)."""
+    from geot2v.splat.isect import isect_tiles_fixed
+
+    m, r, d, tw, th = _projected()
+    with _NoHostSync():
+        lists = isect_tiles_fixed(m, r, d, 16, tw, th, 4096)
+    assert int(lists.needed) > 0
+    with pytest.raises(AssertionError, match="_local_scalar_dense"), _NoHostSync():
+        torch.empty(int(lists.needed))
+    with pytest.raises(AssertionError, match="index"), _NoHostSync():
+        m[r[..., 0] > 0]
