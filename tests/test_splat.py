@@ -1,5 +1,6 @@
 """The Gaussian stack: rasterizer vs brute force, gradients, deformation field, trainer, proxies."""
 
+import contextlib
 import dataclasses
 import math
 
@@ -684,6 +685,8 @@ class _NoHostSync:
     REFUSED = {"aten._local_scalar_dense.default", "aten.nonzero.default", "aten.lift_fresh.default",
                "aten.masked_select.default", "aten._unique2.default", "aten.unique_dim.default"}
 
+    _paused = [False]
+
     def __new__(cls, checking: bool = True):
         from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -692,11 +695,21 @@ class _NoHostSync:
                 name = str(func)
                 bool_index = name.startswith(("aten.index.", "aten.index_put")) and any(
                     isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] or []) if i is not None)
-                if checking and (name in cls.REFUSED or bool_index):
+                if checking and not cls._paused[0] and (name in cls.REFUSED or bool_index):
                     raise AssertionError(f"{name} inside a captured piece: a CUDA graph cannot hold it")
                 return func(*args, **(kwargs or {}))
 
         return Mode()
+
+    @classmethod
+    @contextlib.contextmanager
+    def paused(cls):
+        """No check inside (a piece that runs on the CPU only, as the reference rasterizer)."""
+        was, cls._paused[0] = cls._paused[0], True
+        try:
+            yield
+        finally:
+            cls._paused[0] = was
 
 
 def _eager_graph_capture(captures: list, check_sync: bool = True):
@@ -732,55 +745,32 @@ def _eager_graph_capture(captures: list, check_sync: bool = True):
     return make
 
 
-def test_the_graphed_mlp_and_loss_give_the_eager_fit(monkeypatch, small_orbit, small_lateral):
-    """``cuda_graphs`` routes the deformed Gaussians (the field's MLP and its application) and the loss
-    through :class:`GraphCache` (CUDA only; here with a CPU stand-in of the capture's semantics): the fit
-    is the eager one bit for bit, alone and as a pack (the field's and the Gaussians' parameters get
-    their gradients through the captured nodes); the loss is captured once, the deformation once per
-    number of Gaussians of the deformation phase."""
-    from geot2v.splat import train
-    from geot2v.splat.graphs import GraphCache
-
-    jobs = _jobs(small_orbit, small_lateral)
-    cfg = _pack_cfg()
-    eager = [train.Trainer(cfg).fit_pack(jobs[:1]), train.Trainer(cfg).fit_pack(jobs)]
-    captures: list = []
-    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
-    on_cuda = train._graph_caches
-    monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
-    assert train._graph_caches(cfg, "cpu") is None  # cuda_graphs off: eager, as above
-    cfg = dataclasses.replace(cfg, cuda_graphs=True)
-    graphed = [train.Trainer(cfg).fit_pack(jobs[:1]), train.Trainer(cfg).fit_pack(jobs)]
-    for a, g in zip(eager[0] + eager[1], graphed[0] + graphed[1]):
-        assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
-        assert all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), g.field.state_dict().values()))
-        assert g.timings["cuda_graph_captures_loss"] == 1 and g.timings["cuda_graph_captures_deform"] >= 1
-    fits = [graphed[0][0], graphed[1][0]]  # one per fit (a pack's clips share its timings)
-    rows = [s[0].shape[:2] for s in captures if s[0].ndim == 3]  # the deformation's captures: (B, N) of each
-    assert len(rows) == sum(f.timings["cuda_graph_captures_deform"] for f in fits)
-    assert len(captures) - len(rows) == len(fits)  # the loss's
-    assert all(u != v for u, v in zip(rows, rows[1:]) if u[0] == v[0])  # a capture per new size
-
-
 def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_lateral):
-    """``cuda_graphs`` with ``fixed_isect``: the whole forward (deformed Gaussians, render, loss) is one
-    captured piece, and the densification reads the screen gradient from the render's probe instead of
-    the projected centres' retained gradient (the CPU stand-in of the capture, the reference rasterizer):
-    a pack of two fits as the eager pack bit for bit; the step is captured again exactly where its
-    shapes or its path change (densification, opacity reset, SH band, deformation start)."""
+    """``cuda_graphs``: each iteration's forward (deformed Gaussians, render, loss) is one captured piece, and
+    the densification reads the screen gradient from the render's probe instead of the projected centres'
+    retained gradient (a CPU stand-in of the capture): a pack of two fits as the eager pack bit for bit;
+    the step is captured again exactly where its shapes or its path change (densification, opacity reset,
+    SH band, deformation start); and, but for the reference rasterizer (which sizes its fragments on the
+    host; the GPU's step holds gsplat's kernels and the tile lists, checked on their own), nothing in the
+    step is what a CUDA capture refuses."""
     from geot2v.splat import train
 
     jobs = _jobs(small_orbit, small_lateral)
     cfg = _pack_cfg()
     eager = train.Trainer(cfg).fit_pack(jobs)
     captures: list = []
-    # the reference rasterizer inside the step sizes its fragments on the host: on the GPU the step holds
-    # gsplat's kernels and the tile lists, which test_the_tile_lists_need_no_host_sync checks
-    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures, check_sync=False))
+    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
     on_cuda = train._graph_caches
     monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
-    cfg = dataclasses.replace(cfg, cuda_graphs=True, fixed_isect=True)
-    assert set(train._graph_caches(cfg, "cpu")) == {"step"}
+    render = train.render_pack
+
+    def reference_render(*a, **k):
+        with _NoHostSync.paused():
+            return render(*a, **k)
+
+    monkeypatch.setattr(train, "render_pack", reference_render)
+    cfg = dataclasses.replace(cfg, cuda_graphs=True)
+    assert train._graph_caches(dataclasses.replace(cfg, cuda_graphs=False), "cpu") is None
     graphed = train.Trainer(cfg).fit_pack(jobs)
     for a, g in zip(eager, graphed):
         assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
@@ -794,6 +784,39 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_la
     changes = set(renewed) | set(bands) | {c.warmup}
     assert len(changes) >= 4  # the schedule exercises each kind
     assert graphed[0].timings["cuda_graph_captures_step"] == len(captures) == 1 + len(changes)
+    assert graphed[0].timings["isect_regrowths"] == 0  # the reference rasterizer reports no tile pairs
+
+
+def test_a_render_short_of_tile_capacity_is_drawn_again(monkeypatch, small_orbit, small_lateral):
+    """``fixed_isect``: a render whose tile pairs exceed the capacity is drawn again with a larger one before
+    its loss is used, so the fit is the one that never ran short (the eager fit, bit for bit), eager and as
+    the graphed step (CPU stand-in); each shortfall grows the capacity once and is counted."""
+    from geot2v.splat import train
+
+    jobs = _jobs(small_orbit, small_lateral)
+    cfg = _pack_cfg()
+    eager = train.Trainer(cfg).fit_pack(jobs)
+    render = train.render_pack
+    calls, short = [], {7, 8, 40}  # the renders that report more pairs than their capacity
+
+    def short_render(*a, isect_capacity=None, **k):
+        out = render(*a, isect_capacity=isect_capacity, **k)
+        calls.append(isect_capacity)
+        pairs = isect_capacity + 1 if len(calls) in short else isect_capacity // 2
+        return out | {"isect_needed": torch.tensor(pairs)}
+
+    monkeypatch.setattr(train, "render_pack", short_render)
+    monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture([], check_sync=False))
+    on_cuda = train._graph_caches
+    monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
+    for extra in ({"fixed_isect": True}, {"cuda_graphs": True}):
+        calls.clear()
+        fits = train.Trainer(dataclasses.replace(cfg, **extra)).fit_pack(jobs)
+        for a, f in zip(eager, fits):
+            assert all(torch.equal(a.params[k], f.params[k]) for k in a.params), extra
+        assert fits[0].timings["isect_regrowths"] == len(short)
+        assert len(calls) == cfg.iterations + len(short)
+        assert all(calls[k] > calls[k - 1] for k in (7, 8, 40))  # each redraw with a larger capacity
 
 
 def _tile_lists_brute_force(means2d, radii, depths, tile_size, tile_width, tile_height):
@@ -859,22 +882,22 @@ def test_fixed_capacity_tile_lists_report_an_overflow_and_keep_the_first_pairs()
     assert int(empty.needed) == 0 and all(t == [] for img in empty.runs() for t in img)
 
 
-def test_the_tile_capacity_follows_the_peak_pair_count():
-    """isect.Capacity: per-Gaussian start, the window's peak kept on the device, growth to headroom x peak
-    scaled by the Gaussians' growth (rounded up to the quantum), shrinking only below half, overflows counted."""
+def test_the_tile_capacity_grows_past_a_shortfall_and_shrinks_when_idle():
+    """isect.Capacity: per-Gaussian start; a count over it grows it to headroom x the count (rounded up to the
+    quantum) and asks for a redraw; settle() shrinks only where headroom x the window's peak is under half."""
     from geot2v.splat.isect import Capacity
 
     cap = Capacity(1000, per_gaussian=10, headroom=1.5, quantum=100)
-    assert cap.value == 10_000 and not cap.update(1000)  # nothing observed: nothing changes
-    for n in (3000, 9000, 4000):
-        cap.observe(torch.tensor(n))
-    assert not cap.update(2000) and cap.value == 27_000  # 1.5 x 9000 x (2000 / 1000)
-    cap.observe(torch.tensor(10_000))
-    assert not cap.update(2000) and cap.value == 27_000  # 15,000 is not under half
-    cap.observe(torch.tensor(30_000))
-    assert cap.update(2000) and cap.overflows == 1 and cap.value == 45_000 and cap.peak_seen == 30_000
-    cap.observe(torch.tensor(101))
-    assert not cap.update(2000) and cap.value == 200  # 151.5 rounded up to the quantum
+    assert cap.value == 10_000
+    assert cap.fits(torch.tensor(9000)) and cap.fits(torch.tensor(10_000)) and cap.regrowths == 0
+    assert not cap.fits(torch.tensor(10_001)) and cap.value == 15_100 and cap.regrowths == 1
+    cap.settle()
+    assert cap.value == 15_100  # 1.5 x 10,001 is not under half
+    assert cap.fits(torch.tensor(5000))
+    cap.settle()
+    assert cap.value == 7500 and cap.peak_seen == 10_001  # 1.5 x 5000 < 15,100 / 2
+    cap.settle()
+    assert cap.value == 7500  # nothing counted since: nothing to go by
 
 
 def test_the_tile_lists_need_no_host_sync():

@@ -1,20 +1,21 @@
-"""CUDA graphs for the fit's fixed-shape pieces: the deformation MLP and the loss (``TrainConfig.cuda_graphs``).
+"""CUDA graphs for the fit's step (``TrainConfig.cuda_graphs``): its forward and backward replayed.
 
-One clip fitted alone is bound by the host, not the GPU: each deformation iteration dispatches a few
-hundred small operations, and the host's cost per operation sets the pace (benchmarks/RESULTS.md,
-sessions 10-14). Two pieces of an iteration have fixed shapes between densifications and no host
-synchronisation inside: the field's encoding, MLP and heads, forward and backward (~70 operations),
-and the photometric loss with the target's gather and conversion, forward and backward (~65).
+One clip fitted alone is bound by the host, not the GPU: each iteration dispatches a few hundred small
+operations, and the host's cost per operation sets the pace (benchmarks/RESULTS.md, sessions 10-16).
 ``torch.cuda.make_graphed_callables`` captures a callable's forward and its backward as two CUDA graphs
-behind one autograd node, so each piece then costs a graph launch and a few copies each way.
+behind one autograd node, so the step (deformed Gaussians, render with the fixed-capacity tile lists of
+:mod:`geot2v.splat.isect`, loss) then costs two graph launches and a few copies. Measured on an H200
+(session 16), the anchor clip's fit: 71.8 s eager, 38.8 s graphed. (Session 15 first captured two
+pieces, the deformation and the loss, around the eager rasterizer; on the GPU the deformation piece's
+backward capture failed, "operation would make the legacy stream depend on a capturing blocking
+stream", while the whole step captured and ran: one piece it is.)
 
 A capture holds for the shapes, dtypes, autocast state and parameter tensors it was made with:
-:class:`GraphCache` keeps the last capture of one piece and captures again when any of those
-changes. The loss is captured once per fit; the MLP after every densification (which changes the
-number of Gaussians): a capture runs ``warmup`` forward and backward passes on a side stream, which
-compute and discard gradients (they touch no ``.grad`` and no optimizer state), and synchronises the
-device, which the densification does anyway. Replays run the captured kernels on the same data, so
-a graphed fit follows the eager one (``tests/test_gpu.py`` holds them together).
+:class:`GraphCache` keeps the last capture and captures again when any of those changes (after a
+densification, an opacity reset, a new SH band, the deformation's start, a new tile capacity: ~100
+times in an A6 fit). A capture runs ``warmup`` forward and backward passes on a side stream, which
+compute and discard gradients (they touch no ``.grad`` and no optimizer state). Replays run the
+captured kernels on the same data, so a graphed fit follows the eager one (``tests/test_gpu.py``).
 """
 
 from __future__ import annotations

@@ -112,43 +112,41 @@ def isect_tiles_fixed(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.
 
 
 class Capacity:
-    """A fit's tile-list capacity: fixed inside its iterations, chosen at the points where the fit
-    synchronises anyway (its periodic loss read-back, after a densification).
+    """A fit's tile-list capacity: the buffers' size, fixed between the points where it changes.
 
-    It starts at ``per_gaussian`` pairs per Gaussian. :meth:`observe` keeps the largest pair count of
-    the iterations since the last update on the device; :meth:`update` reads it, counts the window as
-    an overflow where it exceeded the capacity (some pairs of some render were dropped), and resizes
-    to ``headroom`` x that peak, scaled by the growth of the number of Gaussians since the window
-    began, rounded up to a multiple of ``quantum``. It grows whenever the target is larger and shrinks
-    only where the target is under half of it, so a CUDA graph built around a capacity is rarely
-    captured again."""
+    It starts at ``per_gaussian`` pairs per Gaussian. After each render the fit asks :meth:`fits`, which
+    reads that render's pair count (one scalar read: the host waits for the render, not for anything
+    queued after it) and, where the count exceeds the capacity, grows it to ``headroom`` x the count,
+    rounded up to a multiple of ``quantum``, and answers False: the render dropped pairs, and the fit
+    draws it again before anything uses it. So no dropped pair ever reaches a loss. :meth:`settle`,
+    at the fit's periodic read-back, shrinks the capacity where ``headroom`` x the largest count since
+    the last settle is under half of it; growth and shrinking are both rare, so a CUDA graph captured
+    around a capacity is rarely captured again."""
 
     def __init__(self, n_gaussians: int, per_gaussian: int = 16, headroom: float = 1.5, quantum: int = 1 << 15):
         self.headroom, self.quantum = headroom, quantum
         self.value = self._rounded(per_gaussian * max(n_gaussians, 1))
-        self.overflows = 0  # windows in which a render needed more than the capacity
-        self.peak_seen = 0  # the largest pair count read back
-        self._n = n_gaussians
-        self._peak: torch.Tensor | None = None
+        self.regrowths = 0  # renders drawn again with a larger capacity
+        self.peak_seen = 0  # the largest pair count of the fit
+        self._window_peak = 0
 
     def _rounded(self, n: float) -> int:
         return max(1, -(-int(n) // self.quantum)) * self.quantum
 
-    def observe(self, needed: torch.Tensor) -> None:
-        """Fold one render's pair count (0-d, on the device) into the window's peak, without a sync."""
-        self._peak = needed.detach().clone() if self._peak is None else torch.maximum(self._peak, needed)
+    def fits(self, needed: torch.Tensor) -> bool:
+        """Whether a render's ``needed`` pairs (0-d) fitted; if not, the capacity has grown for its redraw."""
+        n = int(needed)
+        self.peak_seen = max(self.peak_seen, n)
+        self._window_peak = max(self._window_peak, n)
+        if n <= self.value:
+            return True
+        self.value = self._rounded(self.headroom * n)
+        self.regrowths += 1
+        return False
 
-    def update(self, n_gaussians: int) -> bool:
-        """Read the window's peak (a host sync), resize for ``n_gaussians`` from now on; True where it overflowed."""
-        if self._peak is None:
-            self._n = n_gaussians
-            return False
-        peak, self._peak = int(self._peak), None
-        self.peak_seen = max(self.peak_seen, peak)
-        over = peak > self.value
-        self.overflows += over
-        target = self._rounded(self.headroom * peak * n_gaussians / max(self._n, 1))
-        if target > self.value or 2 * target < self.value:
+    def settle(self) -> None:
+        """Shrink where the counts since the last settle leave more than half of the capacity unused."""
+        target = self._rounded(self.headroom * self._window_peak)
+        if self._window_peak and 2 * target < self.value:
             self.value = target
-        self._n = n_gaussians
-        return over
+        self._window_peak = 0

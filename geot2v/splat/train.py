@@ -94,14 +94,14 @@ class TrainConfig:
     # which bounds packed fits (H100, pack of 16, with TF32: 29.4 -> 22.8 ms per deformation iteration,
     # benchmarks/RESULTS.md session 9)
     bf16: bool = False
-    # on CUDA, the deformed Gaussians (the field's MLP and its application) and the loss, forward and backward,
-    # as CUDA graphs (geot2v.splat.graphs): one clip alone is bound by the host's cost per operation, and the
-    # graphs replace ~150 of a deformation iteration's operations by a few launches and copies (off until
-    # measured on a GPU, as tf32 and bf16)
+    # on CUDA, each iteration's forward and backward (deformed Gaussians, render, loss) replayed as one CUDA graph
+    # (geot2v.splat.graphs), with the fixed-capacity tile lists below whatever fixed_isect says: one clip alone
+    # is bound by the host's cost per operation (benchmarks/RESULTS.md session 16: H200, the anchor clip's fit
+    # 71.8 -> 38.8 s); off by default until the GPU tests have held it to the eager fit
     cuda_graphs: bool = False
-    # gsplat's tile lists in buffers of a fixed capacity (geot2v.splat.isect), resized only where the fit
-    # synchronises anyway: no host synchronisation inside an iteration, so the host can run ahead of the GPU,
-    # and with cuda_graphs the whole forward and backward (deformation, render, loss) is one captured graph
+    # gsplat's tile lists in buffers of a fixed capacity (geot2v.splat.isect), checked after each render (one
+    # scalar read-back, after the render instead of inside it) and drawn again where the capacity was short:
+    # with cuda_graphs the whole forward and backward (deformation, render, loss) is one captured graph
     fixed_isect: bool = False
 
 
@@ -331,12 +331,9 @@ def _camera_sequence(train_idx: list[int], iterations: int, seed: int) -> np.nda
 
 
 def _graph_caches(cfg: TrainConfig, device_type: str) -> dict[str, GraphCache] | None:
-    """The fit's CUDA-graph captures where ``cuda_graphs`` applies (on CUDA): with ``fixed_isect`` one
-    piece, the step (deformed Gaussians, render and loss, forward and backward); else two, the deformed
-    Gaussians (the field's encoding, MLP and heads and their application) and the loss."""
-    if not (cfg.cuda_graphs and device_type == "cuda"):
-        return None
-    return {"step": GraphCache()} if cfg.fixed_isect else {"deform": GraphCache(), "loss": GraphCache()}
+    """The fit's CUDA-graph capture where ``cuda_graphs`` applies (on CUDA): the step, its deformed
+    Gaussians, render and loss, forward and backward."""
+    return {"step": GraphCache()} if cfg.cuda_graphs and device_type == "cuda" else None
 
 
 class Trainer:
@@ -419,7 +416,9 @@ class Trainer:
         if cuda:
             torch.cuda.reset_peak_memory_stats(dev)
         graphs = _graph_caches(c, dev_type)
-        capacity = Capacity(sum(pack.counts)) if c.fixed_isect and c.rasterizer == "gsplat" else None
+        # cuda_graphs needs the fixed-capacity tile lists (gsplat's own read their size back inside the render);
+        # the reference rasterizer has no tile lists and reports 0 pairs
+        capacity = Capacity(sum(pack.counts)) if c.fixed_isect or c.cuda_graphs else None
         probe = None  # the screen probe of the graphed step (render_pack), (B, N, 2)
 
         def deform_step(means, quats, log_scales, tau, counts):  # the deformed Gaussians at time tau
@@ -427,13 +426,6 @@ class Trainer:
             with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=c.bf16, cache_enabled=False):
                 d = field(means, tau, counts=counts)
             return deformed({"means": means, "quats": quats, "scales": log_scales}, *(t.float() for t in d))
-
-        def deformed_at(means, quats, log_scales, tau, counts):
-            if graphs is None or "deform" not in graphs:
-                return deform_step(means, quats, log_scales, tau, counts)
-            counts = list(counts)
-            return graphs["deform"].run(lambda m, q, s, t, *_: deform_step(m, q, s, t, counts),
-                                        (means, quats, log_scales, tau, *field.parameters()), key=tuple(counts))
 
         def loss_of(pred, frame):  # the clips' own (B,) losses and their L1 terms (not differentiated)
             loss, l1 = photometric_loss(pred, imgs[frame].float().div_(255.0), window, c.lambda_dssim)
@@ -444,16 +436,13 @@ class Trainer:
             """One iteration's forward from the raw parameters: the (B,) losses, their L1 terms, the radii,
             the tile lists' pair count (gsplat with ``fixed_isect``; else 0) and the screen gradient's getter."""
             if use_deform:
-                means, quats, scales = deformed_at(means, quats, log_scales, taus[frame][:, None, None], counts)
+                means, quats, scales = deform_step(means, quats, log_scales, taus[frame][:, None, None], counts)
             else:
                 scales = torch.exp(log_scales)
             out = render_pack(means, quats, scales, torch.sigmoid(opacities), torch.cat([sh0, shN], 2), sh_deg,
                               Vs[frame], Ks[frame], counts, W, H, backend=c.rasterizer, isect_capacity=capacity,
                               screen_probe=probe)
-            if graphs is not None and "loss" in graphs:
-                loss, l1 = graphs["loss"].run(loss_of, (out["rgb"], frame))
-            else:
-                loss, l1 = loss_of(out["rgb"], frame)
+            loss, l1 = loss_of(out["rgb"], frame)
             needed = out["isect_needed"]
             if needed is None:
                 needed = torch.zeros((), dtype=torch.long, device=loss.device)
@@ -503,21 +492,22 @@ class Trainer:
                 t_warm = time.perf_counter() - t0
             P = pack.params
             args = (P["means"], P["quats"], P["scales"], P["opacities"], P["sh0"], P["shN"], frame)
-            opts = {"use_deform": use_deform, "sh_deg": sh_deg, "counts": list(pack.counts),
-                    "capacity": None if capacity is None else capacity.value}
-            if graphs is not None and "step" in graphs:  # the whole forward and backward as one graph
-                if probe is None or probe.shape != P["means"].shape[:2] + (2,):
-                    probe = torch.zeros(P["means"].shape[:2] + (2,), device=dev, requires_grad=True)
-                loss, l1, radii, needed = graphs["step"].run(
-                    lambda *a: forward(*a, **opts)[:4], args + (probe, *(field.parameters() if use_deform else ())),
-                    key=tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in opts.items()))
+            opts = {"use_deform": use_deform, "sh_deg": sh_deg, "counts": list(pack.counts), "capacity": None}
+            if graphs is not None and (probe is None or probe.shape != P["means"].shape[:2] + (2,)):
+                probe = torch.zeros(P["means"].shape[:2] + (2,), device=dev, requires_grad=True)
+            while True:  # once, or again where the render needed more tile pairs than the capacity held
+                opts["capacity"] = None if capacity is None else capacity.value
+                if graphs is not None:  # the whole forward and backward as one graph
+                    loss, l1, radii, needed = graphs["step"].run(
+                        lambda *a: forward(*a, **opts)[:4], args + (probe, *(field.parameters() if use_deform else ())),
+                        key=tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in opts.items()))
 
-                def screen_grad():
-                    return probe.grad if probe.grad is not None else torch.zeros_like(probe)
-            else:
-                loss, l1, radii, needed, screen_grad = forward(*args, None, **opts)
-            if capacity is not None:
-                capacity.observe(needed)
+                    def screen_grad():
+                        return probe.grad if probe.grad is not None else torch.zeros_like(probe)
+                else:
+                    loss, l1, radii, needed, screen_grad = forward(*args, None, **opts)
+                if capacity is None or capacity.fits(needed):  # the one read-back of an iteration
+                    break
             seen += (radii > 0).any(1)
             if loss.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
                 loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
@@ -570,11 +560,7 @@ class Trainer:
                                               f"degenerated; last loss {lv[b]:.4g})")
                 seen.zero_()
                 if capacity is not None:
-                    was = capacity.value
-                    if capacity.update(sum(pack.counts)):
-                        log.warning("fit: a render in the 100 iterations up to %d needed more than the %d tile pairs of "
-                                    "the fixed capacity and dropped some; the capacity is %d from now on", it, was,
-                                    capacity.value)
+                    capacity.settle()
                 if progress:
                     progress(it, c.iterations, history[slots[0]][-1] | {"clips_in_pack": len(slots)})
                 if it % 1000 == 0:
@@ -592,7 +578,7 @@ class Trainer:
             timings |= {f"cuda_graph_captures_{k}": g.captures for k, g in graphs.items()}
         if capacity is not None:
             timings |= {"isect_capacity": capacity.value, "isect_pairs_peak": capacity.peak_seen,
-                        "isect_overflow_windows": capacity.overflows}
+                        "isect_regrowths": capacity.regrowths}
         if cuda:  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips together
             timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
         for b, job in enumerate(slots):
