@@ -360,9 +360,9 @@ def _host_rows(a, dev: str, window) -> int:
     ``--pack-gaussians`` rows per clip (each clip's weights as views; before: indexed, which the backward
     turns into zero-filled copies of the stacked parameters). Milliseconds and ATen operations dispatched
     per call (views included: a device-independent count of the host's work, which bounds one clip alone
-    on a GPU). On CUDA also the field (encoding, MLP and heads) and the loss replayed as CUDA graphs
-    (``GraphCache``, as ``TrainConfig.cuda_graphs``) against eager (session 15). Appends one entry to
-    ``--json``; runs on the CPU too (without the graphed rows)."""
+    on a GPU). On CUDA also the field (encoding, MLP and heads) and the loss each replayed as a CUDA graph
+    (``GraphCache``) against eager (session 15), and the render three ways (session 16, :func:`_render_rows`;
+    needs gsplat installed). Appends one entry to ``--json``; runs on the CPU too (without the CUDA rows)."""
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
 

@@ -40,6 +40,17 @@
 #   PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" GPUTEST_FATAL=0
 #   GPUTEST_K="graphed or ssim or folded or matches_reference or pack_render" WHEELS=.whl_gpu
 #     bash benchmarks/device.sh setup gsplat fit fit_variant fit_pack_variants gputest   # carry .whl_gpu .bench_data
+#   Session 16 (H200; ten starts failed, one machine was taken back mid-call): call 1 (216 s) host rows, then
+#   FIT_LABEL=gsplat-fp32-s16 FIT_SUFFIX=-s16 FIT_VARIANTS="step=--set train.cuda_graphs=True --set train.fixed_isect=True"
+#     ... setup gsplat fit fit_variants   (carry .whl_gpu .bench_data): eager 71.8 s, graphed step 38.8 s
+#   call 2 while warm (113 s): GPUTEST_FATAL=0 GPUTEST_K="graphed or ssim or folded or matches_reference or
+#   pack_render or fixed" FIT_VARIANTS="graphs=--set train.cuda_graphs=True" ... setup gsplat gputest fit_variants
+#   Next call (carry .whl_gpu .bench_data .gsbuild): the split step test alone first, then the graphed step with
+#   the redraw, and with TF32 + bf16, beside the eager fit, then the pack of 16 graphed:
+#   GPUTEST_FATAL=0 GPUTEST_K="step_fits or fixed_capacity or folded" FIT_LABEL=gsplat-fp32-s17 FIT_SUFFIX=-s17
+#   FIT_VARIANTS="step=--set train.cuda_graphs=True;stepbf16=--tf32 --set train.bf16=True --set train.cuda_graphs=True"
+#   PACK=16 PACK_SUFFIX=-s17 PACK_VARIANTS="bf16step=--tf32 --set train.bf16=True --set train.cuda_graphs=True"
+#   WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat host_rows gputest fit fit_variants fit_pack_variants
 #   Earlier plan, cheapest first (no gsplat build; ~1 min):
 #   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
 #     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
@@ -134,6 +145,11 @@ fit() {  # the anchor comparison: full A6 settings on synth_orbit49 with its own
   timeout "$(left 15)" python3 benchmarks/bench_gpu_fit.py --clip .bench_data/synth_orbit49 $gt --rasterizer gsplat \
     --json "$OUT/fit.json" --label "${FIT_LABEL:-gsplat-fp32}" ${FIT_ARGS:-}
   cp "/tmp/bench_fit/${FIT_LABEL:-gsplat-fp32}/profile.json" "$OUT/fit_profile.json" 2>/dev/null
+}
+
+host_rows() {  # bench_gpu_components --host-rows after setup (its render rows need gsplat): HOST_ROWS_ARGS
+  timeout "$(left 15)" python3 benchmarks/bench_gpu_components.py --host-rows --json "$OUT/gpu_components.json" \
+    ${HOST_ROWS_ARGS:---packs 16 --reps 10} 2>&1 | tail -20 | cut -c1-300
 }
 
 components() {  # where one iteration's time goes (synthetic Gaussians, CUDA events)

@@ -19,9 +19,10 @@ chose beforehand, with device operations only:
 
 gsplat's ``rasterize_to_pixels`` reads tile ``t`` from ``offsets[t]`` to ``offsets[t + 1]`` and the
 last tile to the buffer's end, so the padding in front is never read and the images are gsplat's.
-The pair count stays on the device (``needed``): a caller reads it at a point where it synchronises
-anyway and grows the capacity there. Pairs beyond the capacity are dropped (those of the last
-Gaussians in the order above); ``needed > capacity`` tells that it happened.
+The pair count stays on the device (``needed``). Pairs beyond the capacity are dropped (those of the
+last Gaussians in the order above) and ``needed > capacity`` tells that it happened: the trainer reads
+the count after each render (:class:`Capacity`) and draws a render that was short again with a larger
+capacity, so a fit never uses a render with pairs missing.
 """
 
 from __future__ import annotations
