@@ -434,7 +434,7 @@ class Trainer:
         def forward(means, quats, log_scales, opacities, sh0, shN, frame, probe, *_field, use_deform, sh_deg, counts,
                     capacity):
             """One iteration's forward from the raw parameters: the (B,) losses, their L1 terms, the radii,
-            the tile lists' pair count (gsplat with ``fixed_isect``; else 0) and the screen gradient's getter."""
+            the tile lists' pair count (gsplat on the fixed-capacity lists; else 0) and the screen gradient's getter."""
             if use_deform:
                 means, quats, scales = deform_step(means, quats, log_scales, taus[frame][:, None, None], counts)
             else:
