@@ -449,6 +449,16 @@ def _behind_first_camera(T_w2c, n: int = 300) -> np.ndarray:
     return (behind + np.random.default_rng(0).normal(0, 0.2, (n, 3))).astype(np.float32)
 
 
+@pytest.fixture(scope="module")
+def eager_pack(small_orbit, small_lateral):
+    """The two fixture clips' jobs and their eager fp32 pack fit at ``_pack_cfg()`` (deterministic: fitted
+    once for the tests that compare against it, which only read it)."""
+    from geot2v.splat.train import Trainer
+
+    jobs = _jobs(small_orbit, small_lateral)
+    return jobs, Trainer(_pack_cfg()).fit_pack(jobs)
+
+
 def _pack_cfg(**kw):
     from geot2v.splat.train import TrainConfig
 
@@ -492,7 +502,7 @@ def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
         assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g, g_ref)), layout
 
 
-def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
+def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral, eager_pack):
     """Packing changes no clip's fit. Without densification (fixed shapes; warm-up and deformation
     steps): the largest clip, which needs no padding, bit-identical; the padded one to float
     rounding (CPU kernels vectorise differently at other lengths). With densification, whose
@@ -512,7 +522,7 @@ def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral):
         assert p.timings["clips_in_pack"] == 2
     tr = Trainer(_pack_cfg())
     alone = [tr.fit_pack([j])[0] for j in jobs]
-    packed = tr.fit_pack(jobs)
+    packed = eager_pack[1]
     for a, p in zip(alone, packed):
         assert abs(len(a.params["means"]) / len(p.params["means"]) - 1) < 0.02
         assert abs(a.history[-1]["loss"] / p.history[-1]["loss"] - 1) < 0.01, (a.history[-1], p.history[-1])
@@ -548,14 +558,13 @@ def test_a_bf16_mlp_runs_in_bf16_throughout(monkeypatch):
     assert not torch.equal(folded.float(), f._mlp_folded(f.encode(xyz, tau, folded=True)))  # really bf16
 
 
-def test_a_bf16_mlp_fit_stays_near_the_fp32_fit(small_orbit, small_lateral):
+def test_a_bf16_mlp_fit_stays_near_the_fp32_fit(eager_pack):
     """``bf16`` runs the deformation MLP under bf16 autocast (here on the CPU): the fit really
     changes (not bit-identical to fp32), its parameters and field stay fp32, and its loss and
     size stay within 2% of the fp32 fit's."""
     from geot2v.splat.train import Trainer
 
-    jobs = _jobs(small_orbit, small_lateral)
-    fp32 = Trainer(_pack_cfg()).fit_pack(jobs)
+    jobs, fp32 = eager_pack
     bf16 = Trainer(_pack_cfg(bf16=True)).fit_pack(jobs)
     for a, b in zip(fp32, bf16):
         assert not all(torch.equal(u, v) for u, v in zip(a.field.state_dict().values(), b.field.state_dict().values()))
@@ -745,7 +754,7 @@ def _eager_graph_capture(captures: list, check_sync: bool = True):
     return make
 
 
-def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_lateral):
+def test_the_graphed_step_gives_the_eager_fit(monkeypatch, eager_pack):
     """``cuda_graphs``: each iteration's forward (deformed Gaussians, render, loss) is one captured piece, and
     the densification reads the screen gradient from the render's probe instead of the projected centres'
     retained gradient (a CPU stand-in of the capture): a pack of two fits as the eager pack bit for bit;
@@ -755,9 +764,8 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_la
     step is what a CUDA capture refuses."""
     from geot2v.splat import train
 
-    jobs = _jobs(small_orbit, small_lateral)
+    jobs, eager = eager_pack
     cfg = _pack_cfg()
-    eager = train.Trainer(cfg).fit_pack(jobs)
     captures: list = []
     monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
     on_cuda = train._graph_caches
@@ -787,15 +795,14 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, small_orbit, small_la
     assert graphed[0].timings["isect_regrowths"] == 0  # the reference rasterizer reports no tile pairs
 
 
-def test_a_render_short_of_tile_capacity_is_drawn_again(monkeypatch, small_orbit, small_lateral):
+def test_a_render_short_of_tile_capacity_is_drawn_again(monkeypatch, eager_pack):
     """``fixed_isect``: a render whose tile pairs exceed the capacity is drawn again with a larger one before
     its loss is used, so the fit is the one that never ran short (the eager fit, bit for bit), eager and as
     the graphed step (CPU stand-in); each shortfall grows the capacity once and is counted."""
     from geot2v.splat import train
 
-    jobs = _jobs(small_orbit, small_lateral)
+    jobs, eager = eager_pack
     cfg = _pack_cfg()
-    eager = train.Trainer(cfg).fit_pack(jobs)
     render = train.render_pack
     calls, short = [], {7, 8, 40}  # the renders that report more pairs than their capacity
 
