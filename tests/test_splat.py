@@ -768,8 +768,8 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, eager_pack):
     cfg = _pack_cfg()
     captures: list = []
     monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture(captures))
-    on_cuda = train._graph_caches
-    monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
+    on_cuda = train._step_graph
+    monkeypatch.setattr(train, "_step_graph", lambda c, _dev: on_cuda(c, "cuda"))
     render = train.render_pack
 
     def reference_render(*a, **k):
@@ -778,7 +778,7 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, eager_pack):
 
     monkeypatch.setattr(train, "render_pack", reference_render)
     cfg = dataclasses.replace(cfg, cuda_graphs=True)
-    assert train._graph_caches(dataclasses.replace(cfg, cuda_graphs=False), "cpu") is None
+    assert train._step_graph(dataclasses.replace(cfg, cuda_graphs=False), "cpu") is None
     graphed = train.Trainer(cfg).fit_pack(jobs)
     for a, g in zip(eager, graphed):
         assert all(torch.equal(a.params[k], g.params[k]) for k in a.params)
@@ -814,8 +814,8 @@ def test_a_render_short_of_tile_capacity_is_drawn_again(monkeypatch, eager_pack)
 
     monkeypatch.setattr(train, "render_pack", short_render)
     monkeypatch.setattr(torch.cuda, "make_graphed_callables", _eager_graph_capture([], check_sync=False))
-    on_cuda = train._graph_caches
-    monkeypatch.setattr(train, "_graph_caches", lambda c, _dev: on_cuda(c, "cuda"))
+    on_cuda = train._step_graph
+    monkeypatch.setattr(train, "_step_graph", lambda c, _dev: on_cuda(c, "cuda"))
     for extra in ({"fixed_isect": True}, {"cuda_graphs": True}):
         calls.clear()
         fits = train.Trainer(dataclasses.replace(cfg, **extra)).fit_pack(jobs)

@@ -14,6 +14,8 @@ its projection, so they cost nothing and receive no gradient); with the referenc
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from geot2v.errors import BackendUnavailable
@@ -78,7 +80,7 @@ def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, co
 
     def screen_grad():
         if screen_probe is not None:
-            return screen_probe.grad if screen_probe.grad is not None else torch.zeros_like(screen_probe)
+            return probe_grad(screen_probe)
         g = torch.zeros(B, N, 2, device=means.device)
         for b, (n, m) in enumerate(zip(counts, m2ds)):
             if m.grad is not None:
@@ -86,6 +88,11 @@ def render_pack(means, quats, scales, opacities, sh, sh_degree, viewmats, Ks, co
         return g
 
     return {"rgb": torch.stack(rgbs), "radii": radii, "screen_grad": screen_grad, "isect_needed": None}
+
+
+def probe_grad(screen_probe: torch.Tensor) -> torch.Tensor:
+    """A screen probe's gradient after backward (see :func:`render_pack`): zeros where nothing reached it."""
+    return screen_probe.grad if screen_probe.grad is not None else torch.zeros_like(screen_probe)
 
 
 def gsplat_available() -> bool:
@@ -127,8 +134,7 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
     full = info["means2d"]  # (B, C=1, N, 2)
     means2d = full[:, 0]
     if screen_probe is not None:
-        def screen_grad():
-            return screen_probe.grad if screen_probe.grad is not None else torch.zeros_like(screen_probe)
+        screen_grad = functools.partial(probe_grad, screen_probe)
     else:
         if full.requires_grad:
             full.retain_grad()

@@ -17,6 +17,7 @@ A single fit is a pack of one: there is one training loop.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import time
@@ -33,7 +34,7 @@ from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
 from geot2v.splat.graphs import GraphCache
 from geot2v.splat.isect import Capacity
 from geot2v.splat.raster_torch import quat_to_rotmat
-from geot2v.splat.render import render_pack
+from geot2v.splat.render import probe_grad, render_pack
 
 log = logging.getLogger(__name__)
 
@@ -330,10 +331,10 @@ def _camera_sequence(train_idx: list[int], iterations: int, seed: int) -> np.nda
     return np.asarray(seq, dtype=np.int64)
 
 
-def _graph_caches(cfg: TrainConfig, device_type: str) -> dict[str, GraphCache] | None:
+def _step_graph(cfg: TrainConfig, device_type: str) -> GraphCache | None:
     """The fit's CUDA-graph capture where ``cuda_graphs`` applies (on CUDA): the step, its deformed
     Gaussians, render and loss, forward and backward."""
-    return {"step": GraphCache()} if cfg.cuda_graphs and device_type == "cuda" else None
+    return GraphCache() if cfg.cuda_graphs and device_type == "cuda" else None
 
 
 class Trainer:
@@ -415,7 +416,7 @@ class Trainer:
         cuda = dev_type == "cuda"
         if cuda:
             torch.cuda.reset_peak_memory_stats(dev)
-        graphs = _graph_caches(c, dev_type)
+        graph = _step_graph(c, dev_type)
         # cuda_graphs needs the fixed-capacity tile lists (gsplat's own read their size back inside the render);
         # the reference rasterizer has no tile lists and reports 0 pairs
         capacity = Capacity(sum(pack.counts)) if c.fixed_isect or c.cuda_graphs else None
@@ -492,18 +493,16 @@ class Trainer:
                 t_warm = time.perf_counter() - t0
             P = pack.params
             args = (P["means"], P["quats"], P["scales"], P["opacities"], P["sh0"], P["shN"], frame)
-            opts = {"use_deform": use_deform, "sh_deg": sh_deg, "counts": list(pack.counts), "capacity": None}
-            if graphs is not None and (probe is None or probe.shape != P["means"].shape[:2] + (2,)):
+            opts = {"use_deform": use_deform, "sh_deg": sh_deg, "counts": tuple(pack.counts), "capacity": None}
+            if graph is not None and (probe is None or probe.shape != P["means"].shape[:2] + (2,)):
                 probe = torch.zeros(P["means"].shape[:2] + (2,), device=dev, requires_grad=True)
             while True:  # once, or again where the render needed more tile pairs than the capacity held
                 opts["capacity"] = None if capacity is None else capacity.value
-                if graphs is not None:  # the whole forward and backward as one graph
-                    loss, l1, radii, needed = graphs["step"].run(
+                if graph is not None:  # the whole forward and backward as one graph
+                    loss, l1, radii, needed = graph.run(
                         lambda *a: forward(*a, **opts)[:4], args + (probe, *(field.parameters() if use_deform else ())),
-                        key=tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in opts.items()))
-
-                    def screen_grad():
-                        return probe.grad if probe.grad is not None else torch.zeros_like(probe)
+                        key=tuple(opts.items()))
+                    screen_grad = functools.partial(probe_grad, probe)
                 else:
                     loss, l1, radii, needed, screen_grad = forward(*args, None, **opts)
                 if capacity is None or capacity.fits(needed):  # the one read-back of an iteration
@@ -574,8 +573,8 @@ class Trainer:
         total = time.perf_counter() - t0
         warm = t_warm if t_warm is not None else total
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
-        if graphs is not None:
-            timings |= {f"cuda_graph_captures_{k}": g.captures for k, g in graphs.items()}
+        if graph is not None:
+            timings["cuda_graph_captures_step"] = graph.captures
         if capacity is not None:
             timings |= {"isect_capacity": capacity.value, "isect_pairs_peak": capacity.peak_seen,
                         "isect_regrowths": capacity.regrowths}
