@@ -96,7 +96,12 @@ def test_source_motion_is_camera_explained(kind, fam, seed):
     # structure can defeat Farneback at 64^2 (hypothesis drew repeated_structure / orbit / seed 1, whose
     # source CEMR is -0.47 and its shuffle's -0.43), and then there is no explanation to break
     assume(src > 0.5)
-    shuffled, _ = apply_control("shuffled", frames, gt, seed=seed)
+    shuffled, sgt = apply_control("shuffled", frames, gt, seed=seed)
+    # the measured pairs must be permuted: a draw that keeps every one of them as two consecutive source
+    # frames in order (hypothesis drew object_centric / lateral / seed 17094485, permutation [0, 1, 4, 2, 6,
+    # 7, ...]: pairs (0, 1) and (6, 7) of a constant-speed path) shows the source's own motion at each
+    perm = sgt.notes["permutation"]
+    assume(any(perm[i + 1] != perm[i] + 1 for i in PAIRS))
     # permuted frames are not explained by the source's cameras (the pairwise direction)
     assert _rigid_cemr(shuffled, gt) < src
 
