@@ -127,6 +127,7 @@ def main(argv=None):
         "deform_ms_it": 1000 * ft.get("deform_s", float("nan")) / max(deform_its, 1) if deform_its else None,
         "cuda_graphs": train.cuda_graphs, "graph_captures": {k[len("cuda_graph_captures_"):]: v for k, v in ft.items()
                                                               if k.startswith("cuda_graph_captures_")},
+        "graph_capture_s": ft.get("cuda_graph_capture_s"),
         "fixed_isect": train.fixed_isect, "isect": {k: v for k, v in ft.items() if k.startswith("isect_")},
         "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "around_loop": around, "whole_profile_s": wall,
         "clips_per_gpu_hour": 3600 * a.pack / wall,
@@ -146,6 +147,8 @@ def main(argv=None):
           f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
           f"{res['psnr_fit_all_frames'] or float('nan'):.2f} | {res['l1_fit_all_frames'] or float('nan'):.4f} |")
     print("around the loop:", {k: None if v is None else round(v, 2) for k, v in around.items()})
+    if res["cuda_graphs"] or res["fixed_isect"]:
+        print("graphs:", res["graph_captures"], "capture s:", res["graph_capture_s"], "tile lists:", res["isect"])
     return 0 if res["ok"] else 1
 
 

@@ -20,6 +20,7 @@ captured kernels on the same data, so a graphed fit follows the eager one (``tes
 
 from __future__ import annotations
 
+import time
 from typing import Callable, Hashable, Sequence
 
 import torch
@@ -33,12 +34,14 @@ class GraphCache:
     graph's own inputs as they are, every other argument is copied into a placeholder of the capture
     before each replay. ``fn`` is captured when ``key`` or the arguments' signature (shapes, dtypes,
     ``requires_grad``, the identity of the parameters) or the autocast state differ from the last
-    capture's; otherwise the last capture replays and ``fn`` is not called. ``captures`` counts them.
+    capture's; otherwise the last capture replays and ``fn`` is not called. ``captures`` counts them and
+    ``capture_s`` sums their wall time (warm-up passes included; a capture ends synchronised).
     """
 
     def __init__(self, warmup: int = 2):
         self.warmup = warmup
         self.captures = 0
+        self.capture_s = 0.0
         self._sig: tuple | None = None
         self._graphed: Callable | None = None
 
@@ -56,6 +59,7 @@ class GraphCache:
         sig = self._signature(args, key)
         if sig != self._sig:
             self._graphed = self._sig = None  # the old capture's graphs and memory pool go first
+            t0 = time.perf_counter()
             sample = tuple(a if self._is_param(a) else a.detach().clone().requires_grad_(a.requires_grad)
                            for a in args)
             dev = args[0].device.type
@@ -65,4 +69,5 @@ class GraphCache:
                                                                   allow_unused_input=True)
             self._sig = sig
             self.captures += 1
+            self.capture_s += time.perf_counter() - t0
         return self._graphed(*args)

@@ -574,7 +574,7 @@ class Trainer:
         warm = t_warm if t_warm is not None else total
         timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
         if graph is not None:
-            timings["cuda_graph_captures_step"] = graph.captures
+            timings |= {"cuda_graph_captures_step": graph.captures, "cuda_graph_capture_s": graph.capture_s}
         if capacity is not None:
             timings |= {"isect_capacity": capacity.value, "isect_pairs_peak": capacity.peak_seen,
                         "isect_regrowths": capacity.regrowths}
