@@ -3,68 +3,25 @@
 # first with benchmarks/prepare_device.sh). Every step logs with elapsed seconds and writes what it
 # measured under $OUT as soon as it has it, so a call stopped at its limit still returns its results.
 #
-#   bash benchmarks/device.sh setup gsplat cameras_bg gputest fit wait_bg   # carry .whl .bench_data [.gsbuild]
-#   bash benchmarks/device.sh setup gsplat panel                    # carry .whl .gen_data .panel_gen .gsbuild
-#   WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest fit panel
-#       # 2026-12-13 (H100): carry .whl_gpu .bench_data .gen_data .panel_gen (30 MiB)
-#   CLIP=.gen_data/generated/M/x.gif CLIP_OUT=.panel_gen/clips/M/x_0 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest clip
-#   PANEL_PACK=9 PANEL_WORKERS=2 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest_bg panel wait_bg
-#   PACK=8 PACK_ARGS=--tf32 ... fit fit_pack   # one clip alone, then 8 copies as one pack, same call and card
-#   PACKS=1,16 PACK=8 PACK_VARIANTS="bf16=--set train.bf16=True;tf32=--tf32" WHEELS=.whl_gpu \
-#     bash benchmarks/device.sh setup gsplat components fit_pack_variants   # carry .whl_gpu .gsbuild .bench_data
-#       # ran in session 9 (H100, PACKS=16 COMP_ARGS=--sizes= PACK=16): packed MLP rows and traces, then the
-#       # bf16 pack of 16 (240 clips/GPU-hour); a call of ~6 min is at risk of being taken back: keep calls short
-#   PACK=16 PACK_SUFFIX=-s10 PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" WHEELS=.whl_gpu \
-#     bash benchmarks/device.sh setup gsplat fit_pack_variants   # carry .whl_gpu .gsbuild .bench_data (~270 s)
-#       # the next step: the chunked after-fit renders' effect on the pack of 16 (its after-fit 41.8 s in session 9)
-#   session 10 (H100): (1) PACKS=16 COMP_ARGS=--sizes= ... setup gsplat components (the loss both ways:
-#   loss_conv_ms), (2) the pack of 16 as above with .gsbuild carried (288.5 clips/GPU-hour), (3) GPUTEST_FATAL=0
-#   ... setup gsplat gputest fit. Next, on an H200 beside the anchor, calls of <= ~300 s chained while warm:
-#   GPUTEST_FATAL=0 DEADLINE=280 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat gputest fit
-#   PACK=16 PACK_SUFFIX=-s11 PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" DEADLINE=300 WHEELS=.whl_gpu \
-#     bash benchmarks/device.sh setup gsplat fit_pack_variants          # carry .whl_gpu .gsbuild .bench_data
-#   PANEL_PACK=3 WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat panel
-#   CLIP=... CLIP_OUT=.panel_gen/clips/M/x_0 PANEL_PACK=3 PANEL_LIMIT=3 ... setup gsplat clip panel
-#       # the clip alone (its profile is the panel's: the panel finds it done), then the first three rows
-#       # measured 2026-12-13 (H100): a real clip alone 145 s; a pack of six GPU-bound at ~0.21 ms per 1k
-#       # Gaussians per iteration (~520 s, over one call); packs of three: about two per call
-#   sessions 11-14 found no machine (eight, nine, ten and eleven starts). Session 14's call (prefix: its host rows,
-#   no gsplat): PYTHONPATH=$PWD python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 30 \
-#     --json $OUT/gpu_components.json, then the one below with DEADLINE=535; with less budget DEADLINE=360 and
-#   `setup gsplat fit_pack_variants gputest` with GPUTEST_K="matches_reference or pack_render or ssim or folded".
-#   Session 15's call (sixteen starts found no machine; not run): cuda_graphs against eager on one host, the
-#   host rows' graphed rows first:
-#   PYTHONPATH=$PWD timeout 45 python3 benchmarks/bench_gpu_components.py --host-rows --packs 16 --reps 20 \
-#     --json $OUT/gpu_components.json > $OUT/host_rows.log 2>&1; then with DEADLINE=545 FIT_LABEL=gsplat-fp32-s15
-#   FIT_VARIANT_LABEL=gsplat-fp32-graphs-s15 FIT_VARIANT_ARGS="--set train.cuda_graphs=True" PACK=16 PACK_SUFFIX=-s15
-#   PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" GPUTEST_FATAL=0
-#   GPUTEST_K="graphed or ssim or folded or matches_reference or pack_render" WHEELS=.whl_gpu
-#     bash benchmarks/device.sh setup gsplat fit fit_variant fit_pack_variants gputest   # carry .whl_gpu .bench_data
-#   Session 16 (H200; ten starts failed, one machine was taken back mid-call): call 1 (216 s) host rows, then
-#   FIT_LABEL=gsplat-fp32-s16 FIT_SUFFIX=-s16 FIT_VARIANTS="step=--set train.cuda_graphs=True --set train.fixed_isect=True"
-#     ... setup gsplat fit fit_variants   (carry .whl_gpu .bench_data): eager 71.8 s, graphed step 38.8 s
-#   call 2 while warm (113 s): GPUTEST_FATAL=0 GPUTEST_K="graphed or ssim or folded or matches_reference or
-#   pack_render or fixed" FIT_VARIANTS="graphs=--set train.cuda_graphs=True" ... setup gsplat gputest fit_variants
-#   Next call (carry .whl_gpu .bench_data .gsbuild): the split step test alone first, then the graphed step with
-#   the redraw, and with TF32 + bf16, beside the eager fit, then the pack of 16 graphed:
-#   GPUTEST_FATAL=0 GPUTEST_K="step_fits or fixed_capacity or folded" FIT_LABEL=gsplat-fp32-s17 FIT_SUFFIX=-s17
-#   FIT_VARIANTS="step=--set train.cuda_graphs=True;stepbf16=--tf32 --set train.bf16=True --set train.cuda_graphs=True"
-#   PACK=16 PACK_SUFFIX=-s17 PACK_VARIANTS="bf16step=--tf32 --set train.bf16=True --set train.cuda_graphs=True"
-#   WHEELS=.whl_gpu bash benchmarks/device.sh setup gsplat host_rows gputest fit fit_variants fit_pack_variants
-#   Earlier plan, cheapest first (no gsplat build; ~1 min):
-#   export PYTHONPATH=$PWD; python3 benchmarks/bench_gpu_components.py --sizes= --packs 16 --mlp-only --reps 30 \
-#     --json $OUT/gpu_components.json; python3 -m pytest -q -m gpu tests/test_gpu.py -k "folded or ssim"
-#   then, in one call (starts being scarce; $OUT keeps 8 files: the log is one of them):
-#   GPUTEST_FATAL=0 DEADLINE=560 PACKS=16 COMP_ARGS=--sizes= PACK=16 PACK_SUFFIX=-s11 \
-#     PACK_VARIANTS="bf16=--tf32 --set train.bf16=True" FIT_LABEL=gsplat-fp32-s11 WHEELS=.whl_gpu \
-#     bash benchmarks/device.sh setup gsplat gputest components fit_pack_variants fit > $OUT/all.log 2>&1
-#   (session 12's version of it, the long steps first: DEADLINE=570 COMP_ARGS="--sizes= --mlp-only --reps 30"
-#   ... setup gsplat fit_pack_variants fit components gputest; then, warm (30 s idle release: chain at once),
-#   IN_FLIGHT=2 PACK=16 PACK_ARGS="--tf32 --set train.bf16=True" ... setup fit_pack_inflight  # carry .gsbuild too)
-#   launches per iteration, one clip alone and a pack of 16 (the single-clip question): PACKS=1,16 COMP_ARGS=--sizes=
-#   ... setup gsplat components  (full rows + traces; `launches_per_it_*` in gpu_components.json)
-#   WHEELS=.whl_gpu ...   installs only the wheels of that folder (gsplat; pycolmap stays behind when the
-#                         camera stages were run beforehand on a CPU machine and fit the 64 MiB carry)
+#   bash benchmarks/device.sh STEP [STEP ...]      # e.g. setup gsplat gputest fit fit_variants
+#
+# Steps (settings through the environment; carry the folders each needs):
+#   setup          install WHEELS (default .whl; .whl_gpu holds gsplat alone) into /tmp/site, load .gsbuild's
+#                  prebuilt gsplat extension when carried
+#   gsplat         build (or load) gsplat's CUDA extension; a fresh build comes back as gsplat_cuda.so.xz
+#   gputest        tests/test_gpu.py (GPUTEST_K: a -k expression; GPUTEST_FATAL=0: later steps run anyway)
+#   fit            the anchor clip .bench_data/synth_orbit49, whole offline profile at A6 (FIT_LABEL, FIT_ARGS)
+#   fit_variants   the same once per FIT_VARIANTS="name=bench_gpu_fit args;..." (labels gsplat-fp32-NAME-FIT_SUFFIX)
+#   fit_pack_variants  PACK copies of the anchor clip as one pack, once per PACK_VARIANTS="name=args;..."
+#   fit_pack_inflight  IN_FLIGHT packs of PACK copies at once, one process each
+#   host_rows / components  bench_gpu_components.py rows (host cost per operation / one iteration's parts)
+#   clip / panel / validate  a real clip, the shared generated panel, the ControlBench gpu-check (resumed
+#                  in carried run folders; see each function)
+#   cameras[_bg], wait_bg    COLMAP over the procedural scenes on the device's CPUs (in the background)
+#
+# Keep a call <= ~300 s where possible (machines are taken back mid-call) and chain calls while the machine
+# is warm (30 s idle release). $OUT brings back at most 8 files: the variant steps print to stdout. The
+# calls each session ran, with their results, are in benchmarks/RESULTS.md ("Device calls").
 #
 # After a call with `panel`: `cat <files_at>/panel_run.tgz* | tar xz` in the repository root merges the clips
 # that call finished into .panel_gen (stage caches stay local), so the next call resumes with the rest. Do it
