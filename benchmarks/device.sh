@@ -21,7 +21,8 @@
 #
 # Keep a call <= ~300 s where possible (machines are taken back mid-call) and chain calls while the machine
 # is warm (30 s idle release). $OUT brings back at most 8 files: the variant steps print to stdout. The
-# calls each session ran, with their results, are in benchmarks/RESULTS.md ("Device calls").
+# calls each session ran, with their results, are in benchmarks/RESULTS.md ("Device calls"); the next
+# planned call is at the end of the last session's section there.
 #
 # After a call with `panel`: `cat <files_at>/panel_run.tgz* | tar xz` in the repository root merges the clips
 # that call finished into .panel_gen (stage caches stay local), so the next call resumes with the rest. Do it
