@@ -792,6 +792,7 @@ def test_the_graphed_step_gives_the_eager_fit(monkeypatch, eager_pack):
     changes = set(renewed) | set(bands) | {c.warmup}
     assert len(changes) >= 4  # the schedule exercises each kind
     assert graphed[0].timings["cuda_graph_captures_step"] == len(captures) == 1 + len(changes)
+    assert 0 < graphed[0].timings["cuda_graph_capture_s"] < graphed[0].timings["fit_s"]
     assert graphed[0].timings["isect_regrowths"] == 0  # the reference rasterizer reports no tile pairs
 
 
