@@ -502,14 +502,14 @@ def test_the_benchmarked_mlp_layouts_are_the_trainers_field():
         assert all(torch.allclose(a, b, atol=1e-10) for a, b in zip(g, g_ref)), layout
 
 
-def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral, eager_pack):
+def test_a_clip_fits_the_same_alone_and_in_a_pack(eager_pack):
     """Packing changes no clip's fit. Without densification (fixed shapes; warm-up and deformation
     steps): the largest clip, which needs no padding, bit-identical; the padded one to float
     rounding (CPU kernels vectorise differently at other lengths). With densification, whose
     thresholds may amplify that rounding a little: the same loss and size within 1-2%."""
     from geot2v.splat.train import Trainer
 
-    jobs = _jobs(small_orbit, small_lateral)
+    jobs, packed_full = eager_pack
     tr = Trainer(_pack_cfg(iterations=34, warmup=30, densify_from=100))
     alone = [tr.fit_pack([j])[0] for j in jobs]
     packed = tr.fit_pack(jobs)
@@ -522,8 +522,7 @@ def test_a_clip_fits_the_same_alone_and_in_a_pack(small_orbit, small_lateral, ea
         assert p.timings["clips_in_pack"] == 2
     tr = Trainer(_pack_cfg())
     alone = [tr.fit_pack([j])[0] for j in jobs]
-    packed = eager_pack[1]
-    for a, p in zip(alone, packed):
+    for a, p in zip(alone, packed_full):
         assert abs(len(a.params["means"]) / len(p.params["means"]) - 1) < 0.02
         assert abs(a.history[-1]["loss"] / p.history[-1]["loss"] - 1) < 0.01, (a.history[-1], p.history[-1])
 
