@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
 
 from geot2v.check import check_frames
+from geot2v.config import RESULT
 from geot2v.errors import InputError, SpecError
 
 TEMPORAL_POLICIES = ("auto", "head", "uniform")
@@ -40,6 +41,8 @@ class FairFormat:
     fps: float = 8.0  # A6: 8 fps
     size: int = 256  # A6: shorter side 256, centre crop 256x256
     temporal: str = "auto"  # see module docstring
+
+    HASHED: ClassVar[dict] = dict.fromkeys(("n_frames", "fps", "size", "temporal"), RESULT)  # geot2v.config
 
     def __post_init__(self):
         if self.temporal not in TEMPORAL_POLICIES:

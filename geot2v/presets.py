@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from geot2v.clip import FairFormat
+from geot2v.config import LABEL, RESULT, Later
 from geot2v.errors import SpecError
 from geot2v.splat.train import TrainConfig
 from geot2v.trajectory import GateConfig
@@ -51,6 +53,15 @@ class Preset:
     # shared generated clip) for a small CPU preset to say anything about a real clip
     camera_size: int = 0
 
+    # every field's role in config hashes (geot2v.config)
+    HASHED: ClassVar[dict] = {
+        "name": LABEL, "description": LABEL,
+        **dict.fromkeys(("camera", "camera_config", "flow", "flow_config", "distances", "primary", "lpips", "fmt",
+                         "train", "gate", "max_init_points", "min_init_points", "rasterizer", "deform_energy_times",
+                         "deform_energy_max_gaussians", "deform_energy_chunk", "heldout_every"), RESULT),
+        "camera_size": Later(0),
+    }
+
     def replace(self, **kw) -> "Preset":
         return dataclasses.replace(self, **kw)
 
@@ -68,19 +79,6 @@ PRESETS = {
                                               deform_out_scale=0.0),
                     max_init_points=2_500, min_init_points=300, camera_size=256),
 }
-
-
-# fields added after results were cached, with the value that reproduces the behaviour before them:
-# at that value they stay out of every hash (config_hash, stage keys), so earlier runs still resume
-_LATER_FIELDS = {"camera_size": 0, "deform_out_scale": 1.0, "bf16": False}
-
-
-def config_dict(obj) -> dict:
-    """``asdict`` of a preset or config as it enters hashes: later fields at their neutral value left out."""
-    def strip(d):
-        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items()
-                if not (k in _LATER_FIELDS and v == _LATER_FIELDS[k])}
-    return strip(dataclasses.asdict(obj))
 
 
 def get_preset(name: str, **overrides) -> Preset:

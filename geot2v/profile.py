@@ -27,7 +27,8 @@ import numpy as np
 import geot2v
 from geot2v.errors import BackendUnavailable, GeoT2VError, SpecError, StageFailed, WeightsMissing
 from geot2v.io.atomic import atomic_path, hash_obj, read_json, write_json, write_npz
-from geot2v.presets import Preset, config_dict, get_preset
+from geot2v.config import config_dict
+from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
@@ -325,7 +326,7 @@ class Profiler:
             timings["ingest_s"] = time.perf_counter() - t
             prof["input"].update(sha256=clip.sha256, fair_format=clip.meta["fair_format"],
                                  reader=clip.meta.get("reader"), gt_path=str(gt_path) if gt_path else None)
-            in_key = hash_obj({"sha": clip.sha256, "fmt": asdict(pr.fmt)})
+            in_key = hash_obj({"sha": clip.sha256, "fmt": config_dict(pr.fmt)})
             finished("ingest")
 
             stage = "flow"

@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import asdict, dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from scipy.signal import savgol_filter
 
+from geot2v.config import RESULT
 from geot2v.geometry import camera_centers, hfov_deg, rotation_angle_deg
 
 EPS = 1e-8
@@ -158,8 +160,12 @@ def trajectory_descriptors(T_w2c: np.ndarray, K: np.ndarray | None = None, width
 # --------------------------------------------------------------------------- active gate
 @dataclass(frozen=True)
 class GateConfig:
+    """The active-evidence gate's thresholds (Table A5)."""
+
     flow_threshold: float = FLOW_THRESHOLD  # A5
     turn_threshold: float = TURN_THRESHOLD  # A5
+
+    HASHED: ClassVar[dict] = {"flow_threshold": RESULT, "turn_threshold": RESULT}  # geot2v.config
 
 
 @dataclass(frozen=True)

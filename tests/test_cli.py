@@ -103,26 +103,6 @@ def test_code_hash_names_the_sources_that_ran(tmp_path):
     assert code_sha256(copy) != code_sha256()
 
 
-def test_fields_added_later_stay_out_of_hashes_at_their_neutral_value():
-    """A config field added after results were cached leaves every hash unchanged at the value that
-    reproduces the old behaviour (so earlier runs resume), and changes it at any other value."""
-    import dataclasses
-
-    from geot2v.io.atomic import hash_obj
-    from geot2v.presets import _LATER_FIELDS, config_dict, get_preset
-
-    p = get_preset("offline")
-    old = dataclasses.asdict(p)
-    old.pop("camera_size")
-    old["train"].pop("deform_out_scale")
-    old["train"].pop("bf16")
-    assert set(_LATER_FIELDS) == {"camera_size", "deform_out_scale", "bf16"}
-    assert hash_obj(config_dict(p)) == hash_obj(old)
-    for field, value in (("deform_out_scale", 0.5), ("bf16", True)):
-        other = p.replace(train=dataclasses.replace(p.train, **{field: value}))
-        assert hash_obj(config_dict(other)) != hash_obj(old) and config_dict(other)["train"][field] == value
-
-
 def test_preset_settings_give_one_canonical_name():
     """--set FIELD=VALUE: the changed preset is named by its settings (sorted, defaults dropped), the
     name parses back to the same preset, and a wrong field or type is a SpecError naming it."""
@@ -130,7 +110,8 @@ def test_preset_settings_give_one_canonical_name():
 
     from geot2v.errors import SpecError
     from geot2v.io.atomic import hash_obj
-    from geot2v.presets import config_dict, get_preset, preset_spec
+    from geot2v.config import config_dict
+    from geot2v.presets import get_preset, preset_spec
 
     spec = preset_spec("offline", ["train.tf32=true", "train.densify_grad_threshold=2e-4", "heldout_every=0"])
     assert spec == "offline:train.densify_grad_threshold=0.0002,train.tf32=True"

@@ -42,7 +42,7 @@ def _preset(preset: str, camera: str | None):
 
 
 def preset_hash(preset: str, camera: str | None) -> str:
-    from geot2v.presets import config_dict
+    from geot2v.config import config_dict
 
     return hash_obj(config_dict(_preset(preset, camera)))
 

@@ -22,11 +22,12 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, ClassVar
 
 import numpy as np
 import torch
 
+from geot2v.config import RESULT, Later
 from geot2v.errors import StageFailed
 from geot2v.metrics.image import gaussian_window, mean_ssim
 from geot2v.splat.deform import DeformField, deformed
@@ -104,6 +105,24 @@ class TrainConfig:
     # scalar read-back, after the render instead of inside it) and drawn again where the capacity was short:
     # with cuda_graphs the whole forward and backward (deformation, render, loss) is one captured graph
     fixed_isect: bool = False
+
+    # every field's role in config hashes (geot2v.config): the last five came after results were cached
+    HASHED: ClassVar[dict] = {
+        **dict.fromkeys(("iterations", "warmup", "sh_degree", "sh_increase_every", "position_lr_init",
+                         "position_lr_final", "position_lr_delay_mult", "position_lr_delay_steps",
+                         "position_lr_max_steps", "deform_lr_max_steps", "spatial_lr_scale", "feature_lr",
+                         "feature_rest_lr", "opacity_lr", "scaling_lr", "scaling_lr_spatial", "rotation_lr",
+                         "adam_eps", "lambda_dssim", "densify_from", "densify_every", "densify_until",
+                         "densify_grad_threshold", "percent_dense", "opacity_reset_every", "min_opacity",
+                         "max_screen_size", "max_gaussians", "min_gaussians", "collapse_fraction", "deform_depth",
+                         "deform_width", "xyz_freqs", "t_freqs", "deform", "rasterizer", "seed", "deterministic",
+                         "tf32"), RESULT),
+        "deform_out_scale": Later(1.0), "bf16": Later(False),
+        # the graphed step and the fixed-capacity tile lists compute the eager fit's operations (held to it
+        # bit for bit on the CPU stand-in, to float rounding on CUDA); hashed when on, so that a validation of
+        # the eager fit does not vouch for them before their GPU tests have passed
+        "cuda_graphs": Later(False), "fixed_isect": Later(False),
+    }
 
 
 def _set_deterministic(mode: bool, warn_only: bool) -> None:
