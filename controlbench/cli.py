@@ -70,7 +70,9 @@ def _demo(a) -> int:
     preview_suite(out / "suite")
     rc = run_validation(out / "suite", preset=preset_name(a), out=out / "validate", workers=a.workers)
     print(f"[2/3] validation {'passed' if rc == 0 else 'FAILED'}: {out / 'validate' / 'validation.md'}")
-    rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json")
+    # a failed validation still gets its report, marked UNVALIDATED on every page (the exit status says it failed)
+    rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",
+                       unvalidated=rc != 0)
     print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
     return rc
 

@@ -168,7 +168,7 @@ def _panel_collect(a) -> int:
 def _report(a) -> int:
     from geot2v.report.build import build_report
 
-    p = build_report(a.run, a.out, validation=a.validation)
+    p = build_report(a.run, a.out, validation=a.validation, unvalidated=a.unvalidated)
     print(f"wrote {p}")
     return 0
 
@@ -262,6 +262,8 @@ def main(argv=None) -> int:
     rp.add_argument("run")
     rp.add_argument("--out", required=True)
     rp.add_argument("--validation", default=None, help="validation.json that must vouch for the preset")
+    rp.add_argument("--unvalidated", action="store_true",
+                    help="write the report without a passing validation; every page, table and CSV says so")
     rp.set_defaults(fn=_report)
 
     return dispatch(ap, argv)

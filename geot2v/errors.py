@@ -54,6 +54,22 @@ class WeightsMissing(BackendUnavailable):
         super().__init__(msg)
 
 
+class NotValidated(GeoT2VError):
+    """A model-panel report was asked for without a passing validation of the panel's preset and config.
+
+    >>> str(NotValidated("run/panel.parquet", "no validation given", "offline"))  # doctest: +ELLIPSIS
+    'run/panel.parquet: no validation given; validate the preset first: controlbench build default ...'
+    """
+
+    def __init__(self, path, problem: str, preset: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(
+            f"{self.path}: {problem}; validate the preset first: controlbench build default --out suite && "
+            f"controlbench validate suite --preset {preset} --out validate, then pass --validation "
+            f"validate/validation.json (or --unvalidated for a report that says on every page it is not validated)")
+
+
 class StageFailed(GeoT2VError):
     """A pipeline stage could not produce a result; carries the reason recorded in the profile."""
 

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from geot2v.errors import InputError
-from geot2v.io.atomic import read_json, safe_join, write_bytes
+from geot2v.errors import InputError, NotValidated
+from geot2v.io.atomic import atomic_path, read_json, safe_join, write_bytes
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
 from geot2v.panel import aggregate as A
@@ -100,8 +100,6 @@ def _figure_geco(df, path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from geot2v.io.atomic import atomic_path
-
     d = df[geco.notna()].copy()
     d["geco"] = geco[geco.notna()]
     d["stress"] = A.stress_rank(d)
@@ -167,14 +165,23 @@ def _versions_line(done: pd.DataFrame) -> str:
     return f"{mixed}config {counts('config_hash', lambda h: h[:16])}; code {counts('git', commit)}"
 
 
-def build_report(run, out, validation=None) -> Path:
+def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
+    """``report.md``, ``index.html``, CSV tables and figures of the collected panel in ``run``.
+
+    Model-panel tables are written only when ``validation`` (a ``validation.json``) passed for the panel's
+    preset, backends and config hash; otherwise :class:`NotValidated` is raised, unless ``unvalidated``,
+    in which case every page, table and CSV file says that the metrics are not validated."""
     run, out = Path(run), Path(out)
     pp = run / "panel.parquet"
     if not pp.exists():
         raise InputError(pp, "no panel.parquet (run 'geot2v panel collect RUN' first)")
     df = pd.read_parquet(pp)
-    out.mkdir(parents=True, exist_ok=True)
     validated, vline = validation_status(df, validation)
+    if not validated and not unvalidated:
+        presets = sorted(set(df["preset"].astype(str)) - {""})
+        raise NotValidated(pp, vline.removeprefix("NOT VALIDATED: "), presets[0] if len(presets) == 1 else "PRESET")
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = "" if validated else f"UNVALIDATED ({vline.removeprefix('NOT VALIDATED: ')})"
     presets = ", ".join(sorted(set(df["preset"].astype(str)) - {""})) or "?"
     done = df[df["ok"].astype(bool)] if df["ok"].astype(bool).any() else df  # what the numbers came from
 
@@ -206,7 +213,10 @@ def build_report(run, out, validation=None) -> Path:
     status["failed"] = status["clips"] - status["completed"] - status["pending"]
     tables["completion"] = status
     for name, t in tables.items():
-        t.to_csv(out / f"{name}.csv", index=False)
+        with atomic_path(out / f"{name}.csv", suffix=".csv") as tmp, open(tmp, "w") as f:
+            if stamp:  # read back with pandas.read_csv(..., comment="#")
+                f.write(f"# {stamp}\n")
+            t.to_csv(f, index=False)
     figs = []
     for metric in ("flow", "turn", "e_med", "cemr", "sf_gap", "e_deform"):
         p = out / f"fig_{metric}_by_model.png"
@@ -247,24 +257,24 @@ def build_report(run, out, validation=None) -> Path:
     head = [f"**{vline}**", "", f"- preset: {presets}", f"- backends: {backends}",
             f"- weights: {'; '.join(weights)}", f"- run: `{run}` (git {run_meta.get('git', '?')[:12]}, "
             f"{len(df)} clips, {int(df['ok'].sum())} completed)", f"- completed clips profiled by: {code}", ""]
-    md = ["# GeoT2V-Bench report", ""] + head
+    md = ["# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), ""] + head
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
            "↑/↓ mark the better direction; descriptors carry none.", ""]
     for name, t in tables.items():
-        md += [f"## {name}", "", to_markdown(t), ""]
+        md += [f"## {name}" + (" (UNVALIDATED)" if stamp else ""), "", to_markdown(t), ""]
     md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
     if no_previews:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
                f"the previews existed): {', '.join(no_previews[:10])}{' ...' if len(no_previews) > 10 else ''}"]
     write_bytes(out / "report.md", ("\n".join(md) + "\n").encode())
-    html = ["<!doctype html><html><head><meta charset='utf-8'><title>GeoT2V-Bench report</title><style>"
+    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>GeoT2V-Bench report{' (UNVALIDATED)' if stamp else ''}</title><style>"
             "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
             "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:100%}</style></head><body>",
-            f"<h1>GeoT2V-Bench report</h1><p><b>{vline}</b></p><ul><li>preset: {presets}</li><li>backends: {backends}</li>"
+            f"<h1>GeoT2V-Bench report{' — UNVALIDATED' if stamp else ''}</h1><p><b>{vline}</b></p><ul><li>preset: {presets}</li><li>backends: {backends}</li>"
             f"<li>weights: {'; '.join(weights)}</li><li>{len(df)} clips, {int(df['ok'].sum())} completed</li>"
             f"<li>completed clips profiled by: {code}</li></ul>"]
     for name, t in tables.items():
-        html.append(f"<h2>{name}</h2>{to_html(t)}")
+        html.append(f"<h2>{name}{' (UNVALIDATED)' if stamp else ''}</h2>{to_html(t)}")
     html.append("<h2>Figures</h2>")
     for p in figs:
         mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"
