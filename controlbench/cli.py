@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from geot2v.io.atomic import read_json
 
 from geot2v.cli import dispatch, preset_arguments, preset_name
 
@@ -17,12 +20,23 @@ def _build(a) -> int:
 
     c = Counter(r["family"] for r in rows)
     print(f"built {len(rows)} clips into {a.out}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+    print(real_line(read_json(Path(a.out) / "suite.json")["notes"].get("real", {})))
     return 0
+
+
+def real_line(note: dict) -> str:
+    """One line on a plan's public-real sub-trajectories: asked for, distinct available, planned."""
+    if not note.get("requested"):
+        return "public real: none asked for"
+    if "distinct_available" not in note:
+        return f"public real: {note.get('message', 'none')}"
+    return (f"public real: {note['planned']} distinct sub-trajectories planned of {note['requested']} asked for; "
+            f"{note['distinct_available']} distinct (source, start, stride) exist in {note['sources']} sources")
 
 
 def _ls(a) -> int:
     from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS
-    from controlbench.suite import PRESETS, load_spec
+    from controlbench.suite import PRESETS, load_spec, plan_jobs
     from controlbench.transforms import CONTROLS
 
     print("control families:")
@@ -34,7 +48,8 @@ def _ls(a) -> int:
     print("presets:")
     for p in PRESETS:
         s = load_spec(p)
-        print(f"  {p:8s} {s.description}")
+        _, notes = plan_jobs(s, real_root=a.real_root)
+        print(f"  {p:14s} {s.description}\n  {'':14s} {real_line(notes.get('real', {}))}")
     return 0
 
 
@@ -88,7 +103,8 @@ def main(argv=None) -> int:
     b.add_argument("--workers", type=int, default=1)
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(fn=_build)
-    s = sub.add_parser("ls", help="list control families, scene kinds, paths and presets")
+    s = sub.add_parser("ls", help="list control families, scene kinds, paths, presets and their real sub-trajectories")
+    s.add_argument("--real-root", default=None, help="override the specs' real.root")
     s.set_defaults(fn=_ls)
     p = sub.add_parser("preview", help="write a contact-sheet PNG per family")
     p.add_argument("suite")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import operator
 import tomllib
+import dataclasses
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,7 +23,9 @@ from geot2v.errors import InputError, SpecError
 EXPECTATIONS_FILE = Path(__file__).parent / "specs" / "expectations.toml"
 _OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq}
 _KEYS = {"id", "family", "metric", "kind", "op", "value", "direction", "rate", "required", "claim", "cameras",
-         "camera_failure"}
+         "camera_failure", "other"}
+KINDS = ("absolute", "paired", "compare", "lowest", "describe")
+PROCEDURAL_SUFFIX = "_procedural"  # controlbench.suite: a control family drawn from procedural scenes
 
 
 @dataclass(frozen=True)
@@ -30,7 +33,7 @@ class Expectation:
     id: str
     family: str
     metric: str
-    kind: str  # absolute | paired | describe
+    kind: str  # absolute | paired | compare | lowest | describe (see specs/expectations.toml)
     claim: str
     op: str = ""
     value: float = float("nan")
@@ -41,6 +44,15 @@ class Expectation:
     # a clip whose camera stage failed has no value; it counts as a failure ("fail"), or, where no
     # recoverable camera path is itself the expected outcome (a frozen clip under COLMAP), as a pass
     camera_failure: str = "fail"
+    other: str = ""  # compare: the family whose paired effect this family's must exceed (or undercut)
+
+    def for_family(self, family: str) -> "Expectation":
+        """This expectation judged on ``family`` (a control family's procedural twin: ``frozen_procedural``)."""
+        if family == self.family:
+            return self
+        suffix = family[len(self.family):]
+        return dataclasses.replace(self, family=family, id=family + self.id[len(self.family):],
+                                   other=self.other + suffix if self.other else "")
 
 
 def load_expectations(path=EXPECTATIONS_FILE) -> list[Expectation]:
@@ -53,11 +65,13 @@ def load_expectations(path=EXPECTATIONS_FILE) -> list[Expectation]:
         if unknown:
             raise SpecError(f"expect[{i}].{sorted(unknown)[0]}", "unknown key", str(path))
         ex = Expectation(**e)
-        if ex.kind not in ("absolute", "paired", "describe"):
-            raise SpecError(f"expect[{i}].kind", f"unknown kind {ex.kind!r}", str(path))
+        if ex.kind not in KINDS:
+            raise SpecError(f"expect[{i}].kind", f"unknown kind {ex.kind!r} (kinds: {', '.join(KINDS)})", str(path))
+        if ex.kind == "compare" and not ex.other:
+            raise SpecError(f"expect[{i}].other", "a compare expectation names the other family", str(path))
         if ex.kind == "absolute" and ex.op not in _OPS:
             raise SpecError(f"expect[{i}].op", f"unknown op {ex.op!r}", str(path))
-        if ex.kind == "paired" and ex.direction not in ("higher", "lower"):
+        if ex.kind in ("paired", "compare") and ex.direction not in ("higher", "lower"):
             raise SpecError(f"expect[{i}].direction", "must be higher or lower", str(path))
         if ex.camera_failure not in ("fail", "pass"):
             raise SpecError(f"expect[{i}].camera_failure", "must be fail or pass", str(path))
@@ -91,7 +105,12 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
     import pandas as pd
 
     res = []
-    for ex in expectations:
+    present = set(df["family"].astype(str))
+    todo = []
+    for ex in expectations:  # each control expectation is judged on the family and on its procedural twin
+        fams = [f for f in (ex.family, ex.family + PROCEDURAL_SUFFIX) if f in present] or [ex.family]
+        todo += [ex.for_family(f) for f in fams]
+    for ex in todo:
         g = df[df["family"] == ex.family]
         r = {**asdict(ex), "n": int(len(g)), "n_evaluable": 0, "pass_rate": float("nan"), "effect_median": float("nan"),
              "ci_lo": float("nan"), "ci_hi": float("nan"), "status": "", "note": ""}
@@ -109,7 +128,9 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
                 r["note"] = f"{n_out} clip(s) without reference cameras are out of scope for oracle cameras"
             r["n"] = int(len(g))
         vals = pd.to_numeric(_column(g, ex.metric), errors="coerce").values
-        if ex.kind == "paired":
+        if ex.kind in ("compare", "lowest"):
+            _judge_across(r, ex, df, g, vals, seed)
+        elif ex.kind == "paired":
             col = _column(df, ex.metric).set_axis(df["clip_id"])
             bvals = pd.to_numeric(g["base_clip_id"].map(lambda b: col.get(b, np.nan)), errors="coerce").values
             d = vals - bvals
@@ -152,11 +173,70 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
     return res
 
 
+def _qualitative(family: str) -> bool:
+    """Whether ``family`` is a qualitative-only control (occlusion swap, shuffled: not in Table A4)."""
+    from controlbench.transforms import CONTROLS
+
+    c = CONTROLS.get(family.removesuffix(PROCEDURAL_SUFFIX))
+    return bool(c and c.qualitative)
+
+
+def paired_effects(df, family: str, metric: str) -> np.ndarray:
+    """Control minus source values of ``metric`` for the clips of ``family`` (finite ones only)."""
+    import pandas as pd
+
+    col = pd.to_numeric(_column(df, metric), errors="coerce").set_axis(df["clip_id"])
+    g = df[df["family"] == family]
+    d = col[g["clip_id"]].values - g["base_clip_id"].map(lambda b: col.get(b, np.nan)).astype(float).values
+    return d[np.isfinite(d)]
+
+
+def _judge_across(r: dict, ex: Expectation, df, g, vals: np.ndarray, seed: int, n_boot: int = 2000) -> None:
+    """``compare``: the median paired effect of ``ex.family`` exceeds (``direction = "higher"``) that of
+    ``ex.other``; ``lowest``: the family's median of the metric is the lowest of every aggregated family of
+    its kind (real-derived, or procedural). The pass rate is the fraction of seeded bootstrap resamples
+    (clips resampled within each family) in which the claim holds; the effect is the difference of medians
+    with its 95% bootstrap interval."""
+    import pandas as pd
+
+    rng = np.random.default_rng(seed)
+    if ex.kind == "compare":
+        a, b = paired_effects(df, ex.family, ex.metric), paired_effects(df, ex.other, ex.metric)
+        groups, sign = [a, b], (1.0 if ex.direction == "higher" else -1.0)
+        r["n_evaluable"] = int(len(a))
+        r["note"] = f"against {ex.other} (n={len(b)})"
+    else:
+        proc = ex.family.endswith(PROCEDURAL_SUFFIX) or ex.family == "procedural_static"
+        others = sorted(f for f in set(df["family"].astype(str)) - {ex.family}
+                        if not _qualitative(f) and (f.endswith(PROCEDURAL_SUFFIX) or f == "procedural_static") == proc)
+        a = vals[np.isfinite(vals)]
+        rest = [pd.to_numeric(_column(df[df["family"] == f], ex.metric), errors="coerce").values for f in others]
+        rest = [x[np.isfinite(x)] for x in rest]
+        rest = [x for x in rest if len(x)]
+        groups, sign = [a, *rest], -1.0
+        r["n_evaluable"] = int(len(a))
+        r["note"] = "against " + ", ".join(others)
+    if len(groups[0]) == 0 or len(groups) < 2 or any(len(x) == 0 for x in groups[1:]):
+        return
+
+    def stat(gs):  # > 0 where the claim holds
+        m = [np.median(x) for x in gs]
+        return sign * (m[0] - (m[1] if ex.kind == "compare" else min(m[1:])))
+
+    boots = np.array([stat([x[rng.integers(0, len(x), len(x))] for x in groups]) for _ in range(n_boot)])
+    r["pass_rate"] = float(np.mean(boots > 0))
+    r["effect_median"] = float(sign * stat(groups))
+    r["ci_lo"], r["ci_hi"] = (float(v) for v in np.sort(sign * np.quantile(boots, [0.025, 0.975])))
+
+
 def _a4_markdown(t) -> str:
-    lines = ["| Family | n | Flow ↑ | MedGS err ↓ | CEMR ↑ | SF gap ↓ | Active % |", "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| Family | n | Flow ↑ | MedGS err ↓ | CEMR ↑ | SF gap ↓ | Active % | paper n | paper Flow | "
+             "paper MedGS LPIPS | paper CEMR | paper SF gap |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    f = lambda v, d: "" if not np.isfinite(v) else f"{v:.{d}f}"  # noqa: E731
     for _, r in t.iterrows():
-        lines.append(f"| {r['family']} | {r['n']} | {r['flow']:.2f} | {r['e_med']:.3f} | {r['cemr']:.2f} | "
-                     f"{r['sf_gap']:.3f} | {r['active_pct']:.0f} |")
+        lines.append(f"| {r['family']} | {r['n']} | {f(r['flow'], 2)} | {f(r['e_med'], 3)} | {f(r['cemr'], 2)} | "
+                     f"{f(r['sf_gap'], 3)} | {f(r['active_pct'], 0)} | {f(r['paper_n'], 0)} | {f(r['paper_flow'], 2)} | "
+                     f"{f(r['paper_e_med'], 3)} | {f(r['paper_cemr'], 2)} | {f(r['paper_sf_gap'], 3)} |")
     return "\n".join(lines)
 
 

@@ -1,12 +1,17 @@
 """Real static sources: frame folders and videos of real static scenes, optionally with poses.
 
-Poses are read from a COLMAP model (``sparse/0``), an LLFF ``poses_bounds.npy`` or a
-RealEstate10K camera file, converted to this project's conventions (OpenCV world-to-camera,
-pixel intrinsics with centres at +0.5) and carried through the fair-format resize and crop, so
-they land in the same ground-truth fields as the procedural scenes.
+Any folder under a real root with frames (an image folder, ``images/``, or a video) is a source
+(:func:`discover_sources`). Poses are read from a COLMAP model (``sparse/0``), an LLFF
+``poses_bounds.npy``, a NeRF ``transforms.json`` or a RealEstate10K camera file beside a video,
+converted to this project's conventions (OpenCV world-to-camera, pixel intrinsics with centres at
++0.5) and carried through the fair-format resize and crop, so they land in the same ground-truth
+fields as the procedural scenes.
 
-A source is sampled into 49-frame sub-trajectories: an ordered run of source frames (random
-start, stride and direction, seeded) normalised with the fair-format temporal policy.
+A source is sampled into sub-trajectories: ordered runs of source frames, one per distinct
+(start, stride) (:func:`subtrajectory_windows`; the direction is drawn per run, seeded), each
+normalised with the fair-format temporal policy. A run covers at most half of its source and at
+most 49 frames, so that no run is the whole capture (a 25-view 360° set as one run is a full
+revolution, which the active gate rightly rejects) and short sources still give several.
 """
 
 from __future__ import annotations
@@ -79,6 +84,53 @@ def read_re10k_poses(path: str | Path, image_hw: tuple[int, int]):
     return K, a[:, 7:].reshape(-1, 3, 4)
 
 
+def read_nerf_poses(path: str | Path, names: list[str], image_hw: tuple[int, int]):
+    """NeRF ``transforms.json`` (Blender / instant-ngp / nerfstudio layout): per frame a ``file_path``
+    and a camera-to-world ``transform_matrix`` with OpenGL axes (x right, y up, z back); intrinsics
+    from ``fl_x``/``fl_y``/``cx``/``cy`` (with ``w``/``h``) or ``camera_angle_x``, at top level or per
+    frame. Returns K (N,3,3), T (N,3,4) for images ``names`` of ``image_hw``; NaN where a name has
+    no frame."""
+    import json
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+        frames = data["frames"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(path, f"cannot read NeRF transforms ({e!r})") from None
+    h, w = image_hw
+    by_name = {}
+    for i, f in enumerate(frames):
+        try:
+            m = np.asarray(f["transform_matrix"], float)
+            stem = Path(str(f["file_path"])).name
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(path, f"frame {i}: {e!r}") from None
+        if m.shape not in ((4, 4), (3, 4)):
+            raise InputError(path, f"frame {i}: transform_matrix has shape {m.shape}")
+        get = lambda k, f=f: f.get(k, data.get(k))  # noqa: E731  per-frame intrinsics override the top level
+        w0, h0 = float(get("w") or w), float(get("h") or h)
+        if get("fl_x") is not None:
+            fx, fy = float(get("fl_x")), float(get("fl_y") or get("fl_x"))
+        elif get("camera_angle_x") is not None:
+            fx = fy = 0.5 * w0 / np.tan(0.5 * float(get("camera_angle_x")))
+        else:
+            raise InputError(path, f"frame {i}: no focal length (fl_x or camera_angle_x)")
+        cx, cy = float(get("cx") or w0 / 2), float(get("cy") or h0 / 2)
+        K = np.array([[fx * w / w0, 0, cx * w / w0], [0, fy * h / h0, cy * h / h0], [0, 0, 1]])
+        c2w = m[:3].copy()
+        c2w[:, 1:3] *= -1  # OpenGL (y up, z back) -> OpenCV (y down, z forward)
+        R = c2w[:, :3].T
+        by_name[stem] = by_name[Path(stem).stem] = (K, np.concatenate([R, -R @ c2w[:, 3:4]], 1))
+    K = np.full((len(names), 3, 3), np.nan)
+    T = np.full((len(names), 3, 4), np.nan)
+    for i, n in enumerate(names):
+        hit = by_name.get(n) or by_name.get(Path(n).stem)
+        if hit is not None:
+            K[i], T[i] = hit
+    return K, T
+
+
 # ------------------------------------------------------------------------------- sources
 def trajectory_order(T_w2c: np.ndarray) -> np.ndarray:
     """Order the views of an unordered multi-view set along a path: a greedy nearest-neighbour
@@ -101,17 +153,50 @@ def trajectory_order(T_w2c: np.ndarray) -> np.ndarray:
     return np.array(order)
 
 
+def image_step(frames: np.ndarray, order=None) -> float:
+    """Median mean absolute difference between consecutive frames (grey, 32x32), in ``order``."""
+    import cv2
+
+    g = np.stack([cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
+                  for f in frames]).astype(np.float32)
+    g = g if order is None else g[np.asarray(order)]
+    return float(np.median(np.abs(np.diff(g, axis=0)).mean((1, 2))))
+
+
+def is_path_order(T_w2c: np.ndarray, frames: np.ndarray, chain: np.ndarray | None = None) -> bool:
+    """Whether views in their given (file) order already follow a path. Not so when the file order has
+    pose breaks (:func:`pose_breaks`) that the nearest-neighbour chain of poses removes *and* the
+    images change less along the chain: an unordered multi-view set. A video whose reference poses
+    jump stays in file order (its images are continuous there)."""
+    chain = trajectory_order(T_w2c) if chain is None else chain
+    breaks = pose_breaks(T_w2c)
+    if not breaks or len(pose_breaks(T_w2c[chain])) >= len(breaks):
+        return True
+    return image_step(frames) <= image_step(frames, chain)
+
+
+def pose_breaks(T_w2c: np.ndarray, max_turn_deg: float = 60.0) -> list[int]:
+    """Indices ``i`` where the reference rotation jumps by more than ``max_turn_deg`` from view ``i``
+    to ``i + 1``: no hand-held or video path turns that far between neighbouring views, so the poses
+    there are wrong (a sub-trajectory across one gets no reference cameras)."""
+    from geot2v.geometry import rotation_angle_deg
+
+    R = T_w2c[:, :3, :3]
+    return [int(i) for i in np.flatnonzero(rotation_angle_deg(R[1:], R[:-1]) > max_turn_deg)]
+
+
 @dataclass(frozen=True)
 class RealSource:
     """A real static acquisition: a frame folder or video, with optional poses.
 
     ``order="file"`` keeps the file (or video) order; ``order="poses"`` reorders the views of an
-    unordered multi-view set along a path with :func:`trajectory_order` (needs poses).
+    unordered multi-view set along a path with :func:`trajectory_order` (needs poses); ``"auto"`` does
+    so only where the file order is not a path (:func:`is_path_order`).
     """
 
     name: str
     path: str
-    poses: str | None = None  # path to sparse model dir, poses_bounds.npy or RE10K .txt
+    poses: str | None = None  # path to a COLMAP model dir, poses_bounds.npy, transforms.json or RE10K .txt
     fps: float | None = None
     order: str = "file"
 
@@ -130,10 +215,15 @@ class RealSource:
             ok = np.isfinite(K).all((1, 2)) & np.isfinite(T).all((1, 2))
             gt = gt.replace(K=K, T_w2c=T, notes={**gt.notes, "pose_source": str(self.poses),
                                                  "posed_frames": int(ok.sum())})
-            if self.order == "poses" and ok.all():
+            if self.order in ("poses", "auto") and ok.all():
                 o = trajectory_order(T)
-                clip = clip.replace(frames=clip.frames[o], meta={**clip.meta, "view_order": o.tolist()})
-                gt = gt.replace(K=K[o], T_w2c=T[o], notes={**gt.notes, "order": "poses (nearest-neighbour chain)"})
+                if self.order == "poses" or not is_path_order(T, clip.frames, o):
+                    clip = clip.replace(frames=clip.frames[o], meta={**clip.meta, "view_order": o.tolist()})
+                    gt = gt.replace(K=K[o], T_w2c=T[o], notes={**gt.notes, "order": "poses (nearest-neighbour chain)"})
+            if ok.all():
+                breaks = pose_breaks(gt.T_w2c)
+                if breaks:
+                    gt.notes["pose_breaks"] = breaks
         return clip, gt
 
     def _poses(self, p: Path, clip: Clip):
@@ -157,28 +247,57 @@ class RealSource:
             return read_llff_poses(q, clip.hw)
         if q.suffix == ".txt":
             return read_re10k_poses(q, clip.hw)
-        raise InputError(q, "unknown pose format (expected a COLMAP model dir, .npy or .txt)")
+        if q.suffix == ".json":
+            names = [f.name for f in list_frames(p)] if p.is_dir() else []
+            return read_nerf_poses(q, names, clip.hw)
+        raise InputError(q, "unknown pose format (expected a COLMAP model dir, .npy, .json or .txt)")
 
 
-def sample_subtrajectories(n_src: int, count: int, seed: int, strides=(1, 2), length: int = 49,
-                           reverse: bool = True) -> list[np.ndarray]:
-    """``count`` ordered runs of source frame indices (start, stride, direction from ``seed``).
+@dataclass(frozen=True)
+class Window:
+    """One sub-trajectory of a source: ``length`` frames from ``start`` every ``stride`` frames,
+    played backwards when ``reverse``. Its identity is (start, stride): the direction is drawn."""
 
-    Runs are ``length`` frames where the source allows, otherwise as long as the source is at
-    the chosen stride (the fair-format 'uniform' policy then spreads them over 49 frames).
+    start: int
+    stride: int
+    length: int
+    reverse: bool = False
+
+    @property
+    def indices(self) -> np.ndarray:
+        idx = self.start + self.stride * np.arange(self.length)
+        return idx[::-1] if self.reverse else idx
+
+
+def window_length(n_src: int, stride: int, max_length: int = 49) -> int:
+    """Frames of a run at ``stride``: at most ``max_length``, at most half the source (rounded up,
+    at least 2), and no more than the source holds at that stride.
+
+    >>> window_length(184, 1), window_length(25, 1), window_length(25, 2), window_length(20, 3)
+    (49, 13, 13, 7)
     """
+    return max(2, min(max_length, -(-n_src // 2), (n_src - 1) // stride + 1))
+
+
+def subtrajectory_windows(n_src: int, strides=(1, 2), max_length: int = 49, seed: int = 0,
+                          reverse: bool = True) -> list[Window]:
+    """Every distinct (start, stride) run of a source of ``n_src`` frames, in a seeded random order,
+    each with a seeded direction. A stride that leaves fewer than 2 frames per run is skipped.
+
+    >>> ws = subtrajectory_windows(25, strides=(1, 2), seed=0)
+    >>> len(ws), len({(w.start, w.stride) for w in ws})  # 13 starts at stride 1, 1 at stride 2
+    (14, 14)
+    """
+    out = []
+    for s in sorted(set(int(x) for x in strides)):
+        if (n_src - 1) // s + 1 < 2:
+            continue
+        L = window_length(n_src, s, max_length)
+        out += [(start, s, L) for start in range(n_src - (L - 1) * s)]
     rng = np.random.default_rng(seed)
-    runs = []
-    for _ in range(count):
-        ok = [s for s in strides if n_src >= 2 * s] or [1]
-        s = int(rng.choice(ok))
-        span = min(length, (n_src - 1) // s + 1)
-        start = int(rng.integers(0, n_src - (span - 1) * s))
-        idx = start + s * np.arange(span)
-        if reverse and rng.random() < 0.5:
-            idx = idx[::-1]
-        runs.append(idx)
-    return runs
+    order = rng.permutation(len(out))
+    flips = rng.random(len(out)) < 0.5
+    return [Window(*out[i], reverse=bool(reverse and flips[i])) for i in order]
 
 
 def subtrajectory_clip(clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFormat = FairFormat()):
@@ -191,28 +310,74 @@ def subtrajectory_clip(clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFo
     src_idx = np.asarray(idx)
     frames = np.stack([spatial_fair(clip.frames[i], cfg.size) for i in src_idx])
     g = GroundTruth(notes={**gt.notes, "source_indices": src_idx.tolist()})
-    if gt.has_cameras:
+    lo, hi = int(src_idx.min()), int(src_idx.max())
+    crossed = [b for b in gt.notes.get("pose_breaks", []) if lo <= b < hi]
+    if crossed:
+        g.notes["cameras"] = f"reference poses dropped: the run crosses pose breaks after source frames {crossed}"
+    elif gt.has_cameras:
         g = g.replace(K=fair_intrinsics(gt.K[src_idx], clip.hw, cfg.size), T_w2c=gt.T_w2c[src_idx])
     return frames, g
 
 
-def shared_sources(root: str | Path) -> list[RealSource]:
-    """The real static scenes of ``../shared/data/real_static`` that exist under ``root``."""
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".gif")
+MIN_FRAMES = 8  # a folder with fewer images is not a source
+
+
+def _pose_file(scene: Path) -> Path | None:
+    """The pose file of a scene folder: a COLMAP model first, then LLFF, then NeRF transforms."""
+    for cand in (scene / "sparse" / "0", scene / "sparse", scene / "poses_bounds.npy", scene / "transforms.json"):
+        if cand.is_dir() and ((cand / "images.bin").exists() or (cand / "images.txt").exists()):
+            return cand
+        if cand.is_file():
+            return cand
+    return None
+
+
+def _n_frames(folder: Path) -> int:
+    try:
+        return sum(1 for f in folder.iterdir() if f.suffix.lower() in FRAME_SUFFIXES)
+    except OSError:
+        return 0
+
+
+def discover_sources(root: str | Path, max_depth: int = 3) -> list[RealSource]:
+    """Every real static source under ``root``, sorted by name.
+
+    A scene folder with an ``images/`` folder (or itself holding at least ``MIN_FRAMES`` images) is a
+    frame-folder source, posed by the first of ``sparse/0`` (COLMAP), ``poses_bounds.npy`` (LLFF) or
+    ``transforms.json`` (NeRF) it holds. A video is a source, posed by a RealEstate10K ``.txt`` of the
+    same stem beside it. Folders named ``images_*`` / ``sparse`` are parts of a scene, never scenes.
+    Names are the path below ``root`` with ``/`` as ``_`` (videos under a folder: ``FOLDER_STEM``; the
+    RealEstate10K folder gives ``re10k_ID``).
+    """
     root = Path(root)
-    out = []
-    cand = [  # (name, frames, poses, order): the cup views are an unordered multi-view set
-        ("cup", root / "cup/images", root / "cup/sparse/0", "poses"),
-        ("llff_fern", root / "llff_fern/images", None, "file"),
-        ("mipnerf360_kitchen", root / "mipnerf360_kitchen/images", None, "file"),
-        ("tnt_family", root / "tnt_family/images", None, "file"),
-    ]
-    for name, p, poses, order in cand:
-        if p.exists():
-            has = poses is not None and poses.exists()
-            out.append(RealSource(name, str(p), str(poses) if has else None, order=order if has else "file"))
-    re10k = root / "realestate10k"
-    if re10k.exists():
-        for v in sorted(re10k.glob("*.mp4")):
-            txt = v.with_suffix(".txt")
-            out.append(RealSource(f"re10k_{v.stem}", str(v), str(txt) if txt.exists() else None))
-    return out
+    out: list[RealSource] = []
+
+    def name_of(p: Path) -> str:
+        rel = p.relative_to(root).with_suffix("") if p.is_file() else p.relative_to(root)
+        parts = list(rel.parts)
+        if parts and parts[0] == "realestate10k":
+            parts[0] = "re10k"
+        return "_".join(parts) or root.name
+
+    def walk(d: Path, depth: int):
+        try:
+            entries = sorted(d.iterdir())
+        except OSError:
+            return
+        frames_dir = d / "images" if (d / "images").is_dir() else d if _n_frames(d) >= MIN_FRAMES else None
+        if frames_dir is not None and _n_frames(frames_dir) >= MIN_FRAMES and d != root:
+            poses = _pose_file(d)
+            out.append(RealSource(name_of(d), str(frames_dir), str(poses) if poses else None,
+                                  order="auto" if poses else "file"))
+        for e in entries:
+            if e.is_file() and e.suffix.lower() in VIDEO_SUFFIXES:
+                txt = e.with_suffix(".txt")
+                out.append(RealSource(name_of(e), str(e), str(txt) if txt.exists() else None))
+            elif e.is_dir() and depth < max_depth and e.name != "images" and not e.name.startswith(("images_", "sparse")):
+                walk(e, depth + 1)
+
+    if root.is_dir():
+        walk(root, 0)
+    return sorted(out, key=lambda s: s.name)

@@ -29,7 +29,7 @@ import numpy as np
 
 from controlbench import SPEC_VERSION
 from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, RenderSpec, render_clip
-from controlbench.sources import RealSource, sample_subtrajectories, shared_sources, subtrajectory_clip
+from controlbench.sources import RealSource, Window, discover_sources, subtrajectory_clip, subtrajectory_windows
 from controlbench.transforms import CONTROLS, get_control
 from geot2v.clip import FairFormat
 from geot2v.errors import InputError, SpecError
@@ -39,14 +39,15 @@ from geot2v.io.video import write_mp4, write_png_folder
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
-PRESETS = ("smoke", "default", "paper")
+PRESETS = ("smoke", "default", "paper", "default-cpu", "estimated-cpu", "gpu-check")
+PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 
-BUILDER_VERSION = 2  # 2: real sub-trajectories keep each frame once (short runs are no longer padded)
+BUILDER_VERSION = 3  # 2: real sub-trajectories keep each frame once; 3: one job per distinct (start, stride) window
 _TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
 _FORMAT_KEYS = {"n_frames", "fps", "size"}
 _RENDER_KEYS = {"ss"}
 _PROC_KEYS = {"scenes", "paths", "speeds", "seeds"}
-_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources"}
+_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "control_exclude"}
 _CTRL_KEYS = {"family", "count", "params", "seed", "from"}
 _OUT_KEYS = {"png"}
 
@@ -123,6 +124,8 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
         "root": str(re_.get("root", "")), "count": _int_in(re_.get("count", 0), 0, 100000, "real.count", origin),
         "strides": list(re_.get("strides", [1, 2])), "seed": _int_in(re_.get("seed", 0), 0, 2**31 - 1, "real.seed", origin),
         "required": bool(re_.get("required", False)), "sources": list(re_.get("sources", [])),
+        # sources profiled as public real but never used as a control's base (a spec says why)
+        "control_exclude": list(re_.get("control_exclude", [])),
     }
     for s in real["strides"]:
         _int_in(s, 1, 16, "real.strides", origin)
@@ -140,7 +143,7 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
             params = ctrl.resolve(c.get("params", {}), where=f"{where}.")
         except SpecError as e:
             raise SpecError(e.field, e.problem, origin) from None
-        frm = c.get("from", "all")
+        frm = c.get("from", "real")
         if frm not in ("all", "real", "procedural"):
             raise SpecError(f"{where}.from", f"must be all, real or procedural, got {frm!r}", origin)
         ctrls.append({"family": ctrl.name, "count": _int_in(c.get("count", 1), 0, 100000, f"{where}.count", origin),
@@ -182,6 +185,76 @@ def _slug(s: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in s)
 
 
+@functools.lru_cache(maxsize=32)
+def _source_frames(path: str, poses: str | None, order: str) -> int:
+    return RealSource(Path(path).name, path, poses, order=order).load()[0].n_frames
+
+
+def allocate(want: int, available: list[int]) -> list[int]:
+    """``want`` items spread as evenly as possible over bins holding ``available`` each (water-filling).
+
+    >>> allocate(10, [2, 50, 50]), allocate(100, [2, 3]), allocate(5, [4, 4, 4])
+    ([2, 4, 4], [2, 3], [2, 2, 1])
+    """
+    got = [0] * len(available)
+    left = want
+    while left > 0:
+        open_ = [i for i, a in enumerate(available) if got[i] < a]
+        if not open_:
+            break
+        share = max(1, left // len(open_))
+        for i in open_:
+            take = min(share, available[i] - got[i], left)
+            got[i] += take
+            left -= take
+            if left == 0:
+                break
+    return got
+
+
+def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[Job], dict]:
+    """One job per distinct (source, start, stride) sub-trajectory, ``real.count`` of them spread evenly over
+    the sources found under the real root (fewer when fewer exist; the note says how many)."""
+    rr = spec.real
+    note: dict[str, Any] = {"requested": rr["count"]}
+    if rr["count"] <= 0:
+        return [], note
+    root = Path(real_root or rr["root"] or ".")
+    sources = discover_sources(root)
+    if rr["sources"]:
+        unknown = sorted(set(rr["sources"]) - {s.name for s in sources})
+        if unknown and root.exists():
+            note["unknown_sources"] = unknown
+            log.warning("real sources not found under %s: %s", root, ", ".join(unknown))
+        sources = [s for s in sources if s.name in rr["sources"]]
+    if not sources:
+        msg = f"no real static sources under {root}"
+        if rr["required"]:
+            raise InputError(root, msg)
+        log.warning("%s: building without public-real clips", msg)
+        return [], {**note, "message": msg}
+    windows = []
+    for si, src in enumerate(sources):
+        n = _source_frames(src.path, src.poses, src.order)
+        windows.append(subtrajectory_windows(n, tuple(rr["strides"]), fmt["n_frames"], seed=rr["seed"] + si))
+    per = allocate(rr["count"], [len(w) for w in windows])
+    jobs = []
+    for src, ws, k in zip(sources, windows, per):
+        for w in ws[:k]:
+            cid = f"real__{_slug(src.name)}__s{w.stride}_{w.start:04d}{'r' if w.reverse else ''}"
+            jobs.append(Job(cid, "public_real", "real",
+                            {"source": src.name, "path": src.path, "poses": src.poses, "order": src.order,
+                             "start": w.start, "stride": w.stride, "length": w.length, "reverse": w.reverse, **fmt}))
+    distinct = sum(len(w) for w in windows)
+    note.update(sources=len(sources), distinct_available=distinct, planned=len(jobs),
+                per_source={s.name: k for s, k in zip(sources, per)})
+    if len(jobs) < rr["count"]:
+        note["message"] = (f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct (source, start, "
+                           f"stride) exist under {root} with strides {rr['strides']}: {len(jobs)} planned")
+        log.warning(note["message"])
+    return jobs, note
+
+
 def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job], dict]:
     """All clip jobs of a spec, in a deterministic order, plus notes (e.g. missing real data)."""
     notes: dict[str, Any] = {}
@@ -196,29 +269,9 @@ def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job],
                     base_jobs.append(Job(cid, "procedural_static", "procedural",
                                          {"scene": scene, "path": path, "speed": speed, "seed": seed,
                                           "ss": spec.render.ss, **fmt}))
-    real_jobs: list[Job] = []
-    rr = spec.real
-    if rr["count"] > 0:
-        root = Path(real_root or rr["root"] or ".")
-        sources = shared_sources(root) if root.exists() else []
-        if rr["sources"]:
-            sources = [s for s in sources if s.name in rr["sources"]]
-        if not sources:
-            msg = f"no real static sources under {root}"
-            if rr["required"]:
-                raise InputError(root, msg)
-            notes["real"] = msg
-            log.warning("%s: building without public-real clips", msg)
-        else:
-            per = [rr["count"] // len(sources) + (1 if i < rr["count"] % len(sources) else 0) for i in range(len(sources))]
-            for si, (src, n) in enumerate(zip(sources, per)):
-                for k in range(n):
-                    cid = f"real__{_slug(src.name)}__{k:04d}"
-                    real_jobs.append(Job(cid, "public_real", "real",
-                                         {"source": src.name, "path": src.path, "poses": src.poses,
-                                          "order": src.order, "k": k,
-                                          "count": n, "strides": rr["strides"], "seed": rr["seed"] + si, **fmt}))
-    pools = {"procedural": base_jobs, "real": real_jobs, "all": real_jobs + base_jobs}
+    real_jobs, notes["real"] = _real_jobs(spec, real_root, fmt)
+    bases = [j for j in real_jobs if j.params["source"] not in spec.real["control_exclude"]]
+    pools = {"procedural": base_jobs, "real": bases, "all": bases + base_jobs}
     ctrl_jobs: list[Job] = []
     for c in spec.controls:
         pool = pools[c["from"]] or pools["all"]
@@ -232,7 +285,9 @@ def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job],
             base = pool[order[i % len(pool)]]
             seed = int(c["seed"] * 100003 + i)
             cid = f"ctrl__{c['family']}__{base.clip_id}__s{seed}"
-            ctrl_jobs.append(Job(cid, c["family"], "control",
+            # the paper's controls are real-derived; one drawn from a procedural scene is its own family
+            family = c["family"] if base.kind == "real" else f"{c['family']}{PROCEDURAL_SUFFIX}"
+            ctrl_jobs.append(Job(cid, family, "control",
                                  {"control": c["family"], "params": c["params"], "seed": seed,
                                   "base": {"clip_id": base.clip_id, "family": base.family, "kind": base.kind,
                                            "params": base.params}}))
@@ -251,9 +306,9 @@ def _base_frames(kind: str, params_json: str):
         path = PathSpec(p["path"], p["speed"], p["n_frames"], seed=p["seed"])
         return render_clip(p["scene"], p["seed"], path, RenderSpec(p["size"], p["ss"]))
     clip, gt = _load_source(p["path"], p["poses"], p.get("order", "file"))
-    runs = sample_subtrajectories(clip.n_frames, p["count"], p["seed"], tuple(p["strides"]), p["n_frames"])
+    w = Window(p["start"], p["stride"], p["length"], p["reverse"])
     fmt = FairFormat(p["n_frames"], p["fps"], p["size"], "uniform")
-    frames, g = subtrajectory_clip(clip, gt, runs[p["k"]], fmt)
+    frames, g = subtrajectory_clip(clip, gt, w.indices, fmt)
     return frames, g
 
 
@@ -303,7 +358,7 @@ def build_one(job: Job, out: Path, fps: float, png: bool) -> dict:
     src = base.get("clip_id", p.get("source", ""))
     return {
         "clip_id": job.clip_id, "family": job.family, "kind": job.kind,
-        "qualitative": bool(job.kind == "control" and CONTROLS[job.family].qualitative),
+        "qualitative": bool(job.kind == "control" and CONTROLS[job.params["control"]].qualitative),
         "source": src, "base_clip_id": base.get("clip_id", ""),
         "scene": p.get("scene", base.get("params", {}).get("scene", "")),
         "camera_path": p.get("path", "") if job.kind == "procedural" else base.get("params", {}).get("path", "") if base.get("kind") == "procedural" else "",
@@ -347,10 +402,12 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
             rows.append(build_one(j, out, spec.fmt.fps, spec.png))
             bar.update()
     else:
+        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        # group jobs so that a worker reuses the base clip it has just rendered
-        with ProcessPoolExecutor(workers) as ex:
+        # spawned, not forked: planning decoded the real sources here, and a fork inherits the decoders' and
+        # OpenCV's thread-pool locks in whatever state they were (the workers then wait on them forever)
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
             futs = [ex.submit(build_one, j, out, spec.fmt.fps, spec.png) for j in jobs]
             for f in futs:
                 rows.append(f.result())

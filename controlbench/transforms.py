@@ -6,9 +6,10 @@ identity. All apply equally to procedural and real sources.
 
 =================  ========================================================================
 frozen             one frame repeated: zero flow, one camera
-digital_zoom       progressive centred crop-and-resize of one frame: a focal-length change
-                   with a fixed pose, no parallax
-lateral_warp       progressive 2D translation + shear of one frame: motion without parallax
+digital_zoom       progressive centred crop-and-resize of every frame (or of one, ``still=1``):
+                   a focal length growing along the source's path, no parallax of its own
+lateral_warp       progressive 2D translation + shear of every frame (or of one): image motion
+                   that no camera makes
 texture_repaint    time-varying re-texturing of image regions: appearance no static scene has
 tps_warp           smoothly time-varying thin-plate-spline deformation of a foreground region
 occlusion_swap     an occluding patch that jumps between two places mid-clip (qualitative)
@@ -95,45 +96,75 @@ def _frozen(frames, gt, p, rng):
 def _zoom(frames, gt, p, rng):
     T, h, w = frames.shape[:3]
     k = _base_index(T, p["frame"])
-    base = frames[k]
+    still = p["still"] >= 0.5
     z = 1.0 + p["strength"] * np.linspace(0, 1, T)  # zoom factor per frame
     cx, cy = w / 2.0, h / 2.0
     jj, ii = _grid(h, w)
     out, depths = [], []
-    for zt in z:
-        # output pixel centre x+0.5 sees base at c + (x+0.5-c)/z
+    for t, zt in enumerate(z):
+        src = k if still else t
+        # output pixel centre x+0.5 sees the frame at c + (x+0.5-c)/z
         mx = cx + (jj + 0.5 - cx) / zt - 0.5
         my = cy + (ii + 0.5 - cy) / zt - 0.5
-        out.append(_remap(base, mx, my))
+        out.append(_remap(frames[src], mx, my))
         if gt.depth is not None:  # a zoom does not change which surface point a pixel sees
-            depths.append(cv2.remap(gt.depth[k].astype(np.float32), mx.astype(np.float32), my.astype(np.float32), cv2.INTER_NEAREST,
-                                    borderMode=cv2.BORDER_REPLICATE))
-    flows, valids = [], []
-    for t in range(T - 1):
-        r = z[t + 1] / z[t]
-        fx = (jj + 0.5 - cx) * (r - 1)
-        fy = (ii + 0.5 - cy) * (r - 1)
-        nx, ny = jj + fx, ii + fy
-        flows.append(np.stack([fx, fy], -1))
-        valids.append((nx >= 0) & (nx <= w - 1) & (ny >= 0) & (ny <= h - 1))
-    new = GroundTruth(flow=np.stack(flows).astype(np.float32), flow_valid=np.stack(valids),
-                      notes={**gt.notes, "control": "digital_zoom", "base_frame": k})
+            depths.append(cv2.remap(gt.depth[src].astype(np.float32), mx.astype(np.float32), my.astype(np.float32),
+                                    cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE))
+    notes = {**gt.notes, "control": "digital_zoom", "base_frame": k if still else "every frame"}
+    flow = valid = None
+    if still:  # the zoom's own flow, in closed form; over a moving source it composes with the unknown source flow
+        flows, valids = [], []
+        for t in range(T - 1):
+            r = z[t + 1] / z[t]
+            fx = (jj + 0.5 - cx) * (r - 1)
+            fy = (ii + 0.5 - cy) * (r - 1)
+            nx, ny = jj + fx, ii + fy
+            flows.append(np.stack([fx, fy], -1))
+            valids.append((nx >= 0) & (nx <= w - 1) & (ny >= 0) & (ny <= h - 1))
+        flow, valid = np.stack(flows).astype(np.float32), np.stack(valids)
+    elif gt.flow is not None:
+        notes["flow"] = "undefined: the zoom's flow composed with the source's"
+    new = GroundTruth(flow=flow, flow_valid=valid, notes=notes)
     if gt.has_cameras:
-        K = np.repeat(gt.K[k][None], T, 0).copy()
+        # A digital zoom is exactly a growing focal length about the principal point (no parallax), so the
+        # zoomed clip is the source's acquisition with those intrinsics: a static scene still explains it.
+        sel = gt.select(np.full(T, k)) if still else gt
+        K = sel.K.copy()
         K[:, 0, 0] *= z
         K[:, 1, 1] *= z
-        # A digital zoom is exactly a fixed camera with growing focal length (no parallax).
-        new = new.replace(K=K, T_w2c=np.repeat(gt.T_w2c[k][None], T, 0),
-                          depth=np.stack(depths) if depths else None)
+        new = new.replace(K=K, T_w2c=sel.T_w2c.copy(), depth=np.stack(depths) if depths else None)
     return np.stack(out), new
 
 
 # ---------------------------------------------------------------------------- lateral warp
+def horizontal_drift(frames: np.ndarray, size: int = 96, every: int = 4) -> float:
+    """Which way a horizontal image translation adds most apparent motion to the clip: the mean of
+    ``F_x / |F|`` over the pixels of its dense flow (Farneback at ``size``, every ``every``-th pair).
+    A small translation ``d`` changes a pixel's flow magnitude by about ``d F_x / |F|``, so the sign of
+    this mean is the direction that raises the mean magnitude (positive: to the right)."""
+    h, w = frames.shape[1:3]
+    s = min(1.0, size / max(h, w))
+    g = [cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (max(8, round(w * s)), max(8, round(h * s))),
+                    interpolation=cv2.INTER_AREA) for f in frames]
+    acc = []
+    for t in range(0, len(g) - 1, every):
+        fl = cv2.calcOpticalFlowFarneback(g[t], g[t + 1], None, 0.5, 3, 15, 3, 5, 1.2, 0)
+        mag = np.linalg.norm(fl, axis=-1)
+        moving = mag > 0.05
+        if moving.any():
+            acc.append(float((fl[..., 0][moving] / mag[moving]).mean()))
+    return float(np.mean(acc)) if acc else 0.0
+
+
 def _lateral(frames, gt, p, rng):
     T, h, w = frames.shape[:3]
     k = _base_index(T, p["frame"])
-    base = frames[k]
-    sign = 1.0 if rng.random() < 0.5 else -1.0
+    still = p["still"] >= 0.5
+    drift = 0.0 if still else horizontal_drift(frames)
+    # over a moving clip the warp continues the source's own horizontal image motion, so that it adds to the
+    # apparent motion (Table A4: lateral warp 5.64 px/frame against public real's 2.66) instead of cancelling it
+    coin = 1.0 if rng.random() < 0.5 else -1.0
+    sign = float(np.sign(drift)) if abs(drift) >= 0.05 else coin
     s = np.linspace(-0.5, 0.5, T)
     tx = sign * p["strength"] * w * s  # translation in px
     sh = sign * p["shear"] * s  # shear dx/dy
@@ -141,24 +172,26 @@ def _lateral(frames, gt, p, rng):
     cy = h / 2.0
     out = []
     for t in range(T):
-        # out(x, y) = base(x - tx - sh*(y-cy), y)
-        out.append(_remap(base, jj - tx[t] - sh[t] * (ii + 0.5 - cy), ii))
-    flows, valids = [], []
-    for t in range(T - 1):
-        fx = (tx[t + 1] - tx[t]) + (sh[t + 1] - sh[t]) * (ii + 0.5 - cy)
-        src_x = jj - tx[t] - sh[t] * (ii + 0.5 - cy)
-        nx = jj + fx
-        valid = (src_x >= 0) & (src_x <= w - 1) & (nx >= 0) & (nx <= w - 1)
-        flows.append(np.stack([fx, np.zeros_like(fx)], -1))
-        valids.append(valid)
-    new = GroundTruth(flow=np.stack(flows).astype(np.float32), flow_valid=np.stack(valids),
-                      notes={**gt.notes, "control": "lateral_warp", "base_frame": k})
+        # out(x, y) = frame(x - tx - sh*(y-cy), y)
+        out.append(_remap(frames[k if still else t], jj - tx[t] - sh[t] * (ii + 0.5 - cy), ii))
+    notes = {**gt.notes, "control": "lateral_warp", "base_frame": k if still else "every frame"}
+    flow = valid = None
+    if still:
+        flows, valids = [], []
+        for t in range(T - 1):
+            fx = (tx[t + 1] - tx[t]) + (sh[t + 1] - sh[t]) * (ii + 0.5 - cy)
+            src_x = jj - tx[t] - sh[t] * (ii + 0.5 - cy)
+            nx = jj + fx
+            valids.append((src_x >= 0) & (src_x <= w - 1) & (nx >= 0) & (nx <= w - 1))
+            flows.append(np.stack([fx, np.zeros_like(fx)], -1))
+        flow, valid = np.stack(flows).astype(np.float32), np.stack(valids)
+    new = GroundTruth(flow=flow, flow_valid=valid, notes=notes)
     if gt.has_cameras:
-        # As for frozen and zoom, the camera that saw the content is the base frame's, held:
-        # the motion is image-space only (a 2D translation/shear has no moving pinhole camera).
-        sel = gt.select(np.full(T, k))
-        new = new.replace(K=sel.K, T_w2c=sel.T_w2c)
-        new.notes["cameras"] = "base frame camera held; the motion is image-space only"
+        # The cameras that saw the content (the base frame's, held, for a still), not a camera of the warp:
+        # a 2D translation and shear has no moving pinhole camera, so no static scene explains it.
+        sel = gt.select(np.full(T, k)) if still else gt
+        new = new.replace(K=sel.K.copy(), T_w2c=sel.T_w2c.copy())
+        new.notes["cameras"] = "the source's cameras; the warp is image-space only"
     return np.stack(out), new
 
 
@@ -303,12 +336,14 @@ CONTROLS: dict[str, Control] = {
         Control("frozen", _frozen, {"frame": Param(0.0, 0.0, 1.0, "which frame, as a fraction of the clip")},
                 "one frame repeated"),
         Control("digital_zoom", _zoom, {"strength": Param(0.35, 0.0, 2.0, "final zoom factor minus 1"),
-                                        "frame": Param(0.0, 0.0, 1.0, "base frame, fraction of the clip")},
-                "progressive centred crop-and-resize of one frame"),
-        Control("lateral_warp", _lateral, {"strength": Param(0.3, 0.0, 1.0, "total translation, fraction of width"),
-                                           "shear": Param(0.15, 0.0, 1.0, "total shear dx/dy"),
-                                           "frame": Param(0.0, 0.0, 1.0, "base frame, fraction of the clip")},
-                "progressive 2D translation and shear of one frame"),
+                                        "still": Param(0.0, 0.0, 1.0, "1: zoom into one frame; 0: into every frame"),
+                                        "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
+                "progressive centred crop-and-resize of the clip (or of one frame)"),
+        Control("lateral_warp", _lateral, {"strength": Param(0.5, 0.0, 1.0, "total translation, fraction of width"),
+                                           "shear": Param(0.3, 0.0, 1.0, "total shear dx/dy"),
+                                           "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
+                                           "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
+                "progressive 2D translation and shear of the clip (or of one frame)"),
         Control("texture_repaint", _repaint, {"strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
                                               "area": Param(0.3, 0.01, 0.9, "fraction of the image repainted"),
                                               "regions": Param(3, 1, 12, "number of repainted regions")},

@@ -22,6 +22,8 @@ def preset_arguments(p, default: str) -> None:
 
 
 def preset_name(a, *extra) -> str:
+    """The canonical preset name of ``--preset`` with ``--set`` settings and ``extra`` ones (``--camera X``
+    is the setting ``camera=X``, so the preset is renamed like by any other setting)."""
     from geot2v.presets import preset_spec
 
     return preset_spec(a.preset, list(a.settings) + [x for x in extra if x])
@@ -31,8 +33,9 @@ def _profile(a) -> int:
     from geot2v.presets import get_preset
     from geot2v.profile import Profiler
 
-    preset = get_preset(preset_name(a, a.heldout_every and f"heldout_every={a.heldout_every}"))
-    prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device, camera=a.camera).run(
+    preset = get_preset(preset_name(a, a.heldout_every and f"heldout_every={a.heldout_every}",
+                                    a.camera and f"camera={a.camera}"))
+    prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device).run(
         a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt, until=a.until)
     m = prof["metrics"]
     s = prof["status"]
@@ -150,9 +153,9 @@ def _panel_manifest(a) -> int:
 def _panel_run(a) -> int:
     from geot2v.panel.run import run_panel
 
-    summary = run_panel(a.manifest, preset=preset_name(a), out=a.out, executor=a.executor, workers=a.workers,
-                        address=a.address, weights_dir=a.weights_dir, gpus_per_clip=a.gpus_per_clip,
-                        limit=a.limit, camera=a.camera, until=a.until, pack=a.pack)
+    summary = run_panel(a.manifest, preset=preset_name(a, a.camera and f"camera={a.camera}"), out=a.out,
+                        executor=a.executor, workers=a.workers, address=a.address, weights_dir=a.weights_dir,
+                        gpus_per_clip=a.gpus_per_clip, limit=a.limit, until=a.until, pack=a.pack)
     print(json.dumps(summary))
     return 0 if summary["failed_to_run"] == 0 else 1
 
@@ -198,7 +201,7 @@ def main(argv=None) -> int:
     preset_arguments(p, "offline")
     p.add_argument("--out", required=True)
     p.add_argument("--gt", default=None, help="ground-truth npz (ControlBench) for the oracle backend")
-    p.add_argument("--camera", default=None, help="override the preset's camera backend")
+    p.add_argument("--camera", default=None, help="the preset's camera backend (same as --set camera=X)")
     p.add_argument("--fps", type=float, default=None, help="frame rate of a frame folder (default 8)")
     p.add_argument("--prompt", default=None, help="prompt text, for prompt-family compliance")
     p.add_argument("--heldout-every", type=int, default=None, help="withhold every k-th frame from fitting")
@@ -247,7 +250,7 @@ def main(argv=None) -> int:
                    "in one batched loop (one config, one frame size); on a GPU this is how several clips share it")
     r.add_argument("--gpus-per-clip", type=float, default=1.0, help="GPUs each process / Ray task requests "
                    "(fractional: several packs share a GPU)")
-    r.add_argument("--camera", default=None)
+    r.add_argument("--camera", default=None, help="the preset's camera backend (same as --set camera=X)")
     r.add_argument("--limit", type=int, default=None,
                    help="profile only the manifest's first N rows this time (the run still records all of them)")
     r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "

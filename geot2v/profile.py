@@ -32,7 +32,7 @@ from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
 PROFILE_SCHEMA_VERSION = 1
-STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 2, "trajectory": 2, "fit": 3, "static": 2, "metrics": 1}
+STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 3, "trajectory": 2, "fit": 3, "static": 2, "metrics": 2}
 STAGES = tuple(STAGE_VERSION)
 _START = object()  # _advance: start a generator rather than send it a fit
 # camera backends use every core themselves (COLMAP's mapper, VGGT on the GPU): the clips of a pack
@@ -434,7 +434,8 @@ class Profiler:
     # --------------------------------------------------------------------- metrics
     def _metrics(self, prof, frames, rend, fl, fit, held):
         from geot2v.flow import get_flow_backend
-        from geot2v.metrics.flow import cemr
+        from geot2v.metrics.flow import CEMR_STILL_PX, cemr
+        from geot2v.trajectory import FLOW_REFERENCE_SIZE
         from geot2v.metrics.image import DISTANCES, per_frame_errors
         from geot2v.splat.deform import deformation_energy
 
@@ -475,7 +476,7 @@ class Profiler:
         fb = get_flow_backend(pr.flow, **pr.flow_config)
         pairs = [int(i) for i in fl["cemr_pairs"]]
         f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
-        c, per_pair = cemr(fl["cemr_flows"], f_med)
+        c, per_pair = cemr(fl["cemr_flows"], f_med, still=CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE)
         m["cemr"] = c
         prof["cemr"] = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
                         "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}

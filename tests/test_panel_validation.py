@@ -61,22 +61,19 @@ def test_semantics_static_scene_with_oracle_cameras(validated):
 def test_semantics_controls_against_their_source(validated):
     df, fam = _by_family(validated[0])
     ids = df.set_index("clip_id")
-    for family, metric in (("texture_repaint", "e_med"), ("tps_warp", "sf_gap"), ("lateral_warp", "e_med")):
+    for family, metric in (("texture_repaint_procedural", "e_med"), ("tps_warp_procedural", "sf_gap"),
+                           ("lateral_warp_procedural", "e_med"), ("lateral_warp_procedural", "flow")):
         for _, r in fam[family].iterrows():
             assert r[metric] > ids.loc[r["base_clip_id"], metric], (family, metric)
 
 
 def test_semantics_frozen(validated):
     df, fam = _by_family(validated[0])
-    f = fam["frozen"].iloc[0]
+    f = fam["frozen_procedural"].iloc[0]
     assert f["flow"] < 0.26 and not f["active"] and "low_evidence" in f["flags"]
-    # no motion evidence: CEMR is a low-evidence warning, never a good score. With oracle cameras the static
-    # render is frozen too, so CEMR compares two noise-level flows (codec noise, ~0.005 px, against render
-    # rounding) and its sign is the noise's; "good" is the threshold static scenes are held to
-    from controlbench.expectations import load_expectations
-
-    good = next(e.value for e in load_expectations() if e.id == "procedural_static.cemr_high")
-    assert f["cemr"] < good
+    # no motion evidence: with oracle cameras the static render is frozen too, and both flows are noise (codec
+    # noise ~0.003 px/frame against an exactly still render), under CEMR's floor: the pair collapses to -1
+    assert f["cemr"] == -1.0
 
 
 def test_report_states_validation_first(validated, tmp_path):
@@ -147,7 +144,7 @@ def test_profile_json_schema(validated):
 
 def _subset_manifest(root, out, n=3):
     rows, _ = read_manifest(root / "validate" / "manifest.csv")
-    keep = [r for r in rows if r["family"] in ("procedural_static", "frozen")][:n]
+    keep = [r for r in rows if r["family"] in ("procedural_static", "frozen_procedural")][:n]
     write_manifest(keep, out)
     return keep
 

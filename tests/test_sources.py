@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from controlbench.sources import RealSource, read_llff_poses, sample_subtrajectories, shared_sources, subtrajectory_clip
+from controlbench.sources import (RealSource, discover_sources, read_llff_poses, read_nerf_poses, subtrajectory_clip,
+                                  subtrajectory_windows)
 from geot2v.clip import fair_intrinsics
 from geot2v.geometry import camera_centers, rotation_angle_deg, umeyama_sim3
 
@@ -16,19 +17,63 @@ def test_fair_intrinsics_closed_form():
     assert np.isclose(Kf[0, 2], 400 * 341 / 800 - (341 - 256) // 2) and np.isclose(Kf[1, 2], 128)
 
 
-def test_subtrajectories_are_ordered_runs():
-    runs = sample_subtrajectories(77, 20, seed=0, strides=(1, 2), length=49)
-    assert len(runs) == 20
-    for r in runs:
-        d = np.diff(r)
-        assert len(set(d.tolist())) == 1 and abs(d[0]) in (1, 2)
-        assert r.min() >= 0 and r.max() < 77
-    assert [r.tolist() for r in runs] == [r.tolist() for r in sample_subtrajectories(77, 20, 0, (1, 2), 49)]
+def test_subtrajectory_windows_are_every_distinct_ordered_run():
+    ws = subtrajectory_windows(77, strides=(1, 2), max_length=49, seed=0)
+    keys = [(w.start, w.stride) for w in ws]
+    assert len(keys) == len(set(keys))  # no (start, stride) twice
+    # stride 1: runs of 39 (half the source), 39 starts; stride 2: runs of 39, 1 start
+    assert sorted(keys, key=lambda k: (k[1], k[0])) == [(s, 1) for s in range(39)] + [(0, 2)]
+    for w in ws:
+        d = np.diff(w.indices)
+        assert len(set(d.tolist())) == 1 and abs(d[0]) == w.stride and len(w.indices) == 39
+        assert w.indices.min() >= 0 and w.indices.max() < 77
+    assert {w.reverse for w in ws} == {True, False}
+    assert ws == subtrajectory_windows(77, strides=(1, 2), max_length=49, seed=0)  # seeded
+    long = subtrajectory_windows(184, strides=(1,), seed=0)
+    assert len(long) == 136 and {len(w.indices) for w in long} == {49}
+
+
+def test_discovery_finds_every_layout(tmp_path):
+    """Frame folders (bare or under images/), videos, and their poses: COLMAP, LLFF, NeRF, RealEstate10K."""
+    import json
+
+    from geot2v.io.video import write_mp4, write_png_folder
+
+    frames = (np.random.default_rng(0).random((10, 16, 16, 3)) * 255).astype(np.uint8)
+    write_png_folder(tmp_path / "a" / "images", frames)
+    write_png_folder(tmp_path / "a" / "images_4", frames[:, ::4, ::4])  # a downsampled copy, not a source
+    write_png_folder(tmp_path / "b", frames)
+    write_png_folder(tmp_path / "c" / "images", frames)
+    (tmp_path / "c" / "transforms.json").write_text(json.dumps({"camera_angle_x": 1.0, "frames": [
+        {"file_path": f"images/{i:03d}", "transform_matrix": np.eye(4).tolist()} for i in range(10)]}))
+    write_png_folder(tmp_path / "few", frames[:3])  # too few frames
+    write_mp4(tmp_path / "vids" / "x.mp4", frames, 8.0)
+    (tmp_path / "vids" / "x.txt").write_text("url\n")
+    srcs = {s.name: s for s in discover_sources(tmp_path)}
+    assert set(srcs) == {"a", "b", "c", "vids_x"}
+    assert srcs["a"].path.endswith("a/images") and srcs["a"].poses is None
+    assert srcs["c"].poses.endswith("transforms.json") and srcs["vids_x"].poses.endswith("x.txt")
+    clip, gt = srcs["c"].load()
+    assert gt.has_cameras and np.allclose(gt.T_w2c[:, :, :3], np.diag([1, -1, -1]))  # OpenGL -> OpenCV
+
+
+def test_nerf_transforms_closed_form(tmp_path):
+    import json
+
+    c2w = np.eye(4)
+    c2w[:3, 3] = [1.0, 2.0, 3.0]
+    (tmp_path / "t.json").write_text(json.dumps({"fl_x": 100.0, "fl_y": 110.0, "cx": 40.0, "cy": 30.0, "w": 80, "h": 60,
+                                                 "frames": [{"file_path": "./im/0001.png", "transform_matrix": c2w.tolist()}]}))
+    K, T = read_nerf_poses(tmp_path / "t.json", ["0001.png", "0002.png"], (120, 160))
+    assert np.allclose(K[0], [[200, 0, 80], [0, 220, 60], [0, 0, 1]]) and np.isnan(K[1]).all()
+    R, t = T[0, :, :3], T[0, :, 3]
+    assert np.allclose(-R.T @ t, [1, 2, 3])  # the camera centre
+    assert np.allclose(R, np.diag([1, -1, -1]))
 
 
 @pytest.mark.realdata
 def test_shared_sources_load_with_poses(shared_data):
-    srcs = {s.name: s for s in shared_sources(shared_data / "real_static")}
+    srcs = {s.name: s for s in discover_sources(shared_data / "real_static")}
     assert "cup" in srcs and any(n.startswith("re10k_") for n in srcs)
     clip, gt = srcs["cup"].load()
     assert clip.n_frames == 77 and gt.has_cameras and gt.notes["posed_frames"] == 77
@@ -56,7 +101,7 @@ def test_shared_sources_load_with_poses(shared_data):
 
     re = next(s for n, s in srcs.items() if n.startswith("re10k_"))
     c, g = re.load()
-    assert c.n_frames == 25 and g.K.shape == (25, 3, 3) and np.isclose(g.K[0, 0, 2], c.hw[1] / 2)
+    assert "pose_breaks" not in g.notes and c.n_frames == 25 and g.K.shape == (25, 3, 3) and np.isclose(g.K[0, 0, 2], c.hw[1] / 2)
     frames, gf = subtrajectory_clip(c, g, np.arange(25))
     # a short run stays short (each frame once); the profile's fair format spreads it over 49 frames
     assert frames.shape == (25, 256, 256, 3) and gf.K.shape == (25, 3, 3)
@@ -70,6 +115,25 @@ def test_shared_sources_load_with_poses(shared_data):
     assert all(src[i] != src[i + 1] for i in cemr_pairs(49, source_indices=src))
     # 576x320 resizes to 461x256 (odd width), so the crop centre is half a pixel off 128
     assert np.isclose(gf.K[0, 0, 2], 128.5) and np.isclose(gf.K[0, 1, 2], 128)
+
+
+@pytest.mark.realdata
+def test_every_shared_source_is_found_and_a_video_with_pose_jumps_keeps_its_order(shared_data):
+    """Every folder of ../shared/data/real_static is a source; beer (a video whose reference poses jump by
+    ~170 degrees at three points) stays in file order and marks the jumps, so no sub-trajectory across one
+    gets reference cameras; cup (an unordered set) is put in path order."""
+    root = shared_data / "real_static"
+    srcs = {s.name: s for s in discover_sources(root)}
+    dirs = {d.name for d in root.iterdir() if d.is_dir() and d.name != "realestate10k"}
+    assert dirs <= set(srcs) and sum(n.startswith("re10k_") for n in srcs) == len(list((root / "realestate10k").glob("*.mp4")))
+    clip, gt = srcs["beer"].load()
+    assert "view_order" not in clip.meta and gt.notes["pose_breaks"] == [13, 34, 52]
+    _, g = subtrajectory_clip(clip, gt, np.arange(10, 20))
+    assert not g.has_cameras and "pose breaks" in g.notes["cameras"]
+    _, g = subtrajectory_clip(clip, gt, np.arange(0, 13))
+    assert g.has_cameras
+    cup, _ = srcs["cup"].load()
+    assert "view_order" in cup.meta
 
 
 def test_missing_pose_file_is_typed(tmp_path):

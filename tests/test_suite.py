@@ -42,7 +42,8 @@ def test_build_is_deterministic(tmp_path):
 
 def test_manifest_rows_and_gt(tmp_path):
     rows = build_suite(parse_spec(TINY), tmp_path, progress=False)
-    assert [r["family"] for r in rows] == ["procedural_static", "frozen", "shuffled"]
+    # no real source: the controls come from the procedural scene and are named as such
+    assert [r["family"] for r in rows] == ["procedural_static", "frozen_procedural", "shuffled_procedural"]
     fro = rows[1]
     assert fro["base_clip_id"] == rows[0]["clip_id"] and fro["spec_version"] == 1
     gt = GroundTruth.load(tmp_path / fro["gt_path"])
@@ -104,7 +105,8 @@ def test_presets_parse_and_have_paper_proportions():
     counts = {c["family"]: c["count"] for c in d.controls}
     assert {k: counts[k] for k in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp")} == \
         dict.fromkeys(("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"), 100)
-    assert d.real["count"] == 1000
+    assert d.real["count"] == 1000 and d.real["strides"] == [1, 2, 3, 4]
+    assert all(c.get("from", "real") == "real" for c in d.controls)  # the paper's controls are real-derived
     assert len(d.procedural["scenes"]) == 5 and len(d.procedural["paths"]) == 5
     assert load_spec("paper").real["required"]
 
@@ -134,7 +136,8 @@ def test_cli_ls(capsys):
 def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
     rows = build_suite(load_spec("smoke"), tmp_path, real_root=str(shared_data / "real_static"), progress=False)
     fams = {r["family"] for r in rows}
-    assert {"public_real", "procedural_static", "frozen", "tps_warp", "shuffled"} <= fams
+    # the smoke suite draws its controls from procedural scenes: families of their own
+    assert {"public_real", "procedural_static", "frozen_procedural", "tps_warp_procedural", "shuffled_procedural"} <= fams
     real = [r for r in rows if r["family"] == "public_real"][0]
     gt = GroundTruth.load(tmp_path / real["gt_path"])
     # one camera per clip frame; a short source gives a short clip (the profile's fair format spreads it)
@@ -153,12 +156,33 @@ def test_default_preset_plans_paper_proportions(shared_data):
 
     from controlbench.suite import plan_jobs
 
-    jobs, notes = plan_jobs(load_spec("default"), real_root=str(shared_data / "real_static"))
+    from controlbench.sources import discover_sources
+
+    root = shared_data / "real_static"
+    jobs, notes = plan_jobs(load_spec("default"), real_root=str(root))
     c = Counter(j.family for j in jobs)
-    assert c["public_real"] == 1000 and c["procedural_static"] == 50
+    real = [j for j in jobs if j.family == "public_real"]
+    keys = {(j.params["source"], j.params["start"], j.params["stride"]) for j in real}
+    assert len(keys) == len(real)  # no repeated (source, start, stride)
+    n = notes["real"]
+    # fewer distinct sub-trajectories exist than the paper's 1000: all of them, and the plan says so
+    assert c["public_real"] == n["planned"] == n["distinct_available"] < 1000 and "1000" in n["message"]
+    assert set(Counter(j.params["source"] for j in real)) == {s.name for s in discover_sources(root)}
+    assert c["procedural_static"] == 50
     for fam in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"):
-        assert c[fam] == 100
-    assert c["occlusion_swap"] == c["shuffled"] == 20 and not notes
-    srcs = Counter(j.params["source"] for j in jobs if j.family == "public_real")
-    assert len(srcs) == 9 and max(srcs.values()) - min(srcs.values()) <= 1  # spread over every source
+        assert c[fam] == 100 and all(j.params["base"]["kind"] == "real" for j in jobs if j.family == fam)
+    assert c["occlusion_swap"] == c["shuffled"] == 20
     assert len({j.clip_id for j in jobs}) == len(jobs)
+
+
+@pytest.mark.realdata
+def test_a_count_below_the_distinct_windows_is_spread_evenly(shared_data):
+    from collections import Counter
+
+    from controlbench.suite import plan_jobs
+
+    spec = parse_spec({"name": "x", "real": {"count": 30, "strides": [1, 2]}})
+    jobs, notes = plan_jobs(spec, real_root=str(shared_data / "real_static"))
+    per = Counter(j.params["source"] for j in jobs)
+    assert len(jobs) == 30 == notes["real"]["planned"] and max(per.values()) - min(per.values()) <= 1
+    assert "message" not in notes["real"]

@@ -29,10 +29,10 @@ def test_strength_zero_is_identity(small_orbit, name):
     if name == "lateral_warp":
         params["shear"] = 0.0
     out, _ = apply_control(name, frames, gt, params, seed=3)
-    if name in ("digital_zoom", "lateral_warp"):  # these hold one base frame
+    assert np.array_equal(out, frames)
+    if name in ("digital_zoom", "lateral_warp"):  # a still holds one base frame
+        out, _ = apply_control(name, frames, gt, {**params, "still": 1.0}, seed=3)
         assert np.array_equal(out, np.repeat(frames[:1], len(frames), 0))
-    else:
-        assert np.array_equal(out, frames)
 
 
 def test_frozen_has_zero_difference_and_zero_flow(small_orbit):
@@ -60,7 +60,7 @@ def test_zoom_and_lateral_have_no_parallax(name):
 
     frames, gt = render_clip("indoor_room", 2, PathSpec("orbit", "slow", 9, seed=2), RenderSpec(128, 2))
     params = {"strength": 0.4} if name == "digital_zoom" else {"strength": 0.3, "shear": 0.0}
-    out, _ = apply_control(name, frames, gt, params, seed=0)
+    out, _ = apply_control(name, frames, gt, {**params, "still": 1.0}, seed=0)
     for t in (0, 4, 7):
         res, inl = homography_residual(out[t], out[t + 1])
         assert res < 0.5 and inl > 0.8, (t, res, inl)
@@ -72,7 +72,7 @@ def test_zoom_and_lateral_have_no_parallax(name):
 
 def test_zoom_gt_is_a_focal_change(small_orbit):
     frames, gt = small_orbit
-    out, g = apply_control("digital_zoom", frames, gt, {"strength": 0.5})
+    out, g = apply_control("digital_zoom", frames, gt, {"strength": 0.5, "still": 1.0})
     assert np.allclose(g.K[-1, 0, 0] / g.K[0, 0, 0], 1.5)
     assert np.allclose(g.T_w2c, gt.T_w2c[0])
     # the analytic GT flow explains the zoomed frames
@@ -82,10 +82,34 @@ def test_zoom_gt_is_a_focal_change(small_orbit):
 
 def test_lateral_gt_flow(small_orbit):
     frames, gt = small_orbit
-    out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
+    out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2, "still": 1.0}, seed=1)
     assert np.allclose(g.T_w2c, gt.T_w2c[0]) and "image-space" in g.notes["cameras"]
     t = 10
     assert np.abs(backward_warp(out[t + 1], g.flow[t]) - out[t])[g.flow_valid[t]].mean() < 4
+
+
+def test_zoom_of_a_moving_clip_is_its_acquisition_with_growing_focal(small_orbit):
+    """Zooming every frame keeps the source's poses and scales the focal length: frame t of the control
+    is frame t of the source seen through K_t = diag(z_t, z_t, 1) K about the principal point."""
+    frames, gt = small_orbit
+    out, g = apply_control("digital_zoom", frames, gt, {"strength": 0.5})
+    z = g.K[:, 0, 0] / gt.K[:, 0, 0]
+    assert np.allclose(z, 1 + 0.5 * np.linspace(0, 1, len(frames))) and np.allclose(g.T_w2c, gt.T_w2c)
+    assert g.flow is None and np.array_equal(out[0], frames[0])
+    t, c = 30, np.array(frames.shape[1:3][::-1]) / 2.0
+    # the source pixel at x lands at c + z (x - c) in the control: sample the centre region
+    ys, xs = np.mgrid[20:44, 20:44]
+    src = frames[t][ys, xs].astype(float)
+    dst = out[t][np.round(c[1] + z[t] * (ys + 0.5 - c[1]) - 0.5).astype(int),
+                 np.round(c[0] + z[t] * (xs + 0.5 - c[0]) - 0.5).astype(int)].astype(float)
+    assert np.abs(src - dst).mean() < 12
+
+
+def test_lateral_warp_of_a_moving_clip_keeps_the_source_cameras(small_orbit):
+    frames, gt = small_orbit
+    out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
+    assert np.allclose(g.T_w2c, gt.T_w2c) and np.allclose(g.K, gt.K) and g.flow is None
+    assert not np.array_equal(out[-1], frames[-1]) and np.abs(out[len(frames) // 2].astype(int) - frames[len(frames) // 2]).mean() < 8
 
 
 def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):

@@ -19,7 +19,8 @@ BACKENDS = {
     "vggt": "geot2v.camera.vggt:VGGTCameras",
     "oracle": "geot2v.camera.oracle:OracleCameras",
 }
-FRAME_STATUS = ("registered", "registered_late", "interpolated", "held", "unposed")
+# "static": the images do not change, so the camera did not move (one pose for all, no geometry)
+FRAME_STATUS = ("registered", "registered_late", "interpolated", "held", "static", "unposed")
 
 
 @dataclass

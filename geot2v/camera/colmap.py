@@ -38,6 +38,29 @@ from geot2v.geometry import focal_from_fov, to_reference_frame
 log = logging.getLogger(__name__)
 
 
+def is_static(frames: np.ndarray, tolerance: float = 1.0) -> bool:
+    """Whether no frame's mean absolute grey difference from the first exceeds ``tolerance`` (0-255).
+
+    >>> f = np.full((3, 8, 8, 3), 100, np.uint8)
+    >>> is_static(f), is_static(np.concatenate([f, f[:1] + 9]))
+    (True, False)
+    """
+    g = frames.astype(np.float32).mean(-1)
+    return bool(np.abs(g - g[:1]).mean((1, 2)).max() <= tolerance)
+
+
+def static_cameras(frames: np.ndarray, focal: float, provenance: dict) -> Cameras:
+    """The cameras of a clip whose images do not change: one pose (the identity) for every frame, the prior
+    focal length, no points. Posed but not registered (nothing was matched), confidence 0 (it is a prior)."""
+    T_, h, w = frames.shape[:3]
+    K = np.repeat(np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])[None], T_, 0)
+    T = np.repeat(np.concatenate([np.eye(3), np.zeros((3, 1))], 1)[None], T_, 0)
+    return Cameras(K=K, T_w2c=T, frame_status=["static"] * T_, points=np.zeros((0, 3), np.float32),
+                   colors=np.zeros((0, 3), np.uint8), backend="colmap",
+                   provenance=provenance | {"note": "no image motion: a fixed camera (no COLMAP run)"},
+                   evidence={"camera_confidence": 0.0, "frac_registered": 0.0, "static": True})
+
+
 @dataclass(frozen=True)
 class ColmapConfig:
     mapper: str = "global"  # global | incremental
@@ -59,6 +82,10 @@ class ColmapConfig:
     world_frame: str = "first_camera"
     seed: int = 0
     num_threads: int = 1
+    # frames that differ from the first by at most this mean grey level (0-255; codec noise is ~0.5) show
+    # no motion at all: their camera did not move, which COLMAP cannot say (it finds no two-view geometry
+    # without parallax), so every frame gets the first camera's pose and the prior focal, status "static"
+    static_tolerance: float = 1.0
 
     def __post_init__(self):
         for f, allowed in (("mapper", ("global", "incremental")), ("matching", ("sequential", "exhaustive")),
@@ -253,8 +280,10 @@ class ColmapCameras:
     def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
         from geot2v._pycolmap import pycolmap
 
-
         c = self.cfg
+        if is_static(frames, c.static_tolerance):
+            return static_cameras(frames, focal_from_fov(c.fov_prior_deg, frames.shape[2]),
+                                  {"backend": "colmap", "version": self.version, "config": self.config()})
         workdir = Path(workdir)
         if workdir.exists():
             shutil.rmtree(workdir)

@@ -10,6 +10,9 @@ import numpy as np
 from geot2v.check import check_shape
 
 CEMR_EPS = 1e-6  # Sec. 4.5
+# mean flow (px/frame at 256^2) at or under which a field shows no motion: a frozen video's codec noise
+# is ~0.003 px/frame, the active gate's threshold 0.26 (our extension of the paper's 0/eps rule)
+CEMR_STILL_PX = 0.01
 
 
 def mean_flow_magnitude(flows: np.ndarray) -> float:
@@ -63,12 +66,13 @@ def cemr_pairs(n_frames: int, n_pairs: int = 3, source_indices=None) -> list[int
     return sorted({int(moving[np.argmin(np.abs(moving - i))]) for i in nominal})
 
 
-def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS) -> float:
+def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS, still: float = 0.0) -> float:
     """CEMR_i = 1 - mean_px ||F_orig - F_med||_2 / (mean_px ||F_orig||_2 + eps)  (Sec. 4.5).
 
     The norm is taken on the residual vector field before spatial averaging (an end-point-style
-    residual, not a difference of magnitudes). When *both* fields carry no motion at all
-    (mean magnitudes <= eps), the ratio is 0/eps: no motion exists to be explained, so the pair is
+    residual, not a difference of magnitudes). When *both* fields carry no motion (mean magnitudes
+    <= max(eps, still); ``still`` is the noise floor of the flow backend at this size, see
+    ``CEMR_STILL_PX``), no motion exists to be explained: the ratio is noise over noise, so the pair is
     given the clipped low-evidence value -1 (the paper's frozen controls report CEMR = -1.00).
 
     >>> f = np.ones((4, 4, 2))
@@ -78,6 +82,8 @@ def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS) -> f
     0.0
     >>> cemr_pair(np.zeros_like(f), np.zeros_like(f))
     -1.0
+    >>> cemr_pair(f * 0.003, f * 0.0, still=0.01)  # codec noise against a still render
+    -1.0
     """
     f_orig, f_med = np.asarray(f_orig, np.float64), np.asarray(f_med, np.float64)
     if f_orig.shape != f_med.shape:
@@ -86,12 +92,13 @@ def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS) -> f
         raise ShapeError(f"cemr_pair: flow shapes differ {f_orig.shape} vs {f_med.shape}")
     num = float(np.linalg.norm(f_orig - f_med, axis=-1).mean())
     den = float(np.linalg.norm(f_orig, axis=-1).mean())
-    if den <= eps and float(np.linalg.norm(f_med, axis=-1).mean()) <= eps:
+    floor = max(eps, still)
+    if den <= floor and float(np.linalg.norm(f_med, axis=-1).mean()) <= floor:
         return -1.0
     return 1.0 - num / (den + eps)
 
 
-def cemr(f_orig: np.ndarray, f_med: np.ndarray) -> tuple[float, list[float]]:
+def cemr(f_orig: np.ndarray, f_med: np.ndarray, still: float = 0.0) -> tuple[float, list[float]]:
     """Averaged CEMR over pairs, clipped to [-1, 1]; also returns the unclipped per-pair values."""
-    vals = [cemr_pair(a, b) for a, b in zip(f_orig, f_med)]
+    vals = [cemr_pair(a, b, still=still) for a, b in zip(f_orig, f_med)]
     return float(np.clip(np.mean(vals), -1.0, 1.0)), vals

@@ -106,13 +106,29 @@ def table_a2(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+# Table A4 of the paper (1000 public-real / 500 real-derived controls; VGGT, RAFT-Large, LPIPS): family ->
+# (n, flow px/frame, MedianGS LPIPS, CEMR, static-flex LPIPS gap)
+PAPER_A4 = {
+    "public_real": (1000, 2.66, 0.093, 0.15, 0.013),
+    "digital_zoom": (100, 3.38, 0.098, 0.47, 0.015),
+    "frozen": (100, 0.00, 0.029, -1.00, -0.000),
+    "lateral_warp": (100, 5.64, 0.164, 0.31, 0.019),
+    "texture_repaint": (100, 2.63, 0.199, 0.10, 0.028),
+    "tps_warp": (100, 2.68, 0.100, 0.23, 0.024),
+}
+
+
 def table_a4(df: pd.DataFrame) -> pd.DataFrame:
-    """ControlBench families: n and medians of flow, E_med, CEMR, Delta_stat."""
+    """ControlBench families: n and medians of flow, E_med, CEMR, Delta_stat, the active share, and the
+    paper's medians of the same family beside them (``paper_*``; its distance is LPIPS, so ``paper_e_med``
+    and ``paper_sf_gap`` compare in direction and order, not in value, with a DSSIM run)."""
     rows = []
     for key, g in df.groupby("family", sort=True):
+        p = PAPER_A4.get(key, (np.nan,) * 5)
         rows.append({"family": key, "n": len(g), "flow": _median(g["flow"]), "e_med": _median(g["e_med"]),
                      "cemr": _median(g["cemr"]), "sf_gap": _median(g["sf_gap"]),
-                     "active_pct": active_pct(g)})
+                     "active_pct": active_pct(g), "paper_n": p[0], "paper_flow": p[1], "paper_e_med": p[2],
+                     "paper_cemr": p[3], "paper_sf_gap": p[4]})
     return pd.DataFrame(rows)
 
 
