@@ -10,10 +10,10 @@ the fused Adam step over all Gaussian parameters. Synthetic inputs (random Gauss
 one camera): the point is cost, not quality. Prints a table and writes JSON with the card's name.
 ``--packs 1,4,16`` also times the packed pieces (``Trainer.fit_pack``) for B copies of one scene of
 ``--pack-gaussians`` per clip: the stacked MLP in fp32 / TF32 / bf16 (batched matmuls with the biases
-folded in, the trainer's layout; ``badd``: batched ``baddbmm``, its layout before session 11; clip by
+folded in, the trainer's layout; ``badd``: batched ``baddbmm``, its layout before 2026-12-15; clip by
 clip; clip by clip with bias + ReLU fused into the matmul), one ``render_pack`` call
 over the B scenes, the batched loss (SSIM's blur as banded matmuls, the trainer's, and as cuDNN
-grouped convolutions, ``loss_conv_ms``, its path before session 10), Adam, and whole iterations
+grouped convolutions, ``loss_conv_ms``, its path before 2026-12-14), Adam, and whole iterations
 (and again with the ``badd`` MLP) with a profiler table each, per pack and per clip, so the scaling
 with B is visible without whole fits.
 
@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import time
 from pathlib import Path
 
 
@@ -86,7 +87,7 @@ def main(argv=None) -> int:
     ap.add_argument("--mlp-only", action="store_true", help="of the packed pieces, only the MLP rows (no gsplat needed)")
     ap.add_argument("--trace", default=None, help="write a torch-profiler table of 10 iterations to TRACE.<n>.txt")
     ap.add_argument("--host-rows", action="store_true", help="only the loss and per-clip MLP rows against their "
-                    "forms before session 14, one clip and each --packs size (runs on the CPU too)")
+                    "forms before 2026-12-16, one clip and each --packs size (runs on the CPU too)")
     a = ap.parse_args(argv)
     dev = "cuda" if torch.cuda.is_available() else "cpu"  # the CPU only to try the script out
     H = W = 256
@@ -205,7 +206,7 @@ def _mlp_variant(field, x, variant: str):
     """The stacked field's function over (B, N, in_dim) inputs (``field.encode``) in other layouts: "clip"
     is the trainer's own per-clip path (``field._mlp(x_b, *field._per_clip()[b])``, addmm per clip and layer: cuBLAS picks its
     own split of the long reduction in the weight gradients), "fused" the same with bias + ReLU fused
-    into the matmul, "badd" the batched path before session 11 (``baddbmm`` over the unpadded widths,
+    into the matmul, "badd" the batched path before 2026-12-15 (``baddbmm`` over the unpadded widths,
     which first copies the broadcast bias into its output); the trainer's batched path is ``field(...)``
     (biases folded into padded matmuls)."""
     import torch
@@ -264,7 +265,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
         Vs, Ks = V.repeat(B, 1, 1), K.repeat(B, 1, 1)
         gt = torch.rand(B, H, W, 3, device=dev)
         # in the trainer's layout: gsplat's (B, H, W, 3) images, SSIM over their NCHW views (rows before
-        # session 11 timed a contiguous NCHW prediction, which cuDNN convolves faster than these views)
+        # 2026-12-15 timed a contiguous NCHW prediction, which cuDNN convolves faster than these views)
         pred = torch.rand(B, H, W, 3, device=dev, requires_grad=True)
         counts = [n] * B
 
@@ -319,16 +320,16 @@ def _packed(a, dev, K, V, window) -> list[dict]:
                 continue
             res["raster_ms"] = _time(raster, a.reps)
             res["loss_ms"] = _time(loss, a.reps)
-            with _autograd_ssim():  # before session 14: autograd through the SSIM map
+            with _autograd_ssim():  # before 2026-12-16: autograd through the SSIM map
                 res["loss_autograd_ms"] = _time(loss, a.reps)
-            with _conv_ssim():  # before session 10: the blur as cuDNN grouped convolutions
+            with _conv_ssim():  # before 2026-12-14: the blur as cuDNN grouped convolutions
                 res["loss_conv_ms"] = _time(loss, a.reps)
             for v in P.values():
                 v.grad = torch.zeros_like(v)
             res["adam_ms"] = _time(opt.step, a.reps)
             for mode in ("tf32", "bf16"):
                 res[f"iteration_{mode}_ms"] = _time(iteration(mode), a.reps)
-                with _badd_field(field):  # before session 11: the batched MLP by baddbmm
+                with _badd_field(field):  # before 2026-12-15: the batched MLP by baddbmm
                     res[f"iteration_badd_{mode}_ms"] = _time(iteration(mode), a.reps)
                 if a.trace and dev == "cuda":
                     res[f"trace_{mode}"], launches, syncs = _trace(iteration(mode), f"{a.trace}.pack{B}_{mode}.txt")
@@ -342,7 +343,7 @@ def _packed(a, dev, K, V, window) -> list[dict]:
 
 @contextlib.contextmanager
 def _badd_field(field):
-    """``field``'s batched path as it was before session 11 (``baddbmm`` over the unfolded encoding) inside."""
+    """``field``'s batched path as it was before 2026-12-15 (``baddbmm`` over the unfolded encoding) inside."""
     from geot2v.splat.deform import DeformField
 
     field.encode = lambda xyz, tau, folded=False: DeformField.encode(field, xyz, tau)
@@ -354,14 +355,14 @@ def _badd_field(field):
 
 
 def _host_rows(a, dev: str, window) -> int:
-    """The two pieces of a step whose work session 14 cut, each against its former form in the same
+    """The two pieces of a step whose work 2026-12-16 cut, each against its former form in the same
     process, for B = 1 and each ``--packs`` size: the trainer's loss over B 256^2 images (SSIM's gradient
     in closed form; before: autograd through the map) and the per-clip MLP forward + backward over
     ``--pack-gaussians`` rows per clip (each clip's weights as views; before: indexed, which the backward
     turns into zero-filled copies of the stacked parameters). Milliseconds and ATen operations dispatched
     per call (views included: a device-independent count of the host's work, which bounds one clip alone
     on a GPU). On CUDA also the field (encoding, MLP and heads) and the loss each replayed as a CUDA graph
-    (``GraphCache``) against eager (session 15), and the render three ways (session 16, :func:`_render_rows`;
+    (``GraphCache``) against eager (2026-12-17), and the render three ways (2026-12-17, :func:`_render_rows`;
     needs gsplat installed). Appends one entry to ``--json``; runs on the CPU too (without the CUDA rows)."""
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -406,7 +407,7 @@ def _host_rows(a, dev: str, window) -> int:
         measure(mlp, row, "mlp_clip_views")
         with _indexed_clips():
             measure(mlp, row, "mlp_clip_indexed")
-        # session 15: the field (encoding, MLP, heads) and the loss as the trainer's cuda_graphs replays them
+        # 2026-12-17: the field (encoding, MLP, heads) and the loss as the trainer's cuda_graphs replays them
         counts, params = [a.pack_gaussians] * B, tuple(field.parameters())
 
         def field_eager():
@@ -429,7 +430,7 @@ def _host_rows(a, dev: str, window) -> int:
 
             measure(field_graphed, row, "field_graphed")
             measure(loss_graphed, row, "loss_graphed")
-            try:  # new in session 16 and first run on a GPU there: its failure keeps the rows above
+            try:  # new in 2026-12-17 and first run on a GPU there: its failure keeps the rows above
                 row |= _render_rows(measure, B, a.pack_gaussians, graphs)
             except Exception as e:  # noqa: BLE001 - recorded in the row and printed
                 row["render_rows_error"] = f"{type(e).__name__}: {e}"
@@ -438,7 +439,7 @@ def _host_rows(a, dev: str, window) -> int:
         print(row)
     card = torch.cuda.get_device_name(0) if dev == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
     print(f"card: {card}, torch {torch.__version__}, 256x256, {a.pack_gaussians} rows per clip, median of {a.reps}")
-    print("| clips | piece | ms | ATen ops | before session 14: ms | ATen ops |")
+    print("| clips | piece | ms | ATen ops | before 2026-12-16: ms | ATen ops |")
     for r in rows:
         for now, before in (("loss", "loss_autograd"), ("mlp_clip_views", "mlp_clip_indexed")):
             print(f"| {r['pack']} | {now} | {r[now + '_ms']:.2f} | {r[now + '_aten_ops']} | {r[before + '_ms']:.2f} | "
@@ -452,13 +453,13 @@ def _host_rows(a, dev: str, window) -> int:
                     continue
                 print(f"| {r['pack']} | {graphed} | {r[graphed + '_ms']:.2f} | {r[graphed + '_aten_ops']} | "
                       f"{r[eager + '_ms']:.2f} | {r[eager + '_aten_ops']} |")
-    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "session": 16,
+    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "date": time.strftime("%Y-%m-%d"),
                          "host_rows": rows})
     return 0
 
 
 def _render_rows(measure, B: int, n: int, graphs: dict) -> dict:
-    """Session 16: B scenes of ``n`` Gaussians (degree-3 SH) rendered at 256^2, forward + backward, three
+    """2026-12-17: B scenes of ``n`` Gaussians (degree-3 SH) rendered at 256^2, forward + backward, three
     ways: gsplat's ``rasterization`` (its tile intersection reads the pair count back to the host), the
     same kernels with the fixed-capacity tile lists (``render_pack(isect_capacity=...)``: no host
     synchronisation) and that call replayed as a CUDA graph. The capacity is 1.5x the scenes' pair count."""
@@ -508,7 +509,7 @@ def _render_rows(measure, B: int, n: int, graphs: dict) -> dict:
 
 @contextlib.contextmanager
 def _indexed_clips():
-    """The per-clip MLP path as before session 14 inside: each clip's weights indexed out of the stack."""
+    """The per-clip MLP path as before 2026-12-16 inside: each clip's weights indexed out of the stack."""
     from geot2v.splat.deform import DeformField
 
     views = DeformField._per_clip
@@ -521,7 +522,7 @@ def _indexed_clips():
 
 
 def _ssim_map_s13(a, b, taps):
-    """The SSIM map as sessions 10-13 computed it (the loss differentiated it by autograd): this formula,
+    """The SSIM map as 2026-12-14 to 2026-12-16 computed it (the loss differentiated it by autograd): this formula,
     kept here to time the loss as it was (``loss_autograd_ms``)."""
     import torch
 
@@ -537,7 +538,7 @@ def _ssim_map_s13(a, b, taps):
 
 @contextlib.contextmanager
 def _autograd_ssim():
-    """The trainer's loss with its SSIM as before session 14 inside: autograd through :func:`_ssim_map_s13`."""
+    """The trainer's loss with its SSIM as before 2026-12-16 inside: autograd through :func:`_ssim_map_s13`."""
     from geot2v.splat import train
 
     closed_form = train.mean_ssim
@@ -550,7 +551,7 @@ def _autograd_ssim():
 
 @contextlib.contextmanager
 def _conv_ssim():
-    """SSIM's blur as the grouped convolutions (the CPU's path, CUDA's before session 10) inside."""
+    """SSIM's blur as the grouped convolutions (the CPU's path, CUDA's before 2026-12-14) inside."""
     from geot2v.metrics import image
 
     blur = image._blur

@@ -39,7 +39,7 @@ from geot2v.io.video import write_mp4, write_png_folder
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
-PRESETS = ("smoke", "default", "paper", "default-cpu", "estimated-cpu", "gpu-check")
+PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "gpu-check")
 PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 
 BUILDER_VERSION = 3  # 2: real sub-trajectories keep each frame once; 3: one job per distinct (start, stride) window

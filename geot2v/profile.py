@@ -42,7 +42,7 @@ _ESTIMATE_LOCK = threading.Lock()
 
 def git_hash() -> str:
     """HEAD of the checkout this package runs from, with ``-dirty`` when tracked files differ from it
-    (a copied working tree, as on the device machine, is then not mistaken for that commit)."""
+    (a copied working tree, e.g. one sent to a GPU machine, is then not mistaken for that commit)."""
     here = Path(__file__).parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
@@ -539,7 +539,7 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     metrics and the artifacts' encoding release the GIL, and GPU renders queue on the device.
     While they run, each thread's torch and OpenCV kernels get its share of the cores (``cores //
     threads``), not all of them each (16 clips' metrics on 16 threads had taken 26x their time alone,
-    benchmarks/RESULTS.md, session 9); the fit between the two phases gets every core back.
+    benchmarks/RESULTS.md, 2026-12-14); the fit between the two phases gets every core back.
     Camera estimation (COLMAP, VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
     from concurrent.futures import ThreadPoolExecutor
 

@@ -18,7 +18,7 @@ def shared_data():
 
 @pytest.fixture(scope="session")
 def small_orbit():
-    """A 64x64, 49-frame procedural orbit with ground truth (rendered once per session)."""
+    """A 64x64, 49-frame procedural orbit with ground truth (rendered once per test run)."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
 
     return render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 2))

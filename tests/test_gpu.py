@@ -1,4 +1,4 @@
-"""GPU tier (run on the device machine: pytest -m gpu): gsplat against the PyTorch reference.
+"""GPU tier (on a CUDA machine: pytest -m gpu): gsplat against the PyTorch reference.
 
 Tolerance table (why): gsplat computes footprints per 16x16 tile with its own 3-sigma bound and
 evaluates in float32, so pixels at footprint edges differ slightly from the reference.
@@ -127,7 +127,7 @@ def _small_schedule(**kw):
 
     # no opacity reset: compressed to 200 iterations, a reset at the deformation start makes the field's
     # scale offsets run away (benchmarks/RESULTS.md, "Root cause"), and the fit then draws nothing;
-    # on the GPU (session 4) both paths ended at the same empty image, which compares nothing
+    # on the GPU (2026-12-13) both paths ended at the same empty image, which compares nothing
     return dataclasses.replace(TrainConfig(), iterations=200, warmup=100, densify_from=40, densify_every=40,
                                densify_until=160, opacity_reset_every=10**6, sh_degree=1, sh_increase_every=60, **kw)
 
@@ -291,7 +291,7 @@ def test_cuda_folded_field_matches_the_cpu():
         err = {d: (res[d][k] - res["ref"][k]).abs().max().item() for d in ("cpu", "cuda", "bf16")}
         assert err["cuda"] <= 10 * max(err["cpu"], 1e-7 * scale), (k, err, scale)
         # bf16 through 8 layers and back: the first layer's weight gradient was 0.133 x its largest entry off
-        # on an H200 (session 16; the bound was 0.1 before any GPU run), the offsets within 0.1
+        # on an H200 (2026-12-17; the bound was 0.1 before any GPU run), the offsets within 0.1
         assert err["bf16"] <= 0.25 * scale, (k, err, scale)
 
 

@@ -1,6 +1,6 @@
 """Panels, validation and reports, end to end at smoke scale.
 
-One session fixture builds the smoke suite and validates it (which profiles every clip as a
+One test-run fixture builds the smoke suite and validates it (which profiles every clip as a
 panel); the semantic checks of the profiling core read that run, so each clip is fitted once.
 """
 
@@ -34,6 +34,38 @@ def validated(tmp_path_factory):
     build_suite(load_spec("smoke"), root / "suite", real_root=str(real) if real.exists() else None, progress=False)
     rc = run_validation(root / "suite", preset="smoke", out=root / "validate", workers=2)
     return root, rc
+
+
+@pytest.fixture(scope="session")
+def estimated(tmp_path_factory, shared_data):
+    """The estimated-camera smoke suite validated with COLMAP cameras: what users' clips get."""
+    from controlbench.expectations import run_validation
+    from controlbench.suite import build_suite, load_spec
+
+    root = tmp_path_factory.mktemp("estimated")
+    build_suite(load_spec("smoke-estimated"), root / "suite", real_root=str(shared_data / "real_static"), progress=False)
+    rc = run_validation(root / "suite", preset="smoke:camera=colmap", out=root / "validate", workers=2)
+    return root, rc, json.loads((root / "validate" / "validation.json").read_text())
+
+
+@pytest.mark.realdata
+def test_estimated_camera_validation_judges_every_claim(estimated):
+    """With COLMAP cameras nothing holds by construction: the frozen checks (the CEMR collapse included) are
+    judged, not skipped, and the zoom and lateral warp raise apparent flow against their source."""
+    root, rc, v = estimated
+    assert v["preset"] == "smoke:camera=colmap" and v["backends"]["camera"] == "colmap"
+    res = {r["id"]: r for r in v["expectations"]}
+    for eid in ("frozen.flow_zero", "frozen.gated_out", "frozen.cemr_collapses", "frozen.e_med_lowest",
+                "digital_zoom.flow_rises", "lateral_warp.flow_rises"):
+        assert res[eid]["status"] == "pass", (eid, res[eid])
+    for r in v["expectations"]:  # a required claim is never skipped for the camera backend
+        if r["required"] and r["family"] != "procedural_static":
+            assert r["status"] in ("pass", "fail"), (r["id"], r["status"], r["note"])
+    df = pd.read_parquet(root / "validate" / "panel.parquet")
+    frozen = df[df["family"] == "frozen"].iloc[0]
+    assert frozen["cemr"] == -1.0 and "failed_camera_diagnostic" in frozen["flags"]
+    real = df[df["family"] == "public_real"].iloc[0]
+    assert real["camera_confidence"] > 0.5 and real["active"] and real["cemr"] > 0.5
 
 
 def _by_family(root):
@@ -211,7 +243,7 @@ def test_bad_manifest_rows_are_recorded(tmp_path):
     good, bad = read_manifest(man)
     assert [g["clip_id"] for g in good] == ["a"]
     reasons = " ".join(b["reason"] for b in bad)
-    assert "duplicate" in reasons and "empty path" in reasons and "not an integer" in reasons
+    assert "same folder clips/a as 'a' (row 2)" in reasons and "empty path" in reasons and "not an integer" in reasons
     from geot2v.panel.run import run_panel
 
     s = run_panel(man, preset="smoke", out=tmp_path / "run")
@@ -221,13 +253,28 @@ def test_bad_manifest_rows_are_recorded(tmp_path):
 
 
 def test_ids_cannot_escape_the_run(tmp_path):
-    man = tmp_path / "m.csv"
-    man.write_text("clip_id,path\n../../evil,/x.mp4\n")
+    from geot2v.io.atomic import safe_join
     from geot2v.panel.run import run_panel
 
-    with pytest.raises(InputError, match="escapes"):
-        run_panel(man, preset="smoke", out=tmp_path / "run")
-    assert not (tmp_path / "evil").exists()
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path\n../../evil,/x.mp4\n/abs,/x.mp4\n.,/x.mp4\n")
+    s = run_panel(man, preset="smoke", out=tmp_path / "run")
+    assert s["rejected_rows"] == 3 and s["ran"] == 0
+    assert not (tmp_path / "evil").exists() and not any((tmp_path / "run" / "clips").glob("*"))
+    with pytest.raises(InputError, match="escapes"):  # the last line of defence, below the manifest's check
+        safe_join(tmp_path / "run", "../../evil")
+
+
+def test_ids_naming_one_folder_are_rejected_naming_both_rows(tmp_path):
+    """'d', 'd/', './d' (and 'a//b', 'a/./b') are one folder: the first keeps it, the others are rejected
+    rows naming the first, and the kept id is the normalised one."""
+    man = tmp_path / "m.csv"
+    man.write_text("clip_id,path\nd/,/x.mp4\nd,/y.mp4\n./d,/z.mp4\na//b,/x.mp4\na/./b,/x.mp4\n")
+    good, bad = read_manifest(man)
+    assert [g["clip_id"] for g in good] == ["d", "a/b"]
+    assert [b["row"] for b in bad] == [3, 4, 6]
+    assert all("same folder" in b["reason"] for b in bad) and "'d/' (row 2)" in bad[0]["reason"]
+    assert "'a//b' (row 5)" in bad[2]["reason"]
 
 
 def test_ray_executor_on_one_machine(validated, tmp_path):

@@ -43,7 +43,7 @@ def _blur(x: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     """Per-channel "same" zero-padded filtering with the separable window (rows, then columns):
     identical to the 2-D convolution with ``outer(taps, taps)``. On the CPU two grouped convolutions
     (:func:`conv_blur`); on CUDA two matmuls with banded matrices (:func:`band_blur`), which are
-    cheaper there than cuDNN's grouped convolutions (benchmarks/RESULTS.md, session 10)."""
+    cheaper there than cuDNN's grouped convolutions (benchmarks/RESULTS.md)."""
     return band_blur(x, taps) if x.is_cuda else conv_blur(x, taps)
 
 
@@ -134,7 +134,7 @@ class _MeanSSIM(torch.autograd.Function):
     same blur for :func:`gaussian_window`'s), so the gradient is one more batched blur G' of those three
     maps: da = G'(g_mu) + 2 a G'(g_aa) + b G'(g_ab). Forward and backward dispatch 69 ATen operations
     (views included), against 79 for autograd through :func:`ssim_map` (103 through the map as it was
-    computed before session 14), and save ten tensors."""
+    computed before 2026-12-16), and save ten tensors."""
 
     @staticmethod
     def forward(ctx, a, b, taps):

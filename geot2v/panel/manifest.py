@@ -58,31 +58,52 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
         raise InputError(p, "manifest has no rows")
     if "path" not in raw[0]:
         raise InputError(p, f"manifest lacks the required column 'path' (has: {', '.join(raw[0])})")
-    good, bad, seen = [], [], set()
+    good, bad, seen = [], [], {}
     for i, r in enumerate(raw, start=2 if p.suffix != ".parquet" else 0):
         r = _norm_row(r)
-        cid = str(r["clip_id"] or "").strip()
-        if not cid:
-            cid = _default_id(r)
+        raw_id = str(r["clip_id"] or "").strip() or _default_id(r)
+        cid, why = normalize_clip_id(raw_id)
         r["clip_id"] = cid
-        why = None
-        if not str(r["path"]).strip():
+        if not why and not str(r["path"]).strip():
             why = "empty path"
-        elif not cid:
+        elif not why and not cid:
             why = "no clip_id and no model/prompt_id to derive one"
-        elif cid in seen:
-            why = f"duplicate clip_id {cid!r}"
+        elif not why and cid in seen:
+            first_row, first_id = seen[cid]
+            why = (f"clip_id {raw_id!r} names the same folder clips/{cid} as {first_id!r} (row {first_row}); "
+                   f"ids must differ after normalisation")
         elif str(r["seed"]).strip() not in ("",) and not re.fullmatch(r"-?\d+", str(r["seed"]).strip()):
             why = f"seed {r['seed']!r} is not an integer"
         if why:
             bad.append({"row": i, "clip_id": cid, "reason": why, **{k: r[k] for k in ("path",)}})
             continue
-        seen.add(cid)
+        seen[cid] = (i, raw_id)
         for k in ("path", "gt_path"):
             if r[k] and not os.path.isabs(str(r[k])):
                 r[k] = str((p.parent / str(r[k])).resolve())
         good.append(r)
     return good, bad
+
+
+def normalize_clip_id(cid: str) -> tuple[str, str | None]:
+    """The id's canonical POSIX form (empty and ``.`` parts dropped) and, where it cannot name a folder
+    of its own under ``RUN/clips``, why (``..`` parts, absolute paths, backslashes, nothing left).
+
+    >>> [normalize_clip_id(x)[0] for x in ("d", "d/", "./d", "a//b", "a/./b")]
+    ['d', 'd', 'd', 'a/b', 'a/b']
+    >>> normalize_clip_id(".")[1], normalize_clip_id("a/../b")[1]
+    ("clip_id '.' names no folder of its own", "clip_id 'a/../b' has a '..' part")
+    """
+    if not cid:
+        return "", None
+    if cid.startswith("/") or "\\" in cid or "\x00" in cid:
+        return cid, f"clip_id {cid!r} must be a relative POSIX path"
+    parts = [x for x in cid.split("/") if x not in ("", ".")]
+    if ".." in parts:
+        return cid, f"clip_id {cid!r} has a '..' part"
+    if not parts:
+        return cid, f"clip_id {cid!r} names no folder of its own"
+    return "/".join(parts), None
 
 
 def _default_id(r: dict) -> str:

@@ -115,7 +115,7 @@ class DeformField(nn.Module):
     # the project's CPU: per clip 0.98-1.15 s, folded 1.25-1.65 s, the earlier baddbmm 1.31-1.40 s).
     # On CUDA the per-clip path costs launches (and small, less efficient GEMMs), the batched one arithmetic
     # on padding: padding rows per clip above which the per-clip path is the cheaper, by matmul precision.
-    # From bench_gpu_components, H100, a pack of 16 x 25k Gaussians, batched vs per clip (session 9):
+    # From bench_gpu_components, H100, a pack of 16 x 25k Gaussians, batched vs per clip (2026-12-14):
     # fp32 41.8 vs 46.6 ms, TF32 20.8 vs 33.0, bf16 13.9 vs 40.5, i.e. 25k x (per clip / batched - 1).
     CUDA_PAD_ROWS_PER_CLIP = {"fp32": 3_000, "tf32": 15_000, "bf16": 48_000}
 

@@ -1,11 +1,11 @@
 """CUDA graphs for the fit's step (``TrainConfig.cuda_graphs``): its forward and backward replayed.
 
 One clip fitted alone is bound by the host, not the GPU: each iteration dispatches a few hundred small
-operations, and the host's cost per operation sets the pace (benchmarks/RESULTS.md, sessions 10-16).
+operations, and the host's cost per operation sets the pace (benchmarks/RESULTS.md, 2026-12-14 to 2026-12-17).
 ``torch.cuda.make_graphed_callables`` captures a callable's forward and its backward as two CUDA graphs
 behind one autograd node, so the step (deformed Gaussians, render with the fixed-capacity tile lists of
 :mod:`geot2v.splat.isect`, loss) then costs two graph launches and a few copies. Measured on an H200
-(session 16), the anchor clip's fit: 71.8 s eager, 38.8 s graphed. (Session 15 first captured two
+(2026-12-17), the anchor clip's fit: 71.8 s eager, 38.8 s graphed. (An earlier version captured two
 pieces, the deformation and the loss, around the eager rasterizer; on the GPU the deformation piece's
 backward capture failed, "operation would make the legacy stream depend on a capturing blocking
 stream", while the whole step captured and ran: one piece it is.)

@@ -94,11 +94,11 @@ class TrainConfig:
     # the deformation MLP under bf16 autocast during the fit (matmuls and activations in bf16, weights, Adam
     # and offsets fp32; the fitted field is evaluated in fp32 afterwards): halves the MLP's activation traffic,
     # which bounds packed fits (H100, pack of 16, with TF32: 29.4 -> 22.8 ms per deformation iteration,
-    # benchmarks/RESULTS.md session 9)
+    # benchmarks/RESULTS.md)
     bf16: bool = False
     # on CUDA, each iteration's forward and backward (deformed Gaussians, render, loss) replayed as one CUDA graph
     # (geot2v.splat.graphs), with the fixed-capacity tile lists below whatever fixed_isect says: one clip alone
-    # is bound by the host's cost per operation (benchmarks/RESULTS.md session 16: H200, the anchor clip's fit
+    # is bound by the host's cost per operation (benchmarks/RESULTS.md 2026-12-17: H200, the anchor clip's fit
     # 71.8 -> 38.8 s); off by default until the GPU tests have held it to the eager fit
     cuda_graphs: bool = False
     # gsplat's tile lists in buffers of a fixed capacity (geot2v.splat.isect), checked after each render (one
