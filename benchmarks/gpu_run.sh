@@ -23,7 +23,7 @@ CLIP=${CLIP:-../shared/benchmarks/synth_orbit49}
 PACK=${PACK:-16}
 mkdir -p "$OUT"
 log() { echo "[$(date +%T) +${SECONDS}s] $*"; }
-GT="$OUT/$(basename "$CLIP")_gt.npz"
+GT=${GT:-$OUT/$(basename "$CLIP")_gt.npz}  # the clip's cameras as a GroundTruth npz (written here when absent)
 fitrun() {  # LABEL ARGS...: one bench_gpu_fit.py run into $OUT/gpu_fit.json
   local label=$1; shift
   [ -f "$GT" ] || python3 benchmarks/bench_gpu_fit.py --clip "$CLIP" --json /dev/null --write-gt "$GT" || return 1

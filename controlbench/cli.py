@@ -8,7 +8,7 @@ from pathlib import Path
 
 from geot2v.io.atomic import read_json
 
-from geot2v.cli import dispatch, preset_arguments, preset_name
+from geot2v.cli import dispatch, positive, preset_arguments, preset_name
 
 
 def _build(a) -> int:
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     b.add_argument("spec", help="smoke | default | paper | path/to/spec.toml")
     b.add_argument("--out", required=True)
     b.add_argument("--real-root", default=None, help="override the spec's real.root")
-    b.add_argument("--workers", type=int, default=1)
+    b.add_argument("--workers", type=positive(), default=1)
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(fn=_build)
     s = sub.add_parser("ls", help="list control families, scene kinds, paths, presets and their real sub-trajectories")
@@ -114,13 +114,13 @@ def main(argv=None) -> int:
     v.add_argument("suite")
     preset_arguments(v, "smoke")
     v.add_argument("--out", required=True)
-    v.add_argument("--workers", type=int, default=1)
+    v.add_argument("--workers", type=positive(), default=1)
     v.add_argument("--weights-dir", default=None)
-    v.add_argument("--limit", type=int, default=None, help="profile at most N clips per family")
-    v.add_argument("--first", type=int, default=None,
+    v.add_argument("--limit", type=positive(), default=None, help="profile at most N clips per family")
+    v.add_argument("--first", type=positive(), default=None,
                    help="profile only the first N clips of the validation's manifest this time (resumable; "
                         "judging waits until every clip is done)")
-    v.add_argument("--pack", type=int, default=1, help="clips whose fits train together (as `geot2v panel run`)")
+    v.add_argument("--pack", type=positive(), default=1, help="clips whose fits train together (as `geot2v panel run`)")
     v.add_argument("--until", default=None,
                    help="profile every clip up to this stage and stop without judging (e.g. cameras on a CPU "
                         "machine; the same command without it resumes from the stage cache and judges)")
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--spec", default="smoke")
     preset_arguments(d, "smoke")
-    d.add_argument("--workers", type=int, default=2)
+    d.add_argument("--workers", type=positive(), default=2)
     d.add_argument("--real-root", default=None)
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=_demo)

@@ -34,7 +34,8 @@ from controlbench.transforms import CONTROLS, get_control
 from geot2v.clip import FairFormat
 from geot2v.errors import InputError, SpecError
 from geot2v.groundtruth import GroundTruth
-from geot2v.io.atomic import canonical_json, hash_obj, read_json, safe_join, sha256_bytes, sha256_file, write_json
+from geot2v.io.atomic import (canonical_json, hash_obj, read_json, read_parquet_rows, safe_join, sha256_bytes, sha256_file,
+                              write_json)
 from geot2v.io.video import write_mp4, write_png_folder
 
 log = logging.getLogger(__name__)
@@ -92,6 +93,19 @@ def _int_in(v, lo, hi, field_, origin):
     return v
 
 
+def _float_in(v, lo, hi, field_, origin):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+        raise SpecError(field_, f"must be a number in [{lo}, {hi}], got {v!r}", origin)
+    return float(v)
+
+
+def _list_of(v, kind, field_, origin):
+    if not isinstance(v, list) or not all(isinstance(x, kind) for x in v):
+        raise SpecError(field_, f"must be a list of {'tables' if kind is dict else kind.__name__ + 's'}, got {v!r}",
+                        origin)
+    return v
+
+
 def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     """Validate a spec dictionary. Unknown keys and out-of-range values are SpecErrors."""
     _check_keys(data, _TOP_KEYS, "", origin)
@@ -101,17 +115,15 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     f = data.get("format", {})
     _check_keys(f, _FORMAT_KEYS, "format", origin)
     fmt = FairFormat(n_frames=_int_in(f.get("n_frames", 49), 2, 1000, "format.n_frames", origin),
-                     fps=float(f.get("fps", 8.0)),
+                     fps=_float_in(f.get("fps", 8.0), 0.1, 240.0, "format.fps", origin),
                      size=_int_in(f.get("size", 256), 16, 2048, "format.size", origin), temporal="uniform")
     r = data.get("render", {})
     _check_keys(r, _RENDER_KEYS, "render", origin)
     render = RenderSpec(size=fmt.size, ss=_int_in(r.get("ss", 2), 1, 4, "render.ss", origin))
     p = data.get("procedural", {})
     _check_keys(p, _PROC_KEYS, "procedural", origin)
-    proc = {
-        "scenes": list(p.get("scenes", [])), "paths": list(p.get("paths", [])),
-        "speeds": list(p.get("speeds", ["slow"])), "seeds": list(p.get("seeds", [0])),
-    }
+    proc = {k: list(_list_of(p.get(k, d), str if k != "seeds" else int, f"procedural.{k}", origin))
+            for k, d in (("scenes", []), ("paths", []), ("speeds", ["slow"]), ("seeds", [0]))}
     for key, known in (("scenes", SCENE_KINDS), ("paths", PATH_FAMILIES), ("speeds", SPEEDS)):
         for v in proc[key]:
             if v not in known:
@@ -122,15 +134,17 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     _check_keys(re_, _REAL_KEYS, "real", origin)
     real = {
         "root": str(re_.get("root", "")), "count": _int_in(re_.get("count", 0), 0, 100000, "real.count", origin),
-        "strides": list(re_.get("strides", [1, 2])), "seed": _int_in(re_.get("seed", 0), 0, 2**31 - 1, "real.seed", origin),
-        "required": bool(re_.get("required", False)), "sources": list(re_.get("sources", [])),
+        "strides": list(_list_of(re_.get("strides", [1, 2]), int, "real.strides", origin)),
+        "seed": _int_in(re_.get("seed", 0), 0, 2**31 - 1, "real.seed", origin),
+        "required": bool(re_.get("required", False)),
+        "sources": list(_list_of(re_.get("sources", []), str, "real.sources", origin)),
         # sources profiled as public real but never used as a control's base (a spec says why)
-        "control_exclude": list(re_.get("control_exclude", [])),
+        "control_exclude": list(_list_of(re_.get("control_exclude", []), str, "real.control_exclude", origin)),
     }
     for s in real["strides"]:
         _int_in(s, 1, 16, "real.strides", origin)
     ctrls = []
-    for i, c in enumerate(data.get("controls", [])):
+    for i, c in enumerate(_list_of(data.get("controls", []), dict, "controls", origin)):
         where = f"controls[{i}]"
         _check_keys(c, _CTRL_KEYS, where, origin)
         if "family" not in c:
@@ -423,4 +437,4 @@ def read_manifest(suite_dir: str | os.PathLike) -> list[dict]:
     p = Path(suite_dir) / "manifest.parquet"
     if not p.exists():
         raise InputError(p, "no manifest.parquet: is this a built suite? (controlbench build SPEC --out DIR)")
-    return pq.read_table(p).to_pylist()
+    return read_parquet_rows(p)

@@ -13,6 +13,24 @@ import sys
 from pathlib import Path
 
 
+def positive(kind=int, zero: bool = False):
+    """An argparse type: a number of ``kind`` above 0 (at least 0 with ``zero``), else a one-line usage error.
+
+    >>> positive()("3"), positive(float)("0.5")
+    (3, 0.5)
+    """
+    def conv(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}")
+        if not (v >= 0 if zero else v > 0) or v != v:
+            raise argparse.ArgumentTypeError(f"must be {'>= 0' if zero else '> 0'}, got {text!r}")
+        return v
+    conv.__name__ = kind.__name__
+    return conv
+
+
 def preset_arguments(p, default: str) -> None:
     """``--preset NAME`` and repeatable ``--set FIELD=VALUE`` (one preset name results: presets.preset_spec)."""
     p.add_argument("--preset", default=default, help="paper | offline | smoke")
@@ -35,7 +53,18 @@ def _profile(a) -> int:
 
     preset = get_preset(preset_name(a, a.heldout_every and f"heldout_every={a.heldout_every}",
                                     a.camera and f"camera={a.camera}"))
-    prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device).run(
+    def say(stage, seconds):  # progress on stderr: the stage just finished, and the fit's iterations
+        print(f"  {stage} done ({seconds:.1f} s)", file=sys.stderr, flush=True)
+
+    tenths = [-1]
+
+    def fit_progress(it, total, _row):  # called every 100 iterations: a line per tenth of the fit
+        if it * 10 // total > tenths[0]:
+            tenths[0] = it * 10 // total
+            print(f"  fit: iteration {it}/{total}", file=sys.stderr, flush=True)
+
+    prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device, on_stage=say,
+                    progress=fit_progress).run(
         a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt, until=a.until)
     m = prof["metrics"]
     s = prof["status"]
@@ -74,6 +103,10 @@ def _cameras(a) -> int:
           f"confidence {ev.get('camera_confidence', float('nan')):.3f}"
           + (f", error: {cams.provenance['error']}" if cams.provenance.get("error") else ""))
     print(f"  wrote {out}/cameras.json, cameras.npz" + (", colmap/" if cams.posed.any() else ""))
+    if not cams.ok:  # a frame without a pose is no usable camera path: say so in the exit status too
+        print(f"geot2v: error: {a.clip}: {int((~cams.posed).sum())} of {cams.n_frames} frames have no pose",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -86,9 +119,14 @@ def _trajectory(a) -> int:
 
     d = Path(a.dir)
     if (d / "cameras.npz").exists():
-        z = np.load(d / "cameras.npz")
-        K, T = z["K"], z["T"]
-        frames = np.load(d / "frames.npz")["frames"] if (d / "frames.npz").exists() else None
+        try:
+            z = np.load(d / "cameras.npz")
+            K, T = z["K"], z["T"]
+            frames = np.load(d / "frames.npz")["frames"] if (d / "frames.npz").exists() else None
+        except Exception as e:  # zip, pickle and key errors alike: not what `geot2v cameras` wrote
+            from geot2v.errors import InputError
+
+            raise InputError(d / "cameras.npz", f"not a readable cameras file ({type(e).__name__}: {e})") from None
     elif (d / "cameras.txt").exists() or (d / "colmap").exists():
         from geot2v.io.colmap_model import read_colmap_model
 
@@ -155,9 +193,18 @@ def _panel_run(a) -> int:
 
     summary = run_panel(a.manifest, preset=preset_name(a, a.camera and f"camera={a.camera}"), out=a.out,
                         executor=a.executor, workers=a.workers, address=a.address, weights_dir=a.weights_dir,
-                        gpus_per_clip=a.gpus_per_clip, limit=a.limit, until=a.until, pack=a.pack)
-    print(json.dumps(summary))
-    return 0 if summary["failed_to_run"] == 0 else 1
+                        gpus_per_clip=a.gpus_per_clip, limit=a.limit, until=a.until, pack=a.pack,
+                        retry_failed=a.retry_failed)
+    for r in summary.get("rejected", []):
+        print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)
+    ok = summary["ran"] - summary["not_ok"]
+    usable = ok + summary["skipped_done_ok"]
+    print(f"panel: {usable} ok ({summary['skipped_done_ok']} done before), "
+          f"{summary['not_ok'] + summary['skipped_done'] - summary['skipped_done_ok']} not ok, "
+          f"{summary['rejected_rows']} rejected rows of {summary['clips'] + summary['rejected_rows']}")
+    print(json.dumps({k: v for k, v in summary.items() if k != "rejected"}))
+    # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip failed)
+    return 0 if summary["failed_to_run"] == 0 and (usable > 0 or a.until) else 1
 
 
 def _panel_collect(a) -> int:
@@ -178,8 +225,8 @@ def _report(a) -> int:
 
 def dispatch(ap: argparse.ArgumentParser, argv) -> int:
     """Parse ``argv`` and run the chosen sub-command (``fn`` of its parser): logging as ``-v`` says,
-    and a :class:`GeoT2VError` as one ``PROG: error: ...`` line on stderr and exit status 2. Both
-    command lines (``geot2v``, ``controlbench``) end here."""
+    and a :class:`GeoT2VError` (or the file system's refusal, an ``OSError`` naming its path) as one
+    ``PROG: error: ...`` line on stderr and exit status 2. Both command lines end here."""
     from geot2v.errors import GeoT2VError
 
     a = ap.parse_args(argv)
@@ -188,6 +235,10 @@ def dispatch(ap: argparse.ArgumentParser, argv) -> int:
         return a.fn(a)
     except GeoT2VError as e:
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the file system refused (an output folder that is a file, no space, no permission)
+        where = e.filename or "?"
+        print(f"{ap.prog}: error: {where}: {e.strerror or type(e).__name__}", file=sys.stderr)
         return 2
 
 
@@ -202,9 +253,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--gt", default=None, help="ground-truth npz (ControlBench) for the oracle backend")
     p.add_argument("--camera", default=None, help="the preset's camera backend (same as --set camera=X)")
-    p.add_argument("--fps", type=float, default=None, help="frame rate of a frame folder (default 8)")
+    p.add_argument("--fps", type=positive(float), default=None, help="frame rate of a frame folder (default 8)")
     p.add_argument("--prompt", default=None, help="prompt text, for prompt-family compliance")
-    p.add_argument("--heldout-every", type=int, default=None, help="withhold every k-th frame from fitting")
+    p.add_argument("--heldout-every", type=positive(int, zero=True), default=None, help="withhold every k-th frame from fitting")
     p.add_argument("--weights-dir", default=None)
     p.add_argument("--device", default=None)
     p.add_argument("--until", default=None, help="stop after this stage; a rerun without it resumes from the cache")
@@ -215,7 +266,7 @@ def main(argv=None) -> int:
     c.add_argument("--backend", default="colmap", help="colmap | vggt | oracle")
     c.add_argument("--out", required=True)
     c.add_argument("--gt", default=None)
-    c.add_argument("--size", type=int, default=256)
+    c.add_argument("--size", type=positive(), default=256)
     c.add_argument("--weights-dir", default=None)
     c.set_defaults(fn=_cameras)
 
@@ -244,17 +295,19 @@ def main(argv=None) -> int:
     preset_arguments(r, "offline")
     r.add_argument("--out", required=True)
     r.add_argument("--executor", default="local", choices=["local", "ray"])
-    r.add_argument("--workers", type=int, default=1)
+    r.add_argument("--workers", type=positive(), default=1)
     r.add_argument("--address", default=None, help="Ray cluster address (default: start one locally)")
-    r.add_argument("--pack", type=int, default=1, help="clips per process (or Ray task) whose fits train together "
+    r.add_argument("--pack", type=positive(), default=1, help="clips per process (or Ray task) whose fits train together "
                    "in one batched loop (one config, one frame size); on a GPU this is how several clips share it")
-    r.add_argument("--gpus-per-clip", type=float, default=1.0, help="GPUs each process / Ray task requests "
+    r.add_argument("--gpus-per-clip", type=positive(float), default=1.0, help="GPUs each process / Ray task requests "
                    "(fractional: several packs share a GPU)")
     r.add_argument("--camera", default=None, help="the preset's camera backend (same as --set camera=X)")
-    r.add_argument("--limit", type=int, default=None,
+    r.add_argument("--limit", type=positive(), default=None,
                    help="profile only the manifest's first N rows this time (the run still records all of them)")
     r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "
                    "a later run without it resumes from the stage cache)")
+    r.add_argument("--retry-failed", action="store_true",
+                   help="profile failed clips again (a failed clip whose input bytes changed is redone anyway)")
     r.add_argument("--weights-dir", default=None)
     r.set_defaults(fn=_panel_run)
     co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")

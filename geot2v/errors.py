@@ -53,6 +53,17 @@ class WeightsMissing(BackendUnavailable):
         )
         super().__init__(msg)
 
+    @classmethod
+    def several(cls, errors: list["WeightsMissing"]) -> "WeightsMissing":
+        """One error naming every missing or unverified file of ``errors``."""
+        e = cls.__new__(cls)
+        e.name = "; ".join(x.name for x in errors)
+        e.filename = ", ".join(x.filename for x in errors)
+        e.searched = [s for x in errors for s in x.searched]
+        Exception.__init__(e, f"{len(errors)} weight files missing or not verified: "
+                              + " | ".join(f"({i}) {x}" for i, x in enumerate(errors, 1)))
+        return e
+
 
 class NotValidated(GeoT2VError):
     """A model-panel report was asked for without a passing validation of the panel's preset and config.

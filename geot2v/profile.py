@@ -86,10 +86,64 @@ class _Stopped(Exception):
     """Raised after the stage named by ``Profiler.run(until=...)``."""
 
 
+INPUT_FLAGS = ("truncated_input", "short_input", "upscaled_input", "mixed_size_input")
+
+
+def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
+    """What the fair format had to do to a clip that a reader of its numbers must know: a decode that
+    stopped early, fewer source frames than the format (repeated to fill it), frames smaller than the
+    format (upscaled), frames of several sizes. Each as (flag, note).
+
+    >>> from geot2v.clip import FairFormat
+    >>> [f for f, _ in input_flags({"truncated": "EOFError", "fair_format": {"source_n_frames": 22,
+    ...     "source_hw": [8, 8]}}, FairFormat())]
+    ['truncated_input', 'short_input', 'upscaled_input']
+    """
+    ff = meta.get("fair_format", {})
+    out = []
+    if meta.get("truncated"):
+        out.append(("truncated_input", f"the decode stopped early ({meta['truncated']}): "
+                                       f"{ff.get('source_n_frames')} frames read"))
+    n = ff.get("source_n_frames")
+    if n is not None and n < fmt.n_frames:
+        out.append(("short_input", f"{n} source frames for {fmt.n_frames}: frames repeat in the fair format"))
+    hw = ff.get("source_hw")
+    if hw and min(hw) < fmt.size:
+        out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {fmt.size}x{fmt.size} fair format"))
+    if meta.get("mixed_sizes"):
+        out.append(("mixed_size_input", f"frames of several sizes {meta['mixed_sizes']} brought to one"))
+    return out
+
+
+def _load_npz(path) -> dict:
+    """Every array of an ``.npz`` stage file, read now (so a truncated file fails here, not later)."""
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
 class StageCache:
+    """``OUT/stages/<stage>-<key>.<ext>``: content-addressed stage results. A file that cannot be read
+    back is named in the log and in :attr:`discarded`, removed, and its stage computed again."""
+
     def __init__(self, root: Path):
         self.root = Path(root) / "stages"
         self.root.mkdir(parents=True, exist_ok=True)
+        self.discarded: list[str] = []
+
+    def read(self, stage: str, key: str, ext: str, loader):
+        """``loader(path)`` of the cached result, or None when there is none or it is unreadable."""
+        p = self.path(stage, key, ext)
+        if not p.exists():
+            return None
+        try:
+            return loader(p)
+        except Exception as e:  # a truncated or foreign file: any reader error means "not a result"
+            log.warning("%s: unreadable stage cache (%s: %s); discarded, the %s stage runs again",
+                        p, type(e).__name__, e, stage)
+            self.discarded.append(f"{p.name}: {type(e).__name__}")
+            for q in p.parent.glob(f"{stage}-{key}.*"):
+                q.unlink(missing_ok=True)
+            return None
 
     def key(self, stage: str, inputs: dict, config: dict) -> str:
         return hash_obj({"stage": stage, "v": STAGE_VERSION[stage], "code": geot2v.__version__,
@@ -111,7 +165,7 @@ def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
     """Fail up front when a required backend package or weight is missing."""
     found = {}
     if preset.lpips == "required" or preset.flow == "raft" or preset.camera == "vggt":
-        from geot2v.weights import ALEXNET, LPIPS_ALEX, RAFT_LARGE, VGGT_1B, find_weights
+        from geot2v.weights import ALEXNET, LPIPS_ALEX, RAFT_LARGE, VGGT_1B, find_all
 
         need = []
         if preset.lpips == "required":
@@ -120,9 +174,7 @@ def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
             need.append(RAFT_LARGE)
         if preset.camera == "vggt":
             need.append(VGGT_1B)
-        for spec in need:
-            p, h = find_weights(spec, weights_dir)
-            found[spec.filename] = h
+        found.update(find_all(need, weights_dir))  # every missing or unverified file named at once
         if preset.camera == "vggt":
             try:
                 import vggt  # noqa: F401
@@ -135,7 +187,7 @@ class Profiler:
     """Runs the stages for one clip into one output directory."""
 
     def __init__(self, preset: Preset | str = "offline", out=".", weights_dir=None, device: str | None = None,
-                 camera: str | None = None, progress=None):
+                 camera: str | None = None, progress=None, on_stage=None):
         import torch
 
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
@@ -147,6 +199,7 @@ class Profiler:
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.rasterizer = _resolve_rasterizer(self.preset.rasterizer, self.device)
         self.progress = progress
+        self.on_stage = on_stage  # called with (stage, seconds since the run started) after each stage
         self.weight_hashes = check_preset_ready(self.preset, weights_dir)
 
     # --------------------------------------------------------------------- stages
@@ -174,9 +227,9 @@ class Profiler:
         from geot2v.metrics.flow import cemr_pairs
 
         p = self.cache.path("flow", key, "npz")
-        if p.exists():
-            z = np.load(p)
-            return {k: z[k] for k in z.files}
+        hit = self.cache.read("flow", key, "npz", _load_npz)
+        if hit is not None:
+            return hit
         fb = get_flow_backend(self.preset.flow, **self.preset.flow_config)
         pairs = cemr_pairs(len(frames), source_indices=source_indices)
         mags, sel = [], {}
@@ -199,12 +252,16 @@ class Profiler:
         from geot2v.io.video import load_fair
 
         p = self.cache.path("cameras", key, "npz")
-        if p.exists():
-            z = np.load(p, allow_pickle=False)
+
+        def load(path):
+            z = _load_npz(path)
             meta = json.loads(str(z["meta"]))
             return Cameras(K=z["K"], T_w2c=z["T"], frame_status=meta["frame_status"], points=z["points"],
                            colors=z["colors"], backend=meta["backend"], provenance=meta["provenance"],
                            evidence=meta["evidence"])
+        hit = self.cache.read("cameras", key, "npz", load)
+        if hit is not None:
+            return hit
         kw = dict(self.preset.camera_config)
         kw.setdefault("max_points", self.preset.max_init_points)  # A6: at most 120k points
         if self.preset.camera == "vggt":
@@ -239,8 +296,9 @@ class Profiler:
 
         cfg = dataclasses.replace(self.preset.train, rasterizer=self.rasterizer)
         p = self.cache.path("fit", key, "pt")
-        if p.exists():
-            sd = torch.load(p, map_location=self.device, weights_only=True)
+
+        def load(path):
+            sd = torch.load(path, map_location=self.device, weights_only=True)
             meta = json.loads(self.cache.path("fit", key, "json").read_text())
             params = {k[6:]: v.to(self.device) for k, v in sd.items() if k.startswith("gauss.")}
             field = None
@@ -249,6 +307,9 @@ class Profiler:
                 field.load_state_dict({k[6:]: v for k, v in sd.items() if k.startswith("field.")})
             return GaussianFit(params, field, cfg, meta["n_frames"], meta["deform_active"], meta["history"],
                                meta["timings"], meta["train_frames"]), meta
+        hit = self.cache.read("fit", key, "pt", load)
+        if hit is not None:
+            return hit
         pts, cols = cams.points, cams.colors
         notes = {}
         if len(pts) < self.preset.min_init_points:
@@ -273,9 +334,9 @@ class Profiler:
         from geot2v.splat.static import collapse, flexible, render_views
 
         p = self.cache.path("static", key, "npz")
-        if p.exists():
-            z = np.load(p)
-            return {k: z[k] for k in z.files}
+        hit = self.cache.read("static", key, "npz", _load_npz)
+        if hit is not None:
+            return hit
         t0 = time.perf_counter()
         offs = fit.offsets_at([fit.tau(t) for t in range(fit.n_frames)])  # every frame's, once for all three
         flex = render_views(fit, lambda t: flexible(fit, t, offs), cams.K, cams.T_w2c, size, self.rasterizer)
@@ -309,6 +370,11 @@ class Profiler:
         t_all = time.perf_counter()
         pr = self.preset
         prof = empty_profile(pr, source, clip_id, prompt, self.rasterizer, self.weight_hashes, self.device)
+        self._clear_stale_outputs(source)
+        # until this run writes its own record, the folder says it is unfinished (never an older ok record)
+        write_json(self.out / "profile.json", {**prof, "status": {
+            **prof["status"], "failed_stage": "ingest", "retry": True,
+            "reason": "unfinished: the run stopped before writing its result"}})
         self._median_gs = None  # the MedianGS geometry, once the static stage computes it (not when cached)
         timings = prof["timings"]
         status = prof["status"]
@@ -316,6 +382,8 @@ class Profiler:
 
         def finished(name: str) -> None:  # record a completed stage; stop here if asked to
             status["completed"].append(name)
+            if self.on_stage is not None:
+                self.on_stage(name, time.perf_counter() - t_all)
             if until == name:
                 raise _Stopped(name)
 
@@ -327,6 +395,9 @@ class Profiler:
             prof["input"].update(sha256=clip.sha256, fair_format=clip.meta["fair_format"],
                                  reader=clip.meta.get("reader"), gt_path=str(gt_path) if gt_path else None)
             in_key = hash_obj({"sha": clip.sha256, "fmt": config_dict(pr.fmt)})
+            for flag, note in input_flags(clip.meta, pr.fmt):
+                status["flags"].append(flag)
+                status["notes"].append(note)
             finished("ingest")
 
             stage = "flow"
@@ -427,9 +498,40 @@ class Profiler:
             status["skipped"] = [s for s in STAGES if s not in status["completed"] and s != stage]
             log.warning("profile of %s stopped at %s: %s", source, stage, reason)
         timings["total_s"] = time.perf_counter() - t_all
+        if self.cache.discarded:
+            status["notes"].append("unreadable stage cache discarded and recomputed: " + "; ".join(self.cache.discarded))
         status["ok"] = status["failed_stage"] is None and "stopped_after" not in status
         write_json(self.out / "profile.json", prof)
         return prof
+
+    OUTPUTS = ("contact_sheet.png", "previews.npz", "gaussians.ply", "colmap", "work")  # a clip's own files
+
+    def _clear_stale_outputs(self, source) -> None:
+        """Remove the user-facing files of an earlier run of another input (or of an unreadable record)
+        from this folder, so that it never shows one clip's renders beside another's profile. The stage
+        cache stays: it is content-addressed."""
+        import shutil
+
+        from geot2v.io.video import input_sha256
+
+        p = self.out / "profile.json"
+        if not p.exists():
+            return
+        try:
+            old = read_json(p).get("input", {})
+            same = old.get("source") == str(source)
+            if same and old.get("sha256") is not None:
+                same = old["sha256"] == input_sha256(source)
+        except (GeoT2VError, OSError):
+            same = False
+        if same:
+            return
+        for name in self.OUTPUTS:
+            q = self.out / name
+            if q.is_dir():
+                shutil.rmtree(q, ignore_errors=True)
+            elif q.exists():
+                q.unlink()
 
     # --------------------------------------------------------------------- metrics
     def _metrics(self, prof, frames, rend, fl, fit, held):

@@ -4,7 +4,9 @@ Nothing is ever downloaded. A backend asks :func:`find_weights` for a :class:`We
 search order is the explicit ``weights_dir``, ``$GEOT2V_WEIGHTS``, ``$TORCH_HOME/hub/checkpoints``
 (default ``~/.cache/torch/hub/checkpoints``), the Hugging Face cache, and for the LPIPS heads the
 installed ``lpips`` package. A file is accepted only if its sha256 starts with the spec's prefix
-(torchvision names its files after that prefix).
+(torchvision names its files after that prefix); a file whose publisher gives no hash is accepted only
+if it loads (``torch.load(weights_only=True)``, memory-mapped) as a state dict holding the spec's
+``probe_keys``, so random bytes under the right name fail before any clip runs, not after a fit.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ class WeightSpec:
     source: str
     hf_repo: str = ""  # e.g. facebook/VGGT-1B for the Hugging Face cache layout
     package_path: str = ""  # "lpips:weights/v0.1/alex.pth"
+    probe_keys: tuple = ()  # key prefixes a file without a published hash must hold (its probe)
 
     @property
     def expected(self) -> str:
@@ -37,9 +40,9 @@ ALEXNET = WeightSpec("AlexNet backbone for LPIPS (torchvision)", "alexnet-owt-7b
                      "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth")
 LPIPS_ALEX = WeightSpec("LPIPS v0.1 AlexNet linear heads", "alex.pth", "",
                         "the lpips package (pip install lpips), file lpips/weights/v0.1/alex.pth",
-                        package_path="lpips:weights/v0.1/alex.pth")
+                        package_path="lpips:weights/v0.1/alex.pth", probe_keys=("lin0.", "lin4."))
 VGGT_1B = WeightSpec("VGGT-1B", "model.pt", "", "https://huggingface.co/facebook/VGGT-1B (model.pt)",
-                     hf_repo="facebook/VGGT-1B")
+                     hf_repo="facebook/VGGT-1B", probe_keys=("aggregator.", "camera_head."))
 
 ALL = {"raft_large": RAFT_LARGE, "alexnet": ALEXNET, "lpips_alex": LPIPS_ALEX, "vggt": VGGT_1B}
 
@@ -75,6 +78,25 @@ def _candidates(spec: WeightSpec, weights_dir) -> list[Path]:
     return c
 
 
+def probe(spec: WeightSpec, path: Path) -> str | None:
+    """Why ``path`` is not a state dict holding every prefix of ``spec.probe_keys`` (None when it is)."""
+    import torch
+
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # unpickling, zip and mmap errors alike mean "not this checkpoint"
+        try:  # mmap needs torch's zip format; an older-format file is read whole
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:
+            return f"does not load as a checkpoint ({type(e).__name__})"
+    if isinstance(sd, dict) and isinstance(sd.get("state_dict"), dict):
+        sd = sd["state_dict"]
+    if not isinstance(sd, dict) or not sd:
+        return "is not a state dict"
+    missing = [k for k in spec.probe_keys if not any(str(x).startswith(k) for x in sd)]
+    return f"lacks the {', '.join(missing)}* weights" if missing else None
+
+
 def find_weights(spec: WeightSpec, weights_dir=None) -> tuple[Path, str]:
     """Path and full sha256 of a verified weight file, or :class:`WeightsMissing`."""
     searched = []
@@ -85,8 +107,27 @@ def find_weights(spec: WeightSpec, weights_dir=None) -> tuple[Path, str]:
             if spec.sha256_prefix and not h.startswith(spec.sha256_prefix):
                 raise WeightsMissing(spec.name, spec.filename, [f"{p} (sha256 {h[:8]}... does not verify)"],
                                      spec.expected, spec.source)
+            why = probe(spec, p) if not spec.sha256_prefix and spec.probe_keys else None
+            if why:
+                raise WeightsMissing(spec.name, spec.filename, [f"{p} ({why})"], spec.expected, spec.source)
             return p, h
     raise WeightsMissing(spec.name, spec.filename, searched, spec.expected, spec.source)
+
+
+def find_all(specs, weights_dir=None) -> dict[str, str]:
+    """``{filename: sha256}`` of every spec's verified file; one :class:`WeightsMissing` naming every file
+    that is missing or does not verify (not only the first)."""
+    found, errors = {}, []
+    for spec in specs:
+        try:
+            found[spec.filename] = find_weights(spec, weights_dir)[1]
+        except WeightsMissing as e:
+            errors.append(e)
+    if len(errors) == 1:
+        raise errors[0]
+    if errors:
+        raise WeightsMissing.several(errors)
+    return found
 
 
 def weights_status(weights_dir=None) -> list[dict]:

@@ -191,14 +191,17 @@ def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
            "--workers", "2"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.time()
+    def finished():  # a clip's record says unfinished until its run writes the result
+        return [f for f in run.glob("clips/**/profile.json") if json.loads(f.read_text())["status"]["ok"]]
     while time.time() - t0 < 300:
-        done = list(run.glob("clips/**/profile.json"))
-        if done:
+        if finished():
             break
         time.sleep(0.5)
     os.killpg(proc.pid, signal.SIGKILL)  # kill the runner and the clip in flight
     proc.wait()
-    assert 1 <= len(list(run.glob("clips/**/profile.json"))) < len(keep)
+    assert 1 <= len(finished()) < len(keep)
+    unfinished = [f for f in run.glob("clips/**/profile.json") if not json.loads(f.read_text())["status"]["ok"]]
+    assert all(json.loads(f.read_text())["status"]["retry"] for f in unfinished)  # never an ok record
     from geot2v.panel.run import run_panel
 
     summary = run_panel(man, preset="smoke", out=run, workers=2)

@@ -289,6 +289,9 @@ class ColmapCameras:
             shutil.rmtree(workdir)
         img_dir = workdir / "images"
         img_dir.mkdir(parents=True)
+        from geot2v._pycolmap import log_into
+
+        log_into(workdir / "log")
         T_, h, w = frames.shape[:3]
         names = [f"{i:03d}.png" for i in range(T_)]
         for n, f in zip(names, frames):

@@ -22,7 +22,8 @@ class OracleCameras:
     def estimate(self, frames, workdir=None, gt=None) -> Cameras:
         if gt is None or not gt.has_cameras:
             why = (gt.notes.get("cameras") if gt is not None else None) or "no ground-truth cameras for this clip"
-            raise StageFailed("cameras", f"oracle: {why}")
+            raise StageFailed("cameras", f"oracle: {why}; estimate them with --camera colmap "
+                                         "(or --set camera=colmap)")
         K, T = np.asarray(gt.K, np.float64), np.asarray(gt.T_w2c, np.float64)
         if len(K) != len(frames):
             raise StageFailed("cameras", f"oracle: {len(K)} cameras for {len(frames)} frames")

@@ -93,13 +93,44 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
 
 
 def read_json(path: str | os.PathLike) -> Any:
+    """The JSON document at ``path``; an :class:`InputError` naming the file when it cannot be one."""
     try:
         with open(path) as f:
             return json.load(f)
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a JSON file") from None
     except json.JSONDecodeError as e:
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    except (UnicodeDecodeError, OSError) as e:
+        raise InputError(path, f"cannot read JSON ({type(e).__name__}: {e})") from None
+
+
+def read_parquet_rows(path: str | os.PathLike) -> list[dict]:
+    """A parquet file's rows as dicts; an :class:`InputError` naming the file when it is not one."""
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "file not found" if not p.exists() else "not a file")
+    try:
+        return pq.read_table(p).to_pylist()
+    except Exception as e:  # pyarrow raises ArrowInvalid, OSError and others for foreign or truncated files
+        raise InputError(p, f"not a readable parquet table ({type(e).__name__}: {e})") from None
+
+
+def read_parquet_table(path: str | os.PathLike):
+    """A parquet file as a pandas DataFrame; an :class:`InputError` naming the file when it is not one."""
+    import pandas as pd
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "file not found" if not p.exists() else "not a file")
+    try:
+        return pd.read_parquet(p)
+    except Exception as e:  # pyarrow raises ArrowInvalid, OSError and others for foreign or truncated files
+        raise InputError(p, f"not a readable parquet table ({type(e).__name__}: {e})") from None
 
 
 def append_json(path: str | os.PathLike, entry: Any) -> None:

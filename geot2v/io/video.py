@@ -138,8 +138,11 @@ def _read_opencv(path: Path, resize_short: int | None) -> Clip:
 
 
 def _original_hw(sizes: set) -> dict:
-    """``original_hw``: the decoded size before any resize (the fair format maps intrinsics from it)."""
-    return {"original_hw": list(next(iter(sizes)))} if len(sizes) == 1 else {}
+    """``original_hw``: the decoded size before any resize (the fair format maps intrinsics from it);
+    ``mixed_sizes`` where the frames came in several (resized to one shorter side, then cropped)."""
+    if len(sizes) == 1:
+        return {"original_hw": list(next(iter(sizes)))}
+    return {"mixed_sizes": sorted(list(s) for s in sizes)[:8], "original_hw": list(min(sizes))}
 
 
 def _read_pillow(path: Path, resize_short: int | None) -> Clip:

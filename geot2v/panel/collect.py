@@ -44,6 +44,10 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
                                              or st.get("failed_stage") == "not_run")
     row["reason"] = str(st.get("reason") or "")
     row["flags"] = ",".join(st.get("flags", []))
+    from geot2v.profile import INPUT_FLAGS
+
+    for flag in INPUT_FLAGS:  # what the fair format did to the input, as columns of their own
+        row[flag] = flag in st.get("flags", [])
     # a clip the gate never saw (not run yet, stopped before the trajectory stage, failed earlier) is
     # neither active nor under-acquired: the tables count it as not gated
     row["gated"] = bool(prof.get("gate"))

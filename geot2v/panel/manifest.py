@@ -24,7 +24,7 @@ import re
 from pathlib import Path
 
 from geot2v.errors import InputError
-from geot2v.io.atomic import atomic_path
+from geot2v.io.atomic import atomic_path, read_parquet_rows
 
 COLUMNS = ("clip_id", "path", "model", "prompt_id", "prompt", "category", "speed", "seed", "gt_path",
            "base_clip_id", "family", "geco_fused")
@@ -46,12 +46,16 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
     if not p.exists():
         raise InputError(p, "manifest not found")
     if p.suffix == ".parquet":
-        import pyarrow.parquet as pq
-
-        raw = pq.read_table(p).to_pylist()
+        raw = read_parquet_rows(p)
     elif p.suffix in (".csv", ".tsv"):
-        with open(p, newline="") as f:
-            raw = list(csv.DictReader(f, delimiter="\t" if p.suffix == ".tsv" else ","))
+        try:
+            with open(p, newline="", encoding="utf-8") as f:
+                raw = list(csv.DictReader(f, delimiter="\t" if p.suffix == ".tsv" else ","))
+        except (UnicodeDecodeError, csv.Error, OSError) as e:
+            raise InputError(p, f"not a readable CSV manifest ({type(e).__name__}: {e})") from None
+        long = next((i for i, r in enumerate(raw, start=2) if None in r), None)
+        if long is not None:  # a row longer than the header: a stray delimiter or a broken quote
+            raise InputError(p, f"row {long} has more fields than the header (an unclosed quote or a stray delimiter?)")
     else:
         raise InputError(p, "manifest must be .csv, .tsv or .parquet")
     if not raw:
@@ -96,8 +100,8 @@ def normalize_clip_id(cid: str) -> tuple[str, str | None]:
     """
     if not cid:
         return "", None
-    if cid.startswith("/") or "\\" in cid or "\x00" in cid:
-        return cid, f"clip_id {cid!r} must be a relative POSIX path"
+    if cid.startswith("/") or "\\" in cid or any(ord(c) < 32 for c in cid):
+        return cid, f"clip_id {cid!r} must be a relative POSIX path without control characters (an unclosed quote?)"
     parts = [x for x in cid.split("/") if x not in ("", ".")]
     if ".." in parts:
         return cid, f"clip_id {cid!r} has a '..' part"
@@ -173,18 +177,19 @@ def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
                                        "prompt_id": pid, "prompt": prompt, "category": cat,
                                        "speed": infer_speed(prompt), "seed": seed}))
     if suite:
-        import pyarrow.parquet as pq
-
         suite = Path(suite)
         mp = suite / "manifest.parquet"
         if not mp.exists():
             raise InputError(mp, "not a built ControlBench suite (no manifest.parquet)")
-        for r in pq.read_table(mp).to_pylist():
-            rows.append(_norm_row({"clip_id": f"controlbench/{r['clip_id']}", "path": str((suite / r["video_path"]).resolve()),
-                                   "model": f"controlbench:{r['family']}", "prompt_id": r["clip_id"], "family": r["family"],
-                                   "gt_path": str((suite / r["gt_path"]).resolve()), "seed": r["seed"],
-                                   "base_clip_id": f"controlbench/{r['base_clip_id']}" if r["base_clip_id"] else "",
-                                   "speed": r.get("speed", "")}))
+        for r in read_parquet_rows(mp):
+            try:
+                rows.append(_norm_row({"clip_id": f"controlbench/{r['clip_id']}", "path": str((suite / r["video_path"]).resolve()),
+                                       "model": f"controlbench:{r['family']}", "prompt_id": r["clip_id"], "family": r["family"],
+                                       "gt_path": str((suite / r["gt_path"]).resolve()), "seed": r["seed"],
+                                       "base_clip_id": f"controlbench/{r['base_clip_id']}" if r["base_clip_id"] else "",
+                                       "speed": r.get("speed", "")}))
+            except (KeyError, TypeError) as e:
+                raise InputError(mp, f"not a ControlBench suite manifest (a row lacks {e})") from None
     if not rows:
         raise InputError(root or suite or ".", "no clips found")
     return rows

@@ -47,9 +47,10 @@ def preset_hash(preset: str, camera: str | None) -> str:
     return hash_obj(config_dict(_preset(preset, camera)))
 
 
-def _done(clip_dir: Path, phash: str, source=None) -> bool:
+def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -> bool:
     """A finished profile of the same preset config and, when ``source`` is given, of the same input
-    bytes (a clip replaced under the same id is redone, not silently kept)."""
+    bytes: a clip replaced under the same id is redone, and so is a failed clip whose input changed (a
+    missing or empty file that is now there). ``retry_failed`` redoes every failed clip."""
     p = clip_dir / "profile.json"
     if not p.exists():
         return False
@@ -57,15 +58,29 @@ def _done(clip_dir: Path, phash: str, source=None) -> bool:
         prof = read_json(p)
     except InputError:
         return False
-    if prof.get("provenance", {}).get("config_hash") != phash or prof.get("status", {}).get("retry"):
+    status = prof.get("status", {})
+    if prof.get("provenance", {}).get("config_hash") != phash or status.get("retry"):
+        return False
+    if retry_failed and not status.get("ok"):
         return False
     if source is not None:
         from geot2v.io.video import input_sha256
 
         recorded = prof.get("input", {}).get("sha256")
-        if recorded is not None and recorded != input_sha256(source):
+        try:
+            now = input_sha256(source)
+        except OSError:
+            now = None
+        if recorded != now and (recorded is not None or not status.get("ok")):
             return False
     return True
+
+
+def _ok(clip_dir: Path) -> bool:
+    try:
+        return bool(read_json(clip_dir / "profile.json").get("status", {}).get("ok"))
+    except (InputError, OSError):
+        return False
 
 
 def profile_rows(rows: list[dict], preset: str, clip_dirs: list[str], weights_dir=None, camera=None, device=None,
@@ -239,25 +254,45 @@ def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, came
 
 
 class _Progress:
-    def __init__(self, total, skipped):
-        from tqdm import tqdm
+    """Clips done of the total, failures, rate and ETA: a bar on a terminal, one line per clip (stderr)
+    otherwise, so that a long panel in a log or a batch job says where it is."""
 
-        self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", disable=None)
-        self.failed = 0
+    def __init__(self, total, skipped, stream=None):
+        import sys
+
+        self.stream = stream or sys.stderr
+        self.total, self.done, self.first, self.failed = total, skipped, skipped, 0
+        self.t0 = time.perf_counter()
+        self.bar = None
+        if getattr(self.stream, "isatty", lambda: False)():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", file=self.stream)
+        elif total:
+            print(f"geot2v panel: {total} clips, {skipped} done before", file=self.stream, flush=True)
 
     def update(self, res):
+        self.done += 1
         self.failed += 0 if res.get("ok") else 1
-        self.bar.set_postfix(failed=self.failed)
-        self.bar.update()
+        if self.bar is not None:
+            self.bar.set_postfix(failed=self.failed)
+            self.bar.update()
+            return
+        dt = time.perf_counter() - self.t0
+        eta = dt / (self.done - self.first) * (self.total - self.done)
+        what = "ok" if res.get("ok") else f"not ok: {str(res.get('reason') or '')[:160]}"
+        print(f"[{self.done}/{self.total}] {res.get('clip_id')}: {what} ({dt:.0f} s, ETA {eta:.0f} s)",
+              file=self.stream, flush=True)
 
     def close(self):
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def run_panel(manifest, preset: str = "offline", out="run", executor: str = "local", workers: int = 1,
               address=None, weights_dir=None, gpus_per_clip: float = 1.0, limit=None, camera=None,
               timeout_s: float | None = None, collect_after: bool = True, until: str | None = None,
-              pack: int = 1) -> dict:
+              pack: int = 1, retry_failed: bool = False) -> dict:
     """Profile every manifest row into ``out/clips/<id>/`` (resumable); ``until`` stops each clip
     after that stage (CPU stages on one machine, GPU stages later on another); ``pack`` clips per
     process (or Ray task) have their fits trained together (one batched training loop)."""
@@ -289,7 +324,9 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
                                   "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
                                   "n_clips": len(rows)})
     write_json(out / "manifest_rows.json", rows)
-    todo = [r for r in eligible if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"])]
+    todo = [r for r in eligible if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"], retry_failed)]
+    todo_ids = {r["clip_id"] for r in todo}
+    done_ok = sum(1 for r in eligible if r["clip_id"] not in todo_ids and _ok(safe_join(clips_root, r["clip_id"])))
     bar = _Progress(len(eligible), len(eligible) - len(todo))
     t0 = time.perf_counter()
     try:
@@ -301,9 +338,10 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     finally:
         bar.close()
     summary = {"clips": len(eligible), "ran": len(results), "skipped_done": len(eligible) - len(todo),
+               "skipped_done_ok": done_ok,
                "failed_to_run": sum(1 for r in results if not r["ok"] and "worker" in str(r.get("reason", ""))),
                "not_ok": sum(1 for r in results if not r["ok"]), "rejected_rows": len(rejected),
-               "wall_s": time.perf_counter() - t0}
+               "wall_s": time.perf_counter() - t0, "rejected": rejected}
     if collect_after:
         from geot2v.panel.collect import collect
 

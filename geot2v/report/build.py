@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from geot2v.errors import InputError, NotValidated
-from geot2v.io.atomic import atomic_path, read_json, safe_join, write_bytes
+from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
 from geot2v.panel import aggregate as A
@@ -175,7 +175,12 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
     pp = run / "panel.parquet"
     if not pp.exists():
         raise InputError(pp, "no panel.parquet (run 'geot2v panel collect RUN' first)")
-    df = pd.read_parquet(pp)
+    df = read_parquet_table(pp)
+    if df.empty:
+        raise InputError(pp, "the panel has no rows: nothing to report")
+    need = {"clip_id", "model", "preset", "camera_backend", "flow_backend", "ok", "config_hash"}
+    if need - set(df.columns):
+        raise InputError(pp, f"not a collected panel table (no {', '.join(sorted(need - set(df.columns)))} column)")
     validated, vline = validation_status(df, validation)
     if not validated and not unvalidated:
         presets = sorted(set(df["preset"].astype(str)) - {""})
