@@ -198,13 +198,13 @@ def _panel_run(a) -> int:
     for r in summary.get("rejected", []):
         print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)
     ok = summary["ran"] - summary["not_ok"]
-    usable = ok + summary["skipped_done_ok"]
+    usable = ok + summary["skipped_done_ok"] + summary["stopped"]  # a clip stopped by --until is on its way
     print(f"panel: {usable} ok ({summary['skipped_done_ok']} done before), "
           f"{summary['not_ok'] + summary['skipped_done'] - summary['skipped_done_ok']} not ok, "
           f"{summary['rejected_rows']} rejected rows of {summary['clips'] + summary['rejected_rows']}")
     print(json.dumps({k: v for k, v in summary.items() if k != "rejected"}))
     # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip failed)
-    return 0 if summary["failed_to_run"] == 0 and (usable > 0 or a.until) else 1
+    return 0 if summary["failed_to_run"] == 0 and usable > 0 else 1
 
 
 def _panel_collect(a) -> int:

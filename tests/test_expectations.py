@@ -30,3 +30,48 @@ def test_camera_failure_counts_as_the_expected_collapse_only_where_declared():
 def test_the_shipped_expectations_declare_camera_failure_only_for_the_frozen_collapse():
     declared = [e.id for e in load_expectations() if e.camera_failure == "pass"]
     assert declared == ["frozen.cemr_collapses"]
+
+
+def _control_rows():
+    """Two sources and their repaint / TPS controls: repaint raises e_med by 0.10 and 0.12, TPS by 0.01
+    and 0.02; the frozen control has the lowest e_med of all."""
+    return pd.DataFrame({
+        "clip_id": ["s1", "s2", "r1", "r2", "t1", "t2", "f1", "z1"],
+        "family": ["public_real", "public_real", "texture_repaint", "texture_repaint", "tps_warp", "tps_warp",
+                   "frozen", "shuffled"],
+        "base_clip_id": ["", "", "s1", "s2", "s1", "s2", "s1", "s1"],
+        "e_med": [0.05, 0.06, 0.15, 0.18, 0.06, 0.08, 0.01, 0.0],  # shuffled is qualitative: never the yardstick
+        "failed_stage": "", "flags": "", "active": True})
+
+
+def test_compare_holds_one_familys_paired_effect_above_anothers():
+    ex = Expectation("texture_repaint.more", "texture_repaint", "e_med", "compare", "repaint more than TPS",
+                     other="tps_warp", direction="higher", rate=0.9, required=True)
+    r = evaluate([ex], _control_rows(), "colmap")[0]
+    # medians of the paired effects: repaint 0.11, TPS 0.015; every resample keeps repaint above
+    assert r["effect_median"] == pytest.approx(0.11 - 0.015) and r["pass_rate"] == 1.0 and r["status"] == "pass"
+    assert r["ci_lo"] > 0 and "against tps_warp (n=2)" in r["note"]
+    flipped = evaluate([dataclasses.replace(ex, family="tps_warp", other="texture_repaint", id="t.more")],
+                       _control_rows(), "colmap")[0]
+    assert flipped["pass_rate"] == 0.0 and flipped["status"] == "fail"
+
+
+def test_lowest_compares_against_every_aggregated_family_of_the_same_kind():
+    ex = Expectation("frozen.lowest", "frozen", "e_med", "lowest", "frozen lowest", rate=0.9, required=True)
+    r = evaluate([ex], _control_rows(), "colmap")[0]
+    assert r["status"] == "pass" and r["pass_rate"] == 1.0
+    assert r["effect_median"] == pytest.approx(0.01 - 0.055)  # against public real's median, the lowest other
+    assert "shuffled" not in r["note"] and "public_real" in r["note"]
+    df = _control_rows()
+    df.loc[df["clip_id"] == "f1", "e_med"] = 0.07
+    assert evaluate([ex], df, "colmap")[0]["status"] == "fail"
+
+
+def test_a_control_expectation_is_judged_again_on_its_procedural_twin():
+    df = _control_rows()
+    twin = df[df["family"] == "texture_repaint"].assign(family="texture_repaint_procedural",
+                                                         clip_id=["rp1", "rp2"])
+    ex = next(e for e in load_expectations() if e.id == "texture_repaint.e_med_rises")
+    res = {r["id"]: r for r in evaluate([ex], pd.concat([df, twin]), "oracle")}
+    assert set(res) == {"texture_repaint.e_med_rises", "texture_repaint_procedural.e_med_rises"}
+    assert res["texture_repaint_procedural.e_med_rises"]["family"] == "texture_repaint_procedural"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -466,7 +467,9 @@ def test_hostile_input_is_handled(name, tmp_path, capsys):
     assert "Traceback" not in err, err
     outcomes = set(expect.split("|"))
     got = set()
-    if rc == 2 and f"{prog}: error:" in err and err.strip().count("\n") <= 3:
+    last = err.strip().splitlines()[-1] if err.strip() else ""
+    # one line says what is wrong (argparse prints its usage above it): "geot2v[ panel run]: error: ..."
+    if rc == 2 and re.match(rf"^{prog}( [\w-]+)*: error: ", last) and err.count(": error:") == 1:
         got.add("error")
     if rc == 1:
         got.add("exit1")

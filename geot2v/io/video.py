@@ -195,7 +195,10 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
     orig_hw: set = set()
     blobs = [p.read_bytes() for p in files]
     for p, data in zip(files, blobs):
-        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        try:
+            arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+        except cv2.error:
+            arr = None
         if arr is None:
             raise InputError(p, "cannot decode image (corrupt or truncated)")
         if arr.ndim == 3 and arr.shape[2] == 3:

@@ -339,6 +339,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
         bar.close()
     summary = {"clips": len(eligible), "ran": len(results), "skipped_done": len(eligible) - len(todo),
                "skipped_done_ok": done_ok,
+               "stopped": sum(1 for r in results if str(r.get("reason") or "").startswith("stopped after")),
                "failed_to_run": sum(1 for r in results if not r["ok"] and "worker" in str(r.get("reason", ""))),
                "not_ok": sum(1 for r in results if not r["ok"]), "rejected_rows": len(rejected),
                "wall_s": time.perf_counter() - t0, "rejected": rejected}
