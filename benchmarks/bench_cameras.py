@@ -61,7 +61,8 @@ def run_procedural(job):
     pairs = [0, 24, 47]
     for name in ("farneback", "dis"):
         fb = get_flow_backend(name)
-        r[f"epe_{name}"] = float(np.mean([endpoint_error(fb(frames[i], frames[i + 1]), gt.flow[i], gt.flow_valid[i]) for i in pairs]))
+        r[f"epe_{name}"] = float(np.mean([endpoint_error(fb(frames[i], frames[i + 1]), gt.flow[i], gt.flow_valid[i])
+                                          for i in pairs]))
     fl = get_flow_backend("farneback")
     f_move = mean_flow_magnitude(np.stack([fl(frames[i], frames[i + 1]) for i in range(48)]))
     frozen, _ = apply_control("frozen", frames, gt)
@@ -143,7 +144,7 @@ def summarise(rows) -> dict:
 
 
 def main(argv=None):
-    from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS
+    from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS
     from geot2v.io.atomic import write_json
 
     ap = argparse.ArgumentParser()
@@ -191,7 +192,8 @@ def main(argv=None):
                   f"EPE fb {r['epe_farneback']:.3f} dis {r['epe_dis']:.3f} conf {r['confidence']:.2f} {r['time_s']:.0f}s")
         elif r["kind"] in ("real", "generated"):
             print(f"{r['kind']:10s} {r['name']:40s} reg {r['frac_registered']:.2f} posed {r['frac_posed']:.2f} "
-                  + (f"rot {r.get('rel_rot_err_deg', float('nan')):.2f} " if r["kind"] == "real" else f"repeat {r.get('repeatable')} ")
+                  + (f"rot {r.get('rel_rot_err_deg', float('nan')):.2f} " if r["kind"] == "real"
+                     else f"repeat {r.get('repeatable')} ")
                   + f"conf {r['confidence']:.2f} {r['time_s']:.0f}s {r.get('error') or ''}")
 
 

@@ -74,8 +74,8 @@ def main(argv=None) -> int:
     from geot2v.io.atomic import append_json
     from geot2v.metrics.image import gaussian_window
     from geot2v.splat.deform import DeformField
-    from geot2v.splat.train import photometric_loss
     from geot2v.splat.render import _render_gsplat, render, view_colors
+    from geot2v.splat.train import photometric_loss
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="20000,80000")
@@ -453,7 +453,8 @@ def _host_rows(a, dev: str, window) -> int:
                     continue
                 print(f"| {r['pack']} | {graphed} | {r[graphed + '_ms']:.2f} | {r[graphed + '_aten_ops']} | "
                       f"{r[eager + '_ms']:.2f} | {r[eager + '_aten_ops']} |")
-    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps, "date": time.strftime("%Y-%m-%d"),
+    append_json(a.json, {"card": card, "torch": torch.__version__, "size": [256, 256], "reps": a.reps,
+                         "date": time.strftime("%Y-%m-%d"),
                          "host_rows": rows})
     return 0
 

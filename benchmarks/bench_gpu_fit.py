@@ -132,7 +132,8 @@ def main(argv=None):
         "fit_s": ft.get("fit_s"), "stage_s": prof["timings"], "around_loop": around, "whole_profile_s": wall,
         "clips_per_gpu_hour": 3600 * a.pack / wall,
         "clips_per_gpu_hour_fit_only": 3600 * a.pack / ft["fit_s"] if ft.get("fit_s") else None,
-        "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"), "final_gaussians": fit.get("n_gaussians"),
+        "peak_gib": torch.cuda.max_memory_allocated() / 2**30 if cuda else float("nan"),
+        "final_gaussians": fit.get("n_gaussians"),
         "psnr_fit_all_frames": m.get("e_fit_psnr"), "l1_fit_all_frames": m.get("e_fit_l1"),
         "psnr_med": m.get("e_med_psnr"), "cemr": m.get("cemr"), "sf_gap_dssim": m.get("sf_gap"),
         "per_copy": [{"psnr_fit": p["metrics"].get("e_fit_psnr"), "psnr_med": p["metrics"].get("e_med_psnr"),
@@ -143,8 +144,9 @@ def main(argv=None):
     append_json(a.json, res)
     print("| label | card | clips in pack | warm-up ms/it | deform ms/it | fit s | whole s | clips/GPU-h | peak GiB | "
           "Gaussians | PSNR | L1 |")
-    print(f"| {res['label']} | {res['card']} | {a.pack} | {res['warmup_ms_it']:.2f} | {res['deform_ms_it'] or float('nan'):.2f} | "
-          f"{res['fit_s'] or float('nan'):.1f} | {wall:.1f} | {res['clips_per_gpu_hour']:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
+    print(f"| {res['label']} | {res['card']} | {a.pack} | {res['warmup_ms_it']:.2f} | "
+          f"{res['deform_ms_it'] or float('nan'):.2f} | {res['fit_s'] or float('nan'):.1f} | {wall:.1f} | "
+          f"{res['clips_per_gpu_hour']:.1f} | {res['peak_gib']:.2f} | {res['final_gaussians']} | "
           f"{res['psnr_fit_all_frames'] or float('nan'):.2f} | {res['l1_fit_all_frames'] or float('nan'):.4f} |")
     print("around the loop:", {k: None if v is None else round(v, 2) for k, v in around.items()})
     if res["cuda_graphs"] or res["fixed_isect"]:

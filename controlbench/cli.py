@@ -6,9 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from geot2v.io.atomic import read_json
-
 from geot2v.cli import dispatch, positive, preset_arguments, preset_name
+from geot2v.io.atomic import read_json
 
 
 def _build(a) -> int:

@@ -10,15 +10,15 @@ it was obtained with: the panel report checks it before it claims validated metr
 
 from __future__ import annotations
 
-import operator
-import tomllib
 import dataclasses
+import operator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import tomllib
 
-from geot2v.errors import InputError, SpecError
+from geot2v.errors import SpecError
 
 EXPECTATIONS_FILE = Path(__file__).parent / "specs" / "expectations.toml"
 _OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq}
@@ -46,7 +46,7 @@ class Expectation:
     camera_failure: str = "fail"
     other: str = ""  # compare: the family whose paired effect this family's must exceed (or undercut)
 
-    def for_family(self, family: str) -> "Expectation":
+    def for_family(self, family: str) -> Expectation:
         """This expectation judged on ``family`` (a control family's procedural twin: ``frozen_procedural``)."""
         if family == self.family:
             return self
@@ -322,7 +322,8 @@ def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: in
         pr = "" if not np.isfinite(r["pass_rate"]) else f"{r['pass_rate']:.2f}"
         eff = "" if not np.isfinite(r["effect_median"]) else f"{r['effect_median']:.4g} [{r['ci_lo']:.3g}, {r['ci_hi']:.3g}]"
         md.append(f"| {r['id']} | {r['claim']} | {r['n_evaluable']}/{r['n']} | {pr} | "
-                  f"{r['rate'] if r['kind'] != 'describe' else '-'} | {eff} | {r['status']}{' (' + r['note'] + ')' if r['note'] else ''} |")
+                  f"{r['rate'] if r['kind'] != 'describe' else '-'} | {eff} | {r['status']}"
+                  f"{' (' + r['note'] + ')' if r['note'] else ''} |")
     figs = _figures(df, out)
     md += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
     write_bytes(out / "validation.md", ("\n".join(md) + "\n").encode())

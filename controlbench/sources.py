@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geot2v.clip import Clip, FairFormat, fair_intrinsics, spatial_fair, temporal_indices
+from geot2v.clip import Clip, FairFormat, fair_intrinsics, spatial_fair
 from geot2v.errors import InputError
 from geot2v.groundtruth import GroundTruth
 from geot2v.io.video import list_frames, read_clip

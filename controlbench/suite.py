@@ -20,12 +20,12 @@ import functools
 import json
 import logging
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 from controlbench import SPEC_VERSION
 from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, RenderSpec, render_clip
@@ -34,8 +34,16 @@ from controlbench.transforms import CONTROLS, get_control
 from geot2v.clip import FairFormat
 from geot2v.errors import InputError, SpecError
 from geot2v.groundtruth import GroundTruth
-from geot2v.io.atomic import (canonical_json, hash_obj, read_json, read_parquet_rows, safe_join, sha256_bytes, sha256_file,
-                              write_json)
+from geot2v.io.atomic import (
+    canonical_json,
+    hash_obj,
+    read_json,
+    read_parquet_rows,
+    safe_join,
+    sha256_bytes,
+    sha256_file,
+    write_json,
+)
 from geot2v.io.video import write_mp4, write_png_folder
 
 log = logging.getLogger(__name__)
@@ -375,7 +383,8 @@ def build_one(job: Job, out: Path, fps: float, png: bool) -> dict:
         "qualitative": bool(job.kind == "control" and CONTROLS[job.params["control"]].qualitative),
         "source": src, "base_clip_id": base.get("clip_id", ""),
         "scene": p.get("scene", base.get("params", {}).get("scene", "")),
-        "camera_path": p.get("path", "") if job.kind == "procedural" else base.get("params", {}).get("path", "") if base.get("kind") == "procedural" else "",
+        "camera_path": (p.get("path", "") if job.kind == "procedural" else
+                        base.get("params", {}).get("path", "") if base.get("kind") == "procedural" else ""),
         "speed": p.get("speed", base.get("params", {}).get("speed", "")),
         "transform_params": canonical_json(p.get("params", {})) if job.kind == "control" else "{}",
         "seed": int(p.get("seed", 0)), "spec_version": SPEC_VERSION, "sha256": rec["sha256"],
@@ -432,7 +441,6 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
 
 
 def read_manifest(suite_dir: str | os.PathLike) -> list[dict]:
-    import pyarrow.parquet as pq
 
     p = Path(suite_dir) / "manifest.parquet"
     if not p.exists():

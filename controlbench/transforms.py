@@ -19,8 +19,8 @@ shuffled           frame order permuted (qualitative)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -227,6 +227,9 @@ def _repaint(frames, gt, p, rng):
         n = (L[v0, u0] * (1 - fu) + L[v0, u0 + 1] * fu) * (1 - fv) + (L[v0 + 1, u0] * (1 - fu) + L[v0 + 1, u0 + 1] * fu) * fv
         hsv = cv2.cvtColor(frames[t], cv2.COLOR_RGB2HSV).astype(np.float32)
         hsv[..., 0] = (hsv[..., 0] + hue0 + 90 * ph) % 180
+        # paint, not tint: at least 60 % saturation, so that the hue sweep shows on grey and beige surfaces
+        # (real interiors), where a rotated hue alone changes nothing
+        hsv[..., 1] = np.maximum(hsv[..., 1], 0.6 * 255 * p["strength"])
         hsv[..., 2] = np.clip(hsv[..., 2] * (0.6 + 0.8 * n), 0, 255)
         rep = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
         f = frames[t].astype(np.float32) * (1 - mask[..., None]) + rep * mask[..., None]
@@ -345,10 +348,10 @@ CONTROLS: dict[str, Control] = {
                                            "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
                 "progressive 2D translation and shear of the clip (or of one frame)"),
         Control("texture_repaint", _repaint, {"strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
-                                              "area": Param(0.3, 0.01, 0.9, "fraction of the image repainted"),
+                                              "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
                                               "regions": Param(3, 1, 12, "number of repainted regions")},
                 "time-varying re-texturing of image regions"),
-        Control("tps_warp", _tps, {"strength": Param(0.04, 0.0, 0.2, "peak control-point displacement, fraction of width"),
+        Control("tps_warp", _tps, {"strength": Param(0.02, 0.0, 0.2, "peak control-point displacement, fraction of width"),
                                    "grid": Param(4, 2, 8, "control points per side"),
                                    "cycles": Param(1.0, 0.25, 4.0, "oscillations over the clip")},
                 "smoothly time-varying thin-plate-spline foreground warp"),

@@ -83,18 +83,20 @@ class Clip:
     def hw(self) -> tuple[int, int]:
         return int(self.frames.shape[1]), int(self.frames.shape[2])
 
-    def replace(self, **kw) -> "Clip":
+    def replace(self, **kw) -> Clip:
         return dataclasses.replace(self, **kw)
 
 
 def temporal_indices(n_src: int, src_fps: float, cfg: FairFormat, source: str = "clip") -> tuple[np.ndarray, str]:
     """Source frame indices of the fair-format frames, and the policy that produced them.
 
-    >>> idx, how = temporal_indices(120, 24.0, FairFormat())
+    >>> idx, how = temporal_indices(240, 24.0, FairFormat())  # 10 s: the first 6 s at 8 fps
     >>> how, idx[:4].tolist(), len(idx)
     ('head', [0, 3, 6, 9], 49)
+    >>> temporal_indices(120, 24.0, FairFormat())[1]  # 5 s, shorter than 49 frames at 8 fps: spread
+    'uniform'
     >>> idx, how = temporal_indices(16, 8.0, FairFormat())
-    >>> how, idx[0], idx[-1], len(idx)
+    >>> how, int(idx[0]), int(idx[-1]), len(idx)
     ('uniform', 0, 15, 49)
     """
     if n_src < 2:

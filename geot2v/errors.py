@@ -54,7 +54,7 @@ class WeightsMissing(BackendUnavailable):
         super().__init__(msg)
 
     @classmethod
-    def several(cls, errors: list["WeightsMissing"]) -> "WeightsMissing":
+    def several(cls, errors: list[WeightsMissing]) -> WeightsMissing:
         """One error naming every missing or unverified file of ``errors``."""
         e = cls.__new__(cls)
         e.name = "; ".join(x.name for x in errors)

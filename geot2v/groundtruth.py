@@ -35,10 +35,10 @@ class GroundTruth:
     def has_cameras(self) -> bool:
         return self.K is not None and self.T_w2c is not None
 
-    def replace(self, **kw) -> "GroundTruth":
+    def replace(self, **kw) -> GroundTruth:
         return replace(self, **kw)
 
-    def select(self, idx) -> "GroundTruth":
+    def select(self, idx) -> GroundTruth:
         """Ground truth of frames ``idx`` (in order). Flow survives only for consecutive runs."""
         idx = np.asarray(idx)
         kw = {}
@@ -55,7 +55,7 @@ class GroundTruth:
             notes["flow"] = "undefined after non-consecutive frame selection"
         return GroundTruth(notes=notes, **kw)
 
-    def to_fair(self, fair_meta: dict) -> "GroundTruth":
+    def to_fair(self, fair_meta: dict) -> GroundTruth:
         """Ground truth of the fair-format clip: the same source frames (``source_indices``), the
         intrinsics mapped through the resize and crop, depth resampled (nearest)."""
         from geot2v.clip import fair_intrinsics
@@ -88,7 +88,7 @@ class GroundTruth:
         write_npz(path, notes=np.array(canonical_json(self.notes)), **arrays)
 
     @classmethod
-    def load(cls, path) -> "GroundTruth":
+    def load(cls, path) -> GroundTruth:
         import json
 
         try:

@@ -62,7 +62,7 @@ class Preset:
         "camera_size": Later(0),
     }
 
-    def replace(self, **kw) -> "Preset":
+    def replace(self, **kw) -> Preset:
         return dataclasses.replace(self, **kw)
 
 

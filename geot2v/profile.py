@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 import geot2v
+from geot2v.config import config_dict
 from geot2v.errors import BackendUnavailable, GeoT2VError, SpecError, StageFailed, WeightsMissing
 from geot2v.io.atomic import atomic_path, hash_obj, read_json, write_json, write_npz
-from geot2v.config import config_dict
 from geot2v.presets import Preset, get_preset
 
 log = logging.getLogger(__name__)
@@ -537,9 +537,9 @@ class Profiler:
     def _metrics(self, prof, frames, rend, fl, fit, held):
         from geot2v.flow import get_flow_backend
         from geot2v.metrics.flow import CEMR_STILL_PX, cemr
-        from geot2v.trajectory import FLOW_REFERENCE_SIZE
         from geot2v.metrics.image import DISTANCES, per_frame_errors
         from geot2v.splat.deform import deformation_energy
+        from geot2v.trajectory import FLOW_REFERENCE_SIZE
 
         pr = self.preset
         m, pf = prof["metrics"], prof["per_frame"]

@@ -206,8 +206,11 @@ _PATTERNS = {
     "roll": r"\b(barrel[- ]roll|rolls?|rolling|dutch angle)\b",
     "orbit": r"\b(orbit\w*|360[- ]degree|circles? around|arcs? around|revolv\w*|circling)\b",
     "tilt": r"\b(tilt\w*|pans? (up|down)|panning (up|down)|crane\w*|pedestal (up|down))\b",
-    "lateral": r"\b(lateral\w*|truck\w*|slides?|sliding|sideways|side[- ]to[- ]side|pans? (left|right)|panning (left|right)|strafe\w*)\b",
-    "dolly/forward": r"\b(dolly\w*|push(es)? in|moves? forward|forward|fly[- ]?through|walk[- ]?through|glides? (through|toward|forward)|approach\w*|pulls? (back|out)|zoom\w*|advanc\w*|travel\w* (through|down|along))\b",
+    "lateral": (r"\b(lateral\w*|truck\w*|slides?|sliding|sideways|side[- ]to[- ]side|pans? (left|right)"
+                r"|panning (left|right)|strafe\w*)\b"),
+    "dolly/forward": (r"\b(dolly\w*|push(es)? in|moves? forward|forward|fly[- ]?through|walk[- ]?through"
+                      r"|glides? (through|toward|forward)|approach\w*|pulls? (back|out)|zoom\w*|advanc\w*"
+                      r"|travel\w* (through|down|along))\b"),
 }
 
 

@@ -108,9 +108,9 @@ def test_preset_settings_give_one_canonical_name():
     name parses back to the same preset, and a wrong field or type is a SpecError naming it."""
     import pytest
 
+    from geot2v.config import config_dict
     from geot2v.errors import SpecError
     from geot2v.io.atomic import hash_obj
-    from geot2v.config import config_dict
     from geot2v.presets import get_preset, preset_spec
 
     spec = preset_spec("offline", ["train.tf32=true", "train.densify_grad_threshold=2e-4", "heldout_every=0"])

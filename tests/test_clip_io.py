@@ -15,7 +15,8 @@ def frames(T, h, w, seed=0):
 
 @pytest.mark.parametrize(
     "n,fps,expect_policy",
-    [(49, 8.0, "head"), (400, 60.0, "head"), (300, 60.0, "uniform"), (16, 8.0, "uniform"), (20, 1.0, "head"), (5, 1.0, "uniform")],
+    [(49, 8.0, "head"), (400, 60.0, "head"), (300, 60.0, "uniform"), (16, 8.0, "uniform"), (20, 1.0, "head"),
+     (5, 1.0, "uniform")],
 )
 def test_temporal_policy_auto(n, fps, expect_policy):
     idx, how = temporal_indices(n, fps, FairFormat())

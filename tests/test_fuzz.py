@@ -162,7 +162,7 @@ def clip_grey_and_rgba(t):
 def clip_symlink_loop(t):
     (t / "a").symlink_to(t / "b")
     (t / "b").symlink_to(t / "a")
-    return _profile(t / "a", t / "o"), "failed:ingest"
+    return _profile(t / "a", t / "o"), "failed:ingest:loop"
 
 
 @case
@@ -481,6 +481,8 @@ def test_hostile_input_is_handled(name, tmp_path, capsys):
         if st["failed_stage"]:
             assert not st["ok"] and st["reason"], st
             got.add(f"failed:{st['failed_stage']}")
+            if "loop" in st["reason"]:
+                got.add(f"failed:{st['failed_stage']}:loop")
         got |= {f"flag:{f}" for f in st["flags"]}
         if st["ok"] or st.get("stopped_after"):
             got.add("ok")

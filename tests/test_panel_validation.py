@@ -26,7 +26,6 @@ TIME_COLS = ("time_total_s", "git")
 def validated(tmp_path_factory):
     from controlbench.expectations import run_validation
     from controlbench.suite import build_suite, load_spec
-
     from tests.conftest import DATA
 
     root = tmp_path_factory.mktemp("smoke")
@@ -150,7 +149,6 @@ def test_report_without_validation_is_refused_or_marked(validated, tmp_path):
 
 def test_profile_json_schema(validated):
     from geot2v.io.atomic import read_json
-
     from geot2v.schema import validate
 
     root, _ = validated

@@ -62,7 +62,7 @@ def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, mo
 
     def boom(*a, **k):
         raise KeyError("a bug")
-        yield  # noqa: unreachable (a generator, like the real stage)
+        yield  # unreachable: a generator, like the real stage
 
     monkeypatch.setattr(Profiler, "_fit", boom)
     with pytest.raises(KeyError):
@@ -114,6 +114,7 @@ def test_panel_run_says_what_it_rejected_and_fails_when_nothing_is_usable(tmp_pa
     assert rc == 1
     assert "rejected manifest row 2 (../x)" in io.err and "same folder" in io.err
     assert "panel: 0 ok (0 done before), 1 not ok, 2 rejected rows of 3" in io.out
+    assert "[1/1] b: not ok: " in io.err  # one progress line per clip where stderr is not a terminal
 
 
 def test_input_flags_reach_the_profile_and_the_panel_table(tmp_path):

@@ -1,6 +1,5 @@
 """Ground truth of the procedural scenes is right: checked against closed forms and warping."""
 
-import cv2
 import numpy as np
 import pytest
 

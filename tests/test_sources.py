@@ -3,8 +3,14 @@
 import numpy as np
 import pytest
 
-from controlbench.sources import (RealSource, discover_sources, read_llff_poses, read_nerf_poses, subtrajectory_clip,
-                                  subtrajectory_windows)
+from controlbench.sources import (
+    RealSource,
+    discover_sources,
+    read_llff_poses,
+    read_nerf_poses,
+    subtrajectory_clip,
+    subtrajectory_windows,
+)
 from geot2v.clip import fair_intrinsics
 from geot2v.geometry import camera_centers, rotation_angle_deg, umeyama_sim3
 

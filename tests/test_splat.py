@@ -140,7 +140,7 @@ def test_expon_lr():
 
 def _fit(frames, gt, **kw):
     from geot2v.camera.oracle import OracleCameras
-    from geot2v.splat.train import Trainer, TrainConfig
+    from geot2v.splat.train import TrainConfig, Trainer
 
     cams = OracleCameras(max_points=800).estimate(frames, None, gt)
     base = dict(iterations=60, warmup=30, densify_from=10, densify_every=20, densify_until=50, sh_degree=1,
@@ -161,7 +161,7 @@ def test_trainer_reduces_loss_and_is_seeded(small_orbit):
 @pytest.mark.parametrize("before", [False, True])
 def test_a_fit_runs_deterministic_and_restores_torchs_setting(small_orbit, before):
     from geot2v.camera.oracle import OracleCameras
-    from geot2v.splat.train import FitJob, Trainer, TrainConfig
+    from geot2v.splat.train import FitJob, TrainConfig, Trainer
 
     frames, gt = small_orbit
     cams = OracleCameras(max_points=200).estimate(frames[:5], None, gt.select(range(5)))

@@ -154,9 +154,8 @@ def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
 def test_default_preset_plans_paper_proportions(shared_data):
     from collections import Counter
 
-    from controlbench.suite import plan_jobs
-
     from controlbench.sources import discover_sources
+    from controlbench.suite import plan_jobs
 
     root = shared_data / "real_static"
     jobs, notes = plan_jobs(load_spec("default"), real_root=str(root))

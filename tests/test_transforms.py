@@ -109,7 +109,8 @@ def test_lateral_warp_of_a_moving_clip_keeps_the_source_cameras(small_orbit):
     frames, gt = small_orbit
     out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
     assert np.allclose(g.T_w2c, gt.T_w2c) and np.allclose(g.K, gt.K) and g.flow is None
-    assert not np.array_equal(out[-1], frames[-1]) and np.abs(out[len(frames) // 2].astype(int) - frames[len(frames) // 2]).mean() < 8
+    mid = len(frames) // 2  # the warp is centred on the clip's middle
+    assert not np.array_equal(out[-1], frames[-1]) and np.abs(out[mid].astype(int) - frames[mid]).mean() < 8
 
 
 def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):

@@ -108,7 +108,8 @@ def outdoor_street(seed: int) -> Scene:
     for _ in range(4):
         z = rng.uniform(6, 25)
         prims.append(Cylinder((rng.choice([-1, 1]) * 3.5, 0, z), 0.15, -3.0, 0.0, p.tex(0.1)))
-    return Scene("outdoor_street", seed, tuple(prims), eye=(0.0, -1.7, -3.0), target=(0.0, -2.0, 12.0), orbit_center=(0.0, -1.7, 4.0))
+    return Scene("outdoor_street", seed, tuple(prims), eye=(0.0, -1.7, -3.0), target=(0.0, -2.0, 12.0),
+                 orbit_center=(0.0, -1.7, 4.0))
 
 
 def repeated_structure(seed: int) -> Scene:
@@ -120,7 +121,8 @@ def repeated_structure(seed: int) -> Scene:
         for x in (-1.8, 1.8):
             prims.append(Cylinder((x, 0, z), 0.25, -3.5, 0.0, col_tex))
     prims += box((0.0, -0.5, 10.0), (0.5, 0.5, 0.5), rng.random(), p.tex(0.1))
-    return Scene("repeated_structure", seed, tuple(prims), eye=(0.0, -1.6, -2.0), target=(0.0, -1.6, 12.0), orbit_center=(0.0, -1.6, 3.0))
+    return Scene("repeated_structure", seed, tuple(prims), eye=(0.0, -1.6, -2.0), target=(0.0, -1.6, 12.0),
+                 orbit_center=(0.0, -1.6, 3.0))
 
 
 def appearance_stress(seed: int) -> Scene:

@@ -49,15 +49,28 @@ def is_static(frames: np.ndarray, tolerance: float = 1.0) -> bool:
     return bool(np.abs(g - g[:1]).mean((1, 2)).max() <= tolerance)
 
 
-def static_cameras(frames: np.ndarray, focal: float, provenance: dict) -> Cameras:
+def static_cameras(frames: np.ndarray, focal: float, provenance: dict, grid: int = 64) -> Cameras:
     """The cameras of a clip whose images do not change: one pose (the identity) for every frame, the prior
-    focal length, no points. Posed but not registered (nothing was matched), confidence 0 (it is a prior)."""
+    focal length. Posed but not registered (nothing was matched), confidence 0 (it is a prior). One view
+    fixes no depth, so the points are the first frame's pixels (a ``grid`` x ``grid`` lattice) on the plane
+    at depth 1, the scale the offline backend gives every scene: any depth explains a single view, and a
+    feed-forward backend (VGGT) would likewise return a depth map for it.
+
+    >>> c = static_cameras(np.zeros((3, 8, 8, 3), np.uint8), 7.0, {}, grid=4)
+    >>> c.points.shape, float(c.points[:, 2].min()), c.frame_status[0]
+    ((16, 3), 1.0, 'static')
+    """
     T_, h, w = frames.shape[:3]
     K = np.repeat(np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])[None], T_, 0)
     T = np.repeat(np.concatenate([np.eye(3), np.zeros((3, 1))], 1)[None], T_, 0)
-    return Cameras(K=K, T_w2c=T, frame_status=["static"] * T_, points=np.zeros((0, 3), np.float32),
-                   colors=np.zeros((0, 3), np.uint8), backend="colmap",
-                   provenance=provenance | {"note": "no image motion: a fixed camera (no COLMAP run)"},
+    ys, xs = np.meshgrid((np.arange(min(grid, h)) + 0.5) * h / min(grid, h),
+                         (np.arange(min(grid, w)) + 0.5) * w / min(grid, w), indexing="ij")
+    pts = np.stack([(xs - w / 2) / focal, (ys - h / 2) / focal, np.ones_like(xs)], -1).reshape(-1, 3)
+    cols = frames[0][ys.astype(int).ravel(), xs.astype(int).ravel()]
+    return Cameras(K=K, T_w2c=T, frame_status=["static"] * T_, points=pts.astype(np.float32),
+                   colors=cols.astype(np.uint8), backend="colmap",
+                   provenance=provenance | {"note": "no image motion: a fixed camera and the first frame on the plane "
+                                                    "at depth 1 (no COLMAP run)"},
                    evidence={"camera_confidence": 0.0, "frac_registered": 0.0, "static": True})
 
 

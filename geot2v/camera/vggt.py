@@ -84,8 +84,10 @@ class VGGTCameras:
         K = rescale_intrinsics(intri[0].float().cpu().numpy(), r, w)
         depth = pred["depth"][0, ..., 0].float().cpu().numpy()
         conf = pred["depth_conf"][0].float().cpu().numpy()
-        depth = np.stack([np.asarray(F.interpolate(torch.from_numpy(d)[None, None], size=(h, w), mode="nearest")[0, 0]) for d in depth])
-        conf = np.stack([np.asarray(F.interpolate(torch.from_numpy(c)[None, None], size=(h, w), mode="nearest")[0, 0]) for c in conf])
+        def up(x):  # a map at the fair-format size
+            return np.asarray(F.interpolate(torch.from_numpy(x)[None, None], size=(h, w), mode="nearest")[0, 0])
+        depth = np.stack([up(d) for d in depth])
+        conf = np.stack([up(c) for c in conf])
         pts, cols = backproject_depth(frames, K, T, depth, frame_stride=1, pixel_stride=2, conf=conf,
                                       conf_min=self.cfg.conf_threshold)
         pts, cols = subsample_points(pts, cols, self.cfg.max_points, self.cfg.seed)

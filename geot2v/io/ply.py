@@ -34,7 +34,7 @@ def write_ply(path, fit, median: dict | None = None) -> None:
     for i in range(4):
         cols[f"rot_{i}"] = q[:, i]
     arr = np.stack([c.detach().float().cpu().numpy() for c in cols.values()], 1).astype("<f4")
-    header = "ply\nformat binary_little_endian 1.0\nelement vertex %d\n" % n
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
     header += "".join(f"property float {k}\n" for k in cols) + "end_header\n"
     with atomic_path(path, suffix=".ply") as tmp:
         with open(tmp, "wb") as f:

@@ -241,6 +241,8 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
     """
     p = Path(path)
     if not p.exists():
+        if p.is_symlink():
+            raise InputError(p, "a symbolic link to nothing (broken, or a loop of links)")
         raise InputError(p, "no such file or directory")
     if p.is_dir():
         return _read_folder(p, fps, resize_short)

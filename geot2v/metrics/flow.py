@@ -10,9 +10,10 @@ import numpy as np
 from geot2v.check import check_shape
 
 CEMR_EPS = 1e-6  # Sec. 4.5
-# mean flow (px/frame at 256^2) at or under which a field shows no motion: a frozen video's codec noise
-# is ~0.003 px/frame, the active gate's threshold 0.26 (our extension of the paper's 0/eps rule)
-CEMR_STILL_PX = 0.01
+# mean flow (px/frame at 256^2) at or under which a field shows no motion: a frozen video's codec noise is
+# 0.003-0.03 px/frame (H.264 at 256^2; eight real-derived frozen controls), the active gate's threshold 0.26
+# (our extension of the paper's 0/eps rule)
+CEMR_STILL_PX = 0.05
 
 
 def mean_flow_magnitude(flows: np.ndarray) -> float:

@@ -183,7 +183,8 @@ def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
             raise InputError(mp, "not a built ControlBench suite (no manifest.parquet)")
         for r in read_parquet_rows(mp):
             try:
-                rows.append(_norm_row({"clip_id": f"controlbench/{r['clip_id']}", "path": str((suite / r["video_path"]).resolve()),
+                rows.append(_norm_row({"clip_id": f"controlbench/{r['clip_id']}",
+                                       "path": str((suite / r["video_path"]).resolve()),
                                        "model": f"controlbench:{r['family']}", "prompt_id": r["clip_id"], "family": r["family"],
                                        "gt_path": str((suite / r["gt_path"]).resolve()), "seed": r["seed"],
                                        "base_clip_id": f"controlbench/{r['base_clip_id']}" if r["base_clip_id"] else "",

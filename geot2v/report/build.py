@@ -272,10 +272,12 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
                f"the previews existed): {', '.join(no_previews[:10])}{' ...' if len(no_previews) > 10 else ''}"]
     write_bytes(out / "report.md", ("\n".join(md) + "\n").encode())
-    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>GeoT2V-Bench report{' (UNVALIDATED)' if stamp else ''}</title><style>"
+    title = f"GeoT2V-Bench report{' (UNVALIDATED)' if stamp else ''}"
+    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>{title}</title><style>"
             "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
             "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:100%}</style></head><body>",
-            f"<h1>GeoT2V-Bench report{' — UNVALIDATED' if stamp else ''}</h1><p><b>{vline}</b></p><ul><li>preset: {presets}</li><li>backends: {backends}</li>"
+            f"<h1>GeoT2V-Bench report{' — UNVALIDATED' if stamp else ''}</h1><p><b>{vline}</b></p>"
+            f"<ul><li>preset: {presets}</li><li>backends: {backends}</li>"
             f"<li>weights: {'; '.join(weights)}</li><li>{len(df)} clips, {int(df['ok'].sum())} completed</li>"
             f"<li>completed clips profiled by: {code}</li></ul>"]
     for name, t in tables.items():

@@ -21,7 +21,7 @@ captured kernels on the same data, so a graphed fit follows the eager one (``tes
 from __future__ import annotations
 
 import time
-from typing import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 
 import torch
 

@@ -16,13 +16,13 @@ A single fit is a pack of one: there is one training loop.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import torch

@@ -4,8 +4,15 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geot2v.trajectory import (GateConfig, active_gate, arc_resample, cumulative_turn_deg, sg_order, sg_window,
-                               trajectory_descriptors)
+from geot2v.trajectory import (
+    GateConfig,
+    active_gate,
+    arc_resample,
+    cumulative_turn_deg,
+    sg_order,
+    sg_window,
+    trajectory_descriptors,
+)
 from tests.properties.strategies import camera_paths, similarity
 
 
