@@ -51,7 +51,7 @@ SPEC_DIR = Path(__file__).parent / "specs"
 PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "gpu-check")
 PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 
-BUILDER_VERSION = 3  # 2: real sub-trajectories keep each frame once; 3: one job per distinct (start, stride) window
+BUILDER_VERSION = 4  # 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points
 _TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
 _FORMAT_KEYS = {"n_frames", "fps", "size"}
 _RENDER_KEYS = {"ss"}

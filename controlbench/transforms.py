@@ -70,6 +70,20 @@ def _grid(h, w):
     return jj, ii
 
 
+def _scene_points(gt: GroundTruth, frames: np.ndarray) -> dict:
+    """The source scene's points (back-projected depth) for a control whose own depth is undefined: what an
+    oracle-camera fit of the control initialises from, as a fit of its source does (without them it would
+    start from random points and its error would measure the initialisation, not the control)."""
+    if gt.points is not None:
+        return {"points": gt.points, "point_colors": gt.point_colors}
+    if gt.depth is None or not gt.has_cameras:
+        return {}
+    from geot2v.camera import backproject_depth
+
+    pts, cols = backproject_depth(frames, gt.K, gt.T_w2c, gt.depth)
+    return {"points": pts, "point_colors": cols}
+
+
 def _base_index(T: int, where: float) -> int:
     return int(round(where * (T - 1)))
 
@@ -190,7 +204,7 @@ def _lateral(frames, gt, p, rng):
         # The cameras that saw the content (the base frame's, held, for a still), not a camera of the warp:
         # a 2D translation and shear has no moving pinhole camera, so no static scene explains it.
         sel = gt.select(np.full(T, k)) if still else gt
-        new = new.replace(K=sel.K.copy(), T_w2c=sel.T_w2c.copy())
+        new = new.replace(K=sel.K.copy(), T_w2c=sel.T_w2c.copy(), **_scene_points(gt, frames))
         new.notes["cameras"] = "the source's cameras; the warp is image-space only"
     return np.stack(out), new
 
@@ -294,7 +308,7 @@ def _tps(frames, gt, p, rng):
         m = _foreground_mask(gt, t, h, w, rng)[..., None]
         field = field * m
         out.append(_remap(frames[t], jj - field[..., 0], ii - field[..., 1]))
-    new = gt.replace(flow=None, flow_valid=None, depth=None,
+    new = gt.replace(flow=None, flow_valid=None, depth=None, **_scene_points(gt, frames),
                      notes={**gt.notes, "control": "tps_warp",
                             "flow": "undefined: the foreground moves non-rigidly",
                             "depth": "undefined inside the warped foreground"})

@@ -168,3 +168,17 @@ def test_the_paper_preset_names_every_missing_file_at_once(tmp_path, monkeypatch
     assert rc == 2 and err.count("\n") == 1
     for name in ("alexnet-owt-7be5be79.pth", "alex.pth", "raft_large_C_T_SKHT_V2-ff5fadd5.pth", "model.pt"):
         assert name in err, name
+
+
+def test_colmap_logs_stay_in_the_clip_folder(tmp_path):
+    """COLMAP's glog files go to the camera stage's work folder, not /tmp (dozens after a panel before)."""
+    import glob
+    import tempfile
+
+    from geot2v.camera.colmap import ColmapCameras
+
+    before = set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*")))
+    rng = np.random.default_rng(1)
+    cams = ColmapCameras().estimate((rng.random((6, 48, 48, 3)) * 255).astype(np.uint8), tmp_path / "work")
+    assert not cams.ok and (tmp_path / "work" / "log").is_dir()
+    assert set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*"))) == before

@@ -185,3 +185,17 @@ def test_a_count_below_the_distinct_windows_is_spread_evenly(shared_data):
     per = Counter(j.params["source"] for j in jobs)
     assert len(jobs) == 30 == notes["real"]["planned"] and max(per.values()) - min(per.values()) <= 1
     assert "message" not in notes["real"]
+
+
+@pytest.mark.realdata
+def test_build_and_ls_report_the_distinct_real_subtrajectories(tmp_path, shared_data, capsys):
+    spec = tmp_path / "s.toml"
+    spec.write_text('version = 1\nname = "x"\n[format]\nsize = 32\n[real]\ncount = 500\nstrides = [1]\n'
+                    'sources = ["re10k_0bf152ef84195293", "llff_fern"]\n')
+    assert cb_main(["build", str(spec), "--out", str(tmp_path / "suite"), "--quiet",
+                    "--real-root", str(shared_data / "real_static")]) == 0
+    out = capsys.readouterr().out
+    # at stride 1: 13 runs of 13 frames in the 25-frame clip, 11 of 10 in the 20 fern views (at most half a source)
+    assert "public real: 24 distinct sub-trajectories planned of 500 asked for; 24 distinct" in out
+    assert cb_main(["ls", "--real-root", str(shared_data / "real_static")]) == 0
+    assert "distinct (source, start, stride) exist in 15 sources" in capsys.readouterr().out
