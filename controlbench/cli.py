@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from geot2v.cli import dispatch, positive, preset_arguments, preset_name
+from geot2v.errors import InputError
 from geot2v.io.atomic import read_json
 
 
@@ -47,8 +48,11 @@ def _ls(a) -> int:
     print("presets:")
     for p in PRESETS:
         s = load_spec(p)
-        _, notes = plan_jobs(s, real_root=a.real_root)
-        print(f"  {p:14s} {s.description}\n  {'':14s} {real_line(notes.get('real', {}))}")
+        try:
+            real = real_line(plan_jobs(s, real_root=a.real_root)[1].get("real", {}))
+        except InputError as e:  # a spec that requires real sources where there are none
+            real = f"public real: {e.problem}"
+        print(f"  {p:14s} {s.description}\n  {'':14s} {real}")
     return 0
 
 
