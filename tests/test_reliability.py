@@ -182,3 +182,12 @@ def test_colmap_logs_stay_in_the_clip_folder(tmp_path):
     cams = ColmapCameras().estimate((rng.random((6, 48, 48, 3)) * 255).astype(np.uint8), tmp_path / "work")
     assert not cams.ok and (tmp_path / "work" / "log").is_dir()
     assert set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*"))) == before
+
+
+def test_the_smoke_preset_on_a_clip_without_ground_truth_names_the_way_out(tmp_path, capsys):
+    out = tmp_path / "p"
+    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--out", str(out)]) == 1
+    st = json.loads((out / "profile.json").read_text())["status"]
+    assert st["failed_stage"] == "cameras" and "--camera colmap" in st["reason"]
+    err = capsys.readouterr().err
+    assert "ingest done" in err and "flow done" in err  # the stages as they finish
