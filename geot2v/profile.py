@@ -382,6 +382,11 @@ class Profiler:
 
         def finished(name: str) -> None:  # record a completed stage; stop here if asked to
             status["completed"].append(name)
+            if name != STAGES[-1] and until != name:  # the folder says how far an unfinished run got
+                nxt = STAGES[STAGES.index(name) + 1]
+                write_json(self.out / "profile.json", {**prof, "status": {
+                    **status, "ok": False, "failed_stage": nxt, "retry": True,
+                    "reason": f"unfinished: running the {nxt} stage"}})
             if self.on_stage is not None:
                 self.on_stage(name, time.perf_counter() - t_all)
             if until == name:

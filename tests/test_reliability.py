@@ -69,6 +69,11 @@ def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, mo
         Profiler("smoke", out=out).run(str(FIX / "frames"), gt_path=str(FIX / "gt.npz"))
     st = json.loads((out / "profile.json").read_text())["status"]
     assert not st["ok"] and st["retry"] and "unfinished" in st["reason"]
+    # the record says how far the run got: what a panel's progress shows for a clip in flight
+    from geot2v.panel.run import running_stage
+
+    assert st["completed"] == ["ingest", "flow", "cameras", "trajectory"] and running_stage(out) == "p: fit"
+    assert running_stage(tiny_profile) is None  # a finished record
 
 
 def test_a_failed_input_is_retried_once_it_is_there(tiny_profile, tmp_path):

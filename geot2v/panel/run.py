@@ -257,10 +257,11 @@ class _Progress:
     """Clips done of the total, failures, rate and ETA: a bar on a terminal, one line per clip (stderr)
     otherwise, so that a long panel in a log or a batch job says where it is."""
 
-    def __init__(self, total, skipped, stream=None):
+    def __init__(self, total, skipped, stream=None, clip_dirs=()):
         import sys
 
         self.stream = stream or sys.stderr
+        self.clip_dirs = list(clip_dirs)  # the clips to run: on a terminal, the stage of those in flight
         self.total, self.done, self.first, self.failed = total, skipped, skipped, 0
         self.t0 = time.perf_counter()
         self.bar = None
@@ -268,6 +269,10 @@ class _Progress:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", file=self.stream)
+            import threading
+
+            self._stop = threading.Event()
+            threading.Thread(target=self._watch, daemon=True).start()
         elif total:
             print(f"geot2v panel: {total} clips, {skipped} done before", file=self.stream, flush=True)
 
@@ -284,9 +289,27 @@ class _Progress:
         print(f"[{self.done}/{self.total}] {res.get('clip_id')}: {what} ({dt:.0f} s, ETA {eta:.0f} s)",
               file=self.stream, flush=True)
 
+    def _watch(self):  # every 2 s: the stage each clip in flight is running, from its unfinished record
+        while not self._stop.wait(2.0):
+            now = [s for s in (running_stage(d) for d in self.clip_dirs) if s]
+            if now:
+                self.bar.set_postfix_str(f"failed={self.failed} running: " + ", ".join(now[:3]))
+
     def close(self):
         if self.bar is not None:
+            self._stop.set()
             self.bar.close()
+
+
+def running_stage(clip_dir: Path) -> str | None:
+    """``"<clip>: <stage>"`` for a clip whose run is under way (its unfinished record), else None."""
+    try:
+        st = read_json(Path(clip_dir) / "profile.json").get("status", {})
+    except (InputError, OSError):
+        return None
+    if st.get("ok") or not st.get("retry") or not str(st.get("reason", "")).startswith("unfinished"):
+        return None
+    return f"{Path(clip_dir).name}: {st.get('failed_stage')}"
 
 
 def run_panel(manifest, preset: str = "offline", out="run", executor: str = "local", workers: int = 1,
@@ -327,7 +350,7 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     todo = [r for r in eligible if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"], retry_failed)]
     todo_ids = {r["clip_id"] for r in todo}
     done_ok = sum(1 for r in eligible if r["clip_id"] not in todo_ids and _ok(safe_join(clips_root, r["clip_id"])))
-    bar = _Progress(len(eligible), len(eligible) - len(todo))
+    bar = _Progress(len(eligible), len(eligible) - len(todo), clip_dirs=[safe_join(clips_root, r["clip_id"]) for r in todo])
     t0 = time.perf_counter()
     try:
         if executor == "local":
