@@ -371,22 +371,24 @@ class Profiler:
         pr = self.preset
         prof = empty_profile(pr, source, clip_id, prompt, self.rasterizer, self.weight_hashes, self.device)
         self._clear_stale_outputs(source)
-        # until this run writes its own record, the folder says it is unfinished (never an older ok record)
-        write_json(self.out / "profile.json", {**prof, "status": {
-            **prof["status"], "failed_stage": "ingest", "retry": True,
-            "reason": "unfinished: the run stopped before writing its result"}})
+
+        def unfinished(stage: str) -> None:
+            # until this run writes its own record, the folder says it is unfinished (never an older ok
+            # record) and which stage is running
+            write_json(self.out / "profile.json", {**prof, "status": {
+                **status, "ok": False, "failed_stage": stage, "retry": True,
+                "reason": f"unfinished: running the {stage} stage"}})
+
         self._median_gs = None  # the MedianGS geometry, once the static stage computes it (not when cached)
         timings = prof["timings"]
         status = prof["status"]
         stage = "ingest"
+        unfinished(stage)
 
         def finished(name: str) -> None:  # record a completed stage; stop here if asked to
             status["completed"].append(name)
-            if name != STAGES[-1] and until != name:  # the folder says how far an unfinished run got
-                nxt = STAGES[STAGES.index(name) + 1]
-                write_json(self.out / "profile.json", {**prof, "status": {
-                    **status, "ok": False, "failed_stage": nxt, "retry": True,
-                    "reason": f"unfinished: running the {nxt} stage"}})
+            if name != STAGES[-1] and until != name:
+                unfinished(STAGES[STAGES.index(name) + 1])
             if self.on_stage is not None:
                 self.on_stage(name, time.perf_counter() - t_all)
             if until == name:

@@ -108,30 +108,29 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputError(path, f"cannot read JSON ({type(e).__name__}: {e})") from None
 
 
-def read_parquet_rows(path: str | os.PathLike) -> list[dict]:
-    """A parquet file's rows as dicts; an :class:`InputError` naming the file when it is not one."""
-    import pyarrow.parquet as pq
-
+def _read_parquet(path: str | os.PathLike, reader):
+    """``reader(path)`` of a parquet file; an :class:`InputError` naming the file when it is not one."""
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "file not found" if not p.exists() else "not a file")
     try:
-        return pq.read_table(p).to_pylist()
+        return reader(p)
     except Exception as e:  # pyarrow raises ArrowInvalid, OSError and others for foreign or truncated files
         raise InputError(p, f"not a readable parquet table ({type(e).__name__}: {e})") from None
+
+
+def read_parquet_rows(path: str | os.PathLike) -> list[dict]:
+    """A parquet file's rows as dicts (pyarrow's types: None where a value is missing)."""
+    import pyarrow.parquet as pq
+
+    return _read_parquet(path, lambda p: pq.read_table(p).to_pylist())
 
 
 def read_parquet_table(path: str | os.PathLike):
-    """A parquet file as a pandas DataFrame; an :class:`InputError` naming the file when it is not one."""
+    """A parquet file as a pandas DataFrame."""
     import pandas as pd
 
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file not found" if not p.exists() else "not a file")
-    try:
-        return pd.read_parquet(p)
-    except Exception as e:  # pyarrow raises ArrowInvalid, OSError and others for foreign or truncated files
-        raise InputError(p, f"not a readable parquet table ({type(e).__name__}: {e})") from None
+    return _read_parquet(path, pd.read_parquet)
 
 
 def append_json(path: str | os.PathLike, entry: Any) -> None:
