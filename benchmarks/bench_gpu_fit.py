@@ -35,8 +35,8 @@ ANCHOR = {"card": "NVIDIA H200", "loop_s": [138.8, 125.6], "warmup_ms_it": [7.95
 def main(argv=None):
     import torch
 
+    from geot2v.groundtruth import GroundTruth
     from geot2v.io.atomic import append_json
-    from geot2v.io.colmap_model import groundtruth_from_model
     from geot2v.io.video import list_frames
     from geot2v.presets import get_preset, preset_spec
     from geot2v.profile import Profiler, profile_pack
@@ -76,7 +76,7 @@ def main(argv=None):
         GroundTruth.load(a.gt).save(work / "gt.npz")
     else:
         names = [p.name for p in list_frames(clip / "images")]
-        groundtruth_from_model(clip / "sparse" / "0", names).save(work / "gt.npz")
+        GroundTruth.from_colmap_model(clip / "sparse" / "0", names).save(work / "gt.npz")
     if a.write_gt:
         import shutil
 

@@ -241,7 +241,7 @@ def _a4_markdown(t) -> str:
 
 
 def _figures(df, out: Path):
-    from geot2v.report.figures import metric_by_group
+    from geot2v.figures import metric_by_group
 
     paths = []
     for m in ("flow", "e_med", "cemr", "sf_gap", "turn", "e_deform"):
@@ -293,7 +293,7 @@ def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: in
     df["gt_cameras"] = df["clip_id"].map(lambda c: has_cams.get(c.split("/", 1)[-1], has_cams.get(c, True)))
     results = evaluate(exps, df, cam)
 
-    from geot2v.panel.aggregate import table_a4
+    from geot2v.report.aggregate import table_a4
 
     t = table_a4(df)
     # a family the suite does not contain (e.g. no real data on this machine) cannot be judged:

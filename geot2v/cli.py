@@ -113,8 +113,8 @@ def _cameras(a) -> int:
 def _trajectory(a) -> int:
     import numpy as np
 
+    from geot2v.figures import trajectory_figure
     from geot2v.io.atomic import read_json, write_json
-    from geot2v.report.figures import trajectory_figure
     from geot2v.trajectory import trajectory_descriptors
 
     d = Path(a.dir)

@@ -88,6 +88,15 @@ class GroundTruth:
         write_npz(path, notes=np.array(canonical_json(self.notes)), **arrays)
 
     @classmethod
+    def from_colmap_model(cls, model_dir, names: list[str]) -> GroundTruth:
+        """K, T_w2c and sparse points from a COLMAP model, frames in ``names`` order."""
+        from geot2v.io.colmap_model import read_colmap_model
+
+        cams = read_colmap_model(model_dir, len(names), names)
+        return cls(K=cams.K, T_w2c=cams.T_w2c, points=cams.points, point_colors=cams.colors,
+                   notes={"source": "colmap model", "model": str(model_dir)})
+
+    @classmethod
     def load(cls, path) -> GroundTruth:
         import json
 

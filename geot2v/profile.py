@@ -248,8 +248,9 @@ class Profiler:
         larger (the same centre crop, so only the intrinsics scale, up to the rounding of the crop)."""
         import dataclasses
 
-        from geot2v.camera import Cameras, get_camera_backend
+        from geot2v.camera import get_camera_backend
         from geot2v.io.video import load_fair
+        from geot2v.records import Cameras
 
         p = self.cache.path("cameras", key, "npz")
 
@@ -556,9 +557,9 @@ class Profiler:
         lp = None
         if "lpips" in pr.distances or pr.lpips in ("required", "if-available"):
             try:
-                from geot2v.metrics.lpips import LPIPSAlex
+                from geot2v.weights import load_lpips
 
-                lp = LPIPSAlex(self.weights_dir, device=self.device)
+                lp = load_lpips(self.weights_dir, device=self.device)
                 prof["provenance"]["weights"].update({f"lpips:{k}": v for k, v in lp.hashes.items()})
             except (WeightsMissing, BackendUnavailable) as e:
                 if pr.lpips == "required":
@@ -610,14 +611,17 @@ class Profiler:
                 log.warning("could not write COLMAP model: %s", e)
 
     def _write_artifacts(self, frames, rend, fl, fit, prof):
+        from geot2v.figures import cemr_contact_sheet, previews
         from geot2v.io.atomic import write_npz
         from geot2v.io.ply import write_ply
-        from geot2v.report.figures import cemr_contact_sheet, previews
 
         cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
                            fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
         write_npz(self.out / "previews.npz", **previews(frames, rend["flexible"], rend["median"]))
-        write_ply(self.out / "gaussians.ply", fit, self._median_gs)
+        from geot2v.splat.static import collapse
+
+        write_ply(self.out / "gaussians.ply", fit.params,
+                  self._median_gs if self._median_gs is not None else collapse(fit, "median"))
 
 
 @dataclass

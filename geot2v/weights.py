@@ -140,3 +140,20 @@ def weights_status(weights_dir=None) -> list[dict]:
         except WeightsMissing as e:
             out.append({"key": key, "name": spec.name, "present": False, "error": str(e)})
     return out
+
+
+def load_lpips(weights_dir=None, device: str = "cpu"):
+    """LPIPS-AlexNet (:class:`geot2v.metrics.lpips.LPIPSAlex`) from its two weight files, found by
+    :func:`find_all` (both missing files named at once) and loaded with ``weights_only=True``."""
+    import torch
+
+    from geot2v.metrics.lpips import LPIPSAlex
+
+    try:
+        (pa, ha), (pl, hl) = find_weights(ALEXNET, weights_dir), find_weights(LPIPS_ALEX, weights_dir)
+    except WeightsMissing:
+        find_all([ALEXNET, LPIPS_ALEX], weights_dir)  # names every missing file at once
+        raise
+    return LPIPSAlex(torch.load(pa, map_location="cpu", weights_only=True),
+                     torch.load(pl, map_location="cpu", weights_only=True),
+                     {"alexnet": ha, "lpips_alex": hl}, device=device)

@@ -3,8 +3,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from geot2v.panel import aggregate as A
 from geot2v.panel.collect import profile_row
+from geot2v.report import aggregate as A
 
 
 def _rows():

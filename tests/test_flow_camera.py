@@ -5,10 +5,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geot2v.camera import Cameras
 from geot2v.errors import SpecError, WeightsMissing
 from geot2v.flow import get_flow_backend
 from geot2v.metrics.flow import cemr, cemr_pair, cemr_pairs, endpoint_error, mean_flow_magnitude
+from geot2v.records import Cameras
 
 
 def textured(h=96, w=96, seed=0):
@@ -314,9 +314,9 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
     import glob
 
     import geot2v.camera as cam
-    from geot2v.camera import Cameras
     from geot2v.io.video import write_png_folder
     from geot2v.profile import Profiler
+    from geot2v.records import Cameras
 
     seen = []
 

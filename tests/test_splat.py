@@ -273,10 +273,11 @@ def test_views_rendered_in_chunks_are_the_views_rendered_one_by_one(small_orbit)
 
 def test_ply_is_standard(tmp_path, small_orbit):
     from geot2v.io.ply import read_ply_header, write_ply
+    from geot2v.splat.static import collapse
 
     frames, gt = small_orbit
     fit, _ = _fit(frames[:5], gt.select(range(5)))
-    write_ply(tmp_path / "g.ply", fit)
+    write_ply(tmp_path / "g.ply", fit.params, collapse(fit, "median"))
     n, props = read_ply_header(tmp_path / "g.ply")
     assert n == len(fit.params["means"])
     n_rest = 3 * ((fit.config.sh_degree + 1) ** 2 - 1)

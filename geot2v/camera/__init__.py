@@ -1,4 +1,4 @@
-"""Camera backends behind one protocol, all returning the same :class:`Cameras` record.
+"""Camera backends behind one protocol, all returning the same :class:`~geot2v.records.Cameras` record.
 
 ``estimate(frames, workdir, gt=None) -> Cameras`` on fair-format uint8 frames (T,H,W,3).
 Conventions: ``K`` (T,3,3) pixels with pixel centres at +0.5; ``T_w2c`` (T,3,4) OpenCV
@@ -7,11 +7,11 @@ world-to-camera; frames without a pose hold NaN and a ``frame_status`` saying wh
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
+from geot2v.records import Cameras
 from geot2v.registry import resolve
 
 BACKENDS = {
@@ -19,45 +19,6 @@ BACKENDS = {
     "vggt": "geot2v.camera.vggt:VGGTCameras",
     "oracle": "geot2v.camera.oracle:OracleCameras",
 }
-# "static": the images do not change, so the camera did not move (one pose for all, no geometry)
-FRAME_STATUS = ("registered", "registered_late", "interpolated", "held", "static", "unposed")
-
-
-@dataclass
-class Cameras:
-    K: np.ndarray
-    T_w2c: np.ndarray
-    frame_status: list
-    points: np.ndarray  # (N,3) float32
-    colors: np.ndarray  # (N,3) uint8
-    backend: str
-    provenance: dict = field(default_factory=dict)
-    evidence: dict = field(default_factory=dict)
-
-    @property
-    def n_frames(self) -> int:
-        return len(self.frame_status)
-
-    @property
-    def posed(self) -> np.ndarray:
-        return np.array([s != "unposed" for s in self.frame_status])
-
-    @property
-    def registered(self) -> np.ndarray:
-        return np.array([s in ("registered", "registered_late") for s in self.frame_status])
-
-    @property
-    def ok(self) -> bool:
-        return bool(self.posed.all())
-
-    def summary(self) -> dict:
-        return {"backend": self.backend, "n_frames": self.n_frames,
-                "frac_registered": float(self.registered.mean()) if self.n_frames else 0.0,
-                "frac_posed": float(self.posed.mean()) if self.n_frames else 0.0,
-                "n_points": int(len(self.points)), "frame_status": list(self.frame_status),
-                "evidence": self.evidence, "provenance": self.provenance}
-
-
 class CameraBackend(Protocol):
     name: str
 

@@ -31,9 +31,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geot2v.camera import Cameras, subsample_points
+from geot2v.camera import subsample_points
 from geot2v.errors import SpecError
 from geot2v.geometry import focal_from_fov, to_reference_frame
+from geot2v.records import Cameras
 
 log = logging.getLogger(__name__)
 

@@ -6,8 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geot2v.camera import Cameras, backproject_depth, subsample_points
+from geot2v.camera import backproject_depth, subsample_points
 from geot2v.errors import StageFailed
+from geot2v.records import Cameras
 
 
 @dataclass(frozen=True)

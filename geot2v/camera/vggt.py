@@ -13,8 +13,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from geot2v.camera import Cameras, backproject_depth, subsample_points
+from geot2v.camera import backproject_depth, subsample_points
 from geot2v.errors import BackendUnavailable
+from geot2v.records import Cameras
 from geot2v.weights import VGGT_1B, find_weights
 
 VGGT_RES = 518  # A6

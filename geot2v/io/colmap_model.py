@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from geot2v.camera import Cameras
 from geot2v.errors import InputError
 from geot2v.io.atomic import atomic_dir
+from geot2v.records import Cameras
 
 
 def to_reconstruction(cams: Cameras, hw: tuple[int, int], names: list[str] | None = None):
@@ -69,12 +69,3 @@ def read_colmap_model(model_dir, n_frames: int | None = None, names=None) -> Cam
     cols = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
     return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap-model",
                    provenance={"model_dir": str(model_dir), "hw": hw})
-
-
-def groundtruth_from_model(model_dir, names: list[str]):
-    """A GroundTruth (K, T_w2c, sparse points) from a COLMAP model, frames in ``names`` order."""
-    from geot2v.groundtruth import GroundTruth
-
-    cams = read_colmap_model(model_dir, len(names), names)
-    return GroundTruth(K=cams.K, T_w2c=cams.T_w2c, points=cams.points, point_colors=cams.colors,
-                       notes={"source": "colmap model", "model": str(model_dir)})

@@ -9,12 +9,11 @@ import torch
 from geot2v.io.atomic import atomic_path
 
 
-def write_ply(path, fit, median: dict | None = None) -> None:
-    """``median``: the fit's MedianGS geometry when already computed (``collapse(fit, "median")``)."""
-    from geot2v.splat.static import collapse
-
-    g = median if median is not None else collapse(fit, "median")
-    p = fit.params
+def write_ply(path, params: dict, geometry: dict) -> None:
+    """Gaussians as a 3DGS PLY: colours (``sh0``, ``shN``) and ``opacities`` from a fit's ``params``, the
+    geometry (``means``, ``quats``, ``scales``) from ``geometry``, e.g. its MedianGS collapse
+    (``splat.static.collapse(fit, "median")``)."""
+    g, p = geometry, params
     n = len(p["means"])
     q = g["quats"] / g["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     cols = {

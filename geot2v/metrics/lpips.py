@@ -1,9 +1,10 @@
 """LPIPS with the AlexNet backbone (Zhang et al. 2018), the paper's distance d (A6).
 
-The architecture is built here (torchvision AlexNet features, five 1x1 linear heads); the
-backbone weights come from ``alexnet-owt-7be5be79.pth`` and the heads from the ``lpips``
-package's ``weights/v0.1/alex.pth``, both found through :mod:`geot2v.weights` and loaded with
-``torch.load(..., weights_only=True)``. ``random_init=True`` is for plumbing tests only.
+The architecture is built here (torchvision AlexNet features, five 1x1 linear heads) from the two
+state dicts it is given: the backbone's (``alexnet-owt-7be5be79.pth``) and the heads' (the ``lpips``
+package's ``weights/v0.1/alex.pth``). Finding and loading those files is :func:`geot2v.weights.load_lpips`'s
+job (``torch.load(..., weights_only=True)``), so this module does no I/O. ``random_init=True`` is for
+plumbing tests only.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import torch
 import torch.nn as nn
 
 from geot2v.errors import BackendUnavailable
-from geot2v.weights import ALEXNET, LPIPS_ALEX, find_weights
 
 # LPIPS input scaling layer (constants of the published model)
 _SHIFT = torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1)
@@ -23,31 +23,29 @@ _SLICES = ((0, 2), (2, 5), (5, 8), (8, 10), (10, 12))  # relu1 .. relu5 of alexn
 
 
 class LPIPSAlex(nn.Module):
+    """LPIPS-AlexNet as a per-image distance: built from the backbone's and the heads' state dicts
+    (``hashes`` names the files they came from, for provenance), or, with ``random_init``, from none."""
+
     name = "lpips-alex"
 
-    def __init__(self, weights_dir=None, random_init: bool = False, device: str = "cpu"):
+    def __init__(self, backbone: dict | None = None, heads: dict | None = None, hashes: dict | None = None,
+                 random_init: bool = False, device: str = "cpu"):
         super().__init__()
+        if not random_init and (backbone is None or heads is None):
+            raise ValueError("LPIPSAlex needs both state dicts (geot2v.weights.load_lpips) or random_init=True")
         try:
             from torchvision.models import alexnet
         except ImportError as e:
             raise BackendUnavailable(f"LPIPS needs torchvision (pip install '.[paper]'): {e}") from None
         feats = alexnet(weights=None).features
-        self.hashes = {}
-        if random_init:
-            self.hashes = {"alexnet": "random-init", "lpips_alex": "random-init"}
-        else:
-            p, h = find_weights(ALEXNET, weights_dir)
-            sd = torch.load(p, map_location="cpu", weights_only=True)
-            feats.load_state_dict({k[len("features."):]: v for k, v in sd.items() if k.startswith("features.")})
-            self.hashes["alexnet"] = h
+        if not random_init:
+            feats.load_state_dict({k[len("features."):]: v for k, v in backbone.items() if k.startswith("features.")})
         self.slices = nn.ModuleList([nn.Sequential(*[feats[i] for i in range(a, b)]) for a, b in _SLICES])
         self.heads = nn.ModuleList([nn.Sequential(nn.Dropout(), nn.Conv2d(c, 1, 1, bias=False)) for c in _CHANNELS])
         if not random_init:
-            p, h = find_weights(LPIPS_ALEX, weights_dir)
-            sd = torch.load(p, map_location="cpu", weights_only=True)
             for i, head in enumerate(self.heads):
-                head[1].weight.data.copy_(sd[f"lin{i}.model.1.weight"])
-            self.hashes["lpips_alex"] = h
+                head[1].weight.data.copy_(heads[f"lin{i}.model.1.weight"])
+        self.hashes = dict(hashes or {}) if not random_init else {"alexnet": "random-init", "lpips_alex": "random-init"}
         self.eval().requires_grad_(False).to(device)
         self.device = device
 
@@ -63,6 +61,7 @@ class LPIPSAlex(nn.Module):
         return total[:, 0]
 
     def per_frame(self, video, render, batch: int = 16) -> np.ndarray:
+        """Per-frame LPIPS of two uint8 (T,H,W,3) videos (float64), in batches of ``batch`` frames."""
         from geot2v.metrics.image import _to_nchw
 
         a, b = _to_nchw(video), _to_nchw(render)

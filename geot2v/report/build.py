@@ -17,11 +17,11 @@ import numpy as np
 import pandas as pd
 
 from geot2v.errors import InputError, NotValidated
+from geot2v.figures import metric_by_group
 from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
-from geot2v.panel import aggregate as A
-from geot2v.report.figures import metric_by_group
+from geot2v.report import aggregate as A
 
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
            "gated_n": ("Gated n", "none"),
@@ -230,8 +230,8 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
     if _figure_geco(models, out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")
     # CEMR contact sheets and A1 trajectory panels of selected clips (the median-error active clip per model)
+    from geot2v.figures import trajectory_figure
     from geot2v.io.video import load_fair
-    from geot2v.report.figures import trajectory_figure
 
     sel = []
     for _, g in df[df["ok"].astype(bool)].groupby("model"):
