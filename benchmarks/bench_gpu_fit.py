@@ -103,7 +103,7 @@ def main(argv=None):
     for p in profs:
         if isinstance(p, BaseException):
             raise p
-    prof = profs[0]
+    prof = profs[0].to_dict()
     st = prof["status"]
     fit = prof.get("fit") or {}
     ft = fit.get("timings", {})

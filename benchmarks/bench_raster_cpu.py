@@ -69,7 +69,7 @@ def _smoke_profile() -> dict:
         write_mp4(clip, frames, 8.0)
         gt.save(gt_path)
         t = time.perf_counter()
-        prof = Profiler("smoke", out=Path(d) / "p").run(str(clip), gt_path=str(gt_path))
+        prof = Profiler("smoke", out=Path(d) / "p").run(str(clip), gt_path=str(gt_path)).to_dict()
         wall = time.perf_counter() - t
     tm, m = prof["timings"], prof["metrics"]
     return {"wall_s": wall, "fit_s": tm.get("fit_s"), "static_s": tm.get("static_s"), "cemr": m.get("cemr"),

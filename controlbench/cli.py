@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from geot2v.cli import dispatch, positive, preset_arguments, preset_name
+from geot2v.cli import dispatch, positive, preset_arguments, run_spec
 from geot2v.errors import InputError
 from geot2v.io.atomic import read_json
 
@@ -67,8 +67,8 @@ def _preview(a) -> int:
 def _validate(a) -> int:
     from controlbench.expectations import run_validation
 
-    return run_validation(a.suite, preset=preset_name(a), out=a.out, workers=a.workers, weights_dir=a.weights_dir,
-                          limit=a.limit, pack=a.pack, until=a.until, first=a.first)
+    return run_validation(a.suite, run_spec(a), out=a.out, workers=a.workers, limit=a.limit, pack=a.pack,
+                          first=a.first)
 
 
 def _demo(a) -> int:
@@ -86,7 +86,7 @@ def _demo(a) -> int:
     rows = build_suite(spec, out / "suite", real_root=a.real_root, progress=not a.quiet)
     print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
     preview_suite(out / "suite")
-    rc = run_validation(out / "suite", preset=preset_name(a), out=out / "validate", workers=a.workers)
+    rc = run_validation(out / "suite", run_spec(a), out=out / "validate", workers=a.workers)
     print(f"[2/3] validation {'passed' if rc == 0 else 'FAILED'}: {out / 'validate' / 'validation.md'}")
     # a failed validation still gets its report, marked UNVALIDATED on every page (the exit status says it failed)
     rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",

@@ -250,70 +250,95 @@ def _figures(df, out: Path):
     return paths
 
 
-def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: int = 1, weights_dir=None,
-                   limit: int | None = None, expectations_file=EXPECTATIONS_FILE, camera: str | None = None,
-                   pack: int = 1, until: str | None = None, first: int | None = None) -> int:
-    """Profile the suite as a panel into ``out`` (resumable) and judge every expectation; returns 0 when
-    all required ones hold. ``until`` stops every clip after that stage and ``first`` profiles only
-    the manifest's first N clips: both return 0 without judging (a later run resumes and judges)."""
+def _per_family(rows: list[dict], limit: int | None) -> list[dict]:
+    """At most ``limit`` clips of each family, and the sources their controls were made from."""
+    if not limit:
+        return rows
+    kept, count = [], {}
+    for r in rows:
+        count[r["family"]] = count.get(r["family"], 0) + 1
+        if count[r["family"]] <= limit:
+            kept.append(r)
+    ids = {r["clip_id"] for r in kept}
+    return kept + [r for r in rows if r["clip_id"] not in ids and any(k["base_clip_id"] == r["clip_id"] for k in kept)]
+
+
+def run_validation(suite_dir, spec="smoke", out="validate", workers: int = 1, limit: int | None = None,
+                   expectations_file=EXPECTATIONS_FILE, pack: int = 1, first: int | None = None) -> int:
+    """Profile the suite as a panel into ``out`` (resumable) as ``spec`` says (a
+    :class:`~geot2v.runspec.RunSpec` or a preset name), judge every expectation and write the
+    validation; returns 0 when all required ones hold. The spec's ``until`` and ``first`` (profile only
+    the manifest's first N clips) both return 0 without judging (a later run resumes and judges)."""
     import pandas as pd
 
-    from geot2v.io.atomic import read_json, write_bytes, write_json
     from geot2v.panel.manifest import manifest_from_layout, write_manifest
     from geot2v.panel.run import run_panel
-    from geot2v.presets import get_preset
+    from geot2v.runspec import RunSpec
 
+    spec = RunSpec.build(spec)
     suite_dir, out = Path(suite_dir), Path(out)
     exps = load_expectations(expectations_file)
-    rows = manifest_from_layout(suite=suite_dir)
-    if limit:
-        kept, count = [], {}
-        for r in rows:
-            count[r["family"]] = count.get(r["family"], 0) + 1
-            if count[r["family"]] <= limit:
-                kept.append(r)
-        ids = {r["clip_id"] for r in kept}
-        kept += [r for r in rows if r["clip_id"] not in ids and any(k["base_clip_id"] == r["clip_id"] for k in kept)]
-        rows = kept
+    rows = _per_family(manifest_from_layout(suite=suite_dir), limit)
     out.mkdir(parents=True, exist_ok=True)
     write_manifest(rows, out / "manifest.csv")
-    summary = run_panel(out / "manifest.csv", preset=preset, out=out, workers=workers, weights_dir=weights_dir,
-                        camera=camera, pack=pack, until=until, limit=first)
-    if until or (first and first < len(rows)):  # nothing to judge yet: clips left on purpose
-        print(f"profiled {summary['clips']} of {len(rows)} clips{f' up to the {until} stage' if until else ''} "
-              f"into {out}; run again without --until/--first to finish and judge them")
+    summary = run_panel(out / "manifest.csv", spec, out=out, workers=workers, pack=pack, limit=first)
+    if spec.until or (first and first < len(rows)):  # nothing to judge yet: clips left on purpose
+        print(f"profiled {summary['clips']} of {len(rows)} clips"
+              f"{f' up to the {spec.until} stage' if spec.until else ''} into {out}; run again without "
+              "--until/--first to finish and judge them")
         return 0
     df = pd.read_parquet(out / "panel.parquet")
-    p = get_preset(preset)
-    cam = camera or p.camera
+    results = judge(exps, df, suite_dir, spec.preset.camera)
+    report = _validation_record(spec, suite_dir, out, df, summary, results, expectations_file)
+    render_validation(out, report, df)
+    return 0 if report["passed"] else 1
+
+
+def judge(exps: list[Expectation], df, suite_dir: Path, camera: str) -> list[dict]:
+    """Every expectation's result on the panel table ``df`` of the suite at ``suite_dir``, whose clips
+    were profiled with the ``camera`` backend."""
     from controlbench.suite import read_manifest
 
     # which clips carry reference cameras: without them the oracle backend has nothing to return
     has_cams = {r["clip_id"]: {"K", "T_w2c"} <= set(str(r.get("gt_fields", "")).split(",")) for r in read_manifest(suite_dir)}
     df["gt_cameras"] = df["clip_id"].map(lambda c: has_cams.get(c.split("/", 1)[-1], has_cams.get(c, True)))
-    results = evaluate(exps, df, cam)
+    return evaluate(exps, df, camera)
 
+
+def _validation_record(spec, suite_dir: Path, out: Path, df, summary: dict, results: list, expectations_file) -> dict:
+    """``validation.json``: what was judged with which preset, backends and config, and the outcome.
+    A family the suite does not contain (e.g. no real data on this machine) cannot be judged: it is
+    listed as not evaluated; a clip whose metric could not be computed still fails."""
+    from geot2v.io.atomic import read_json
     from geot2v.report.aggregate import table_a4
 
-    t = table_a4(df)
-    # a family the suite does not contain (e.g. no real data on this machine) cannot be judged:
-    # it is listed as not evaluated; a clip whose metric could not be computed still fails
+    p = spec.preset
     failed_required = [r["id"] for r in results if r["required"] and r["status"] in ("fail", "not_evaluable")]
-    not_evaluated = [r["id"] for r in results if r["status"] in ("no_clips", "skipped")]
-    run_meta = read_json(out / "run.json")
-    report = {
-        "preset": preset, "backends": {"camera": cam, "flow": p.flow, "distance": p.primary},
-        "config_hash": run_meta["config_hash"], "suite": str(suite_dir),
+    return {
+        "preset": p.name, "backends": {"camera": p.camera, "flow": p.flow, "distance": p.primary},
+        "config_hash": read_json(out / "run.json")["config_hash"], "suite": str(suite_dir),
         "suite_spec": read_json(suite_dir / "suite.json") if (suite_dir / "suite.json").exists() else None,
         "expectations_file": str(expectations_file), "n_clips": int(len(df)), "panel": summary,
-        "passed": not failed_required, "failed_required": failed_required, "not_evaluated": not_evaluated,
-        "expectations": results,
-        "table_a4": t.to_dict(orient="records"),
+        "passed": not failed_required, "failed_required": failed_required,
+        "not_evaluated": [r["id"] for r in results if r["status"] in ("no_clips", "skipped")],
+        "expectations": results, "table_a4": table_a4(df).to_dict(orient="records"),
     }
+
+
+def render_validation(out: Path, report: dict, df) -> None:
+    """``validation.json``, ``validation.md`` (Table A4, the expectations, the figures), ``table_a4.*``,
+    and one line per expectation on stdout."""
+    import pandas as pd
+
+    from geot2v.io.atomic import write_bytes, write_json
+
     write_json(out / "validation.json", report)
-    md = [f"# ControlBench validation ({preset} preset: cameras {cam}, flow {p.flow}, distance {p.primary})", "",
-          f"Suite: `{suite_dir}` ({len(df)} clips). Required expectations: "
-          + ("all pass." if not failed_required else f"**failed: {', '.join(failed_required)}**")
+    t, b, results = pd.DataFrame(report["table_a4"]), report["backends"], report["expectations"]
+    failed, not_evaluated = report["failed_required"], report["not_evaluated"]
+    md = [f"# ControlBench validation ({report['preset']} preset: cameras {b['camera']}, flow {b['flow']}, "
+          f"distance {b['distance']})", "",
+          f"Suite: `{report['suite']}` ({len(df)} clips). Required expectations: "
+          + ("all pass." if not failed else f"**failed: {', '.join(failed)}**")
           + (f" Not evaluated here: {', '.join(not_evaluated)}." if not_evaluated else ""), "",
           "## Table A4 (medians per family)", "", _a4_markdown(t), "", "## Expectations", "",
           "| id | claim | n | pass rate | required rate | median effect [95% CI] | status |",
@@ -333,4 +358,3 @@ def run_validation(suite_dir, preset: str = "smoke", out="validate", workers: in
         print(f"{r['status']:>13s}  {r['id']:32s} rate={r['pass_rate']:.2f} (need {r['rate']}) n={r['n_evaluable']}/{r['n']}"
               if r["kind"] != "describe" else f"{r['status']:>13s}  {r['id']:32s} median={r['effect_median']:.3g}")
     print(f"wrote {out / 'validation.json'} and {out / 'validation.md'}")
-    return 0 if not failed_required else 1

@@ -40,19 +40,28 @@ def preset_arguments(p, default: str) -> None:
 
 
 def preset_name(a, *extra) -> str:
-    """The canonical preset name of ``--preset`` with ``--set`` settings and ``extra`` ones (``--camera X``
-    is the setting ``camera=X``, so the preset is renamed like by any other setting)."""
+    """The canonical preset name of ``--preset`` with ``--set`` settings and ``extra`` ones."""
     from geot2v.presets import preset_spec
 
     return preset_spec(a.preset, list(a.settings) + [x for x in extra if x])
 
 
+def run_spec(a, *extra):
+    """The one :class:`~geot2v.runspec.RunSpec` of a command: ``--preset`` with ``--set`` and ``extra``
+    settings, ``--camera X`` as the setting ``camera=X``, and the weights folder, device and ``--until``
+    where the command has them."""
+    from geot2v.runspec import RunSpec
+
+    camera = getattr(a, "camera", None)
+    return RunSpec.build(preset_name(a, *extra, camera and f"camera={camera}"),
+                         weights_dir=getattr(a, "weights_dir", None), device=getattr(a, "device", None),
+                         until=getattr(a, "until", None))
+
+
 def _profile(a) -> int:
-    from geot2v.presets import get_preset
     from geot2v.profile import Profiler
 
-    preset = get_preset(preset_name(a, a.heldout_every and f"heldout_every={a.heldout_every}",
-                                    a.camera and f"camera={a.camera}"))
+    spec = run_spec(a, a.heldout_every and f"heldout_every={a.heldout_every}")
     def say(stage, seconds):  # progress on stderr: the stage just finished, and the fit's iterations
         print(f"  {stage} done ({seconds:.1f} s)", file=sys.stderr, flush=True)
 
@@ -63,18 +72,16 @@ def _profile(a) -> int:
             tenths[0] = it * 10 // total
             print(f"  fit: iteration {it}/{total}", file=sys.stderr, flush=True)
 
-    prof = Profiler(preset, out=a.out, weights_dir=a.weights_dir, device=a.device, on_stage=say,
-                    progress=fit_progress).run(
-        a.clip, gt_path=a.gt, fps=a.fps, prompt=a.prompt, until=a.until)
-    m = prof["metrics"]
-    s = prof["status"]
-    print(f"{a.clip}: {'ok' if s['ok'] else 'stopped at ' + str(s['failed_stage']) + ': ' + str(s['reason'])}")
+    prof = Profiler(spec, out=a.out, on_stage=say, progress=fit_progress).run(a.clip, gt_path=a.gt, fps=a.fps,
+                                                                             prompt=a.prompt)
+    m, s = prof.metrics, prof.status
+    print(f"{a.clip}: {'ok' if s.ok else 'stopped at ' + str(s.failed_stage) + ': ' + str(s.reason)}")
     keys = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "camera_confidence")
     print("  " + "  ".join(f"{k}={m[k]:.4g}" if isinstance(m.get(k), float) else f"{k}={m.get(k)}" for k in keys))
-    if prof.get("gate"):
-        print(f"  active={prof['gate']['active']} {'; '.join(prof['gate']['reasons'])}")
+    if prof.gate:
+        print(f"  active={prof.gate['active']} {'; '.join(prof.gate['reasons'])}")
     print(f"  wrote {Path(a.out) / 'profile.json'}")
-    return 0 if s["ok"] else 1
+    return 0 if s.ok else 1
 
 
 def _cameras(a) -> int:
@@ -191,9 +198,8 @@ def _panel_manifest(a) -> int:
 def _panel_run(a) -> int:
     from geot2v.panel.run import run_panel
 
-    summary = run_panel(a.manifest, preset=preset_name(a, a.camera and f"camera={a.camera}"), out=a.out,
-                        executor=a.executor, workers=a.workers, address=a.address, weights_dir=a.weights_dir,
-                        gpus_per_clip=a.gpus_per_clip, limit=a.limit, until=a.until, pack=a.pack,
+    summary = run_panel(a.manifest, run_spec(a), out=a.out, executor=a.executor, workers=a.workers,
+                        address=a.address, gpus_per_clip=a.gpus_per_clip, limit=a.limit, pack=a.pack,
                         retry_failed=a.retry_failed)
     for r in summary.get("rejected", []):
         print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)

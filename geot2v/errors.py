@@ -82,9 +82,11 @@ class NotValidated(GeoT2VError):
 
 
 class StageFailed(GeoT2VError):
-    """A pipeline stage could not produce a result; carries the reason recorded in the profile."""
+    """A pipeline stage could not produce a result; carries the reason recorded in the profile and,
+    where the stage found something worth showing (the cameras of a clip with unposed frames), its record."""
 
-    def __init__(self, stage: str, reason: str):
+    def __init__(self, stage: str, reason: str, record=None):
         self.stage = stage
         self.reason = reason
+        self.record = record
         super().__init__(f"stage '{stage}' failed: {reason}")

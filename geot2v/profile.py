@@ -1,43 +1,40 @@
-"""The staged per-clip pipeline: fair format -> flow -> cameras -> trajectory/gate ->
-DeformableGS -> MedianGS (+ mean collapse) -> metrics -> ``profile.json`` (P(V,p), Sec. 3.1).
+"""The per-clip pipeline's driver: runs the declared stages (:mod:`geot2v.stages`) of one clip, or of
+several whose fits train as one pack, into the clip's folder, and writes its ``profile.json``, the
+one place that file is written (:func:`write_profile`), failures and unfinished runs included.
 
-Every stage is a function of its inputs and config; its result is cached under
-``OUT/stages/<stage>-<key>.*`` where the key hashes the stage name, its input keys, its config and
-the code version, so a rerun or a killed run resumes. A stage that cannot produce a result
-records why in the profile status and the later stages mark themselves skipped.
+A stage's result is cached under ``OUT/stages/<stage>-<key>.*`` (the key hashes the stage, its
+version, its inputs' keys, its config slice and the package version), so a rerun or a killed run
+resumes. A stage that cannot produce a result records why in the status, and the later ones are
+marked skipped.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
+import inspect
 import json
 import logging
 import math
 import platform
+import shutil
 import subprocess
-import threading
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
-
 import geot2v
-from geot2v.config import config_dict
-from geot2v.errors import BackendUnavailable, GeoT2VError, SpecError, StageFailed, WeightsMissing
-from geot2v.io.atomic import atomic_path, hash_obj, read_json, write_json, write_npz
-from geot2v.presets import Preset, get_preset
+from geot2v.errors import BackendUnavailable, GeoT2VError, StageFailed, WeightsMissing
+from geot2v.io.atomic import read_json, write_json
+from geot2v.presets import Preset
+from geot2v.records import ClipProfile, InputInfo, Provenance, Status
+from geot2v.runspec import RunSpec
+from geot2v.stages import STAGES, Context, FitRequest, StageCache, write_artifacts
 
 log = logging.getLogger(__name__)
-PROFILE_SCHEMA_VERSION = 1
-STAGE_VERSION = {"ingest": 1, "flow": 2, "cameras": 3, "trajectory": 2, "fit": 3, "static": 2, "metrics": 2}
-STAGES = tuple(STAGE_VERSION)
 _START = object()  # _advance: start a generator rather than send it a fit
-# camera backends use every core themselves (COLMAP's mapper, VGGT on the GPU): the clips of a pack
-# estimate theirs one at a time, whatever the threads of profile_pack
-_ESTIMATE_LOCK = threading.Lock()
 
 
 def git_hash() -> str:
@@ -76,90 +73,6 @@ def _sources_sha256(root: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def check_until(until: str | None) -> None:
-    """``until`` must name a stage that has a later one (a typed error, before any work)."""
-    if until is not None and until not in STAGES[:-1]:
-        raise SpecError("until", f"cannot stop after {until!r} (stages: {', '.join(STAGES[:-1])})")
-
-
-class _Stopped(Exception):
-    """Raised after the stage named by ``Profiler.run(until=...)``."""
-
-
-INPUT_FLAGS = ("truncated_input", "short_input", "upscaled_input", "mixed_size_input")
-
-
-def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
-    """What the fair format had to do to a clip that a reader of its numbers must know: a decode that
-    stopped early, fewer source frames than the format (repeated to fill it), frames smaller than the
-    format (upscaled), frames of several sizes. Each as (flag, note).
-
-    >>> from geot2v.clip import FairFormat
-    >>> [f for f, _ in input_flags({"truncated": "EOFError", "fair_format": {"source_n_frames": 22,
-    ...     "source_hw": [8, 8]}}, FairFormat())]
-    ['truncated_input', 'short_input', 'upscaled_input']
-    """
-    ff = meta.get("fair_format", {})
-    out = []
-    if meta.get("truncated"):
-        out.append(("truncated_input", f"the decode stopped early ({meta['truncated']}): "
-                                       f"{ff.get('source_n_frames')} frames read"))
-    n = ff.get("source_n_frames")
-    if n is not None and n < fmt.n_frames:
-        out.append(("short_input", f"{n} source frames for {fmt.n_frames}: frames repeat in the fair format"))
-    hw = ff.get("source_hw")
-    if hw and min(hw) < fmt.size:
-        out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {fmt.size}x{fmt.size} fair format"))
-    if meta.get("mixed_sizes"):
-        out.append(("mixed_size_input", f"frames of several sizes {meta['mixed_sizes']} brought to one"))
-    return out
-
-
-def _load_npz(path) -> dict:
-    """Every array of an ``.npz`` stage file, read now (so a truncated file fails here, not later)."""
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
-
-
-class StageCache:
-    """``OUT/stages/<stage>-<key>.<ext>``: content-addressed stage results. A file that cannot be read
-    back is named in the log and in :attr:`discarded`, removed, and its stage computed again."""
-
-    def __init__(self, root: Path):
-        self.root = Path(root) / "stages"
-        self.root.mkdir(parents=True, exist_ok=True)
-        self.discarded: list[str] = []
-
-    def read(self, stage: str, key: str, ext: str, loader):
-        """``loader(path)`` of the cached result, or None when there is none or it is unreadable."""
-        p = self.path(stage, key, ext)
-        if not p.exists():
-            return None
-        try:
-            return loader(p)
-        except Exception as e:  # a truncated or foreign file: any reader error means "not a result"
-            log.warning("%s: unreadable stage cache (%s: %s); discarded, the %s stage runs again",
-                        p, type(e).__name__, e, stage)
-            self.discarded.append(f"{p.name}: {type(e).__name__}")
-            for q in p.parent.glob(f"{stage}-{key}.*"):
-                q.unlink(missing_ok=True)
-            return None
-
-    def key(self, stage: str, inputs: dict, config: dict) -> str:
-        return hash_obj({"stage": stage, "v": STAGE_VERSION[stage], "code": geot2v.__version__,
-                         "inputs": inputs, "config": config})
-
-    def path(self, stage: str, key: str, ext: str) -> Path:
-        return self.root / f"{stage}-{key}.{ext}"
-
-
-def _resolve_rasterizer(name: str, device: str) -> str:
-    from geot2v.splat.render import gsplat_available
-
-    if name == "auto":
-        return "gsplat" if device.startswith("cuda") and gsplat_available() else "torch"
-    return name
-
 
 def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
     """Fail up front when a required backend package or weight is missing."""
@@ -183,343 +96,87 @@ def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
     return found
 
 
+class _Stopped(Exception):
+    """Raised after the stage named by the run's ``until``."""
+
+
 class Profiler:
-    """Runs the stages for one clip into one output directory."""
+    """Runs the stages of one clip into one output directory, as the :class:`RunSpec` says (a preset
+    or its name is the spec of that preset); ``progress(it, total, row)`` hears from the fit,
+    ``on_stage(stage, seconds)`` after each stage."""
 
-    def __init__(self, preset: Preset | str = "offline", out=".", weights_dir=None, device: str | None = None,
-                 camera: str | None = None, progress=None, on_stage=None):
-        import torch
+    OUTPUTS = ("contact_sheet.png", "previews.npz", "gaussians.ply", "colmap", "work")  # a clip's own files
 
-        self.preset = get_preset(preset) if isinstance(preset, str) else preset
-        if camera:
-            self.preset = self.preset.replace(camera=camera)
+    def __init__(self, spec: RunSpec | Preset | str = "offline", out=".", progress=None, on_stage=None):
+        self.spec = RunSpec.build(spec) if isinstance(spec, (RunSpec, str)) else RunSpec(spec)
+        self.preset = self.spec.preset
         self.out = Path(out)
         self.cache = StageCache(self.out)
-        self.weights_dir = weights_dir
-        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.rasterizer = _resolve_rasterizer(self.preset.rasterizer, self.device)
+        self.device = self.spec.resolved_device()
+        self.rasterizer = self.spec.rasterizer(self.device)
         self.progress = progress
-        self.on_stage = on_stage  # called with (stage, seconds since the run started) after each stage
-        self.weight_hashes = check_preset_ready(self.preset, weights_dir)
+        self.on_stage = on_stage
+        self.weight_hashes = check_preset_ready(self.preset, self.spec.weights_dir)
 
-    # --------------------------------------------------------------------- stages
-    def _ingest(self, source, gt_path=None, fps=None):
-        from geot2v.io.video import load_fair
-
-        clip = load_fair(source, self.preset.fmt, fps=fps)
-        gt = None
-        if gt_path:
-            from geot2v.groundtruth import GroundTruth
-
-            gt = GroundTruth.load(gt_path)
-            n_src = clip.meta["fair_format"]["source_n_frames"]
-            if gt.K is not None and len(gt.K) != n_src:
-                raise StageFailed("ingest", f"ground truth {gt_path} has {len(gt.K)} cameras for {n_src} frames")
-            gt = gt.to_fair(clip.meta["fair_format"])
-            if gt.depth is not None and gt.depth.shape[1:3] != clip.frames.shape[1:3]:
-                raise StageFailed("ingest", f"ground truth {gt_path} has {gt.depth.shape[2]}x{gt.depth.shape[1]} depth maps "
-                                  f"for {clip.frames.shape[2]}x{clip.frames.shape[1]} fair-format frames (render it at the "
-                                  "preset's size)")
-        return clip, gt
-
-    def _flow(self, frames, key, source_indices=None):
-        from geot2v.flow import get_flow_backend
-        from geot2v.metrics.flow import cemr_pairs
-
-        p = self.cache.path("flow", key, "npz")
-        hit = self.cache.read("flow", key, "npz", _load_npz)
-        if hit is not None:
-            return hit
-        fb = get_flow_backend(self.preset.flow, **self.preset.flow_config)
-        pairs = cemr_pairs(len(frames), source_indices=source_indices)
-        mags, sel = [], {}
-        for i in range(len(frames) - 1):
-            f = fb(frames[i], frames[i + 1])
-            mags.append(float(np.linalg.norm(f, axis=-1).mean()))
-            if i in pairs:
-                sel[i] = f
-        res = {"pair_mean_mag": np.array(mags), "cemr_pairs": np.array(pairs),
-               "cemr_flows": np.stack([sel[i] for i in pairs])}
-        write_npz(p, **res)
-        return res
-
-    def _cameras(self, frames, gt, key, source=None, fps=None, size=None):
-        """Cameras of the fair-format ``frames``; estimated from the clip read at ``size`` when that is
-        larger (the same centre crop, so only the intrinsics scale, up to the rounding of the crop)."""
-        import dataclasses
-
-        from geot2v.camera import get_camera_backend
-        from geot2v.io.video import load_fair
-        from geot2v.records import Cameras
-
-        p = self.cache.path("cameras", key, "npz")
-
-        def load(path):
-            z = _load_npz(path)
-            meta = json.loads(str(z["meta"]))
-            return Cameras(K=z["K"], T_w2c=z["T"], frame_status=meta["frame_status"], points=z["points"],
-                           colors=z["colors"], backend=meta["backend"], provenance=meta["provenance"],
-                           evidence=meta["evidence"])
-        hit = self.cache.read("cameras", key, "npz", load)
-        if hit is not None:
-            return hit
-        kw = dict(self.preset.camera_config)
-        kw.setdefault("max_points", self.preset.max_init_points)  # A6: at most 120k points
-        if self.preset.camera == "vggt":
-            kw.setdefault("weights_dir", self.weights_dir)
-        be = get_camera_backend(self.preset.camera, **kw)
-        n = frames.shape[1]
-        larger = bool(size) and size != n
-        src = load_fair(source, dataclasses.replace(self.preset.fmt, size=size), fps=fps).frames if larger else frames
-        with _ESTIMATE_LOCK:
-            cams = be.estimate(src, self.out / "work" / "cameras", gt=gt)
-        if larger:
-            K = cams.K.copy()
-            K[:, :2] *= n / size
-            cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": size, "used_at": n})
-        from geot2v.io.atomic import canonical_json
-
-        meta = {"frame_status": cams.frame_status, "backend": cams.backend, "provenance": cams.provenance,
-                "evidence": cams.evidence}
-        write_npz(p, K=cams.K, T=cams.T_w2c, points=cams.points, colors=cams.colors, meta=np.array(canonical_json(meta)))
-        return cams
-
-    def _fit(self, frames, cams, key, train_idx):
-        """The fit stage: from the cache, or a :class:`FitRequest` yielded to whoever drives this
-        profile (alone, or packed with other clips' requests), which sends the fit back."""
-        import dataclasses
-
-        import torch
-
-        from geot2v.splat.deform import DeformField
-        from geot2v.splat.gaussians import random_points_in_frusta
-        from geot2v.splat.train import FitJob, GaussianFit
-
-        cfg = dataclasses.replace(self.preset.train, rasterizer=self.rasterizer)
-        p = self.cache.path("fit", key, "pt")
-
-        def load(path):
-            sd = torch.load(path, map_location=self.device, weights_only=True)
-            meta = json.loads(self.cache.path("fit", key, "json").read_text())
-            params = {k[6:]: v.to(self.device) for k, v in sd.items() if k.startswith("gauss.")}
-            field = None
-            if cfg.deform:
-                field = DeformField(cfg.deform_depth, cfg.deform_width, cfg.xyz_freqs, cfg.t_freqs).to(self.device)
-                field.load_state_dict({k[6:]: v for k, v in sd.items() if k.startswith("field.")})
-            return GaussianFit(params, field, cfg, meta["n_frames"], meta["deform_active"], meta["history"],
-                               meta["timings"], meta["train_frames"]), meta
-        hit = self.cache.read("fit", key, "pt", load)
-        if hit is not None:
-            return hit
-        pts, cols = cams.points, cams.colors
-        notes = {}
-        if len(pts) < self.preset.min_init_points:
-            from geot2v.splat.gaussians import scene_extent
-
-            ext = scene_extent(cams.T_w2c, pts if len(pts) else None)
-            n_add = self.preset.min_init_points - len(pts)
-            rp, rc = random_points_in_frusta(cams.K, cams.T_w2c, n_add, 0.3 * ext, 6.0 * ext, frames.shape[2], cfg.seed)
-            pts, cols = np.concatenate([pts, rp]), np.concatenate([cols, rc])
-            notes["init"] = f"{n_add} random frustum points supplement {len(cams.points)} backend points"
-        fit = yield FitRequest(FitJob(frames, cams.K, cams.T_w2c, pts, cols, train_idx), cfg, self.device,
-                               self.progress)
-        with atomic_path(p, suffix=".pt") as tmp:
-            torch.save(fit.state_dict(), tmp)
-        meta = {"n_frames": fit.n_frames, "deform_active": fit.deform_active, "history": fit.history,
-                "timings": fit.timings, "train_frames": fit.train_frames, "n_init_points": int(len(pts)),
-                "notes": notes, "config": asdict(cfg)}
-        write_json(self.cache.path("fit", key, "json"), meta)
-        return fit, meta
-
-    def _static(self, fit, cams, key, size):
-        from geot2v.splat.static import collapse, flexible, render_views
-
-        p = self.cache.path("static", key, "npz")
-        hit = self.cache.read("static", key, "npz", _load_npz)
-        if hit is not None:
-            return hit
-        t0 = time.perf_counter()
-        offs = fit.offsets_at([fit.tau(t) for t in range(fit.n_frames)])  # every frame's, once for all three
-        flex = render_views(fit, lambda t: flexible(fit, t, offs), cams.K, cams.T_w2c, size, self.rasterizer)
-        self._median_gs = collapse(fit, "median", offsets=offs)  # also the PLY's
-        med = render_views(fit, self._median_gs, cams.K, cams.T_w2c, size, self.rasterizer)
-        mean = render_views(fit, collapse(fit, "mean", offsets=offs), cams.K, cams.T_w2c, size, self.rasterizer)
-        q = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
-        res = {"flexible": q(flex), "median": q(med), "mean": q(mean), "render_s": np.array(time.perf_counter() - t0)}
-        write_npz(p, **res)
-        return res
-
-    # ----------------------------------------------------------------------- run
-    def run(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None,
-            until: str | None = None) -> dict:
-        """Profile one clip; always returns (and writes) a profile dict, even on failure.
-
-        ``until``: stop after that stage (e.g. ``cameras`` on a CPU machine, the rest later on a GPU
-        one). The stopped profile is marked ``retry`` and not ok; a later run resumes from the cache.
-        """
-        res = profile_pack([(self, self.steps(source, gt_path, fps, prompt, clip_id, until))])[0]
+    def run(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None) -> ClipProfile:
+        """Profile one clip; always returns (and writes) its profile, even on failure. With the spec's
+        ``until``, the profile stops after that stage, marked ``retry`` and not ok; a later run resumes
+        from the stage cache."""
+        res = profile_pack([(self, self.steps(source, gt_path, fps, prompt, clip_id))])[0]
         if isinstance(res, BaseException):
             raise res
         return res
 
-    def steps(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None,
-              until: str | None = None):
-        """:meth:`run` as a generator: it yields one :class:`FitRequest` when its fit stage needs the
-        trainer (not when the fit is cached), expects the :class:`GaussianFit` sent back (or the
+    def steps(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None):
+        """:meth:`run` as a generator: it yields one :class:`~geot2v.stages.FitRequest` when its fit stage
+        needs the trainer (not when the fit is cached), expects the fit sent back (or the
         :class:`StageFailed` thrown in), and returns the profile. :func:`profile_pack` drives several."""
-        check_until(until)
         t_all = time.perf_counter()
-        pr = self.preset
-        prof = empty_profile(pr, source, clip_id, prompt, self.rasterizer, self.weight_hashes, self.device)
+        ctx = Context(self.spec, self.device, self.rasterizer, self.out, self.cache, source, gt_path, fps, prompt,
+                      self.progress)
+        profile = new_profile(self.spec, source, clip_id, prompt, gt_path, self.rasterizer, self.weight_hashes,
+                              self.device)
         self._clear_stale_outputs(source)
-
-        def unfinished(stage: str) -> None:
-            # until this run writes its own record, the folder says it is unfinished (never an older ok
-            # record) and which stage is running
-            write_json(self.out / "profile.json", {**prof, "status": {
-                **status, "ok": False, "failed_stage": stage, "retry": True,
-                "reason": f"unfinished: running the {stage} stage"}})
-
-        self._median_gs = None  # the MedianGS geometry, once the static stage computes it (not when cached)
-        timings = prof["timings"]
-        status = prof["status"]
-        stage = "ingest"
-        unfinished(stage)
-
-        def finished(name: str) -> None:  # record a completed stage; stop here if asked to
-            status["completed"].append(name)
-            if name != STAGES[-1] and until != name:
-                unfinished(STAGES[STAGES.index(name) + 1])
-            if self.on_stage is not None:
-                self.on_stage(name, time.perf_counter() - t_all)
-            if until == name:
-                raise _Stopped(name)
-
+        timings, completed, end = {}, [], {}
+        stage = STAGES[0]
         try:
-            t = time.perf_counter()
-            clip, gt = self._ingest(source, gt_path, fps)
-            frames = clip.frames
-            timings["ingest_s"] = time.perf_counter() - t
-            prof["input"].update(sha256=clip.sha256, fair_format=clip.meta["fair_format"],
-                                 reader=clip.meta.get("reader"), gt_path=str(gt_path) if gt_path else None)
-            in_key = hash_obj({"sha": clip.sha256, "fmt": config_dict(pr.fmt)})
-            for flag, note in input_flags(clip.meta, pr.fmt):
-                status["flags"].append(flag)
-                status["notes"].append(note)
-            finished("ingest")
-
-            stage = "flow"
-            t = time.perf_counter()
-            fk = self.cache.key("flow", {"clip": in_key}, {"flow": pr.flow, "cfg": pr.flow_config})
-            fl = self._flow(frames, fk, clip.meta["fair_format"].get("source_indices"))
-            timings["flow_s"] = time.perf_counter() - t
-            # F_orig is defined in px/frame at 256^2 (A5): a preset working at another size reports its
-            # measured flow in those units (flow in pixels scales linearly with the frame size)
-            from geot2v.trajectory import FLOW_REFERENCE_SIZE
-
-            unit = FLOW_REFERENCE_SIZE / pr.fmt.size
-            f_orig = unit * float(np.mean(fl["pair_mean_mag"]))
-            prof["metrics"]["flow"] = f_orig
-            prof["per_frame"]["flow_magnitude"] = (unit * fl["pair_mean_mag"]).tolist()
-            prof["provenance"]["flow_units"] = {"px_at": FLOW_REFERENCE_SIZE, "measured_at": pr.fmt.size, "scale": unit}
-            if not f_orig >= pr.gate.flow_threshold:  # evidence is a property of the video, known now
-                status["flags"].append("low_evidence")
-            finished("flow")
-
-            stage = "cameras"
-            t = time.perf_counter()
-            gt_key = hash_obj(str(gt_path)) if gt_path else None
-            cam_size = pr.camera_size if pr.camera != "oracle" and pr.camera_size > pr.fmt.size else pr.fmt.size
-            ck = self.cache.key("cameras", {"clip": in_key, "gt": gt_key},
-                                {"camera": pr.camera, "cfg": pr.camera_config,
-                                 **({"size": cam_size} if cam_size != pr.fmt.size else {})})
-            cams = self._cameras(frames, gt, ck, source=source, fps=fps, size=cam_size)
-            timings["cameras_s"] = time.perf_counter() - t
-            prof["cameras"] = cams.summary()
-            prof["metrics"]["camera_confidence"] = cams.evidence.get("camera_confidence", float("nan"))
-            self._write_camera_outputs(cams, frames.shape[1:3])
-            if not cams.ok:
-                raise StageFailed("cameras", cams.provenance.get("error")
-                                  or f"{int((~cams.posed).sum())} of {cams.n_frames} frames have no pose")
-            finished("cameras")
-
-            stage = "trajectory"
-            from geot2v.trajectory import active_gate, family_compliance, prompt_family, trajectory_descriptors
-
-            traj = trajectory_descriptors(cams.T_w2c, cams.K, frames.shape[2])
-            gate = active_gate(f_orig, traj, pr.gate)
-            prof["trajectory"] = traj.as_dict()
-            prof["gate"] = gate.as_dict()
-            prof["metrics"].update(turn=traj.turn_deg, path_per_step=traj.path_per_step, jitter=traj.jitter,
-                                   hfov_range=traj.hfov_range_deg)
-            if prompt:
-                fam = prompt_family(prompt)
-                prof["prompt_family"] = family_compliance(fam, cams.T_w2c, traj).as_dict()
-            if not gate.active:
-                status["flags"].append("under_acquired")
-            if not traj.ok:
-                status["flags"].append("failed_camera_diagnostic")
-            if cams.evidence.get("camera_confidence", 1.0) < 0.5:
-                status["flags"].append("camera_untrusted")
-            finished("trajectory")
-
-            stage = "fit"
-            t = time.perf_counter()
-            n = len(frames)
-            held = [i for i in range(n) if pr.heldout_every and i % pr.heldout_every == 0]
-            train_idx = [i for i in range(n) if i not in held]
-            kk = self.cache.key("fit", {"clip": in_key, "cams": ck},
-                                {"train": config_dict(pr.train), "rast": self.rasterizer, "held": held,
-                                 "init": [pr.max_init_points, pr.min_init_points]})
-            fit, fit_meta = yield from self._fit(frames, cams, kk, train_idx)
-            timings["fit_s"] = time.perf_counter() - t
-            prof["fit"] = {k: fit_meta[k] for k in ("history", "timings", "n_init_points", "notes", "train_frames")}
-            prof["fit"]["n_gaussians"] = int(len(fit.params["means"]))
-            finished("fit")
-
-            stage = "static"
-            t = time.perf_counter()
-            sk = self.cache.key("static", {"fit": kk}, {"rast": self.rasterizer})
-            rend = self._static(fit, cams, sk, frames.shape[1:3])
-            timings["static_s"] = time.perf_counter() - t
-            finished("static")
-
-            stage = "metrics"
-            t = time.perf_counter()
-            self._metrics(prof, frames, rend, fl, fit, held)
-            timings["metrics_s"] = time.perf_counter() - t
-            finished("metrics")
-            self._write_artifacts(frames, rend, fl, fit, prof)
+            for stage in STAGES:
+                write_profile(self.out, _unfinished(profile, stage.name, completed, timings))
+                t = time.perf_counter()
+                rec = (yield from stage.run(ctx)) if inspect.isgeneratorfunction(stage.run) else stage.run(ctx)
+                timings[f"{stage.name}_s"] = time.perf_counter() - t
+                ctx.records[stage.name] = rec
+                profile = rec.apply(profile)
+                completed.append(stage.name)
+                if self.on_stage is not None:
+                    self.on_stage(stage.name, time.perf_counter() - t_all)
+                if self.spec.until == stage.name:
+                    raise _Stopped(stage.name)
+            write_artifacts(ctx, profile)
         except _Stopped as e:
-            status["stopped_after"] = str(e)
-            status["retry"] = True
-            status["reason"] = f"stopped after the {e} stage (until={e}); a later run resumes from the stage cache"
-            status["skipped"] = [s for s in STAGES if s not in status["completed"]]
+            end = {"stopped_after": str(e), "retry": True,
+                   "reason": f"stopped after the {e} stage (until={e}); a later run resumes from the stage cache",
+                   "skipped": tuple(s.name for s in STAGES if s.name not in completed)}
         except (GeoT2VError, RuntimeError, ValueError, OSError) as e:
             if isinstance(e, (WeightsMissing, BackendUnavailable)):
                 raise
-            reason = str(e.reason) if isinstance(e, StageFailed) else f"{type(e).__name__}: {e}"
-            status["failed_stage"] = stage
-            status["reason"] = reason
-            if not isinstance(e, GeoT2VError):
-                status["traceback"] = traceback.format_exc(limit=6)
-            status["skipped"] = [s for s in STAGES if s not in status["completed"] and s != stage]
-            log.warning("profile of %s stopped at %s: %s", source, stage, reason)
+            end = _failure(e, stage.name, completed)
+            if getattr(e, "record", None) is not None:  # what a failed stage still found
+                profile = e.record.apply(profile)
+            log.warning("profile of %s stopped at %s: %s", source, stage.name, end["reason"])
         timings["total_s"] = time.perf_counter() - t_all
-        if self.cache.discarded:
-            status["notes"].append("unreadable stage cache discarded and recomputed: " + "; ".join(self.cache.discarded))
-        status["ok"] = status["failed_stage"] is None and "stopped_after" not in status
-        write_json(self.out / "profile.json", prof)
-        return prof
-
-    OUTPUTS = ("contact_sheet.png", "previews.npz", "gaussians.ply", "colmap", "work")  # a clip's own files
+        notes = ("unreadable stage cache discarded and recomputed: " + "; ".join(self.cache.discarded),) \
+            if self.cache.discarded else ()
+        status = dataclasses.replace(profile.status, completed=tuple(completed), notes=profile.status.notes + notes,
+                                     ok=not end, **end)
+        profile = profile.replace(status=status, timings=timings)
+        write_profile(self.out, profile)
+        return profile
 
     def _clear_stale_outputs(self, source) -> None:
         """Remove the user-facing files of an earlier run of another input (or of an unreadable record)
         from this folder, so that it never shows one clip's renders beside another's profile. The stage
         cache stays: it is content-addressed."""
-        import shutil
-
         from geot2v.io.video import input_sha256
 
         p = self.out / "profile.json"
@@ -541,101 +198,60 @@ class Profiler:
             elif q.exists():
                 q.unlink()
 
-    # --------------------------------------------------------------------- metrics
-    def _metrics(self, prof, frames, rend, fl, fit, held):
-        from geot2v.flow import get_flow_backend
-        from geot2v.metrics.flow import CEMR_STILL_PX, cemr
-        from geot2v.metrics.image import DISTANCES, per_frame_errors
-        from geot2v.splat.deform import deformation_energy
-        from geot2v.trajectory import FLOW_REFERENCE_SIZE
 
-        pr = self.preset
-        m, pf = prof["metrics"], prof["per_frame"]
-        eval_idx = held if held else list(range(len(frames)))
-        prof["evaluation_frames"] = eval_idx
-        dists = dict(DISTANCES)
-        lp = None
-        if "lpips" in pr.distances or pr.lpips in ("required", "if-available"):
-            try:
-                from geot2v.weights import load_lpips
-
-                lp = load_lpips(self.weights_dir, device=self.device)
-                prof["provenance"]["weights"].update({f"lpips:{k}": v for k, v in lp.hashes.items()})
-            except (WeightsMissing, BackendUnavailable) as e:
-                if pr.lpips == "required":
-                    raise
-                prof["status"]["notes"].append(f"LPIPS not computed: {e}")
-        if lp is not None:
-            dists["lpips"] = lp.per_frame
-        v = frames[eval_idx]
-        errs = {k: per_frame_errors(v, rend[k][eval_idx], dists, self.device) for k in ("flexible", "median", "mean")}
-        for name in dists:
-            e_fit, e_med, e_mean = errs["flexible"][name], errs["median"][name], errs["mean"][name]
-            m[f"e_fit_{name}"] = float(np.mean(e_fit))
-            m[f"e_med_{name}"] = float(np.mean(e_med))
-            m[f"e_mean_{name}"] = float(np.mean(e_mean))
-            pf[f"e_fit_{name}"] = e_fit.tolist()
-            pf[f"e_med_{name}"] = e_med.tolist()
-        prim = pr.primary if f"e_med_{pr.primary}" in m else "dssim"
-        m["distance"] = prim
-        m["e_fit"] = m[f"e_fit_{prim}"]
-        m["e_med"] = m[f"e_med_{prim}"]
-        m["sf_gap"] = m["e_med"] - m["e_fit"]
-        m["psnr_med"], m["psnr_fit"] = m["e_med_psnr"], m["e_fit_psnr"]
-        m["ssim_med"], m["ssim_fit"] = m["e_med_ssim"], m["e_fit_ssim"]
-        fb = get_flow_backend(pr.flow, **pr.flow_config)
-        pairs = [int(i) for i in fl["cemr_pairs"]]
-        f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
-        c, per_pair = cemr(fl["cemr_flows"], f_med, still=CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE)
-        m["cemr"] = c
-        prof["cemr"] = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
-                        "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}
-        if f_med.size and prof["metrics"]["flow"] < pr.gate.flow_threshold:
-            prof["status"]["notes"].append("CEMR on a low-flow clip is a low-evidence warning (Sec. 4.5)")
-        if fit.deform_active:
-            m["e_deform"] = deformation_energy(fit.field, fit.params["means"], pr.deform_energy_times,
-                                               pr.deform_energy_max_gaussians, pr.deform_energy_chunk, pr.train.seed)
-        else:
-            m["e_deform"] = float("nan")
-            prof["status"]["notes"].append("deformation energy undefined: no deformation was trained")
-        self._f_med = f_med  # kept for the contact sheet
-
-    # ------------------------------------------------------------------- outputs
-    def _write_camera_outputs(self, cams, hw):
-        from geot2v.io.colmap_model import write_colmap_text
-
-        if cams.posed.any():
-            try:
-                write_colmap_text(cams, tuple(hw), self.out / "colmap")
-            except Exception as e:  # the model is an artifact; its failure must not stop the profile
-                log.warning("could not write COLMAP model: %s", e)
-
-    def _write_artifacts(self, frames, rend, fl, fit, prof):
-        from geot2v.figures import cemr_contact_sheet, previews
-        from geot2v.io.atomic import write_npz
-        from geot2v.io.ply import write_ply
-
-        cemr_contact_sheet(self.out / "contact_sheet.png", frames, rend["flexible"], rend["median"],
-                           fl["cemr_flows"], self._f_med, [int(i) for i in fl["cemr_pairs"]], prof["metrics"])
-        write_npz(self.out / "previews.npz", **previews(frames, rend["flexible"], rend["median"]))
-        from geot2v.splat.static import collapse
-
-        write_ply(self.out / "gaussians.ply", fit.params,
-                  self._median_gs if self._median_gs is not None else collapse(fit, "median"))
+def _unfinished(profile: ClipProfile, stage: str, completed: list, timings: dict) -> ClipProfile:
+    """The record a clip's folder holds while ``stage`` runs: never an older ok record, and it says which stage."""
+    status = dataclasses.replace(profile.status, completed=tuple(completed), ok=False, failed_stage=stage, retry=True,
+                                 reason=f"unfinished: running the {stage} stage")
+    return profile.replace(status=status, timings=dict(timings))
 
 
-@dataclass
-class FitRequest:
-    """A clip's fit stage asking for the trainer: its job, config, device and progress callback."""
+def _failure(e: Exception, stage: str, completed: list) -> dict:
+    """The status fields of a profile that failed at ``stage`` with ``e``."""
+    end = {"failed_stage": stage, "reason": str(e.reason) if isinstance(e, StageFailed) else f"{type(e).__name__}: {e}",
+           "skipped": tuple(s.name for s in STAGES if s.name not in completed and s.name != stage)}
+    if not isinstance(e, GeoT2VError):
+        end["traceback"] = traceback.format_exc(limit=6)
+    return end
 
-    job: object  # splat.train.FitJob
-    cfg: object  # splat.train.TrainConfig
-    device: str
-    progress: object = None
 
-    def pack_key(self):
-        """Requests with equal keys can be fitted in one pack (one config, device and frame size)."""
-        return (hash_obj(asdict(self.cfg)), self.device, self.job.frames.shape[1:3])
+def write_profile(out, profile: ClipProfile) -> Path:
+    """Write ``profile`` as ``out/profile.json`` (atomically): the one writer of that file."""
+    path = Path(out) / "profile.json"
+    write_json(path, profile.to_dict())
+    return path
+
+
+def new_profile(spec: RunSpec, source, clip_id=None, prompt=None, gt_path=None, rasterizer: str | None = None,
+                weight_hashes: dict | None = None, device: str | None = None) -> ClipProfile:
+    """A profile before any stage ran (every metric NaN, status not ok): the skeleton of the Profiler's
+    records and of the panel's records of clips whose worker died."""
+    import torch
+
+    from geot2v.schema import METRIC_FIELDS
+
+    pr = spec.preset
+    prov = Provenance(
+        preset=pr.name, preset_config=json.loads(json.dumps(asdict(pr), default=str)), config_hash=spec.config_hash,
+        backends={"camera": pr.camera, "flow": pr.flow, "rasterizer": rasterizer or pr.rasterizer, "distance": pr.primary},
+        versions={"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
+                  **_pkg_versions()},
+        weights=dict(weight_hashes or {}), seed=pr.train.seed, git=git_hash(), code_sha256=code_sha256(),
+        device=device, device_name=_device_name(device),
+        # CPU results are bit-identical for the same seed *and* thread count (reduction order)
+        torch_threads=torch.get_num_threads())
+    metrics = dict.fromkeys(METRIC_FIELDS + ("psnr_fit", "ssim_fit", "path_per_step", "jitter", "hfov_range"), math.nan)
+    return ClipProfile(clip_id=clip_id or Path(str(source)).stem, prompt=prompt, provenance=prov, metrics=metrics,
+                       input=InputInfo(str(source), gt_path=str(gt_path) if gt_path else None))
+
+
+def write_failure(out, spec: RunSpec, row: dict, reason: str, stage: str, retry: bool = False) -> Path:
+    """A failure record for a manifest row whose profile never ran to its own end (its worker died, or a
+    backend raised past the profile's handling)."""
+    prof = new_profile(spec, row.get("path"), row["clip_id"], row.get("prompt") or None)
+    prof = prof.replace(status=Status(failed_stage=stage, reason=reason, retry=retry))
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return write_profile(out, prof)
 
 
 def profile_pack(items: list, threads: int | None = None) -> list:
@@ -725,41 +341,6 @@ def _advance(gen, fit=_START):
         return e
 
 
-def empty_profile(pr: Preset, source, clip_id=None, prompt=None, rasterizer: str | None = None,
-                  weight_hashes: dict | None = None, device: str | None = None) -> dict:
-    """A profile before any stage ran (every metric NaN, status not ok): the one skeleton behind both
-    the Profiler's records and the panel's records of clips whose worker died (``geot2v/schema.py``)."""
-    import torch
-
-    from geot2v.schema import METRIC_FIELDS
-
-    return {
-        "schema_version": PROFILE_SCHEMA_VERSION,
-        "clip_id": clip_id or Path(str(source)).stem,
-        "input": {"source": str(source), "sha256": None},  # filled once the input is read
-        "prompt": prompt,
-        "metrics": dict.fromkeys(METRIC_FIELDS + ("psnr_fit", "ssim_fit", "path_per_step", "jitter", "hfov_range"),
-                                 float("nan")),
-        "per_frame": {},
-        "status": {"ok": False, "completed": [], "failed_stage": None, "reason": None, "skipped": [], "flags": [],
-                   "notes": []},
-        "gate": None, "trajectory": None, "cameras": None, "cemr": None, "fit": None, "prompt_family": None,
-        "timings": {},
-        "provenance": {
-            "preset": pr.name, "preset_config": json.loads(json.dumps(asdict(pr), default=str)),
-            "config_hash": hash_obj(config_dict(pr)),
-            "backends": {"camera": pr.camera, "flow": pr.flow, "rasterizer": rasterizer or pr.rasterizer,
-                         "distance": pr.primary},
-            "versions": {"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
-                         **_pkg_versions()},
-            "weights": dict(weight_hashes or {}), "seed": pr.train.seed, "git": git_hash(), "code_sha256": code_sha256(),
-            "device": device, "device_name": _device_name(device),
-            # CPU results are bit-identical for the same seed *and* thread count (reduction order)
-            "torch_threads": torch.get_num_threads(),
-        },
-    }
-
-
 def _device_name(device) -> str:
     """The accelerator's name (e.g. "NVIDIA H200") for timings to be read against, or the CPU's architecture."""
     import torch
@@ -779,5 +360,3 @@ def _pkg_versions() -> dict:
     return out
 
 
-def is_nan(x) -> bool:
-    return x is None or (isinstance(x, float) and math.isnan(x))

@@ -6,7 +6,7 @@ They sit at the bottom of the package (they import nothing of it), so a reader (
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -62,3 +62,146 @@ class Cameras:
                 "evidence": self.evidence, "provenance": self.provenance}
 
 
+# ---------------------------------------------------------------------------------------- the profile
+PROFILE_SCHEMA_VERSION = 1
+
+
+def _json_value(x):
+    """Tuples as lists, recursively (the JSON form of a record's fields)."""
+    if isinstance(x, (list, tuple)):
+        return [_json_value(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _json_value(v) for k, v in x.items()}
+    return x
+
+
+@dataclass(frozen=True)
+class Status:
+    """The status s of P(V, p): whether the profile is complete, which stages ran, what stopped it, and
+    the flags and notes a reader of its numbers must see. ``retry``: a later run should do the clip
+    again (unfinished, stopped, or its worker died); ``stopped_after``: the ``until`` stage."""
+
+    ok: bool = False
+    completed: tuple = ()
+    failed_stage: str | None = None
+    reason: str | None = None
+    skipped: tuple = ()
+    flags: tuple = ()
+    notes: tuple = ()
+    stopped_after: str | None = None
+    retry: bool | None = None
+    traceback: str | None = None
+
+    def with_(self, flags=(), notes=()) -> Status:
+        """This status with ``flags`` and ``notes`` appended."""
+        return replace(self, flags=self.flags + tuple(flags), notes=self.notes + tuple(notes))
+
+    def to_dict(self) -> dict:
+        """The JSON form (the optional keys only when set)."""
+        d = {"ok": self.ok, "completed": list(self.completed), "failed_stage": self.failed_stage, "reason": self.reason,
+             "skipped": list(self.skipped), "flags": list(self.flags), "notes": list(self.notes)}
+        d.update({k: getattr(self, k) for k in ("stopped_after", "retry", "traceback") if getattr(self, k) is not None})
+        return d
+
+
+@dataclass(frozen=True)
+class InputInfo:
+    """What was read: the source path, its bytes' sha256 (None until read), and once ingested the fair
+    format's record of what was done to it, the reader and the ground truth used."""
+
+    source: str
+    sha256: str | None = None
+    fair_format: dict | None = None
+    reader: str | None = None
+    gt_path: str | None = None
+
+    def to_dict(self) -> dict:
+        """The JSON form (the ingest fields once the input was read)."""
+        d = {"source": self.source, "sha256": self.sha256}
+        if self.fair_format is not None:
+            d.update(fair_format=self.fair_format, reader=self.reader, gt_path=self.gt_path)
+        return d
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """How the numbers were made: preset (name, full config and its hash), resolved backends, package
+    versions, weight hashes, seed, code (git and source hashes), device, torch threads, flow units."""
+
+    preset: str
+    preset_config: dict
+    config_hash: str
+    backends: dict
+    versions: dict
+    weights: dict
+    seed: int
+    git: str
+    code_sha256: str
+    device: str | None
+    device_name: str
+    torch_threads: int
+    flow_units: dict | None = None
+
+    def to_dict(self) -> dict:
+        """The JSON form (``flow_units`` once the flow stage ran)."""
+        d = {f: getattr(self, f) for f in self.__dataclass_fields__ if f != "flow_units"}
+        return d if self.flow_units is None else {**d, "flow_units": self.flow_units}
+
+
+@dataclass(frozen=True)
+class ClipProfile:
+    """P(V, p) of one clip (paper Sec. 3.1) with its provenance: what ``profile.json`` holds.
+
+    ``metrics`` maps the schema's metric names (``geot2v.schema.METRIC_FIELDS`` and the per-distance
+    variants) to numbers (NaN: not computed, ``status.notes`` says why); ``per_frame`` maps names to
+    per-frame lists; the sections ``gate``, ``trajectory``, ``cameras``, ``cemr``, ``fit`` and
+    ``prompt_family`` are the JSON forms of their stages' records, None until those ran. Each stage's
+    record adds its part (``apply``); :func:`geot2v.profile.write_profile` is the one writer.
+    """
+
+    clip_id: str
+    input: InputInfo
+    provenance: Provenance
+    metrics: dict
+    prompt: str | None = None
+    per_frame: dict = field(default_factory=dict)
+    status: Status = Status()
+    gate: dict | None = None
+    trajectory: dict | None = None
+    cameras: dict | None = None
+    cemr: dict | None = None
+    fit: dict | None = None
+    prompt_family: dict | None = None
+    timings: dict = field(default_factory=dict)
+    evaluation_frames: list | None = None
+    schema_version: int = PROFILE_SCHEMA_VERSION
+
+    def replace(self, **kw) -> ClipProfile:
+        """This profile with fields changed."""
+        return replace(self, **kw)
+
+    def with_metrics(self, metrics: dict | None = None, per_frame: dict | None = None) -> ClipProfile:
+        """This profile with ``metrics`` and ``per_frame`` entries set."""
+        return replace(self, metrics={**self.metrics, **(metrics or {})}, per_frame={**self.per_frame, **(per_frame or {})})
+
+    def to_dict(self) -> dict:
+        """The JSON form written as ``profile.json`` (``geot2v.schema.PROFILE_SCHEMA`` describes it)."""
+        d = {"schema_version": self.schema_version, "clip_id": self.clip_id, "input": self.input.to_dict(),
+             "prompt": self.prompt, "metrics": dict(self.metrics), "per_frame": _json_value(self.per_frame),
+             "status": self.status.to_dict(), "gate": self.gate, "trajectory": self.trajectory, "cameras": self.cameras,
+             "cemr": self.cemr, "fit": self.fit, "prompt_family": self.prompt_family, "timings": dict(self.timings),
+             "provenance": self.provenance.to_dict()}
+        if self.evaluation_frames is not None:
+            d["evaluation_frames"] = list(self.evaluation_frames)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ClipProfile:
+        """A profile read back from its JSON form (``to_dict``'s inverse)."""
+        st = d["status"]
+        status = Status(**{**st, **{k: tuple(st.get(k, ())) for k in ("completed", "skipped", "flags", "notes")}})
+        kw = {k: d.get(k) for k in ("prompt", "gate", "trajectory", "cameras", "cemr", "fit", "prompt_family",
+                                    "evaluation_frames")}
+        return cls(clip_id=d["clip_id"], input=InputInfo(**d["input"]), provenance=Provenance(**d["provenance"]),
+                   metrics=dict(d["metrics"]), per_frame=dict(d.get("per_frame", {})), status=status,
+                   timings=dict(d.get("timings", {})), schema_version=d.get("schema_version", PROFILE_SCHEMA_VERSION), **kw)

@@ -38,8 +38,7 @@ EPS = 1e-8
 N_ARC = 10  # A5: 10 arc-length samples
 SG_MAX_WINDOW = 11  # A5: largest odd window up to 11 frames
 SG_MIN_WINDOW = 3  # A5: at least 3 frames
-FLOW_THRESHOLD = 0.2604628  # A5: px/frame at 256^2
-FLOW_REFERENCE_SIZE = 256  # the frame size of FLOW_THRESHOLD's unit
+FLOW_THRESHOLD = 0.2604628  # A5: px/frame at 256^2 (metrics.flow.FLOW_REFERENCE_SIZE)
 TURN_THRESHOLD = 360.0  # A5: degrees
 
 

@@ -61,22 +61,24 @@ def test_profile_until_stops_and_resumes(tmp_path):
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
     from geot2v.io.video import write_png_folder
     from geot2v.profile import Profiler
+    from geot2v.runspec import RunSpec
 
     preset = "smoke"
     _, gt_small = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1))
     frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 1))
     write_png_folder(tmp_path / "clip", frames)
     gt_small.save(tmp_path / "gt_small.npz")  # a ground truth that does not belong to these frames
-    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt_small.npz")
+    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt_small.npz").to_dict()
     assert bad["status"]["failed_stage"] == "ingest" and "32x32 depth maps for 64x64" in bad["status"]["reason"]
     gt.save(tmp_path / "gt.npz")
-    p1 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz", until="cameras")
+    p1 = Profiler(RunSpec.build(preset, until="cameras"), out=tmp_path / "out").run(tmp_path / "clip",
+                                                                               gt_path=tmp_path / "gt.npz").to_dict()
     st = p1["status"]
     assert not st["ok"] and st["retry"] and st["stopped_after"] == "cameras"
     assert st["completed"] == ["ingest", "flow", "cameras"] and "fit" in st["skipped"]
     cached = sorted(p.name.split("-")[0] for p in (tmp_path / "out" / "stages").iterdir())
     assert "cameras" in cached and "fit" not in cached
-    p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
+    p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz").to_dict()
     assert p2["status"]["ok"] and p2["metrics"]["flow"] == p1["metrics"]["flow"]
     from geot2v.io.atomic import read_json
     from geot2v.schema import validate

@@ -317,6 +317,7 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
     from geot2v.io.video import write_png_folder
     from geot2v.profile import Profiler
     from geot2v.records import Cameras
+    from geot2v.runspec import RunSpec
 
     seen = []
 
@@ -338,7 +339,7 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
     rng = np.random.default_rng(0)
     src = tmp_path / "clip"
     write_png_folder(src, rng.integers(0, 255, (49, 300, 400, 3), dtype=np.uint8))
-    Profiler("smoke", out=tmp_path / "out", camera="colmap").run(str(src), until="cameras")
+    Profiler(RunSpec.build("smoke", ["camera=colmap"], until="cameras"), out=tmp_path / "out").run(str(src))
     assert seen == [(256, 256)]
     z = np.load(glob.glob(str(tmp_path / "out" / "stages" / "cameras-*.npz"))[0])
     assert np.allclose(z["K"][0], [[1.2 * 64, 0, 32], [0, 1.2 * 64, 32], [0, 0, 1]])

@@ -17,6 +17,7 @@ import pytest
 
 from geot2v.errors import InputError
 from geot2v.panel.manifest import read_manifest, write_manifest
+from geot2v.runspec import RunSpec
 
 # provenance of *when and from which commit* a clip ran, not of what it measured
 TIME_COLS = ("time_total_s", "git")
@@ -31,7 +32,7 @@ def validated(tmp_path_factory):
     root = tmp_path_factory.mktemp("smoke")
     real = DATA / "real_static"
     build_suite(load_spec("smoke"), root / "suite", real_root=str(real) if real.exists() else None, progress=False)
-    rc = run_validation(root / "suite", preset="smoke", out=root / "validate", workers=2)
+    rc = run_validation(root / "suite", "smoke", out=root / "validate", workers=2)
     return root, rc
 
 
@@ -43,7 +44,7 @@ def estimated(tmp_path_factory, shared_data):
 
     root = tmp_path_factory.mktemp("estimated")
     build_suite(load_spec("smoke-estimated"), root / "suite", real_root=str(shared_data / "real_static"), progress=False)
-    rc = run_validation(root / "suite", preset="smoke:camera=colmap", out=root / "validate", workers=2)
+    rc = run_validation(root / "suite", "smoke:camera=colmap", out=root / "validate", workers=2)
     return root, rc, json.loads((root / "validate" / "validation.json").read_text())
 
 
@@ -202,7 +203,7 @@ def test_killed_panel_resumes_to_the_same_table(validated, tmp_path):
     assert all(json.loads(f.read_text())["status"]["retry"] for f in unfinished)  # never an ok record
     from geot2v.panel.run import run_panel
 
-    summary = run_panel(man, preset="smoke", out=run, workers=2)
+    summary = run_panel(man, "smoke", out=run, workers=2)
     assert summary["skipped_done"] >= 1 and summary["not_ok"] == 0
     resumed = pd.read_parquet(run / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
     full = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
@@ -220,7 +221,7 @@ def test_packed_panel_matches_the_unpacked_one(validated, tmp_path):
     root, _ = validated
     man = tmp_path / "m.csv"
     keep = _subset_manifest(root, man, n=2)
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", pack=2)
+    s = run_panel(man, "smoke", out=tmp_path / "run", pack=2)
     assert s["ran"] == 2 and s["not_ok"] == 0
     a = pd.read_parquet(tmp_path / "run" / "panel.parquet").set_index("clip_id")
     b = pd.read_parquet(root / "validate" / "panel.parquet").set_index("clip_id").loc[a.index]
@@ -247,7 +248,7 @@ def test_bad_manifest_rows_are_recorded(tmp_path):
     assert "same folder clips/a as 'a' (row 2)" in reasons and "empty path" in reasons and "not an integer" in reasons
     from geot2v.panel.run import run_panel
 
-    s = run_panel(man, preset="smoke", out=tmp_path / "run")
+    s = run_panel(man, "smoke", out=tmp_path / "run")
     assert s["rejected_rows"] == 3 and s["not_ok"] == 1
     df = pd.read_parquet(tmp_path / "run" / "panel.parquet")
     assert df.loc[0, "failed_stage"] == "ingest" and "no such file" in df.loc[0, "reason"]
@@ -259,7 +260,7 @@ def test_ids_cannot_escape_the_run(tmp_path):
 
     man = tmp_path / "m.csv"
     man.write_text("clip_id,path\n../../evil,/x.mp4\n/abs,/x.mp4\n.,/x.mp4\n")
-    s = run_panel(man, preset="smoke", out=tmp_path / "run")
+    s = run_panel(man, "smoke", out=tmp_path / "run")
     assert s["rejected_rows"] == 3 and s["ran"] == 0
     assert not (tmp_path / "evil").exists() and not any((tmp_path / "run" / "clips").glob("*"))
     with pytest.raises(InputError, match="escapes"):  # the last line of defence, below the manifest's check
@@ -285,7 +286,7 @@ def test_ray_executor_on_one_machine(validated, tmp_path):
     root, _ = validated
     man = tmp_path / "m.csv"
     _subset_manifest(root, man, n=1)
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", executor="ray")
+    s = run_panel(man, "smoke", out=tmp_path / "run", executor="ray")
     assert s["ran"] == 1 and s["not_ok"] == 0
     a = pd.read_parquet(tmp_path / "run" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
     b = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
@@ -323,16 +324,18 @@ def test_unknown_until_stage_fails_before_any_clip(tmp_path):
     man = tmp_path / "m.csv"
     man.write_text("clip_id,path\na,/nonexistent/a.mp4\n")
     with pytest.raises(SpecError, match="cannot stop after 'metrics'"):
-        run_panel(man, preset="smoke", out=tmp_path / "run", until="metrics")
+        run_panel(man, RunSpec.build("smoke", until="metrics"), out=tmp_path / "run")
     assert not list((tmp_path / "run").glob("clips/**/profile.json"))
 
 
 def test_schema_catches_violations_and_failure_records_conform(tmp_path):
     from geot2v.io.atomic import read_json
-    from geot2v.panel.run import _write_failure
+    from geot2v.profile import write_failure
+    from geot2v.runspec import RunSpec
     from geot2v.schema import validate
 
-    _write_failure(tmp_path / "c", {"clip_id": "m/c", "path": "/x.mp4"}, "smoke", None, "Killed: worker died", "profile")
+    write_failure(tmp_path / "c", RunSpec.build("smoke"), {"clip_id": "m/c", "path": "/x.mp4"}, "Killed: worker died",
+                  "profile")
     rec = read_json(tmp_path / "c" / "profile.json")
     assert validate(rec) == []
     bad = dict(rec, metrics={k: v for k, v in rec["metrics"].items() if k != "cemr"} | {"flow": "fast"})
@@ -350,9 +353,9 @@ def test_bad_panel_options_fail_before_any_output(tmp_path):
     man = tmp_path / "m.csv"
     man.write_text("clip_id,path\na,/x.mp4\n")
     with pytest.raises(SpecError, match="pack"):
-        run_panel(man, preset="smoke", out=tmp_path / "run", pack=0)
+        run_panel(man, "smoke", out=tmp_path / "run", pack=0)
     with pytest.raises(InputError, match="executor"):
-        run_panel(man, preset="smoke", out=tmp_path / "run", executor="slurm")
+        run_panel(man, "smoke", out=tmp_path / "run", executor="slurm")
     assert not (tmp_path / "run").exists()
 
 
@@ -364,11 +367,11 @@ def test_a_timed_out_worker_is_recorded_and_redone_on_resume(tmp_path):
 
     man = tmp_path / "m.csv"
     man.write_text("clip_id,path,model\nm/a,/nonexistent/a.mp4,m\n")
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", timeout_s=0.3)
+    s = run_panel(man, "smoke", out=tmp_path / "run", timeout_s=0.3)
     st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
     assert s["not_ok"] == 1 and st["failed_stage"] == "worker" and st["retry"]
     assert "timed out after 0.3 s" in st["reason"]
-    s2 = run_panel(man, preset="smoke", out=tmp_path / "run")
+    s2 = run_panel(man, "smoke", out=tmp_path / "run")
     st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
     assert s2["skipped_done"] == 0 and st["failed_stage"] == "ingest" and not st.get("retry")
 
@@ -386,13 +389,13 @@ def test_a_limited_run_records_the_whole_manifest_and_a_later_run_resumes_it(tmp
         rows.append(f"m/c{i},{tmp_path / f'v{i}'},m")
     man = tmp_path / "m.csv"
     man.write_text("clip_id,path,model\n" + "\n".join(rows) + "\n")
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", limit=1, until="ingest")
+    s = run_panel(man, RunSpec.build("smoke", until="ingest"), out=tmp_path / "run", limit=1)
     assert s["clips"] == 1 and s["ran"] == 1
     assert len(read_json(tmp_path / "run" / "manifest_rows.json")) == 3
     df = pd.read_parquet(tmp_path / "run" / "panel.parquet").set_index("clip_id")
     assert len(df) == 3 and (df.loc[["m/c1", "m/c2"], "failed_stage"] == "not_run").all()
     assert df.loc["m/c0", "failed_stage"] != "not_run" and not df["gated"].any()
-    s2 = run_panel(man, preset="smoke", out=tmp_path / "run", until="ingest")
+    s2 = run_panel(man, RunSpec.build("smoke", until="ingest"), out=tmp_path / "run")
     assert s2["clips"] == 3 and s2["ran"] == 3  # stopped clips are redone (resumed from their stage cache)
 
 
@@ -404,7 +407,7 @@ def test_validation_stopped_early_judges_nothing_and_resumes(validated, tmp_path
 
     root, _ = validated
     out = tmp_path / "v"
-    assert run_validation(root / "suite", preset="smoke", out=out, first=2, until="ingest") == 0
+    assert run_validation(root / "suite", RunSpec.build("smoke", until="ingest"), out=out, first=2) == 0
     assert not (out / "validation.json").exists()
     rows = read_json(out / "manifest_rows.json")
     assert len(rows) > 2 and len(list(out.glob("clips/**/profile.json"))) == 2

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from geot2v.cli import main as geot2v_main
+from geot2v.runspec import RunSpec
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "tiny_orbit"
 
@@ -64,7 +65,12 @@ def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, mo
         raise KeyError("a bug")
         yield  # unreachable: a generator, like the real stage
 
-    monkeypatch.setattr(Profiler, "_fit", boom)
+    import dataclasses
+
+    import geot2v.profile
+
+    monkeypatch.setattr(geot2v.profile, "STAGES", tuple(dataclasses.replace(s, run=boom) if s.name == "fit" else s
+                                                        for s in geot2v.profile.STAGES))
     with pytest.raises(KeyError):
         Profiler("smoke", out=out).run(str(FIX / "frames"), gt_path=str(FIX / "gt.npz"))
     st = json.loads((out / "profile.json").read_text())["status"]
@@ -84,13 +90,13 @@ def test_a_failed_input_is_retried_once_it_is_there(tiny_profile, tmp_path):
     clip = tmp_path / "clip"
     man = tmp_path / "m.csv"
     man.write_text(f"clip_id,path,gt_path\na,{clip},{FIX / 'gt.npz'}\n")
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", until="flow")
+    s = run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
     assert s["not_ok"] == 1
     assert json.loads((tmp_path / "run/clips/a/profile.json").read_text())["status"]["failed_stage"] == "ingest"
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", until="flow")
+    s = run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
     assert s["ran"] == 0 and s["skipped_done"] == 1  # still missing: nothing to retry
     shutil.copytree(FIX / "frames", clip)
-    s = run_panel(man, preset="smoke", out=tmp_path / "run", until="flow")
+    s = run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
     assert s["ran"] == 1
     st = json.loads((tmp_path / "run/clips/a/profile.json").read_text())["status"]
     assert st["stopped_after"] == "flow"
@@ -135,7 +141,7 @@ def test_input_flags_reach_the_profile_and_the_panel_table(tmp_path):
     man.write_text(f"clip_id,path\nt,{d}\n")
     from geot2v.panel.run import run_panel
 
-    run_panel(man, preset="smoke", out=tmp_path / "run", until="flow")
+    run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
     st = json.loads((tmp_path / "run/clips/t/profile.json").read_text())["status"]
     assert {"upscaled_input", "short_input"} <= set(st["flags"]) and any("10x10" in n for n in st["notes"])
     import pandas as pd

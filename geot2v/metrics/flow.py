@@ -14,6 +14,7 @@ CEMR_EPS = 1e-6  # Sec. 4.5
 # 0.003-0.03 px/frame (H.264 at 256^2; eight real-derived frozen controls), the active gate's threshold 0.26
 # (our extension of the paper's 0/eps rule)
 CEMR_STILL_PX = 0.05
+FLOW_REFERENCE_SIZE = 256  # A5 states flows (and the gate's threshold) in px/frame at 256^2
 
 
 def mean_flow_magnitude(flows: np.ndarray) -> float:
@@ -26,6 +27,19 @@ def mean_flow_magnitude(flows: np.ndarray) -> float:
     flows = np.asarray(flows)
     check_shape(flows, (None,) * (flows.ndim - 1) + (2,), "flows")
     return float(np.linalg.norm(flows, axis=-1).mean())
+
+
+def flow_in_reference_units(pair_mags, size: int) -> tuple[float, list[float], float]:
+    """F_orig in A5's unit, px/frame at 256^2, from the mean flow magnitude of each adjacent pair
+    measured at ``size``^2 (flow in pixels scales linearly with the frame size): (F_orig, the per-pair
+    magnitudes in that unit, the scale applied).
+
+    >>> flow_in_reference_units([0.5, 1.5], 64)
+    (4.0, [2.0, 6.0], 4.0)
+    """
+    scale = FLOW_REFERENCE_SIZE / size
+    mags = np.asarray(pair_mags, dtype=np.float64)
+    return scale * float(np.mean(mags)), (scale * mags).tolist(), scale
 
 
 def endpoint_error(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:

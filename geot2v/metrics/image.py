@@ -220,3 +220,13 @@ def per_frame_errors(video, render, distances: dict | None = None, device=None) 
     out = {k: np.asarray(f(video, render), np.float64) for k, f in distances.items()
            if not (f is dssim_per_frame and ssim_name)}
     return {k: out[k] if k in out else _dssim(out[ssim_name]) for k in distances}
+
+
+def static_flexible_gap(e_med: float, e_fit: float) -> float:
+    """Delta_stat = E_med - E_fit (Sec. 4.5): how much the static MedianGS proxy loses against the
+    flexible fit it was collapsed from, in the profile's distance d (lower: more static).
+
+    >>> static_flexible_gap(0.25, 0.125)
+    0.125
+    """
+    return e_med - e_fit

@@ -44,7 +44,7 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
                                              or st.get("failed_stage") == "not_run")
     row["reason"] = str(st.get("reason") or "")
     row["flags"] = ",".join(st.get("flags", []))
-    from geot2v.profile import INPUT_FLAGS
+    from geot2v.stages import INPUT_FLAGS
 
     for flag in INPUT_FLAGS:  # what the fair format did to the input, as columns of their own
         row[flag] = flag in st.get("flags", [])

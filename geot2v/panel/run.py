@@ -21,30 +21,19 @@ from __future__ import annotations
 import json
 import logging
 import os
+import pickle
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from geot2v.errors import InputError, SpecError
-from geot2v.io.atomic import hash_obj, read_json, safe_join, sha256_file, write_json
+from geot2v.io.atomic import read_json, safe_join, sha256_file, write_json
 from geot2v.panel.manifest import read_manifest
+from geot2v.profile import write_failure
+from geot2v.runspec import RunSpec
 
 log = logging.getLogger(__name__)
-
-
-def _preset(preset: str, camera: str | None):
-    """The preset a panel runs: ``preset`` with the ``--camera`` override, if any."""
-    from geot2v.presets import get_preset
-
-    p = get_preset(preset)
-    return p.replace(camera=camera) if camera else p
-
-
-def preset_hash(preset: str, camera: str | None) -> str:
-    from geot2v.config import config_dict
-
-    return hash_obj(config_dict(_preset(preset, camera)))
 
 
 def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -> bool:
@@ -83,8 +72,7 @@ def _ok(clip_dir: Path) -> bool:
         return False
 
 
-def profile_rows(rows: list[dict], preset: str, clip_dirs: list[str], weights_dir=None, camera=None, device=None,
-                 until=None) -> list[dict]:
+def profile_rows(rows: list[dict], spec: RunSpec, clip_dirs: list[str]) -> list[dict]:
     """Profile manifest rows together (the unit of work of every executor: one process or Ray task).
     Their fits train as one pack (``geot2v.profile.profile_pack``); every other stage is per clip.
     Never raises: a clip that fails past the profile's own handling gets a failure record."""
@@ -93,9 +81,9 @@ def profile_rows(rows: list[dict], preset: str, clip_dirs: list[str], weights_di
     items, slots, out = [], [], [None] * len(rows)
     for k, (row, clip_dir) in enumerate(zip(rows, clip_dirs)):
         try:
-            prof = Profiler(preset, out=clip_dir, weights_dir=weights_dir, camera=camera, device=device)
+            prof = Profiler(spec, out=clip_dir)
             items.append((prof, prof.steps(row["path"], gt_path=row.get("gt_path") or None,
-                                           prompt=row.get("prompt") or None, clip_id=row["clip_id"], until=until)))
+                                           prompt=row.get("prompt") or None, clip_id=row["clip_id"])))
             slots.append(k)
         except Exception as e:  # noqa: BLE001 - recorded for this clip
             out[k] = e
@@ -104,20 +92,11 @@ def profile_rows(rows: list[dict], preset: str, clip_dirs: list[str], weights_di
     results = []
     for row, clip_dir, res in zip(rows, clip_dirs, out):
         if isinstance(res, BaseException):  # a backend that raised past the profile's own handling
-            _write_failure(Path(clip_dir), row, preset, camera, f"{type(res).__name__}: {res}", "profile")
+            write_failure(clip_dir, spec, row, f"{type(res).__name__}: {res}", "profile")
             results.append({"clip_id": row["clip_id"], "ok": False, "reason": str(res)})
         else:
-            results.append({"clip_id": row["clip_id"], "ok": res["status"]["ok"], "reason": res["status"]["reason"]})
+            results.append({"clip_id": row["clip_id"], "ok": res.status.ok, "reason": res.status.reason})
     return results
-
-
-def _write_failure(clip_dir: Path, row: dict, preset: str, camera, reason: str, stage: str, retry=False):
-    from geot2v.profile import empty_profile
-
-    prof = empty_profile(_preset(preset, camera), row.get("path"), row["clip_id"], row.get("prompt") or None)
-    prof["status"].update(failed_stage=stage, reason=reason, retry=retry)
-    clip_dir.mkdir(parents=True, exist_ok=True)
-    write_json(clip_dir / "profile.json", prof)
 
 
 def _gpu_count() -> int:
@@ -135,10 +114,10 @@ def _packs(todo: list[dict], pack: int) -> list[list[dict]]:
     return [todo[i : i + pack] for i in range(0, len(todo), pack)]
 
 
-def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, timeout_s, until=None, pack=1):
+def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1):
     """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
     n_gpus = _gpu_count()
-    if n_gpus and workers > n_gpus and until is None:
+    if n_gpus and workers > n_gpus and spec.until is None:
         log.warning("%d workers on %d GPU(s): processes sharing a GPU time-slice it; 8 full-settings fits on one "
                     "H200 finished none in 330 s against ~167 s for one alone (benchmarks/RESULTS.md); --pack "
                     "fits several clips in one process instead", workers, n_gpus)
@@ -161,15 +140,14 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 env.setdefault(var, threads)
             if n_gpus:
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
-            job = json.dumps({"rows": rows, "preset": preset, "clip_dirs": [str(d) for d in clip_dirs],
-                              "weights_dir": weights_dir, "camera": camera, "until": until})
+            job = pickle.dumps({"rows": rows, "spec": spec, "clip_dirs": [str(d) for d in clip_dirs]})
             n_started += 1
             log_path = logs / f"worker-{os.getpid()}-{n_started:05d}.log"
             with open(log_path, "w") as lf:
                 lf.write("clips: " + " ".join(r["clip_id"] for r in rows) + "\n")
                 lf.flush()
                 proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, stderr=lf, env=env, text=True)
+                                        stdout=subprocess.PIPE, stderr=lf, env=env)
             proc.stdin.write(job)
             proc.stdin.close()
             running[slot] = (proc, rows, clip_dirs, time.monotonic(), log_path)
@@ -182,7 +160,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                 rc = proc.wait()
             if rc is None:
                 continue
-            out = proc.stdout.read()
+            out = proc.stdout.read().decode(errors="replace")
             err = log_path.read_text(errors="replace").strip()
             del running[slot]
             res = None
@@ -201,8 +179,8 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
                         f" (log: {log_path})"
                 res = []
                 for row, clip_dir in zip(rows, clip_dirs):
-                    if not _done(clip_dir, preset_hash(preset, camera)):  # a clip of the pack may have finished
-                        _write_failure(clip_dir, row, preset, camera, reason, "worker", retry=True)
+                    if not _done(clip_dir, spec.config_hash):  # a clip of the pack may have finished
+                        write_failure(clip_dir, spec, row, reason, "worker", retry=True)
                         res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
                     else:
                         res.append({"clip_id": row["clip_id"], "ok": True, "reason": None})
@@ -212,7 +190,7 @@ def _run_local(todo, preset, clips_root, workers, weights_dir, camera, bar, time
     return results
 
 
-def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until=None, pack=1):
+def _run_ray(todo, spec: RunSpec, clips_root, address, gpus_per_clip, bar, pack=1):
     try:
         import ray
     except ImportError as e:
@@ -229,7 +207,7 @@ def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, came
         refs = {}
         for rows in _packs(todo, pack):
             dirs = [str(safe_join(clips_root, r["clip_id"])) for r in rows]
-            refs[remote.remote(rows, preset, dirs, weights_dir, camera, None, until)] = rows
+            refs[remote.remote(rows, spec, dirs)] = rows
         results = []
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
@@ -241,8 +219,7 @@ def _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, came
                     reason = f"ray task failed: {type(e).__name__}: {e}"
                     res = []
                     for row in rows:
-                        _write_failure(safe_join(clips_root, row["clip_id"]), row, preset, camera, reason, "worker",
-                                       retry=True)
+                        write_failure(safe_join(clips_root, row["clip_id"]), spec, row, reason, "worker", retry=True)
                         res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
                 for r in res:
                     results.append(r)
@@ -312,16 +289,16 @@ def running_stage(clip_dir: Path) -> str | None:
     return f"{Path(clip_dir).name}: {st.get('failed_stage')}"
 
 
-def run_panel(manifest, preset: str = "offline", out="run", executor: str = "local", workers: int = 1,
-              address=None, weights_dir=None, gpus_per_clip: float = 1.0, limit=None, camera=None,
-              timeout_s: float | None = None, collect_after: bool = True, until: str | None = None,
-              pack: int = 1, retry_failed: bool = False) -> dict:
-    """Profile every manifest row into ``out/clips/<id>/`` (resumable); ``until`` stops each clip
-    after that stage (CPU stages on one machine, GPU stages later on another); ``pack`` clips per
-    process (or Ray task) have their fits trained together (one batched training loop)."""
-    from geot2v.presets import get_preset
-    from geot2v.profile import check_preset_ready, check_until, git_hash
+def run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: str = "local", workers: int = 1,
+              address=None, gpus_per_clip: float = 1.0, limit=None, timeout_s: float | None = None,
+              collect_after: bool = True, pack: int = 1, retry_failed: bool = False) -> dict:
+    """Profile every manifest row into ``out/clips/<id>/`` (resumable) as ``spec`` says (a
+    :class:`RunSpec`, or a preset name); its ``until`` stops each clip after that stage (CPU stages on
+    one machine, GPU stages later on another); ``pack`` clips per process (or Ray task) have their fits
+    trained together (one batched training loop)."""
+    from geot2v.profile import check_preset_ready, git_hash
 
+    spec = RunSpec.build(spec)
     if executor not in ("local", "ray"):
         raise InputError(executor, "executor must be local or ray")
     if int(pack) < 1:
@@ -329,35 +306,32 @@ def run_panel(manifest, preset: str = "offline", out="run", executor: str = "loc
     out = Path(out)
     clips_root = out / "clips"
     rows, rejected = read_manifest(manifest)
-    get_preset(preset)
-    check_preset_ready(get_preset(preset), weights_dir)  # fail up front, not once per clip
-    check_until(until)
+    check_preset_ready(spec.preset, spec.weights_dir)  # fail up front, not once per clip
     for r in rows:
         safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work (and before any output)
     clips_root.mkdir(parents=True, exist_ok=True)
     # ``limit``: only the manifest's first rows are profiled this time; the run still records the whole
     # manifest, so a later run with a larger limit (or none) resumes it and collect lists every clip
     eligible = rows[:limit] if limit else rows
-    phash = preset_hash(preset, camera)
     import geot2v
 
-    write_json(out / "run.json", {"preset": preset, "camera_override": camera, "config_hash": phash,
+    write_json(out / "run.json", {"preset": spec.preset.name, "config_hash": spec.config_hash, "until": spec.until,
                                   "manifest": str(manifest), "manifest_sha256": sha256_file(manifest),
                                   "executor": executor, "workers": workers, "pack": pack, "gpus_per_clip": gpus_per_clip,
                                   "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
                                   "n_clips": len(rows)})
     write_json(out / "manifest_rows.json", rows)
-    todo = [r for r in eligible if not _done(safe_join(clips_root, r["clip_id"]), phash, r["path"], retry_failed)]
+    todo = [r for r in eligible
+            if not _done(safe_join(clips_root, r["clip_id"]), spec.config_hash, r["path"], retry_failed)]
     todo_ids = {r["clip_id"] for r in todo}
     done_ok = sum(1 for r in eligible if r["clip_id"] not in todo_ids and _ok(safe_join(clips_root, r["clip_id"])))
     bar = _Progress(len(eligible), len(eligible) - len(todo), clip_dirs=[safe_join(clips_root, r["clip_id"]) for r in todo])
     t0 = time.perf_counter()
     try:
         if executor == "local":
-            results = _run_local(todo, preset, clips_root, max(1, workers), weights_dir, camera, bar, timeout_s, until,
-                                 pack)
+            results = _run_local(todo, spec, clips_root, max(1, workers), bar, timeout_s, pack)
         else:
-            results = _run_ray(todo, preset, clips_root, address, gpus_per_clip, weights_dir, camera, bar, until, pack)
+            results = _run_ray(todo, spec, clips_root, address, gpus_per_clip, bar, pack)
     finally:
         bar.close()
     summary = {"clips": len(eligible), "ran": len(results), "skipped_done": len(eligible) - len(todo),

@@ -137,6 +137,6 @@ def test_full_profile_directions(tmp_path_factory, kind, fam, seed):
                           "tps": apply_control("tps_warp", frames, gt, {"strength": 0.08}, seed=seed)}.items():
         write_png_folder(root / name, fr)
         g.save(root / f"{name}.npz")
-        res[name] = Profiler("smoke", out=root / f"p_{name}").run(root / name, gt_path=root / f"{name}.npz")["metrics"]
+        res[name] = Profiler("smoke", out=root / f"p_{name}").run(root / name, gt_path=root / f"{name}.npz").metrics
     assert res["repaint"]["e_med"] > res["src"]["e_med"]
     assert res["tps"]["sf_gap"] > res["src"]["sf_gap"]

@@ -1,0 +1,604 @@
+"""The declared stages of a clip's profile (P(V, p), Sec. 3.1): fair format -> flow -> cameras ->
+trajectory and gate -> DeformableGS fit -> MedianGS (and mean collapse) renders -> metrics.
+
+A stage is a name, a version (in its cache key), and a function of the :class:`Context` (the run,
+the clip's folder and cache, the records of the stages before it) that returns a small frozen
+record; a record's ``apply`` adds its part to the :class:`~geot2v.records.ClipProfile`. The cached
+stages (flow, cameras, fit, static) key their result on their inputs' keys and their own slice of the
+config, and store it through one :class:`Codec`. The fit stage is a generator: it yields one
+:class:`FitRequest` when the fit has to be trained, and :func:`geot2v.profile.profile_pack` sends the
+fit back (so several clips' fits can train as one pack).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import geot2v
+from geot2v.config import config_dict
+from geot2v.errors import BackendUnavailable, StageFailed, WeightsMissing
+from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, write_json, write_npz
+from geot2v.metrics.flow import CEMR_STILL_PX, FLOW_REFERENCE_SIZE, cemr, cemr_pairs, flow_in_reference_units
+from geot2v.metrics.image import DISTANCES, per_frame_errors, static_flexible_gap
+from geot2v.records import Cameras, ClipProfile
+from geot2v.runspec import STAGE_NAMES, RunSpec
+
+log = logging.getLogger(__name__)
+# camera backends use every core themselves (COLMAP's mapper, VGGT on the GPU): the clips of a pack
+# estimate theirs one at a time, whatever the threads of profile_pack
+ESTIMATE_LOCK = threading.Lock()
+
+
+# ------------------------------------------------------------------------------------------ the cache
+@dataclass(frozen=True)
+class Codec:
+    """How a stage's result is stored: a file extension and its writer and reader."""
+
+    ext: str
+    save: Callable  # (path, value) -> None
+    load: Callable  # (path) -> value
+
+
+def load_npz(path) -> dict:
+    """Every array of an ``.npz`` stage file, read now (so a truncated file fails here, not later)."""
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+NPZ = Codec("npz", lambda path, value: write_npz(path, **value), load_npz)
+
+
+class StageCache:
+    """``OUT/stages/<stage>-<key>.<ext>``: content-addressed stage results. A file that cannot be read
+    back is named in the log and in :attr:`discarded`, removed, and its stage computed again."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root) / "stages"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.discarded: list[str] = []
+
+    def key(self, stage: str, inputs: dict, config: dict) -> str:
+        """The key of ``stage``'s result: its name and version, the package version, its inputs' keys and its config."""
+        return hash_obj({"stage": stage, "v": STAGE_VERSIONS[stage], "code": geot2v.__version__,
+                         "inputs": inputs, "config": config})
+
+    def path(self, stage: str, key: str, ext: str) -> Path:
+        """Where ``stage``'s result of ``key`` is stored."""
+        return self.root / f"{stage}-{key}.{ext}"
+
+    def read(self, stage: str, key: str, codec: Codec):
+        """The cached result, or None when there is none or it is unreadable (then discarded)."""
+        p = self.path(stage, key, codec.ext)
+        if not p.exists():
+            return None
+        try:
+            return codec.load(p)
+        except Exception as e:  # a truncated or foreign file: any reader error means "not a result"
+            log.warning("%s: unreadable stage cache (%s: %s); discarded, the %s stage runs again",
+                        p, type(e).__name__, e, stage)
+            self.discarded.append(f"{p.name}: {type(e).__name__}")
+            for q in p.parent.glob(f"{stage}-{key}.*"):
+                q.unlink(missing_ok=True)
+            return None
+
+    def write(self, stage: str, key: str, codec: Codec, value) -> None:
+        """Store a result (atomically: a reader never sees half a file)."""
+        codec.save(self.path(stage, key, codec.ext), value)
+
+
+# ---------------------------------------------------------------------------------------- the context
+@dataclass
+class Context:
+    """What the stages of one clip share: the run, the resolved device and rasterizer, the clip's
+    folder and cache, its inputs, and the records of the stages that ran (``records[name]``)."""
+
+    run: RunSpec
+    device: str
+    rasterizer: str
+    out: Path
+    cache: StageCache
+    source: str
+    gt_path: str | None = None
+    fps: float | None = None
+    prompt: str | None = None
+    progress: object = None
+    records: dict = field(default_factory=dict)
+
+    @property
+    def preset(self):
+        """The run's preset."""
+        return self.run.preset
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A declared stage: its name, its version (part of its cache key) and its function."""
+
+    name: str
+    version: int
+    run: Callable  # (Context) -> record; the fit stage's is a generator (yields FitRequest)
+
+
+# ---------------------------------------------------------------------------------------------- ingest
+@dataclass(frozen=True)
+class IngestRecord:
+    """The fair-format clip, its ground truth (if any), the key of its bytes and format, what it flags."""
+
+    clip: object  # geot2v.clip.Clip
+    gt: object  # geot2v.groundtruth.GroundTruth | None
+    key: str
+    flags: tuple = ()
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """The input's record and flags."""
+        inp = dataclasses.replace(p.input, sha256=self.clip.sha256, fair_format=self.clip.meta["fair_format"],
+                                  reader=self.clip.meta.get("reader"), gt_path=p.input.gt_path)
+        return p.replace(input=inp, status=p.status.with_([f for f, _ in self.flags], [n for _, n in self.flags]))
+
+
+INPUT_FLAGS = ("truncated_input", "short_input", "upscaled_input", "mixed_size_input")
+
+
+def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
+    """What the fair format had to do to a clip that a reader of its numbers must know: a decode that
+    stopped early, fewer source frames than the format (repeated to fill it), frames smaller than the
+    format (upscaled), frames of several sizes. Each as (flag, note).
+
+    >>> from geot2v.clip import FairFormat
+    >>> [f for f, _ in input_flags({"truncated": "EOFError", "fair_format": {"source_n_frames": 22,
+    ...     "source_hw": [8, 8]}}, FairFormat())]
+    ['truncated_input', 'short_input', 'upscaled_input']
+    """
+    ff = meta.get("fair_format", {})
+    out = []
+    if meta.get("truncated"):
+        out.append(("truncated_input", f"the decode stopped early ({meta['truncated']}): "
+                                       f"{ff.get('source_n_frames')} frames read"))
+    n = ff.get("source_n_frames")
+    if n is not None and n < fmt.n_frames:
+        out.append(("short_input", f"{n} source frames for {fmt.n_frames}: frames repeat in the fair format"))
+    hw = ff.get("source_hw")
+    if hw and min(hw) < fmt.size:
+        out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {fmt.size}x{fmt.size} fair format"))
+    if meta.get("mixed_sizes"):
+        out.append(("mixed_size_input", f"frames of several sizes {meta['mixed_sizes']} brought to one"))
+    return out
+
+
+def ingest(ctx: Context) -> IngestRecord:
+    """The clip in the preset's fair format, and its ground truth brought to that format."""
+    from geot2v.io.video import load_fair
+
+    fmt = ctx.preset.fmt
+    clip = load_fair(ctx.source, fmt, fps=ctx.fps)
+    gt = None
+    if ctx.gt_path:
+        from geot2v.groundtruth import GroundTruth
+
+        gt = GroundTruth.load(ctx.gt_path)
+        n_src = clip.meta["fair_format"]["source_n_frames"]
+        if gt.K is not None and len(gt.K) != n_src:
+            raise StageFailed("ingest", f"ground truth {ctx.gt_path} has {len(gt.K)} cameras for {n_src} frames")
+        gt = gt.to_fair(clip.meta["fair_format"])
+        if gt.depth is not None and gt.depth.shape[1:3] != clip.frames.shape[1:3]:
+            raise StageFailed("ingest", f"ground truth {ctx.gt_path} has {gt.depth.shape[2]}x{gt.depth.shape[1]} depth "
+                              f"maps for {clip.frames.shape[2]}x{clip.frames.shape[1]} fair-format frames (render it at "
+                              "the preset's size)")
+    key = hash_obj({"sha": clip.sha256, "fmt": config_dict(fmt)})
+    return IngestRecord(clip, gt, key, tuple(input_flags(clip.meta, fmt)))
+
+
+# ------------------------------------------------------------------------------------------------ flow
+@dataclass(frozen=True)
+class FlowRecord:
+    """Adjacent-pair flow magnitudes (measured units), the CEMR pairs and their input flows, and F_orig
+    in the gate's units (px/frame at 256^2)."""
+
+    arrays: dict  # pair_mean_mag (T-1,), cemr_pairs (P,), cemr_flows (P, H, W, 2)
+    f_orig: float
+    per_pair: list
+    scale: float
+    measured_at: int
+    low_evidence: bool
+    key: str
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """F_orig, the per-frame flow, the flow units, and ``low_evidence`` under the gate's threshold."""
+        prov = dataclasses.replace(p.provenance, flow_units={"px_at": FLOW_REFERENCE_SIZE, "measured_at": self.measured_at,
+                                                             "scale": self.scale})
+        p = p.with_metrics({"flow": self.f_orig}, {"flow_magnitude": self.per_pair}).replace(provenance=prov)
+        return p.replace(status=p.status.with_(["low_evidence"])) if self.low_evidence else p
+
+
+def flow(ctx: Context) -> FlowRecord:
+    """Apparent flow of every adjacent pair (cached): its mean magnitudes and the CEMR pairs' fields."""
+    from geot2v.flow import get_flow_backend
+    from geot2v.metrics.flow import mean_flow_magnitude
+
+    pr, ing = ctx.preset, ctx.records["ingest"]
+    frames = ing.clip.frames
+    key = ctx.cache.key("flow", {"clip": ing.key}, {"flow": pr.flow, "cfg": pr.flow_config})
+    res = ctx.cache.read("flow", key, NPZ)
+    if res is None:
+        fb = get_flow_backend(pr.flow, **pr.flow_config)
+        pairs = cemr_pairs(len(frames), source_indices=ing.clip.meta["fair_format"].get("source_indices"))
+        mags, sel = [], {}
+        for i in range(len(frames) - 1):
+            f = fb(frames[i], frames[i + 1])
+            mags.append(mean_flow_magnitude(f))
+            if i in pairs:
+                sel[i] = f
+        res = {"pair_mean_mag": np.array(mags), "cemr_pairs": np.array(pairs),
+               "cemr_flows": np.stack([sel[i] for i in pairs])}
+        ctx.cache.write("flow", key, NPZ, res)
+    f_orig, per_pair, scale = flow_in_reference_units(res["pair_mean_mag"], pr.fmt.size)
+    # evidence is a property of the video, known now
+    return FlowRecord(res, f_orig, per_pair, scale, pr.fmt.size, not f_orig >= pr.gate.flow_threshold, key)
+
+
+# --------------------------------------------------------------------------------------------- cameras
+def _save_cameras(path, cams: Cameras) -> None:
+    meta = {"frame_status": cams.frame_status, "backend": cams.backend, "provenance": cams.provenance,
+            "evidence": cams.evidence}
+    write_npz(path, K=cams.K, T=cams.T_w2c, points=cams.points, colors=cams.colors, meta=np.array(canonical_json(meta)))
+
+
+def _load_cameras(path) -> Cameras:
+    z = load_npz(path)
+    meta = json.loads(str(z["meta"]))
+    return Cameras(K=z["K"], T_w2c=z["T"], frame_status=meta["frame_status"], points=z["points"], colors=z["colors"],
+                   backend=meta["backend"], provenance=meta["provenance"], evidence=meta["evidence"])
+
+
+CAMERAS = Codec("npz", _save_cameras, _load_cameras)
+
+
+@dataclass(frozen=True)
+class CameraRecord:
+    """The clip's cameras and their key."""
+
+    cams: Cameras
+    key: str
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """The cameras' summary and confidence."""
+        conf = self.cams.evidence.get("camera_confidence", float("nan"))
+        return p.replace(cameras=self.cams.summary()).with_metrics({"camera_confidence": conf})
+
+
+def cameras(ctx: Context) -> CameraRecord:
+    """The clip's cameras (cached); estimated from the clip read at ``camera_size`` when that is larger
+    than the fair format (the same centre crop, so only the intrinsics scale, up to the crop's rounding).
+    Writes the COLMAP text model beside the profile; a frame left without a pose fails the stage."""
+    pr, ing = ctx.preset, ctx.records["ingest"]
+    frames = ing.clip.frames
+    gt_key = hash_obj(str(ctx.gt_path)) if ctx.gt_path else None
+    size = pr.camera_size if pr.camera != "oracle" and pr.camera_size > pr.fmt.size else pr.fmt.size
+    key = ctx.cache.key("cameras", {"clip": ing.key, "gt": gt_key},
+                        {"camera": pr.camera, "cfg": pr.camera_config, **({"size": size} if size != pr.fmt.size else {})})
+    cams = ctx.cache.read("cameras", key, CAMERAS)
+    if cams is None:
+        cams = _estimate(ctx, frames, ing.gt, size)
+        ctx.cache.write("cameras", key, CAMERAS, cams)
+    _write_colmap(cams, frames.shape[1:3], ctx.out / "colmap")
+    if not cams.ok:  # the profile still shows what the backend found
+        raise StageFailed("cameras", cams.provenance.get("error")
+                          or f"{int((~cams.posed).sum())} of {cams.n_frames} frames have no pose", CameraRecord(cams, key))
+    return CameraRecord(cams, key)
+
+
+def _estimate(ctx: Context, frames, gt, size: int) -> Cameras:
+    from geot2v.camera import get_camera_backend
+    from geot2v.io.video import load_fair
+
+    pr = ctx.preset
+    kw = dict(pr.camera_config)
+    kw.setdefault("max_points", pr.max_init_points)  # A6: at most 120k points
+    if pr.camera == "vggt":
+        kw.setdefault("weights_dir", ctx.run.weights_dir)
+    be = get_camera_backend(pr.camera, **kw)
+    n = frames.shape[1]
+    larger = size != n
+    src = load_fair(ctx.source, dataclasses.replace(pr.fmt, size=size), fps=ctx.fps).frames if larger else frames
+    with ESTIMATE_LOCK:
+        cams = be.estimate(src, ctx.out / "work" / "cameras", gt=gt)
+    if larger:
+        K = cams.K.copy()
+        K[:, :2] *= n / size
+        cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": size, "used_at": n})
+    return cams
+
+
+def _write_colmap(cams: Cameras, hw, out: Path) -> None:
+    from geot2v.io.colmap_model import write_colmap_text
+
+    if cams.posed.any():
+        try:
+            write_colmap_text(cams, tuple(hw), out)
+        except Exception as e:  # the model is an artifact; its failure must not stop the profile
+            log.warning("could not write COLMAP model: %s", e)
+
+
+# ------------------------------------------------------------------------------------------ trajectory
+@dataclass(frozen=True)
+class TrajectoryRecord:
+    """The A5 descriptors, the active gate, the prompt family's compliance, and the flags they raise."""
+
+    trajectory: object  # geot2v.trajectory.Trajectory
+    gate: object  # geot2v.trajectory.GateResult
+    compliance: dict | None
+    flags: tuple
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """The trajectory and gate sections, their metrics and flags."""
+        t = self.trajectory
+        p = p.replace(trajectory=t.as_dict(), gate=self.gate.as_dict(), prompt_family=self.compliance)
+        p = p.with_metrics({"turn": t.turn_deg, "path_per_step": t.path_per_step, "jitter": t.jitter,
+                            "hfov_range": t.hfov_range_deg})
+        return p.replace(status=p.status.with_(self.flags))
+
+
+def trajectory(ctx: Context) -> TrajectoryRecord:
+    """Trajectory descriptors of the cameras (A5) and the active gate on them and F_orig."""
+    from geot2v.trajectory import active_gate, family_compliance, prompt_family, trajectory_descriptors
+
+    cams, frames = ctx.records["cameras"].cams, ctx.records["ingest"].clip.frames
+    traj = trajectory_descriptors(cams.T_w2c, cams.K, frames.shape[2])
+    gate = active_gate(ctx.records["flow"].f_orig, traj, ctx.preset.gate)
+    comp = family_compliance(prompt_family(ctx.prompt), cams.T_w2c, traj).as_dict() if ctx.prompt else None
+    flags = (("under_acquired",) if not gate.active else ()) + (("failed_camera_diagnostic",) if not traj.ok else ()) \
+        + (("camera_untrusted",) if cams.evidence.get("camera_confidence", 1.0) < 0.5 else ())
+    return TrajectoryRecord(traj, gate, comp, flags)
+
+
+# ------------------------------------------------------------------------------------------------- fit
+@dataclass
+class FitRequest:
+    """A clip's fit stage asking for the trainer: its job, config, device and progress callback."""
+
+    job: object  # splat.train.FitJob
+    cfg: object  # splat.train.TrainConfig
+    device: str
+    progress: object = None
+
+    def pack_key(self):
+        """Requests with equal keys can be fitted in one pack (one config, device and frame size)."""
+        return (hash_obj(asdict(self.cfg)), self.device, self.job.frames.shape[1:3])
+
+
+@dataclass(frozen=True)
+class FitRecord:
+    """The trained DeformableGS fit and its metadata (history, timings, init, train frames)."""
+
+    fit: object  # splat.train.GaussianFit
+    meta: dict
+    held: tuple  # frames withheld from the fit (held-out protocol)
+    key: str
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """The fit section."""
+        sec = {k: self.meta[k] for k in ("history", "timings", "n_init_points", "notes", "train_frames")}
+        return p.replace(fit={**sec, "n_gaussians": int(len(self.fit.params["means"]))})
+
+
+def _fit_codec(ctx: Context, cfg) -> Codec:
+    """The fit's codec: a ``.pt`` state dict (``weights_only``) and a ``.json`` of its metadata beside it."""
+    import torch
+
+    from geot2v.splat.deform import DeformField
+    from geot2v.splat.train import GaussianFit
+
+    def save(path, value):
+        fit, meta = value
+        with atomic_path(path, suffix=".pt") as tmp:
+            torch.save(fit.state_dict(), tmp)
+        write_json(Path(path).with_suffix(".json"), meta)
+
+    def load(path):
+        sd = torch.load(path, map_location=ctx.device, weights_only=True)
+        meta = json.loads(Path(path).with_suffix(".json").read_text())
+        params = {k[6:]: v.to(ctx.device) for k, v in sd.items() if k.startswith("gauss.")}
+        fld = None
+        if cfg.deform:
+            fld = DeformField(cfg.deform_depth, cfg.deform_width, cfg.xyz_freqs, cfg.t_freqs).to(ctx.device)
+            fld.load_state_dict({k[6:]: v for k, v in sd.items() if k.startswith("field.")})
+        return GaussianFit(params, fld, cfg, meta["n_frames"], meta["deform_active"], meta["history"],
+                           meta["timings"], meta["train_frames"]), meta
+    return Codec("pt", save, load)
+
+
+def fit(ctx: Context):
+    """The DeformableGS fit (cached), trained on every frame but the held-out ones: a generator that
+    yields one :class:`FitRequest` when it has to be trained and expects the fit sent back."""
+    from geot2v.splat.train import FitJob
+
+    pr = ctx.preset
+    frames, cams = ctx.records["ingest"].clip.frames, ctx.records["cameras"].cams
+    cfg = dataclasses.replace(pr.train, rasterizer=ctx.rasterizer)
+    n = len(frames)
+    held = [i for i in range(n) if pr.heldout_every and i % pr.heldout_every == 0]
+    key = ctx.cache.key("fit", {"clip": ctx.records["ingest"].key, "cams": ctx.records["cameras"].key},
+                        {"train": config_dict(pr.train), "rast": ctx.rasterizer, "held": held,
+                         "init": [pr.max_init_points, pr.min_init_points]})
+    codec = _fit_codec(ctx, cfg)
+    hit = ctx.cache.read("fit", key, codec)
+    if hit is not None:
+        return FitRecord(*hit, tuple(held), key)
+    pts, cols, notes = _init_points(pr, cams, frames.shape[2], cfg.seed)
+    train_idx = [i for i in range(n) if i not in held]
+    g = yield FitRequest(FitJob(frames, cams.K, cams.T_w2c, pts, cols, train_idx), cfg, ctx.device, ctx.progress)
+    meta = {"n_frames": g.n_frames, "deform_active": g.deform_active, "history": g.history, "timings": g.timings,
+            "train_frames": g.train_frames, "n_init_points": int(len(pts)), "notes": notes, "config": asdict(cfg)}
+    ctx.cache.write("fit", key, codec, (g, meta))
+    return FitRecord(g, meta, tuple(held), key)
+
+
+def _init_points(pr, cams: Cameras, width: int, seed: int):
+    """The backend's points, supplemented by random frustum points when there are too few (noted)."""
+    from geot2v.splat.gaussians import random_points_in_frusta, scene_extent
+
+    pts, cols = cams.points, cams.colors
+    notes = {}
+    if len(pts) < pr.min_init_points:
+        ext = scene_extent(cams.T_w2c, pts if len(pts) else None)
+        n_add = pr.min_init_points - len(pts)
+        rp, rc = random_points_in_frusta(cams.K, cams.T_w2c, n_add, 0.3 * ext, 6.0 * ext, width, seed)
+        pts, cols = np.concatenate([pts, rp]), np.concatenate([cols, rc])
+        notes["init"] = f"{n_add} random frustum points supplement {len(cams.points)} backend points"
+    return pts, cols, notes
+
+
+# ---------------------------------------------------------------------------------------------- static
+@dataclass(frozen=True)
+class StaticRecord:
+    """The flexible, MedianGS and mean-collapse renders (uint8), and the MedianGS geometry when this run
+    computed it (None from the cache)."""
+
+    renders: dict
+    median_gs: dict | None
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """Nothing in the profile itself (the metrics stage reads the renders)."""
+        return p
+
+
+def static(ctx: Context) -> StaticRecord:
+    """Renders of the flexible fit, its MedianGS static proxy and its mean collapse from every camera (cached)."""
+    from geot2v.splat.static import collapse, flexible, render_views
+
+    g, cams = ctx.records["fit"].fit, ctx.records["cameras"].cams
+    size = ctx.records["ingest"].clip.frames.shape[1:3]
+    key = ctx.cache.key("static", {"fit": ctx.records["fit"].key}, {"rast": ctx.rasterizer})
+    hit = ctx.cache.read("static", key, NPZ)
+    if hit is not None:
+        return StaticRecord(hit, None)
+    t0 = time.perf_counter()
+    offs = g.offsets_at([g.tau(t) for t in range(g.n_frames)])  # every frame's, once for all three
+    flex = render_views(g, lambda t: flexible(g, t, offs), cams.K, cams.T_w2c, size, ctx.rasterizer)
+    median_gs = collapse(g, "median", offsets=offs)  # also the PLY's
+    med = render_views(g, median_gs, cams.K, cams.T_w2c, size, ctx.rasterizer)
+    mean = render_views(g, collapse(g, "mean", offsets=offs), cams.K, cams.T_w2c, size, ctx.rasterizer)
+    q = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
+    res = {"flexible": q(flex), "median": q(med), "mean": q(mean), "render_s": np.array(time.perf_counter() - t0)}
+    ctx.cache.write("static", key, NPZ, res)
+    return StaticRecord(res, median_gs)
+
+
+# --------------------------------------------------------------------------------------------- metrics
+@dataclass(frozen=True)
+class MetricsRecord:
+    """E_fit, E_med, E_mean per distance, the gap, CEMR and its pairs, the deformation energy; the
+    render flows of the CEMR pairs (for the contact sheet), notes and weight hashes used."""
+
+    metrics: dict
+    per_frame: dict
+    cemr: dict
+    f_med: np.ndarray
+    evaluation_frames: list
+    notes: tuple = ()
+    weights: dict = field(default_factory=dict)
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """The metrics, per-frame errors, CEMR section, evaluation frames and notes."""
+        prov = dataclasses.replace(p.provenance, weights={**p.provenance.weights, **self.weights})
+        p = p.with_metrics(self.metrics, self.per_frame)
+        return p.replace(cemr=self.cemr, evaluation_frames=self.evaluation_frames, provenance=prov,
+                         status=p.status.with_(notes=self.notes))
+
+
+def _distances(ctx: Context) -> tuple[dict, dict, list]:
+    """The preset's image distances; LPIPS when its weights load (or required: then their absence raises)."""
+    pr = ctx.preset
+    dists, weights, notes = dict(DISTANCES), {}, []
+    if "lpips" in pr.distances or pr.lpips in ("required", "if-available"):
+        try:
+            from geot2v.weights import load_lpips
+
+            lp = load_lpips(ctx.run.weights_dir, device=ctx.device)
+            weights = {f"lpips:{k}": v for k, v in lp.hashes.items()}
+            dists["lpips"] = lp.per_frame
+        except (WeightsMissing, BackendUnavailable) as e:
+            if pr.lpips == "required":
+                raise
+            notes.append(f"LPIPS not computed: {e}")
+    return dists, weights, notes
+
+
+def metrics(ctx: Context) -> MetricsRecord:
+    """Rendering errors of the flexible fit, MedianGS and the mean collapse against the frames (the
+    held-out ones when the protocol withholds frames), the gap, CEMR and the deformation energy."""
+    from geot2v.flow import get_flow_backend
+    from geot2v.splat.deform import deformation_energy
+
+    pr = ctx.preset
+    frames, rend = ctx.records["ingest"].clip.frames, ctx.records["static"].renders
+    fl, fitrec = ctx.records["flow"], ctx.records["fit"]
+    eval_idx = list(fitrec.held) if fitrec.held else list(range(len(frames)))
+    dists, weights, notes = _distances(ctx)
+    m, pf = {}, {}
+    v = frames[eval_idx]
+    errs = {k: per_frame_errors(v, rend[k][eval_idx], dists, ctx.device) for k in ("flexible", "median", "mean")}
+    for name in dists:
+        e_fit, e_med, e_mean = errs["flexible"][name], errs["median"][name], errs["mean"][name]
+        m[f"e_fit_{name}"], m[f"e_med_{name}"], m[f"e_mean_{name}"] = (float(np.mean(e)) for e in (e_fit, e_med, e_mean))
+        pf[f"e_fit_{name}"], pf[f"e_med_{name}"] = e_fit.tolist(), e_med.tolist()
+    prim = pr.primary if f"e_med_{pr.primary}" in m else "dssim"
+    m.update(distance=prim, e_fit=m[f"e_fit_{prim}"], e_med=m[f"e_med_{prim}"])
+    m["sf_gap"] = static_flexible_gap(m["e_med"], m["e_fit"])
+    m.update(psnr_med=m["e_med_psnr"], psnr_fit=m["e_fit_psnr"], ssim_med=m["e_med_ssim"], ssim_fit=m["e_fit_ssim"])
+    fb = get_flow_backend(pr.flow, **pr.flow_config)
+    pairs = [int(i) for i in fl.arrays["cemr_pairs"]]
+    f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
+    m["cemr"], per_pair = cemr(fl.arrays["cemr_flows"], f_med, still=CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE)
+    sec = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
+           "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}
+    if f_med.size and fl.f_orig < pr.gate.flow_threshold:
+        notes.append("CEMR on a low-flow clip is a low-evidence warning (Sec. 4.5)")
+    g = fitrec.fit
+    if g.deform_active:
+        m["e_deform"] = deformation_energy(g.field, g.params["means"], pr.deform_energy_times,
+                                           pr.deform_energy_max_gaussians, pr.deform_energy_chunk, pr.train.seed)
+    else:
+        m["e_deform"] = float("nan")
+        notes.append("deformation energy undefined: no deformation was trained")
+    return MetricsRecord(m, pf, sec, f_med, eval_idx, tuple(notes), weights)
+
+
+# ------------------------------------------------------------------------------------------- artifacts
+def write_artifacts(ctx: Context, profile: ClipProfile) -> None:
+    """The clip's user-facing files beside its profile: the CEMR contact sheet, the report's previews
+    and the MedianGS proxy as a PLY (drawing lives in :mod:`geot2v.figures`)."""
+    from geot2v.figures import cemr_contact_sheet, previews
+    from geot2v.io.ply import write_ply
+    from geot2v.splat.static import collapse
+
+    frames, rend = ctx.records["ingest"].clip.frames, ctx.records["static"].renders
+    fl, g = ctx.records["flow"].arrays, ctx.records["fit"].fit
+    cemr_contact_sheet(ctx.out / "contact_sheet.png", frames, rend["flexible"], rend["median"], fl["cemr_flows"],
+                       ctx.records["metrics"].f_med, [int(i) for i in fl["cemr_pairs"]], profile.metrics)
+    write_npz(ctx.out / "previews.npz", **previews(frames, rend["flexible"], rend["median"]))
+    median_gs = ctx.records["static"].median_gs
+    write_ply(ctx.out / "gaussians.ply", g.params, median_gs if median_gs is not None else collapse(g, "median"))
+
+
+#: the pipeline, in order
+STAGES = (
+    Stage("ingest", 1, ingest),
+    Stage("flow", 2, flow),
+    Stage("cameras", 3, cameras),
+    Stage("trajectory", 2, trajectory),
+    Stage("fit", 3, fit),
+    Stage("static", 2, static),
+    Stage("metrics", 2, metrics),
+)
+STAGE_VERSIONS = {s.name: s.version for s in STAGES}
+assert tuple(STAGE_VERSIONS) == STAGE_NAMES, "geot2v.runspec.STAGE_NAMES must list the stages in order"
