@@ -248,11 +248,8 @@ def dispatch(ap: argparse.ArgumentParser, argv) -> int:
         return 2
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="geot2v", description=__doc__)
-    ap.add_argument("-v", "--verbose", action="store_true")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-
+def _add_profile(sub) -> None:
+    """``geot2v profile``: one clip's profile."""
     p = sub.add_parser("profile", help="profile one clip into DIR/profile.json")
     p.add_argument("clip")
     preset_arguments(p, "offline")
@@ -267,6 +264,9 @@ def main(argv=None) -> int:
     p.add_argument("--until", default=None, help="stop after this stage; a rerun without it resumes from the cache")
     p.set_defaults(fn=_profile)
 
+
+def _add_cameras(sub) -> None:
+    """``geot2v cameras``: a clip's cameras only."""
     c = sub.add_parser("cameras", help="estimate cameras of a clip into DIR")
     c.add_argument("clip")
     c.add_argument("--backend", default="colmap", help="colmap | vggt | oracle")
@@ -276,6 +276,9 @@ def main(argv=None) -> int:
     c.add_argument("--weights-dir", default=None)
     c.set_defaults(fn=_cameras)
 
+
+def _add_small(sub) -> None:
+    """``geot2v trajectory``, ``weights`` and ``schema``."""
     t = sub.add_parser("trajectory", help="A5 trajectory descriptors and the A1-style figure for DIR")
     t.add_argument("dir")
     t.set_defaults(fn=_trajectory)
@@ -288,6 +291,9 @@ def main(argv=None) -> int:
     sc.add_argument("files", nargs="*")
     sc.set_defaults(fn=_schema)
 
+
+def _add_panel(sub) -> None:
+    """``geot2v panel manifest | run | collect``."""
     pn = sub.add_parser("panel", help="panels: manifest, run, collect")
     ps = pn.add_subparsers(dest="panel_cmd", required=True)
     m = ps.add_parser("manifest", help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders")
@@ -320,6 +326,9 @@ def main(argv=None) -> int:
     co.add_argument("run")
     co.set_defaults(fn=_panel_collect)
 
+
+def _add_report(sub) -> None:
+    """``geot2v report``: tables and figures of a collected panel."""
     rp = sub.add_parser("report", help="tables and figures from a collected panel")
     rp.add_argument("run")
     rp.add_argument("--out", required=True)
@@ -328,6 +337,15 @@ def main(argv=None) -> int:
                     help="write the report without a passing validation; every page, table and CSV says so")
     rp.set_defaults(fn=_report)
 
+
+def main(argv=None) -> int:
+    """``geot2v``'s entry point: parse ``argv`` and run the command (exit status: 0 ok, 1 nothing usable,
+    2 a bad input named on one line)."""
+    ap = argparse.ArgumentParser(prog="geot2v", description=__doc__)
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for add in (_add_profile, _add_cameras, _add_small, _add_panel, _add_report):
+        add(sub)
     return dispatch(ap, argv)
 
 

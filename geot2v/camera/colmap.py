@@ -292,27 +292,16 @@ class ColmapCameras:
 
     # ------------------------------------------------------------------------ estimate
     def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
-        from geot2v._pycolmap import pycolmap
-
+        """Cameras of ``frames`` (T,H,W,3 uint8): features, matching and mapping in ``workdir`` (emptied
+        first), the largest model's poses, late registration and filling of the frames it left, the
+        scene re-expressed in the reference frame, and the evidence behind ``camera_confidence``. A clip
+        whose images do not change gets :func:`static_cameras`."""
         c = self.cfg
-        if is_static(frames, c.static_tolerance):
-            return static_cameras(frames, focal_from_fov(c.fov_prior_deg, frames.shape[2]),
-                                  {"backend": "colmap", "version": self.version, "config": self.config()})
-        workdir = Path(workdir)
-        if workdir.exists():
-            shutil.rmtree(workdir)
-        img_dir = workdir / "images"
-        img_dir.mkdir(parents=True)
-        from geot2v._pycolmap import log_into
-
-        log_into(workdir / "log")
-        T_, h, w = frames.shape[:3]
-        names = [f"{i:03d}.png" for i in range(T_)]
-        for n, f in zip(names, frames):
-            cv2.imwrite(str(img_dir / n), np.ascontiguousarray(f[:, :, ::-1]))
-        f0 = focal_from_fov(c.fov_prior_deg, w)
-        db = workdir / "database.db"
         prov = {"backend": "colmap", "version": self.version, "config": self.config()}
+        if is_static(frames, c.static_tolerance):
+            return static_cameras(frames, focal_from_fov(c.fov_prior_deg, frames.shape[2]), prov)
+        T_, h, w = frames.shape[:3]
+        f0 = focal_from_fov(c.fov_prior_deg, w)
         K = np.repeat(np.array([[f0, 0, w / 2], [0, f0, h / 2], [0, 0, 1.0]])[None], T_, 0)
         T = np.full((T_, 3, 4), np.nan)
         status = ["unposed"] * T_
@@ -321,20 +310,7 @@ class ColmapCameras:
                                     provenance=prov | {"error": err},
                                     evidence={"camera_confidence": 0.0, "frac_registered": 0.0})
         try:
-            pycolmap.set_random_seed(c.seed)
-            reader, ext, match = self._options(f0, w, h)
-            mode = pycolmap.CameraMode.SINGLE if c.camera_mode == "single" else pycolmap.CameraMode.PER_IMAGE
-            pycolmap.extract_features(str(db), str(img_dir), camera_mode=mode, reader_options=reader,
-                                      extraction_options=ext, device=pycolmap.Device.cpu)
-            if c.matching == "sequential":
-                pair = pycolmap.SequentialPairingOptions()
-                pair.overlap = c.overlap
-                pair.quadratic_overlap = False
-                pair.loop_detection = c.loop_detection
-                pycolmap.match_sequential(str(db), matching_options=match, pairing_options=pair, device=pycolmap.Device.cpu)
-            else:
-                pycolmap.match_exhaustive(str(db), matching_options=match, device=pycolmap.Device.cpu)
-            recs = self._map(db, img_dir, workdir / "sparse")
+            recs, db, names = self._reconstruct(frames, Path(workdir), f0)
         except Exception as e:  # pycolmap raises RuntimeError/ValueError on degenerate input
             log.warning("COLMAP failed: %s", e)
             return empty(f"{type(e).__name__}: {e}")
@@ -344,30 +320,9 @@ class ColmapCameras:
         ba = self._final_ba(rec, f0)
         if "restore" in ba:
             rec = ba.pop("restore")
-            o = pycolmap.BundleAdjustmentOptions()
-            o.refine_focal_length = False
-            o.refine_principal_point = False
-            o.ceres.use_gpu = False
-            o.ceres.solver_options.num_threads = c.num_threads
-            pycolmap.bundle_adjustment(rec, o)
+            self._bundle_adjust_fixed_intrinsics(rec)
             ba["reproj_after"] = rec.compute_mean_reprojection_error()
-        by_name = {im.name: im for im in rec.images.values()}
-        for i, n in enumerate(names):
-            im = by_name.get(n)
-            if im is not None and im.has_pose:
-                K[i] = rec.cameras[im.camera_id].calibration_matrix()
-                T[i] = im.cam_from_world().matrix()
-                status[i] = "registered"
-        n_sfm = sum(s == "registered" for s in status)
-        missing = [i for i, s in enumerate(status) if s == "unposed"]
-        if missing and c.register_late and n_sfm >= 2:
-            try:
-                for i, M in self._register_late(rec, db, names, missing):
-                    T[i] = M
-                    K[i] = K[next(j for j, s in enumerate(status) if s == "registered")]
-                    status[i] = "registered_late"
-            except Exception as e:
-                prov["register_late_error"] = f"{type(e).__name__}: {e}"
+        n_sfm = self._poses(rec, db, names, K, T, status, prov)
         if c.fill == "interpolate":
             Kref = K[[i for i, s in enumerate(status) if s != "unposed"]]
             T, status = fill_missing(T, status)
@@ -383,15 +338,81 @@ class ColmapCameras:
             T, pts, scale = to_reference_frame(T, pts, ref)
             prov["world_frame"] = {"rule": "first posed camera, median point distance 1", "frame": ref,
                                    "scale": scale}
+        evidence = self._evidence(rec, K, status, n_sfm, f0, len(pts)) | {"n_models": len(recs), "bundle_adjustment": ba}
+        return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap",
+                       provenance=prov, evidence=evidence)
+
+    def _reconstruct(self, frames: np.ndarray, workdir: Path, f0: float):
+        """Features, matches and mapping of ``frames`` in ``workdir``: (models, database path, image names)."""
+        from geot2v._pycolmap import log_into, pycolmap
+
+        c = self.cfg
+        if workdir.exists():
+            shutil.rmtree(workdir)
+        img_dir = workdir / "images"
+        img_dir.mkdir(parents=True)
+        log_into(workdir / "log")
+        h, w = frames.shape[1:3]
+        names = [f"{i:03d}.png" for i in range(len(frames))]
+        for n, f in zip(names, frames):
+            cv2.imwrite(str(img_dir / n), np.ascontiguousarray(f[:, :, ::-1]))
+        db = workdir / "database.db"
+        pycolmap.set_random_seed(c.seed)
+        reader, ext, match = self._options(f0, w, h)
+        mode = pycolmap.CameraMode.SINGLE if c.camera_mode == "single" else pycolmap.CameraMode.PER_IMAGE
+        pycolmap.extract_features(str(db), str(img_dir), camera_mode=mode, reader_options=reader,
+                                  extraction_options=ext, device=pycolmap.Device.cpu)
+        if c.matching == "sequential":
+            pair = pycolmap.SequentialPairingOptions()
+            pair.overlap = c.overlap
+            pair.quadratic_overlap = False
+            pair.loop_detection = c.loop_detection
+            pycolmap.match_sequential(str(db), matching_options=match, pairing_options=pair, device=pycolmap.Device.cpu)
+        else:
+            pycolmap.match_exhaustive(str(db), matching_options=match, device=pycolmap.Device.cpu)
+        return self._map(db, img_dir, workdir / "sparse"), db, names
+
+    def _bundle_adjust_fixed_intrinsics(self, rec) -> None:
+        """A bundle adjustment of ``rec`` that keeps its focal lengths and principal points."""
+        from geot2v._pycolmap import pycolmap
+
+        o = pycolmap.BundleAdjustmentOptions()
+        o.refine_focal_length = False
+        o.refine_principal_point = False
+        o.ceres.use_gpu = False
+        o.ceres.solver_options.num_threads = self.cfg.num_threads
+        pycolmap.bundle_adjustment(rec, o)
+
+    def _poses(self, rec, db, names: list[str], K, T, status: list, prov: dict) -> int:
+        """Fill ``K``, ``T`` and ``status`` in place from ``rec``'s registered images, then register the
+        frames it left by absolute pose where it can; returns how many the mapper itself registered."""
+        by_name = {im.name: im for im in rec.images.values()}
+        for i, n in enumerate(names):
+            im = by_name.get(n)
+            if im is not None and im.has_pose:
+                K[i] = rec.cameras[im.camera_id].calibration_matrix()
+                T[i] = im.cam_from_world().matrix()
+                status[i] = "registered"
+        n_sfm = sum(s == "registered" for s in status)
+        missing = [i for i, s in enumerate(status) if s == "unposed"]
+        if missing and self.cfg.register_late and n_sfm >= 2:
+            try:
+                for i, M in self._register_late(rec, db, names, missing):
+                    T[i] = M
+                    K[i] = K[next(j for j, s in enumerate(status) if s == "registered")]
+                    status[i] = "registered_late"
+            except Exception as e:
+                prov["register_late_error"] = f"{type(e).__name__}: {e}"
+        return n_sfm
+
+    def _evidence(self, rec, K, status: list, n_sfm: int, f0: float, n_points: int) -> dict:
+        """The numbers behind the camera confidence: registration, reprojection, focal ratio, structure, tracks."""
+        T_ = len(status)
         reproj = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
         track = float(rec.compute_mean_track_length()) if rec.num_points3D() else float("nan")
         fr = float(np.median(K[[i for i, s in enumerate(status) if s != "unposed"], 0, 0]) / f0) if n_sfm else float("nan")
         frac_reg = sum(s in ("registered", "registered_late") for s in status) / T_
-        conf, factors = confidence(frac_reg, reproj, fr, len(pts), track, c.focal_ratio_bounds)
-        evidence = {"frac_registered": frac_reg, "frac_sfm": n_sfm / T_,
-                    "frac_posed": sum(s != "unposed" for s in status) / T_,
-                    "reprojection_error": reproj, "mean_track_length": track, "n_points": int(len(pts)),
-                    "focal_ratio": fr, "camera_confidence": conf, "confidence_factors": factors,
-                    "n_models": len(recs), "bundle_adjustment": ba}
-        return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap",
-                       provenance=prov, evidence=evidence)
+        conf, factors = confidence(frac_reg, reproj, fr, n_points, track, self.cfg.focal_ratio_bounds)
+        return {"frac_registered": frac_reg, "frac_sfm": n_sfm / T_, "frac_posed": sum(s != "unposed" for s in status) / T_,
+                "reprojection_error": reproj, "mean_track_length": track, "n_points": int(n_points),
+                "focal_ratio": fr, "camera_confidence": conf, "confidence_factors": factors}

@@ -166,13 +166,35 @@ def _versions_line(done: pd.DataFrame) -> str:
 
 
 def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
-    """``report.md``, ``index.html``, CSV tables and figures of the collected panel in ``run``.
+    """``report.md``, ``index.html``, CSV tables and figures of the collected panel in ``run``:
+    compile the tables, select the figures, render the pages.
 
     Model-panel tables are written only when ``validation`` (a ``validation.json``) passed for the panel's
     preset, backends and config hash; otherwise :class:`NotValidated` is raised, unless ``unvalidated``,
     in which case every page, table and CSV file says that the metrics are not validated."""
     run, out = Path(run), Path(out)
-    pp = run / "panel.parquet"
+    df = read_panel(run)
+    validated, vline = validation_status(df, validation)
+    if not validated and not unvalidated:
+        presets = sorted(set(df["preset"].astype(str)) - {""})
+        raise NotValidated(run / "panel.parquet", vline.removeprefix("NOT VALIDATED: "),
+                           presets[0] if len(presets) == 1 else "PRESET")
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = "" if validated else f"UNVALIDATED ({vline.removeprefix('NOT VALIDATED: ')})"
+    tables = compile_tables(df)
+    write_tables(tables, out, stamp)
+    figs, no_previews = select_figures(run, df, out)
+    head = _page_header(run, df, vline)
+    _render_markdown(out, head, tables, figs, no_previews, stamp)
+    _render_html(out, head, tables, figs, stamp)
+    (out / "report.json").write_text(json.dumps({"validated": validated, "validation_line": vline,
+                                                 "tables": list(tables)}, indent=2))
+    return out / "report.md"
+
+
+def read_panel(run: Path) -> pd.DataFrame:
+    """The collected panel table of ``run``, checked to be one (typed errors naming the file)."""
+    pp = Path(run) / "panel.parquet"
     if not pp.exists():
         raise InputError(pp, "no panel.parquet (run 'geot2v panel collect RUN' first)")
     df = read_parquet_table(pp)
@@ -181,22 +203,16 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
     need = {"clip_id", "model", "preset", "camera_backend", "flow_backend", "ok", "config_hash"}
     if need - set(df.columns):
         raise InputError(pp, f"not a collected panel table (no {', '.join(sorted(need - set(df.columns)))} column)")
-    validated, vline = validation_status(df, validation)
-    if not validated and not unvalidated:
-        presets = sorted(set(df["preset"].astype(str)) - {""})
-        raise NotValidated(pp, vline.removeprefix("NOT VALIDATED: "), presets[0] if len(presets) == 1 else "PRESET")
-    out.mkdir(parents=True, exist_ok=True)
-    stamp = "" if validated else f"UNVALIDATED ({vline.removeprefix('NOT VALIDATED: ')})"
-    presets = ", ".join(sorted(set(df["preset"].astype(str)) - {""})) or "?"
-    done = df[df["ok"].astype(bool)] if df["ok"].astype(bool).any() else df  # what the numbers came from
+    return df
 
-    def used(col):
-        return ", ".join(sorted(set(done[col].astype(str)) - {""}))
-    backends = (f"cameras {used('camera_backend')}; flow {used('flow_backend')}; rasterizer {used('rasterizer')}; "
-                f"distance {used('distance')}")
-    weights = sorted(set(df["weights"].astype(str)) - {"", "{}"}) or ["none (no pretrained weights used)"]
-    code = _versions_line(done)
-    is_cb = df["model"].astype(str).str.startswith("controlbench:")
+
+def _is_controlbench(df: pd.DataFrame) -> pd.Series:
+    return df["model"].astype(str).str.startswith("controlbench:")
+
+
+def compile_tables(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    """The paper's tables of the panel (model clips) and Table A4 (ControlBench clips), and completion."""
+    is_cb = _is_controlbench(df)
     models, cb = df[~is_cb], df[is_cb]
     tables: dict[str, pd.DataFrame] = {}
     if len(models):
@@ -217,52 +233,86 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
         clips=("ok", "size"), completed=("ok", "sum"), pending=("pending", "sum")).reset_index()
     status["failed"] = status["clips"] - status["completed"] - status["pending"]
     tables["completion"] = status
+    return tables
+
+
+def write_tables(tables: dict[str, pd.DataFrame], out: Path, stamp: str = "") -> None:
+    """Each table as ``out/<name>.csv``; a ``stamp`` (unvalidated) is its first line (read back with
+    ``pandas.read_csv(..., comment="#")``)."""
     for name, t in tables.items():
         with atomic_path(out / f"{name}.csv", suffix=".csv") as tmp, open(tmp, "w") as f:
-            if stamp:  # read back with pandas.read_csv(..., comment="#")
+            if stamp:
                 f.write(f"# {stamp}\n")
             t.to_csv(f, index=False)
+
+
+def select_figures(run: Path, df: pd.DataFrame, out: Path) -> tuple[list[Path], list[str]]:
+    """The report's figures: metrics by model, GeCo against reconstruction, the CEMR contact sheet and
+    A1 trajectory panel of the median-error completed clip of each model, and the galleries; also the
+    completed clips the galleries leave out (no ``previews.npz``)."""
     figs = []
     for metric in ("flow", "turn", "e_med", "cemr", "sf_gap", "e_deform"):
         p = out / f"fig_{metric}_by_model.png"
         metric_by_group(df, metric, "model", p)
         figs.append(p)
-    if _figure_geco(models, out / "fig_geco_vs_reconstruction.png"):
+    if _figure_geco(df[~_is_controlbench(df)], out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")
-    # CEMR contact sheets and A1 trajectory panels of selected clips (the median-error active clip per model)
-    from geot2v.figures import trajectory_figure
-    from geot2v.io.video import load_fair
-
     sel = []
     for _, g in df[df["ok"].astype(bool)].groupby("model"):
         g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
         sel.append(g.iloc[len(g) // 2])
     for r in sel[:12]:
-        cdir = safe_join(run / "clips", r["clip_id"])
-        cs = cdir / "contact_sheet.png"
-        tag = r["clip_id"].replace("/", "_")[:60]
-        if cs.exists():  # re-encoded as JPEG: a 49-frame contact sheet is ~1 MB as PNG
-            dst = out / f"cemr_{tag}.jpg"
-            write_image(dst, cv2.imdecode(np.frombuffer(cs.read_bytes(), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1])
-            figs.append(dst)
-        prof = read_json(cdir / "profile.json")
-        if prof.get("trajectory"):
-            try:
-                from geot2v.clip import FairFormat
-
-                frames = load_fair(r["path"], FairFormat(size=64)).frames
-            except Exception:
-                frames = None
-            dst = out / f"traj_{tag}.png"
-            trajectory_figure(dst, prof["trajectory"], frames, title=r["clip_id"])
-            figs.append(dst)
+        figs += _clip_figures(run, r, out)
     gal, no_previews = _gallery(run, df, out)
-    figs += gal
+    return figs + gal, no_previews
+
+
+def _clip_figures(run: Path, r, out: Path) -> list[Path]:
+    """One clip's contact sheet (re-encoded as JPEG: a 49-frame sheet is ~1 MB as PNG) and trajectory panel."""
+    from geot2v.clip import FairFormat
+    from geot2v.figures import trajectory_figure
+    from geot2v.io.video import load_fair
+
+    figs = []
+    cdir = safe_join(run / "clips", r["clip_id"])
+    cs = cdir / "contact_sheet.png"
+    tag = r["clip_id"].replace("/", "_")[:60]
+    if cs.exists():
+        dst = out / f"cemr_{tag}.jpg"
+        write_image(dst, cv2.imdecode(np.frombuffer(cs.read_bytes(), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1])
+        figs.append(dst)
+    prof = read_json(cdir / "profile.json")
+    if prof.get("trajectory"):
+        try:
+            frames = load_fair(r["path"], FairFormat(size=64)).frames
+        except Exception:
+            frames = None
+        dst = out / f"traj_{tag}.png"
+        trajectory_figure(dst, prof["trajectory"], frames, title=r["clip_id"])
+        figs.append(dst)
+    return figs
+
+
+def _page_header(run: Path, df: pd.DataFrame, vline: str) -> dict:
+    """What every page states first: validation, preset, backends, weights, run and code."""
+    done = df[df["ok"].astype(bool)] if df["ok"].astype(bool).any() else df  # what the numbers came from
+
+    def used(col):
+        return ", ".join(sorted(set(done[col].astype(str)) - {""}))
     run_meta = read_json(run / "run.json") if (run / "run.json").exists() else {}
-    head = [f"**{vline}**", "", f"- preset: {presets}", f"- backends: {backends}",
-            f"- weights: {'; '.join(weights)}", f"- run: `{run}` (git {run_meta.get('git', '?')[:12]}, "
-            f"{len(df)} clips, {int(df['ok'].sum())} completed)", f"- completed clips profiled by: {code}", ""]
-    md = ["# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), ""] + head
+    weights = sorted(set(df["weights"].astype(str)) - {"", "{}"}) or ["none (no pretrained weights used)"]
+    return {"vline": vline, "presets": ", ".join(sorted(set(df["preset"].astype(str)) - {""})) or "?",
+            "backends": f"cameras {used('camera_backend')}; flow {used('flow_backend')}; "
+                        f"rasterizer {used('rasterizer')}; distance {used('distance')}",
+            "weights": "; ".join(weights), "code": _versions_line(done), "run": str(run),
+            "git": run_meta.get("git", "?")[:12], "n": len(df), "completed": int(df["ok"].sum())}
+
+
+def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: list, stamp: str) -> None:
+    md = ["# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), "",
+          f"**{h['vline']}**", "", f"- preset: {h['presets']}", f"- backends: {h['backends']}",
+          f"- weights: {h['weights']}", f"- run: `{h['run']}` (git {h['git']}, {h['n']} clips, {h['completed']} completed)",
+          f"- completed clips profiled by: {h['code']}", ""]
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
            "↑/↓ mark the better direction; descriptors carry none.", ""]
     for name, t in tables.items():
@@ -272,14 +322,17 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
                f"the previews existed): {', '.join(no_previews[:10])}{' ...' if len(no_previews) > 10 else ''}"]
     write_bytes(out / "report.md", ("\n".join(md) + "\n").encode())
+
+
+def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str) -> None:
     title = f"GeoT2V-Bench report{' (UNVALIDATED)' if stamp else ''}"
     html = [f"<!doctype html><html><head><meta charset='utf-8'><title>{title}</title><style>"
             "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
             "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}img{max-width:100%}</style></head><body>",
-            f"<h1>GeoT2V-Bench report{' — UNVALIDATED' if stamp else ''}</h1><p><b>{vline}</b></p>"
-            f"<ul><li>preset: {presets}</li><li>backends: {backends}</li>"
-            f"<li>weights: {'; '.join(weights)}</li><li>{len(df)} clips, {int(df['ok'].sum())} completed</li>"
-            f"<li>completed clips profiled by: {code}</li></ul>"]
+            f"<h1>GeoT2V-Bench report{' — UNVALIDATED' if stamp else ''}</h1><p><b>{h['vline']}</b></p>"
+            f"<ul><li>preset: {h['presets']}</li><li>backends: {h['backends']}</li>"
+            f"<li>weights: {h['weights']}</li><li>{h['n']} clips, {h['completed']} completed</li>"
+            f"<li>completed clips profiled by: {h['code']}</li></ul>"]
     for name, t in tables.items():
         html.append(f"<h2>{name}{' (UNVALIDATED)' if stamp else ''}</h2>{to_html(t)}")
     html.append("<h2>Figures</h2>")
@@ -288,6 +341,3 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
         html.append(f"<h3>{p.stem}</h3><img src='data:{mime};base64,{base64.b64encode(p.read_bytes()).decode()}'>")
     html.append("</body></html>")
     write_bytes(out / "index.html", "\n".join(html).encode())
-    (out / "report.json").write_text(json.dumps({"validated": validated, "validation_line": vline,
-                                                 "tables": list(tables)}, indent=2))
-    return out / "report.md"

@@ -392,221 +392,294 @@ class Trainer:
             torch.backends.cuda.matmul.allow_tf32 = was_tf32
 
     def _fit_pack(self, jobs: list[FitJob], progress) -> list:
+        run = _PackRun(jobs, self.cfg, self.device)
+        for it in range(1, self.cfg.iterations + 1):
+            if not run.slots:
+                break
+            run.step(it)
+            if it % 100 == 0 or it == self.cfg.iterations:
+                run.check(it, progress)
+            if run.fail:
+                run.drop_failed()
+        return run.finish()
+
+
+class Densifier:
+    """A6's adaptive density control, per clip of a pack: the screen-space gradient statistics of every
+    Gaussian accumulated while ``it < densify_until``; every ``densify_every`` iterations after
+    ``densify_from`` each clip is cloned, split and pruned on its own statistics (``densify_and_prune``),
+    and a clip pruned below its collapse floor is marked failed. The statistics are (B, N) tensors
+    (masked arithmetic, no host sync per step)."""
+
+    def __init__(self, cfg: TrainConfig, pack: _Pack, device):
+        self.cfg, self.device = cfg, device
+        self.reset(pack)
+
+    def reset(self, pack: _Pack) -> None:
+        """Zero statistics for the pack's current layout."""
+        shape = pack.params["means"].shape[:2]
+        self.stats = {k: torch.zeros(shape, device=self.device) for k in ("grad", "count", "max_radii")}
+
+    def select(self, rows: torch.Tensor, n: int) -> None:
+        """Keep the statistics of the pack rows ``rows`` (their first ``n`` Gaussians)."""
+        self.stats = {k: v[rows, :n] for k, v in self.stats.items()}
+
+    def observe(self, it: int, radii: torch.Tensor, screen_grad, W: int, H: int) -> None:
+        """Accumulate one iteration's visibility and NDC-scaled screen gradient (``screen_grad()``)."""
+        if it >= self.cfg.densify_until:
+            return
+        vis = radii > 0
+        g2 = screen_grad()
+        g_ndc = torch.stack([g2[..., 0] * W * 0.5, g2[..., 1] * H * 0.5], -1).norm(dim=-1)
+        self.stats["grad"] += torch.where(vis, g_ndc, 0.0)
+        self.stats["count"] += vis
+        if self.cfg.max_screen_size:
+            torch.maximum(self.stats["max_radii"], torch.where(vis, radii, 0.0), out=self.stats["max_radii"])
+
+    def due(self, it: int) -> bool:
+        """Whether iteration ``it`` densifies."""
         c = self.cfg
-        dev = self.device
+        return c.densify_from < it < c.densify_until and it % c.densify_every == 0
+
+    def densify(self, it: int, run: _PackRun) -> None:
+        """Densify and prune every clip of ``run``'s pack; relayout the pack; note collapsed clips."""
+        c, pack, clips = self.cfg, run.pack, []
+        for b in range(len(run.slots)):
+            n = pack.counts[b]
+            grads = self.stats["grad"][b, :n] / self.stats["count"][b, :n].clamp_min(1)
+            p, m = pack.clip(b)
+            job = run.slots[b]
+            p, m = densify_and_prune(p, m, grads, self.stats["max_radii"][b, :n], run.extents[job], c,
+                                     it > c.opacity_reset_every, run.gens[job])
+            n_now, n0 = len(p["means"]), run.n_init[job]
+            if n_now < max(c.min_gaussians, int(c.collapse_fraction * n0)):
+                run.fail[b] = StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n0} at iteration {it} "
+                                          "(pruning removed nearly all of them)")
+            clips.append((p, m))
+        pack.relayout(clips)
+        self.reset(pack)
+
+
+class _PackRun:
+    """The state of one pack's training loop: the clips' frames and cameras on the device, the padded
+    Gaussians and their optimizer (:class:`_Pack`), the stacked deformation field and its optimizer, the
+    densification policy, which job each pack row holds (``slots``; a failed clip leaves), each clip's
+    history, failures and results, and the CUDA-graph and tile-capacity machinery of a step."""
+
+    def __init__(self, jobs: list[FitJob], c: TrainConfig, dev):
+        self.cfg, self.dev = c, dev
         B0 = len(jobs)
-        H, W = jobs[0].frames.shape[1:3]
-        train = [list(range(len(j.frames))) if j.train_idx is None else list(j.train_idx) for j in jobs]
-        n_frames = [len(j.frames) for j in jobs]
-        first = np.cumsum([0] + n_frames[:-1])  # each clip's frames in the concatenated tensors below
-        imgs = torch.as_tensor(np.concatenate([j.frames for j in jobs]), device=dev)  # uint8, converted per step
-        Vs = torch.as_tensor(np.concatenate([j.T_w2c[:, :3, :4] for j in jobs]), dtype=torch.float32, device=dev)
-        Ks = torch.as_tensor(np.concatenate([j.K for j in jobs]), dtype=torch.float32, device=dev)
-        taus = torch.as_tensor(np.concatenate([np.arange(n) / max(n - 1, 1) for n in n_frames]), dtype=torch.float32,
-                               device=dev)
+        self.H, self.W = jobs[0].frames.shape[1:3]
+        self.train = [list(range(len(j.frames))) if j.train_idx is None else list(j.train_idx) for j in jobs]
+        self.n_frames = [len(j.frames) for j in jobs]
+        first = np.cumsum([0] + self.n_frames[:-1])  # each clip's frames in the concatenated tensors below
+        self.imgs = torch.as_tensor(np.concatenate([j.frames for j in jobs]), device=dev)  # uint8, converted per step
+        self.Vs = torch.as_tensor(np.concatenate([j.T_w2c[:, :3, :4] for j in jobs]), dtype=torch.float32, device=dev)
+        self.Ks = torch.as_tensor(np.concatenate([j.K for j in jobs]), dtype=torch.float32, device=dev)
+        self.taus = torch.as_tensor(np.concatenate([np.arange(n) / max(n - 1, 1) for n in self.n_frames]),
+                                    dtype=torch.float32, device=dev)
         # every iteration's frame of every clip, fixed up front: no host work or transfer per step
-        seq = torch.as_tensor(np.stack([first[b] + _camera_sequence(train[b], c.iterations, c.seed)
-                                        for b in range(B0)], 1), device=dev)  # (iterations, B0)
-        extents = [scene_extent(j.T_w2c[train[b]], j.points) for b, j in enumerate(jobs)]
+        self.seq = torch.as_tensor(np.stack([first[b] + _camera_sequence(self.train[b], c.iterations, c.seed)
+                                             for b in range(B0)], 1), device=dev)  # (iterations, B0)
+        self.extents = [scene_extent(j.T_w2c[self.train[b]], j.points) for b, j in enumerate(jobs)]
         init = [init_gaussians(j.points, j.colors, c.sh_degree, device=dev) for j in jobs]
-        n_init = [len(g["means"]) for g in init]
-        pack = _Pack([{k: v.detach() for k, v in g.items()} for g in init], c)
+        self.n_init = [len(g["means"]) for g in init]
+        self.pack = _Pack([{k: v.detach() for k, v in g.items()} for g in init], c)
         del init
-        gens = []
+        self.gens = []
         for _ in jobs:
             g = torch.Generator(device=dev)
             g.manual_seed(c.seed)
-            gens.append(g)
-        field = dopt = None
+            self.gens.append(g)
+        self.field = self.dopt = None
         if c.deform:
-            field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs, batch=B0,
-                                seeds=[c.seed] * B0, out_scale=c.deform_out_scale).to(dev)
-            dopt = torch.optim.Adam(field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale, eps=c.adam_eps,
-                                    fused=_fused(pack.params["means"]))
-        window = gaussian_window(device=dev)
-        slots = list(range(B0))  # the job behind each row of the pack
-        results: list = [None] * B0
-        history: list[list] = [[] for _ in jobs]
-        fail: dict[int, StageFailed] = {}  # pack row -> why its clip stops (removed at the next relayout)
-        stats = self._fresh_stats(pack)
-        seen = torch.zeros(B0, device=dev)  # iterations since the last check in which each clip drew something
-        seq_rows = seq
-        dev_type = torch.device(dev).type
-        cuda = dev_type == "cuda"
-        if cuda:
+            self.field = DeformField(c.deform_depth, c.deform_width, c.xyz_freqs, c.t_freqs, batch=B0,
+                                     seeds=[c.seed] * B0, out_scale=c.deform_out_scale).to(dev)
+            self.dopt = torch.optim.Adam(self.field.parameters(), lr=c.position_lr_init * c.spatial_lr_scale,
+                                         eps=c.adam_eps, fused=_fused(self.pack.params["means"]))
+        self.window = gaussian_window(device=dev)
+        self.slots = list(range(B0))  # the job behind each row of the pack
+        self.results: list = [None] * B0
+        self.history: list[list] = [[] for _ in jobs]
+        self.fail: dict[int, StageFailed] = {}  # pack row -> why its clip stops (removed at the next relayout)
+        self.densifier = Densifier(c, self.pack, dev)
+        self.seen = torch.zeros(B0, device=dev)  # iterations since the last check in which each clip drew something
+        self.seq_rows = self.seq
+        self.dev_type = torch.device(dev).type
+        if self.dev_type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
-        graph = _step_graph(c, dev_type)
+        self.graph = _step_graph(c, self.dev_type)
         # cuda_graphs needs the fixed-capacity tile lists (gsplat's own read their size back inside the render);
         # the reference rasterizer has no tile lists and reports 0 pairs
-        capacity = Capacity(sum(pack.counts)) if c.fixed_isect or c.cuda_graphs else None
-        probe = None  # the screen probe of the graphed step (render_pack), (B, N, 2)
+        self.capacity = Capacity(sum(self.pack.counts)) if c.fixed_isect or c.cuda_graphs else None
+        self.probe = None  # the screen probe of the graphed step (render_pack), (B, N, 2)
+        self.B0, self.loss, self.l1 = B0, None, None
+        self.t0, self.t_warm = time.perf_counter(), None
 
-        def deform_step(means, quats, log_scales, tau, counts):  # the deformed Gaussians at time tau
-            # no autocast weight cache: a CUDA graph would replay the cast copies it held at capture
-            with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=c.bf16, cache_enabled=False):
-                d = field(means, tau, counts=counts)
-            return deformed({"means": means, "quats": quats, "scales": log_scales}, *(t.float() for t in d))
+    # ------------------------------------------------------------------------------------- forward
+    def deform_step(self, means, quats, log_scales, tau, counts):
+        """The deformed Gaussians at time ``tau``."""
+        c = self.cfg
+        # no autocast weight cache: a CUDA graph would replay the cast copies it held at capture
+        with torch.autocast(self.dev_type, dtype=torch.bfloat16, enabled=c.bf16, cache_enabled=False):
+            d = self.field(means, tau, counts=counts)
+        return deformed({"means": means, "quats": quats, "scales": log_scales}, *(t.float() for t in d))
 
-        def loss_of(pred, frame):  # the clips' own (B,) losses and their L1 terms (not differentiated)
-            loss, l1 = photometric_loss(pred, imgs[frame].float().div_(255.0), window, c.lambda_dssim)
-            return loss, l1.detach()
+    def loss_of(self, pred, frame):
+        """The clips' own (B,) losses and their L1 terms (not differentiated)."""
+        loss, l1 = photometric_loss(pred, self.imgs[frame].float().div_(255.0), self.window, self.cfg.lambda_dssim)
+        return loss, l1.detach()
 
-        def forward(means, quats, log_scales, opacities, sh0, shN, frame, probe, *_field, use_deform, sh_deg, counts,
-                    capacity):
-            """One iteration's forward from the raw parameters: the (B,) losses, their L1 terms, the radii,
-            the tile lists' pair count (gsplat on the fixed-capacity lists; else 0) and the screen gradient's getter."""
-            if use_deform:
-                means, quats, scales = deform_step(means, quats, log_scales, taus[frame][:, None, None], counts)
+    def forward(self, means, quats, log_scales, opacities, sh0, shN, frame, probe, *_field, use_deform, sh_deg,
+                counts, capacity):
+        """One iteration's forward from the raw parameters: the (B,) losses, their L1 terms, the radii,
+        the tile lists' pair count (gsplat on the fixed-capacity lists; else 0) and the screen gradient's getter."""
+        if use_deform:
+            means, quats, scales = self.deform_step(means, quats, log_scales, self.taus[frame][:, None, None], counts)
+        else:
+            scales = torch.exp(log_scales)
+        out = render_pack(means, quats, scales, torch.sigmoid(opacities), torch.cat([sh0, shN], 2), sh_deg,
+                          self.Vs[frame], self.Ks[frame], counts, self.W, self.H, backend=self.cfg.rasterizer,
+                          isect_capacity=capacity, screen_probe=probe)
+        loss, l1 = self.loss_of(out["rgb"], frame)
+        needed = out["isect_needed"]
+        if needed is None:
+            needed = torch.zeros((), dtype=torch.long, device=loss.device)
+        return loss, l1, out["radii"], needed, out["screen_grad"]
+
+    # ---------------------------------------------------------------------------------- iteration
+    def _set_lrs(self, it: int) -> None:
+        c = self.cfg
+        self.pack.group("means")["lr"] = expon_lr(it, c.position_lr_init * c.spatial_lr_scale,
+                                                  c.position_lr_final * c.spatial_lr_scale, c.position_lr_max_steps,
+                                                  c.position_lr_delay_mult, c.position_lr_delay_steps)
+        if self.dopt is not None:
+            dlr = expon_lr(it, c.position_lr_init * c.spatial_lr_scale, c.position_lr_final, c.deform_lr_max_steps,
+                           c.position_lr_delay_mult, c.position_lr_delay_steps)
+            for g in self.dopt.param_groups:
+                g["lr"] = dlr
+
+    def _render(self, it: int, use_deform: bool):
+        """The forward (and, graphed, the backward) of iteration ``it``, drawn again with a larger tile
+        capacity where the render needed more pairs than the capacity held."""
+        c, P = self.cfg, self.pack.params
+        frame = self.seq_rows[it - 1]  # (B,) indices into the concatenated frames
+        args = (P["means"], P["quats"], P["scales"], P["opacities"], P["sh0"], P["shN"], frame)
+        opts = {"use_deform": use_deform, "sh_deg": min(c.sh_degree, (it - 1) // c.sh_increase_every),
+                "counts": tuple(self.pack.counts), "capacity": None}
+        if self.graph is not None and (self.probe is None or self.probe.shape != P["means"].shape[:2] + (2,)):
+            self.probe = torch.zeros(P["means"].shape[:2] + (2,), device=self.dev, requires_grad=True)
+        while True:  # once, or again where the render needed more tile pairs than the capacity held
+            opts["capacity"] = None if self.capacity is None else self.capacity.value
+            if self.graph is not None:  # the whole forward and backward as one graph
+                loss, l1, radii, needed = self.graph.run(
+                    lambda *a: self.forward(*a, **opts)[:4],
+                    args + (self.probe, *(self.field.parameters() if use_deform else ())), key=tuple(opts.items()))
+                screen_grad = functools.partial(probe_grad, self.probe)
             else:
-                scales = torch.exp(log_scales)
-            out = render_pack(means, quats, scales, torch.sigmoid(opacities), torch.cat([sh0, shN], 2), sh_deg,
-                              Vs[frame], Ks[frame], counts, W, H, backend=c.rasterizer, isect_capacity=capacity,
-                              screen_probe=probe)
-            loss, l1 = loss_of(out["rgb"], frame)
-            needed = out["isect_needed"]
-            if needed is None:
-                needed = torch.zeros((), dtype=torch.long, device=loss.device)
-            return loss, l1, out["radii"], needed, out["screen_grad"]
+                loss, l1, radii, needed, screen_grad = self.forward(*args, None, **opts)
+            if self.capacity is None or self.capacity.fits(needed):  # the one read-back of an iteration
+                return loss, l1, radii, screen_grad
 
-        t0 = time.perf_counter()
-        t_warm = None
+    def step(self, it: int) -> None:
+        """Iteration ``it``: learning rates, render and loss, backward, densification and opacity reset,
+        then the optimizer steps (last, as in the reference trainer: on a densify or reset iteration the
+        replaced Gaussian tensors carry no gradient and skip this step)."""
+        c = self.cfg
+        self._set_lrs(it)
+        use_deform = self.field is not None and it >= c.warmup  # the reference's `iteration < warm_up` test
+        if use_deform and self.t_warm is None:
+            self.t_warm = time.perf_counter() - self.t0
+        loss, l1, radii, screen_grad = self._render(it, use_deform)
+        self.loss, self.l1 = loss, l1
+        self.seen += (radii > 0).any(1)
+        if not loss.requires_grad:  # no Gaussian of any clip is visible: nothing to learn this step
+            return
+        loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
+        with torch.no_grad():
+            self.densifier.observe(it, radii, screen_grad, self.W, self.H)
+            if self.densifier.due(it):
+                self.densifier.densify(it, self)
+            if it % c.opacity_reset_every == 0:
+                self.pack.reset_opacities(0.01)
+            self.pack.opt.step()
+            self.pack.opt.zero_grad(set_to_none=True)
+            if self.probe is not None:
+                self.probe.grad = None
+            if self.dopt is not None:
+                if use_deform:
+                    self.dopt.step()
+                self.dopt.zero_grad(set_to_none=True)
 
-        def drop_failed():
-            nonlocal slots, seq_rows, stats, field, seen
-            keep = [b for b in range(len(slots)) if b not in fail]
-            for b, err in fail.items():
-                results[slots[b]] = err
-            fail.clear()
-            clips = [pack.clip(b) for b in keep]
-            slots = [slots[b] for b in keep]
-            if clips:
-                pack.relayout(clips)
-                idx = torch.as_tensor(keep, device=dev)
-                seq_rows = seq[:, slots]
-                if field is not None:
-                    new = _select_rows(dopt, idx)
-                    nw = len(field.weights)
-                    for i in range(nw):
-                        field.weights[i] = new[i]
-                        field.biases[i] = new[nw + i]
-                    field.batch = len(slots)
-                n = pack.params["means"].shape[1]  # the survivors' rows are unchanged, only re-padded
-                stats = {k: v[idx, :n] for k, v in stats.items()}
-                seen = seen[idx]
+    def check(self, it: int, progress) -> None:
+        """Every 100 iterations and at the end (one host sync): each clip's history, and the failures
+        that cannot recover (a loss that is not finite; nothing drawn for 100 iterations); progress."""
+        c = self.cfg
+        lv, l1v = self.loss.detach().cpu().tolist(), self.l1.detach().cpu().tolist()
+        seen_v = self.seen.cpu().tolist()
+        for b, job in enumerate(self.slots):
+            self.history[job].append({"iteration": it, "loss": lv[b], "l1": l1v[b], "n_gaussians": self.pack.counts[b]})
+            if not math.isfinite(lv[b]) and b not in self.fail:
+                self.fail[b] = StageFailed("fit", f"the loss is {lv[b]} at iteration {it}")
+            elif it % 100 == 0 and seen_v[b] == 0 and b not in self.fail:  # nothing drawn, so nothing can recover
+                self.fail[b] = StageFailed("fit", f"no Gaussian was visible from the training cameras in any of the "
+                                           f"100 iterations up to {it} (the scene left the views or degenerated; "
+                                           f"last loss {lv[b]:.4g})")
+        self.seen.zero_()
+        if self.capacity is not None:
+            self.capacity.settle()
+        if progress:
+            progress(it, c.iterations, self.history[self.slots[0]][-1] | {"clips_in_pack": len(self.slots)})
+        if it % 1000 == 0:
+            el = time.perf_counter() - self.t0
+            n_pad = len(self.slots) * self.pack.params["means"].shape[1] / max(sum(self.pack.counts), 1) - 1
+            log.info("fit %d/%d: %.1f s, %.2f ms/it, %d clip(s), %d Gaussians (padding %.0f %%), loss %.4f%s",
+                     it, c.iterations, el, 1000 * el / it, len(self.slots), sum(self.pack.counts), 100 * n_pad,
+                     float(np.mean(lv)), f", {self.field.last_path} MLP" if self.field is not None and it >= c.warmup
+                     else "")
 
-        for it in range(1, c.iterations + 1):
-            if not slots:
-                break
-            pack.group("means")["lr"] = expon_lr(it, c.position_lr_init * c.spatial_lr_scale,
-                                                 c.position_lr_final * c.spatial_lr_scale, c.position_lr_max_steps,
-                                                 c.position_lr_delay_mult, c.position_lr_delay_steps)
-            if dopt is not None:
-                dlr = expon_lr(it, c.position_lr_init * c.spatial_lr_scale, c.position_lr_final, c.deform_lr_max_steps,
-                               c.position_lr_delay_mult, c.position_lr_delay_steps)
-                for g in dopt.param_groups:
-                    g["lr"] = dlr
-            sh_deg = min(c.sh_degree, (it - 1) // c.sh_increase_every)
-            frame = seq_rows[it - 1]  # (B,) indices into the concatenated frames
-            use_deform = field is not None and it >= c.warmup  # the reference's `iteration < warm_up` test
-            if use_deform and t_warm is None:
-                t_warm = time.perf_counter() - t0
-            P = pack.params
-            args = (P["means"], P["quats"], P["scales"], P["opacities"], P["sh0"], P["shN"], frame)
-            opts = {"use_deform": use_deform, "sh_deg": sh_deg, "counts": tuple(pack.counts), "capacity": None}
-            if graph is not None and (probe is None or probe.shape != P["means"].shape[:2] + (2,)):
-                probe = torch.zeros(P["means"].shape[:2] + (2,), device=dev, requires_grad=True)
-            while True:  # once, or again where the render needed more tile pairs than the capacity held
-                opts["capacity"] = None if capacity is None else capacity.value
-                if graph is not None:  # the whole forward and backward as one graph
-                    loss, l1, radii, needed = graph.run(
-                        lambda *a: forward(*a, **opts)[:4], args + (probe, *(field.parameters() if use_deform else ())),
-                        key=tuple(opts.items()))
-                    screen_grad = functools.partial(probe_grad, probe)
-                else:
-                    loss, l1, radii, needed, screen_grad = forward(*args, None, **opts)
-                if capacity is None or capacity.fits(needed):  # the one read-back of an iteration
-                    break
-            seen += (radii > 0).any(1)
-            if loss.requires_grad:  # else no Gaussian of any clip is visible: nothing to learn this step
-                loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
-                with torch.no_grad():
-                    if it < c.densify_until:  # masked arithmetic, not boolean indexing: no host sync per step
-                        vis = radii > 0
-                        g2 = screen_grad()
-                        g_ndc = torch.stack([g2[..., 0] * W * 0.5, g2[..., 1] * H * 0.5], -1).norm(dim=-1)
-                        stats["grad"] += torch.where(vis, g_ndc, 0.0)
-                        stats["count"] += vis
-                        if c.max_screen_size:
-                            torch.maximum(stats["max_radii"], torch.where(vis, radii, 0.0), out=stats["max_radii"])
-                    if it < c.densify_until and it > c.densify_from and it % c.densify_every == 0:
-                        clips = []
-                        for b in range(len(slots)):
-                            n = pack.counts[b]
-                            grads = stats["grad"][b, :n] / stats["count"][b, :n].clamp_min(1)
-                            p, m = pack.clip(b)
-                            p, m = densify_and_prune(p, m, grads, stats["max_radii"][b, :n], extents[slots[b]], c,
-                                                     it > c.opacity_reset_every, gens[slots[b]])
-                            n_now, n0 = len(p["means"]), n_init[slots[b]]
-                            if n_now < max(c.min_gaussians, int(c.collapse_fraction * n0)):
-                                fail[b] = StageFailed("fit", f"the fit collapsed: {n_now} Gaussians left of {n0} at "
-                                                      f"iteration {it} (pruning removed nearly all of them)")
-                            clips.append((p, m))
-                        pack.relayout(clips)
-                        stats = self._fresh_stats(pack)
-                    if it % c.opacity_reset_every == 0:
-                        pack.reset_opacities(0.01)
-                    # the optimizer steps come last, as in the reference trainer: on a densify or reset
-                    # iteration the replaced Gaussian tensors carry no gradient and skip this step
-                    pack.opt.step()
-                    pack.opt.zero_grad(set_to_none=True)
-                    if probe is not None:
-                        probe.grad = None
-                    if dopt is not None:
-                        if use_deform:
-                            dopt.step()
-                        dopt.zero_grad(set_to_none=True)
-            if it % 100 == 0 or it == c.iterations:
-                lv, l1v = loss.detach().cpu().tolist(), l1.detach().cpu().tolist()  # one sync per 100 steps
-                seen_v = seen.cpu().tolist()
-                for b, job in enumerate(slots):
-                    history[job].append({"iteration": it, "loss": lv[b], "l1": l1v[b], "n_gaussians": pack.counts[b]})
-                    if not math.isfinite(lv[b]) and b not in fail:
-                        fail[b] = StageFailed("fit", f"the loss is {lv[b]} at iteration {it}")
-                    elif it % 100 == 0 and seen_v[b] == 0 and b not in fail:  # nothing drawn, so nothing can recover
-                        fail[b] = StageFailed("fit", f"no Gaussian was visible from the training cameras in any of "
-                                              f"the 100 iterations up to {it} (the scene left the views or "
-                                              f"degenerated; last loss {lv[b]:.4g})")
-                seen.zero_()
-                if capacity is not None:
-                    capacity.settle()
-                if progress:
-                    progress(it, c.iterations, history[slots[0]][-1] | {"clips_in_pack": len(slots)})
-                if it % 1000 == 0:
-                    el = time.perf_counter() - t0
-                    n_pad = len(slots) * pack.params["means"].shape[1] / max(sum(pack.counts), 1) - 1
-                    log.info("fit %d/%d: %.1f s, %.2f ms/it, %d clip(s), %d Gaussians (padding %.0f %%), loss %.4f%s",
-                             it, c.iterations, el, 1000 * el / it, len(slots), sum(pack.counts), 100 * n_pad,
-                             float(np.mean(lv)), f", {field.last_path} MLP" if use_deform else "")
-            if fail:
-                drop_failed()
-        total = time.perf_counter() - t0
-        warm = t_warm if t_warm is not None else total
-        timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": B0}
-        if graph is not None:
-            timings |= {"cuda_graph_captures_step": graph.captures, "cuda_graph_capture_s": graph.capture_s}
-        if capacity is not None:
-            timings |= {"isect_capacity": capacity.value, "isect_pairs_peak": capacity.peak_seen,
-                        "isect_regrowths": capacity.regrowths}
-        if cuda:  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips together
-            timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(dev) / 2**30
-        for b, job in enumerate(slots):
-            p, _ = pack.clip(b)
-            results[job] = GaussianFit(
-                params={k: v.clone() for k, v in p.items()}, field=field.select(b) if field is not None else None,
-                config=c, n_frames=n_frames[job], deform_active=bool(c.deform and c.iterations >= c.warmup),
-                history=history[job], timings=dict(timings), train_frames=train[job])
-        return results
+    def drop_failed(self) -> None:
+        """Take the failed clips out of the pack (their result is their failure); the others go on."""
+        keep = [b for b in range(len(self.slots)) if b not in self.fail]
+        for b, err in self.fail.items():
+            self.results[self.slots[b]] = err
+        self.fail.clear()
+        clips = [self.pack.clip(b) for b in keep]
+        self.slots = [self.slots[b] for b in keep]
+        if not clips:
+            return
+        self.pack.relayout(clips)
+        idx = torch.as_tensor(keep, device=self.dev)
+        self.seq_rows = self.seq[:, self.slots]
+        if self.field is not None:
+            new = _select_rows(self.dopt, idx)
+            nw = len(self.field.weights)
+            for i in range(nw):
+                self.field.weights[i] = new[i]
+                self.field.biases[i] = new[nw + i]
+            self.field.batch = len(self.slots)
+        # the survivors' rows are unchanged, only re-padded
+        self.densifier.select(idx, self.pack.params["means"].shape[1])
+        self.seen = self.seen[idx]
 
-    def _fresh_stats(self, pack: _Pack) -> dict:
-        shape = pack.params["means"].shape[:2]
-        return {k: torch.zeros(shape, device=self.device) for k in ("grad", "count", "max_radii")}
+    def finish(self) -> list:
+        """Each job's :class:`GaussianFit` (or the failure that stopped it), with the pack's timings."""
+        c = self.cfg
+        total = time.perf_counter() - self.t0
+        warm = self.t_warm if self.t_warm is not None else total
+        timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": self.B0}
+        if self.graph is not None:
+            timings |= {"cuda_graph_captures_step": self.graph.captures, "cuda_graph_capture_s": self.graph.capture_s}
+        if self.capacity is not None:
+            timings |= {"isect_capacity": self.capacity.value, "isect_pairs_peak": self.capacity.peak_seen,
+                        "isect_regrowths": self.capacity.regrowths}
+        if self.dev_type == "cuda":  # the whole pack's peak (torch's allocator), what a GPU must hold to fit these clips
+            timings["peak_gpu_gib"] = torch.cuda.max_memory_allocated(self.dev) / 2**30
+        for b, job in enumerate(self.slots):
+            p, _ = self.pack.clip(b)
+            self.results[job] = GaussianFit(
+                params={k: v.clone() for k, v in p.items()},
+                field=self.field.select(b) if self.field is not None else None, config=c, n_frames=self.n_frames[job],
+                deform_active=bool(c.deform and c.iterations >= c.warmup), history=self.history[job],
+                timings=dict(timings), train_frames=self.train[job])
+        return self.results
