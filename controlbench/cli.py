@@ -96,6 +96,7 @@ def _demo(a) -> int:
 
 
 def main(argv=None) -> int:
+    """``controlbench``'s entry point: parse ``argv`` and run the command."""
     ap = argparse.ArgumentParser(prog="controlbench", description=__doc__)
     ap.add_argument("-v", "--verbose", action="store_true")
     sub = ap.add_subparsers(dest="cmd", required=True)

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import tomllib
 
 from geot2v.errors import SpecError
@@ -30,13 +31,14 @@ PROCEDURAL_SUFFIX = "_procedural"  # controlbench.suite: a control family drawn 
 
 @dataclass(frozen=True)
 class Expectation:
+    """One metric-direction claim of the paper about a family (specs/expectations.toml explains the kinds)."""
     id: str
     family: str
     metric: str
     kind: str  # absolute | paired | compare | lowest | describe (see specs/expectations.toml)
     claim: str
     op: str = ""
-    value: float = float("nan")
+    value: float | str = float("nan")  # a number, or a panel column: "flow_threshold" (the recorded preset's)
     direction: str = ""
     rate: float = 1.0
     required: bool = False
@@ -55,7 +57,18 @@ class Expectation:
                                    other=self.other + suffix if self.other else "")
 
 
+def _reference(g, value) -> np.ndarray:
+    """An absolute expectation's reference value for each clip of ``g``: the number, or the clip's value
+    of the panel column it names (a threshold of the preset that profiled the clip, never a copy)."""
+    if isinstance(value, str):
+        if value not in g:
+            return np.full(len(g), np.nan)
+        return pd.to_numeric(g[value], errors="coerce").values
+    return np.full(len(g), float(value))
+
+
 def load_expectations(path=EXPECTATIONS_FILE) -> list[Expectation]:
+    """The expectations of a TOML file (``specs/expectations.toml``), checked (typed errors naming the key)."""
     data = tomllib.loads(Path(path).read_text())
     if data.get("version") != 1:
         raise SpecError("version", f"expectations version must be 1, got {data.get('version')!r}", str(path))
@@ -159,8 +172,9 @@ def evaluate(expectations: list[Expectation], df, camera_backend: str, seed: int
             if judged.any() and ex.kind == "absolute":
                 # a clip whose metric could not be computed counts as a failure, not a pass (unless its
                 # camera stage failed where that is the expected outcome: camera_failure = "pass")
-                r["pass_rate"] = float(np.mean([_OPS[ex.op](v, ex.value) if np.isfinite(v) else bool(cf and passes_failed)
-                                                for v, cf in zip(vals, cam_failed)]))
+                ref = _reference(g, ex.value)
+                r["pass_rate"] = float(np.mean([_OPS[ex.op](v, t) if np.isfinite(v) else bool(cf and passes_failed)
+                                                for v, t, cf in zip(vals, ref, cam_failed)]))
         if ex.kind == "describe":
             r["status"] = "described"
         elif r["n"] == 0:

@@ -15,6 +15,7 @@ from geot2v.io.video import read_clip
 
 def preview_suite(suite_dir: str | Path, out_dir: str | Path | None = None, per_family: int = 4,
                   n_time: int = 7, tile: int = 128) -> list[Path]:
+    """Contact sheets of a built suite's clips under ``suite/preview/``."""
     suite_dir = Path(suite_dir)
     out_dir = Path(out_dir) if out_dir else suite_dir / "preview"
     fams = defaultdict(list)

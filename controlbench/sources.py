@@ -265,6 +265,7 @@ class Window:
 
     @property
     def indices(self) -> np.ndarray:
+        """The source frame indices of the run, in playing order."""
         idx = self.start + self.stride * np.arange(self.length)
         return idx[::-1] if self.reverse else idx
 

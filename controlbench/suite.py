@@ -63,6 +63,7 @@ _OUT_KEYS = {"png"}
 
 @dataclass(frozen=True)
 class SuiteSpec:
+    """A suite specification (specs/*.toml): scenes, paths, real sources and controls to build."""
     name: str
     version: int
     fmt: FairFormat
@@ -75,6 +76,7 @@ class SuiteSpec:
     origin: str = ""
 
     def as_dict(self) -> dict:
+        """The JSON form recorded in ``suite.json``."""
         return {
             "name": self.name, "version": self.version, "description": self.description,
             "format": {"n_frames": self.fmt.n_frames, "fps": self.fmt.fps, "size": self.fmt.size},
@@ -193,6 +195,7 @@ def load_spec(name_or_path: str) -> SuiteSpec:
 # ------------------------------------------------------------------------------- jobs
 @dataclass(frozen=True)
 class Job:
+    """One clip to build: its family, parameters and id."""
     clip_id: str
     family: str  # procedural_static | public_real | <control name>
     kind: str  # procedural | real | control
@@ -200,6 +203,7 @@ class Job:
 
     @property
     def key(self) -> str:
+        """The content key of the clip (spec and builder versions, family, parameters): a changed builder rebuilds."""
         return hash_obj({"v": SPEC_VERSION, "builder": BUILDER_VERSION, "family": self.family, "params": self.params})
 
 
@@ -395,6 +399,7 @@ def build_one(job: Job, out: Path, fps: float, png: bool) -> dict:
 
 
 def write_manifest(rows: list[dict], path: Path) -> None:
+    """Write the suite's manifest (parquet) atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -442,6 +447,7 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
 
 def read_manifest(suite_dir: str | os.PathLike) -> list[dict]:
 
+    """The rows of a built suite's manifest (typed errors naming the file)."""
     p = Path(suite_dir) / "manifest.parquet"
     if not p.exists():
         raise InputError(p, "no manifest.parquet: is this a built suite? (controlbench build SPEC --out DIR)")

@@ -31,6 +31,7 @@ from geot2v.groundtruth import GroundTruth
 
 @dataclass(frozen=True)
 class Param:
+    """A control parameter: default, allowed range and meaning."""
     default: float
     lo: float
     hi: float
@@ -39,6 +40,7 @@ class Param:
 
 @dataclass(frozen=True)
 class Control:
+    """A control transform: its name, parameters and function."""
     name: str
     fn: Callable
     params: dict
@@ -46,6 +48,7 @@ class Control:
     qualitative: bool = False
 
     def resolve(self, params: dict | None, where: str = "") -> dict:
+        """The control's parameters with defaults filled and ranges checked (typed errors naming the key)."""
         params = dict(params or {})
         unknown = set(params) - set(self.params)
         if unknown:
@@ -271,6 +274,7 @@ def tps_fit(src: np.ndarray, dst_val: np.ndarray, reg: float = 1e-6):
 
 
 def tps_eval(src: np.ndarray, coef: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """A thin-plate spline with control points ``src`` and coefficients ``coef`` evaluated at ``pts``."""
     d = np.linalg.norm(pts[:, None] - src[None], axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         U = np.where(d > 0, d**2 * np.log(d), 0.0)
@@ -377,6 +381,7 @@ CONTROLS: dict[str, Control] = {
 
 
 def get_control(name: str) -> Control:
+    """The control registered as ``name`` (a typed error naming the known ones)."""
     if name not in CONTROLS:
         import difflib
 
@@ -387,4 +392,5 @@ def get_control(name: str) -> Control:
 
 
 def apply_control(name: str, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0):
+    """``name`` applied to a base clip's frames and ground truth: the control's frames and ground truth."""
     return get_control(name)(frames, gt, params, seed)

@@ -77,13 +77,16 @@ class Clip:
 
     @property
     def n_frames(self) -> int:
+        """Frames of the clip."""
         return int(self.frames.shape[0])
 
     @property
     def hw(self) -> tuple[int, int]:
+        """(height, width) of its frames."""
         return int(self.frames.shape[1]), int(self.frames.shape[2])
 
     def replace(self, **kw) -> Clip:
+        """This clip with fields changed."""
         return dataclasses.replace(self, **kw)
 
 
@@ -143,6 +146,7 @@ def fair_intrinsics(K: np.ndarray, src_hw: tuple[int, int], size: int) -> np.nda
 
 
 def center_crop(frame: np.ndarray, size: int) -> np.ndarray:
+    """The largest centred square of ``img``."""
     h, w = frame.shape[:2]
     y0, x0 = (h - size) // 2, (w - size) // 2
     return frame[y0 : y0 + size, x0 : x0 + size]

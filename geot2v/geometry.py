@@ -36,6 +36,7 @@ def camera_centers(T: np.ndarray) -> np.ndarray:
 
 
 def rot_axis_angle(axis, angle: float) -> np.ndarray:
+    """The rotation matrix of ``angle`` radians about ``axis`` (Rodrigues)."""
     a = np.asarray(axis, np.float64)
     a = a / np.linalg.norm(a)
     K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
@@ -55,6 +56,7 @@ def intrinsics(f: float, w: int, h: int) -> np.ndarray:
 
 
 def focal_from_fov(fov_deg: float, width: int) -> float:
+    """The focal length in pixels of a horizontal field of view of ``fov_deg`` over ``width`` pixels."""
     return 0.5 * width / np.tan(np.radians(fov_deg) / 2)
 
 

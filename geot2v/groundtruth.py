@@ -22,6 +22,7 @@ _FIELDS = ("K", "T_w2c", "depth", "flow", "flow_valid", "points", "point_colors"
 
 @dataclass(frozen=True)
 class GroundTruth:
+    """A clip's ground truth: cameras (K, T_w2c), depth maps, sparse points and notes, saved as one npz."""
     K: np.ndarray | None = None
     T_w2c: np.ndarray | None = None
     depth: np.ndarray | None = None
@@ -33,9 +34,11 @@ class GroundTruth:
 
     @property
     def has_cameras(self) -> bool:
+        """Whether it carries cameras (K and T_w2c)."""
         return self.K is not None and self.T_w2c is not None
 
     def replace(self, **kw) -> GroundTruth:
+        """This ground truth with fields changed."""
         return replace(self, **kw)
 
     def select(self, idx) -> GroundTruth:
@@ -78,6 +81,7 @@ class GroundTruth:
                          notes={**g.notes, "flow": "not resampled to the fair format"})
 
     def save(self, path) -> None:
+        """Write it as one npz (atomically)."""
         from geot2v.io.atomic import canonical_json, write_npz
 
         arrays = {k: getattr(self, k) for k in _FIELDS if getattr(self, k) is not None}
@@ -98,6 +102,7 @@ class GroundTruth:
 
     @classmethod
     def load(cls, path) -> GroundTruth:
+        """Read a saved ground truth (typed errors naming the file)."""
         import json
 
         try:

@@ -29,6 +29,7 @@ from geot2v.trajectory import GateConfig
 
 @dataclass(frozen=True)
 class Preset:
+    """A whole backend set with its settings (presets.py's table); its hash names its results."""
     name: str
     description: str
     camera: str
@@ -63,6 +64,7 @@ class Preset:
     }
 
     def replace(self, **kw) -> Preset:
+        """This preset with fields changed (keeps its name: use ``preset_spec`` for a named variant)."""
         return dataclasses.replace(self, **kw)
 
 

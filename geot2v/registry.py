@@ -10,6 +10,7 @@ from geot2v.errors import SpecError
 
 
 def resolve(kind: str, table: dict[str, str], name: str):
+    """The class registered as ``name`` in ``table`` (``"module:Class"``), imported now; a typed error with suggestions."""
     if name not in table:
         near = difflib.get_close_matches(name, table, n=2)
         hint = f"; did you mean {' or '.join(near)}?" if near else ""

@@ -53,6 +53,7 @@ def sg_window(n: int) -> int:
 
 
 def sg_order(window: int) -> int:
+    """The Savitzky-Golay polynomial order for a window (A5: at most 3)."""
     return min(3, window - 1)
 
 
@@ -64,11 +65,13 @@ def normalize_centers(c: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def smooth(c: np.ndarray) -> np.ndarray:
+    """Camera centres smoothed with A5's Savitzky-Golay filter."""
     w = sg_window(len(c))
     return savgol_filter(c, w, sg_order(w), axis=0, mode="interp")
 
 
 def path_length(c: np.ndarray) -> float:
+    """Length of a polyline of points (N,3)."""
     return float(np.linalg.norm(np.diff(c, axis=0), axis=1).sum())
 
 
@@ -102,6 +105,7 @@ def cumulative_turn_deg(points: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class Trajectory:
+    """A5's descriptors of a camera path (turn, path per step, jitter, FOV range), or why there are none."""
     ok: bool
     reason: str = ""
     turn_deg: float = float("nan")  # Theta_s
@@ -117,10 +121,12 @@ class Trajectory:
     hfov_deg: list = field(default_factory=list)  # (T,)
 
     def as_dict(self) -> dict:
+        """The JSON form recorded in ``profile.json``."""
         return asdict(self)
 
 
 def failed(reason: str, **kw) -> Trajectory:
+    """A trajectory without descriptors, saying why."""
     return Trajectory(ok=False, reason=reason, **kw)
 
 
@@ -169,6 +175,7 @@ class GateConfig:
 
 @dataclass(frozen=True)
 class GateResult:
+    """The active gate's decision and its reasons."""
     active: bool
     flow_ok: bool
     turn_ok: bool
@@ -176,6 +183,7 @@ class GateResult:
     reasons: tuple = ()
 
     def as_dict(self) -> dict:
+        """The JSON form recorded in ``profile.json``."""
         return {"active": self.active, "flow_ok": self.flow_ok, "turn_ok": self.turn_ok,
                 "camera_ok": self.camera_ok, "reasons": list(self.reasons)}
 
@@ -233,6 +241,7 @@ def prompt_family(prompt: str) -> str:
 
 @dataclass(frozen=True)
 class Compliance:
+    """Whether a clip's camera path does what its prompt's camera family asks (A8), with the numbers."""
     family: str
     compliant: bool | None
     translation: float  # net centre displacement, normalised units
@@ -240,6 +249,7 @@ class Compliance:
     rule: str
 
     def as_dict(self) -> dict:
+        """The JSON form recorded in ``profile.json``."""
         return asdict(self)
 
 

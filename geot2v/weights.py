@@ -21,6 +21,7 @@ from geot2v.io.atomic import sha256_file
 
 @dataclass(frozen=True)
 class WeightSpec:
+    """A pretrained weight file: its name, filename, published hash prefix, source and probe keys."""
     name: str
     filename: str
     sha256_prefix: str  # "" when the publisher gives no hash
@@ -31,6 +32,7 @@ class WeightSpec:
 
     @property
     def expected(self) -> str:
+        """What the file must hash to, as told to a user."""
         return f"sha256 {self.sha256_prefix}..." if self.sha256_prefix else "no published hash; sha256 recorded"
 
 
@@ -48,6 +50,7 @@ ALL = {"raft_large": RAFT_LARGE, "alexnet": ALEXNET, "lpips_alex": LPIPS_ALEX, "
 
 
 def search_dirs(weights_dir: str | os.PathLike | None = None) -> list[Path]:
+    """Where weights are looked for, in order: ``weights_dir``, ``$GEOT2V_WEIGHTS``, the torch and Hugging Face caches."""
     dirs = []
     if weights_dir:
         dirs.append(Path(weights_dir))

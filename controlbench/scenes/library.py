@@ -19,6 +19,7 @@ SCENE_KINDS = ("object_centric", "indoor_room", "outdoor_street", "repeated_stru
 
 @dataclass(frozen=True)
 class Scene:
+    """A procedural static scene: its primitives, camera placement and orbit centre."""
     kind: str
     seed: int
     prims: tuple
@@ -61,6 +62,7 @@ def _room(p: _Palette, hx, hy, hz, cz=0.0, wall_pattern="noise"):
 
 
 def object_centric(seed: int) -> Scene:
+    """An object on a table in a room: the object-centric scene family."""
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = _room(p, 5, 2.0, 5)
@@ -80,6 +82,7 @@ def object_centric(seed: int) -> Scene:
 
 
 def indoor_room(seed: int) -> Scene:
+    """A furnished room: the indoor scene family."""
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = _room(p, 4, 1.5, 4)
@@ -92,6 +95,7 @@ def indoor_room(seed: int) -> Scene:
 
 
 def outdoor_street(seed: int) -> Scene:
+    """A street of buildings: the outdoor scene family."""
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = [Rect((0, 0, 20), (1.0, 0, 0), (0, 0, 1.0), 30, 40, p.tex(0.6, "bricks", 1.5))]
@@ -113,6 +117,7 @@ def outdoor_street(seed: int) -> Scene:
 
 
 def repeated_structure(seed: int) -> Scene:
+    """Rows of identical objects: the repeated-structure family (a matching stress)."""
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = _room(p, 3.5, 1.75, 18, cz=14)
@@ -126,6 +131,7 @@ def repeated_structure(seed: int) -> Scene:
 
 
 def appearance_stress(seed: int) -> Scene:
+    """Glossy, low-texture and high-contrast surfaces: the appearance-stress family."""
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = _room(p, 5, 2.0, 5, wall_pattern="stripes")
@@ -148,6 +154,7 @@ BUILDERS = {
 
 
 def build_scene(kind: str, seed: int) -> Scene:
+    """The scene of ``kind`` for ``seed``."""
     from geot2v.errors import SpecError
 
     if kind not in BUILDERS:

@@ -29,6 +29,7 @@ AMOUNT = {
 
 @dataclass(frozen=True)
 class PathSpec:
+    """A camera path: its family (orbit, dolly, pan, ...), speed, length and seed."""
     family: str
     speed: str = "slow"
     n_frames: int = 49
@@ -47,6 +48,7 @@ class PathSpec:
 
 
 def camera_path(spec: PathSpec, eye, target, orbit_center) -> np.ndarray:
+    """World-to-camera poses (T,3,4) of ``spec``'s path through ``scene``."""
     rng = np.random.default_rng(spec.seed)
     sign = 1.0 if rng.random() < 0.5 else -1.0
     amount = AMOUNT[spec.family][spec.speed] * (0.9 + 0.2 * rng.random())

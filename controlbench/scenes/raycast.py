@@ -34,6 +34,7 @@ class Texture:
     seed: int = 0
 
     def lattice(self) -> np.ndarray:
+        """The random lattice of the value noise (fixed by the texture's seed)."""
         return np.random.default_rng(self.seed).random((4, 64, 64))
 
 
@@ -91,6 +92,7 @@ _EPS = 1e-6
 
 @dataclass(frozen=True)
 class Rect:
+    """A textured rectangle (floors, walls, table tops)."""
     center: tuple
     axis_u: tuple  # unit vector
     axis_v: tuple  # unit vector, orthogonal to axis_u
@@ -99,9 +101,11 @@ class Rect:
     texture: Texture
 
     def bound(self):
+        """Its bounding sphere (centre, radius)."""
         return np.asarray(self.center, np.float64), float(np.hypot(self.half_u, self.half_v))
 
     def intersect(self, o, d):
+        """Ray hit distances (inf: no hit) and texture coordinates."""
         c, a, b = (np.asarray(x, np.float64) for x in (self.center, self.axis_u, self.axis_v))
         n = np.cross(a, b)
         denom = d @ n
@@ -116,15 +120,18 @@ class Rect:
 
 @dataclass(frozen=True)
 class Disc:
+    """A textured disc."""
     center: tuple
     normal: tuple
     radius: float
     texture: Texture
 
     def bound(self):
+        """Its bounding sphere (centre, radius)."""
         return np.asarray(self.center, np.float64), float(self.radius)
 
     def intersect(self, o, d):
+        """Ray hit distances (inf: no hit) and texture coordinates."""
         c, n = np.asarray(self.center, np.float64), np.asarray(self.normal, np.float64)
         denom = d @ n
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -137,14 +144,17 @@ class Disc:
 
 @dataclass(frozen=True)
 class Sphere:
+    """A textured sphere."""
     center: tuple
     radius: float
     texture: Texture
 
     def bound(self):
+        """Its bounding sphere (centre, radius)."""
         return np.asarray(self.center, np.float64), float(self.radius)
 
     def intersect(self, o, d):
+        """Ray hit distances (inf: no hit) and texture coordinates."""
         c = np.asarray(self.center, np.float64)
         oc = o - c
         b = np.einsum("ij,ij->i", oc, d)
@@ -173,10 +183,12 @@ class Cylinder:
     texture: Texture
 
     def bound(self):
+        """Its bounding sphere (centre, radius)."""
         c = np.array([self.center[0], 0.5 * (self.y0 + self.y1), self.center[2]], np.float64)
         return c, float(np.hypot(self.radius, 0.5 * (self.y1 - self.y0)))
 
     def intersect(self, o, d):
+        """Ray hit distances (inf: no hit) and texture coordinates."""
         cx, cz = self.center[0], self.center[2]
         ox, oz = o[:, 0] - cx, o[:, 2] - cz
         dx, dz = d[:, 0], d[:, 2]
@@ -210,9 +222,11 @@ class Box:
     texture: Texture
 
     def bound(self):
+        """Its bounding sphere (centre, radius)."""
         return np.asarray(self.center, np.float64), float(np.linalg.norm(self.half))
 
     def intersect(self, o, d):
+        """Ray hit distances (inf: no hit) and texture coordinates."""
         cy, sy = np.cos(self.yaw), np.sin(self.yaw)
         Rl = np.array([[cy, 0, -sy], [0, 1.0, 0], [sy, 0, cy]])  # rows: local axes in world
         ol = (o - np.asarray(self.center, np.float64)) @ Rl.T

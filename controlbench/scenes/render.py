@@ -23,6 +23,7 @@ OCCLUSION_RTOL = 0.02
 
 @dataclass(frozen=True)
 class RenderSpec:
+    """How a clip is rendered: frame size and supersampling."""
     size: int = 256
     ss: int = 2  # supersampling factor per axis
 

@@ -20,14 +20,18 @@ BACKENDS = {
     "oracle": "geot2v.camera.oracle:OracleCameras",
 }
 class CameraBackend(Protocol):
+    """The protocol of a camera backend: ``estimate`` frames into a :class:`~geot2v.records.Cameras` record."""
     name: str
 
-    def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras: ...
+    def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
+        """Cameras of fair-format uint8 frames (T,H,W,3), working in ``workdir``; ``gt`` for the oracle."""
 
-    def config(self) -> dict: ...
+    def config(self) -> dict:
+        """The settings that enter the cameras' cache key and provenance."""
 
 
 def get_camera_backend(name: str, **kw) -> CameraBackend:
+    """The camera backend registered as ``name`` (colmap, vggt, oracle), built with ``kw``."""
     return resolve("camera", BACKENDS, name)(**kw)
 
 

@@ -77,6 +77,7 @@ def static_cameras(frames: np.ndarray, focal: float, provenance: dict, grid: int
 
 @dataclass(frozen=True)
 class ColmapConfig:
+    """Settings of the offline COLMAP backend (A6's FOV prior, matching, mapping, filling, confidence)."""
     mapper: str = "global"  # global | incremental
     matching: str = "sequential"  # sequential | exhaustive
     overlap: int = 20
@@ -162,16 +163,19 @@ def fill_missing(T: np.ndarray, status: list) -> tuple[np.ndarray, list]:
 
 
 class ColmapCameras:
+    """Offline cameras: pycolmap features, matching and global (or incremental) mapping with a FOV prior."""
     name = "colmap"
 
     def __init__(self, **kw):
         self.cfg = ColmapConfig(**kw)
 
     def config(self) -> dict:
+        """The backend's settings as a dict (cache key, provenance)."""
         return asdict(self.cfg)
 
     @property
     def version(self) -> str:
+        """pycolmap's version and this backend's, recorded with every estimate."""
         from geot2v._pycolmap import pycolmap
 
         return f"pycolmap-{pycolmap.__version__}"

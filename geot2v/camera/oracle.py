@@ -13,14 +13,17 @@ from geot2v.records import Cameras
 
 @dataclass(frozen=True)
 class OracleCameras:
+    """Ground-truth cameras (ControlBench scenes and posed real sources); points from GT depth or sparse points."""
     max_points: int = 120_000  # A6
     seed: int = 0
     name: str = "oracle"
 
     def config(self) -> dict:
+        """The backend's settings as a dict (cache key, provenance)."""
         return {"max_points": self.max_points, "seed": self.seed}
 
     def estimate(self, frames, workdir=None, gt=None) -> Cameras:
+        """The ground truth's cameras and points for ``frames`` (``gt`` is required)."""
         if gt is None or not gt.has_cameras:
             why = (gt.notes.get("cameras") if gt is not None else None) or "no ground-truth cameras for this clip"
             raise StageFailed("cameras", f"oracle: {why}; estimate them with --camera colmap "

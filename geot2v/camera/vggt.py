@@ -23,6 +23,7 @@ VGGT_RES = 518  # A6
 
 @dataclass(frozen=True)
 class VGGTConfig:
+    """Settings of the VGGT backend (weights, confidence threshold, points)."""
     resolution: int = VGGT_RES  # A6: 518x518 inference
     conf_threshold: float = 3.0  # A6: depth confidence threshold 3
     max_points: int = 120_000  # A6
@@ -41,6 +42,7 @@ def rescale_intrinsics(K: np.ndarray, from_size: int, to_size: int) -> np.ndarra
 
 
 class VGGTCameras:
+    """VGGT-1B feed-forward cameras and depth (the paper's backend); needs its package and weights."""
     name = "vggt"
 
     def __init__(self, weights_dir=None, device: str | None = None, model=None, **kw):
@@ -66,9 +68,11 @@ class VGGTCameras:
         self.model.eval().to(self.device)
 
     def config(self) -> dict:
+        """The backend's settings as a dict (cache key, provenance)."""
         return asdict(self.cfg) | {"weights_sha256": self.weights_sha256}
 
     def estimate(self, frames: np.ndarray, workdir=None, gt=None) -> Cameras:
+        """VGGT's cameras and depth-backprojected points for ``frames``."""
         import torch
         import torch.nn.functional as F
         from vggt.utils.pose_enc import pose_encoding_to_extri_intri

@@ -20,15 +20,18 @@ BACKENDS = {
 
 
 class FlowBackend(Protocol):
+    """The protocol of a flow backend: called on two uint8 frames, returns (H,W,2) flow in pixels."""
     name: str
     version: str
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> np.ndarray: ...
 
-    def config(self) -> dict: ...
+    def config(self) -> dict:
+        """The settings that enter the flow's cache key and provenance."""
 
 
 def get_flow_backend(name: str, **kw) -> FlowBackend:
+    """The flow backend registered as ``name`` (farneback, dis, raft), built with ``kw``."""
     return resolve("flow", BACKENDS, name)(**kw)
 
 

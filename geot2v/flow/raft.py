@@ -15,6 +15,7 @@ from geot2v.weights import RAFT_LARGE, find_weights
 
 
 class RAFTLarge:
+    """RAFT-Large (torchvision) with weights found locally; ``random_init`` for plumbing tests only."""
     name = "raft"
 
     def __init__(self, weights_dir=None, device: str | None = None, num_flow_updates: int = 12, random_init: bool = False):
@@ -38,11 +39,13 @@ class RAFTLarge:
 
     @property
     def version(self) -> str:
+        """torchvision's version, and whether the weights are random."""
         import torchvision
 
         return f"torchvision-{torchvision.__version__}" + ("+random-init" if self.random_init else "")
 
     def config(self) -> dict:
+        """The backend's settings as a dict (cache key, provenance)."""
         return {"num_flow_updates": self.num_flow_updates, "weights_sha256": self.weights_sha256}
 
     def __call__(self, img0, img1):

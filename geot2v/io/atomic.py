@@ -24,6 +24,7 @@ from geot2v.errors import InputError
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """The sha256 of a file's bytes (hex)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while True:
@@ -35,6 +36,7 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 
 def sha256_bytes(data: bytes) -> str:
+    """The sha256 of ``data`` (hex)."""
     return hashlib.sha256(data).hexdigest()
 
 
@@ -64,6 +66,7 @@ def canonical_json(obj: Any) -> str:
 
 
 def hash_obj(obj: Any) -> str:
+    """A short stable hash of a JSON-able object (canonical JSON): cache keys and config hashes."""
     return sha256_bytes(canonical_json(obj).encode())[:16]
 
 
@@ -84,11 +87,13 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (a temporary name, then ``os.replace``)."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically (NaN as null)."""
     text = json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False)
     write_bytes(path, (text + "\n").encode())
 

@@ -54,5 +54,6 @@ def flow_to_rgb(flow: np.ndarray, max_mag: float) -> np.ndarray:
 
 
 def heat(err: np.ndarray, vmax: float) -> np.ndarray:
+    """An error map as a heat-map RGB image on the scale [0, ``vmax``]."""
     e = np.clip(err / max(vmax, 1e-9), 0, 1)
     return cv2.applyColorMap((e * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[:, :, ::-1].copy()

@@ -42,6 +42,7 @@ def write_ply(path, params: dict, geometry: dict) -> None:
 
 
 def read_ply_header(path) -> tuple[int, list[str]]:
+    """The vertex count and property names of a PLY file."""
     with open(path, "rb") as f:
         lines = []
         while True:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class MetricInfo:
+    """How a metric is labelled, which way is better, its units, meaning and paper section."""
     key: str
     label: str
     direction: str  # "higher" | "lower" | "none" (descriptor / context)
@@ -16,6 +17,7 @@ class MetricInfo:
 
     @property
     def arrow(self) -> str:
+        """↑ or ↓ for the better direction (empty for descriptors)."""
         return {"higher": "↑", "lower": "↓"}.get(self.direction, "")
 
 

@@ -177,10 +177,12 @@ def _dssim(ssim: np.ndarray) -> np.ndarray:
 
 
 def dssim_per_frame(video, render) -> np.ndarray:
+    """DSSIM = (1 - SSIM) / 2 of each frame pair."""
     return _dssim(ssim_per_frame(video, render))
 
 
 def l1_per_frame(video, render) -> np.ndarray:
+    """Mean absolute error in [0, 1] of each frame pair."""
     a, b = _to_nchw(video), _to_nchw(render)
     return (a - b).abs().mean((1, 2, 3)).cpu().numpy().astype(np.float64)
 

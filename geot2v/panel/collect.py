@@ -22,6 +22,7 @@ def _f(x):
 
 
 def profile_row(prof: dict, manifest_row: dict) -> dict:
+    """One panel-table row: the manifest row's columns and a profile's metrics, gate, status and provenance."""
     m = prof.get("metrics", {}) or {}
     st = prof.get("status", {}) or {}
     gate = prof.get("gate") or {}
@@ -61,6 +62,8 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["rot"] = _f(pf.get("rotation"))
     row["preset"] = str(pv.get("preset", ""))
     row["config_hash"] = str(pv.get("config_hash", ""))
+    # the gate's flow threshold of the preset that ran (tables and expectations read it from here)
+    row["flow_threshold"] = _f(((pv.get("preset_config") or {}).get("gate") or {}).get("flow_threshold"))
     row["camera_backend"] = str((pv.get("backends") or {}).get("camera", ""))
     row["flow_backend"] = str((pv.get("backends") or {}).get("flow", ""))
     row["rasterizer"] = str((pv.get("backends") or {}).get("rasterizer", ""))
@@ -71,6 +74,7 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
 
 
 def collect(run) -> tuple[Path, int]:
+    """Compile ``RUN/clips/*/profile.json`` into ``RUN/panel.parquet``; returns its path and row count."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 

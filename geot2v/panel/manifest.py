@@ -118,6 +118,7 @@ def _default_id(r: dict) -> str:
 
 
 def write_manifest(rows: list[dict], path) -> None:
+    """Write manifest rows as CSV or parquet (by the file's suffix), atomically."""
     p = Path(path)
     cols = list(COLUMNS) + sorted({k for r in rows for k in r} - set(COLUMNS))
     if p.suffix == ".parquet":
@@ -136,6 +137,7 @@ def write_manifest(rows: list[dict], path) -> None:
 
 
 def infer_speed(prompt: str) -> str:
+    """``fast``, ``slow`` or empty from a prompt's wording (A2's slow/fast split)."""
     p = (prompt or "").lower()
     fast = re.search(r"\b(fast|quick\w*|rapid\w*|swift\w*|dynamic)\b", p)
     slow = re.search(r"\b(slow\w*|gentle|gently|deliberate\w*|leisurely|steady)\b", p)

@@ -12,8 +12,6 @@ import numpy as np
 import pandas as pd
 from scipy.stats import spearmanr
 
-from geot2v.trajectory import FLOW_THRESHOLD
-
 PROFILE_COLS = ["e_med", "cemr", "sf_gap", "e_deform"]
 
 
@@ -28,6 +26,7 @@ def gated(df: pd.DataFrame) -> pd.Series:
 
 
 def active(df: pd.DataFrame) -> pd.Series:
+    """Clips the gate decided are active."""
     return df["active"].astype(bool) & gated(df)
 
 
@@ -147,8 +146,17 @@ def table_a8(df: pd.DataFrame) -> pd.DataFrame:
                      "low_err_among_comp_pct": 100 * float(low_err[c].mean()) if c.any() else np.nan,
                      "low_err_among_noncomp_pct": 100 * float(low_err[valid & ~c].mean()) if (valid & ~c).any() else np.nan,
                      "med_trans": _median(g["trans"]), "med_rot": _median(g["rot"]),
-                     "low_motion_pct": 100 * float((pd.to_numeric(g["flow"], errors="coerce") < FLOW_THRESHOLD).mean())})
+                     "low_motion_pct": _low_motion_pct(g)})
     return pd.DataFrame(rows)
+
+
+def _low_motion_pct(g: pd.DataFrame) -> float:
+    """Percent of clips whose flow is under the gate's threshold of the preset that profiled them (the
+    ``flow_threshold`` column; NaN for a table without it)."""
+    if "flow_threshold" not in g:
+        return float("nan")
+    flow, thr = pd.to_numeric(g["flow"], errors="coerce"), pd.to_numeric(g["flow_threshold"], errors="coerce")
+    return 100 * float((flow < thr).mean())
 
 
 def _spearman(a, b) -> tuple[float, int]:

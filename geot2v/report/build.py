@@ -52,6 +52,7 @@ def _fmt(v) -> str:
 
 
 def to_markdown(t: pd.DataFrame) -> str:
+    """A table as Markdown, headers with their metric's arrow."""
     if t.empty:
         return "_(no rows)_"
     cols = list(t.columns)
@@ -62,6 +63,7 @@ def to_markdown(t: pd.DataFrame) -> str:
 
 
 def to_html(t: pd.DataFrame) -> str:
+    """A table as HTML, headers with their metric's arrow."""
     if t.empty:
         return "<p><em>(no rows)</em></p>"
     h = "<table><thead><tr>" + "".join(f"<th>{_header(c)}</th>" for c in t.columns) + "</tr></thead><tbody>"
@@ -71,6 +73,7 @@ def to_html(t: pd.DataFrame) -> str:
 
 
 def validation_status(df: pd.DataFrame, validation) -> tuple[bool, str]:
+    """Whether ``validation`` vouches for the panel (same preset, backends and config hash), and the line that says so."""
     presets = sorted(set(df["preset"].astype(str)) - {""})
     cams = sorted(set(df["camera_backend"].astype(str)) - {""})
     flows = sorted(set(df["flow_backend"].astype(str)) - {""})

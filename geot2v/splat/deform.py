@@ -49,6 +49,7 @@ def positional_encoding(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
 
 
 class DeformField(nn.Module):
+    """The deformation MLP of DeformableGS (A6), for one clip or a pack of B clips (stacked weights)."""
     def __init__(self, depth: int = 8, width: int = 256, xyz_freqs: int = 10, t_freqs: int = 10, batch: int = 1,
                  seeds: list[int] | None = None, out_scale: float = 1.0):
         super().__init__()

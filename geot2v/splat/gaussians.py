@@ -17,6 +17,7 @@ PARAM_NAMES = ("means", "quats", "scales", "opacities", "sh0", "shN")
 
 
 def inverse_sigmoid(x):
+    """logit(x), clamped away from 0 and 1."""
     return torch.log(x / (1 - x))
 
 
@@ -86,6 +87,7 @@ def scene_extent(T_w2c: np.ndarray, points: np.ndarray | None = None) -> float:
 
 
 def sigma(x):
+    """The sigmoid (opacity activation)."""
     return torch.sigmoid(x)
 
 

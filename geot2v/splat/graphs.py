@@ -56,6 +56,7 @@ class GraphCache:
         return key, autocast, torch.backends.cuda.matmul.allow_tf32, shapes
 
     def run(self, fn: Callable, args: Sequence[torch.Tensor], key: Hashable = ()):
+        """``fn(*args)`` through its captured graphs, captured again when the signature (shapes, ``key``) changes."""
         sig = self._signature(args, key)
         if sig != self._sig:
             self._graphed = self._sig = None  # the old capture's graphs and memory pool go first

@@ -25,6 +25,7 @@ BACKENDS = ("torch", "gsplat")
 
 
 def view_colors(means, sh, sh_degree: int, viewmat) -> torch.Tensor:
+    """RGB of each Gaussian seen from ``viewmat``'s camera (SH evaluated, +0.5, clamped at 0)."""
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     campos = -R.T @ t
     dirs = means - campos
@@ -96,6 +97,7 @@ def probe_grad(screen_probe: torch.Tensor) -> torch.Tensor:
 
 
 def gsplat_available() -> bool:
+    """Whether gsplat imports (its CUDA rasterizer can be used)."""
     try:
         import gsplat  # noqa: F401
     except ImportError:

@@ -20,10 +20,12 @@ C3 = (-0.25 * math.sqrt(35 / (2 * math.pi)), 0.5 * math.sqrt(105 / math.pi), -0.
 
 
 def rgb_to_sh0(rgb: torch.Tensor) -> torch.Tensor:
+    """The degree-0 SH coefficient of an RGB colour."""
     return (rgb - 0.5) / C0
 
 
 def eval_sh(deg: int, sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    """Colours of SH coefficients ``sh`` of degree ``deg`` in directions ``dirs`` (the 3DGS basis)."""
     out = C0 * sh[:, 0]
     if deg < 1:
         return out

@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """DeformableGS training settings (A6): schedule, learning rates, densification, deformation, precision."""
     iterations: int = 10_000  # A6: 10,000 iterations
     warmup: int = 3_000  # A6: zero deformation for the first 3,000 iterations
     sh_degree: int = 3  # A6: spherical-harmonic degree 3
@@ -168,6 +169,7 @@ class FitJob:
 
 @dataclass
 class GaussianFit:
+    """A trained fit: Gaussian parameters, the deformation field, its config, history and timings."""
     params: dict
     field: DeformField | None
     config: TrainConfig
@@ -178,9 +180,12 @@ class GaussianFit:
     train_frames: list = field(default_factory=list)
 
     def tau(self, t: int) -> float:
+        """The normalised time of frame ``t`` (0 to 1 over the clip)."""
         return t / max(self.n_frames - 1, 1)
 
     def offsets(self, tau: float):
+        """The deformation offsets (position, rotation, scale) of every Gaussian at time ``tau`` (zeros without
+        deformation)."""
         n = len(self.params["means"])
         if not self.deform_active or self.field is None:
             z = torch.zeros(n, 3, device=self.params["means"].device)
@@ -200,6 +205,7 @@ class GaussianFit:
         return tuple(o.reshape(len(taus), len(x), -1) for o in d)
 
     def state_dict(self) -> dict:
+        """Parameters and field weights on the CPU, as the fit cache stores them."""
         sd = {f"gauss.{k}": v.detach().cpu() for k, v in self.params.items()}
         if self.field is not None:
             sd |= {f"field.{k}": v.detach().cpu() for k, v in self.field.state_dict().items()}
