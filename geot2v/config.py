@@ -15,7 +15,7 @@ fields with one of three roles:
     before it existed: it is left out of the hash at that value (earlier runs resume, committed
     validations keep vouching) and hashed at any other value.
 
-:func:`config_dict` refuses a config with an undeclared field, and ``tests/test_config.py`` finds
+:func:`config_dict` refuses a config with an undeclared field, and ``tests/geot2v/test_config.py`` finds
 the fields by introspection, so a field cannot be added without deciding its role.
 
 >>> from dataclasses import dataclass

@@ -1,8 +1,12 @@
+
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from geot2v.cli import main as geot2v_main
+from tests.helpers import FIX
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("GEOT2V_SHARED", ROOT.parent / "shared"))
@@ -42,3 +46,25 @@ def backward_warp(img_next, flow):
     h, w = flow.shape[:2]
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     return cv2.remap(np.asarray(img_next, np.float32), jj + flow[..., 0], ii + flow[..., 1], cv2.INTER_LINEAR)
+
+
+@pytest.fixture(scope="module")
+def tiny_profile(tmp_path_factory):
+    """The committed 49-frame fixture profiled once with the smoke preset (oracle cameras)."""
+    out = tmp_path_factory.mktemp("tiny") / "p"
+    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
+                        "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def validated(tmp_path_factory):
+    from controlbench.expectations import run_validation
+    from controlbench.suite import build_suite, load_spec
+    from tests.conftest import DATA
+
+    root = tmp_path_factory.mktemp("smoke")
+    real = DATA / "real_static"
+    build_suite(load_spec("smoke"), root / "suite", real_root=str(real) if real.exists() else None, progress=False)
+    rc = run_validation(root / "suite", "smoke", out=root / "validate", workers=2)
+    return root, rc

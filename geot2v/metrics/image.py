@@ -208,7 +208,7 @@ def per_frame_errors(video, render, distances: dict | None = None, device=None) 
     Where SSIM and DSSIM are both asked for, SSIM is computed once and DSSIM derived from it by the
     same function as :func:`dssim_per_frame` (bit-identical, half the SSIM work). ``device``: where
     they are computed (the inputs go there as they are, e.g. uint8; on CUDA the values agree with the
-    CPU's to float32 rounding, ``tests/test_gpu.py``); None computes where the inputs are.
+    CPU's to float32 rounding, ``tests/geot2v/splat/test_gpu.py``); None computes where the inputs are.
 
     >>> x = np.random.default_rng(0).random((2, 16, 16, 3)); y = x * 0.9
     >>> e = per_frame_errors(x, y)

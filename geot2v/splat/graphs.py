@@ -15,7 +15,7 @@ A capture holds for the shapes, dtypes, autocast state and parameter tensors it 
 densification, an opacity reset, a new SH band, the deformation's start, a new tile capacity: ~100
 times in an A6 fit). A capture runs ``warmup`` forward and backward passes on a side stream, which
 compute and discard gradients (they touch no ``.grad`` and no optimizer state). Replays run the
-captured kernels on the same data, so a graphed fit follows the eager one (``tests/test_gpu.py``).
+captured kernels on the same data, so a graphed fit follows the eager one (``tests/geot2v/splat/test_gpu.py``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 one scene with the pure-PyTorch reference (``torch``: view-dependent colours from
 :mod:`geot2v.splat.sh`) or gsplat's CUDA kernels (``gsplat``: the SH are evaluated inside gsplat's
 fused kernel, same basis, same ``max(rgb + 0.5, 0)``; measured 7.7 -> 2.6 ms per forward +
-backward at 20k Gaussians on an H100, and held to the reference by ``tests/test_gpu.py``).
+backward at 20k Gaussians on an H100, and held to the reference by ``tests/geot2v/splat/test_gpu.py``).
 ``quats`` need not be normalised; ``scales`` are linear (already activated).
 
 ``render_pack`` draws B scenes, one camera each, from padded (B, N, ...) tensors: with gsplat in

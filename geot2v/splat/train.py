@@ -10,7 +10,7 @@ so a training iteration of B clips costs about the kernel launches of one; the l
 host-bound (benchmarks/RESULTS.md). Every per-clip quantity stays per clip: its camera order, its
 densification, its Adam moments (Adam is elementwise, so one optimizer over stacked tensors is B
 independent ones), its split noise generator and its failure. A clip's fit therefore does not
-depend on the pack it ran in, up to floating-point reduction order (``tests/test_splat.py``).
+depend on the pack it ran in, up to floating-point reduction order (``tests/geot2v/splat/test_train.py``).
 A single fit is a pack of one: there is one training loop.
 """
 

@@ -1,0 +1,94 @@
+"""ControlBench validation of the smoke suites, with oracle and estimated cameras."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from geot2v.runspec import RunSpec
+
+
+@pytest.fixture(scope="session")
+def estimated(tmp_path_factory, shared_data):
+    """The estimated-camera smoke suite validated with COLMAP cameras: what users' clips get."""
+    from controlbench.expectations import run_validation
+    from controlbench.suite import build_suite, load_spec
+
+    root = tmp_path_factory.mktemp("estimated")
+    build_suite(load_spec("smoke-estimated"), root / "suite", real_root=str(shared_data / "real_static"), progress=False)
+    rc = run_validation(root / "suite", "smoke:camera=colmap", out=root / "validate", workers=2)
+    return root, rc, json.loads((root / "validate" / "validation.json").read_text())
+
+
+def _by_family(root):
+    df = pd.read_parquet(root / "validate" / "panel.parquet")
+    return df, {f: g for f, g in df.groupby("family")}
+
+
+@pytest.mark.realdata
+def test_estimated_camera_validation_judges_every_claim(estimated):
+    """With COLMAP cameras nothing holds by construction: the frozen checks (the CEMR collapse included) are
+    judged, not skipped, and the zoom and lateral warp raise apparent flow against their source."""
+    root, rc, v = estimated
+    assert v["preset"] == "smoke:camera=colmap" and v["backends"]["camera"] == "colmap"
+    res = {r["id"]: r for r in v["expectations"]}
+    for eid in ("frozen.flow_zero", "frozen.gated_out", "frozen.cemr_collapses", "frozen.e_med_lowest",
+                "digital_zoom.flow_rises", "lateral_warp.flow_rises"):
+        assert res[eid]["status"] == "pass", (eid, res[eid])
+    for r in v["expectations"]:  # a required claim is never skipped for the camera backend
+        if r["required"] and r["family"] != "procedural_static":
+            assert r["status"] in ("pass", "fail"), (r["id"], r["status"], r["note"])
+    df = pd.read_parquet(root / "validate" / "panel.parquet")
+    frozen = df[df["family"] == "frozen"].iloc[0]
+    assert frozen["cemr"] == -1.0 and "failed_camera_diagnostic" in frozen["flags"]
+    real = df[df["family"] == "public_real"].iloc[0]
+    assert real["camera_confidence"] > 0.5 and real["active"] and real["cemr"] > 0.5
+
+
+def test_smoke_suite_validates(validated):
+    root, rc = validated
+    v = json.loads((root / "validate" / "validation.json").read_text())
+    assert rc == 0 and v["passed"], v["failed_required"]
+    assert v["preset"] == "smoke" and v["backends"]["camera"] == "oracle"
+    assert (root / "validate" / "validation.md").exists() and (root / "validate" / "family_cemr.png").exists()
+
+
+def test_semantics_static_scene_with_oracle_cameras(validated):
+    df, fam = _by_family(validated[0])
+    s = fam["procedural_static"]
+    assert s["ok"].all() and s["active"].all()
+    assert (s["cemr"] > 0.5).all()  # the static render explains the motion
+    assert (s["sf_gap"].abs() < 0.02).all()  # flexible fit is no easier than the static proxy
+    assert (s["e_med"] < 0.2).all()
+
+
+def test_semantics_controls_against_their_source(validated):
+    df, fam = _by_family(validated[0])
+    ids = df.set_index("clip_id")
+    for family, metric in (("texture_repaint_procedural", "e_med"), ("tps_warp_procedural", "sf_gap"),
+                           ("lateral_warp_procedural", "e_med"), ("lateral_warp_procedural", "flow")):
+        for _, r in fam[family].iterrows():
+            assert r[metric] > ids.loc[r["base_clip_id"], metric], (family, metric)
+
+
+def test_semantics_frozen(validated):
+    df, fam = _by_family(validated[0])
+    f = fam["frozen_procedural"].iloc[0]
+    assert f["flow"] < 0.26 and not f["active"] and "low_evidence" in f["flags"]
+    # no motion evidence: with oracle cameras the static render is frozen too, and both flows are noise (codec
+    # noise ~0.003 px/frame against an exactly still render), under CEMR's floor: the pair collapses to -1
+    assert f["cemr"] == -1.0
+
+
+def test_validation_stopped_early_judges_nothing_and_resumes(validated, tmp_path):
+    """``validate --until STAGE`` / ``--first N`` profile part of the suite and write no verdict; the
+    full command later resumes that run (the CPU-then-GPU workflow of the offline preset)."""
+    from controlbench.expectations import run_validation
+    from geot2v.io.atomic import read_json
+
+    root, _ = validated
+    out = tmp_path / "v"
+    assert run_validation(root / "suite", RunSpec.build("smoke", until="ingest"), out=out, first=2) == 0
+    assert not (out / "validation.json").exists()
+    rows = read_json(out / "manifest_rows.json")
+    assert len(rows) > 2 and len(list(out.glob("clips/**/profile.json"))) == 2

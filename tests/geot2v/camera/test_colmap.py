@@ -1,0 +1,77 @@
+"""The offline COLMAP backend: fill rule, confidence, a procedural orbit."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+def test_colmap_fill_rule():
+    from geot2v.camera.colmap import fill_missing
+    from geot2v.geometry import camera_centers
+
+    T = np.zeros((5, 3, 4))
+    T[:, :, :3] = np.eye(3)
+    T[:, 0, 3] = -np.arange(5.0)
+    status = ["registered", "unposed", "registered", "registered", "unposed"]
+    T2 = T.copy()
+    T2[[1, 4]] = np.nan
+    Tf, st_ = fill_missing(T2, status)
+    assert st_ == ["registered", "interpolated", "registered", "registered", "held"]
+    assert np.allclose(camera_centers(Tf)[1], [1, 0, 0]) and np.allclose(camera_centers(Tf)[4], [3, 0, 0])
+
+
+def test_confidence_rule():
+    from geot2v.camera.colmap import confidence
+
+    good, _ = confidence(1.0, 0.5, 1.0, 2000, 8.0)
+    assert good == 1.0
+    assert confidence(0.5, 0.5, 1.0, 2000, 8.0)[0] == 0.5
+    assert confidence(1.0, 3.5, 1.0, 2000, 8.0)[0] == 0.0
+    assert confidence(1.0, 0.5, 3.0, 2000, 8.0)[0] == 0.25
+
+
+def test_pycolmap_import_order_does_not_break_png_writing(tmp_path):
+    """pycolmap and OpenCV bundle zlib/libpng: geot2v._pycolmap loads cv2 first (a subprocess,
+    because the failure mode is an abort)."""
+
+    code = ("from geot2v._pycolmap import pycolmap\nimport cv2, numpy as np\n"
+            f"cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((32, 32, 3), np.uint8)); print('ok')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-500:]
+
+
+def test_colmap_backend_on_a_procedural_orbit(tmp_path):
+    """The offline backend end to end on a short rendered orbit with exact cameras: every frame
+    posed, relative rotations within 2 degrees of the truth, and the model in VGGT's convention
+    (first camera at the origin, median point distance 1)."""
+    pytest.importorskip("pycolmap")
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from geot2v.camera.colmap import ColmapCameras
+    from geot2v.geometry import rotation_angle_deg
+
+    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 16, seed=0), RenderSpec(128, 1))
+    cams = ColmapCameras().estimate(frames, tmp_path / "work")
+    assert cams.posed.all(), cams.frame_status
+    assert np.allclose(cams.T_w2c[0][:3, :4], np.eye(4)[:3], atol=1e-6)
+    assert np.isclose(np.median(np.linalg.norm(cams.points, axis=1)), 1.0, rtol=1e-4)
+    assert cams.provenance["world_frame"]["frame"] == 0
+    R, Rg = cams.T_w2c[:, :3, :3], gt.T_w2c[:, :3, :3]
+    rel = rotation_angle_deg(R[1:] @ np.swapaxes(R[:-1], 1, 2), Rg[1:] @ np.swapaxes(Rg[:-1], 1, 2))
+    assert rel.max() < 2.0, rel
+
+
+def test_colmap_logs_stay_in_the_clip_folder(tmp_path):
+    """COLMAP's glog files go to the camera stage's work folder, not /tmp (dozens after a panel before)."""
+    import glob
+    import tempfile
+
+    from geot2v.camera.colmap import ColmapCameras
+
+    before = set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*")))
+    rng = np.random.default_rng(1)
+    cams = ColmapCameras().estimate((rng.random((6, 48, 48, 3)) * 255).astype(np.uint8), tmp_path / "work")
+    assert not cams.ok and (tmp_path / "work" / "log").is_dir()
+    assert set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*"))) == before

@@ -1,0 +1,109 @@
+"""The reference rasterizer against a dense brute force, its gradients and culling."""
+
+import math
+
+import pytest
+import torch
+
+from geot2v.splat.raster_torch import ALPHA_MAX, ALPHA_MIN, EPS2D, T_MIN, project_gaussians, quat_to_rotmat, rasterize
+
+
+def brute_force(means, quats, scales, opac, colors, V, K, W, H):
+    """Dense reference: every Gaussian at every pixel centre, float64, sequential compositing."""
+    uv, conic, radii, z, vis = project_gaussians(means, quats, scales, V, K, W, H)
+    order = torch.argsort(z)
+    img = torch.zeros(H, W, 3, dtype=means.dtype)
+    acc = torch.zeros(H, W, dtype=means.dtype)
+    for i in range(H):
+        for j in range(W):
+            T = 1.0
+            for g in order.tolist():
+                if not vis[g]:
+                    continue
+                dx, dy = j + 0.5 - uv[g, 0], i + 0.5 - uv[g, 1]
+                if abs(dx) > radii[g] + 1 or abs(dy) > radii[g] + 1:
+                    continue
+                pw = -0.5 * (conic[g, 0] * dx * dx + conic[g, 2] * dy * dy) - conic[g, 1] * dx * dy
+                a = min(ALPHA_MAX, float(opac[g] * torch.exp(pw)))
+                if pw > 0 or a < ALPHA_MIN or T < T_MIN:
+                    continue
+                img[i, j] += a * T * colors[g]
+                acc[i, j] += a * T
+                T *= 1 - a
+    return img, acc
+
+
+def tiny_scene(n=12, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=dtype) * 0.4
+    means[:, 2] += 3
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    scales = torch.rand(n, 3, generator=g, dtype=dtype) * 0.15 + 0.05
+    opac = torch.rand(n, generator=g, dtype=dtype) * 0.8 + 0.1
+    colors = torch.rand(n, 3, generator=g, dtype=dtype)
+    V = torch.eye(4, dtype=dtype)[:3]
+    K = torch.tensor([[30.0, 0, 12], [0, 30, 10], [0, 0, 1]], dtype=dtype)
+    return means, quats, scales, opac, colors, V, K, 24, 20
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rasterizer_matches_brute_force(seed):
+    s = tiny_scene(seed=seed)
+    out = rasterize(*s)
+    ref_img, ref_acc = brute_force(*s)
+    assert torch.allclose(out["rgb"], ref_img, atol=1e-9)
+    assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
+    assert out["alpha"].max() <= 1
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_faint_and_elongated_gaussians_match_brute_force(seed):
+    """Fragments are generated only inside the box outside which alpha < 1/255 (tighter than the
+    3-sigma square for faint or elongated Gaussians): nothing that the dense reference draws is cut."""
+    means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=16, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    scales = scales * torch.tensor([4.0, 0.3, 1.0], dtype=scales.dtype)  # elongated, at random orientations
+    opac = torch.logspace(-2.5, 0, 16, dtype=opac.dtype)[torch.randperm(16, generator=g)]  # 0.003 .. 1
+    s = (means, quats, scales, opac, colors, V, K, W, H)
+    out = rasterize(*s)
+    ref_img, ref_acc = brute_force(*s)
+    assert ref_acc.sum() > 0
+    assert torch.allclose(out["rgb"], ref_img, atol=1e-9)
+    assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
+
+
+def test_rasterizer_gradcheck():
+    means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
+    m = means.clone().requires_grad_(True)
+    c = colors.clone().requires_grad_(True)
+    o = opac.clone().requires_grad_(True)
+    s = scales.clone().requires_grad_(True)
+
+    def f(m, c, o, s):
+        r = rasterize(m, quats, s, o, c, V, K, W, H)
+        return r["rgb"].sum(-1), r["alpha"]
+
+    assert torch.autograd.gradcheck(f, (m, c, o, s), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_projection_closed_form():
+    # an isotropic Gaussian at depth z projects to a circle of std f * sigma / z (+ 0.3 px dilation)
+    means = torch.tensor([[0.0, 0.0, 4.0]], dtype=torch.float64)
+    quats = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
+    scales = torch.full((1, 3), 0.2, dtype=torch.float64)
+    V = torch.eye(4, dtype=torch.float64)[:3]
+    K = torch.tensor([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]], dtype=torch.float64)
+    uv, conic, radii, z, vis = project_gaussians(means, quats, scales, V, K, 100, 100)
+    var = (100 * 0.2 / 4) ** 2 + EPS2D
+    assert torch.allclose(uv, torch.tensor([[50.0, 50.0]], dtype=torch.float64))
+    assert torch.allclose(conic, torch.tensor([[1 / var, 0, 1 / var]], dtype=torch.float64))
+    assert radii[0] == math.ceil(3 * math.sqrt(var))
+    R = quat_to_rotmat(torch.randn(8, 4))
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(8, 3, 3), atol=1e-5)
+
+
+def test_behind_camera_and_offscreen_are_culled():
+    means = torch.tensor([[0.0, 0, -2], [500.0, 0, 2]])
+    out = rasterize(means, torch.tensor([[1.0, 0, 0, 0]] * 2), torch.full((2, 3), 0.1), torch.ones(2),
+                    torch.ones(2, 3), torch.eye(4)[:3], torch.tensor([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]]), 32, 32)
+    assert out["alpha"].sum() == 0 and (out["radii"] == 0).all()

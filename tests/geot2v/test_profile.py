@@ -1,0 +1,199 @@
+"""The per-clip pipeline's driver: stages, records, caches, resume and packs of clips."""
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from geot2v.cli import main as geot2v_main
+from geot2v.io.video import write_png_folder
+from geot2v.runspec import RunSpec
+from tests.helpers import FIX
+
+
+def test_profile_pack_gives_each_clip_thread_its_share_of_the_cores():
+    """While the clips' own stages run on threads, each thread's torch and OpenCV kernels use its share
+    of the cores (not every core each); afterwards the process has all of them back."""
+    import cv2
+
+    from geot2v.profile import profile_pack
+
+    was, cv_was = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        torch.set_num_threads(4)
+        cv2.setNumThreads(4)
+
+        def clip(k):
+            return {"torch": torch.get_num_threads(), "cv2": cv2.getNumThreads()}
+            yield  # a generator, as Profiler.steps
+
+        assert profile_pack([(None, clip(k)) for k in range(2)]) == [{"torch": 2, "cv2": 2}] * 2
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (4, 4)
+        assert profile_pack([(None, clip(0))]) == [{"torch": 4, "cv2": 4}]  # one clip: no threads, every core
+    finally:
+        torch.set_num_threads(was)
+        cv2.setNumThreads(cv_was)
+
+
+def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
+    """profile_pack's per-clip stages (here: generators that finish before any fit) run on several
+    threads; results keep the order of the items, and a clip that raises is that clip's result only."""
+    import threading
+
+    from geot2v.profile import profile_pack
+
+    seen, barrier = [], threading.Barrier(3, timeout=10)
+
+    def clip(k):
+        barrier.wait()  # all three are in flight at once, or this times out (BrokenBarrierError)
+        seen.append(threading.current_thread().name)
+        if k == 1:
+            raise ValueError("clip 1 is broken")
+        return {"clip": k}
+        yield  # a generator, as Profiler.steps
+
+    res = profile_pack([(None, clip(k)) for k in range(3)], threads=3)
+    assert res[0] == {"clip": 0} and res[2] == {"clip": 2}
+    assert isinstance(res[1], ValueError) and "broken" in str(res[1])
+    assert len(set(seen)) == 3
+
+
+def test_profile_until_stops_and_resumes(tmp_path):
+    """--until cameras stops after that stage (marked retry, not ok); a rerun finishes from the cache."""
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from geot2v.profile import Profiler
+    from geot2v.runspec import RunSpec
+
+    preset = "smoke"
+    _, gt_small = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1))
+    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 1))
+    write_png_folder(tmp_path / "clip", frames)
+    gt_small.save(tmp_path / "gt_small.npz")  # a ground truth that does not belong to these frames
+    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt_small.npz").to_dict()
+    assert bad["status"]["failed_stage"] == "ingest" and "32x32 depth maps for 64x64" in bad["status"]["reason"]
+    gt.save(tmp_path / "gt.npz")
+    p1 = Profiler(RunSpec.build(preset, until="cameras"), out=tmp_path / "out").run(tmp_path / "clip",
+                                                                               gt_path=tmp_path / "gt.npz").to_dict()
+    st = p1["status"]
+    assert not st["ok"] and st["retry"] and st["stopped_after"] == "cameras"
+    assert st["completed"] == ["ingest", "flow", "cameras"] and "fit" in st["skipped"]
+    cached = sorted(p.name.split("-")[0] for p in (tmp_path / "out" / "stages").iterdir())
+    assert "cameras" in cached and "fit" not in cached
+    p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz").to_dict()
+    assert p2["status"]["ok"] and p2["metrics"]["flow"] == p1["metrics"]["flow"]
+    from geot2v.io.atomic import read_json
+    from geot2v.schema import validate
+
+    for d in ("bad", "out"):
+        assert validate(read_json(tmp_path / d / "profile.json")) == []
+
+
+def test_code_hash_names_the_sources_that_ran(tmp_path):
+    """Provenance's code_sha256 is a function of the package's Python sources alone: the same for a
+    copy, different after a one-byte edit (a copied tree with a stale .git still says what ran)."""
+    import shutil
+
+    import geot2v
+    from geot2v.profile import code_sha256
+
+    src = Path(geot2v.__file__).parent
+    copy = tmp_path / "geot2v"
+    shutil.copytree(src, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    assert code_sha256(copy) == code_sha256() and len(code_sha256()) == 16
+    f = copy / "metrics" / "__init__.py"
+    f.write_text(f.read_text() + "\n")
+    assert code_sha256(copy) != code_sha256()
+
+
+def test_profile_records_the_preset_settings(tmp_path):
+    from geot2v.io.atomic import read_json
+
+    rc = geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--set", "train.iterations=100",
+                      "--heldout-every", "4", "--out", str(tmp_path / "o"), "--until", "ingest"])
+    assert rc == 1  # stopped after ingest, not ok
+    prov = read_json(tmp_path / "o" / "profile.json")["provenance"]
+    assert prov["preset"] == "smoke:heldout_every=4,train.iterations=100"
+
+
+def test_a_corrupt_stage_cache_is_named_discarded_and_recomputed(tiny_profile, tmp_path, caplog):
+    out = tmp_path / "p"
+    shutil.copytree(tiny_profile, out)
+    first = json.loads((out / "profile.json").read_text())
+    for stage in ("flow", "static"):
+        f = next((out / "stages").glob(f"{stage}-*.npz"))
+        f.write_bytes(f.read_bytes()[:100])  # truncated
+    fit = next((out / "stages").glob("fit-*.pt"))
+    fit.write_bytes(b"not a checkpoint")
+    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
+                        "--out", str(out)]) == 0
+    again = json.loads((out / "profile.json").read_text())
+    notes = " ".join(again["status"]["notes"])
+    assert "unreadable stage cache discarded" in notes and "fit-" in notes and "flow-" in notes
+    assert again["metrics"]["e_med"] == pytest.approx(first["metrics"]["e_med"], rel=1e-6)
+    assert any("unreadable stage cache" in r.message for r in caplog.records)
+
+
+def test_a_new_input_in_an_old_folder_leaves_none_of_the_old_files(tiny_profile, tmp_path):
+    out = tmp_path / "p"
+    shutil.copytree(tiny_profile, out)
+    assert (out / "contact_sheet.png").exists() and (out / "colmap").exists()
+    assert geot2v_main(["profile", str(tmp_path / "other.mp4"), "--preset", "smoke", "--out", str(out)]) == 1
+    prof = json.loads((out / "profile.json").read_text())
+    assert prof["status"]["failed_stage"] == "ingest" and prof["input"]["source"].endswith("other.mp4")
+    for name in ("contact_sheet.png", "previews.npz", "gaussians.ply", "colmap"):
+        assert not (out / name).exists(), name
+
+
+def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, monkeypatch):
+    """A run that dies mid-way (here: a bug's exception in the fit stage) leaves the record that says so,
+    not the previous run's ok one."""
+    from geot2v.profile import Profiler
+
+    out = tmp_path / "p"
+    shutil.copytree(tiny_profile, out)
+    shutil.rmtree(out / "stages")
+
+    def boom(*a, **k):
+        raise KeyError("a bug")
+        yield  # unreachable: a generator, like the real stage
+
+
+    import geot2v.profile
+
+    monkeypatch.setattr(geot2v.profile, "STAGES", tuple(dataclasses.replace(s, run=boom) if s.name == "fit" else s
+                                                        for s in geot2v.profile.STAGES))
+    with pytest.raises(KeyError):
+        Profiler("smoke", out=out).run(str(FIX / "frames"), gt_path=str(FIX / "gt.npz"))
+    st = json.loads((out / "profile.json").read_text())["status"]
+    assert not st["ok"] and st["retry"] and "unfinished" in st["reason"]
+    # the record says how far the run got: what a panel's progress shows for a clip in flight
+    from geot2v.panel.run import running_stage
+
+    assert st["completed"] == ["ingest", "flow", "cameras", "trajectory"] and running_stage(out) == "p: fit"
+    assert running_stage(tiny_profile) is None  # a finished record
+
+
+def test_input_flags_reach_the_profile_and_the_panel_table(tmp_path):
+    import cv2
+
+    d = tmp_path / "tiny"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    base = (rng.random((10, 10, 3)) * 255).astype(np.uint8)
+    for i in range(12):
+        cv2.imwrite(str(d / f"{i:03d}.png"), np.roll(base, i, axis=1))
+    man = tmp_path / "m.csv"
+    man.write_text(f"clip_id,path\nt,{d}\n")
+    from geot2v.panel.run import run_panel
+
+    run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
+    st = json.loads((tmp_path / "run/clips/t/profile.json").read_text())["status"]
+    assert {"upscaled_input", "short_input"} <= set(st["flags"]) and any("10x10" in n for n in st["notes"])
+
+    row = pd.read_parquet(tmp_path / "run" / "panel.parquet").iloc[0]
+    assert row["upscaled_input"] and row["short_input"] and not row["truncated_input"]
