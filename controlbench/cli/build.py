@@ -1,0 +1,43 @@
+"""``controlbench build SPEC --out DIR``: a suite (clips, ground truth, manifest) from a preset or TOML spec."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from geot2v.cli.common import positive
+from geot2v.io.atomic import read_json
+
+
+def add(sub) -> None:
+    """``controlbench build``."""
+    b = sub.add_parser("build", help="build a suite from a preset name or a TOML spec")
+    b.add_argument("spec", help="smoke | default | paper | path/to/spec.toml")
+    b.add_argument("--out", required=True)
+    b.add_argument("--real-root", default=None, help="override the spec's real.root")
+    b.add_argument("--workers", type=positive(), default=1)
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(fn=run)
+
+
+def run(a) -> int:
+    """Build a suite; print its families and the line on its public-real sub-trajectories."""
+    from controlbench.suite import build_suite, load_spec
+
+    spec = load_spec(a.spec)
+    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet)
+    from collections import Counter
+
+    c = Counter(r["family"] for r in rows)
+    print(f"built {len(rows)} clips into {a.out}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+    print(real_line(read_json(Path(a.out) / "suite.json")["notes"].get("real", {})))
+    return 0
+
+
+def real_line(note: dict) -> str:
+    """One line on a plan's public-real sub-trajectories: asked for, distinct available, planned."""
+    if not note.get("requested"):
+        return "public real: none asked for"
+    if "distinct_available" not in note:
+        return f"public real: {note.get('message', 'none')}"
+    return (f"public real: {note['planned']} distinct sub-trajectories planned of {note['requested']} asked for; "
+            f"{note['distinct_available']} distinct (source, start, stride) exist in {note['sources']} sources")

@@ -1,0 +1,41 @@
+"""``controlbench demo``: the main job on the embedded default, suite -> validation -> report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from geot2v.cli.common import positive, preset_arguments, run_spec
+
+
+def add(sub) -> None:
+    """``controlbench demo``."""
+    d = sub.add_parser("demo", help="the main job: build the smoke suite, validate it, write the report")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--spec", default="smoke")
+    preset_arguments(d, "smoke")
+    d.add_argument("--workers", type=positive(), default=2)
+    d.add_argument("--real-root", default=None)
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(fn=run)
+
+
+def run(a) -> int:
+    """The main job on the embedded default: smoke suite -> validation (profiles every clip as a
+    panel) -> report of that panel, vouched for by the validation it came with."""
+    from controlbench.expectations import run_validation
+    from controlbench.preview import preview_suite
+    from controlbench.suite import build_suite, load_spec
+    from geot2v.report.build import build_report
+
+    out = Path(a.out)
+    spec = load_spec(a.spec)
+    rows = build_suite(spec, out / "suite", real_root=a.real_root, progress=not a.quiet)
+    print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
+    preview_suite(out / "suite")
+    rc = run_validation(out / "suite", run_spec(a), out=out / "validate", workers=a.workers)
+    print(f"[2/3] validation {'passed' if rc == 0 else 'FAILED'}: {out / 'validate' / 'validation.md'}")
+    # a failed validation still gets its report, marked UNVALIDATED on every page (the exit status says it failed)
+    rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",
+                       unvalidated=rc != 0)
+    print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
+    return rc

@@ -1,0 +1,36 @@
+"""``controlbench ls``: the control families, scene kinds, camera paths and suite presets."""
+
+from __future__ import annotations
+
+from controlbench.cli.build import real_line
+from geot2v.errors import InputError
+
+
+def add(sub) -> None:
+    """``controlbench ls``."""
+    s = sub.add_parser("ls", help="list control families, scene kinds, paths, presets and their real sub-trajectories")
+    s.add_argument("--real-root", default=None, help="override the specs' real.root")
+    s.set_defaults(fn=run)
+
+
+def run(a) -> int:
+    """List what a suite can be built from, with each preset's public-real plan."""
+    from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS
+    from controlbench.suite import PRESETS, load_spec, plan_jobs
+    from controlbench.transforms import CONTROLS
+
+    print("control families:")
+    for c in CONTROLS.values():
+        ps = ", ".join(f"{k}={v.default} [{v.lo},{v.hi}]" for k, v in c.params.items()) or "no parameters"
+        print(f"  {c.name:16s} {'(qualitative) ' if c.qualitative else ''}{c.doc}; {ps}")
+    print("scene kinds:  " + ", ".join(SCENE_KINDS))
+    print("camera paths: " + ", ".join(PATH_FAMILIES) + "  speeds: " + ", ".join(SPEEDS))
+    print("presets:")
+    for p in PRESETS:
+        s = load_spec(p)
+        try:
+            real = real_line(plan_jobs(s, real_root=a.real_root)[1].get("real", {}))
+        except InputError as e:  # a spec that requires real sources where there are none
+            real = f"public real: {e.problem}"
+        print(f"  {p:14s} {s.description}\n  {'':14s} {real}")
+    return 0

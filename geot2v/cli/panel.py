@@ -1,0 +1,81 @@
+"""``geot2v panel manifest | run | collect``: a panel's manifest, its profiles (local or Ray), its table."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from geot2v.cli.common import positive, preset_arguments, run_spec
+
+
+def add(sub) -> None:
+    """``geot2v panel manifest | run | collect``."""
+    pn = sub.add_parser("panel", help="panels: manifest, run, collect")
+    ps = pn.add_subparsers(dest="panel_cmd", required=True)
+    m = ps.add_parser("manifest", help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders")
+    m.add_argument("root", nargs="?", default=None)
+    m.add_argument("--prompts", default=None, help="TSV with path and prompt columns (e.g. shared MANIFEST.tsv)")
+    m.add_argument("--suite", default=None, help="also include a built ControlBench suite")
+    m.add_argument("--out", required=True)
+    m.set_defaults(fn=manifest)
+    r = ps.add_parser("run", help="profile every clip of a manifest into RUN/clips/<id>/ (resumable)")
+    r.add_argument("manifest")
+    preset_arguments(r, "offline")
+    r.add_argument("--out", required=True)
+    r.add_argument("--executor", default="local", choices=["local", "ray"])
+    r.add_argument("--workers", type=positive(), default=1)
+    r.add_argument("--address", default=None, help="Ray cluster address (default: start one locally)")
+    r.add_argument("--pack", type=positive(), default=1, help="clips per process (or Ray task) whose fits train together "
+                   "in one batched loop (one config, one frame size); on a GPU this is how several clips share it")
+    r.add_argument("--gpus-per-clip", type=positive(float), default=1.0, help="GPUs each process / Ray task requests "
+                   "(fractional: several packs share a GPU)")
+    r.add_argument("--camera", default=None, help="the preset's camera backend (same as --set camera=X)")
+    r.add_argument("--limit", type=positive(), default=None,
+                   help="profile only the manifest's first N rows this time (the run still records all of them)")
+    r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "
+                   "a later run without it resumes from the stage cache)")
+    r.add_argument("--retry-failed", action="store_true",
+                   help="profile failed clips again (a failed clip whose input bytes changed is redone anyway)")
+    r.add_argument("--weights-dir", default=None)
+    r.set_defaults(fn=run)
+    co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
+    co.add_argument("run")
+    co.set_defaults(fn=collect)
+
+
+def manifest(a) -> int:
+    """Write a panel manifest from a MODEL/PROMPTID_SEED.mp4 layout (and a built suite)."""
+    from geot2v.panel.manifest import manifest_from_layout, write_manifest
+
+    rows = manifest_from_layout(a.root, prompts_tsv=a.prompts, suite=a.suite)
+    write_manifest(rows, a.out)
+    print(f"wrote {len(rows)} clips to {a.out}")
+    return 0
+
+
+def run(a) -> int:
+    """Profile every clip of a manifest (resumable); exit 1 when a worker died or nothing usable came out."""
+    from geot2v.panel.run import run_panel
+
+    summary = run_panel(a.manifest, run_spec(a), out=a.out, executor=a.executor, workers=a.workers,
+                        address=a.address, gpus_per_clip=a.gpus_per_clip, limit=a.limit, pack=a.pack,
+                        retry_failed=a.retry_failed)
+    for r in summary.get("rejected", []):
+        print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)
+    ok = summary["ran"] - summary["not_ok"]
+    usable = ok + summary["skipped_done_ok"] + summary["stopped"]  # a clip stopped by --until is on its way
+    print(f"panel: {usable} ok ({summary['skipped_done_ok']} done before), "
+          f"{summary['not_ok'] + summary['skipped_done'] - summary['skipped_done_ok']} not ok, "
+          f"{summary['rejected_rows']} rejected rows of {summary['clips'] + summary['rejected_rows']}")
+    print(json.dumps({k: v for k, v in summary.items() if k != "rejected"}))
+    # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip failed)
+    return 0 if summary["failed_to_run"] == 0 and usable > 0 else 1
+
+
+def collect(a) -> int:
+    """Compile a run's profiles into its panel.parquet."""
+    from geot2v.panel.collect import collect
+
+    p, n = collect(a.run)
+    print(f"wrote {p} ({n} rows)")
+    return 0
