@@ -28,7 +28,13 @@ PROFILE_SCHEMA = {
         "schema_version": {"type": "integer", "minimum": 1},
         "clip_id": {"type": "string"},
         "prompt": STR_OR_NULL,
-        "prompt_family": STR_OR_NULL,
+        "prompt_family": {  # A8 (geot2v.families.Compliance); null without a prompt
+            "type": ["object", "null"],
+            "required": ["family", "compliant", "translation", "rotation", "rule"],
+            "properties": {"family": {"type": "string"}, "compliant": {"type": ["boolean", "null"]},
+                           "translation": NUM, "rotation": NUM, "rule": {"type": "string"},
+                           "unit": {"type": "string"}, "path_family": {"type": "string"}},
+        },
         "input": {
             "type": "object",
             "required": ["source", "sha256"],

@@ -349,12 +349,16 @@ class TrajectoryRecord:
 
 def trajectory(ctx: Context) -> TrajectoryRecord:
     """Trajectory descriptors of the cameras (A5) and the active gate on them and F_orig."""
-    from geot2v.trajectory import active_gate, family_compliance, prompt_family, trajectory_descriptors
+    from geot2v.families import family_compliance, prompt_family, scene_depth
+    from geot2v.trajectory import active_gate, trajectory_descriptors
 
     cams, frames = ctx.records["cameras"].cams, ctx.records["ingest"].clip.frames
     traj = trajectory_descriptors(cams.T_w2c, cams.K, frames.shape[2])
     gate = active_gate(ctx.records["flow"].f_orig, traj, ctx.preset.gate)
-    comp = family_compliance(prompt_family(ctx.prompt), cams.T_w2c, traj).as_dict() if ctx.prompt else None
+    comp = None
+    if ctx.prompt:
+        depth = scene_depth(cams.T_w2c, cams.points) if cams.ok else None
+        comp = family_compliance(prompt_family(ctx.prompt), cams.T_w2c, depth).as_dict()
     flags = (("under_acquired",) if not gate.active else ()) + (("failed_camera_diagnostic",) if not traj.ok else ()) \
         + (("camera_untrusted",) if cams.evidence.get("camera_confidence", 1.0) < 0.5 else ())
     return TrajectoryRecord(traj, gate, comp, flags)

@@ -1,4 +1,4 @@
-"""Trajectory descriptors, the active-evidence gate and prompt-family compliance.
+"""Trajectory descriptors and the active-evidence gate (prompt families and A8: :mod:`geot2v.families`).
 
 Pure functions (arrays in, numbers out). Settings are Table A5 and "Trajectory descriptor
 details" of the paper:
@@ -24,7 +24,6 @@ descriptor record says so (``ok=False`` and ``reason``) and carries NaN, never a
 
 from __future__ import annotations
 
-import re
 from dataclasses import asdict, dataclass, field
 from typing import ClassVar
 
@@ -32,7 +31,7 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from geot2v.config import RESULT
-from geot2v.geometry import camera_centers, hfov_deg, rotation_angle_deg
+from geot2v.geometry import camera_centers, hfov_deg
 
 EPS = 1e-8
 N_ARC = 10  # A5: 10 arc-length samples
@@ -205,97 +204,3 @@ def active_gate(mean_flow: float, traj: Trajectory, cfg: GateConfig = GateConfig
     elif not turn_ok:
         reasons.append(f"cumulative turn {traj.turn_deg:.1f} > {cfg.turn_threshold} deg")
     return GateResult(flow_ok and turn_ok, flow_ok, turn_ok, camera_ok, tuple(reasons))
-
-
-# ------------------------------------------------------------------ prompt families (A8)
-FAMILIES = ("orbit", "dolly/forward", "lateral", "roll", "tilt", "mixed/other")
-_PATTERNS = {
-    "roll": r"\b(barrel[- ]roll|rolls?|rolling|dutch angle)\b",
-    "orbit": r"\b(orbit\w*|360[- ]degree|circles? around|arcs? around|revolv\w*|circling)\b",
-    "tilt": r"\b(tilt\w*|pans? (up|down)|panning (up|down)|crane\w*|pedestal (up|down))\b",
-    "lateral": (r"\b(lateral\w*|truck\w*|slides?|sliding|sideways|side[- ]to[- ]side|pans? (left|right)"
-                r"|panning (left|right)|strafe\w*)\b"),
-    "dolly/forward": (r"\b(dolly\w*|push(es)? in|moves? forward|forward|fly[- ]?through|walk[- ]?through"
-                      r"|glides? (through|toward|forward)|approach\w*|pulls? (back|out)|zoom\w*|advanc\w*"
-                      r"|travel\w* (through|down|along))\b"),
-}
-
-
-def prompt_family(prompt: str) -> str:
-    """Deterministic camera-language parser: the one family whose words the prompt uses, or
-    ``mixed/other`` when it uses none or several (roll wins: a barrel roll usually also travels).
-
-    >>> prompt_family("a slow, deliberate 360-degree orbit captures a marble bust")
-    'orbit'
-    >>> prompt_family("The camera embarks on a dynamic barrel-roll journey through a corridor")
-    'roll'
-    >>> prompt_family("a static shot of a lake")
-    'mixed/other'
-    """
-    p = prompt.lower()
-    hits = [f for f, pat in _PATTERNS.items() if re.search(pat, p)]
-    if "roll" in hits:
-        return "roll"
-    return hits[0] if len(hits) == 1 else "mixed/other"
-
-
-@dataclass(frozen=True)
-class Compliance:
-    """Whether a clip's camera path does what its prompt's camera family asks (A8), with the numbers."""
-    family: str
-    compliant: bool | None
-    translation: float  # net centre displacement, normalised units
-    rotation: float  # geodesic rotation first -> last, radians
-    rule: str
-
-    def as_dict(self) -> dict:
-        """The JSON form recorded in ``profile.json``."""
-        return asdict(self)
-
-
-def _rot_axis(R: np.ndarray) -> np.ndarray:
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    n = np.linalg.norm(w)
-    return w / n if n > 1e-12 else np.zeros(3)
-
-
-def family_compliance(family: str, T_w2c: np.ndarray, traj: Trajectory) -> Compliance:
-    """Documented rules on the estimated trajectory (A8):
-
-    * orbit: rotation >= 15 deg and net translation >= 0.3 (normalised);
-    * dolly/forward: centres move monotonically along the mean optical axis (|Spearman| >= 0.8)
-      and the forward component is >= 50% of the net displacement;
-    * lateral: >= 70% of the net displacement is along the mean camera x axis;
-    * roll: rotation >= 10 deg about an axis within 45 deg of the optical axis;
-    * tilt: rotation >= 8 deg about an axis within 45 deg of the camera x axis, or >= 70% of the
-      net displacement is vertical (camera y);
-    * mixed/other: any of the above.
-    Rotation and axes are in the first camera's frame. A failed trajectory gives ``None``.
-    """
-    from scipy.stats import spearmanr
-
-    if not traj.ok:
-        return Compliance(family, None, float("nan"), float("nan"), f"no trajectory: {traj.reason}")
-    R = T_w2c[:, :3, :3]
-    c = np.asarray(traj.centers_norm)
-    d = c[-1] - c[0]
-    trans = float(np.linalg.norm(d))
-    Rrel = R[-1] @ R[0].T  # first camera -> last camera
-    rot = float(np.radians(rotation_angle_deg(R[-1], R[0])))
-    axis = _rot_axis(Rrel)
-    zc = np.mean(R[:, 2, :], 0)  # mean optical axis in world
-    xc = np.mean(R[:, 0, :], 0)
-    yc = np.mean(R[:, 1, :], 0)
-    zc, xc, yc = (v / max(np.linalg.norm(v), 1e-12) for v in (zc, xc, yc))
-    frac = lambda v: abs(float(d @ v)) / (trans + EPS)
-    proj = c @ zc
-    mono = abs(spearmanr(np.arange(len(proj)), proj)[0]) if np.ptp(proj) > 0 else 0.0
-    rules = {
-        "orbit": rot >= np.radians(15) and trans >= 0.3,
-        "dolly/forward": mono >= 0.8 and frac(zc) >= 0.5,
-        "lateral": frac(xc) >= 0.7,
-        "roll": rot >= np.radians(10) and abs(axis[2]) >= np.cos(np.radians(45)),
-        "tilt": (rot >= np.radians(8) and abs(axis[0]) >= np.cos(np.radians(45))) or frac(yc) >= 0.7,
-    }
-    ok = any(rules.values()) if family == "mixed/other" else rules[family]
-    return Compliance(family, bool(ok), trans, rot, "any family rule" if family == "mixed/other" else family)

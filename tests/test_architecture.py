@@ -18,7 +18,8 @@ PACKAGES = ("geot2v", "controlbench")
 #: lowest first; a module may import its own layer and the layers below it, never one above
 LAYERS = (
     ("records", ["geot2v", "geot2v.errors", "geot2v.config", "geot2v.check", "geot2v.registry", "geot2v.geometry",
-                 "geot2v.records", "geot2v.schema", "geot2v.clip", "geot2v.metrics", "geot2v.trajectory"]),
+                 "geot2v.records", "geot2v.schema", "geot2v.clip", "geot2v.metrics", "geot2v.trajectory",
+                 "geot2v.families"]),
     ("io", ["geot2v.io", "geot2v.groundtruth", "geot2v.weights", "geot2v._pycolmap", "geot2v.figures"]),
     ("backends", ["geot2v.camera", "geot2v.flow", "geot2v.splat"]),
     ("pipeline", ["geot2v.presets", "geot2v.runspec", "geot2v.stages", "geot2v.profile"]),

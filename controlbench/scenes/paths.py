@@ -1,4 +1,4 @@
-"""Parameterised, seeded camera paths: orbit, dolly (forward), lateral, roll, tilt; slow and fast.
+"""Parameterised, seeded camera paths: orbit, dolly (forward), lateral, pan, roll, tilt; slow and fast.
 
 Every path is built from a scene's rig (start eye, target, orbit centre) and returns
 world-to-camera matrices (T, 3, 4) in the OpenCV convention.
@@ -13,15 +13,16 @@ import numpy as np
 from geot2v.errors import SpecError
 from geot2v.geometry import look_at, rot_axis_angle
 
-PATH_FAMILIES = ("orbit", "dolly", "lateral", "roll", "tilt")
+PATH_FAMILIES = ("orbit", "dolly", "lateral", "pan", "roll", "tilt")
 SPEEDS = ("slow", "fast")
 
-# Total motion over the clip per family and speed (orbit/roll/tilt in degrees, dolly/lateral as
+# Total motion over the clip per family and speed (orbit/pan/roll/tilt in degrees, dolly/lateral as
 # a fraction of the eye-target distance).
 AMOUNT = {
     "orbit": {"slow": 40.0, "fast": 100.0},
     "dolly": {"slow": 0.2, "fast": 0.45},
     "lateral": {"slow": 0.2, "fast": 0.5},
+    "pan": {"slow": 20.0, "fast": 50.0},
     "roll": {"slow": 20.0, "fast": 60.0},
     "tilt": {"slow": 12.0, "fast": 30.0},
 }
@@ -73,6 +74,10 @@ def camera_path(spec: PathSpec, eye, target, orbit_center) -> np.ndarray:
         elif spec.family == "lateral":
             e = eye + right * sign * dist * amount * (si - 0.5)
             T = look_at(e, e + fwd * dist)
+        elif spec.family == "pan":  # yaw about the camera's own vertical axis, the eye standing still
+            Rp = rot_axis_angle((0, 1.0, 0), np.radians(sign * amount * (si - 0.5)))
+            T = look_at(eye, target)
+            T = np.concatenate([Rp @ T[:, :3], (Rp @ T[:, 3])[:, None]], 1)
         elif spec.family == "roll":
             e = eye + fwd * dist * 0.12 * si
             T = look_at(e, e + fwd * dist)

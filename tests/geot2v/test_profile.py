@@ -197,3 +197,22 @@ def test_input_flags_reach_the_profile_and_the_panel_table(tmp_path):
 
     row = pd.read_parquet(tmp_path / "run" / "panel.parquet").iloc[0]
     assert row["upscaled_input"] and row["short_input"] and not row["truncated_input"]
+
+
+def test_a_prompt_gets_its_family_judged_on_the_estimated_path_and_the_record_fits_the_schema(tmp_path):
+    """The fixture is an orbit: an orbit prompt complies (translation in scene-depth units, from the
+    backend's points), a roll prompt does not, and both records are valid profile.json."""
+    from geot2v.io.atomic import read_json
+    from geot2v.schema import validate
+
+    got = {}
+    for prompt in ("the camera slowly orbits around a small still life", "a dramatic barrel roll"):
+        out = tmp_path / prompt.split()[3]
+        geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
+                     "--prompt", prompt, "--until", "trajectory", "--out", str(out)])
+        prof = read_json(out / "profile.json")
+        assert validate(prof) == []
+        got[prof["prompt_family"]["family"]] = prof["prompt_family"]
+    assert got["orbit"]["compliant"] is True and got["orbit"]["path_family"] == "orbit"
+    assert got["orbit"]["unit"] == "scene depth" and got["orbit"]["rotation"] > np.radians(15)
+    assert got["roll"]["compliant"] is False
