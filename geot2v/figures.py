@@ -143,3 +143,34 @@ def metric_by_group(df, metric: str, by: str, path):
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
+
+
+def scatter_by_group(path, panels, groups, diagonal: bool = False) -> None:
+    """A row of scatter plots, one per ``(x, y, xlabel, ylabel)`` of ``panels`` (aligned pandas Series),
+    the points coloured by ``groups`` (a Series of labels, ``""`` for none); ``diagonal`` draws y = x."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    from geot2v.io.atomic import atomic_path
+
+    labels = [g for g in dict.fromkeys(groups.astype(str)) if g]
+    colours = dict(zip(labels, plt.get_cmap("tab10").colors))
+    fig, axs = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
+    for ax, (x, y, xl, yl) in zip(axs[0], panels):
+        x, y = pd.to_numeric(x, errors="coerce"), pd.to_numeric(y, errors="coerce")
+        for g in [""] + labels:
+            sel = (groups.astype(str) == g) & x.notna() & y.notna()
+            ax.scatter(x[sel], y[sel], s=12, color=colours.get(g, "0.6"), label=g or "no stratum")
+        if diagonal and (x.notna() & y.notna()).any():
+            lo, hi = float(min(x.min(), y.min())), float(max(x.max(), y.max()))
+            ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+        ax.set_xlabel(xl, fontsize=8)
+        ax.set_ylabel(yl, fontsize=8)
+    axs[0][-1].legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)

@@ -53,6 +53,9 @@ class Preset:
     # then scaled to fmt.size: COLMAP finds too few features at 64^2 (75 points, confidence 0.25 on a
     # shared generated clip) for a small CPU preset to say anything about a real clip
     camera_size: int = 0
+    # flow-backend sensitivity (Table A13): further flow backends, '+'-separated (e.g. "dis+raft"), whose
+    # CEMR (``cemr_<backend>``) is computed on the same frames and the same MedianGS renders, no refit
+    cemr_flows: str = ""
 
     # every field's role in config hashes (geot2v.config)
     HASHED: ClassVar[dict] = {
@@ -60,7 +63,7 @@ class Preset:
         **dict.fromkeys(("camera", "camera_config", "flow", "flow_config", "distances", "primary", "lpips", "fmt",
                          "train", "gate", "max_init_points", "min_init_points", "rasterizer", "deform_energy_times",
                          "deform_energy_max_gaussians", "deform_energy_chunk", "heldout_every"), RESULT),
-        "camera_size": Later(0),
+        "camera_size": Later(0), "cemr_flows": Later(""),
     }
 
     def replace(self, **kw) -> Preset:

@@ -27,8 +27,8 @@ import geot2v
 from geot2v.config import config_dict
 from geot2v.errors import BackendUnavailable, StageFailed, WeightsMissing
 from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, write_json, write_npz
-from geot2v.metrics.flow import CEMR_STILL_PX, FLOW_REFERENCE_SIZE, cemr, cemr_pairs, flow_in_reference_units
-from geot2v.metrics.image import DISTANCES, per_frame_errors, static_flexible_gap
+from geot2v.metrics.flow import CEMR_STILL_PX, FLOW_REFERENCE_SIZE, cemr, cemr_pairs, flow_in_reference_units, flow_residual
+from geot2v.metrics.image import DISTANCES, image_static_proxies, per_frame_errors, static_flexible_gap
 from geot2v.records import Cameras, ClipProfile
 from geot2v.runspec import STAGE_NAMES, RunSpec
 
@@ -559,12 +559,19 @@ def metrics(ctx: Context) -> MetricsRecord:
     m.update(distance=prim, e_fit=m[f"e_fit_{prim}"], e_med=m[f"e_med_{prim}"])
     m["sf_gap"] = static_flexible_gap(m["e_med"], m["e_fit"])
     m.update(psnr_med=m["e_med_psnr"], psnr_fit=m["e_fit_psnr"], ssim_med=m["e_med_ssim"], ssim_fit=m["e_fit_ssim"])
+    m.update(e_mean=m[f"e_mean_{prim}"], **_image_proxy_errors(frames, eval_idx, fitrec, dists[prim]))
     fb = get_flow_backend(pr.flow, **pr.flow_config)
     pairs = [int(i) for i in fl.arrays["cemr_pairs"]]
     f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
     m["cemr"], per_pair = cemr(fl.arrays["cemr_flows"], f_med, still=CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE)
+    m["flow_med_residual"] = flow_residual(fl.arrays["cemr_flows"], f_med, frames.shape[2])
     sec = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
            "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}
+    sens, sens_notes = _cemr_sensitivity(ctx, frames, rend["median"], pairs)
+    m.update({f"cemr_{b}": v["cemr"] for b, v in sens.items()})
+    if sens:
+        sec["backends"] = sens
+    notes += sens_notes
     if f_med.size and fl.f_orig < pr.gate.flow_threshold:
         notes.append("CEMR on a low-flow clip is a low-evidence warning (Sec. 4.5)")
     g = fitrec.fit
@@ -575,6 +582,36 @@ def metrics(ctx: Context) -> MetricsRecord:
         m["e_deform"] = float("nan")
         notes.append("deformation energy undefined: no deformation was trained")
     return MetricsRecord(m, pf, sec, f_med, eval_idx, tuple(notes), weights)
+
+
+def _image_proxy_errors(frames, eval_idx, fitrec, distance) -> dict:
+    """E of the image-space static proxies (the frames' median, mean and sharpness-weighted mean, made
+    from the frames the fit saw) against the evaluated frames, in the primary distance."""
+    seen = [t for t in range(len(frames)) if t not in set(fitrec.held)]
+    v = frames[eval_idx]
+    return {f"e_{k}": float(np.mean(distance(v, np.repeat(img[None], len(v), 0))))
+            for k, img in image_static_proxies(frames[seen]).items()}
+
+
+def _cemr_sensitivity(ctx: Context, frames, median, pairs) -> tuple[dict, list]:
+    """CEMR by each of the preset's further flow backends (``cemr_flows``) on the same frame pairs and
+    MedianGS renders; a backend that cannot run gives NaN and a note naming why."""
+    from geot2v.flow import get_flow_backend
+
+    out, notes = {}, []
+    still = CEMR_STILL_PX * ctx.preset.fmt.size / FLOW_REFERENCE_SIZE
+    for name in [b for b in ctx.preset.cemr_flows.split("+") if b]:
+        try:
+            fb = get_flow_backend(name, **({"weights_dir": ctx.run.weights_dir} if name == "raft" else {}))
+            f_o = np.stack([fb(frames[i], frames[i + 1]) for i in pairs])
+            f_m = np.stack([fb(median[i], median[i + 1]) for i in pairs])
+        except (WeightsMissing, BackendUnavailable) as e:
+            out[name] = {"cemr": float("nan"), "per_pair": [], "reason": str(e)}
+            notes.append(f"CEMR with {name} not computed: {e}")
+            continue
+        value, per_pair = cemr(f_o, f_m, still=still)
+        out[name] = {"cemr": value, "per_pair": per_pair, "reason": ""}
+    return out, notes
 
 
 # ------------------------------------------------------------------------------------------- artifacts
@@ -602,7 +639,7 @@ STAGES = (
     Stage("trajectory", 2, trajectory),
     Stage("fit", 3, fit),
     Stage("static", 2, static),
-    Stage("metrics", 2, metrics),
+    Stage("metrics", 3, metrics),
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}
 assert tuple(STAGE_VERSIONS) == STAGE_NAMES, "geot2v.runspec.STAGE_NAMES must list the stages in order"

@@ -11,6 +11,8 @@ def add(sub) -> None:
     rp.add_argument("--validation", default=None, help="validation.json that must vouch for the preset")
     rp.add_argument("--unvalidated", action="store_true",
                     help="write the report without a passing validation; every page, table and CSV says so")
+    rp.add_argument("--geco", default=None, metavar="CSV",
+                    help="GeCo scores (clip_id, category, motion, depth, fused) for Table A12's GeCo block and A15")
     rp.set_defaults(fn=run)
 
 
@@ -18,6 +20,6 @@ def run(a) -> int:
     """Build the report of a collected panel."""
     from geot2v.report.build import build_report
 
-    p = build_report(a.run, a.out, validation=a.validation, unvalidated=a.unvalidated)
+    p = build_report(a.run, a.out, validation=a.validation, unvalidated=a.unvalidated, geco=a.geco)
     print(f"wrote {p}")
     return 0

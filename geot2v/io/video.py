@@ -289,7 +289,8 @@ def _pick_codec():
 
 
 def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = 12) -> str:
-    """Write frames as an mp4 (H.264 when available). Returns the codec used. Atomic."""
+    """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the codec
+    used. Atomic."""
     import av
 
     frames = np.asarray(frames)
@@ -301,7 +302,9 @@ def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int 
             st.width, st.height = w + (w % 2), h + (h % 2)
             st.pix_fmt = "yuv420p"
             if codec == "libx264":
-                st.options = {"crf": str(crf), "preset": "medium"}
+                # x264's CPU-specific macroblock-tree code made its output differ from run to run on the
+                # same frames (up to 15 levels at crf 12); cpu-independent keeps mbtree, reproducibly
+                st.options = {"crf": str(crf), "preset": "medium", "x264-params": "cpu-independent=1"}
             else:
                 st.bit_rate = 8_000_000
             for f in frames:

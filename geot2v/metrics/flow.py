@@ -117,3 +117,16 @@ def cemr(f_orig: np.ndarray, f_med: np.ndarray, still: float = 0.0) -> tuple[flo
     """Averaged CEMR over pairs, clipped to [-1, 1]; also returns the unclipped per-pair values."""
     vals = [cemr_pair(a, b, still=still) for a, b in zip(f_orig, f_med)]
     return float(np.clip(np.mean(vals), -1.0, 1.0)), vals
+
+
+def flow_residual(f_orig: np.ndarray, f_med: np.ndarray, size: int) -> float:
+    """The MedianGS flow residual (Table A15's "Med. flow"): the mean end-point error between the video's
+    flow and the MedianGS renders' flow over the CEMR pairs, in A5's px/frame at 256^2 (flows measured
+    at ``size``). A static scene seen by the estimated cameras moves as its renders do: zero.
+
+    >>> round(flow_residual(np.ones((3, 8, 8, 2)), np.zeros((3, 8, 8, 2)), 128), 4)
+    2.8284
+    """
+    if len(f_orig) == 0:
+        return float("nan")
+    return FLOW_REFERENCE_SIZE / size * float(np.mean([endpoint_error(a, b) for a, b in zip(f_orig, f_med)]))

@@ -232,3 +232,30 @@ def static_flexible_gap(e_med: float, e_fit: float) -> float:
     0.125
     """
     return e_med - e_fit
+
+
+def _sharpness(frames: np.ndarray) -> np.ndarray:
+    """Per-frame sharpness: the variance of the 4-neighbour Laplacian of the luminance (interior pixels)."""
+    y = np.asarray(frames, np.float64)
+    y = y @ np.array([0.299, 0.587, 0.114]) if y.shape[-1] == 3 else y[..., 0]
+    lap = y[:, 1:-1, :-2] + y[:, 1:-1, 2:] + y[:, :-2, 1:-1] + y[:, 2:, 1:-1] - 4 * y[:, 1:-1, 1:-1]
+    return lap.reshape(len(y), -1).var(1)
+
+
+def image_static_proxies(frames) -> dict[str, np.ndarray]:
+    """Image-space static proxies (the paper's negative controls for MedianGS, Fig.
+    ``fig:image-static-proxy-ablation``): one image standing for every frame, with no camera model. The
+    per-pixel temporal median and mean of the frames, and their mean weighted by each frame's sharpness
+    (variance of the Laplacian, so blurred frames count less). Same dtype and range as ``frames``.
+
+    >>> f = np.stack([np.full((4, 4, 3), v, np.uint8) for v in (10, 20, 90)])
+    >>> {k: int(v[0, 0, 0]) for k, v in image_static_proxies(f).items()}
+    {'image_median': 20, 'image_mean': 40, 'image_sharp': 40}
+    """
+    f = np.asarray(frames)
+    w = _sharpness(f)
+    w = w / w.sum() if w.sum() > 0 else np.full(len(f), 1.0 / len(f))
+    out = {"image_median": np.median(f, 0), "image_mean": f.mean(0), "image_sharp": np.tensordot(w, f, 1)}
+    if f.dtype == np.uint8:
+        out = {k: np.clip(np.round(v), 0, 255).astype(np.uint8) for k, v in out.items()}
+    return out

@@ -10,7 +10,8 @@ from pathlib import Path
 from geot2v.io.atomic import atomic_path, read_json, safe_join
 
 SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "psnr_fit", "ssim_med",
-           "ssim_fit", "path_per_step", "jitter", "hfov_range", "camera_confidence")
+           "ssim_fit", "path_per_step", "jitter", "hfov_range", "camera_confidence", "e_mean", "e_image_median",
+           "e_image_mean", "e_image_sharp", "flow_med_residual")
 
 
 def _f(x):
@@ -19,6 +20,21 @@ def _f(x):
     except (TypeError, ValueError):
         return float("nan")
     return x if math.isfinite(x) or math.isinf(x) else float("nan")
+
+
+def scale_label(preset_config: dict) -> str:
+    """The scale a profile ran at, from its recorded preset: fair-format frames, size and fps, and the fit's
+    iterations (``""`` when the profile recorded no preset).
+
+    >>> scale_label({"fmt": {"n_frames": 49, "size": 256, "fps": 8.0}, "train": {"iterations": 10000}})
+    '49 frames, 256 px, 8 fps, 10000 iterations'
+    """
+    fmt, train = preset_config.get("fmt") or {}, preset_config.get("train") or {}
+    if not fmt:
+        return ""
+    fps = f"{float(fmt['fps']):g}" if isinstance(fmt.get("fps"), (int, float)) else "?"
+    return (f"{fmt.get('n_frames', '?')} frames, {fmt.get('size', '?')} px, {fps} fps, "
+            f"{train.get('iterations', '?')} iterations")
 
 
 def profile_row(prof: dict, manifest_row: dict) -> dict:
@@ -34,7 +50,7 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     for k in SCALARS:
         row[k] = _f(m.get(k))
     for k, v in m.items():
-        if k.startswith(("e_fit_", "e_med_", "e_mean_")):
+        if k.startswith(("e_fit_", "e_med_", "e_mean_", "cemr_")):  # every distance; CEMR by further flow backends
             row[k] = _f(v)
     row["distance"] = str(m.get("distance", ""))
     row["ok"] = bool(st.get("ok"))
@@ -64,6 +80,7 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["config_hash"] = str(pv.get("config_hash", ""))
     # the gate's flow threshold of the preset that ran (tables and expectations read it from here)
     row["flow_threshold"] = _f(((pv.get("preset_config") or {}).get("gate") or {}).get("flow_threshold"))
+    row["scale"] = scale_label(pv.get("preset_config") or {})
     row["camera_backend"] = str((pv.get("backends") or {}).get("camera", ""))
     row["flow_backend"] = str((pv.get("backends") or {}).get("flow", ""))
     row["rasterizer"] = str((pv.get("backends") or {}).get("rasterizer", ""))

@@ -212,9 +212,10 @@ def table_a12(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
 
 def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     """Non-exclusive failure breakdown: per model, clips that fail the gate or sit in the panel's
-    worst quartile of E_med, CEMR, Delta_stat, deformation energy (and GeCo when present)."""
-    q = {c: pd.to_numeric(df[c], errors="coerce").quantile(0.25 if c == "cemr" else 0.75) for c in
-         ("e_med", "cemr", "sf_gap", "e_deform")}
+    worst quartile of E_med, the MedianGS flow residual (A15's "Med. flow", when the panel has it),
+    CEMR, Delta_stat, deformation energy (and GeCo when present)."""
+    cols = ("e_med", "flow_med_residual", "cemr", "sf_gap", "e_deform")
+    q = {c: pd.to_numeric(df[c], errors="coerce").quantile(0.25 if c == "cemr" else 0.75) for c in cols if c in df}
     geco = pd.to_numeric(df.get("geco_fused", pd.Series(np.nan, index=df.index)), errors="coerce")
     gq = geco.quantile(0.75) if geco.notna().any() else np.nan
     rows = []
@@ -222,6 +223,8 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
         num = lambda c: pd.to_numeric(g[c], errors="coerce")
         cols = {"active_fail": int((gated(g) & ~active(g)).sum()),
                 "med_err": int((num("e_med") >= q["e_med"]).sum()),
+                **({"med_flow": int((num("flow_med_residual") >= q["flow_med_residual"]).sum())}
+                   if "flow_med_residual" in q else {}),
                 "cemr": int((num("cemr") <= q["cemr"]).sum()),
                 "sf_gap": int((num("sf_gap") >= q["sf_gap"]).sum()),
                 "deform": int((num("e_deform") >= q["e_deform"]).sum())}

@@ -17,11 +17,13 @@ import numpy as np
 import pandas as pd
 
 from geot2v.errors import InputError, NotValidated
-from geot2v.figures import metric_by_group
+from geot2v.figures import metric_by_group, scatter_by_group
 from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
 from geot2v.report import aggregate as A
+from geot2v.report import sanity
+from geot2v.report.strata import assign_strata, table_strata
 
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
            "gated_n": ("Gated n", "none"),
@@ -168,15 +170,24 @@ def _versions_line(done: pd.DataFrame) -> str:
     return f"{mixed}config {counts('config_hash', lambda h: h[:16])}; code {counts('git', commit)}"
 
 
-def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
+def build_report(run, out, validation=None, unvalidated: bool = False, geco=None) -> Path:
     """``report.md``, ``index.html``, CSV tables and figures of the collected panel in ``run``:
     compile the tables, select the figures, render the pages.
 
     Model-panel tables are written only when ``validation`` (a ``validation.json``) passed for the panel's
     preset, backends and config hash; otherwise :class:`NotValidated` is raised, unless ``unvalidated``,
-    in which case every page, table and CSV file says that the metrics are not validated."""
+    in which case every page, table and CSV file says that the metrics are not validated.
+
+    ``geco``: a CSV of GeCo scores in GeCo's layout (:mod:`geot2v.io.geco`), joined by clip id; the
+    report then takes its GeCo columns from that file only."""
     run, out = Path(run), Path(out)
     df = read_panel(run)
+    geco_line = ""
+    if geco is not None:
+        from geot2v.io.geco import merge_geco, read_geco_csv
+
+        df, n = merge_geco(df, read_geco_csv(geco))
+        geco_line = f"GeCo scores from {geco} for {n} of {len(df)} clips"
     validated, vline = validation_status(df, validation)
     if not validated and not unvalidated:
         presets = sorted(set(df["preset"].astype(str)) - {""})
@@ -187,11 +198,13 @@ def build_report(run, out, validation=None, unvalidated: bool = False) -> Path:
     tables = compile_tables(df)
     write_tables(tables, out, stamp)
     figs, no_previews = select_figures(run, df, out)
-    head = _page_header(run, df, vline)
+    head = _page_header(run, df, vline) | {"geco": geco_line}
     _render_markdown(out, head, tables, figs, no_previews, stamp)
     _render_html(out, head, tables, figs, stamp)
     (out / "report.json").write_text(json.dumps({"validated": validated, "validation_line": vline,
-                                                 "tables": list(tables)}, indent=2))
+                                                 "tables": list(tables),
+                                                 "sources": {n: t.attrs.get("source", "") for n, t in tables.items()}},
+                                                indent=2))
     return out / "report.md"
 
 
@@ -213,8 +226,22 @@ def _is_controlbench(df: pd.DataFrame) -> pd.Series:
     return df["model"].astype(str).str.startswith("controlbench:")
 
 
+def source_line(df: pd.DataFrame) -> str:
+    """Which preset and scale a table's rows came from (every table of the report states it).
+
+    >>> source_line(pd.DataFrame({"preset": ["smoke"], "scale": ["8 frames, 64 px, 8 fps, 240 iterations"]}))
+    'preset smoke at 8 frames, 64 px, 8 fps, 240 iterations (1 clips)'
+    """
+    def used(col):
+        return "/".join(sorted(set(df[col].astype(str)) - {""})) if col in df else ""
+    scale = used("scale")
+    return f"preset {used('preset') or '?'}" + (f" at {scale}" if scale else "") + f" ({len(df)} clips)"
+
+
 def compile_tables(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
-    """The paper's tables of the panel (model clips) and Table A4 (ControlBench clips), and completion."""
+    """The paper's tables of the panel (model clips), Table A4 (ControlBench clips), the backend-sanity
+    tables by diagnostic stratum (model clips, else the controls), and completion. Each table's
+    ``attrs["source"]`` names the preset and scale its rows came from."""
     is_cb = _is_controlbench(df)
     models, cb = df[~is_cb], df[is_cb]
     tables: dict[str, pd.DataFrame] = {}
@@ -231,12 +258,30 @@ def compile_tables(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
             tables["rank_stability_seeds"] = rs
     if len(cb):
         tables["tableA4_controlbench"] = A.table_a4(cb)
+    for name, t in _sanity_tables(models if len(models) else cb).items():
+        tables[name] = t
+    for name, t in tables.items():
+        t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" or not len(models) else models)
     pending = df["pending"].astype(bool) if "pending" in df else pd.Series(False, index=df.index)
     status = df.assign(pending=pending).groupby("model").agg(
         clips=("ok", "size"), completed=("ok", "sum"), pending=("pending", "sum")).reset_index()
     status["failed"] = status["clips"] - status["completed"] - status["pending"]
+    status.attrs["source"] = source_line(df)
     tables["completion"] = status
     return tables
+
+
+def _sanity_tables(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    """The strata and the sanity tables the panel holds the columns for."""
+    done = df[df["ok"].astype(bool)]
+    if done.empty:
+        return {}
+    out = {"sanity_strata": table_strata(done)}
+    if "e_mean" in done and pd.to_numeric(done["e_mean"], errors="coerce").notna().any():
+        out["sanity_static_baselines"] = sanity.table_static_baselines(done)
+    if sanity.cemr_backends(done):
+        out["sanity_tableA13_flow_backends"] = sanity.table_flow_backends(done)
+    return out
 
 
 def write_tables(tables: dict[str, pd.DataFrame], out: Path, stamp: str = "") -> None:
@@ -260,6 +305,7 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path) -> tuple[list[Path], 
         figs.append(p)
     if _figure_geco(df[~_is_controlbench(df)], out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")
+    figs += _sanity_figures(df, out)
     sel = []
     for _, g in df[df["ok"].astype(bool)].groupby("model"):
         g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
@@ -268,6 +314,32 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path) -> tuple[list[Path], 
         figs += _clip_figures(run, r, out)
     gal, no_previews = _gallery(run, df, out)
     return figs + gal, no_previews
+
+
+def _sanity_figures(df: pd.DataFrame, out: Path) -> list[Path]:
+    """CEMR of the panel's flow backend against each further backend's (``fig:gmflow-cemr-ablation``) and
+    E_med against each static baseline (``fig:image-static-proxy-ablation``), coloured by stratum."""
+    is_cb = _is_controlbench(df)
+    d = df[~is_cb] if (~is_cb).any() else df
+    d = d[d["ok"].astype(bool)]
+    if d.empty:
+        return []
+    strata, figs = assign_strata(d), []
+    flows = "/".join(sorted(set(d["flow_backend"].astype(str)) - {""}))
+    backends = sanity.cemr_backends(d)
+    if backends:
+        p = out / "fig_cemr_flow_backends.png"
+        scatter_by_group(p, [(d["cemr"], d[f"cemr_{b}"], f"CEMR ({flows})", f"CEMR ({b})") for b in backends],
+                         strata, diagonal=True)
+        figs.append(p)
+    base = [(c, t) for c, t in sanity.STATIC_BASELINES.items()
+            if c in d and pd.to_numeric(d[c], errors="coerce").notna().any()]
+    if base:
+        p = out / "fig_static_baselines.png"
+        scatter_by_group(p, [(d["e_med"], d[c], "E_med (MedianGS)", f"E ({t})") for c, t in base], strata,
+                         diagonal=True)
+        figs.append(p)
+    return figs
 
 
 def _clip_figures(run: Path, r, out: Path) -> list[Path]:
@@ -315,11 +387,12 @@ def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: 
     md = ["# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), "",
           f"**{h['vline']}**", "", f"- preset: {h['presets']}", f"- backends: {h['backends']}",
           f"- weights: {h['weights']}", f"- run: `{h['run']}` (git {h['git']}, {h['n']} clips, {h['completed']} completed)",
-          f"- completed clips profiled by: {h['code']}", ""]
+          f"- completed clips profiled by: {h['code']}"] + ([f"- {h['geco']}"] if h.get("geco") else []) + [""]
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
            "↑/↓ mark the better direction; descriptors carry none.", ""]
     for name, t in tables.items():
-        md += [f"## {name}" + (" (UNVALIDATED)" if stamp else ""), "", to_markdown(t), ""]
+        md += [f"## {name}" + (" (UNVALIDATED)" if stamp else ""), "", f"_{t.attrs.get('source', '')}_", "",
+               to_markdown(t), ""]
     md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
     if no_previews:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
@@ -337,7 +410,8 @@ def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str) -> No
             f"<li>weights: {h['weights']}</li><li>{h['n']} clips, {h['completed']} completed</li>"
             f"<li>completed clips profiled by: {h['code']}</li></ul>"]
     for name, t in tables.items():
-        html.append(f"<h2>{name}{' (UNVALIDATED)' if stamp else ''}</h2>{to_html(t)}")
+        html.append(f"<h2>{name}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}</em></p>"
+                    f"{to_html(t)}")
     html.append("<h2>Figures</h2>")
     for p in figs:
         mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"

@@ -122,3 +122,17 @@ def test_ground_truth_follows_a_resize_on_decode(tmp_path):
     assert clip.meta["fair_format"]["source_hw"] == [64, 64]
     g = gt.to_fair(clip.meta["fair_format"])
     assert np.allclose(g.K[:, :2], gt.K[:, :2] * 0.5) and g.depth.shape == (49, 32, 32)
+
+
+def test_the_same_frames_encode_to_the_same_pixels(tmp_path):
+    """A suite must be rebuilt bit for bit: x264's CPU-specific macroblock-tree code gave 2-7 different
+    decodings of 8 encodings of one smoke clip, so the encoder runs cpu-independent."""
+    from controlbench.suite import load_spec, make_clip, plan_jobs
+
+    jobs, _ = plan_jobs(load_spec("smoke"))
+    frames, _ = make_clip(next(j for j in jobs if j.clip_id.startswith("proc__indoor_room")))
+    decoded = set()
+    for i in range(6):
+        write_mp4(tmp_path / f"{i}.mp4", frames, 8.0)
+        decoded.add(read_clip(tmp_path / f"{i}.mp4").frames.tobytes())
+    assert len(decoded) == 1

@@ -44,3 +44,50 @@ def test_report_without_validation_is_refused_or_marked(validated, tmp_path):
     for f in (tmp_path / "r5").glob("*.csv"):
         assert f.read_text().startswith("# UNVALIDATED"), f
         assert len(pd.read_csv(f, comment="#"))
+
+
+def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
+    """A made-up two-model panel with a second flow backend's CEMR, static baselines and a GeCo file:
+    the report carries the strata, static-baseline, flow-backend and GeCo tables and figures, and every
+    table says which preset and scale its rows came from."""
+    import numpy as np
+
+    from geot2v.cli import main
+
+    rng = np.random.default_rng(0)
+    n = 12
+    ids = [f"m{i % 2}/c{i}" for i in range(n)]
+    e_med = rng.uniform(0.05, 0.4, n)
+    df = pd.DataFrame({
+        "clip_id": ids, "model": [f"m{i % 2}" for i in range(n)], "prompt_id": [f"p{i // 2}" for i in range(n)],
+        "preset": "smoke", "scale": "8 frames, 64 px, 8 fps, 240 iterations", "camera_backend": "colmap",
+        "flow_backend": "farneback", "rasterizer": "torch", "distance": "dssim", "ok": True, "config_hash": "h",
+        "weights": "{}", "git": "g", "path": "", "gated": True, "active": True, "flags": "", "frac_posed": 1.0,
+        "camera_confidence": 1.0, "flow": rng.uniform(1, 3, n), "flow_threshold": 0.5, "turn": 90.0,
+        "e_med": e_med, "e_mean": e_med + 0.01, "e_image_median": rng.uniform(0.2, 0.5, n),
+        "e_image_mean": rng.uniform(0.2, 0.5, n), "e_image_sharp": rng.uniform(0.2, 0.5, n),
+        "cemr": rng.uniform(-0.5, 1, n), "cemr_dis": rng.uniform(-0.5, 1, n), "sf_gap": rng.uniform(0, 0.1, n),
+        "e_deform": rng.uniform(0, 1, n), "flow_med_residual": rng.uniform(0, 2, n), "prompt_family": "",
+        "seed": 0})
+    run = tmp_path / "run"
+    for cid in ids:
+        (run / "clips" / cid).mkdir(parents=True)
+        (run / "clips" / cid / "profile.json").write_text("{}")
+    df.to_parquet(run / "panel.parquet")
+    geco = tmp_path / "geco.csv"
+    pd.DataFrame({"clip_id": ids[:10], "category": "x", "motion": 0.0, "depth": 0.0,
+                  "fused": rng.uniform(0, 1, 10)}).to_csv(geco, index=False)
+    out = tmp_path / "rep"
+    assert main(["report", str(run), "--out", str(out), "--unvalidated", "--geco", str(geco)]) == 0
+    md = (out / "report.md").read_text()
+    for name in ("sanity_strata", "sanity_static_baselines", "sanity_tableA13_flow_backends"):
+        assert (out / f"{name}.csv").exists() and f"## {name}" in md
+    assert "GeCo scores from" in md and "for 10 of 12 clips" in md
+    a12 = pd.read_csv(out / "tableA12_relationships.csv", comment="#")
+    assert (a12["comparison"] == "GeCo fused vs e_med").any() and "med_flow" in pd.read_csv(
+        out / "tableA15_failures.csv", comment="#")
+    sources = json.loads((out / "report.json").read_text())["sources"]
+    assert set(sources) == {p.stem for p in out.glob("*.csv")}
+    assert all(s.startswith("preset smoke at 8 frames, 64 px") for s in sources.values())
+    assert md.count("_preset smoke at 8 frames, 64 px, 8 fps, 240 iterations") == len(sources)
+    assert (out / "fig_cemr_flow_backends.png").exists() and (out / "fig_static_baselines.png").exists()
