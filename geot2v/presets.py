@@ -98,7 +98,8 @@ def preset_spec(name: str, settings=()) -> str:
     """The canonical name of preset ``name`` with ``FIELD=VALUE`` settings (``--set``): e.g.
     ``preset_spec("offline", ["train.tf32=true"]) == "offline:train.tf32=True"``. FIELD is a scalar
     field of :class:`Preset` or, dotted, of its ``train`` / ``gate`` / ``fmt`` configs; VALUE a Python
-    literal (``true``/``false`` too). Settings equal to the preset's own values drop out and the
+    literal (``true``/``false`` too); ``camera_config.KEY`` and ``flow_config.KEY`` set a backend
+    option. Settings equal to the preset's own values drop out and the
     rest are sorted, so equal settings give equal names (and equal config hashes)."""
     return _resolve(name, settings).name
 
@@ -152,15 +153,33 @@ def _parse_settings(items) -> dict:
 
 def _field(p: Preset, key: str):
     head, _, leaf = key.partition(".")
-    return getattr(getattr(p, head), leaf) if leaf else getattr(p, head)
+    if not leaf:
+        return getattr(p, head)
+    owner = getattr(p, head)
+    return owner.get(leaf) if isinstance(owner, dict) else getattr(owner, leaf)
+
+
+def _set_in_dict(p: Preset, key: str, value, nested: dict) -> None:
+    """A backend option (``camera_config.mapper=incremental``): any scalar key, checked by the backend
+    when it is built; the type of a key the preset already sets must stay the same."""
+    head, _, leaf = key.partition(".")
+    old = getattr(p, head).get(leaf)
+    if "." in leaf or isinstance(value, (list, dict, tuple)) or (old is not None and type(old) is not type(value)):
+        raise SpecError("preset setting", f"{key}={value!r}: a backend option takes one scalar"
+                        + (f" of the type of the preset's {old!r}" if old is not None else ""))
+    nested.setdefault(head, dict(getattr(p, head)))[leaf] = value
 
 
 def _apply(p: Preset, kv: dict) -> Preset:
     """``p`` with scalar fields set, each checked against the field's type."""
     nested: dict[str, dict] = {}
+    dicts: dict[str, dict] = {}  # camera_config, flow_config
     top: dict = {}
     for key, value in kv.items():
         head, _, leaf = key.partition(".")
+        if leaf and isinstance(getattr(p, head, None), dict):
+            _set_in_dict(p, key, value, dicts)
+            continue
         owner = getattr(p, head, None) if leaf else p
         fname = leaf or head
         known = {f.name for f in dataclasses.fields(owner)} if dataclasses.is_dataclass(owner) else set()
@@ -181,4 +200,4 @@ def _apply(p: Preset, kv: dict) -> Preset:
         (nested.setdefault(head, {}) if leaf else top)[fname] = value
     for head, fields in nested.items():
         top[head] = dataclasses.replace(getattr(p, head), **fields)
-    return p.replace(**top)
+    return p.replace(**top, **dicts)

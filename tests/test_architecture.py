@@ -22,7 +22,7 @@ LAYERS = (
                  "geot2v.families"]),
     ("io", ["geot2v.io", "geot2v.groundtruth", "geot2v.weights", "geot2v._pycolmap", "geot2v.figures"]),
     ("backends", ["geot2v.camera", "geot2v.flow", "geot2v.splat"]),
-    ("pipeline", ["geot2v.presets", "geot2v.runspec", "geot2v.stages", "geot2v.profile"]),
+    ("pipeline", ["geot2v.presets", "geot2v.protocols", "geot2v.runspec", "geot2v.stages", "geot2v.profile"]),
     ("panel", ["geot2v.panel"]),
     ("report", ["geot2v.report"]),
     ("cli", ["geot2v.cli"]),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 from geot2v.cli.common import positive, preset_arguments, run_spec
 
@@ -37,6 +38,9 @@ def add(sub) -> None:
     r.add_argument("--retry-failed", action="store_true",
                    help="profile failed clips again (a failed clip whose input bytes changed is redone anyway)")
     r.add_argument("--weights-dir", default=None)
+    r.add_argument("--protocol", default=None, help="profile a protocol check of the panel in RUN (geot2v.protocols: "
+                   "flow_backends, capacity_stress, static_3dgs, heldout, colmap_incremental) into RUN/protocols/NAME, "
+                   "with its settings on top of the preset")
     r.set_defaults(fn=run)
     co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
     co.add_argument("run")
@@ -57,9 +61,12 @@ def run(a) -> int:
     """Profile every clip of a manifest (resumable); exit 1 when a worker died or nothing usable came out."""
     from geot2v.panel.run import run_panel
 
-    summary = run_panel(a.manifest, run_spec(a), out=a.out, executor=a.executor, workers=a.workers,
+    spec, out, extra = run_spec(a), a.out, {}
+    if a.protocol:
+        spec, out, extra = protocol_run(spec, Path(a.out), a.protocol)
+    summary = run_panel(a.manifest, spec, out=out, executor=a.executor, workers=a.workers,
                         address=a.address, gpus_per_clip=a.gpus_per_clip, limit=a.limit, pack=a.pack,
-                        retry_failed=a.retry_failed)
+                        retry_failed=a.retry_failed, **extra)
     for r in summary.get("rejected", []):
         print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)
     ok = summary["ran"] - summary["not_ok"]
@@ -70,6 +77,29 @@ def run(a) -> int:
     print(json.dumps({k: v for k, v in summary.items() if k != "rejected"}))
     # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip failed)
     return 0 if summary["failed_to_run"] == 0 and usable > 0 else 1
+
+
+def protocol_run(spec, run: Path, name: str):
+    """The run specification, output folder and clip selection of protocol ``name`` of the panel in ``run``:
+    the protocol's settings on top of the panel's preset, ``run/protocols/<name>``, the stage caches of
+    ``run/clips``, and a stratified subset of the collected panel where the protocol asks for one."""
+    from geot2v.errors import InputError
+    from geot2v.io.atomic import read_parquet_table
+    from geot2v.protocols import get_protocol
+    from geot2v.report.strata import stratified_subset
+    from geot2v.runspec import RunSpec
+
+    proto = get_protocol(name)
+    pspec = RunSpec.build(spec.preset.name, proto.settings(spec.preset), spec.weights_dir, spec.device,
+                          proto.until or spec.until)
+    extra = {"stages_from": run / "clips"}
+    if proto.per_stratum:
+        table = run / "panel.parquet"
+        if not table.exists():
+            raise InputError(table, f"protocol {name} profiles a stratified subset of the panel: run and collect "
+                             "the panel first")
+        extra["only"] = stratified_subset(read_parquet_table(table), proto.per_stratum)
+    return pspec, run / "protocols" / name, extra
 
 
 def collect(a) -> int:

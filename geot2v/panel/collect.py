@@ -72,6 +72,9 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["gate_reasons"] = "; ".join(gate.get("reasons", []))
     row["frac_registered"] = _f(cams.get("frac_registered"))
     row["frac_posed"] = _f(cams.get("frac_posed"))
+    row["reprojection_error"] = _f((cams.get("evidence") or {}).get("reprojection_error"))
+    row["n_points"] = _f(cams.get("n_points"))
+    row["camera_ok"] = bool(row["frac_posed"] > 0 and row["n_points"] > 0)  # the backend made a model (NaN: no)
     row["prompt_family"] = str(pf.get("family", ""))
     row["family_compliant"] = "" if pf.get("compliant") is None else str(bool(pf.get("compliant")))
     row["trans"] = _f(pf.get("translation"))
@@ -91,7 +94,8 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
 
 
 def collect(run) -> tuple[Path, int]:
-    """Compile ``RUN/clips/*/profile.json`` into ``RUN/panel.parquet``; returns its path and row count."""
+    """Compile ``RUN/clips/*/profile.json`` into ``RUN/panel.parquet`` (and each protocol's
+    ``RUN/protocols/<name>/`` likewise); returns the panel table's path and row count."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -112,4 +116,6 @@ def collect(run) -> tuple[Path, int]:
     dst = run / "panel.parquet"
     with atomic_path(dst, suffix=".parquet") as tmp:
         pq.write_table(table, tmp)
+    for proto in sorted((run / "protocols").glob("*/manifest_rows.json")):  # each protocol check's own table
+        collect(proto.parent)
     return dst, len(out)

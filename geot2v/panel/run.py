@@ -289,13 +289,35 @@ def running_stage(clip_dir: Path) -> str | None:
     return f"{Path(clip_dir).name}: {st.get('failed_stage')}"
 
 
+def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:
+    """Start each clip's stage cache from the same clip's in ``src_root`` (hard links where the file
+    system allows, else copies): results are content-addressed, so those of other settings go unused."""
+    import shutil
+
+    for r in todo:
+        src = safe_join(src_root, r["clip_id"]) / "stages"
+        dst = safe_join(clips_root, r["clip_id"]) / "stages"
+        if not src.is_dir():
+            continue
+        dst.mkdir(parents=True, exist_ok=True)
+        for f in src.iterdir():
+            if f.is_file() and not (dst / f.name).exists():
+                try:
+                    os.link(f, dst / f.name)
+                except OSError:
+                    shutil.copy2(f, dst / f.name)
+
+
 def run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: str = "local", workers: int = 1,
               address=None, gpus_per_clip: float = 1.0, limit=None, timeout_s: float | None = None,
-              collect_after: bool = True, pack: int = 1, retry_failed: bool = False) -> dict:
+              collect_after: bool = True, pack: int = 1, retry_failed: bool = False, only=None,
+              stages_from=None) -> dict:
     """Profile every manifest row into ``out/clips/<id>/`` (resumable) as ``spec`` says (a
     :class:`RunSpec`, or a preset name); its ``until`` stops each clip after that stage (CPU stages on
     one machine, GPU stages later on another); ``pack`` clips per process (or Ray task) have their fits
-    trained together (one batched training loop)."""
+    trained together (one batched training loop). ``only``: profile just these clip ids of the
+    manifest; ``stages_from``: another run's ``clips`` folder whose stage caches each clip starts from
+    (a protocol of :mod:`geot2v.protocols` reuses the panel's stages that its settings leave alone)."""
     from geot2v.profile import check_preset_ready, git_hash
 
     spec = RunSpec.build(spec)
@@ -306,6 +328,9 @@ def run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: st
     out = Path(out)
     clips_root = out / "clips"
     rows, rejected = read_manifest(manifest)
+    if only is not None:
+        only = set(only)
+        rows = [r for r in rows if r["clip_id"] in only]
     check_preset_ready(spec.preset, spec.weights_dir)  # fail up front, not once per clip
     for r in rows:
         safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work (and before any output)
@@ -324,6 +349,8 @@ def run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: st
     todo = [r for r in eligible
             if not _done(safe_join(clips_root, r["clip_id"]), spec.config_hash, r["path"], retry_failed)]
     todo_ids = {r["clip_id"] for r in todo}
+    if stages_from is not None:
+        _seed_stages(todo, Path(stages_from), clips_root)
     done_ok = sum(1 for r in eligible if r["clip_id"] not in todo_ids and _ok(safe_join(clips_root, r["clip_id"])))
     bar = _Progress(len(eligible), len(eligible) - len(todo), clip_dirs=[safe_join(clips_root, r["clip_id"]) for r in todo])
     t0 = time.perf_counter()

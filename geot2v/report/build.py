@@ -22,6 +22,7 @@ from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_jo
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
 from geot2v.report import aggregate as A
+from geot2v.report import protocols as P
 from geot2v.report import sanity
 from geot2v.report.strata import assign_strata, table_strata
 
@@ -195,7 +196,8 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
                            presets[0] if len(presets) == 1 else "PRESET")
     out.mkdir(parents=True, exist_ok=True)
     stamp = "" if validated else f"UNVALIDATED ({vline.removeprefix('NOT VALIDATED: ')})"
-    tables = compile_tables(df)
+    protos = P.read_protocols(run)
+    tables = compile_tables(P.with_protocol_flows(df, protos), protos)
     write_tables(tables, out, stamp)
     figs, no_previews = select_figures(run, df, out)
     head = _page_header(run, df, vline) | {"geco": geco_line}
@@ -238,10 +240,11 @@ def source_line(df: pd.DataFrame) -> str:
     return f"preset {used('preset') or '?'}" + (f" at {scale}" if scale else "") + f" ({len(df)} clips)"
 
 
-def compile_tables(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
+def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str, pd.DataFrame]:
     """The paper's tables of the panel (model clips), Table A4 (ControlBench clips), the backend-sanity
-    tables by diagnostic stratum (model clips, else the controls), and completion. Each table's
-    ``attrs["source"]`` names the preset and scale its rows came from."""
+    tables by diagnostic stratum and the tables of the run's protocol checks (model clips, else the
+    controls), and completion. Each table's ``attrs["source"]`` names the preset and scale its rows
+    came from (a protocol table: the protocol's)."""
     is_cb = _is_controlbench(df)
     models, cb = df[~is_cb], df[is_cb]
     tables: dict[str, pd.DataFrame] = {}
@@ -262,6 +265,12 @@ def compile_tables(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
         tables[name] = t
     for name, t in tables.items():
         t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" or not len(models) else models)
+    for pname, proto in (protocols or {}).items():
+        if pname in P.TABLES:
+            tname, fn = P.TABLES[pname]
+            sub = proto[~_is_controlbench(proto)] if len(models) else proto[_is_controlbench(proto)]
+            tables[tname] = fn(models if len(models) else cb, sub)
+            tables[tname].attrs["source"] = source_line(sub)
     pending = df["pending"].astype(bool) if "pending" in df else pd.Series(False, index=df.index)
     status = df.assign(pending=pending).groupby("model").agg(
         clips=("ok", "size"), completed=("ok", "sum"), pending=("pending", "sum")).reset_index()

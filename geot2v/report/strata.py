@@ -86,3 +86,15 @@ def table_strata(df: pd.DataFrame) -> pd.DataFrame:
                  "n": int((strata == LOW_MOTION).sum())})
     rows.append({"stratum": "(none)", "rule": "in no stratum", "column": "", "bound": "", "n": int((strata == "").sum())})
     return pd.DataFrame(rows)
+
+
+def stratified_subset(panel: pd.DataFrame, per_stratum: int, seed: int = 0) -> list[str]:
+    """Clip ids of up to ``per_stratum`` completed clips of each diagnostic stratum of ``panel`` (a seeded
+    random draw within each stratum), in stratum order: the subset a protocol check profiles."""
+    done = panel[panel["ok"].astype(bool)]
+    strata = assign_strata(done)
+    out = []
+    for name in ORDER:
+        ids = done["clip_id"][strata == name].astype(str)
+        out += sorted(ids.sample(min(per_stratum, len(ids)), random_state=seed)) if len(ids) else []
+    return out

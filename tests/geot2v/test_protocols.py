@@ -1,0 +1,72 @@
+"""Protocol checks: settings on top of the panel's preset, their own resumable run beside the panel's
+that starts from its stage caches, and the held-out protocol against ground truth."""
+import shutil
+
+import numpy as np
+import pytest
+
+from geot2v.cli import main
+from geot2v.errors import SpecError
+from geot2v.io.atomic import read_json
+from geot2v.presets import get_preset, preset_spec
+from geot2v.protocols import PROTOCOLS, get_protocol
+from tests.helpers import FIX
+
+
+def test_every_protocol_names_a_valid_preset_of_the_panels():
+    for base in ("smoke", "offline", "paper"):
+        p = get_preset(base)
+        for proto in PROTOCOLS.values():
+            name = preset_spec(base, proto.settings(p))
+            assert name.startswith(base + ":") and get_preset(name).name == name
+    relaxed = get_preset(preset_spec("paper", get_protocol("capacity_stress").settings(get_preset("paper"))))
+    # A14's relaxed setting from A6: 15k iterations, densification through 15k, earlier warm-up, 2x lrs
+    assert relaxed.train.iterations == 15_000 and relaxed.train.densify_until == 15_000
+    assert relaxed.train.warmup < get_preset("paper").train.warmup
+    assert relaxed.train.position_lr_init == pytest.approx(2 * get_preset("paper").train.position_lr_init)
+    assert get_preset(preset_spec("smoke", ["camera_config.mapper=incremental"])).camera_config == {"mapper": "incremental"}
+    with pytest.raises(SpecError, match="unknown protocol"):
+        get_protocol("nope")
+    with pytest.raises(SpecError, match="backend option takes one scalar"):
+        preset_spec("smoke", ["camera_config.mapper=[1, 2]"])
+
+
+def test_heldout_protocol_scores_the_withheld_frames_of_a_static_scene(tiny_profile, tmp_path):
+    """The fixture is a static procedural orbit with ground-truth cameras: a fit that never saw every 4th
+    frame renders it nearly as well as the full fit renders every frame (a static scene is novel-view
+    predictable), and worse than it renders its own training frames."""
+    full = read_json(tiny_profile / "profile.json")
+    out = tmp_path / "held"
+    shutil.copytree(tiny_profile, out)
+    assert main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
+                 "--set", "heldout_every=4", "--out", str(out)]) == 0
+    held = read_json(out / "profile.json")
+    n = full["input"]["n_frames"] if "n_frames" in full["input"] else len(full["evaluation_frames"])
+    assert held["evaluation_frames"] == list(range(0, n, 4)) and len(full["evaluation_frames"]) == n
+    mh, mf = held["metrics"], full["metrics"]
+    assert mh["e_fit"] > mf["e_fit"]  # generalisation to unseen views costs something ...
+    assert mh["e_med"] < 1.5 * mf["e_med"] and mh["e_fit"] < 1.5 * mf["e_fit"]  # ... but little on a static scene
+    assert mh["e_med"] < 0.5 * mh["e_image_median"]  # far better than any image-space stand-in
+
+
+def test_a_protocol_runs_beside_the_panel_from_its_stage_caches_into_the_report(validated, tmp_path):
+    """flow_backends on the smoke validation run: no stage but the metrics is recomputed, every clip gets a
+    DIS CEMR, and the report's A13 table compares it with Farneback's on the same renders."""
+    root, _ = validated
+    run = tmp_path / "run"
+    shutil.copytree(root / "validate", run)
+    manifest = read_json(run / "run.json")["manifest"]
+    fits = sorted(p.name for p in run.glob("clips/*/*/stages/fit-*"))
+    assert main(["panel", "run", manifest, "--preset", "smoke", "--out", str(run), "--protocol", "flow_backends",
+                 "--workers", "2"]) == 0
+    proto = run / "protocols" / "flow_backends"
+    assert sorted(p.name for p in proto.glob("clips/*/*/stages/fit-*")) == fits  # the panel's fits, reused
+    assert read_json(proto / "run.json")["preset"] == "smoke:cemr_flows='dis+raft'"
+    assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--unvalidated"]) == 0
+    import pandas as pd
+
+    a13 = pd.read_csv(tmp_path / "rep" / "sanity_tableA13_flow_backends.csv", comment="#")
+    whole = a13[(a13["group"] == "All") & (a13["comparison"] == "farneback vs dis CEMR")].iloc[0]
+    assert whole["completion_pct"] == pytest.approx(100.0) and np.isfinite(whole["spearman"])
+    assert not (a13["comparison"] == "farneback vs raft CEMR").any() or (
+        a13[a13["comparison"] == "farneback vs raft CEMR"]["completion_pct"] == 0).all()
