@@ -48,9 +48,10 @@ def backward_warp(img_next, flow):
     return cv2.remap(np.asarray(img_next, np.float32), jj + flow[..., 0], ii + flow[..., 1], cv2.INTER_LINEAR)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def tiny_profile(tmp_path_factory):
-    """The committed 49-frame fixture profiled once with the smoke preset (oracle cameras)."""
+    """The committed 49-frame fixture profiled once with the smoke preset (oracle cameras); tests copy it
+    before they change anything."""
     out = tmp_path_factory.mktemp("tiny") / "p"
     assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
                         "--out", str(out)]) == 0

@@ -112,7 +112,10 @@ def collect(run) -> tuple[Path, int]:
         prof = read_json(p) if p.exists() else {"status": {"ok": False, "failed_stage": "not_run",
                                                              "reason": "no profile yet (run interrupted?)"}}
         out.append(profile_row(prof, r))
-    table = pa.Table.from_pylist(out)
+    # one column per key any row has (pyarrow would take the first row's keys only): a clip not run yet
+    # has no e_fit_<distance> or cemr_<backend>, and reads NaN there
+    keys = list(dict.fromkeys(k for row in out for k in row))
+    table = pa.Table.from_pylist([{k: row.get(k, float("nan")) for k in keys} for row in out])
     dst = run / "panel.parquet"
     with atomic_path(dst, suffix=".parquet") as tmp:
         pq.write_table(table, tmp)

@@ -50,23 +50,25 @@ def test_heldout_protocol_scores_the_withheld_frames_of_a_static_scene(tiny_prof
 
 
 def test_a_protocol_runs_beside_the_panel_from_its_stage_caches_into_the_report(validated, tmp_path):
-    """flow_backends on the smoke validation run: no stage but the metrics is recomputed, every clip gets a
-    DIS CEMR, and the report's A13 table compares it with Farneback's on the same renders."""
+    """flow_backends on four clips of the smoke validation run: no stage but the metrics is recomputed,
+    each gets a DIS CEMR, and the report's A13 table compares it with Farneback's on the same renders
+    (completion: 4 of the 10 clips)."""
     root, _ = validated
     run = tmp_path / "run"
     shutil.copytree(root / "validate", run)
     manifest = read_json(run / "run.json")["manifest"]
     fits = sorted(p.name for p in run.glob("clips/*/*/stages/fit-*"))
     assert main(["panel", "run", manifest, "--preset", "smoke", "--out", str(run), "--protocol", "flow_backends",
-                 "--workers", "2"]) == 0
+                 "--workers", "2", "--limit", "4"]) == 0
     proto = run / "protocols" / "flow_backends"
-    assert sorted(p.name for p in proto.glob("clips/*/*/stages/fit-*")) == fits  # the panel's fits, reused
+    reused = sorted(p.name for p in proto.glob("clips/*/*/stages/fit-*"))
+    assert len(reused) == 8 and set(reused) <= set(fits)  # the panel's fits (weights and record), reused
     assert read_json(proto / "run.json")["preset"] == "smoke:cemr_flows='dis+raft'"
     assert main(["report", str(run), "--out", str(tmp_path / "rep"), "--unvalidated"]) == 0
     import pandas as pd
 
     a13 = pd.read_csv(tmp_path / "rep" / "sanity_tableA13_flow_backends.csv", comment="#")
     whole = a13[(a13["group"] == "All") & (a13["comparison"] == "farneback vs dis CEMR")].iloc[0]
-    assert whole["completion_pct"] == pytest.approx(100.0) and np.isfinite(whole["spearman"])
+    assert whole["n"] == 4 and whole["completion_pct"] == pytest.approx(40.0) and np.isfinite(whole["pearson"])
     assert not (a13["comparison"] == "farneback vs raft CEMR").any() or (
         a13[a13["comparison"] == "farneback vs raft CEMR"]["completion_pct"] == 0).all()

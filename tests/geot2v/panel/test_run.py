@@ -20,7 +20,7 @@ from geot2v.runspec import RunSpec
 from tests.helpers import FIX
 
 
-def test_a_failed_input_is_retried_once_it_is_there(tiny_profile, tmp_path):
+def test_a_failed_input_is_retried_once_it_is_there(tmp_path):
     """A clip that failed because its file was missing is redone when the file appears (its bytes changed);
     one that failed on the same bytes is kept unless --retry-failed."""
     from geot2v.panel.run import run_panel
