@@ -197,7 +197,8 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
     out.mkdir(parents=True, exist_ok=True)
     stamp = "" if validated else f"UNVALIDATED ({vline.removeprefix('NOT VALIDATED: ')})"
     protos = P.read_protocols(run)
-    tables = compile_tables(P.with_protocol_flows(df, protos), protos)
+    df = P.with_protocol_flows(df, protos)  # further flow backends' CEMR, for the tables and the figures
+    tables = compile_tables(df, protos)
     write_tables(tables, out, stamp)
     figs, no_previews = select_figures(run, df, out)
     head = _page_header(run, df, vline) | {"geco": geco_line}
