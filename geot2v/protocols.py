@@ -26,10 +26,19 @@ iterations, densification through 15k) follow from A6 and a smoke-scale panel ge
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from geot2v.errors import SpecError
 from geot2v.presets import Preset
+
+
+def _capacity_stress(p: Preset) -> list[str]:
+    t = p.train
+    it = int(round(1.5 * t.iterations))
+    # the deformation field's learning rate is the geometry one's (times the spatial scale): both double
+    return [f"train.iterations={it}", f"train.warmup={t.warmup // 2}", f"train.densify_until={it}",
+            f"train.position_lr_init={2 * t.position_lr_init!r}"]
 
 
 @dataclass(frozen=True)
@@ -41,41 +50,26 @@ class Protocol:
     name: str
     doc: str
     paper: str
+    settings_of: Callable[[Preset], list[str]]
     until: str | None = None
     per_stratum: int = 0  # >0: a stratified subset of the panel's completed clips
 
     def settings(self, preset: Preset) -> list[str]:
         """The ``--set`` settings this protocol adds to ``preset``."""
-        return SETTINGS[self.name](preset)
+        return self.settings_of(preset)
 
-
-def _capacity_stress(p: Preset) -> list[str]:
-    t = p.train
-    it = int(round(1.5 * t.iterations))
-    # the deformation field's learning rate is the geometry one's (times the spatial scale): both double
-    return [f"train.iterations={it}", f"train.warmup={t.warmup // 2}", f"train.densify_until={it}",
-            f"train.position_lr_init={2 * t.position_lr_init!r}"]
-
-
-SETTINGS = {
-    "flow_backends": lambda p: ["cemr_flows=dis+raft"],
-    "capacity_stress": _capacity_stress,
-    "static_3dgs": lambda p: ["train.deform=false"],
-    "heldout": lambda p: ["heldout_every=4"],
-    "colmap_incremental": lambda p: ["camera=colmap", "camera_config.mapper=incremental"],
-}
 
 PROTOCOLS = {p.name: p for p in (
     Protocol("flow_backends", "CEMR recomputed by further flow backends on the same MedianGS renders",
-             "tab:flow-backend-ablation"),
+             "tab:flow-backend-ablation", lambda p: ["cemr_flows=dis+raft"]),
     Protocol("capacity_stress", "relaxed DeformableGS on a stratified subset: how many clips become activated-like",
-             "tab:deformation-capacity-stress", per_stratum=20),
+             "tab:deformation-capacity-stress", _capacity_stress, per_stratum=20),
     Protocol("static_3dgs", "a vanilla static 3DGS fitted directly on the clip with the same cameras",
-             "fig:direct-static3dgs-a1-baseline"),
+             "fig:direct-static3dgs-a1-baseline", lambda p: ["train.deform=false"]),
     Protocol("heldout", "fit on interleaved frames (every 4th withheld), score the held-out ones",
-             "tab:protocol-checks"),
+             "tab:protocol-checks", lambda p: ["heldout_every=4"]),
     Protocol("colmap_incremental", "COLMAP incremental SfM + BA against the panel's cameras, per stratum",
-             "tab:colmap-ba-sanity", until="cameras"),
+             "tab:colmap-ba-sanity", lambda p: ["camera=colmap", "camera_config.mapper=incremental"], until="cameras"),
 )}
 
 

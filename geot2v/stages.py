@@ -563,11 +563,12 @@ def metrics(ctx: Context) -> MetricsRecord:
     fb = get_flow_backend(pr.flow, **pr.flow_config)
     pairs = [int(i) for i in fl.arrays["cemr_pairs"]]
     f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
-    m["cemr"], per_pair = cemr(fl.arrays["cemr_flows"], f_med, still=CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE)
+    still = CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE
+    m["cemr"], per_pair = cemr(fl.arrays["cemr_flows"], f_med, still=still)
     m["flow_med_residual"] = flow_residual(fl.arrays["cemr_flows"], f_med, frames.shape[2])
     sec = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
            "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}
-    sens, sens_notes = _cemr_sensitivity(ctx, frames, rend["median"], pairs)
+    sens, sens_notes = _cemr_sensitivity(ctx, frames, rend["median"], pairs, still)
     m.update({f"cemr_{b}": v["cemr"] for b, v in sens.items()})
     if sens:
         sec["backends"] = sens
@@ -593,13 +594,13 @@ def _image_proxy_errors(frames, eval_idx, fitrec, distance) -> dict:
             for k, img in image_static_proxies(frames[seen]).items()}
 
 
-def _cemr_sensitivity(ctx: Context, frames, median, pairs) -> tuple[dict, list]:
+def _cemr_sensitivity(ctx: Context, frames, median, pairs, still: float) -> tuple[dict, list]:
     """CEMR by each of the preset's further flow backends (``cemr_flows``) on the same frame pairs and
-    MedianGS renders; a backend that cannot run gives NaN and a note naming why."""
+    MedianGS renders, with the primary CEMR's ``still``; a backend that cannot run gives NaN and a note
+    naming why."""
     from geot2v.flow import get_flow_backend
 
     out, notes = {}, []
-    still = CEMR_STILL_PX * ctx.preset.fmt.size / FLOW_REFERENCE_SIZE
     for name in [b for b in ctx.preset.cemr_flows.split("+") if b]:
         try:
             fb = get_flow_backend(name, **({"weights_dir": ctx.run.weights_dir} if name == "raft" else {}))

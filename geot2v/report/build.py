@@ -262,15 +262,15 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
             tables["rank_stability_seeds"] = rs
     if len(cb):
         tables["tableA4_controlbench"] = A.table_a4(cb)
-    for name, t in _sanity_tables(models if len(models) else cb).items():
-        tables[name] = t
+    main = models if len(models) else cb  # what the sanity and protocol tables read
+    tables |= _sanity_tables(main)
     for name, t in tables.items():
-        t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" or not len(models) else models)
+        t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" else main)
     for pname, proto in (protocols or {}).items():
         if pname in P.TABLES:
             tname, fn = P.TABLES[pname]
             sub = proto[~_is_controlbench(proto)] if len(models) else proto[_is_controlbench(proto)]
-            tables[tname] = fn(models if len(models) else cb, sub)
+            tables[tname] = fn(main, sub)
             tables[tname].attrs["source"] = source_line(sub)
     pending = df["pending"].astype(bool) if "pending" in df else pd.Series(False, index=df.index)
     status = df.assign(pending=pending).groupby("model").agg(

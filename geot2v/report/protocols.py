@@ -11,7 +11,7 @@ import pandas as pd
 
 from geot2v.io.atomic import read_parquet_table
 from geot2v.report.aggregate import _median, _spearman
-from geot2v.report.strata import ORDER, assign_strata
+from geot2v.report.strata import assign_strata, groups
 
 #: Table A14's "activated-like" rule, in the panel's primary distance (the paper's numbers are LPIPS):
 #: a DeformableGS drop of at least ``fit_drop``, a relaxed gap of at least ``gap``, relaxed E_fit < E_med
@@ -28,13 +28,6 @@ def paired(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFrame:
     panel's stratum of each clip."""
     b = base.assign(stratum=assign_strata(base))
     return b.merge(proto.add_suffix("_p").rename(columns={"clip_id_p": "clip_id"}), on="clip_id", how="inner")
-
-
-def _groups(d: pd.DataFrame, first: str = "All"):
-    yield first, d
-    for name in ORDER:
-        if (d["stratum"] == name).any():
-            yield name, d[d["stratum"] == name]
 
 
 def _num(d: pd.DataFrame, c: str) -> pd.Series:
@@ -65,7 +58,7 @@ def table_capacity_stress(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFra
     act = (fit_drop >= ACTIVATED["fit_drop"]) & (gap >= ACTIVATED["gap"]) & (_num(d, "e_fit_p") < _num(d, "e_med_p"))
     ratio = _num(d, "e_deform_p") / _num(d, "e_deform").replace(0, np.nan)
     rows = []
-    for name, g in _groups(d, "Overall stratified subset"):
+    for name, g in groups(d, d["stratum"], "Overall stratified subset"):
         i = g.index
         rows.append({"group": name, "n": len(g), "fit_drop": float(fit_drop[i].mean()), "med_drop": float(med_drop[i].mean()),
                      "relaxed_gap": float(gap[i].mean()), "deform_energy_ratio": float(ratio[i].mean()),
@@ -79,7 +72,7 @@ def table_static_3dgs(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFrame:
     d = paired(base[base["ok"].astype(bool)], proto)
     d = d[d["ok_p"].astype(bool)]
     rows = []
-    for name, g in _groups(d):
+    for name, g in groups(d, d["stratum"]):
         rho, n = _spearman(g["e_med"], g["e_fit_p"])
         rows.append({"group": name, "n": n, "median_gs": _median(g["e_med"]), "static_3dgs": _median(g["e_fit_p"]),
                      "delta_static_3dgs": _median(_num(g, "e_fit_p") - _num(g, "e_med")), "spearman": rho})
@@ -92,7 +85,7 @@ def table_camera_sanity(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFrame
     and 3D points, beside the panel's median E_med."""
     d = paired(base[base["ok"].astype(bool)], proto)
     rows = []
-    for name, g in _groups(d):
+    for name, g in groups(d, d["stratum"]):
         reg = _num(g, "frac_registered_p")
         rows.append({"stratum": name, "n": len(g), "camera_ok_pct": 100.0 * float(g["camera_ok_p"].astype(bool).mean()),
                      "reg75_pct": 100.0 * float((reg >= 0.75).mean()), "median_reg_pct": 100.0 * _median(reg),

@@ -10,20 +10,11 @@ import pandas as pd
 from scipy.stats import pearsonr
 
 from geot2v.report.aggregate import _median, _spearman
-from geot2v.report.strata import ORDER, assign_strata
+from geot2v.report.strata import assign_strata, groups
 
 #: the static proxies compared with MedianGS (E_med): panel column -> table column
 STATIC_BASELINES = {"e_mean": "mean_collapse", "e_image_median": "image_median", "e_image_mean": "image_mean",
                     "e_image_sharp": "image_sharp"}
-
-
-def _groups(df: pd.DataFrame):
-    """("All", every row), then each stratum that has clips, in :data:`ORDER`."""
-    strata = assign_strata(df)
-    yield "All", df
-    for name in ORDER:
-        if (strata == name).any():
-            yield name, df[strata == name]
 
 
 def table_static_baselines(df: pd.DataFrame) -> pd.DataFrame:
@@ -32,7 +23,7 @@ def table_static_baselines(df: pd.DataFrame) -> pd.DataFrame:
     over every clip with both (the paper: 0.997 for mean-collapse, weak for the image proxies)."""
     have = {c: t for c, t in STATIC_BASELINES.items() if c in df}
     rows = []
-    for name, g in _groups(df):
+    for name, g in groups(df, assign_strata(df)):
         e_med = pd.to_numeric(g["e_med"], errors="coerce")
         row = {"group": name, "n": int(e_med.notna().sum()), "median_gs": _median(e_med)}
         row |= {t: _median(g[c]) for c, t in have.items()}
@@ -67,9 +58,9 @@ def table_flow_backends(df: pd.DataFrame) -> pd.DataFrame:
     group: Spearman, Pearson, agreement of sign around zero, and the share of clips with a primary CEMR
     that the further backend completed."""
     primary = sorted(set(df.get("flow_backend", pd.Series(["?"])).astype(str)) - {""}) or ["?"]
-    rows = []
+    rows, strata = [], assign_strata(df)
     for b in cemr_backends(df):
-        for name, g in _groups(df):
+        for name, g in groups(df, strata):
             rows.append({"comparison": f"{'/'.join(primary)} vs {b} CEMR", "group": name,
                          **_agreement(g["cemr"], g[f"cemr_{b}"])})
     return pd.DataFrame(rows)

@@ -54,16 +54,21 @@ def _columns(df: pd.DataFrame) -> dict[str, pd.Series]:
     return num
 
 
-def stratum_bounds(df: pd.DataFrame) -> dict[str, float]:
-    """Each quantile stratum's bound on its column over the panel's active clips (NaN: no active clip)."""
-    num = _columns(df)
+def _bounds(num: dict[str, pd.Series]) -> dict[str, float]:
     return {s.name: float(num[s.column].quantile(s.quantile)) for s in STRATA}
 
 
-def assign_strata(df: pd.DataFrame) -> pd.Series:
-    """The stratum of every clip of the panel table (``""``: none), by :data:`STRATA` and Low-motion."""
+def stratum_bounds(df: pd.DataFrame) -> dict[str, float]:
+    """Each quantile stratum's bound on its column over the panel's active clips (NaN: no active clip)."""
+    return _bounds(_columns(df))
+
+
+def assign_strata(df: pd.DataFrame, bounds: dict[str, float] | None = None) -> pd.Series:
+    """The stratum of every clip of the panel table (``""``: none), by :data:`STRATA` and Low-motion
+    (``bounds``: those of :func:`stratum_bounds`, when the caller has them)."""
     out = pd.Series("", index=df.index, dtype=object)
-    num, bounds = _columns(df), stratum_bounds(df)
+    num = _columns(df)
+    bounds = _bounds(num) if bounds is None else bounds
     for s in STRATA:
         col = num[s.column]
         member = (col >= bounds[s.name]) if s.side == "high" else (col <= bounds[s.name])
@@ -74,9 +79,19 @@ def assign_strata(df: pd.DataFrame) -> pd.Series:
     return out
 
 
+def groups(df: pd.DataFrame, strata: pd.Series, first: str = "All"):
+    """``(first, every row)``, then ``(stratum, its rows)`` for each stratum of ``strata`` (aligned with
+    ``df``) that has clips, in :data:`ORDER`: the rows of every sanity table."""
+    yield first, df
+    for name in ORDER:
+        if (strata == name).any():
+            yield name, df[strata == name]
+
+
 def table_strata(df: pd.DataFrame) -> pd.DataFrame:
     """The strata of the panel: rule, column, bound and number of clips, in :data:`ORDER`."""
-    strata, bounds = assign_strata(df), stratum_bounds(df)
+    bounds = stratum_bounds(df)
+    strata = assign_strata(df, bounds)
     rows = [{"stratum": s.name, "rule": s.doc, "column": s.column,
              "bound": f"{'>=' if s.side == 'high' else '<='} q{round(100 * s.quantile)} = {bounds[s.name]:.4g}",
              "n": int((strata == s.name).sum())} for s in STRATA]
