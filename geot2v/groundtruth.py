@@ -60,23 +60,19 @@ class GroundTruth:
 
     def to_fair(self, fair_meta: dict) -> GroundTruth:
         """Ground truth of the fair-format clip: the same source frames (``source_indices``), the
-        intrinsics mapped through the resize and crop, depth resampled (nearest)."""
-        from geot2v.clip import fair_intrinsics
+        intrinsics mapped through the format's resize and crop, depth resampled (nearest)."""
+        from geot2v.clip import FairFormat, SpatialMap
 
         g = self.select(fair_meta["source_indices"])
-        src_hw, size = tuple(fair_meta["source_hw"]), int(fair_meta["size"])
-        if src_hw == (size, size):
+        src_hw = tuple(fair_meta["source_hw"])
+        spatial = fair_meta.get("spatial", "crop")
+        sm = SpatialMap.of(src_hw, FairFormat(size=int(fair_meta["size"]), spatial=spatial))
+        if sm.identity:
             return g
         import cv2
 
-        K = None if g.K is None else fair_intrinsics(g.K, src_hw, size)
-        depth = None
-        if g.depth is not None:
-            s = size / min(src_hw)
-            nh, nw = max(size, int(round(src_hw[0] * s))), max(size, int(round(src_hw[1] * s)))
-            y0, x0 = (nh - size) // 2, (nw - size) // 2
-            depth = np.stack([cv2.resize(d, (nw, nh), interpolation=cv2.INTER_NEAREST)[y0:y0 + size, x0:x0 + size]
-                              for d in g.depth])
+        K = None if g.K is None else sm.intrinsics(g.K)
+        depth = None if g.depth is None else np.stack([sm.frame(d, cv2.INTER_NEAREST) for d in g.depth])
         return g.replace(K=K, depth=depth, flow=None, flow_valid=None,
                          notes={**g.notes, "flow": "not resampled to the fair format"})
 

@@ -18,10 +18,15 @@ static_3dgs         a direct static 3DGS fit, same cameras        fig:direct-sta
 heldout             fit on interleaved frames, score the others   tab:protocol-checks
 colmap_incremental  COLMAP incremental mapping instead of the     tab:colmap-ba-sanity
                     global mapper (cameras only)
+native_format       every source frame at its native frame rate   tab:native-format-reversal (A16),
+                    and resolution (no fair-format resampling)    tab:protocol-checks
 ==================  =========================================  =================================
 
 The capacity-stress settings are relative to the panel's preset, so the paper's (10k -> 15k
 iterations, densification through 15k) follow from A6 and a smoke-scale panel gets a relaxed smoke fit.
+Settings given with ``--protocol-set`` go on top of a protocol's own: ``--protocol native_format
+--protocol-set fmt.spatial=aspect`` keeps every frame and the native aspect ratio at the preset's size
+(a CPU-sized native format).
 """
 
 from __future__ import annotations
@@ -70,6 +75,8 @@ PROTOCOLS = {p.name: p for p in (
              "tab:protocol-checks", lambda p: ["heldout_every=4"]),
     Protocol("colmap_incremental", "COLMAP incremental SfM + BA against the panel's cameras, per stratum",
              "tab:colmap-ba-sanity", lambda p: ["camera=colmap", "camera_config.mapper=incremental"], until="cameras"),
+    Protocol("native_format", "the clips at their native length, frame rate and resolution (no fair-format resampling)",
+             "tab:native-format-reversal", lambda p: ["fmt.temporal=native", "fmt.spatial=native"]),
 )}
 
 

@@ -50,6 +50,8 @@ PROFILE_SCHEMA = {
                         "size": {"type": "integer", "minimum": 1},
                         "fps": {"type": "number"},
                         "source_indices": {"type": "array", "items": {"type": "integer"}},
+                        "spatial": {"enum": ["crop", "aspect", "native"]},
+                        "temporal_applied": {"enum": ["head", "uniform", "native"]},
                     },
                 },
             },

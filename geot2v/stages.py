@@ -164,10 +164,10 @@ def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
         out.append(("truncated_input", f"the decode stopped early ({meta['truncated']}): "
                                        f"{ff.get('source_n_frames')} frames read"))
     n = ff.get("source_n_frames")
-    if n is not None and n < fmt.n_frames:
+    if n is not None and n < fmt.n_frames and fmt.temporal != "native":
         out.append(("short_input", f"{n} source frames for {fmt.n_frames}: frames repeat in the fair format"))
     hw = ff.get("source_hw")
-    if hw and min(hw) < fmt.size:
+    if hw and min(hw) < fmt.size and fmt.spatial != "native":
         out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {fmt.size}x{fmt.size} fair format"))
     if meta.get("mixed_sizes"):
         out.append(("mixed_size_input", f"frames of several sizes {meta['mixed_sizes']} brought to one"))
@@ -240,9 +240,10 @@ def flow(ctx: Context) -> FlowRecord:
         res = {"pair_mean_mag": np.array(mags), "cemr_pairs": np.array(pairs),
                "cemr_flows": np.stack([sel[i] for i in pairs])}
         ctx.cache.write("flow", key, NPZ, res)
-    f_orig, per_pair, scale = flow_in_reference_units(res["pair_mean_mag"], pr.fmt.size)
+    size = ing.clip.short_side  # the format's size (the source's own under the native format)
+    f_orig, per_pair, scale = flow_in_reference_units(res["pair_mean_mag"], size)
     # evidence is a property of the video, known now
-    return FlowRecord(res, f_orig, per_pair, scale, pr.fmt.size, not f_orig >= pr.gate.flow_threshold, key)
+    return FlowRecord(res, f_orig, per_pair, scale, size, not f_orig >= pr.gate.flow_threshold, key)
 
 
 # --------------------------------------------------------------------------------------------- cameras
@@ -282,9 +283,11 @@ def cameras(ctx: Context) -> CameraRecord:
     pr, ing = ctx.preset, ctx.records["ingest"]
     frames = ing.clip.frames
     gt_key = hash_obj(str(ctx.gt_path)) if ctx.gt_path else None
-    size = pr.camera_size if pr.camera != "oracle" and pr.camera_size > pr.fmt.size else pr.fmt.size
+    short = ing.clip.short_side
+    larger = pr.camera != "oracle" and pr.fmt.spatial != "native" and pr.camera_size > short
+    size = pr.camera_size if larger else short
     key = ctx.cache.key("cameras", {"clip": ing.key, "gt": gt_key},
-                        {"camera": pr.camera, "cfg": pr.camera_config, **({"size": size} if size != pr.fmt.size else {})})
+                        {"camera": pr.camera, "cfg": pr.camera_config, **({"size": size} if larger else {})})
     cams = ctx.cache.read("cameras", key, CAMERAS)
     if cams is None:
         cams = _estimate(ctx, frames, ing.gt, size)
@@ -306,7 +309,7 @@ def _estimate(ctx: Context, frames, gt, size: int) -> Cameras:
     if pr.camera == "vggt":
         kw.setdefault("weights_dir", ctx.run.weights_dir)
     be = get_camera_backend(pr.camera, **kw)
-    n = frames.shape[1]
+    n = min(frames.shape[1:3])
     larger = size != n
     src = load_fair(ctx.source, dataclasses.replace(pr.fmt, size=size), fps=ctx.fps).frames if larger else frames
     with ESTIMATE_LOCK:
@@ -563,9 +566,9 @@ def metrics(ctx: Context) -> MetricsRecord:
     fb = get_flow_backend(pr.flow, **pr.flow_config)
     pairs = [int(i) for i in fl.arrays["cemr_pairs"]]
     f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
-    still = CEMR_STILL_PX * pr.fmt.size / FLOW_REFERENCE_SIZE
+    still = CEMR_STILL_PX * fl.measured_at / FLOW_REFERENCE_SIZE
     m["cemr"], per_pair = cemr(fl.arrays["cemr_flows"], f_med, still=still)
-    m["flow_med_residual"] = flow_residual(fl.arrays["cemr_flows"], f_med, frames.shape[2])
+    m["flow_med_residual"] = flow_residual(fl.arrays["cemr_flows"], f_med, fl.measured_at)
     sec = {"pairs": [[i, i + 1] for i in pairs], "per_pair": per_pair, "flow_backend": pr.flow,
            "render_flow_mean_mag": [float(np.linalg.norm(f, axis=-1).mean()) for f in f_med]}
     sens, sens_notes = _cemr_sensitivity(ctx, frames, rend["median"], pairs, still)

@@ -39,8 +39,10 @@ def add(sub) -> None:
                    help="profile failed clips again (a failed clip whose input bytes changed is redone anyway)")
     r.add_argument("--weights-dir", default=None)
     r.add_argument("--protocol", default=None, help="profile a protocol check of the panel in RUN (geot2v.protocols: "
-                   "flow_backends, capacity_stress, static_3dgs, heldout, colmap_incremental) into RUN/protocols/NAME, "
-                   "with its settings on top of the preset")
+                   "flow_backends, capacity_stress, static_3dgs, heldout, colmap_incremental, native_format) into "
+                   "RUN/protocols/NAME, with its settings on top of the preset")
+    r.add_argument("--protocol-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a setting on top of the protocol's own (repeatable), e.g. fmt.spatial=aspect")
     r.set_defaults(fn=run)
     co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
     co.add_argument("run")
@@ -63,7 +65,11 @@ def run(a) -> int:
 
     spec, out, extra = run_spec(a), a.out, {}
     if a.protocol:
-        spec, out, extra = protocol_run(spec, Path(a.out), a.protocol)
+        spec, out, extra = protocol_run(spec, Path(a.out), a.protocol, a.protocol_set)
+    elif a.protocol_set:
+        from geot2v.errors import SpecError
+
+        raise SpecError("--protocol-set", "settings on top of a protocol need --protocol NAME")
     summary = run_panel(a.manifest, spec, out=out, executor=a.executor, workers=a.workers,
                         address=a.address, gpus_per_clip=a.gpus_per_clip, limit=a.limit, pack=a.pack,
                         retry_failed=a.retry_failed, **extra)
@@ -79,10 +85,11 @@ def run(a) -> int:
     return 0 if summary["failed_to_run"] == 0 and usable > 0 else 1
 
 
-def protocol_run(spec, run: Path, name: str):
+def protocol_run(spec, run: Path, name: str, settings=()):
     """The run specification, output folder and clip selection of protocol ``name`` of the panel in ``run``:
-    the protocol's settings on top of the panel's preset, ``run/protocols/<name>``, the stage caches of
-    ``run/clips``, and a stratified subset of the collected panel where the protocol asks for one."""
+    the protocol's settings (then ``settings``) on top of the panel's preset, ``run/protocols/<name>``, the
+    stage caches of ``run/clips``, and a stratified subset of the collected panel where the protocol asks
+    for one."""
     from geot2v.errors import InputError
     from geot2v.io.atomic import read_parquet_table
     from geot2v.protocols import get_protocol
@@ -90,7 +97,7 @@ def protocol_run(spec, run: Path, name: str):
     from geot2v.runspec import RunSpec
 
     proto = get_protocol(name)
-    pspec = RunSpec.build(spec.preset.name, proto.settings(spec.preset), spec.weights_dir, spec.device,
+    pspec = RunSpec.build(spec.preset.name, proto.settings(spec.preset) + list(settings), spec.weights_dir, spec.device,
                           proto.until or spec.until)
     extra = {"stages_from": run / "clips"}
     if proto.per_stratum:

@@ -266,8 +266,9 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
 
 
 def load_fair(path: str | os.PathLike, cfg: FairFormat = FairFormat(), fps: float | None = None) -> Clip:
-    """Read any supported input and normalise it to the fair format."""
-    return to_fair_format(read_clip(path, fps=fps, resize_short=cfg.size), cfg)
+    """Read any supported input and normalise it to the fair format (shrunk while decoding unless the
+    format keeps the source's pixels)."""
+    return to_fair_format(read_clip(path, fps=fps, resize_short=None if cfg.spatial == "native" else cfg.size), cfg)
 
 
 def clip_from_frames(frames: np.ndarray, fps: float, source: str, meta: dict | None = None) -> Clip:

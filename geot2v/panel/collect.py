@@ -23,18 +23,24 @@ def _f(x):
 
 
 def scale_label(preset_config: dict) -> str:
-    """The scale a profile ran at, from its recorded preset: fair-format frames, size and fps, and the fit's
-    iterations (``""`` when the profile recorded no preset).
+    """The scale a profile ran at, from its recorded preset: fair-format frames, size and fps (or the
+    native format's), and the fit's iterations (``""`` when the profile recorded no preset).
 
     >>> scale_label({"fmt": {"n_frames": 49, "size": 256, "fps": 8.0}, "train": {"iterations": 10000}})
     '49 frames, 256 px, 8 fps, 10000 iterations'
+    >>> scale_label({"fmt": {"temporal": "native", "spatial": "aspect", "size": 64}, "train": {"iterations": 240}})
+    'native frames and fps, 64 px shorter side, 240 iterations'
     """
     fmt, train = preset_config.get("fmt") or {}, preset_config.get("train") or {}
     if not fmt:
         return ""
     fps = f"{float(fmt['fps']):g}" if isinstance(fmt.get("fps"), (int, float)) else "?"
-    return (f"{fmt.get('n_frames', '?')} frames, {fmt.get('size', '?')} px, {fps} fps, "
-            f"{train.get('iterations', '?')} iterations")
+    n, size, spatial = fmt.get("n_frames", "?"), fmt.get("size", "?"), fmt.get("spatial", "crop")
+    if fmt.get("temporal") != "native" and spatial == "crop":  # the fair format
+        return f"{n} frames, {size} px, {fps} fps, {train.get('iterations', '?')} iterations"
+    frames = "native frames and fps" if fmt.get("temporal") == "native" else f"{n} frames, {fps} fps"
+    pixels = {"native": "native size", "aspect": f"{size} px shorter side"}.get(spatial, f"{size} px")
+    return f"{frames}, {pixels}, {train.get('iterations', '?')} iterations"
 
 
 def profile_row(prof: dict, manifest_row: dict) -> dict:

@@ -167,11 +167,13 @@ def _spearman(a, b) -> tuple[float, int]:
     return float(spearmanr(a[ok], b[ok])[0]), int(ok.sum())
 
 
-def stress_rank(df: pd.DataFrame) -> pd.Series:
-    """Equal-weight rank average of E_med, -CEMR and Delta_stat (higher = more stress)."""
+def stress_rank(df: pd.DataFrame, cemr: bool = True) -> pd.Series:
+    """Equal-weight rank average of E_med, -CEMR and Delta_stat (higher = more stress); without CEMR
+    (``cemr=False``) of E_med and Delta_stat only (the paper's native-format proxy, Table A16)."""
     r = [pd.to_numeric(df[c], errors="coerce").rank(pct=True) for c in ("e_med", "sf_gap")]
-    r.append((-pd.to_numeric(df["cemr"], errors="coerce")).rank(pct=True))
-    return sum(r) / 3
+    if cemr:
+        r.append((-pd.to_numeric(df["cemr"], errors="coerce")).rank(pct=True))
+    return sum(r) / len(r)
 
 
 def table_a12(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:

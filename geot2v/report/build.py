@@ -267,9 +267,8 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
     for name, t in tables.items():
         t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" else main)
     for pname, proto in (protocols or {}).items():
-        if pname in P.TABLES:
-            tname, fn = P.TABLES[pname]
-            sub = proto[~_is_controlbench(proto)] if len(models) else proto[_is_controlbench(proto)]
+        sub = proto[~_is_controlbench(proto)] if len(models) else proto[_is_controlbench(proto)]
+        for tname, fn in P.TABLES.get(pname, ()):
             tables[tname] = fn(main, sub)
             tables[tname].attrs["source"] = source_line(sub)
     pending = df["pending"].astype(bool) if "pending" in df else pd.Series(False, index=df.index)

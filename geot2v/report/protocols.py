@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 
 from geot2v.io.atomic import read_parquet_table
-from geot2v.report.aggregate import _median, _spearman
-from geot2v.report.strata import assign_strata, groups
+from geot2v.report.aggregate import _median, _spearman, active, gated
+from geot2v.report.strata import LOW_MOTION, STRATA, assign_strata, groups
 
 #: Table A14's "activated-like" rule, in the panel's primary distance (the paper's numbers are LPIPS):
 #: a DeformableGS drop of at least ``fit_drop``, a relaxed gap of at least ``gap``, relaxed E_fit < E_med
@@ -94,10 +94,56 @@ def table_camera_sanity(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFrame
     return pd.DataFrame(rows)
 
 
-TABLES = {"heldout": ("protocol_heldout", table_heldout),
-          "capacity_stress": ("protocol_tableA14_capacity_stress", table_capacity_stress),
-          "static_3dgs": ("protocol_static_3dgs", table_static_3dgs),
-          "colmap_incremental": ("protocol_colmap_incremental", table_camera_sanity)}
+def table_native_checks(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFrame:
+    """``tab:protocol-checks``' native-format rows: clips the native-format profile completed, and fair
+    against native format by Spearman on E_med (static reconstruction) and on apparent flow and camera
+    turn (the motion context), each over the clips both completed."""
+    d = paired(base[base["ok"].astype(bool)], proto)
+    ok = d["ok_p"].astype(bool)
+    rows = [{"check": "Native-format protocol", "metric": "successful clips", "value": f"{int(ok.sum())}/{len(d)}",
+             "n": len(d)}]
+    for col, what in (("e_med", "E_med"), ("flow", "apparent flow F_orig"), ("turn", "camera turn")):
+        rho, n = _spearman(d[col][ok], d[f"{col}_p"][ok])
+        rows.append({"check": "Native vs fair format", "metric": f"{what} Spearman rho", "value": rho, "n": n})
+    return pd.DataFrame(rows)
+
+
+UNDER_ACQ, NONE, FAILED = "Under-acq.", "(none)", "(failed)"
+
+
+def reversal_groups(df: pd.DataFrame, cemr: bool = True) -> pd.Series:
+    """Table A16's group of every clip: Under-acq. (the active gate decided against it), else its quantile
+    stratum, else ``(none)``; the stress read without CEMR when ``cemr`` is false."""
+    g = assign_strata(df, cemr=cemr).replace({LOW_MOTION: ""})
+    g[gated(df) & ~active(df)] = UNDER_ACQ
+    return g.replace({"": NONE})
+
+
+def table_native_reversal(base: pd.DataFrame, proto: pd.DataFrame) -> pd.DataFrame:
+    """Table A16: the clips both formats profiled, counted by their fair-format group (rows) against their
+    native-format group (columns), both by :func:`reversal_groups` over each table's own clips; the native
+    groups are read without CEMR as the paper's are (E_med and Delta_stat only), and a native profile that
+    failed is its own column. The paper's "native low-motion" column is our native Under-acq."""
+    done = base[base["ok"].astype(bool)]
+    fair = reversal_groups(done)
+    p_ok = proto[proto["ok"].astype(bool)]
+    native = pd.Series(reversal_groups(p_ok, cemr=False).values, index=p_ok["clip_id"].astype(str))
+    ids = done["clip_id"].astype(str)
+    in_proto = ids.isin(set(proto["clip_id"].astype(str)))  # profiled natively, ok or not
+    col = ids.map(native).fillna(FAILED)
+    order = [UNDER_ACQ] + [s.name for s in STRATA] + [NONE]
+    rows = [{"fair_group": r, "n": int(sel.sum()), **{f"native {c}": int((col[sel] == c).sum()) for c in order + [FAILED]}}
+            for r in order if (sel := (fair == r) & in_proto).any()]
+    return pd.DataFrame(rows, columns=["fair_group", "n"] + [f"native {c}" for c in order + [FAILED]])
+
+
+#: the report's tables of each protocol: (table name, function of the panel's and the protocol's tables)
+TABLES = {"heldout": (("protocol_heldout", table_heldout),),
+          "capacity_stress": (("protocol_tableA14_capacity_stress", table_capacity_stress),),
+          "static_3dgs": (("protocol_static_3dgs", table_static_3dgs),),
+          "colmap_incremental": (("protocol_colmap_incremental", table_camera_sanity),),
+          "native_format": (("protocol_native_checks", table_native_checks),
+                            ("protocol_tableA16_native_reversal", table_native_reversal))}
 
 
 def with_protocol_flows(base: pd.DataFrame, protocols: dict[str, pd.DataFrame]) -> pd.DataFrame:

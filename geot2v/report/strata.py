@@ -44,13 +44,14 @@ LOW_MOTION = "Low-motion"  # gated and F_orig under the gate's flow threshold (t
 ORDER = tuple(s.name for s in STRATA) + (LOW_MOTION,)  # the rows of every sanity table
 
 
-def _columns(df: pd.DataFrame) -> dict[str, pd.Series]:
-    """The columns the strata are read from, over the active clips (NaN elsewhere)."""
+def _columns(df: pd.DataFrame, cemr: bool = True) -> dict[str, pd.Series]:
+    """The columns the strata are read from, over the active clips (NaN elsewhere); the stress without
+    CEMR when ``cemr`` is false."""
     act = active(df)
     num = {c: pd.to_numeric(df[c], errors="coerce").where(act) for c in ("e_med", "sf_gap")}
     num["stress"] = pd.Series(float("nan"), index=df.index)
     if act.any():
-        num["stress"].loc[act] = stress_rank(df[act])
+        num["stress"].loc[act] = stress_rank(df[act], cemr)
     return num
 
 
@@ -63,11 +64,12 @@ def stratum_bounds(df: pd.DataFrame) -> dict[str, float]:
     return _bounds(_columns(df))
 
 
-def assign_strata(df: pd.DataFrame, bounds: dict[str, float] | None = None) -> pd.Series:
+def assign_strata(df: pd.DataFrame, bounds: dict[str, float] | None = None, cemr: bool = True) -> pd.Series:
     """The stratum of every clip of the panel table (``""``: none), by :data:`STRATA` and Low-motion
-    (``bounds``: those of :func:`stratum_bounds`, when the caller has them)."""
+    (``bounds``: those of :func:`stratum_bounds`, when the caller has them; ``cemr=False``: the stress
+    read without CEMR, Table A16's native-format proxy)."""
     out = pd.Series("", index=df.index, dtype=object)
-    num = _columns(df)
+    num = _columns(df, cemr)
     bounds = _bounds(num) if bounds is None else bounds
     for s in STRATA:
         col = num[s.column]

@@ -3,8 +3,10 @@
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
-from geot2v.clip import FairFormat, temporal_indices, to_fair_format
+from geot2v.clip import SPATIAL_POLICIES, FairFormat, SpatialMap, temporal_indices, to_fair_format
 from geot2v.errors import InputError, ShapeError, SpecError
 from geot2v.io.video import clip_from_frames
 from tests.helpers import random_frames
@@ -65,3 +67,33 @@ def test_clip_rejects_bad_arrays():
         clip_from_frames(np.zeros((3, 8, 8), np.uint8), 8.0, "x")
     with pytest.raises(InputError, match="fps"):
         clip_from_frames(np.zeros((3, 8, 8, 3), np.uint8), 0.0, "x")
+
+
+def test_native_temporal_policy_keeps_every_frame_at_its_rate():
+    c = clip_from_frames(random_frames(20, 30, 40), 10.0, "x")
+    f = to_fair_format(c, FairFormat(temporal="native", spatial="native"))
+    assert f.fps == 10.0 and np.array_equal(f.frames, c.frames)
+    ff = f.meta["fair_format"]
+    assert ff["n_frames"] == 20 and ff["fps"] == 10.0 and ff["temporal_applied"] == "native" and ff["size"] == 30
+
+
+def test_aspect_policy_keeps_the_whole_frame():
+    c = clip_from_frames(random_frames(3, 60, 120), 8.0, "x")
+    f = to_fair_format(c, FairFormat(size=32, spatial="aspect", temporal="native"))
+    assert f.frames.shape == (3, 32, 64, 3) and f.short_side == 32
+    with pytest.raises(SpecError, match="spatial"):
+        FairFormat(spatial="stretch")
+
+
+@given(h=st.integers(8, 400), w=st.integers(8, 400), size=st.integers(8, 300),
+       spatial=st.sampled_from(SPATIAL_POLICIES), u=st.floats(0, 1), v=st.floats(0, 1))
+def test_intrinsics_follow_the_pixels(h, w, size, spatial, u, v):
+    """A scene point's pixel in the source, carried through the format's resize and crop, is where the
+    mapped intrinsics project it: one map for frames and cameras (closed form of resize + offset)."""
+    sm = SpatialMap.of((h, w), FairFormat(size=size, spatial=spatial))
+    K = np.array([[1.3 * w, 0, w / 2], [0, 1.3 * w, h / 2], [0, 0, 1.0]])
+    X = np.linalg.inv(K) @ np.array([u * w, v * h, 1.0]) * 2.5  # the point seen at source pixel (u w, v h)
+    p = sm.intrinsics(K) @ X
+    (nh, nw), (y0, x0) = sm.resized, sm.offset
+    assert np.allclose(p[:2] / p[2], [u * w * nw / w - x0, v * h * nh / h - y0])
+    assert min(sm.out) == (min(h, w) if spatial == "native" else size)

@@ -72,3 +72,34 @@ def test_a_protocol_runs_beside_the_panel_from_its_stage_caches_into_the_report(
     assert whole["n"] == 4 and whole["completion_pct"] == pytest.approx(40.0) and np.isfinite(whole["pearson"])
     assert not (a13["comparison"] == "farneback vs raft CEMR").any() or (
         a13[a13["comparison"] == "farneback vs raft CEMR"]["completion_pct"] == 0).all()
+
+
+def test_native_format_profiles_a_short_wide_static_clip_as_it_is(small_orbit, tmp_path):
+    """The native-format protocol's settings on a 25-frame, 64x48 crop of a static procedural orbit with
+    its ground-truth cameras (the crop moves the principal point): every frame at its own size and rate,
+    flow in the reference units of its shorter side, and the static scene still explained by its static
+    render (the paper's semantics do not depend on the fair format)."""
+    from geot2v.io.video import write_png_folder
+
+    frames, gt = small_orbit
+    n, y0 = 25, 8
+    K = gt.K[:n].copy()
+    K[:, 1, 2] -= y0
+    gt = gt.select(np.arange(n)).replace(K=K, depth=gt.depth[:n, y0:-y0], flow=gt.flow[:n - 1, y0:-y0],
+                                          flow_valid=gt.flow_valid[:n - 1, y0:-y0])
+    write_png_folder(tmp_path / "frames", frames[:n, y0:-y0])
+    gt.save(tmp_path / "gt.npz")
+    settings = [x for s in get_protocol("native_format").settings(get_preset("smoke")) for x in ("--set", s)]
+    out = tmp_path / "native"
+    assert main(["profile", str(tmp_path / "frames"), "--preset", "smoke", *settings, "--gt", str(tmp_path / "gt.npz"),
+                 "--out", str(out)]) == 0
+    prof = read_json(out / "profile.json")
+    ff = prof["input"]["fair_format"]
+    assert (ff["n_frames"], ff["size"], ff["spatial"], ff["fps"]) == (n, 48, "native", 8.0)
+    assert ff["source_indices"] == list(range(n)) and len(prof["evaluation_frames"]) == n
+    assert prof["provenance"]["flow_units"]["measured_at"] == 48
+    valid = gt.flow_valid.astype(bool)
+    gt_flow = 256 / 48 * float(np.linalg.norm(gt.flow, axis=-1)[valid].mean())
+    m = prof["metrics"]
+    assert m["flow"] == pytest.approx(gt_flow, rel=0.25)  # Farneback against the rigid ground-truth flow
+    assert prof["status"]["ok"] and m["cemr"] > 0.5 and m["e_med"] < 0.2 and abs(m["sf_gap"]) < 0.02
