@@ -8,6 +8,25 @@ import numpy as np
 from geot2v.io.images import flow_to_rgb, grid, heat, label, write_image
 
 
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display): what every plot here draws with."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path) -> None:
+    """Write ``fig`` to ``path`` as a PNG (atomically) and close it."""
+    from geot2v.io.atomic import atomic_path
+
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    pyplot().close(fig)
+
+
 def _tile(img, size=128):
     return cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_NEAREST)
 
@@ -63,12 +82,8 @@ def cemr_contact_sheet(path, frames, flexible, median, f_orig, f_med, pairs, met
 def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title: str = ""):
     """A1-style panel: PCA of raw/smoothed centres (first green, last red), per-frame horizontal
     FOV, 10-point cumulative turn with the one-revolution line, seven sampled frames."""
-    import matplotlib
+    plt = pyplot()
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from geot2v.io.atomic import atomic_path
 
     fig = plt.figure(figsize=(13, 3.2))
     gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 2.2])
@@ -112,21 +127,15 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
     ax.axis("off")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def metric_by_group(df, metric: str, by: str, path):
     """Strip plot of one metric per group (model, family) with the group medians; the metric
     metadata supplies the label and the better-direction arrow."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import pandas as pd
 
-    from geot2v.io.atomic import atomic_path
     from geot2v.metrics import METRICS
 
     groups = sorted(df[by].astype(str).unique())
@@ -140,21 +149,15 @@ def metric_by_group(df, metric: str, by: str, path):
     m = METRICS.get(metric)
     ax.set_title(f"{m.label if m else metric} {m.arrow if m else ''} by {by}", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def scatter_by_group(path, panels, groups, diagonal: bool = False) -> None:
     """A row of scatter plots, one per ``(x, y, xlabel, ylabel)`` of ``panels`` (aligned pandas Series),
     the points coloured by ``groups`` (a Series of labels, ``""`` for none); ``diagonal`` draws y = x."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import pandas as pd
 
-    from geot2v.io.atomic import atomic_path
 
     labels = [g for g in dict.fromkeys(groups.astype(str)) if g]
     colours = dict(zip(labels, plt.get_cmap("tab10").colors))
@@ -171,6 +174,4 @@ def scatter_by_group(path, panels, groups, diagonal: bool = False) -> None:
         ax.set_ylabel(yl, fontsize=8)
     axs[0][-1].legend(fontsize=6, loc="best")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, path)

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from geot2v.errors import InputError, NotValidated
-from geot2v.figures import metric_by_group, scatter_by_group
+from geot2v.figures import metric_by_group, pyplot, save_figure, scatter_by_group
 from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
@@ -101,10 +101,7 @@ def _figure_geco(df, path) -> bool:
     geco = pd.to_numeric(df.get("geco_fused", pd.Series(dtype=float)), errors="coerce")
     if geco.notna().sum() < 4:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     d = df[geco.notna()].copy()
     d["geco"] = geco[geco.notna()]
@@ -119,9 +116,7 @@ def _figure_geco(df, path) -> bool:
     axs[1].set_xlabel("GeCo rank")
     axs[1].set_ylabel("combined reconstruction stress")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 
@@ -200,7 +195,7 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
     df = P.with_protocol_flows(df, protos)  # further flow backends' CEMR, for the tables and the figures
     tables = compile_tables(df, protos)
     write_tables(tables, out, stamp)
-    figs, no_previews = select_figures(run, df, out)
+    figs, no_previews = select_figures(run, df, out, protos)
     head = _page_header(run, df, vline) | {"geco": geco_line}
     _render_markdown(out, head, tables, figs, no_previews, stamp)
     _render_html(out, head, tables, figs, stamp)
@@ -303,10 +298,11 @@ def write_tables(tables: dict[str, pd.DataFrame], out: Path, stamp: str = "") ->
             t.to_csv(f, index=False)
 
 
-def select_figures(run: Path, df: pd.DataFrame, out: Path) -> tuple[list[Path], list[str]]:
-    """The report's figures: metrics by model, GeCo against reconstruction, the CEMR contact sheet and
-    A1 trajectory panel of the median-error completed clip of each model, and the galleries; also the
-    completed clips the galleries leave out (no ``previews.npz``)."""
+def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | None = None) -> tuple[list[Path], list[str]]:
+    """The report's figures: metrics by model, GeCo against reconstruction, the sanity scatter plots, the
+    capacity-stress renders, the CEMR contact sheet and A1 trajectory panel of the median-error completed
+    clip of each model, and the galleries; also the completed clips the galleries leave out (no
+    ``previews.npz``)."""
     figs = []
     for metric in ("flow", "turn", "e_med", "cemr", "sf_gap", "e_deform"):
         p = out / f"fig_{metric}_by_model.png"
@@ -315,6 +311,8 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path) -> tuple[list[Path], 
     if _figure_geco(df[~_is_controlbench(df)], out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")
     figs += _sanity_figures(df, out)
+    if "capacity_stress" in (protocols or {}):
+        figs += _capacity_stress_renders(run, df, protocols["capacity_stress"], out)
     sel = []
     for _, g in df[df["ok"].astype(bool)].groupby("model"):
         g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
@@ -349,6 +347,34 @@ def _sanity_figures(df: pd.DataFrame, out: Path) -> list[Path]:
                          diagonal=True)
         figs.append(p)
     return figs
+
+
+def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, out: Path,
+                             max_clips: int = 4) -> list[Path]:
+    """``fig:deformation-capacity-renders``: for the clips of the capacity-stress subset whose DeformableGS
+    error the relaxed fit lowered most, the frames, the panel's DeformableGS renders, and the relaxed
+    fit's DeformableGS and MedianGS renders (from both runs' ``previews.npz``)."""
+    from geot2v.io.images import grid, label
+
+    d = P.paired(df[df["ok"].astype(bool)], proto)
+    d = d[d["ok_p"].astype(bool)]
+    d = d.assign(_drop=pd.to_numeric(d["e_fit"], errors="coerce") - pd.to_numeric(d["e_fit_p"], errors="coerce"))
+    rows, roots = [], (run / "clips", run / "protocols" / "capacity_stress" / "clips")
+    for _, r in d.sort_values("_drop", ascending=False).head(max_clips).iterrows():
+        pv = [safe_join(root, r["clip_id"]) / "previews.npz" for root in roots]
+        if not all(p.exists() for p in pv):
+            continue
+        base, relaxed = (np.load(p) for p in pv)
+        tag = f"{r['clip_id']}"[-18:]
+        for img, what in ((base["frames"], tag), (base["flexible"], f"DeformGS E {r['e_fit']:.3f}"),
+                          (relaxed["flexible"], f"relaxed E {r['e_fit_p']:.3f}"),
+                          (relaxed["median"], f"relaxed MedGS E {r['e_med_p']:.3f}")):
+            rows.append([label(img[k], what) for k in range(len(img))])
+    if not rows:
+        return []
+    p = out / "fig_capacity_stress_renders.jpg"
+    write_image(p, grid(rows))
+    return [p]
 
 
 def _clip_figures(run: Path, r, out: Path) -> list[Path]:

@@ -91,3 +91,50 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
     assert all(s.startswith("preset smoke at 8 frames, 64 px") for s in sources.values())
     assert md.count("_preset smoke at 8 frames, 64 px, 8 fps, 240 iterations") == len(sources)
     assert (out / "fig_cemr_flow_backends.png").exists() and (out / "fig_static_baselines.png").exists()
+
+
+def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_path):
+    """A made-up panel with capacity-stress and native-format protocol runs beside it: the report carries
+    A14, the native-format checks and A16, and the render figure shows the clips the relaxed fit changed
+    most, four rows each (frames, the panel's DeformableGS, the relaxed DeformableGS and MedianGS)."""
+    import cv2
+    import numpy as np
+
+    from geot2v.cli import main
+
+    rng = np.random.default_rng(1)
+    n = 8
+    ids = [f"m/c{i}" for i in range(n)]
+    e_med = rng.uniform(0.05, 0.4, n)
+    df = pd.DataFrame({
+        "clip_id": ids, "model": "m", "prompt_id": [f"p{i}" for i in range(n)], "preset": "smoke",
+        "scale": "49 frames, 64 px, 8 fps, 240 iterations", "camera_backend": "colmap", "flow_backend": "farneback",
+        "rasterizer": "torch", "distance": "dssim", "ok": True, "config_hash": "h", "weights": "{}", "git": "g",
+        "path": "", "gated": True, "active": True, "flags": "", "frac_posed": 1.0, "camera_confidence": 1.0,
+        "flow": rng.uniform(1, 3, n), "flow_threshold": 0.5, "turn": rng.uniform(10, 90, n), "e_med": e_med,
+        "e_fit": e_med - 0.01, "cemr": rng.uniform(-0.5, 1, n), "sf_gap": rng.uniform(0, 0.1, n),
+        "e_deform": rng.uniform(0.1, 1, n), "prompt_family": "", "seed": 0})
+    run = tmp_path / "run"
+    drop = np.linspace(0.0, 0.07, n)  # the relaxed fit lowers c7's error most, then c6
+    proto = df.assign(e_fit=df["e_fit"] - drop, sf_gap=df["e_med"] - df["e_fit"] + drop)
+    native = df.assign(e_med=df["e_med"] * 1.1, preset="smoke:fmt.spatial=native,fmt.temporal=native")
+    protocols = run / "protocols"
+    for root, table in ((run, df), (protocols / "capacity_stress", proto), (protocols / "native_format", native)):
+        for cid in ids:
+            d = root / "clips" / cid
+            d.mkdir(parents=True)
+            (d / "profile.json").write_text("{}")
+            img = lambda: rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)  # noqa: E731
+            np.savez(d / "previews.npz", index=np.arange(6), frames=img(), flexible=img(), median=img())
+        table.to_parquet(root / "panel.parquet")
+    out = tmp_path / "rep"
+    assert main(["report", str(run), "--out", str(out), "--unvalidated"]) == 0
+    md = (out / "report.md").read_text()
+    for name in ("protocol_tableA14_capacity_stress", "protocol_native_checks", "protocol_tableA16_native_reversal"):
+        assert (out / f"{name}.csv").exists() and f"## {name}" in md
+    a16 = pd.read_csv(out / "protocol_tableA16_native_reversal.csv", comment="#")
+    assert a16["n"].sum() == n
+    checks = pd.read_csv(out / "protocol_native_checks.csv", comment="#").set_index("metric")
+    assert float(checks.loc["E_med Spearman rho", "value"]) == pytest.approx(1.0)
+    fig = cv2.imread(str(out / "fig_capacity_stress_renders.jpg"))
+    assert "fig_capacity_stress_renders.jpg" in md and fig.shape[0] > fig.shape[1]  # 16 rows of 6 previews
