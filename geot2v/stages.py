@@ -168,7 +168,8 @@ def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
         out.append(("short_input", f"{n} source frames for {fmt.n_frames}: frames repeat in the fair format"))
     hw = ff.get("source_hw")
     if hw and min(hw) < fmt.size and fmt.spatial != "native":
-        out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {fmt.size}x{fmt.size} fair format"))
+        to = f"{fmt.size}x{fmt.size} fair format" if fmt.spatial == "crop" else f"{fmt.size} px shorter side"
+        out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {to}"))
     if meta.get("mixed_sizes"):
         out.append(("mixed_size_input", f"frames of several sizes {meta['mixed_sizes']} brought to one"))
     return out
