@@ -15,6 +15,18 @@ from scipy.stats import spearmanr
 PROFILE_COLS = ["e_med", "cemr", "sf_gap", "e_deform"]
 
 
+def is_controlbench(df: pd.DataFrame) -> pd.Series:
+    """The ControlBench clips of a panel table (model ``controlbench:<family>``)."""
+    return df["model"].astype(str).str.startswith("controlbench:")
+
+
+def sanity_clips(df: pd.DataFrame) -> pd.DataFrame:
+    """The clips the diagnostic strata, the sanity tables and the protocol checks read: the panel's model
+    clips, or its ControlBench controls when it has no model clip."""
+    cb = is_controlbench(df)
+    return df[~cb] if (~cb).any() else df[cb]
+
+
 def _median(s: pd.Series) -> float:
     s = pd.to_numeric(s, errors="coerce").dropna()
     return float(s.median()) if len(s) else float("nan")

@@ -220,10 +220,6 @@ def read_panel(run: Path) -> pd.DataFrame:
     return df
 
 
-def _is_controlbench(df: pd.DataFrame) -> pd.Series:
-    return df["model"].astype(str).str.startswith("controlbench:")
-
-
 def source_line(df: pd.DataFrame) -> str:
     """Which preset and scale a table's rows came from (every table of the report states it).
 
@@ -241,7 +237,7 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
     tables by diagnostic stratum and the tables of the run's protocol checks (model clips, else the
     controls), and completion. Each table's ``attrs["source"]`` names the preset and scale its rows
     came from (a protocol table: the protocol's)."""
-    is_cb = _is_controlbench(df)
+    is_cb = A.is_controlbench(df)
     models, cb = df[~is_cb], df[is_cb]
     tables: dict[str, pd.DataFrame] = {}
     if len(models):
@@ -257,12 +253,12 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
             tables["rank_stability_seeds"] = rs
     if len(cb):
         tables["tableA4_controlbench"] = A.table_a4(cb)
-    main = models if len(models) else cb  # what the sanity and protocol tables read
+    main = A.sanity_clips(df)
     tables |= _sanity_tables(main)
     for name, t in tables.items():
         t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" else main)
     for pname, proto in (protocols or {}).items():
-        sub = proto[~_is_controlbench(proto)] if len(models) else proto[_is_controlbench(proto)]
+        sub = proto[~A.is_controlbench(proto)] if len(models) else proto[A.is_controlbench(proto)]
         for tname, fn in P.TABLES.get(pname, ()):
             tables[tname] = fn(main, sub)
             tables[tname].attrs["source"] = source_line(sub)
@@ -308,7 +304,7 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
         p = out / f"fig_{metric}_by_model.png"
         metric_by_group(df, metric, "model", p)
         figs.append(p)
-    if _figure_geco(df[~_is_controlbench(df)], out / "fig_geco_vs_reconstruction.png"):
+    if _figure_geco(df[~A.is_controlbench(df)], out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")
     figs += _sanity_figures(df, out)
     if "capacity_stress" in (protocols or {}):
@@ -326,8 +322,7 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
 def _sanity_figures(df: pd.DataFrame, out: Path) -> list[Path]:
     """CEMR of the panel's flow backend against each further backend's (``fig:gmflow-cemr-ablation``) and
     E_med against each static baseline (``fig:image-static-proxy-ablation``), coloured by stratum."""
-    is_cb = _is_controlbench(df)
-    d = df[~is_cb] if (~is_cb).any() else df
+    d = A.sanity_clips(df)
     d = d[d["ok"].astype(bool)]
     if d.empty:
         return []
@@ -352,9 +347,10 @@ def _sanity_figures(df: pd.DataFrame, out: Path) -> list[Path]:
 def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, out: Path,
                              max_clips: int = 4) -> list[Path]:
     """``fig:deformation-capacity-renders``: for the clips of the capacity-stress subset whose DeformableGS
-    error the relaxed fit lowered most, the frames, the panel's DeformableGS renders, and the relaxed
-    fit's DeformableGS and MedianGS renders (from both runs' ``previews.npz``)."""
-    from geot2v.io.images import grid, label
+    error the relaxed fit lowered most, the frames, the panel's and the relaxed fit's DeformableGS and
+    MedianGS renders (labelled with their E) and the frames' difference to the relaxed DeformableGS render
+    (from both runs' ``previews.npz``)."""
+    from geot2v.io.images import grid, heat, label
 
     d = P.paired(df[df["ok"].astype(bool)], proto)
     d = d[d["ok_p"].astype(bool)]
@@ -365,10 +361,12 @@ def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, o
         if not all(p.exists() for p in pv):
             continue
         base, relaxed = (np.load(p) for p in pv)
-        tag = f"{r['clip_id']}"[-18:]
-        for img, what in ((base["frames"], tag), (base["flexible"], f"DeformGS E {r['e_fit']:.3f}"),
-                          (relaxed["flexible"], f"relaxed E {r['e_fit_p']:.3f}"),
-                          (relaxed["median"], f"relaxed MedGS E {r['e_med_p']:.3f}")):
+        diff = np.abs(base["frames"].astype(int) - relaxed["flexible"].astype(int)).mean(-1)
+        for img, what in ((base["frames"], f"{r['clip_id']}"[-18:]), (base["flexible"], f"DeformGS {r['e_fit']:.3f}"),
+                          (relaxed["flexible"], f"relaxed DeformGS {r['e_fit_p']:.3f}"),
+                          (base["median"], f"MedianGS {r['e_med']:.3f}"),
+                          (relaxed["median"], f"relaxed MedianGS {r['e_med_p']:.3f}"),
+                          ([heat(x, 64) for x in diff], "|relaxed DeformGS|")):
             rows.append([label(img[k], what) for k in range(len(img))])
     if not rows:
         return []

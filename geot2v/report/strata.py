@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from geot2v.report.aggregate import active, gated, stress_rank
+from geot2v.report.aggregate import active, gated, sanity_clips, stress_rank
 
 
 @dataclass(frozen=True)
@@ -107,8 +107,10 @@ def table_strata(df: pd.DataFrame) -> pd.DataFrame:
 
 def stratified_subset(panel: pd.DataFrame, per_stratum: int, seed: int = 0) -> list[str]:
     """Clip ids of up to ``per_stratum`` completed clips of each diagnostic stratum of ``panel`` (a seeded
-    random draw within each stratum), in stratum order: the subset a protocol check profiles."""
-    done = panel[panel["ok"].astype(bool)]
+    random draw within each stratum), in stratum order: the subset a protocol check profiles. The strata
+    are those the report reads the protocol by: of the model clips (the controls of a panel of controls)."""
+    done = sanity_clips(panel)
+    done = done[done["ok"].astype(bool)]
     strata = assign_strata(done)
     out = []
     for name in ORDER:

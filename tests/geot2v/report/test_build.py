@@ -137,4 +137,4 @@ def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_pa
     checks = pd.read_csv(out / "protocol_native_checks.csv", comment="#").set_index("metric")
     assert float(checks.loc["E_med Spearman rho", "value"]) == pytest.approx(1.0)
     fig = cv2.imread(str(out / "fig_capacity_stress_renders.jpg"))
-    assert "fig_capacity_stress_renders.jpg" in md and fig.shape[0] > fig.shape[1]  # 16 rows of 6 previews
+    assert "fig_capacity_stress_renders.jpg" in md and fig.shape[0] > 2 * fig.shape[1]  # 4 x 6 rows of 6 previews
