@@ -124,18 +124,39 @@ def test_a_corrupt_stage_cache_is_named_discarded_and_recomputed(tiny_profile, t
     out = tmp_path / "p"
     shutil.copytree(tiny_profile, out)
     first = json.loads((out / "profile.json").read_text())
-    for stage in ("flow", "static"):
+    for stage in ("flow", "cameras"):
         f = next((out / "stages").glob(f"{stage}-*.npz"))
         f.write_bytes(f.read_bytes()[:100])  # truncated
-    fit = next((out / "stages").glob("fit-*.pt"))
-    fit.write_bytes(b"not a checkpoint")
     assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
                         "--out", str(out)]) == 0
     again = json.loads((out / "profile.json").read_text())
     notes = " ".join(again["status"]["notes"])
-    assert "unreadable stage cache discarded" in notes and "fit-" in notes and "flow-" in notes
+    assert "unreadable stage cache discarded" in notes and "cameras-" in notes and "flow-" in notes
+    assert again["metrics"]["flow"] == first["metrics"]["flow"]  # recomputed: the same numbers
     assert again["metrics"]["e_med"] == pytest.approx(first["metrics"]["e_med"], rel=1e-6)
     assert any("unreadable stage cache" in r.message for r in caplog.records)
+
+
+def test_a_foreign_fit_checkpoint_is_not_a_result(tiny_profile, tmp_path):
+    """The fit's codec (a weights-only torch checkpoint) refuses a file that is not one: the cache discards
+    it (and names it) instead of handing the stage a broken fit; the real checkpoint beside it loads."""
+    from types import SimpleNamespace
+
+    from geot2v.presets import get_preset
+    from geot2v.stages import StageCache, _fit_codec
+
+    cache = StageCache(tmp_path)
+    real = next((tiny_profile / "stages").glob("fit-*.pt"))
+    key = real.stem.removeprefix("fit-")
+    codec = _fit_codec(SimpleNamespace(device="cpu"), get_preset("smoke").train)
+    for name in (real.name, real.with_suffix(".json").name):
+        shutil.copy(real.parent / name, cache.root / name)
+    fit, meta = cache.read("fit", key, codec)
+    n = json.loads((tiny_profile / "profile.json").read_text())["fit"]["n_gaussians"]
+    assert len(fit.params["means"]) == n and meta["n_frames"] == 49
+    (cache.root / real.name).write_bytes(b"not a checkpoint")
+    assert cache.read("fit", key, codec) is None
+    assert not (cache.root / real.name).exists() and any(real.name in d for d in cache.discarded)
 
 
 def test_a_new_input_in_an_old_folder_leaves_none_of_the_old_files(tiny_profile, tmp_path):

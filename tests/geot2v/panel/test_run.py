@@ -162,14 +162,16 @@ def test_ids_naming_one_folder_are_rejected_naming_both_rows(tmp_path):
 
 
 def test_ray_executor_on_one_machine(validated, tmp_path):
+    """Ray tasks run the clips (from the validation run's stage caches: what is tested is the executor, the
+    profile itself is the same as a local one's) and the table they give is the local run's."""
     pytest.importorskip("ray")
     from geot2v.panel.run import run_panel
 
     root, _ = validated
     man = tmp_path / "m.csv"
-    _subset_manifest(root, man, n=1)
-    s = run_panel(man, "smoke", out=tmp_path / "run", executor="ray")
-    assert s["ran"] == 1 and s["not_ok"] == 0
+    _subset_manifest(root, man, n=2)
+    s = run_panel(man, "smoke", out=tmp_path / "run", executor="ray", stages_from=root / "validate" / "clips")
+    assert s["ran"] == 2 and s["not_ok"] == 0
     a = pd.read_parquet(tmp_path / "run" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
     b = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
     pd.testing.assert_frame_equal(a, b.loc[a.index, a.columns], check_dtype=False)
