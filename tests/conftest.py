@@ -4,7 +4,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from geot2v.cli import main as geot2v_main
 from tests.helpers import FIX
@@ -59,66 +58,14 @@ def tiny_profile(tmp_path_factory):
     return out
 
 
-# the ControlBench validations the semantics tests read: fixture name -> (suite spec, preset, needs real data)
-VALIDATIONS = {"validated": ("smoke", "smoke", False), "estimated": ("smoke-estimated", "smoke:camera=colmap", True)}
-BACKGROUND = pytest.StashKey()  # the run's BackgroundValidations
-THREADS = pytest.StashKey()  # the main process's torch threads before the validations started
-
-
-@pytest.hookimpl(trylast=True)  # after -m / -k deselection: only what will run
-def pytest_collection_modifyitems(session, config, items):
-    """Start the validations the selected tests read in a child process (tests/background.py) and move
-    those tests to the end, so that the rest of the run shares the cores with the validations."""
-    needs = {n for item in items for n in VALIDATIONS if n in getattr(item, "fixturenames", ())}
-    needs -= {n for n in needs if VALIDATIONS[n][2] and not (DATA / "real_static").exists()}
-    if not needs or config.option.collectonly:
-        return
-    from tests.background import BackgroundValidations, Validation
-
-    real = str(DATA / "real_static") if (DATA / "real_static").exists() else ""
-    root = config._tmp_path_factory.mktemp("validations")  # what the tmp_path_factory fixture hands out
-    jobs = [Validation(n, VALIDATIONS[n][0], VALIDATIONS[n][1], real) for n in VALIDATIONS if n in needs]
-    config.stash[BACKGROUND] = BackgroundValidations(root, jobs)
-    # the child's two single-threaded workers take the cores the main process's kernels would spread over:
-    # its tests run on one thread meanwhile (an OpenMP team on a busy core spin-waits)
-    config.stash[THREADS] = torch.get_num_threads()
-    torch.set_num_threads(1)
-    last = [i for i in items if needs & set(getattr(i, "fixturenames", ()))]
-    items[:] = [i for i in items if i not in last] + last
-
-
-def pytest_unconfigure(config):
-    bg = config.stash.get(BACKGROUND, None)
-    if bg is not None:
-        bg.close()
-
-
-def _validation(request, name: str):
-    bg = request.config.stash.get(BACKGROUND, None)
-    if bg is None or name not in bg.names:  # selected in a way the collection hook did not see
-        from tests.background import BackgroundValidations, Validation
-
-        real = str(DATA / "real_static") if (DATA / "real_static").exists() else ""
-        spec, preset, _ = VALIDATIONS[name]
-        bg = BackgroundValidations(request.config._tmp_path_factory.mktemp(name), [Validation(name, spec, preset, real)])
-    out = bg.result(name)
-    if bg.proc.poll() is not None and THREADS in request.config.stash:  # every validation done: all cores back
-        torch.set_num_threads(request.config.stash[THREADS])
-    return out
-
-
 @pytest.fixture(scope="session")
-def validated(request):
-    """The smoke suite (procedural scenes, one real clip when present, one control of each family) validated
-    with the smoke preset's oracle cameras: ``(root, exit status)``, ``root/validate`` the validation run."""
-    return _validation(request, "validated")
+def validated(tmp_path_factory):
+    from controlbench.expectations import run_validation
+    from controlbench.suite import build_suite, load_spec
+    from tests.conftest import DATA
 
-
-@pytest.fixture(scope="session")
-def estimated(request, shared_data):
-    """The estimated-camera smoke suite validated with COLMAP cameras (what users' clips get): ``(root, exit
-    status, validation.json)``."""
-    import json
-
-    root, rc = _validation(request, "estimated")
-    return root, rc, json.loads((root / "validate" / "validation.json").read_text())
+    root = tmp_path_factory.mktemp("smoke")
+    real = DATA / "real_static"
+    build_suite(load_spec("smoke"), root / "suite", real_root=str(real) if real.exists() else None, progress=False)
+    rc = run_validation(root / "suite", "smoke", out=root / "validate", workers=2)
+    return root, rc

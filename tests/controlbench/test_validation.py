@@ -8,6 +8,18 @@ import pytest
 from geot2v.runspec import RunSpec
 
 
+@pytest.fixture(scope="session")
+def estimated(tmp_path_factory, shared_data):
+    """The estimated-camera smoke suite validated with COLMAP cameras: what users' clips get."""
+    from controlbench.expectations import run_validation
+    from controlbench.suite import build_suite, load_spec
+
+    root = tmp_path_factory.mktemp("estimated")
+    build_suite(load_spec("smoke-estimated"), root / "suite", real_root=str(shared_data / "real_static"), progress=False)
+    rc = run_validation(root / "suite", "smoke:camera=colmap", out=root / "validate", workers=2)
+    return root, rc, json.loads((root / "validate" / "validation.json").read_text())
+
+
 def _by_family(root):
     df = pd.read_parquet(root / "validate" / "panel.parquet")
     return df, {f: g for f, g in df.groupby("family")}
