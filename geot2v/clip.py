@@ -148,13 +148,8 @@ def temporal_indices(n_src: int, src_fps: float, cfg: FairFormat, source: str = 
 
 
 def resize_short_side(frame: np.ndarray, size: int) -> np.ndarray:
-    """Resize so the shorter side equals ``size`` (area filter when shrinking, bicubic when enlarging)."""
-    h, w = frame.shape[:2]
-    nh, nw = _short_side_to(h, w, size)
-    if (nh, nw) == (h, w):
-        return frame
-    interp = cv2.INTER_AREA if size < min(h, w) else cv2.INTER_CUBIC
-    return cv2.resize(frame, (nw, nh), interpolation=interp)
+    """Resize so the shorter side equals ``size``, the whole frame kept (the ``aspect`` policy's map)."""
+    return SpatialMap.of(frame.shape[:2], FairFormat(size=size, spatial="aspect")).frame(frame)
 
 
 def _short_side_to(h: int, w: int, size: int) -> tuple[int, int]:
@@ -237,11 +232,11 @@ def to_fair_format(clip: Clip, cfg: FairFormat = FairFormat()) -> Clip:
     idx, how = temporal_indices(clip.n_frames, clip.fps, cfg, clip.source)
     sm = SpatialMap.of(clip.hw, cfg)
     frames = np.stack([clip.frames[i] if sm.identity else sm.frame(clip.frames[i]) for i in idx])
-    native = how == "native"
+    fps = clip.fps if how == "native" else cfg.fps
     meta = dict(clip.meta)
     meta["fair_format"] = {
         "n_frames": len(idx),
-        "fps": clip.fps if native else cfg.fps,
+        "fps": fps,
         "size": min(sm.out),
         "temporal_policy": cfg.temporal,
         "temporal_applied": how,
@@ -253,4 +248,4 @@ def to_fair_format(clip: Clip, cfg: FairFormat = FairFormat()) -> Clip:
         "source_fps": clip.fps,
         "source_n_frames": clip.n_frames,
     }
-    return Clip(frames=frames, fps=clip.fps if native else cfg.fps, source=clip.source, sha256=clip.sha256, meta=meta)
+    return Clip(frames=frames, fps=fps, source=clip.source, sha256=clip.sha256, meta=meta)

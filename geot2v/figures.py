@@ -83,8 +83,6 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
     """A1-style panel: PCA of raw/smoothed centres (first green, last red), per-frame horizontal
     FOV, 10-point cumulative turn with the one-revolution line, seven sampled frames."""
     plt = pyplot()
-
-
     fig = plt.figure(figsize=(13, 3.2))
     gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 2.2])
     ax = fig.add_subplot(gs[0])
@@ -133,11 +131,11 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
 def metric_by_group(df, metric: str, by: str, path):
     """Strip plot of one metric per group (model, family) with the group medians; the metric
     metadata supplies the label and the better-direction arrow."""
-    plt = pyplot()
     import pandas as pd
 
     from geot2v.metrics import METRICS
 
+    plt = pyplot()
     groups = sorted(df[by].astype(str).unique())
     fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(groups)), 3.2))
     for i, g in enumerate(groups):
@@ -155,10 +153,9 @@ def metric_by_group(df, metric: str, by: str, path):
 def scatter_by_group(path, panels, groups, diagonal: bool = False) -> None:
     """A row of scatter plots, one per ``(x, y, xlabel, ylabel)`` of ``panels`` (aligned pandas Series),
     the points coloured by ``groups`` (a Series of labels, ``""`` for none); ``diagonal`` draws y = x."""
-    plt = pyplot()
     import pandas as pd
 
-
+    plt = pyplot()
     labels = [g for g in dict.fromkeys(groups.astype(str)) if g]
     colours = dict(zip(labels, plt.get_cmap("tab10").colors))
     fig, axs = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)

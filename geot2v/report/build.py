@@ -258,7 +258,7 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
     for name, t in tables.items():
         t.attrs["source"] = source_line(cb if name == "tableA4_controlbench" else main)
     for pname, proto in (protocols or {}).items():
-        sub = proto[~A.is_controlbench(proto)] if len(models) else proto[A.is_controlbench(proto)]
+        sub = proto[proto["clip_id"].isin(main["clip_id"])]  # the protocol's rows of the clips the tables read
         for tname, fn in P.TABLES.get(pname, ()):
             tables[tname] = fn(main, sub)
             tables[tname].attrs["source"] = source_line(sub)
@@ -352,7 +352,8 @@ def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, o
     (from both runs' ``previews.npz``)."""
     from geot2v.io.images import grid, heat, label
 
-    d = P.paired(df[df["ok"].astype(bool)], proto)
+    d = A.sanity_clips(df)
+    d = P.paired(d[d["ok"].astype(bool)], proto)
     d = d[d["ok_p"].astype(bool)]
     d = d.assign(_drop=pd.to_numeric(d["e_fit"], errors="coerce") - pd.to_numeric(d["e_fit_p"], errors="coerce"))
     rows, roots = [], (run / "clips", run / "protocols" / "capacity_stress" / "clips")
