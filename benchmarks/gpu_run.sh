@@ -32,7 +32,7 @@ fitrun() {  # LABEL ARGS...: one bench_gpu_fit.py run into $OUT/gpu_fit.json
     --label "$label" "$@"
 }
 
-gputest() { python3 -m pytest -q -m gpu tests/geot2v/splat/test_gpu.py -p no:cacheprovider ${GPUTEST_K:+-k "$GPUTEST_K"}; }
+gputest() { python3 -m pytest -o addopts= -q -m gpu tests/geot2v/splat/test_gpu.py -p no:cacheprovider ${GPUTEST_K:+-k "$GPUTEST_K"}; }
 fit() {
   fitrun gsplat-fp32
   fitrun gsplat-fp32-graphed --set train.cuda_graphs=True

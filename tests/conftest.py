@@ -35,6 +35,39 @@ def small_lateral():
     return render_clip("indoor_room", 1, PathSpec("lateral", "slow", 9, seed=1), RenderSpec(64, 2))
 
 
+# the session and module fixtures that cost a validation, a profile or a fit: their tests share one
+# pytest-xdist worker, so that each is computed once (see pytest_collection_modifyitems)
+SHARED_COSTLY = ("validated", "estimated", "tiny_profile", "eager_pack")
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one test worker per core this process may run on (its CPU affinity)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def pytest_configure(config):
+    """Test workers side by side run their numerical libraries on one thread each: two workers of
+    two threads on two cores oversubscribe them, and OpenMP's spin-waits make that several times
+    slower. The variables are set before the workers start (they and the panel workers they spawn
+    inherit them); a serial run keeps the libraries' defaults."""
+    if getattr(config.option, "numprocesses", None) or os.environ.get("PYTEST_XDIST_WORKER"):
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup`` the tests of one costly shared fixture form one group (one worker
+    computes it), and the groups go first: their long chains start while the rest spread over the
+    other workers."""
+    def rank(item):
+        return next((i for i, f in enumerate(SHARED_COSTLY) if f in item.fixturenames), len(SHARED_COSTLY))
+
+    for item in items:
+        if rank(item) < len(SHARED_COSTLY):
+            item.add_marker(pytest.mark.xdist_group(SHARED_COSTLY[rank(item)]))
+    items.sort(key=rank)
+
+
 def rng(seed=0):
     return np.random.default_rng(seed)
 
