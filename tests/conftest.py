@@ -51,7 +51,7 @@ def pytest_configure(config):
     slower. The variables are set before the workers start (they and the panel workers they spawn
     inherit them); a serial run keeps the libraries' defaults."""
     if getattr(config.option, "numprocesses", None) or os.environ.get("PYTEST_XDIST_WORKER"):
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
             os.environ.setdefault(var, "1")
 
 

@@ -134,9 +134,10 @@ def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1)
             rows = pending.pop(0)
             clip_dirs = [safe_join(clips_root, r["clip_id"]) for r in rows]
             env = dict(os.environ)
-            # concurrent children must not oversubscribe the cores (OpenMP spin-waits cost ~10x here)
+            # concurrent children must not oversubscribe the cores (OpenMP's and OpenCV's pools spin-wait:
+            # ~10x here); OpenCV's results do not depend on its thread count (Farneback, DIS, resize, remap)
             threads = str(max(1, (os.cpu_count() or 1) // workers))
-            for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
                 env.setdefault(var, threads)
             if n_gpus:
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
