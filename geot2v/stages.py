@@ -291,7 +291,7 @@ def cameras(ctx: Context) -> CameraRecord:
                         {"camera": pr.camera, "cfg": pr.camera_config, **({"size": size} if larger else {})})
     cams = ctx.cache.read("cameras", key, CAMERAS)
     if cams is None:
-        cams = _estimate(ctx, frames, ing.gt, size)
+        cams = _estimate(ctx, frames, ing.gt, size if larger else None)
         ctx.cache.write("cameras", key, CAMERAS, cams)
     _write_colmap(cams, frames.shape[1:3], ctx.out / "colmap")
     if not cams.ok:  # the profile still shows what the backend found
@@ -300,7 +300,9 @@ def cameras(ctx: Context) -> CameraRecord:
     return CameraRecord(cams, key)
 
 
-def _estimate(ctx: Context, frames, gt, size: int) -> Cameras:
+def _estimate(ctx: Context, frames, gt, read_at: int | None) -> Cameras:
+    """The backend's cameras of the clip: from its fair frames, or from the source read again with the
+    shorter side ``read_at`` (the intrinsics then scaled back to the frames' size)."""
     from geot2v.camera import get_camera_backend
     from geot2v.io.video import load_fair
 
@@ -310,15 +312,15 @@ def _estimate(ctx: Context, frames, gt, size: int) -> Cameras:
     if pr.camera == "vggt":
         kw.setdefault("weights_dir", ctx.run.weights_dir)
     be = get_camera_backend(pr.camera, **kw)
-    n = min(frames.shape[1:3])
-    larger = size != n
-    src = load_fair(ctx.source, dataclasses.replace(pr.fmt, size=size), fps=ctx.fps).frames if larger else frames
+    src = frames if read_at is None else load_fair(ctx.source, dataclasses.replace(pr.fmt, size=read_at),
+                                                   fps=ctx.fps).frames
     with ESTIMATE_LOCK:
         cams = be.estimate(src, ctx.out / "work" / "cameras", gt=gt)
-    if larger:
+    if read_at is not None:
+        n = min(frames.shape[1:3])
         K = cams.K.copy()
-        K[:, :2] *= n / size
-        cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": size, "used_at": n})
+        K[:, :2] *= n / read_at
+        cams = dataclasses.replace(cams, K=K, provenance={**cams.provenance, "estimated_at": read_at, "used_at": n})
     return cams
 
 

@@ -64,13 +64,18 @@ def stratum_bounds(df: pd.DataFrame) -> dict[str, float]:
     return _bounds(_columns(df))
 
 
-def assign_strata(df: pd.DataFrame, bounds: dict[str, float] | None = None, cemr: bool = True) -> pd.Series:
+def assign_strata(df: pd.DataFrame, cemr: bool = True) -> pd.Series:
     """The stratum of every clip of the panel table (``""``: none), by :data:`STRATA` and Low-motion
-    (``bounds``: those of :func:`stratum_bounds`, when the caller has them; ``cemr=False``: the stress
-    read without CEMR, Table A16's native-format proxy)."""
+    (``cemr=False``: the stress read without CEMR, Table A16's native-format proxy)."""
+    return _assign(df, cemr)[0]
+
+
+def _assign(df: pd.DataFrame, cemr: bool = True) -> tuple[pd.Series, dict[str, float]]:
+    """The strata and the bounds they were cut at, both from the same columns (the stress with or
+    without CEMR), so that a table never prints bounds of one reading beside strata of the other."""
     out = pd.Series("", index=df.index, dtype=object)
     num = _columns(df, cemr)
-    bounds = _bounds(num) if bounds is None else bounds
+    bounds = _bounds(num)
     for s in STRATA:
         col = num[s.column]
         member = (col >= bounds[s.name]) if s.side == "high" else (col <= bounds[s.name])
@@ -78,7 +83,7 @@ def assign_strata(df: pd.DataFrame, bounds: dict[str, float] | None = None, cemr
     if "flow_threshold" in df:
         flow, thr = (pd.to_numeric(df[c], errors="coerce") for c in ("flow", "flow_threshold"))
         out[gated(df) & (flow < thr) & (out == "")] = LOW_MOTION
-    return out
+    return out, bounds
 
 
 def groups(df: pd.DataFrame, strata: pd.Series, first: str = "All"):
@@ -92,8 +97,7 @@ def groups(df: pd.DataFrame, strata: pd.Series, first: str = "All"):
 
 def table_strata(df: pd.DataFrame) -> pd.DataFrame:
     """The strata of the panel: rule, column, bound and number of clips, in :data:`ORDER`."""
-    bounds = stratum_bounds(df)
-    strata = assign_strata(df, bounds)
+    strata, bounds = _assign(df)
     rows = [{"stratum": s.name, "rule": s.doc, "column": s.column,
              "bound": f"{'>=' if s.side == 'high' else '<='} q{round(100 * s.quantile)} = {bounds[s.name]:.4g}",
              "n": int((strata == s.name).sum())} for s in STRATA]
