@@ -642,7 +642,7 @@ def write_artifacts(ctx: Context, profile: ClipProfile) -> None:
 STAGES = (
     Stage("ingest", 1, ingest),
     Stage("flow", 2, flow),
-    Stage("cameras", 3, cameras),
+    Stage("cameras", 4, cameras),
     Stage("trajectory", 2, trajectory),
     Stage("fit", 3, fit),
     Stage("static", 2, static),

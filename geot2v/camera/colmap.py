@@ -84,6 +84,11 @@ class ColmapConfig:
     loop_detection: bool = False
     fov_prior_deg: float = 60.0
     refine_focal: bool = True  # in the final BA, accepted only when plausible
+    # after the final BA, COLMAP's point filter with its incremental mapper's defaults: a bundle adjustment
+    # of an inconsistent (generated) clip can send points to ~10^13 units with rays meeting at 0 degrees,
+    # and a Gaussian started there feeds that raw position to the deformation MLP
+    filter_max_reproj_error: float = 4.0  # pixels
+    filter_min_tri_angle: float = 1.5  # degrees
     focal_ratio_bounds: tuple = (0.5, 2.0)
     camera_mode: str = "single"  # single | per_frame
     max_num_features: int = 8192
@@ -108,6 +113,9 @@ class ColmapConfig:
                            ("world_frame", ("first_camera", "colmap"))):
             if getattr(self, f) not in allowed:
                 raise SpecError(f"colmap.{f}", f"must be one of {allowed}, got {getattr(self, f)!r}")
+        for f in ("filter_max_reproj_error", "filter_min_tri_angle"):
+            if not getattr(self, f) >= 0:
+                raise SpecError(f"colmap.{f}", f"must be >= 0, got {getattr(self, f)}")
         if not 10 <= self.fov_prior_deg <= 150:
             raise SpecError("colmap.fov_prior_deg", f"must be in [10, 150], got {self.fov_prior_deg}")
 
@@ -253,6 +261,18 @@ class ColmapCameras:
         run(False)
         return info | {"focal_refined": False, "reproj_before": before, "reproj_after": rec.compute_mean_reprojection_error()}
 
+    def _filter_points(self, rec) -> int:
+        """COLMAP's filter of the points after a bundle adjustment: those with an observation reprojected
+        further than ``filter_max_reproj_error`` px, behind a camera, or whose rays meet at less than
+        ``filter_min_tri_angle`` degrees lose it (a point left with fewer than two goes). Returns the
+        number of points removed."""
+        from geot2v._pycolmap import pycolmap
+
+        before = rec.num_points3D()
+        pycolmap.ObservationManager(rec).filter_all_points3D(self.cfg.filter_max_reproj_error,
+                                                             self.cfg.filter_min_tri_angle)
+        return before - rec.num_points3D()
+
     def _register_late(self, rec, db: Path, names: list[str], missing: list[int]) -> list[int]:
         """Absolute pose for unregistered frames from their matches to registered frames."""
         from geot2v._pycolmap import pycolmap
@@ -326,6 +346,7 @@ class ColmapCameras:
             rec = ba.pop("restore")
             self._bundle_adjust_fixed_intrinsics(rec)
             ba["reproj_after"] = rec.compute_mean_reprojection_error()
+        ba["points_filtered"] = self._filter_points(rec)
         n_sfm = self._poses(rec, db, names, K, T, status, prov)
         if c.fill == "interpolate":
             Kref = K[[i for i, s in enumerate(status) if s != "unposed"]]

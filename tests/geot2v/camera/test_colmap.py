@@ -75,3 +75,29 @@ def test_colmap_logs_stay_in_the_clip_folder(tmp_path):
     cams = ColmapCameras().estimate((rng.random((6, 48, 48, 3)) * 255).astype(np.uint8), tmp_path / "work")
     assert not cams.ok and (tmp_path / "work" / "log").is_dir()
     assert set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*"))) == before
+
+
+@pytest.mark.realdata
+def test_points_a_bundle_adjustment_sent_to_infinity_are_filtered(shared_data, tmp_path):
+    """A generated clip whose final bundle adjustment sends points to 10^5-10^13 units (their rays meeting at
+    0 degrees): COLMAP's point filter after it leaves only points near the scene (median distance 1),
+    so no Gaussian starts where the deformation MLP reads a raw position of that size (the clip's
+    deformation energy read 956 before); without the filter the same reconstruction keeps them."""
+    pytest.importorskip("pycolmap")
+    import dataclasses
+
+    from geot2v.camera.colmap import ColmapCameras
+    from geot2v.io.video import load_fair
+    from geot2v.presets import get_preset
+
+    pr = get_preset("smoke:camera=colmap")
+    frames = load_fair(shared_data / "generated" / "cogvideox-2b" / "2.mp4",
+                       dataclasses.replace(pr.fmt, size=pr.camera_size)).frames
+    kept = ColmapCameras(max_points=pr.max_init_points).estimate(frames, tmp_path / "a")
+    raw = ColmapCameras(max_points=pr.max_init_points, filter_max_reproj_error=1e9,
+                        filter_min_tri_angle=0.0).estimate(frames, tmp_path / "b")
+    assert kept.posed.all() and raw.posed.all()
+    assert np.linalg.norm(raw.points, axis=1).max() > 1e4  # what the bundle adjustment did (median: 1)
+    assert np.linalg.norm(kept.points, axis=1).max() < 100.0
+    assert kept.evidence["bundle_adjustment"]["points_filtered"] > 0
+    assert len(kept.points) < len(raw.points)
