@@ -286,12 +286,12 @@ def cameras(ctx: Context) -> CameraRecord:
     gt_key = hash_obj(str(ctx.gt_path)) if ctx.gt_path else None
     short = ing.clip.short_side
     larger = pr.camera != "oracle" and pr.fmt.spatial != "native" and pr.camera_size > short
-    size = pr.camera_size if larger else short
+    read_at = pr.camera_size if larger else None  # None: the backend reads the fair frames themselves
     key = ctx.cache.key("cameras", {"clip": ing.key, "gt": gt_key},
-                        {"camera": pr.camera, "cfg": pr.camera_config, **({"size": size} if larger else {})})
+                        {"camera": pr.camera, "cfg": pr.camera_config, **({"size": read_at} if larger else {})})
     cams = ctx.cache.read("cameras", key, CAMERAS)
     if cams is None:
-        cams = _estimate(ctx, frames, ing.gt, size if larger else None)
+        cams = _estimate(ctx, frames, ing.gt, read_at)
         ctx.cache.write("cameras", key, CAMERAS, cams)
     _write_colmap(cams, frames.shape[1:3], ctx.out / "colmap")
     if not cams.ok:  # the profile still shows what the backend found

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from geot2v.cli import main as geot2v_main
+from geot2v.panel.run import THREAD_VARS
 from tests.helpers import FIX
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +36,7 @@ def small_lateral():
     return render_clip("indoor_room", 1, PathSpec("lateral", "slow", 9, seed=1), RenderSpec(64, 2))
 
 
-# the session and module fixtures that cost a validation, a profile or a fit: their tests share one
+# the run-wide and module-wide fixtures that cost a validation, a profile or a fit: their tests share one
 # pytest-xdist worker, so that each is computed once (see pytest_collection_modifyitems)
 SHARED_COSTLY = ("validated", "estimated", "tiny_profile", "eager_pack")
 
@@ -51,7 +52,7 @@ def pytest_configure(config):
     slower. The variables are set before the workers start (they and the panel workers they spawn
     inherit them); a serial run keeps the libraries' defaults."""
     if getattr(config.option, "numprocesses", None) or os.environ.get("PYTEST_XDIST_WORKER"):
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
+        for var in THREAD_VARS:
             os.environ.setdefault(var, "1")
 
 
@@ -95,7 +96,6 @@ def tiny_profile(tmp_path_factory):
 def validated(tmp_path_factory):
     from controlbench.expectations import run_validation
     from controlbench.suite import build_suite, load_spec
-    from tests.conftest import DATA
 
     root = tmp_path_factory.mktemp("smoke")
     real = DATA / "real_static"

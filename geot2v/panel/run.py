@@ -114,6 +114,12 @@ def _packs(todo: list[dict], pack: int) -> list[list[dict]]:
     return [todo[i : i + pack] for i in range(0, len(todo), pack)]
 
 
+#: the variables that set the thread pools of OpenMP, MKL, OpenBLAS and OpenCV in a process started with
+#: them: concurrent processes that each take every core oversubscribe them, and the pools spin-wait (~10x
+#: slower here); OpenCV's results do not depend on its thread count (Farneback, DIS, resize, remap)
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+
+
 def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1):
     """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
     n_gpus = _gpu_count()
@@ -134,10 +140,9 @@ def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1)
             rows = pending.pop(0)
             clip_dirs = [safe_join(clips_root, r["clip_id"]) for r in rows]
             env = dict(os.environ)
-            # concurrent children must not oversubscribe the cores (OpenMP's and OpenCV's pools spin-wait:
-            # ~10x here); OpenCV's results do not depend on its thread count (Farneback, DIS, resize, remap)
+            # concurrent children must not oversubscribe the cores
             threads = str(max(1, (os.cpu_count() or 1) // workers))
-            for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
+            for var in THREAD_VARS:
                 env.setdefault(var, threads)
             if n_gpus:
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
