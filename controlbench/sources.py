@@ -7,11 +7,11 @@ converted to this project's conventions (OpenCV world-to-camera, pixel intrinsic
 +0.5) and carried through the fair-format resize and crop, so they land in the same ground-truth
 fields as the procedural scenes.
 
-A source is sampled into sub-trajectories: ordered runs of source frames, one per distinct
-(start, stride) (:func:`subtrajectory_windows`; the direction is drawn per run, seeded), each
-normalised with the fair-format temporal policy. A run covers at most half of its source and at
-most 49 frames, so that no run is the whole capture (a 25-view 360° set as one run is a full
-revolution, which the active gate rightly rejects) and short sources still give several.
+Each source is classified (:func:`classify`) as a continuous acquisition or a view set. A
+continuous source is sampled into public-real sub-trajectories: runs of 49 distinct source frames
+at a stride (:func:`distinct_windows`; the direction drawn per run, seeded), no two sharing more
+than half of their frames; a source too short for one run gives none. Sources fall into a
+calibration and a validation split by name (:func:`split_of`).
 """
 
 from __future__ import annotations
@@ -270,35 +270,111 @@ class Window:
         return idx[::-1] if self.reverse else idx
 
 
-def window_length(n_src: int, stride: int, max_length: int = 49) -> int:
-    """Frames of a run at ``stride``: at most ``max_length``, at most half the source (rounded up,
-    at least 2), and no more than the source holds at that stride.
+def distinct_windows(n_src: int, strides=(1, 2), length: int = 49, seed: int = 0, reverse: bool = True,
+                     max_shared: int | None = None) -> list[Window]:
+    """Sub-trajectories of ``length`` distinct source frames (no padding), no two of which share more
+    than ``max_shared`` source frames (default: half of ``length``, rounded down), in a seeded order,
+    each with a seeded direction.
 
-    >>> window_length(184, 1), window_length(25, 1), window_length(25, 2), window_length(20, 3)
-    (49, 13, 13, 7)
+    Runs are taken greedily, stride by stride (smallest first) and start by start, so a source gives
+    as many as the overlap rule allows along that order; a source shorter than ``length`` frames at
+    the smallest stride gives none.
+
+    >>> [(w.start, w.stride) for w in sorted(distinct_windows(100, strides=(1,), length=49),
+    ...                                      key=lambda w: w.start)]  # 25 apart: 24 frames shared
+    [(0, 1), (25, 1), (50, 1)]
+    >>> distinct_windows(48, strides=(1, 2), length=49)
+    []
     """
-    return max(2, min(max_length, -(-n_src // 2), (n_src - 1) // stride + 1))
-
-
-def subtrajectory_windows(n_src: int, strides=(1, 2), max_length: int = 49, seed: int = 0,
-                          reverse: bool = True) -> list[Window]:
-    """Every distinct (start, stride) run of a source of ``n_src`` frames, in a seeded random order,
-    each with a seeded direction. A stride that leaves fewer than 2 frames per run is skipped.
-
-    >>> ws = subtrajectory_windows(25, strides=(1, 2), seed=0)
-    >>> len(ws), len({(w.start, w.stride) for w in ws})  # 13 starts at stride 1, 1 at stride 2
-    (14, 14)
-    """
-    out = []
+    max_shared = length // 2 if max_shared is None else max_shared
+    taken: list[tuple[Window, frozenset]] = []
     for s in sorted(set(int(x) for x in strides)):
-        if (n_src - 1) // s + 1 < 2:
-            continue
-        L = window_length(n_src, s, max_length)
-        out += [(start, s, L) for start in range(n_src - (L - 1) * s)]
+        for start in range(n_src - (length - 1) * s):
+            frames = frozenset(range(start, start + s * length, s))
+            if all(len(frames & f) <= max_shared for _, f in taken):
+                taken.append((Window(start, s, length), frames))
     rng = np.random.default_rng(seed)
-    order = rng.permutation(len(out))
-    flips = rng.random(len(out)) < 0.5
-    return [Window(*out[i], reverse=bool(reverse and flips[i])) for i in order]
+    order = rng.permutation(len(taken))
+    flips = rng.random(len(taken)) < 0.5
+    return [Window(taken[i][0].start, taken[i][0].stride, length, reverse=bool(reverse and flips[i])) for i in order]
+
+
+# ------------------------------------------------------------------------------------ source kinds
+CONTINUITY_MAX = 0.6  # consecutive-frame step over the step between random frames: above it, views far apart
+BREAK_MAX = 5.0  # a consecutive step this many times the median step is a cut in the capture
+
+
+@dataclass(frozen=True)
+class SourceKind:
+    """What a real source is, and the measurements that say so (``controlbench ls`` shows them).
+
+    ``continuous``: a continuous acquisition, consecutive frames close in image content (the median
+    step between neighbours at most ``CONTINUITY_MAX`` of the step between random frames, none over
+    ``BREAK_MAX`` times the median) and in file order (an unordered set that had to be reordered along
+    its poses is not one); its 49-frame runs are public-real clips. ``view_set``: anything else (an
+    unordered multi-view set, views far apart); it gives no public-real clip. ``override`` names a
+    spec's decision where it replaced the measured one.
+    """
+
+    name: str
+    kind: str  # continuous | view_set
+    n_frames: int
+    continuity: float
+    break_ratio: float
+    reordered: bool
+    posed: bool
+    reason: str
+    override: str = ""
+
+    def to_dict(self) -> dict:
+        """The JSON form (``suite.json``, ``controlbench ls``)."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _grey_thumbs(frames: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return np.stack([cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
+                     for f in frames]).astype(np.float32)
+
+
+def classify(name: str, clip: Clip, gt: GroundTruth, override: str = "") -> SourceKind:
+    """The kind of source ``name`` (loaded as ``clip``, ``gt``) from its frames and poses (:class:`SourceKind`)."""
+    g = _grey_thumbs(clip.frames)
+    steps = np.abs(np.diff(g, axis=0)).mean((1, 2))
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(0, len(g), 256), rng.integers(0, len(g), 256)
+    far = float(np.median(np.abs(g[i] - g[j]).mean((1, 2)))) or 1.0
+    med = float(np.median(steps)) or 1e-6
+    continuity, break_ratio = med / far, float(steps.max() / med)
+    reordered = "view_order" in clip.meta
+    if reordered:
+        kind, reason = "view_set", "its file order is not a path (reordered along its poses)"
+    elif continuity > CONTINUITY_MAX:
+        kind, reason = "view_set", f"neighbouring views far apart (step ratio {continuity:.2f} > {CONTINUITY_MAX})"
+    elif break_ratio > BREAK_MAX:
+        kind, reason = "view_set", f"a cut in the capture (a step {break_ratio:.1f}x the median > {BREAK_MAX})"
+    else:
+        kind, reason = "continuous", f"step ratio {continuity:.2f}, largest step {break_ratio:.1f}x the median"
+    if override and override != kind:
+        reason = f"{override} by the spec (measured: {kind}, {reason})"
+        kind = override
+    return SourceKind(name, kind, clip.n_frames, round(continuity, 4), round(break_ratio, 3), reordered,
+                      gt.has_cameras, reason, override)
+
+
+def split_of(name: str, salt: str = "controlbench-split-1", calibration_share: int = 4) -> str:
+    """The split of source ``name``: ``calibration`` for about one source in ``calibration_share`` (by a
+    salted hash of its name: deterministic, and a new source falls in a split of its own), else
+    ``validation``. Control strengths are chosen on the first, a committed validation judged on the second.
+
+    >>> split_of("bird"), split_of("batmobile")
+    ('calibration', 'validation')
+    """
+    import hashlib
+
+    h = int(hashlib.sha256(f"{salt}:{name}".encode()).hexdigest()[:8], 16)
+    return "calibration" if h % calibration_share == 0 else "validation"
 
 
 def subtrajectory_clip(clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFormat = FairFormat()):

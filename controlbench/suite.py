@@ -29,7 +29,16 @@ import tomllib
 
 from controlbench import SPEC_VERSION
 from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, RenderSpec, render_clip
-from controlbench.sources import RealSource, Window, discover_sources, subtrajectory_clip, subtrajectory_windows
+from controlbench.sources import (
+    RealSource,
+    SourceKind,
+    Window,
+    classify,
+    discover_sources,
+    distinct_windows,
+    split_of,
+    subtrajectory_clip,
+)
 from controlbench.transforms import CONTROLS, get_control
 from geot2v.clip import FairFormat
 from geot2v.errors import InputError, SpecError
@@ -51,12 +60,15 @@ SPEC_DIR = Path(__file__).parent / "specs"
 PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "gpu-check")
 PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 
-BUILDER_VERSION = 4  # 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points
+# 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points;
+# 5: public-real runs are 49 distinct frames of continuous sources
+BUILDER_VERSION = 5
 _TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
 _FORMAT_KEYS = {"n_frames", "fps", "size"}
 _RENDER_KEYS = {"ss"}
 _PROC_KEYS = {"scenes", "paths", "speeds", "seeds"}
-_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "control_exclude"}
+_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "control_exclude", "split", "split_salt", "kinds"}
+SPLITS = ("all", "calibration", "validation")
 _CTRL_KEYS = {"family", "count", "params", "seed", "from"}
 _OUT_KEYS = {"png"}
 
@@ -150,7 +162,17 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
         "sources": list(_list_of(re_.get("sources", []), str, "real.sources", origin)),
         # sources profiled as public real but never used as a control's base (a spec says why)
         "control_exclude": list(_list_of(re_.get("control_exclude", []), str, "real.control_exclude", origin)),
+        # which sources the suite draws from: the calibration split (choosing control strengths), the
+        # validation split (judging them), or all (sources_split by a salted hash of the name)
+        "split": str(re_.get("split", "all")), "split_salt": str(re_.get("split_salt", "controlbench-split-1")),
+        # a source's kind where the spec decides it against the measured one: {name = "view_set"}
+        "kinds": dict(re_.get("kinds", {})),
     }
+    if real["split"] not in SPLITS:
+        raise SpecError("real.split", f"must be one of {', '.join(SPLITS)}, got {real['split']!r}", origin)
+    for k, v in real["kinds"].items():
+        if v not in ("continuous", "view_set"):
+            raise SpecError(f"real.kinds.{k}", f"must be continuous or view_set, got {v!r}", origin)
     for s in real["strides"]:
         _int_in(s, 1, 16, "real.strides", origin)
     ctrls = []
@@ -211,9 +233,11 @@ def _slug(s: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in s)
 
 
-@functools.lru_cache(maxsize=32)
-def _source_frames(path: str, poses: str | None, order: str) -> int:
-    return RealSource(Path(path).name, path, poses, order=order).load()[0].n_frames
+@functools.lru_cache(maxsize=256)
+def source_kind(name: str, path: str, poses: str | None, order: str, override: str = "") -> SourceKind:
+    """A source's kind and its measurements (read once per process)."""
+    clip, gt = _load_source(path, poses, order)
+    return classify(name, clip, gt, override)
 
 
 def allocate(want: int, available: list[int]) -> list[int]:
@@ -238,45 +262,72 @@ def allocate(want: int, available: list[int]) -> list[int]:
     return got
 
 
+def real_sources(spec: SuiteSpec, real_root: str | None) -> tuple[Path, list[RealSource]]:
+    """The real root and the sources a spec may draw from (``real.sources`` where it names them)."""
+    rr = spec.real
+    root = Path(real_root or rr["root"] or ".")
+    sources = discover_sources(root)
+    if rr["sources"]:
+        sources = [s for s in sources if s.name in rr["sources"]]
+    return root, sources
+
+
+def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict]:
+    """Each source's kind, split and distinct sub-trajectories under ``spec`` (what ``ls`` and ``build`` show)."""
+    rr = spec.real
+    out = []
+    for si, src in enumerate(sources):
+        k = source_kind(src.name, src.path, src.poses, src.order, rr["kinds"].get(src.name, ""))
+        ws = distinct_windows(k.n_frames, tuple(rr["strides"]), length, seed=rr["seed"] + si) \
+            if k.kind == "continuous" else []
+        out.append({"source": src, "kind": k, "split": split_of(src.name, rr["split_salt"]), "windows": ws,
+                    "why_none": "" if ws else (k.reason if k.kind != "continuous" else
+                                               f"too short: {k.n_frames} frames, fewer than {length} at stride "
+                                               f"{min(rr['strides'])}")})
+    return out
+
+
 def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[Job], dict]:
-    """One job per distinct (source, start, stride) sub-trajectory, ``real.count`` of them spread evenly over
-    the sources found under the real root (fewer when fewer exist; the note says how many)."""
+    """Public-real jobs: ``real.count`` sub-trajectories of 49 distinct frames from the continuous sources
+    of the spec's split, spread evenly and no source holding more than a quarter of them (fewer when
+    fewer exist; the note says how many, and why each other source gives none)."""
     rr = spec.real
     note: dict[str, Any] = {"requested": rr["count"]}
     if rr["count"] <= 0:
         return [], note
-    root = Path(real_root or rr["root"] or ".")
-    sources = discover_sources(root)
+    root, sources = real_sources(spec, real_root)
     if rr["sources"]:
         unknown = sorted(set(rr["sources"]) - {s.name for s in sources})
         if unknown and root.exists():
             note["unknown_sources"] = unknown
             log.warning("real sources not found under %s: %s", root, ", ".join(unknown))
-        sources = [s for s in sources if s.name in rr["sources"]]
     if not sources:
         msg = f"no real static sources under {root}"
         if rr["required"]:
             raise InputError(root, msg)
         log.warning("%s: building without public-real clips", msg)
         return [], {**note, "message": msg}
-    windows = []
-    for si, src in enumerate(sources):
-        n = _source_frames(src.path, src.poses, src.order)
-        windows.append(subtrajectory_windows(n, tuple(rr["strides"]), fmt["n_frames"], seed=rr["seed"] + si))
-    per = allocate(rr["count"], [len(w) for w in windows])
+    rows = survey(spec, sources, fmt["n_frames"])
+    used = [r for r in rows if r["windows"] and rr["split"] in ("all", r["split"])]
+    cap = max(1, rr["count"] // 4) if rr["count"] >= 4 and len(used) >= 4 else rr["count"]
+    per = allocate(rr["count"], [min(len(r["windows"]), cap) for r in used])
     jobs = []
-    for src, ws, k in zip(sources, windows, per):
-        for w in ws[:k]:
+    for r, k in zip(used, per):
+        src = r["source"]
+        for w in r["windows"][:k]:
             cid = f"real__{_slug(src.name)}__s{w.stride}_{w.start:04d}{'r' if w.reverse else ''}"
             jobs.append(Job(cid, "public_real", "real",
                             {"source": src.name, "path": src.path, "poses": src.poses, "order": src.order,
                              "start": w.start, "stride": w.stride, "length": w.length, "reverse": w.reverse, **fmt}))
-    distinct = sum(len(w) for w in windows)
-    note.update(sources=len(sources), distinct_available=distinct, planned=len(jobs),
-                per_source={s.name: k for s, k in zip(sources, per)})
+    distinct = sum(len(r["windows"]) for r in used)
+    note.update(sources=len(used), distinct_available=distinct, planned=len(jobs), split=rr["split"],
+                per_source={r["source"].name: k for r, k in zip(used, per)},
+                kinds={r["source"].name: {**r["kind"].to_dict(), "split": r["split"], "distinct": len(r["windows"]),
+                                          "why_none": r["why_none"]} for r in rows})
     if len(jobs) < rr["count"]:
-        note["message"] = (f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct (source, start, "
-                           f"stride) exist under {root} with strides {rr['strides']}: {len(jobs)} planned")
+        note["message"] = (f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct ones (49 "
+                           f"frames, at most half shared, strides {rr['strides']}) exist in the {len(used)} continuous "
+                           f"sources of split {rr['split']} under {root}, at most {cap} a source: {len(jobs)} planned")
         log.warning(note["message"])
     return jobs, note
 

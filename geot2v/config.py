@@ -76,3 +76,22 @@ def config_dict(obj) -> dict:
             v = config_dict(v)
         out[f.name] = v
     return out
+
+
+def stage_versions_label(versions: dict) -> str:
+    """A stage -> version table in one canonical line (a panel column, a validation's words): which code
+    made a result, beside the config hash that says which settings did.
+
+    >>> stage_versions_label({"flow": 2, "ingest": 1})
+    'flow=2,ingest=1'
+    """
+    return ",".join(f"{k}={versions[k]}" for k in sorted(versions))
+
+
+def parse_stage_versions(label: str) -> dict:
+    """:func:`stage_versions_label`'s inverse (``{}`` for an empty label).
+
+    >>> parse_stage_versions("flow=2,ingest=1")
+    {'flow': 2, 'ingest': 1}
+    """
+    return {k: int(v) for k, v in (p.split("=", 1) for p in str(label).split(",") if "=" in p)}

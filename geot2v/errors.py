@@ -66,19 +66,18 @@ class WeightsMissing(BackendUnavailable):
 
 
 class NotValidated(GeoT2VError):
-    """A model-panel report was asked for without a passing validation of the panel's preset and config.
+    """A model-panel report was asked for and no passing, powered validation of the panel's preset, config
+    and code vouches for it: ``problem`` says why and what validates the preset.
 
-    >>> str(NotValidated("run/panel.parquet", "no validation given", "offline"))  # doctest: +ELLIPSIS
-    'run/panel.parquet: no validation given; validate the preset first: controlbench build default ...'
+    >>> str(NotValidated("run/panel.parquet", "no committed validation of preset offline"))  # doctest: +ELLIPSIS
+    'run/panel.parquet: no committed validation of preset offline (or --unvalidated for a report ...)'
     """
 
-    def __init__(self, path, problem: str, preset: str):
+    def __init__(self, path, problem: str):
         self.path = str(path)
         self.problem = problem
-        super().__init__(
-            f"{self.path}: {problem}; validate the preset first: controlbench build default --out suite && "
-            f"controlbench validate suite --preset {preset} --out validate, then pass --validation "
-            f"validate/validation.json (or --unvalidated for a report that says on every page it is not validated)")
+        super().__init__(f"{self.path}: {problem} (or --unvalidated for a report that says on every page it is "
+                         "not validated)")
 
 
 class StageFailed(GeoT2VError):

@@ -31,7 +31,7 @@ from geot2v.io.atomic import read_json, write_json
 from geot2v.presets import Preset
 from geot2v.records import ClipProfile, InputInfo, Provenance, Status
 from geot2v.runspec import RunSpec
-from geot2v.stages import STAGES, Context, FitRequest, StageCache, write_artifacts
+from geot2v.stages import STAGE_VERSIONS, STAGES, Context, FitRequest, StageCache, write_artifacts
 
 log = logging.getLogger(__name__)
 _START = object()  # _advance: start a generator rather than send it a fit
@@ -239,7 +239,7 @@ def new_profile(spec: RunSpec, source, clip_id=None, prompt=None, gt_path=None, 
         weights=dict(weight_hashes or {}), seed=pr.train.seed, git=git_hash(), code_sha256=code_sha256(),
         device=device, device_name=_device_name(device),
         # CPU results are bit-identical for the same seed *and* thread count (reduction order)
-        torch_threads=torch.get_num_threads())
+        torch_threads=torch.get_num_threads(), stage_versions=dict(STAGE_VERSIONS))
     metrics = dict.fromkeys(METRIC_FIELDS + ("psnr_fit", "ssim_fit", "path_per_step", "jitter", "hfov_range"), math.nan)
     return ClipProfile(clip_id=clip_id or Path(str(source)).stem, prompt=prompt, provenance=prov, metrics=metrics,
                        input=InputInfo(str(source), gt_path=str(gt_path) if gt_path else None))

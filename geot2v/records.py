@@ -141,10 +141,13 @@ class Provenance:
     device_name: str
     torch_threads: int
     flow_units: dict | None = None
+    stage_versions: dict | None = None  # stage -> version of the code that made it (None: older profiles)
 
     def to_dict(self) -> dict:
-        """The JSON form (``flow_units`` once the flow stage ran)."""
-        d = {f: getattr(self, f) for f in self.__dataclass_fields__ if f != "flow_units"}
+        """The JSON form (``flow_units`` once the flow stage ran, ``stage_versions`` where recorded)."""
+        d = {f: getattr(self, f) for f in self.__dataclass_fields__ if f not in ("flow_units", "stage_versions")}
+        if self.stage_versions is not None:
+            d["stage_versions"] = dict(self.stage_versions)
         return d if self.flow_units is None else {**d, "flow_units": self.flow_units}
 
 

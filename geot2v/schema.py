@@ -88,6 +88,7 @@ PROFILE_SCHEMA = {
                 "config_hash": {"type": "string"},
                 "seed": {"type": "integer"},
                 "git": {"type": "string"},
+                "stage_versions": {"type": "object", "additionalProperties": {"type": "integer"}},
             },
         },
         "timings": {"type": "object", "additionalProperties": NUM},

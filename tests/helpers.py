@@ -74,3 +74,15 @@ def random_frames(T, h, w, seed=0):
     return np.random.default_rng(seed).integers(0, 255, (T, h, w, 3), dtype=np.uint8)
 
 
+
+
+def powered_copy(doc: dict, n: int = 120) -> dict:
+    """A validation document whose required rows are restated on ``n`` clips each, their rates kept and a
+    paired row's missing bound read from its median effect: a stand-in for a powered validation of the
+    same settings, for tests of the report's plumbing (a verdict is recomputed from these numbers, so a
+    row whose direction does not hold still fails)."""
+    def restated(r):
+        bound = r["bound"] if r.get("bound") is not None else r.get("effect_median")
+        return r | {"n": max(r["n"], n), "n_evaluable": max(r["n_evaluable"], n), "bound": bound}
+    rows = [restated(r) if r["required"] and r["n"] else r for r in doc["expectations"]]
+    return doc | {"expectations": rows, "n_clips": max(doc["n_clips"], n)}

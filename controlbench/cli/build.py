@@ -40,4 +40,18 @@ def real_line(note: dict) -> str:
     if "distinct_available" not in note:
         return f"public real: {note.get('message', 'none')}"
     return (f"public real: {note['planned']} distinct sub-trajectories planned of {note['requested']} asked for; "
-            f"{note['distinct_available']} distinct (source, start, stride) exist in {note['sources']} sources")
+            f"{note['distinct_available']} distinct ones (49 frames, at most half shared) exist in {note['sources']} "
+            f"continuous sources (split {note.get('split', 'all')})")
+
+
+def source_lines(note: dict) -> list[str]:
+    """One line per real source of a plan: kind, frames, split, distinct sub-trajectories, the measurements
+    behind the kind, and why a source gives none."""
+    out = []
+    for name, k in sorted(note.get("kinds", {}).items()):
+        why = f"; none: {k['why_none']}" if k["why_none"] else ""
+        out.append(f"  {name:28s} {k['kind']:10s} {k['n_frames']:4d} frames  {k['split']:11s} {k['distinct']:3d} distinct  "
+                   f"(step ratio {k['continuity']:.2f}, largest step {k['break_ratio']:.1f}x"
+                   f"{', posed' if k['posed'] else ''}{', reordered' if k['reordered'] else ''}"
+                   f"{', kind set by the spec' if k['override'] else ''}){why}")
+    return out

@@ -22,7 +22,7 @@ def add(sub) -> None:
 def run(a) -> int:
     """The main job on the embedded default: smoke suite -> validation (profiles every clip as a
     panel) -> report of that panel, vouched for by the validation it came with."""
-    from controlbench.expectations import run_validation
+    from controlbench.expectations import FAILED, UNDERPOWERED, run_validation
     from controlbench.preview import preview_suite
     from controlbench.suite import build_suite, load_spec
     from geot2v.report.build import build_report
@@ -33,9 +33,12 @@ def run(a) -> int:
     print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
     preview_suite(out / "suite")
     rc = run_validation(out / "suite", run_spec(a), out=out / "validate", workers=a.workers)
-    print(f"[2/3] validation {'passed' if rc == 0 else 'FAILED'}: {out / 'validate' / 'validation.md'}")
-    # a failed validation still gets its report, marked UNVALIDATED on every page (the exit status says it failed)
+    said = {0: "passed", FAILED: "FAILED", UNDERPOWERED: "ran, every direction judged but on too few clips to vouch "
+            "(underpowered, as a smoke suite is)"}
+    print(f"[2/3] validation {said.get(rc, rc)}: {out / 'validate' / 'validation.md'}")
+    # a validation that cannot vouch still gets its report, marked UNVALIDATED on every page
     rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",
                        unvalidated=rc != 0)
     print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
-    return rc
+    # the demo's job is done when every claim it could judge held; a smoke suite is underpowered by design
+    return 0 if rc in (0, UNDERPOWERED) else rc

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from controlbench.cli.build import real_line
+from controlbench.cli.build import real_line, source_lines
 from geot2v.errors import InputError
 
 
@@ -26,11 +26,19 @@ def run(a) -> int:
     print("scene kinds:  " + ", ".join(SCENE_KINDS))
     print("camera paths: " + ", ".join(PATH_FAMILIES) + "  speeds: " + ", ".join(SPEEDS))
     print("presets:")
+    every = {}
     for p in PRESETS:
         s = load_spec(p)
         try:
-            real = real_line(plan_jobs(s, real_root=a.real_root)[1].get("real", {}))
+            note = plan_jobs(s, real_root=a.real_root)[1].get("real", {})
+            real = real_line(note)
+            every = note if len(note.get("kinds", {})) > len(every.get("kinds", {})) else every
         except InputError as e:  # a spec that requires real sources where there are none
             real = f"public real: {e.problem}"
         print(f"  {p:14s} {s.description}\n  {'':14s} {real}")
+    if every:
+        total = sum(k["distinct"] for k in every["kinds"].values())
+        print(f"real sources (kind, frames, split, distinct 49-frame sub-trajectories at the widest spec's strides; "
+              f"{total} in all):")
+        print("\n".join(source_lines(every)))
     return 0

@@ -25,8 +25,17 @@ def add(sub) -> None:
 
 
 def run(a) -> int:
-    """Profile the suite's clips as a panel and judge them (exit 1 when an expectation fails)."""
-    from controlbench.expectations import run_validation
+    """Profile the suite's clips as a panel and judge them (exit 0 passed, 1 a required expectation failed,
+    3 underpowered: nothing failed, but some were judged on fewer clips than their least n)."""
+    from pathlib import Path
 
-    return run_validation(a.suite, run_spec(a), out=a.out, workers=a.workers, limit=a.limit, pack=a.pack,
-                          first=a.first)
+    from controlbench.expectations import run_validation
+    from geot2v.report.validation import read_validation, summary_lines
+
+    rc = run_validation(a.suite, run_spec(a), out=a.out, workers=a.workers, limit=a.limit, pack=a.pack,
+                        first=a.first)
+    vj = Path(a.out) / "validation.json"
+    if vj.exists() and not (a.until or a.first):
+        print("\n".join(summary_lines(read_validation(vj))))
+        print(f"wrote {vj} and {vj.with_name('validation.md')}")
+    return rc

@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+from geot2v.config import stage_versions_label
 from geot2v.io.atomic import atomic_path, read_json, safe_join
 
 SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "psnr_fit", "ssim_med",
@@ -95,6 +96,8 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["rasterizer"] = str((pv.get("backends") or {}).get("rasterizer", ""))
     row["weights"] = json.dumps(pv.get("weights", {}), sort_keys=True)
     row["git"] = str(pv.get("git", ""))
+    # which code made the numbers: a validation vouches only for panels of the same stage versions
+    row["stage_versions"] = stage_versions_label(pv.get("stage_versions") or {})
     row["time_total_s"] = _f((prof.get("timings") or {}).get("total_s"))
     return row
 

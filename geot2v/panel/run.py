@@ -32,14 +32,16 @@ from geot2v.io.atomic import read_json, safe_join, sha256_file, write_json
 from geot2v.panel.manifest import read_manifest
 from geot2v.profile import write_failure
 from geot2v.runspec import RunSpec
+from geot2v.stages import STAGE_VERSIONS
 
 log = logging.getLogger(__name__)
 
 
 def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -> bool:
-    """A finished profile of the same preset config and, when ``source`` is given, of the same input
-    bytes: a clip replaced under the same id is redone, and so is a failed clip whose input changed (a
-    missing or empty file that is now there). ``retry_failed`` redoes every failed clip."""
+    """A finished profile of the same preset config and stage versions and, when ``source`` is given, of
+    the same input bytes: a clip replaced under the same id is redone, and so is a failed clip whose input
+    changed (a missing or empty file that is now there), and a clip of other code (its unchanged stages
+    come back from their caches). ``retry_failed`` redoes every failed clip."""
     p = clip_dir / "profile.json"
     if not p.exists():
         return False
@@ -48,7 +50,8 @@ def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -
     except InputError:
         return False
     status = prof.get("status", {})
-    if prof.get("provenance", {}).get("config_hash") != phash or status.get("retry"):
+    pv = prof.get("provenance", {})
+    if pv.get("config_hash") != phash or status.get("retry") or pv.get("stage_versions") != STAGE_VERSIONS:
         return False
     if retry_failed and not status.get("ok"):
         return False

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import base64
 import json
+from dataclasses import dataclass
+from html import escape as _html_escape
 from pathlib import Path
 
 import cv2
@@ -24,6 +26,7 @@ from geot2v.metrics import METRICS
 from geot2v.report import aggregate as A
 from geot2v.report import protocols as P
 from geot2v.report import sanity
+from geot2v.report import validation as V
 from geot2v.report.strata import assign_strata, table_strata
 
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
@@ -75,26 +78,42 @@ def to_html(t: pd.DataFrame) -> str:
     return h + "</tbody></table>"
 
 
-def validation_status(df: pd.DataFrame, validation) -> tuple[bool, str]:
-    """Whether ``validation`` vouches for the panel (same preset, backends and config hash), and the line that says so."""
+def validation_status(df: pd.DataFrame, validation=None, registry_dirs=None) -> Vouching:
+    """Which validation vouches for the panel: the one given (read and checked: a malformed file is an
+    :class:`InputError`), else the committed one of the registry that does (:func:`V.find_vouching`).
+    A validation vouches only when it passed, powered, with the panel's preset, backends, config hash
+    and stage versions; otherwise the result says why in one line."""
+    if validation:
+        v = V.read_validation(validation)
+        ok, why = V.vouches(v, df)
+        if ok:
+            return Vouching(True, f"Metric semantics validated by {V.describe(validation, v)}", Path(validation), v)
+        return Vouching(False, f"NOT VALIDATED: {V.describe(validation, v)} cannot vouch: {why}", Path(validation), v)
+    path, v, why = V.find_vouching(df, registry_dirs)
+    if v is not None:
+        return Vouching(True, f"Metric semantics validated by {V.describe(path, v)}", path, v)
+    return Vouching(False, f"NOT VALIDATED: {why}")
+
+
+@dataclass(frozen=True)
+class Vouching:
+    """Whether a validation vouches for a report's panel, the line that says so, and which one."""
+
+    validated: bool
+    line: str
+    path: Path | None = None
+    record: V.ValidationRecord | None = None
+
+
+def _refusal(df: pd.DataFrame, vouching: Vouching) -> str:
+    """The one line of a refused report: why nothing vouches, and what validates this preset."""
     presets = sorted(set(df["preset"].astype(str)) - {""})
-    cams = sorted(set(df["camera_backend"].astype(str)) - {""})
-    flows = sorted(set(df["flow_backend"].astype(str)) - {""})
-    if not validation:
-        return False, "NOT VALIDATED: no metric-semantics validation was given (controlbench validate ... then --validation)"
-    v = read_json(validation)
-    ok_match = ([v.get("preset")] == presets and [v["backends"]["camera"]] == cams and [v["backends"]["flow"]] == flows)
-    if not ok_match:
-        return False, (f"NOT VALIDATED: the validation run used preset {v.get('preset')} / {v.get('backends')}, "
-                       f"this panel used {presets} / cameras {cams} / flow {flows}")
-    hashes = sorted(set(df["config_hash"].astype(str)) - {""}) if "config_hash" in df else []
-    if v.get("config_hash") and hashes and hashes != [v["config_hash"]]:  # same name, other settings
-        return False, (f"NOT VALIDATED: the validation ran with config {v['config_hash']}, this panel with "
-                       f"{', '.join(hashes)}")
-    if not v.get("passed"):
-        return False, f"NOT VALIDATED: validation failed required expectations {v.get('failed_required')}"
-    extra = f"; not evaluated: {', '.join(v['not_evaluated'])}" if v.get("not_evaluated") else ""
-    return True, f"Metric semantics validated for preset {v['preset']} ({validation}{extra})"
+    preset = presets[0] if len(presets) == 1 else "PRESET"
+    plan = V.plan_for(preset)
+    how = (f"validate preset {preset} with `{plan.command}` (suite {plan.spec}: {plan.measured}), then pass "
+           f"--validation validate/validation.json" if plan else
+           f"validate preset {preset}: controlbench validate SUITE --preset {preset} --out validate")
+    return f"{vouching.line.removeprefix('NOT VALIDATED: ')}; {how}"
 
 
 def _figure_geco(df, path) -> bool:
@@ -166,13 +185,16 @@ def _versions_line(done: pd.DataFrame) -> str:
     return f"{mixed}config {counts('config_hash', lambda h: h[:16])}; code {counts('git', commit)}"
 
 
-def build_report(run, out, validation=None, unvalidated: bool = False, geco=None) -> Path:
+def build_report(run, out, validation=None, unvalidated: bool = False, geco=None, registry_dirs=None) -> Path:
     """``report.md``, ``index.html``, CSV tables and figures of the collected panel in ``run``:
     compile the tables, select the figures, render the pages.
 
-    Model-panel tables are written only when ``validation`` (a ``validation.json``) passed for the panel's
-    preset, backends and config hash; otherwise :class:`NotValidated` is raised, unless ``unvalidated``,
-    in which case every page, table and CSV file says that the metrics are not validated.
+    Model-panel tables are written only when a validation vouches for the panel (``validation``, a
+    ``validation.json``, or else a committed one found in ``registry_dirs``: passed, powered, same preset,
+    backends, config hash and stage versions); otherwise :class:`NotValidated` is raised naming why and
+    what validates the preset, unless ``unvalidated``, in which case every page, table and CSV file says
+    that the metrics are not validated. The vouching validation's table is the report's appendix
+    (``validation.md``).
 
     ``geco``: a CSV of GeCo scores in GeCo's layout (:mod:`geot2v.io.geco`), joined by clip id; the
     report then takes its GeCo columns from that file only."""
@@ -184,11 +206,10 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
 
         df, n = merge_geco(df, read_geco_csv(geco))
         geco_line = f"GeCo scores from {geco} for {n} of {len(df)} clips"
-    validated, vline = validation_status(df, validation)
+    vouching = validation_status(df, validation, registry_dirs)
+    validated, vline = vouching.validated, vouching.line
     if not validated and not unvalidated:
-        presets = sorted(set(df["preset"].astype(str)) - {""})
-        raise NotValidated(run / "panel.parquet", vline.removeprefix("NOT VALIDATED: "),
-                           presets[0] if len(presets) == 1 else "PRESET")
+        raise NotValidated(run / "panel.parquet", _refusal(df, vouching))
     out.mkdir(parents=True, exist_ok=True)
     stamp = "" if validated else f"UNVALIDATED ({vline.removeprefix('NOT VALIDATED: ')})"
     protos = P.read_protocols(run)
@@ -197,8 +218,9 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
     write_tables(tables, out, stamp)
     figs, no_previews = select_figures(run, df, out, protos)
     head = _page_header(run, df, vline) | {"geco": geco_line}
-    _render_markdown(out, head, tables, figs, no_previews, stamp)
-    _render_html(out, head, tables, figs, stamp)
+    appendix = _write_appendix(out, vouching)
+    _render_markdown(out, head, tables, figs, no_previews, stamp, appendix)
+    _render_html(out, head, tables, figs, stamp, appendix)
     (out / "report.json").write_text(json.dumps({"validated": validated, "validation_line": vline,
                                                  "tables": list(tables),
                                                  "sources": {n: t.attrs.get("source", "") for n, t in tables.items()}},
@@ -417,9 +439,22 @@ def _page_header(run: Path, df: pd.DataFrame, vline: str) -> dict:
             "git": run_meta.get("git", "?")[:12], "n": len(df), "completed": int(df["ok"].sum())}
 
 
-def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: list, stamp: str) -> None:
-    md = ["# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), "",
-          f"**{h['vline']}**", "", f"- preset: {h['presets']}", f"- backends: {h['backends']}",
+def _write_appendix(out: Path, vouching: Vouching) -> str:
+    """The validation behind the report (the one that vouched, or the one given that could not) as the
+    appendix page ``validation.md``; returns its Markdown body ('' when there is none)."""
+    if vouching.record is None:
+        (out / "validation.md").unlink(missing_ok=True)
+        return ""
+    body = "\n".join([f"Validation: {V.describe(vouching.path, vouching.record)}.", "",
+                      V.expectations_markdown(vouching.record)])
+    write_bytes(out / "validation.md", ("# Appendix: metric-semantics validation\n\n" + body + "\n").encode())
+    return body
+
+
+def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: list, stamp: str,
+                     appendix: str = "") -> None:
+    md = [f"**{h['vline']}**", "", "# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), "",
+          f"- preset: {h['presets']}", f"- backends: {h['backends']}",
           f"- weights: {h['weights']}", f"- run: `{h['run']}` (git {h['git']}, {h['n']} clips, {h['completed']} completed)",
           f"- completed clips profiled by: {h['code']}"] + ([f"- {h['geco']}"] if h.get("geco") else []) + [""]
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
@@ -431,10 +466,12 @@ def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: 
     if no_previews:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
                f"the previews existed): {', '.join(no_previews[:10])}{' ...' if len(no_previews) > 10 else ''}"]
+    if appendix:
+        md += ["", "## Appendix: metric-semantics validation ([validation.md](validation.md))", "", appendix]
     write_bytes(out / "report.md", ("\n".join(md) + "\n").encode())
 
 
-def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str) -> None:
+def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str, appendix: str = "") -> None:
     title = f"GeoT2V-Bench report{' (UNVALIDATED)' if stamp else ''}"
     html = [f"<!doctype html><html><head><meta charset='utf-8'><title>{title}</title><style>"
             "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
@@ -450,5 +487,7 @@ def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str) -> No
     for p in figs:
         mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"
         html.append(f"<h3>{p.stem}</h3><img src='data:{mime};base64,{base64.b64encode(p.read_bytes()).decode()}'>")
+    if appendix:
+        html.append(f"<h2>Appendix: metric-semantics validation</h2><pre>{_html_escape(appendix)}</pre>")
     html.append("</body></html>")
     write_bytes(out / "index.html", "\n".join(html).encode())

@@ -17,14 +17,14 @@ def _frozen_rows():
 
 def test_camera_failure_counts_as_the_expected_collapse_only_where_declared():
     ex = Expectation("frozen.cemr", "frozen", "cemr", "absolute", "collapses", op="<=", value=-0.99, rate=1.0,
-                     required=True, cameras="estimated", camera_failure="pass")
+                     required=True, cameras="estimated", camera_failure="pass", min_n=1)
     r = evaluate([ex], _frozen_rows(), "colmap")[0]
-    assert r["n_evaluable"] == 2 and r["pass_rate"] == pytest.approx(2 / 3) and r["status"] == "fail"
-    assert "without recoverable cameras count as passing" in r["note"]
+    assert r.n_evaluable == 2 and r.pass_rate == pytest.approx(2 / 3) and r.status == "fail"
+    assert "without recoverable cameras count as passing" in r.note
     strict = evaluate([dataclasses.replace(ex, camera_failure="fail")], _frozen_rows(), "colmap")[0]
-    assert strict["n_evaluable"] == 1 and strict["pass_rate"] == pytest.approx(1 / 3)
+    assert strict.n_evaluable == 1 and strict.pass_rate == pytest.approx(1 / 3)
     ok = evaluate([ex], _frozen_rows().iloc[:2], "colmap")[0]
-    assert ok["status"] == "pass" and ok["pass_rate"] == 1.0
+    assert ok.status == "pass" and ok.pass_rate == 1.0
 
 
 def test_the_shipped_expectations_declare_camera_failure_only_for_the_frozen_collapse():
@@ -46,25 +46,25 @@ def _control_rows():
 
 def test_compare_holds_one_familys_paired_effect_above_anothers():
     ex = Expectation("texture_repaint.more", "texture_repaint", "e_med", "compare", "repaint more than TPS",
-                     other="tps_warp", direction="higher", rate=0.9, required=True)
+                     other="tps_warp", direction="higher", rate=0.9, required=True, min_n=1)
     r = evaluate([ex], _control_rows(), "colmap")[0]
     # medians of the paired effects: repaint 0.11, TPS 0.015; every resample keeps repaint above
-    assert r["effect_median"] == pytest.approx(0.11 - 0.015) and r["pass_rate"] == 1.0 and r["status"] == "pass"
-    assert r["ci_lo"] > 0 and "against tps_warp (n=2)" in r["note"]
+    assert r.effect_median == pytest.approx(0.11 - 0.015) and r.pass_rate == 1.0 and r.status == "pass"
+    assert r.ci_lo > 0 and "against tps_warp (n=2)" in r.note
     flipped = evaluate([dataclasses.replace(ex, family="tps_warp", other="texture_repaint", id="t.more")],
                        _control_rows(), "colmap")[0]
-    assert flipped["pass_rate"] == 0.0 and flipped["status"] == "fail"
+    assert flipped.pass_rate == 0.0 and flipped.status == "fail"
 
 
 def test_lowest_compares_against_every_aggregated_family_of_the_same_kind():
-    ex = Expectation("frozen.lowest", "frozen", "e_med", "lowest", "frozen lowest", rate=0.9, required=True)
+    ex = Expectation("frozen.lowest", "frozen", "e_med", "lowest", "frozen lowest", rate=0.9, required=True, min_n=1)
     r = evaluate([ex], _control_rows(), "colmap")[0]
-    assert r["status"] == "pass" and r["pass_rate"] == 1.0
-    assert r["effect_median"] == pytest.approx(0.01 - 0.055)  # against public real's median, the lowest other
-    assert "shuffled" not in r["note"] and "public_real" in r["note"]
+    assert r.status == "pass" and r.pass_rate == 1.0
+    assert r.effect_median == pytest.approx(0.01 - 0.055)  # against public real's median, the lowest other
+    assert "shuffled" not in r.note and "public_real" in r.note
     df = _control_rows()
     df.loc[df["clip_id"] == "f1", "e_med"] = 0.07
-    assert evaluate([ex], df, "colmap")[0]["status"] == "fail"
+    assert evaluate([ex], df, "colmap")[0].status == "fail"
 
 
 def test_a_control_expectation_is_judged_again_on_its_procedural_twin():
@@ -72,6 +72,32 @@ def test_a_control_expectation_is_judged_again_on_its_procedural_twin():
     twin = df[df["family"] == "texture_repaint"].assign(family="texture_repaint_procedural",
                                                          clip_id=["rp1", "rp2"])
     ex = next(e for e in load_expectations() if e.id == "texture_repaint.e_med_rises")
-    res = {r["id"]: r for r in evaluate([ex], pd.concat([df, twin]), "oracle")}
+    res = {r.id: r for r in evaluate([ex], pd.concat([df, twin]), "oracle")}
     assert set(res) == {"texture_repaint.e_med_rises", "texture_repaint_procedural.e_med_rises"}
-    assert res["texture_repaint_procedural.e_med_rises"]["family"] == "texture_repaint_procedural"
+    assert res["texture_repaint_procedural.e_med_rises"].family == "texture_repaint_procedural"
+
+
+def test_the_shipped_expectations_state_their_power():
+    """Every judged expectation has a least n (at least 20; 100 for public real), and every camera-restricted
+    one says why the other cameras cannot judge it."""
+    exps = load_expectations()
+    for e in exps:
+        if e.kind != "describe":
+            assert e.min_n >= (100 if e.family == "public_real" else 20), e.id
+        assert not e.cameras or e.not_applicable, e.id
+
+
+def test_an_expectation_file_without_power_or_reasons_is_refused(tmp_path):
+    from geot2v.errors import SpecError
+
+    base = 'version = 1\n[power]\nabsolute = 20\npaired = 20\ncompare = 20\nlowest = 20\n'
+    one = '[[expect]]\nid = "a"\nfamily = "f"\nmetric = "cemr"\nkind = "absolute"\nop = ">="\nvalue = 0.5\nclaim = "c"\n'
+    p = tmp_path / "e.toml"
+    p.write_text(base.replace("lowest = 20\n", "") + one)
+    with pytest.raises(SpecError, match="power.lowest"):
+        load_expectations(p)
+    p.write_text(base + one + 'cameras = "oracle"\n')
+    with pytest.raises(SpecError, match="not_applicable"):
+        load_expectations(p)
+    p.write_text(base + one)
+    assert load_expectations(p)[0].min_n == 20

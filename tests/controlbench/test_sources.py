@@ -6,10 +6,10 @@ import pytest
 from controlbench.sources import (
     RealSource,
     discover_sources,
+    distinct_windows,
     read_llff_poses,
     read_nerf_poses,
     subtrajectory_clip,
-    subtrajectory_windows,
 )
 from geot2v.clip import fair_intrinsics
 from geot2v.geometry import camera_centers, rotation_angle_deg, umeyama_sim3
@@ -23,20 +23,43 @@ def test_fair_intrinsics_closed_form():
     assert np.isclose(Kf[0, 2], 400 * 341 / 800 - (341 - 256) // 2) and np.isclose(Kf[1, 2], 128)
 
 
-def test_subtrajectory_windows_are_every_distinct_ordered_run():
-    ws = subtrajectory_windows(77, strides=(1, 2), max_length=49, seed=0)
-    keys = [(w.start, w.stride) for w in ws]
-    assert len(keys) == len(set(keys))  # no (start, stride) twice
-    # stride 1: runs of 39 (half the source), 39 starts; stride 2: runs of 39, 1 start
-    assert sorted(keys, key=lambda k: (k[1], k[0])) == [(s, 1) for s in range(39)] + [(0, 2)]
-    for w in ws:
+def test_windows_are_runs_of_distinct_frames_sharing_at_most_half():
+    ws = distinct_windows(300, strides=(1, 2, 3, 4), length=49, seed=0)
+    sets = [set(w.indices.tolist()) for w in ws]
+    for w, f in zip(ws, sets):
         d = np.diff(w.indices)
-        assert len(set(d.tolist())) == 1 and abs(d[0]) == w.stride and len(w.indices) == 39
-        assert w.indices.min() >= 0 and w.indices.max() < 77
+        assert len(f) == 49 and len(set(d.tolist())) == 1 and abs(d[0]) == w.stride  # no frame twice, one stride
+        assert w.indices.min() >= 0 and w.indices.max() < 300
+    assert max(len(a & b) for i, a in enumerate(sets) for b in sets[i + 1:]) <= 24
+    assert 1 in {w.stride for w in ws} <= {1, 2, 3, 4} and len({w.stride for w in ws}) > 1
     assert {w.reverse for w in ws} == {True, False}
-    assert ws == subtrajectory_windows(77, strides=(1, 2), max_length=49, seed=0)  # seeded
-    long = subtrajectory_windows(184, strides=(1,), seed=0)
-    assert len(long) == 136 and {len(w.indices) for w in long} == {49}
+    assert ws == distinct_windows(300, strides=(1, 2, 3, 4), length=49, seed=0)  # seeded
+    # greedy along (stride, start): at stride 1 every 25th start is taken, and no later stride fits between
+    assert [w.start for w in sorted(ws, key=lambda w: (w.stride, w.start)) if w.stride == 1] == list(range(0, 252, 25))
+    assert distinct_windows(48, strides=(1,), length=49) == [] and len(distinct_windows(49, (1,), 49)) == 1
+
+
+def test_a_source_is_classified_from_its_frames():
+    """A smooth pan is a continuous acquisition; the same views shuffled, or with a cut, are not."""
+    from controlbench.sources import classify
+    from geot2v.clip import Clip
+    from geot2v.groundtruth import GroundTruth
+
+    rng = np.random.default_rng(0)
+    wide = (rng.random((64, 400, 3)) * 255).astype(np.uint8)
+    import cv2
+
+    wide = cv2.normalize(cv2.GaussianBlur(wide, (0, 0), 8), None, 0, 255, cv2.NORM_MINMAX)
+    frames = np.stack([wide[:, i * 2:i * 2 + 64] for i in range(120)])
+    k = classify("pan", Clip(frames, 8.0, "pan", "0"), GroundTruth())
+    assert k.kind == "continuous" and k.continuity < 0.3 and not k.posed
+    shuffled = classify("set", Clip(frames[rng.permutation(120)], 8.0, "set", "0"), GroundTruth())
+    assert shuffled.kind == "view_set" and "far apart" in shuffled.reason
+    cut = np.concatenate([frames[:60], 255 - frames[60:]])
+    k = classify("cut", Clip(cut, 8.0, "cut", "0"), GroundTruth())
+    assert k.kind == "view_set" and "a cut" in k.reason
+    forced = classify("pan", Clip(frames, 8.0, "pan", "0"), GroundTruth(), override="view_set")
+    assert forced.kind == "view_set" and "by the spec" in forced.reason
 
 
 def test_discovery_finds_every_layout(tmp_path):

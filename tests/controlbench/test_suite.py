@@ -1,5 +1,6 @@
 """Suite specs, the builder, the manifest, rebuild and bad specs."""
 
+import dataclasses
 import hashlib
 
 import numpy as np
@@ -152,6 +153,8 @@ def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
 
 @pytest.mark.realdata
 def test_default_preset_plans_paper_proportions(shared_data):
+    """Every distinct sub-trajectory of every continuous source (fewer than the paper's 1000 here: the plan
+    says so), no source with more than a quarter, no frame repeated; the controls in the paper's counts."""
     from collections import Counter
 
     from controlbench.sources import discover_sources
@@ -161,17 +164,48 @@ def test_default_preset_plans_paper_proportions(shared_data):
     jobs, notes = plan_jobs(load_spec("default"), real_root=str(root))
     c = Counter(j.family for j in jobs)
     real = [j for j in jobs if j.family == "public_real"]
-    keys = {(j.params["source"], j.params["start"], j.params["stride"]) for j in real}
-    assert len(keys) == len(real)  # no repeated (source, start, stride)
     n = notes["real"]
-    # fewer distinct sub-trajectories exist than the paper's 1000: all of them, and the plan says so
-    assert c["public_real"] == n["planned"] == n["distinct_available"] < 1000 and "1000" in n["message"]
-    assert set(Counter(j.params["source"] for j in real)) == {s.name for s in discover_sources(root)}
+    kinds = n["kinds"]
+    assert set(kinds) == {s.name for s in discover_sources(root)}  # every source found is classified
+    continuous = {k for k, v in kinds.items() if v["kind"] == "continuous" and v["distinct"]}
+    per = Counter(j.params["source"] for j in real)
+    assert set(per) == continuous and max(per.values()) <= max(1, n["requested"] // 4)
+    assert c["public_real"] == n["planned"] == sum(min(kinds[s]["distinct"], n["requested"] // 4) for s in continuous)
+    if n["planned"] < 1000:
+        assert "1000" in n["message"]
+    for j in real:  # 49 distinct source frames, from a continuous source long enough
+        assert j.params["length"] == 49 and kinds[j.params["source"]]["n_frames"] >= 1 + 48 * j.params["stride"]
+    for v in kinds.values():
+        assert v["distinct"] == 0 or v["kind"] == "continuous"
+        assert v["why_none"] or v["distinct"] > 0
     assert c["procedural_static"] == 50
     for fam in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"):
         assert c[fam] == 100 and all(j.params["base"]["kind"] == "real" for j in jobs if j.family == fam)
     assert c["occlusion_swap"] == c["shuffled"] == 20
     assert len({j.clip_id for j in jobs}) == len(jobs)
+
+
+@pytest.mark.realdata
+def test_a_split_draws_from_its_own_sources_only(shared_data):
+    """The powered CPU validation draws public real (and so its controls) from the validation split only;
+    the calibration split gives the same composition from the other sources."""
+    from collections import Counter
+
+    from controlbench.sources import split_of
+    from controlbench.suite import plan_jobs
+
+    root = str(shared_data / "real_static")
+    spec = load_spec("estimated-cpu")
+    jobs, notes = plan_jobs(spec, real_root=root)
+    real = [j for j in jobs if j.family == "public_real"]
+    assert {split_of(j.params["source"]) for j in real} == {"validation"}
+    for j in jobs:
+        if j.kind == "control" and j.params["base"]["kind"] == "real":
+            assert split_of(j.params["base"]["params"]["source"]) == "validation"
+    cal, _ = plan_jobs(dataclasses.replace(spec, real={**spec.real, "split": "calibration"}), real_root=root)
+    cal_sources = {j.params["source"] for j in cal if j.family == "public_real"}
+    assert cal_sources and not cal_sources & {j.params["source"] for j in real}
+    assert max(Counter(j.params["source"] for j in real).values()) <= 25
 
 
 @pytest.mark.realdata
@@ -183,19 +217,30 @@ def test_a_count_below_the_distinct_windows_is_spread_evenly(shared_data):
     spec = parse_spec({"name": "x", "real": {"count": 30, "strides": [1, 2]}})
     jobs, notes = plan_jobs(spec, real_root=str(shared_data / "real_static"))
     per = Counter(j.params["source"] for j in jobs)
-    assert len(jobs) == 30 == notes["real"]["planned"] and max(per.values()) - min(per.values()) <= 1
-    assert "message" not in notes["real"]
+    avail = {k: v["distinct"] for k, v in notes["real"]["kinds"].items() if v["distinct"]}
+    assert len(jobs) == 30 == notes["real"]["planned"] and "message" not in notes["real"]
+    # water-filling: a source short of the share gives all it has, the others differ by at most one
+    assert all(per[k] <= avail[k] for k in avail)
+    unexhausted = [per[k] for k in avail if per[k] < avail[k]]
+    assert not unexhausted or max(per.values()) - min(unexhausted) <= 1
 
 
 @pytest.mark.realdata
 def test_build_and_ls_report_the_distinct_real_subtrajectories(tmp_path, shared_data, capsys):
+    from controlbench.sources import discover_sources
+
     spec = tmp_path / "s.toml"
     spec.write_text('version = 1\nname = "x"\n[format]\nsize = 32\n[real]\ncount = 500\nstrides = [1]\n'
-                    'sources = ["re10k_0bf152ef84195293", "llff_fern"]\n')
+                    'sources = ["juice", "re10k_0bf152ef84195293", "llff_fern"]\n')
     assert cb_main(["build", str(spec), "--out", str(tmp_path / "suite"), "--quiet",
                     "--real-root", str(shared_data / "real_static")]) == 0
     out = capsys.readouterr().out
-    # at stride 1: 13 runs of 13 frames in the 25-frame clip, 11 of 10 in the 20 fern views (at most half a source)
-    assert "public real: 24 distinct sub-trajectories planned of 500 asked for; 24 distinct" in out
+    # 64 juice frames hold one 49-frame run; the 25-frame clip is too short, the 20 fern views a view set
+    assert "public real: 1 distinct sub-trajectories planned of 500 asked for; 1 distinct ones" in out
+    rows = [r for r in read_manifest(tmp_path / "suite") if r["family"] == "public_real"]
+    assert len(rows) == 1 and "juice" in rows[0]["clip_id"]
     assert cb_main(["ls", "--real-root", str(shared_data / "real_static")]) == 0
-    assert "distinct (source, start, stride) exist in 15 sources" in capsys.readouterr().out
+    ls = capsys.readouterr().out
+    for s in discover_sources(shared_data / "real_static"):
+        assert f"  {s.name} " in ls
+    assert "too short: 25 frames" in ls and "view_set" in ls

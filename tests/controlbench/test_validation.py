@@ -5,7 +5,9 @@ import json
 import pandas as pd
 import pytest
 
+from controlbench.expectations import FAILED, UNDERPOWERED
 from geot2v.runspec import RunSpec
+from geot2v.stages import STAGE_VERSIONS
 
 
 @pytest.fixture(scope="session")
@@ -34,10 +36,13 @@ def test_estimated_camera_validation_judges_every_claim(estimated):
     res = {r["id"]: r for r in v["expectations"]}
     for eid in ("frozen.flow_zero", "frozen.gated_out", "frozen.cemr_collapses", "frozen.e_med_lowest",
                 "digital_zoom.flow_rises", "lateral_warp.flow_rises"):
-        assert res[eid]["status"] == "pass", (eid, res[eid])
-    for r in v["expectations"]:  # a required claim is never skipped for the camera backend
+        # one clip a family: the direction holds, and the verdict says it is too few to vouch
+        assert res[eid]["status"] == "underpowered" and res[eid]["holds"], (eid, res[eid])
+    for r in v["expectations"]:  # a required claim is never set aside for the camera backend
         if r["required"] and r["family"] != "procedural_static":
-            assert r["status"] in ("pass", "fail"), (r["id"], r["status"], r["note"])
+            assert r["status"] in ("underpowered", "fail"), (r["id"], r["status"], r["note"])
+    # no procedural scene in this suite: its required claims have no clips, so it cannot pass
+    assert rc == FAILED and not v["passed"] and "procedural_static.active" in v["failed_required"]
     df = pd.read_parquet(root / "validate" / "panel.parquet")
     frozen = df[df["family"] == "frozen"].iloc[0]
     assert frozen["cemr"] == -1.0 and "failed_camera_diagnostic" in frozen["flags"]
@@ -45,11 +50,17 @@ def test_estimated_camera_validation_judges_every_claim(estimated):
     assert real["camera_confidence"] > 0.5 and real["active"] and real["cemr"] > 0.5
 
 
-def test_smoke_suite_validates(validated):
+def test_smoke_suite_validates_every_direction_and_is_underpowered(validated):
+    """The smoke suite shows that the pipeline runs and every required direction holds; with one or two
+    clips a family it is underpowered, so it can never vouch for a report."""
     root, rc = validated
     v = json.loads((root / "validate" / "validation.json").read_text())
-    assert rc == 0 and v["passed"], v["failed_required"]
+    assert rc == UNDERPOWERED and not v["passed"] and not v["failed_required"] and v["underpowered_required"]
+    for r in v["expectations"]:
+        if r["required"]:
+            assert r["status"] in ("pass", "not_applicable") or (r["status"] == "underpowered" and r["holds"]), r
     assert v["preset"] == "smoke" and v["backends"]["camera"] == "oracle"
+    assert v["stage_versions"] == STAGE_VERSIONS and v["code"]["git"]
     assert (root / "validate" / "validation.md").exists() and (root / "validate" / "family_cemr.png").exists()
 
 

@@ -72,19 +72,3 @@ def test_report_names_the_code_and_settings_of_finished_clips():
     assert line == "config ed9f2e987127eec5 (3); code 5b4b4dc242ee-dirty (1), c1e8d78c7b63 (2)"
     mixed = one.assign(config_hash=["ed9f2e987127eec5", "ed9f2e987127eec5", "0123456789abcdef"])
     assert _versions_line(mixed).startswith("MIXED SETTINGS: config 0123456789abcdef (1), ed9f2e987127eec5 (2)")
-
-
-def test_a_validation_vouches_only_for_its_own_settings(tmp_path):
-    """Same preset name and backends but another config hash (e.g. a changed setting recorded only in
-    the hash) is not validated; the matching hash is."""
-    from geot2v.io.atomic import write_json
-    from geot2v.report.build import validation_status
-
-    v = tmp_path / "validation.json"
-    write_json(v, {"preset": "offline", "backends": {"camera": "colmap", "flow": "farneback"},
-                   "config_hash": "aaaa", "passed": True, "failed_required": []})
-    df = pd.DataFrame({"preset": ["offline"] * 2, "camera_backend": ["colmap"] * 2, "flow_backend": ["farneback"] * 2,
-                       "config_hash": ["aaaa", "aaaa"]})
-    assert validation_status(df, v)[0]
-    ok, line = validation_status(df.assign(config_hash=["aaaa", "bbbb"]), v)
-    assert not ok and line == "NOT VALIDATED: the validation ran with config aaaa, this panel with aaaa, bbbb"

@@ -6,44 +6,83 @@ import pandas as pd
 import pytest
 
 
+def _powered(root, tmp_path):
+    """The smoke validation restated on enough clips to be powered (see ``powered_copy``)."""
+    from tests.helpers import powered_copy
+
+    doc = json.loads((root / "validate" / "validation.json").read_text())
+    (tmp_path / "reg" / "smoke-powered").mkdir(parents=True)
+    p = tmp_path / "reg" / "smoke-powered" / "validation.json"
+    p.write_text(json.dumps(powered_copy(doc)))
+    return p
+
+
 def test_report_states_validation_first(validated, tmp_path):
     from geot2v.report.build import build_report
 
     root, _ = validated
-    rep = build_report(root / "validate", tmp_path / "r", validation=root / "validate" / "validation.json")
+    rep = build_report(root / "validate", tmp_path / "r", validation=_powered(root, tmp_path))
     lines = rep.read_text().splitlines()
-    assert lines[2].startswith("**Metric semantics validated for preset smoke")
+    assert lines[0].startswith(f"**Metric semantics validated by {tmp_path / 'reg'}") and " clips, 20" in lines[0]
     assert (tmp_path / "r" / "index.html").stat().st_size > 10_000
     assert (tmp_path / "r" / "tableA4_controlbench.csv").exists()
     assert list((tmp_path / "r").glob("gallery_*.jpg")) and "without `previews.npz`" not in rep.read_text()
     assert "UNVALIDATED" not in rep.read_text() and not (tmp_path / "r" / "tableA4_controlbench.csv").read_text().startswith("#")
+    appendix = (tmp_path / "r" / "validation.md").read_text()
+    assert appendix.startswith("# Appendix: metric-semantics validation") and "frozen.flow_zero" in appendix
+    assert "## Appendix: metric-semantics validation" in rep.read_text()
+
+
+def test_a_report_finds_a_committed_validation_by_itself(validated, tmp_path):
+    """With no --validation the report searches the registry and names what vouches on its first line."""
+    from geot2v.report.build import build_report
+
+    root, _ = validated
+    _powered(root, tmp_path)
+    rep = build_report(root / "validate", tmp_path / "r", registry_dirs=[tmp_path / "reg"])
+    assert rep.read_text().splitlines()[0].startswith(
+        f"**Metric semantics validated by {tmp_path / 'reg' / 'smoke-powered' / 'validation.json'} (")
 
 
 def test_report_without_validation_is_refused_or_marked(validated, tmp_path):
-    """No model-panel tables without a matching passing validation: the CLI exits non-zero naming the
-    command that validates; with --unvalidated every page, table and CSV says so."""
+    """No model-panel tables without a passing, powered validation of the panel's settings and code: the CLI
+    exits 2 with one line saying why and naming the command that validates; the smoke validation itself
+    is underpowered and refused; with --unvalidated every page, table and CSV says so."""
     from geot2v.cli import main
     from geot2v.errors import NotValidated
     from geot2v.report.build import build_report
 
     root, _ = validated
-    with pytest.raises(NotValidated, match="controlbench validate suite --preset smoke"):
-        build_report(root / "validate", tmp_path / "r2")
+    with pytest.raises(NotValidated, match="no committed validation of preset smoke.*controlbench validate suite"):
+        build_report(root / "validate", tmp_path / "r2", registry_dirs=[tmp_path])
     assert not (tmp_path / "r2").exists()
     assert main(["report", str(root / "validate"), "--out", str(tmp_path / "r3")]) == 2
-    v = json.loads((root / "validate" / "validation.json").read_text())
+    with pytest.raises(NotValidated, match="it is underpowered: frozen_procedural.flow_zero n=1<20"):
+        build_report(root / "validate", tmp_path / "r6", validation=root / "validate" / "validation.json")
+    v = json.loads(_powered(root, tmp_path).read_text())
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**v, "config_hash": "0123456789abcdef"}))
     with pytest.raises(NotValidated, match="ran with config 0123456789abcdef"):
         build_report(root / "validate", tmp_path / "r4", validation=other)
     assert main(["report", str(root / "validate"), "--out", str(tmp_path / "r5"), "--unvalidated"]) == 0
     md = (tmp_path / "r5" / "report.md").read_text()
-    assert md.startswith("# GeoT2V-Bench report — UNVALIDATED") and "NOT VALIDATED" in md.splitlines()[2]
+    assert md.splitlines()[0].startswith("**NOT VALIDATED") and md.splitlines()[2] == "# GeoT2V-Bench report — UNVALIDATED"
     assert all("(UNVALIDATED)" in h for h in md.splitlines() if h.startswith("## table"))
     assert "UNVALIDATED" in (tmp_path / "r5" / "index.html").read_text()[:400]
     for f in (tmp_path / "r5").glob("*.csv"):
         assert f.read_text().startswith("# UNVALIDATED"), f
         assert len(pd.read_csv(f, comment="#"))
+
+
+def test_a_malformed_validation_is_a_one_line_error(validated, tmp_path, capsys):
+    from geot2v.cli import main
+
+    root, _ = validated
+    bad = tmp_path / "v.json"
+    bad.write_text("[]")
+    assert main(["report", str(root / "validate"), "--out", str(tmp_path / "r"), "--validation", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(bad) in err and "not a validation file" in err
 
 
 def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
