@@ -383,9 +383,10 @@ PLANS = {
         "estimated-cpu",
         "controlbench build estimated-cpu --out suite && controlbench validate suite --preset smoke "
         "--set camera=colmap --out validate --workers 2",
-        "101 clips in 40.3 min on 2 CPU cores at its former size; sized now for power, about twice that"),
+        "228 clips, not yet timed at this size; its former 101 clips took 40.3 min on 2 CPU cores"),
     "smoke": Plan("default-cpu", "controlbench build default-cpu --out suite && controlbench validate suite "
-                  "--preset smoke --out validate --workers 2", "not yet measured"),
+                  "--preset smoke --out validate --workers 2",
+                  "not timed; its 6 clips a control family are below the least n of 20, so raise its counts"),
     "offline": Plan("default", "controlbench build default --out suite && controlbench validate suite "
                     "--preset offline --out validate --workers 8", "GPU work: about 1-2 min per clip on one H100"),
     "paper": Plan("default", "controlbench build default --out suite && controlbench validate suite "

@@ -190,13 +190,19 @@ def test_resume_redoes_a_clip_replaced_under_the_same_id(tmp_path):
     from geot2v.io.atomic import write_json
     from geot2v.io.video import input_sha256
     from geot2v.panel.run import _done
+    from geot2v.stages import STAGE_VERSIONS
 
     src = tmp_path / "clip"
     write_png_folder(src, np.zeros((3, 8, 8, 3), np.uint8))
     cdir = tmp_path / "run" / "c"
-    write_json(cdir / "profile.json", {"provenance": {"config_hash": "h"}, "status": {},
-                                       "input": {"sha256": input_sha256(src)}})
+    prof = {"provenance": {"config_hash": "h", "stage_versions": STAGE_VERSIONS}, "status": {},
+            "input": {"sha256": input_sha256(src)}}
+    write_json(cdir / "profile.json", prof)
     assert _done(cdir, "h", src) and not _done(cdir, "other", src)
+    # a profile of other code is redone (its unchanged stages come back from their caches)
+    write_json(cdir / "profile.json", prof | {"provenance": {"config_hash": "h"}})
+    assert not _done(cdir, "h", src)
+    write_json(cdir / "profile.json", prof)
     write_png_folder(src, np.full((3, 8, 8, 3), 7, np.uint8))  # new content, same id
     assert not _done(cdir, "h", src)
 

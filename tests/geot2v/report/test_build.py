@@ -29,7 +29,7 @@ def test_report_states_validation_first(validated, tmp_path):
     assert list((tmp_path / "r").glob("gallery_*.jpg")) and "without `previews.npz`" not in rep.read_text()
     assert "UNVALIDATED" not in rep.read_text() and not (tmp_path / "r" / "tableA4_controlbench.csv").read_text().startswith("#")
     appendix = (tmp_path / "r" / "validation.md").read_text()
-    assert appendix.startswith("# Appendix: metric-semantics validation") and "frozen.flow_zero" in appendix
+    assert appendix.startswith("# Appendix: metric-semantics validation") and "frozen_procedural.flow_zero" in appendix
     assert "## Appendix: metric-semantics validation" in rep.read_text()
 
 
