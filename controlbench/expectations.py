@@ -383,6 +383,15 @@ def _panel_stage_versions(df) -> dict:
     return parse_stage_versions(labels.pop()) if len(labels) == 1 else {}
 
 
+def _split_of_suite(suite: dict) -> dict:
+    """Which split a suite drew its real sources from, with its salt and each source's split and kind."""
+    real = (suite.get("spec") or {}).get("real") or {}
+    kinds = ((suite.get("notes") or {}).get("real") or {}).get("kinds") or {}
+    return {"split": real.get("split", "all"), "salt": real.get("split_salt", ""),
+            "sources": {k: {"split": v.get("split"), "kind": v.get("kind"), "distinct": v.get("distinct")}
+                        for k, v in sorted(kinds.items())}}
+
+
 def validation_record(spec, suite_dir: Path, out: Path, df, summary: dict, results: list,
                       expectations_file) -> ValidationRecord:
     """What was judged, with which preset, backends, config and code, and the outcome. A family the suite
@@ -400,7 +409,7 @@ def validation_record(spec, suite_dir: Path, out: Path, df, summary: dict, resul
         created=datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         n_clips=int(len(df)), expectations=tuple(results), suite=str(suite_dir),
         suite_spec=read_json(suite_json) if suite_json.exists() else None,
-        split=(read_json(suite_json).get("split") if suite_json.exists() else None),
+        split=_split_of_suite(read_json(suite_json)) if suite_json.exists() else None,
         expectations_file=str(expectations_file), panel=summary,
         table_a4=table_a4(df).to_dict(orient="records"))
 

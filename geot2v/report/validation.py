@@ -361,8 +361,10 @@ def find_vouching(df: pd.DataFrame, dirs: list[Path] | None = None) -> tuple[Pat
     preset = "/".join(panel_settings(df)["preset"]) or "?"
     same = [(p, v) for p, v, _ in found if v is not None and v.preset == preset]
     if not same:
-        return None, None, f"no committed validation of preset {preset} (searched {len(found)} in " \
-                           f"{', '.join(str(d) for d in (dirs if dirs is not None else registry_dirs()))})"
+        where = ", ".join(str(d) for d in (dirs if dirs is not None else registry_dirs()))
+        bad = sum(v is None for _, v, _ in found)
+        unread = f"; {bad} of them unreadable, e.g. {found[[v is None for _, v, _ in found].index(True)][2]}" if bad else ""
+        return None, None, f"no committed validation of preset {preset} (found {len(found)} in {where}{unread})"
     p, v = max(same, key=lambda pv: (not mismatch(pv[1], df), pv[1].n_clips))
     return None, None, f"the committed {describe(p, v)} cannot vouch: {vouches(v, df)[1]}"
 

@@ -61,6 +61,7 @@ def test_smoke_suite_validates_every_direction_and_is_underpowered(validated):
             assert r["status"] in ("pass", "not_applicable") or (r["status"] == "underpowered" and r["holds"]), r
     assert v["preset"] == "smoke" and v["backends"]["camera"] == "oracle"
     assert v["stage_versions"] == STAGE_VERSIONS and v["code"]["git"]
+    assert v["split"]["split"] == "all" and all(k["kind"] for k in v["split"]["sources"].values())
     assert (root / "validate" / "validation.md").exists() and (root / "validate" / "family_cemr.png").exists()
 
 
