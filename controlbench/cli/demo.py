@@ -40,5 +40,12 @@ def run(a) -> int:
     rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",
                        unvalidated=rc != 0)
     print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
-    # the demo's job is done when every claim it could judge held; a smoke suite is underpowered by design
-    return 0 if rc in (0, UNDERPOWERED) else rc
+    # the demo's job is done when every claim it could judge held: a smoke suite is underpowered by design,
+    # and a family it has no clip of (no real data under the real root) is said, not a failed claim
+    from geot2v.report.validation import read_validation
+
+    v = read_validation(out / "validate" / "validation.json")
+    missing = [r.id for r in v.blocking if r.status == "no_clips"]
+    if missing:
+        print(f"      not judged, no clips in this suite: {', '.join(missing)}")
+    return 0 if all(r.status in ("underpowered", "no_clips") for r in v.blocking) else rc

@@ -8,6 +8,7 @@ import pytest
 from controlbench.expectations import FAILED, UNDERPOWERED
 from geot2v.runspec import RunSpec
 from geot2v.stages import STAGE_VERSIONS
+from tests.conftest import DATA
 
 
 @pytest.fixture(scope="session")
@@ -55,9 +56,12 @@ def test_smoke_suite_validates_every_direction_and_is_underpowered(validated):
     clips a family it is underpowered, so it can never vouch for a report."""
     root, rc = validated
     v = json.loads((root / "validate" / "validation.json").read_text())
-    assert rc == UNDERPOWERED and not v["passed"] and not v["failed_required"] and v["underpowered_required"]
+    # without the shared real data the suite has no public-real clip, so that required claim has none
+    no_real = [] if DATA.exists() else ["public_real.active"]
+    assert rc == (FAILED if no_real else UNDERPOWERED) and not v["passed"] and v["underpowered_required"]
+    assert v["failed_required"] == no_real
     for r in v["expectations"]:
-        if r["required"]:
+        if r["required"] and r["id"] not in no_real:
             assert r["status"] in ("pass", "not_applicable") or (r["status"] == "underpowered" and r["holds"]), r
     assert v["preset"] == "smoke" and v["backends"]["camera"] == "oracle"
     assert v["stage_versions"] == STAGE_VERSIONS and v["code"]["git"]

@@ -52,7 +52,7 @@ def test_heldout_protocol_scores_the_withheld_frames_of_a_static_scene(tiny_prof
 def test_a_protocol_runs_beside_the_panel_from_its_stage_caches_into_the_report(validated, tmp_path):
     """flow_backends on four clips of the smoke validation run: no stage but the metrics is recomputed,
     each gets a DIS CEMR, and the report's A13 table compares it with Farneback's on the same renders
-    (completion: 4 of the 10 clips)."""
+    (completion: 4 of the suite's clips)."""
     root, _ = validated
     run = tmp_path / "run"
     shutil.copytree(root / "validate", run)
@@ -69,7 +69,8 @@ def test_a_protocol_runs_beside_the_panel_from_its_stage_caches_into_the_report(
 
     a13 = pd.read_csv(tmp_path / "rep" / "sanity_tableA13_flow_backends.csv", comment="#")
     whole = a13[(a13["group"] == "All") & (a13["comparison"] == "farneback vs dis CEMR")].iloc[0]
-    assert whole["n"] == 4 and whole["completion_pct"] == pytest.approx(40.0) and np.isfinite(whole["pearson"])
+    n_clips = len(read_json(run / "manifest_rows.json"))  # 10 with the shared real clip, 9 without
+    assert whole["n"] == 4 and whole["completion_pct"] == pytest.approx(400 / n_clips) and np.isfinite(whole["pearson"])
     assert not (a13["comparison"] == "farneback vs raft CEMR").any() or (
         a13[a13["comparison"] == "farneback vs raft CEMR"]["completion_pct"] == 0).all()
 

@@ -7,7 +7,8 @@ import pytest
 
 
 def _powered(root, tmp_path):
-    """The smoke validation restated on enough clips to be powered (see ``powered_copy``)."""
+    """The smoke validation restated on enough clips to be powered (see ``powered_copy``); it needs the
+    shared real clip (without it public real has no clip, which no restatement makes up)."""
     from tests.helpers import powered_copy
 
     doc = json.loads((root / "validate" / "validation.json").read_text())
@@ -17,7 +18,7 @@ def _powered(root, tmp_path):
     return p
 
 
-def test_report_states_validation_first(validated, tmp_path):
+def test_report_states_validation_first(validated, tmp_path, shared_data):
     from geot2v.report.build import build_report
 
     root, _ = validated
@@ -33,7 +34,7 @@ def test_report_states_validation_first(validated, tmp_path):
     assert "## Appendix: metric-semantics validation" in rep.read_text()
 
 
-def test_a_report_finds_a_committed_validation_by_itself(validated, tmp_path):
+def test_a_report_finds_a_committed_validation_by_itself(validated, tmp_path, shared_data):
     """With no --validation the report searches the registry and names what vouches on its first line."""
     from geot2v.report.build import build_report
 
