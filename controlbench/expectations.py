@@ -38,7 +38,7 @@ EXPECTATIONS_FILE = Path(__file__).parent / "specs" / "expectations.toml"
 _OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq}
 _KEYS = {"id", "family", "metric", "kind", "op", "value", "direction", "rate", "required", "claim", "cameras",
          "camera_failure", "other", "min_n", "not_applicable"}
-KINDS = ("absolute", "paired", "compare", "lowest", "describe")
+KINDS = ("absolute", "paired", "compare", "lowest", "highest", "describe")
 PROCEDURAL_SUFFIX = "_procedural"  # controlbench.suite: a control family drawn from procedural scenes
 
 
@@ -222,9 +222,10 @@ def _judge_compare(ex: Expectation, g, df, seed: int) -> dict:
     return out | {"pass_rate": r["pass_rate"], "effect_median": sign * r["stat"], "ci_lo": float(lo), "ci_hi": float(hi)}
 
 
-def _judge_lowest(ex: Expectation, g, df, seed: int) -> dict:
-    """The family's median of the metric is the lowest of every aggregated family of its kind
-    (real-derived, or procedural)."""
+def _judge_extreme(ex: Expectation, g, df, seed: int, sign: float) -> dict:
+    """The family's median of the metric is the lowest (``sign = -1``) or highest (``+1``) of every
+    aggregated family of its kind (real-derived, or procedural); the effect is the difference to the
+    nearest other family's median."""
     proc = ex.family.endswith(PROCEDURAL_SUFFIX) or ex.family == "procedural_static"
     others = sorted(f for f in set(df["family"].astype(str)) - {ex.family}
                     if not _qualitative(f) and (f.endswith(PROCEDURAL_SUFFIX) or f == "procedural_static") == proc)
@@ -236,9 +237,23 @@ def _judge_lowest(ex: Expectation, g, df, seed: int) -> dict:
     out = {"n_evaluable": int(len(a)), "note": "against " + ", ".join(others)}
     if not len(a) or not rest:
         return out
-    r = _bootstrap_share([a, *rest], lambda gs: -(np.median(gs[0]) - min(np.median(x) for x in gs[1:])), seed)
-    lo, hi = np.sort(-np.quantile(r["boots"], [0.025, 0.975]))
-    return out | {"pass_rate": r["pass_rate"], "effect_median": -r["stat"], "ci_lo": float(lo), "ci_hi": float(hi)}
+
+    def stat(gs):  # > 0 where the claim holds
+        m0, ms = np.median(gs[0]), [np.median(x) for x in gs[1:]]
+        return m0 - max(ms) if sign > 0 else min(ms) - m0
+    r = _bootstrap_share([a, *rest], stat, seed)
+    lo, hi = np.sort(sign * np.quantile(r["boots"], [0.025, 0.975]))
+    return out | {"pass_rate": r["pass_rate"], "effect_median": sign * r["stat"], "ci_lo": float(lo), "ci_hi": float(hi)}
+
+
+def _judge_lowest(ex: Expectation, g, df, seed: int) -> dict:
+    """The family's median of the metric is the lowest of every aggregated family of its kind."""
+    return _judge_extreme(ex, g, df, seed, -1.0)
+
+
+def _judge_highest(ex: Expectation, g, df, seed: int) -> dict:
+    """The family's median of the metric is the highest of every aggregated family of its kind."""
+    return _judge_extreme(ex, g, df, seed, 1.0)
 
 
 def _judge_describe(ex: Expectation, g, df, seed: int) -> dict:
@@ -249,7 +264,7 @@ def _judge_describe(ex: Expectation, g, df, seed: int) -> dict:
 
 
 JUDGES = {"absolute": _judge_absolute, "paired": _judge_paired, "compare": _judge_compare,
-          "lowest": _judge_lowest, "describe": _judge_describe}
+          "lowest": _judge_lowest, "highest": _judge_highest, "describe": _judge_describe}
 assert set(JUDGES) == set(KINDS), "every expectation kind has one judge"
 
 

@@ -57,7 +57,7 @@ from geot2v.io.video import write_mp4, write_png_folder
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
-PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "gpu-check")
+PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "calibration-cpu", "gpu-check")
 PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 
 # 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points;

@@ -8,8 +8,9 @@ identity. All apply equally to procedural and real sources.
 frozen             one frame repeated: zero flow, one camera
 digital_zoom       progressive centred crop-and-resize of every frame (or of one, ``still=1``):
                    a focal length growing along the source's path, no parallax of its own
-lateral_warp       progressive 2D translation + shear of every frame (or of one): image motion
-                   that no camera makes
+lateral_warp       progressive horizontal sliding of every frame (or of one) whose travel changes
+                   sign down the image (bands of rows sliding in opposite directions): image
+                   motion that no rigid camera makes (:func:`lateral_displacement`)
 texture_repaint    time-varying re-texturing of image regions: appearance no static scene has
 tps_warp           smoothly time-varying thin-plate-spline deformation of a foreground region
 occlusion_swap     an occluding patch that jumps between two places mid-clip (qualitative)
@@ -173,6 +174,24 @@ def horizontal_drift(frames: np.ndarray, size: int = 96, every: int = 4) -> floa
     return float(np.mean(acc)) if acc else 0.0
 
 
+def lateral_displacement(h: int, w: int, T: int, strength: float, bands: float, shear: float, sign: float = 1.0):
+    """The lateral warp's horizontal displacement (T, H, 1) in px: over the clip each row slides by
+    ``sign * s_t * strength * w * cos(pi * bands * (y + 0.5) / h)`` plus a shear ``sign * s_t * shear * (y - h/2)``,
+    ``s_t`` going from -1/2 to 1/2. With ``bands`` >= 1 neighbouring bands of rows slide in opposite
+    directions: no rigid camera moves the rows of a static scene so (a rotation moves them all one way, a
+    translation by an amount that falls with depth, never reversing it across bands of rows); ``bands =
+    0`` is a uniform shift, which a panning camera makes.
+
+    >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0)
+    >>> d.shape, float(d[-1, 0, 0]) > 0 > float(d[-1, -1, 0])  # top and bottom rows slide apart
+    ((3, 4, 1), True)
+    """
+    s = np.linspace(-0.5, 0.5, T)[:, None, None]
+    y = (np.arange(h, dtype=np.float64) + 0.5)[None, :, None]
+    profile = np.cos(np.pi * bands * y / h)
+    return (sign * s * (strength * w * profile + shear * (y - h / 2.0))).astype(np.float32)
+
+
 def _lateral(frames, gt, p, rng):
     T, h, w = frames.shape[:3]
     k = _base_index(T, p["frame"])
@@ -182,22 +201,17 @@ def _lateral(frames, gt, p, rng):
     # apparent motion (Table A4: lateral warp 5.64 px/frame against public real's 2.66) instead of cancelling it
     coin = 1.0 if rng.random() < 0.5 else -1.0
     sign = float(np.sign(drift)) if abs(drift) >= 0.05 else coin
-    s = np.linspace(-0.5, 0.5, T)
-    tx = sign * p["strength"] * w * s  # translation in px
-    sh = sign * p["shear"] * s  # shear dx/dy
+    d = lateral_displacement(h, w, T, p["strength"], p["bands"], p["shear"], sign)
     jj, ii = _grid(h, w)
-    cy = h / 2.0
-    out = []
-    for t in range(T):
-        # out(x, y) = frame(x - tx - sh*(y-cy), y)
-        out.append(_remap(frames[k if still else t], jj - tx[t] - sh[t] * (ii + 0.5 - cy), ii))
+    # out(x, y) = frame(x - d_t(y), y)
+    out = [_remap(frames[k if still else t], jj - d[t], ii) for t in range(T)]
     notes = {**gt.notes, "control": "lateral_warp", "base_frame": k if still else "every frame"}
     flow = valid = None
     if still:
         flows, valids = [], []
         for t in range(T - 1):
-            fx = (tx[t + 1] - tx[t]) + (sh[t + 1] - sh[t]) * (ii + 0.5 - cy)
-            src_x = jj - tx[t] - sh[t] * (ii + 0.5 - cy)
+            fx = np.broadcast_to(d[t + 1] - d[t], (h, w))
+            src_x = jj - d[t]
             nx = jj + fx
             valids.append((src_x >= 0) & (src_x <= w - 1) & (nx >= 0) & (nx <= w - 1))
             flows.append(np.stack([fx, np.zeros_like(fx)], -1))
@@ -360,11 +374,13 @@ CONTROLS: dict[str, Control] = {
                                         "still": Param(0.0, 0.0, 1.0, "1: zoom into one frame; 0: into every frame"),
                                         "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
                 "progressive centred crop-and-resize of the clip (or of one frame)"),
-        Control("lateral_warp", _lateral, {"strength": Param(0.5, 0.0, 1.0, "total translation, fraction of width"),
-                                           "shear": Param(0.3, 0.0, 1.0, "total shear dx/dy"),
+        Control("lateral_warp", _lateral, {"strength": Param(0.5, 0.0, 1.0, "total travel of a row, fraction of width"),
+                                           "bands": Param(2.0, 0.0, 6.0, "half-periods of the travel's cosine profile "
+                                                                         "down the image (0: a uniform shift)"),
+                                           "shear": Param(0.0, 0.0, 1.0, "total shear dx/dy"),
                                            "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
                                            "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
-                "progressive 2D translation and shear of the clip (or of one frame)"),
+                "progressive sliding of bands of rows in opposite directions (or of one frame)"),
         Control("texture_repaint", _repaint, {"strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
                                               "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
                                               "regions": Param(3, 1, 12, "number of repainted regions")},

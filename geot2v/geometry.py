@@ -130,3 +130,44 @@ def pixel_rays(K: np.ndarray, T: np.ndarray, h: int, w: int, ss: int = 1) -> tup
     d = dc @ R  # R^T dc for each row
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return np.broadcast_to(c, d.shape).copy(), d
+
+
+def rigid_flow_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """How much of a flow field no rigid camera motion explains: the RMS residual (px) of the best
+    instantaneous rigid motion (angular velocity w, translation v) fitted by linear least squares to
+    ``flow`` (H, W, 2) at pixels of known ``depth`` (H, W), intrinsics ``K`` (Longuet-Higgins and
+    Prazdny's motion field: with normalised coordinates (x, y) and depth Z, the flow is
+    u = (x y w_x - (1 + x^2) w_y + y w_z) + (-v_x + x v_z) / Z, v = ((1 + y^2) w_x - x y w_y - x w_z)
+    + (-v_y + y v_z) / Z, scaled by the focal lengths). Small for two views of one static scene (the
+    linearisation's error, second order in the rotation), large for a flow that varies across the image
+    as no camera makes it.
+
+    >>> K = np.array([[50.0, 0, 32], [0, 50, 32], [0, 0, 1]])
+    >>> jj, ii = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
+    >>> Z = 2 + jj / 64  # a slanted plane, seen by a camera moving sideways: flow -f v_x / Z
+    >>> f = np.stack([-50 * 0.01 / Z, np.zeros_like(Z)], -1)
+    >>> round(rigid_flow_residual(f, Z, K), 6)
+    0.0
+    >>> bands = np.stack([np.cos(np.pi * 2 * ii / 64), np.zeros_like(Z)], -1)  # rows sliding both ways
+    >>> rigid_flow_residual(bands, Z, K) > 0.5
+    True
+    """
+    h, w = depth.shape
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    x, y = (jj - cx) / fx, (ii - cy) / fy
+    ok = np.isfinite(depth) & (depth > 0) & np.isfinite(flow).all(-1)
+    if valid is not None:
+        ok &= valid
+    x, y, iz = x[ok], y[ok], 1.0 / depth[ok]
+    zero = np.zeros_like(x)
+    # rows: [w_x, w_y, w_z, v_x, v_y, v_z]
+    Au = fx * np.stack([x * y, -(1 + x**2), y, -iz, zero, x * iz], 1)
+    Av = fy * np.stack([1 + y**2, -x * y, -x, zero, -iz, y * iz], 1)
+    A = np.concatenate([Au, Av])
+    b = np.concatenate([flow[..., 0][ok], flow[..., 1][ok]])
+    if len(b) < 12:
+        return float("nan")
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    r = A @ sol - b
+    return float(np.sqrt(np.mean(r[: len(x)] ** 2 + r[len(x):] ** 2)))

@@ -90,7 +90,7 @@ def test_the_shipped_expectations_state_their_power():
 def test_an_expectation_file_without_power_or_reasons_is_refused(tmp_path):
     from geot2v.errors import SpecError
 
-    base = 'version = 1\n[power]\nabsolute = 20\npaired = 20\ncompare = 20\nlowest = 20\n'
+    base = 'version = 1\n[power]\nabsolute = 20\npaired = 20\ncompare = 20\nhighest = 20\nlowest = 20\n'
     one = '[[expect]]\nid = "a"\nfamily = "f"\nmetric = "cemr"\nkind = "absolute"\nop = ">="\nvalue = 0.5\nclaim = "c"\n'
     p = tmp_path / "e.toml"
     p.write_text(base.replace("lowest = 20\n", "") + one)
@@ -101,3 +101,15 @@ def test_an_expectation_file_without_power_or_reasons_is_refused(tmp_path):
         load_expectations(p)
     p.write_text(base + one)
     assert load_expectations(p)[0].min_n == 20
+
+
+def test_highest_is_lowest_mirrored():
+    ex = Expectation("texture_repaint.highest", "texture_repaint", "e_med", "highest", "repaint highest", rate=0.9,
+                     required=True, min_n=1)
+    r = evaluate([ex], _control_rows(), "colmap")[0]
+    # repaint's median 0.165 against the next highest aggregated family (TPS, 0.07); shuffled is qualitative
+    assert r.status == "pass" and r.effect_median == pytest.approx(0.165 - 0.07) and "shuffled" not in r.note
+    df = _control_rows()
+    df.loc[df["clip_id"] == "t1", "e_med"] = 0.5
+    df.loc[df["clip_id"] == "t2", "e_med"] = 0.4
+    assert evaluate([ex], df, "colmap")[0].status == "fail"

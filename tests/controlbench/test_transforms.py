@@ -54,20 +54,24 @@ def test_shuffled_is_a_permutation(small_orbit):
     assert np.allclose(g.T_w2c, gt.T_w2c[perm])
 
 
-@pytest.mark.parametrize("name", ["digital_zoom", "lateral_warp"])
-def test_zoom_and_lateral_have_no_parallax(name):
+def test_zoom_has_no_parallax_and_the_lateral_warp_no_homography():
+    """A zoom into one frame is a homography between its frames (a focal change, no parallax); so was a
+    uniform lateral shift (bands = 0), which a panning camera makes; rows sliding in opposite directions
+    are not."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
 
     frames, gt = render_clip("indoor_room", 2, PathSpec("orbit", "slow", 9, seed=2), RenderSpec(128, 2))
-    params = {"strength": 0.4} if name == "digital_zoom" else {"strength": 0.3, "shear": 0.0}
-    out, _ = apply_control(name, frames, gt, {**params, "still": 1.0}, seed=0)
-    for t in (0, 4, 7):
-        res, inl = homography_residual(out[t], out[t + 1])
-        assert res < 0.5 and inl > 0.8, (t, res, inl)
+    zoom, _ = apply_control("digital_zoom", frames, gt, {"strength": 0.4, "still": 1.0}, seed=0)
+    uniform, _ = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "bands": 0.0, "still": 1.0}, seed=0)
+    bands, _ = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "still": 1.0}, seed=0)
+    for out in (zoom, uniform):
+        for t in (0, 4, 7):
+            res, inl = homography_residual(out[t], out[t + 1])
+            assert res < 0.5 and inl > 0.8, (t, res, inl)
     # the source orbit itself has parallax: a single homography explains it worse
     res_src, _ = homography_residual(frames[0], frames[8])
-    res_ctrl, _ = homography_residual(out[0], out[8])
-    assert res_ctrl < res_src
+    assert homography_residual(zoom[0], zoom[8])[0] < res_src
+    assert homography_residual(bands[0], bands[8])[0] > 2 * homography_residual(uniform[0], uniform[8])[0]
 
 
 def test_zoom_gt_is_a_focal_change(small_orbit):
@@ -166,3 +170,42 @@ def test_controls_are_pure(small_orbit):
         a, _ = apply_control(name, frames, gt, seed=9)
         b, _ = apply_control(name, frames, gt, seed=9)
         assert np.array_equal(a, b), name
+
+
+def _warped_flow(gt, d, t):
+    """The flow of a lateral-warped moving clip from frame t to t+1, its depth and valid mask, in the warped
+    frame's pixels: the pixel q = (x, y) shows source pixel p = (x - d_t(y), y), which moves by the source
+    flow F(p) and is shown at p + F(p) + (d_{t+1}(y + F_y), 0)."""
+    import cv2
+
+    h, w = gt.depth.shape[1:]
+    jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    px = jj - d[t][:, None]
+    F = np.stack([cv2.remap(gt.flow[t][..., c].astype(np.float32), px, ii, cv2.INTER_LINEAR) for c in range(2)], -1)
+    Z = cv2.remap(gt.depth[t].astype(np.float32), px, ii, cv2.INTER_NEAREST)
+    V = cv2.remap(gt.flow_valid[t].astype(np.uint8), px, ii, cv2.INTER_NEAREST).astype(bool) & (px >= 0) & (px <= w - 1)
+    F[..., 0] += np.interp((ii + F[..., 1]).ravel(), np.arange(h), d[t + 1]).reshape(h, w) - d[t][:, None]
+    return F, Z, V
+
+
+@pytest.mark.parametrize("scene, path", [("object_centric", "orbit"), ("indoor_room", "lateral"),
+                                         ("outdoor_street", "dolly")])
+def test_no_rigid_camera_explains_the_lateral_warp(scene, path):
+    """With the procedural ground truth (depth, flow, cameras), the best rigid camera motion explains a
+    static scene's flow exactly and a uniform shift nearly so (a pan makes it), but not rows sliding in
+    opposite directions: the lateral warp's residual is several times the uniform shift's."""
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from controlbench.transforms import lateral_displacement
+    from geot2v.geometry import rigid_flow_residual
+
+    frames, gt = render_clip(scene, 0, PathSpec(path, "slow", 49, seed=0), RenderSpec(64, 2))
+    h, w = frames.shape[1:3]
+    ts = range(0, 48, 6)
+    source = np.median([rigid_flow_residual(gt.flow[t], gt.depth[t], gt.K[t], gt.flow_valid[t]) for t in ts])
+    res = {}
+    for bands in (0.0, 2.0):  # 0: the former uniform shift; 2: the control's default
+        d = lateral_displacement(h, w, 49, 0.5, bands, 0.0)[..., 0]
+        res[bands] = np.median([rigid_flow_residual(*_warped_flow(gt, d, t)[:2], gt.K[t], _warped_flow(gt, d, t)[2])
+                                for t in ts])
+    assert source < 0.02 and res[0.0] < 0.15
+    assert res[2.0] > 0.25 and res[2.0] > 3 * res[0.0], (source, res)
