@@ -80,6 +80,23 @@ class NotValidated(GeoT2VError):
                          "not validated)")
 
 
+class Stopped(GeoT2VError):
+    """A run was asked to stop (SIGTERM, SIGINT): its workers were stopped and their clips recorded for a
+    retry; the command exits with ``128 + signum``, as a process ended by that signal does.
+
+    >>> e = Stopped(15); (str(e), e.exit_code)
+    ('stopped by signal 15 (SIGTERM); the clips in flight are recorded for a retry: run again to resume', 143)
+    """
+
+    def __init__(self, signum: int):
+        import signal
+
+        self.signum = signum
+        self.exit_code = 128 + signum
+        super().__init__(f"stopped by signal {signum} ({signal.Signals(signum).name}); the clips in flight are "
+                         "recorded for a retry: run again to resume")
+
+
 class StageFailed(GeoT2VError):
     """A pipeline stage could not produce a result; carries the reason recorded in the profile and,
     where the stage found something worth showing (the cameras of a clip with unposed frames), its record."""

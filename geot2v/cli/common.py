@@ -65,7 +65,7 @@ def dispatch(ap: argparse.ArgumentParser, argv) -> int:
         return a.fn(a)
     except GeoT2VError as e:
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
-        return 2
+        return getattr(e, "exit_code", 2)
     except OSError as e:  # the file system refused (an output folder that is a file, no space, no permission)
         where = e.filename or "?"
         print(f"{ap.prog}: error: {where}: {e.strerror or type(e).__name__}", file=sys.stderr)

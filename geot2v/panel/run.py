@@ -18,17 +18,21 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import pickle
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
-from geot2v.errors import InputError, SpecError
+from geot2v.errors import InputError, SpecError, Stopped
 from geot2v.io.atomic import read_json, safe_join, sha256_file, write_json
+from geot2v.io.lock import RunLock
 from geot2v.panel.manifest import read_manifest
 from geot2v.profile import write_failure
 from geot2v.runspec import RunSpec
@@ -123,7 +127,54 @@ def _packs(todo: list[dict], pack: int) -> list[list[dict]]:
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
 
 
+@contextlib.contextmanager
+def stop_on_signals(signals=(signal.SIGTERM, signal.SIGINT)):
+    """SIGTERM and SIGINT raise :class:`~geot2v.errors.Stopped` in the main thread while the block runs (the
+    executors then stop their workers and record their clips for a retry); elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise Stopped(signum)
+    old = {s: signal.signal(s, stop) for s in signals}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) -> None:
+    """Terminate every running worker (kill it after ``grace_s``) and record its unfinished clips for a
+    retry: a resumed run redoes them from their stage caches."""
+    for proc, *_ in running.values():
+        if proc.poll() is None:
+            proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc, rows, clip_dirs, *_ in running.values():
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for row, clip_dir in zip(rows, clip_dirs):
+            if not _done(clip_dir, spec.config_hash):
+                write_failure(clip_dir, spec, row, why, "worker", retry=True)
+    running.clear()
+
+
 def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1):
+    """:func:`_run_local_loop`, its workers stopped and recorded when the run is stopped (a signal, an error)."""
+    running: dict[int, tuple] = {}
+    try:
+        return _run_local_loop(todo, spec, clips_root, workers, bar, timeout_s, pack, running)
+    except BaseException as e:
+        _stop_workers(running, spec, str(e) if isinstance(e, Stopped) else f"stopped by {type(e).__name__}")
+        raise
+
+
+def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack, running: dict):
     """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
     n_gpus = _gpu_count()
     if n_gpus and workers > n_gpus and spec.until is None:
@@ -131,7 +182,6 @@ def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1)
                     "H200 finished none in 330 s against ~167 s for one alone (benchmarks/RESULTS.md); --pack "
                     "fits several clips in one process instead", workers, n_gpus)
     pending = _packs(todo, pack)
-    running: dict[int, tuple] = {}
     results = []
     logs = Path(clips_root).parent / "logs"  # each worker's stderr (fit progress, warnings), kept
     logs.mkdir(parents=True, exist_ok=True)
@@ -149,6 +199,7 @@ def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1)
                 env.setdefault(var, threads)
             if n_gpus:
                 env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
+            env["GEOT2V_PANEL_PARENT"] = str(os.getpid())  # the worker dies with this process
             job = pickle.dumps({"rows": rows, "spec": spec, "clip_dirs": [str(d) for d in clip_dirs]})
             n_started += 1
             log_path = logs / f"worker-{os.getpid()}-{n_started:05d}.log"
@@ -218,25 +269,40 @@ def _run_ray(todo, spec: RunSpec, clips_root, address, gpus_per_clip, bar, pack=
             dirs = [str(safe_join(clips_root, r["clip_id"])) for r in rows]
             refs[remote.remote(rows, spec, dirs)] = rows
         results = []
-        while refs:
-            ready, _ = ray.wait(list(refs), num_returns=1)
-            for ref in ready:
-                rows = refs.pop(ref)
-                try:
-                    res = ray.get(ref)
-                except Exception as e:  # the worker died: record it, keep going
-                    reason = f"ray task failed: {type(e).__name__}: {e}"
-                    res = []
-                    for row in rows:
-                        write_failure(safe_join(clips_root, row["clip_id"]), spec, row, reason, "worker", retry=True)
-                        res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
-                for r in res:
-                    results.append(r)
-                    bar.update(r)
+        try:
+            _collect_ray(ray, refs, results, spec, clips_root, bar)
+        except BaseException as e:  # stopped: cancel the tasks in flight, record their clips for a retry
+            for ref, rows in refs.items():
+                ray.cancel(ref, force=True)
+                for row in rows:
+                    d = safe_join(clips_root, row["clip_id"])
+                    if not _done(d, spec.config_hash):
+                        write_failure(d, spec, row, str(e) if isinstance(e, Stopped) else f"stopped by {type(e).__name__}",
+                                      "worker", retry=True)
+            raise
         return results
     finally:
         if started:
             ray.shutdown()
+
+
+def _collect_ray(ray, refs: dict, results: list, spec: RunSpec, clips_root, bar) -> None:
+    """Wait for the Ray tasks in ``refs`` one by one (removing each), recording what they return."""
+    while refs:
+        ready, _ = ray.wait(list(refs), num_returns=1)
+        for ref in ready:
+            rows = refs.pop(ref)
+            try:
+                res = ray.get(ref)
+            except Exception as e:  # the worker died: record it, keep going
+                reason = f"ray task failed: {type(e).__name__}: {e}"
+                res = []
+                for row in rows:
+                    write_failure(safe_join(clips_root, row["clip_id"]), spec, row, reason, "worker", retry=True)
+                    res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
+            for r in res:
+                results.append(r)
+                bar.update(r)
 
 
 class _Progress:
@@ -317,10 +383,17 @@ def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:
                     shutil.copy2(f, dst / f.name)
 
 
-def run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: str = "local", workers: int = 1,
-              address=None, gpus_per_clip: float = 1.0, limit=None, timeout_s: float | None = None,
-              collect_after: bool = True, pack: int = 1, retry_failed: bool = False, only=None,
-              stages_from=None) -> dict:
+def run_panel(manifest, spec: RunSpec | str = "offline", out="run", **kw) -> dict:
+    """:func:`_run_panel` holding ``out``'s lock (:class:`~geot2v.io.lock.RunLock`): one writer per run
+    folder, refused with the holder's PID and start time."""
+    with RunLock(out):
+        return _run_panel(manifest, spec, out, **kw)
+
+
+def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: str = "local", workers: int = 1,
+               address=None, gpus_per_clip: float = 1.0, limit=None, timeout_s: float | None = None,
+               collect_after: bool = True, pack: int = 1, retry_failed: bool = False, only=None,
+               stages_from=None) -> dict:
     """Profile every manifest row into ``out/clips/<id>/`` (resumable) as ``spec`` says (a
     :class:`RunSpec`, or a preset name); its ``until`` stops each clip after that stage (CPU stages on
     one machine, GPU stages later on another); ``pack`` clips per process (or Ray task) have their fits
@@ -364,10 +437,11 @@ def run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: st
     bar = _Progress(len(eligible), len(eligible) - len(todo), clip_dirs=[safe_join(clips_root, r["clip_id"]) for r in todo])
     t0 = time.perf_counter()
     try:
-        if executor == "local":
-            results = _run_local(todo, spec, clips_root, max(1, workers), bar, timeout_s, pack)
-        else:
-            results = _run_ray(todo, spec, clips_root, address, gpus_per_clip, bar, pack)
+        with stop_on_signals():
+            if executor == "local":
+                results = _run_local(todo, spec, clips_root, max(1, workers), bar, timeout_s, pack)
+            else:
+                results = _run_ray(todo, spec, clips_root, address, gpus_per_clip, bar, pack)
     finally:
         bar.close()
     summary = {"clips": len(eligible), "ran": len(results), "skipped_done": len(eligible) - len(todo),

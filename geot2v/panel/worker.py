@@ -9,8 +9,26 @@ import sys
 from geot2v.panel.run import profile_rows
 
 
+def die_with_parent(parent: int) -> None:
+    """Ask the kernel to kill this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), and exit at
+    once if the parent is already gone: a worker never outlives the panel that started it."""
+    import ctypes
+    import os
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the parent's own stop handling still ends its workers
+        pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 def main() -> int:
     """Profile the job's clips; print their results as one JSON line (the parent reads the last line)."""
+    import os
+
+    die_with_parent(int(os.environ.get("GEOT2V_PANEL_PARENT", os.getppid())))
     # progress and warnings go to stderr, which the local executor keeps as RUN/logs/worker-*.log
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     job = pickle.loads(sys.stdin.buffer.read())  # written by geot2v.panel.run._run_local, never by a user

@@ -266,3 +266,78 @@ def test_a_limited_run_records_the_whole_manifest_and_a_later_run_resumes_it(tmp
     assert df.loc["m/c0", "failed_stage"] != "not_run" and not df["gated"].any()
     s2 = run_panel(man, RunSpec.build("smoke", until="ingest"), out=tmp_path / "run")
     assert s2["clips"] == 3 and s2["ran"] == 3  # stopped clips are redone (resumed from their stage cache)
+
+
+def _tagged(tag: str) -> list[int]:
+    """PIDs of the processes whose environment carries ``tag`` (a run and every worker it started)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/environ", "rb") as f:
+                    if tag.encode() in f.read():
+                        out.append(int(d))
+            except OSError:
+                pass
+    return out
+
+
+def test_sigterm_stops_the_workers_and_the_run_resumes_to_the_same_table(validated, tmp_path):
+    """SIGTERM (what timeout, schedulers and systemctl send) mid-fit: the run stops its workers, records
+    their clips for a retry and exits 143; no process of it is left; a resumed run gives the same table."""
+    from geot2v.panel.run import run_panel, running_stage
+
+    root, _ = validated
+    man = tmp_path / "m.csv"
+    keep = _subset_manifest(root, man, n=2)
+    run = tmp_path / "run"
+    tag = f"GEOT2V_TEST_TAG={os.getpid()}-{time.time_ns()}"
+    env = dict(os.environ, GEOT2V_TEST_TAG=tag.split("=", 1)[1])
+    cmd = [sys.executable, "-m", "geot2v.cli", "panel", "run", str(man), "--preset", "smoke", "--out", str(run),
+           "--workers", "2"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while time.time() - t0 < 300 and not any(
+            (running_stage(d) or "").endswith(": fit") for d in run.glob("clips/*/*")):
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before any fit started"
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=60)
+    err = proc.stderr.read().decode()
+    assert rc == 143 and "stopped by signal 15 (SIGTERM)" in err and "Traceback" not in err, err
+    t1 = time.time()
+    while _tagged(tag.split("=", 1)[1]) and time.time() - t1 < 10:
+        time.sleep(0.2)
+    assert not _tagged(tag.split("=", 1)[1])  # no orphaned worker
+    records = [json.loads(f.read_text())["status"] for f in run.glob("clips/**/profile.json")]
+    assert records and all(st["ok"] or st["retry"] for st in records)
+    summary = run_panel(man, "smoke", out=run, workers=2)
+    assert summary["not_ok"] == 0 and summary["clips"] == len(keep)
+    resumed = pd.read_parquet(run / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
+    full = pd.read_parquet(root / "validate" / "panel.parquet").drop(columns=list(TIME_COLS)).set_index("clip_id")
+    pd.testing.assert_frame_equal(resumed, full.loc[resumed.index, resumed.columns], check_dtype=False)
+
+
+def test_one_writer_per_run_folder(tmp_path, caplog):
+    """A second run on a folder in use is refused naming the holder; once the holder is gone its lock is
+    taken over (the operating system released it), and the taking says so."""
+    from geot2v.io.lock import RunInUse, RunLock
+    from geot2v.panel.run import run_panel
+
+    run = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom geot2v.io.lock import RunLock\n"
+                               f"with RunLock({str(run)!r}):\n    print('held', flush=True)\n    time.sleep(60)\n"],
+                              stdout=subprocess.PIPE)
+    assert holder.stdout.readline().strip() == b"held"
+    man = tmp_path / "m.csv"
+    man.write_text(f"clip_id,path\na,{FIX / 'frames'}\n")
+    with pytest.raises(RunInUse, match=f"in use by PID {holder.pid} on .* since "):
+        run_panel(man, RunSpec.build("smoke", until="ingest"), out=run)
+    assert geot2v_main(["panel", "run", str(man), "--preset", "smoke", "--until", "ingest", "--out", str(run)]) == 2
+    holder.kill()
+    holder.wait()
+    with caplog.at_level("WARNING", logger="geot2v.io.lock"):
+        with RunLock(run), RunLock(run):  # re-entrant in one process
+            pass
+    assert f"took over the lock left by PID {holder.pid}" in caplog.text
+    assert run_panel(man, RunSpec.build("smoke", until="ingest"), out=run)["clips"] == 1
