@@ -461,19 +461,59 @@ def write_manifest(rows: list[dict], path: Path) -> None:
         pq.write_table(table, tmp)
 
 
+#: the most clips one build makes unless told otherwise (the paper's suite is 1,600; 10^6 seeds would be
+#: a build of about 2 TB and 400 hours)
+MAX_CLIPS = 20_000
+# bytes per pixel-frame, measured on built suites (H.264 clips at 64-256 px: 0.2-0.4; ground truth with
+# depth and flow, the procedural scenes and their controls: about 9; a real source's: almost nothing)
+_VIDEO_BYTES, _DENSE_GT_BYTES, _SPARSE_GT_BYTES = 0.4, 9.5, 0.1
+
+
+def estimate_bytes(jobs: list[Job], fmt: FairFormat) -> int:
+    """About how many bytes a build of ``jobs`` writes (clips and ground truth), from measured rates."""
+    px = fmt.n_frames * fmt.size * fmt.size
+    dense = sum(1 for j in jobs if j.kind == "procedural" or (j.kind == "control"
+                                                              and j.params["base"]["kind"] == "procedural"))
+    return int(px * (len(jobs) * (_VIDEO_BYTES + _SPARSE_GT_BYTES) + dense * _DENSE_GT_BYTES))
+
+
+def check_plan(jobs: list[Job], spec: SuiteSpec, out: Path, max_clips: int = MAX_CLIPS) -> int:
+    """Refuse a plan over ``max_clips`` clips or larger than the free space at ``out`` (with half again
+    as margin); returns its estimated size in bytes."""
+    import shutil
+
+    size = estimate_bytes(jobs, spec.fmt)
+    if len(jobs) > max_clips:
+        raise SpecError("controls", f"the spec plans {len(jobs)} clips (about {size / 1e9:.1f} GB), over the cap of "
+                                    f"{max_clips} (raise it with --max-clips if that is meant)", spec.origin)
+    probe = out
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    free = shutil.disk_usage(probe).free
+    if size * 1.5 > free:
+        raise InputError(out, f"not enough free space: the build needs about {size / 1e9:.2f} GB "
+                              f"({len(jobs)} clips), {free / 1e9:.2f} GB are free")
+    return size
+
+
 def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None = None,
-                workers: int = 1, progress: bool = True) -> list[dict]:
-    """Build every clip of ``spec`` under ``out``; returns the manifest rows."""
+                workers: int = 1, progress: bool = True, max_clips: int = MAX_CLIPS) -> list[dict]:
+    """Build every clip of ``spec`` under ``out``; returns the manifest rows. The plan is checked first
+    (:func:`check_plan`: a cap on its clips, the free space); ``suite.json`` says ``complete: false`` until
+    the last clip is built, and a build run again resumes (clips whose records match are kept)."""
     from tqdm import tqdm
 
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     jobs, notes = plan_jobs(spec, real_root)
     ids = [j.clip_id for j in jobs]
     if len(set(ids)) != len(ids):
         raise SpecError("controls", "the spec produces duplicate clip ids", spec.origin)
-    write_json(out / "suite.json", {"spec": spec.as_dict(), "spec_version": SPEC_VERSION,
-                                    "origin": spec.origin, "notes": notes, "n_clips": len(jobs)})
+    size = check_plan(jobs, spec, out, max_clips)
+    log.info("building %d clips of %s (about %.2f GB) into %s", len(jobs), spec.name, size / 1e9, out)
+    out.mkdir(parents=True, exist_ok=True)
+    suite = {"spec": spec.as_dict(), "spec_version": SPEC_VERSION, "origin": spec.origin, "notes": notes,
+             "n_clips": len(jobs), "estimated_bytes": size}
+    write_json(out / "suite.json", suite | {"complete": False})
     rows: list[dict] = []
     bar = tqdm(total=len(jobs), desc=f"controlbench build {spec.name}", disable=not progress, unit="clip")
     if workers <= 1:
@@ -493,13 +533,19 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
                 bar.update()
     bar.close()
     write_manifest(rows, out / "manifest.parquet")
+    write_json(out / "suite.json", suite | {"complete": True})
     return rows
 
 
 def read_manifest(suite_dir: str | os.PathLike) -> list[dict]:
 
-    """The rows of a built suite's manifest (typed errors naming the file)."""
+    """The rows of a built suite's manifest (typed errors naming the file; a build that stopped before
+    its end is one, whatever manifest an earlier build left)."""
     p = Path(suite_dir) / "manifest.parquet"
+    sj = Path(suite_dir) / "suite.json"
+    if sj.exists() and read_json(sj).get("complete") is False:
+        raise InputError(sj, "the build of this suite stopped before it finished: run the same controlbench build "
+                             "again to resume it")
     if not p.exists():
         raise InputError(p, "no manifest.parquet: is this a built suite? (controlbench build SPEC --out DIR)")
     return read_parquet_rows(p)

@@ -16,15 +16,21 @@ def add(sub) -> None:
     b.add_argument("--real-root", default=None, help="override the spec's real.root")
     b.add_argument("--workers", type=positive(), default=1)
     b.add_argument("--quiet", action="store_true")
+    b.add_argument("--max-clips", type=positive(), default=None,
+                   help="refuse a plan of more clips than this (default 20000)")
     b.set_defaults(fn=run)
 
 
 def run(a) -> int:
     """Build a suite; print its families and the line on its public-real sub-trajectories."""
-    from controlbench.suite import build_suite, load_spec
+    from controlbench.suite import MAX_CLIPS, build_suite, check_plan, load_spec, plan_jobs
 
     spec = load_spec(a.spec)
-    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet)
+    jobs, _ = plan_jobs(spec, a.real_root)
+    cap = a.max_clips or MAX_CLIPS
+    size = check_plan(jobs, spec, Path(a.out), cap)
+    print(f"planned {len(jobs)} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}")
+    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet, max_clips=cap)
     from collections import Counter
 
     c = Counter(r["family"] for r in rows)

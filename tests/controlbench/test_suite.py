@@ -81,6 +81,53 @@ def test_no_partial_files_after_failure(tmp_path, monkeypatch):
     assert not (tmp_path / "manifest.parquet").exists()
 
 
+def test_an_absurd_plan_is_refused_before_anything_is_written(tmp_path, capsys):
+    """10^6 seeds: the plan's clips and size are named and the cap refuses it; an output folder without the
+    room for a plan is refused likewise; nothing is written."""
+    huge = {**TINY, "procedural": {**TINY["procedural"], "seeds": list(range(1_000_000))}}
+    with pytest.raises(SpecError, match=r"plans 1000002 clips \(about .* GB\), over the cap of 20000"):
+        build_suite(parse_spec(huge), tmp_path / "s", progress=False)
+    assert not (tmp_path / "s").exists()
+    spec = tmp_path / "huge.toml"
+    spec.write_text('version = 1\nname = "huge"\n[format]\nsize = 32\nn_frames = 9\n[procedural]\n'
+                    'scenes = ["object_centric"]\npaths = ["orbit"]\nseeds = [' + ", ".join(map(str, range(30))) + ']\n')
+    assert cb_main(["build", str(spec), "--out", str(tmp_path / "s2"), "--max-clips", "10", "--quiet"]) == 2
+    assert "plans 30 clips" in capsys.readouterr().err and not (tmp_path / "s2").exists()
+
+
+def test_a_build_needs_the_room_it_plans(tmp_path, monkeypatch):
+    import shutil as sh
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(sh, "disk_usage", lambda p: usage(10**9, 10**9 - 1000, 1000))
+    with pytest.raises(InputError, match=r"not enough free space: the build needs about .* GB \(3 clips\)"):
+        build_suite(parse_spec(TINY), tmp_path / "s", progress=False)
+    assert not (tmp_path / "s").exists()
+
+
+def test_an_interrupted_build_says_so_and_resumes(tmp_path, monkeypatch):
+    import controlbench.suite as S
+
+    spec = parse_spec(TINY)
+    real_build_one, calls = S.build_one, []
+
+    def stop_after_one(*a, **k):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real_build_one(*a, **k)
+
+    monkeypatch.setattr(S, "build_one", stop_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        build_suite(spec, tmp_path, progress=False)
+    with pytest.raises(InputError, match="stopped before it finished: run the same controlbench build again"):
+        read_manifest(tmp_path)
+    monkeypatch.setattr(S, "build_one", real_build_one)
+    rows = build_suite(spec, tmp_path, progress=False)
+    assert len(read_manifest(tmp_path)) == len(rows) == 3
+
+
 @pytest.mark.parametrize(
     "patch,field",
     [
