@@ -112,9 +112,25 @@ def _resolve(name: str, settings=()) -> Preset:
     if not kv:
         return p
     changed = _apply(p, kv)
+    _check_backends(changed)
     keep = {k: _field(changed, k) for k in kv if _field(changed, k) != _field(p, k)}
     spec = ",".join(f"{k}={_literal(keep[k])}" for k in sorted(keep))
     return changed.replace(name=f"{base}:{spec}" if spec else base)
+
+
+def _check_backends(p: Preset) -> None:
+    """Refuse a backend name no registry knows when the preset is named, not when its stage runs."""
+    from geot2v.camera import BACKENDS as CAMERAS
+    from geot2v.flow import BACKENDS as FLOWS
+
+    for field_, name, table in [("camera", p.camera, CAMERAS), ("flow", p.flow, FLOWS)] + [
+            ("cemr_flows", b, FLOWS) for b in p.cemr_flows.split("+") if b]:
+        if name not in table:
+            import difflib
+
+            near = difflib.get_close_matches(name, table, n=1)
+            raise SpecError(field_, f"unknown {field_.split('_')[-1].rstrip('s')} backend {name!r}"
+                                    + (f"; did you mean {near[0]}?" if near else "") + f" (known: {', '.join(table)})")
 
 
 def _literal(v) -> str:  # a setting's value as written in a name: bare words stay bare

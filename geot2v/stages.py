@@ -145,18 +145,24 @@ class IngestRecord:
         return p.replace(input=inp, status=p.status.with_([f for f, _ in self.flags], [n for _, n in self.flags]))
 
 
-INPUT_FLAGS = ("truncated_input", "short_input", "upscaled_input", "mixed_size_input")
+INPUT_FLAGS = ("truncated_input", "short_input", "long_input", "upscaled_input", "cropped_input", "mixed_size_input")
+#: a centre crop that keeps less of the frame than this is flagged (a 16:9 frame keeps 0.56 of its width)
+CROP_KEEPS_AT_LEAST = 0.5
 
 
 def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
     """What the fair format had to do to a clip that a reader of its numbers must know: a decode that
-    stopped early, fewer source frames than the format (repeated to fill it), frames smaller than the
-    format (upscaled), frames of several sizes. Each as (flag, note).
+    stopped early, fewer source frames than the format (repeated to fill it), more than it keeps (the
+    rest of the clip is not profiled), frames smaller than the format (upscaled), a centre crop that
+    drops more than half of the frame, frames of several sizes. Each as (flag, note).
 
     >>> from geot2v.clip import FairFormat
     >>> [f for f, _ in input_flags({"truncated": "EOFError", "fair_format": {"source_n_frames": 22,
     ...     "source_hw": [8, 8]}}, FairFormat())]
     ['truncated_input', 'short_input', 'upscaled_input']
+    >>> [f for f, _ in input_flags({"fair_format": {"source_n_frames": 1000, "source_indices": list(range(49)),
+    ...     "source_hw": [100, 2000]}}, FairFormat())]
+    ['long_input', 'upscaled_input', 'cropped_input']
     """
     ff = meta.get("fair_format", {})
     out = []
@@ -166,10 +172,19 @@ def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
     n = ff.get("source_n_frames")
     if n is not None and n < fmt.n_frames and fmt.temporal != "native":
         out.append(("short_input", f"{n} source frames for {fmt.n_frames}: frames repeat in the fair format"))
+    idx = ff.get("source_indices")
+    if n is not None and idx and fmt.temporal != "native":
+        step = max(1.0, (max(idx) - min(idx)) / max(len(idx) - 1, 1))
+        if n - 1 - max(idx) > step:
+            out.append(("long_input", f"{n} source frames: the fair format keeps frames {min(idx)}-{max(idx)}, "
+                                      f"the last {n - 1 - max(idx)} are not profiled"))
     hw = ff.get("source_hw")
     if hw and min(hw) < fmt.size and fmt.spatial != "native":
         to = f"{fmt.size}x{fmt.size} fair format" if fmt.spatial == "crop" else f"{fmt.size} px shorter side"
         out.append(("upscaled_input", f"{hw[1]}x{hw[0]} frames upscaled to the {to}"))
+    if hw and fmt.spatial == "crop" and min(hw) / max(hw) < CROP_KEEPS_AT_LEAST:
+        out.append(("cropped_input", f"{hw[1]}x{hw[0]} frames centre-cropped to a square: "
+                                     f"{min(hw) / max(hw):.0%} of the longer side kept"))
     if meta.get("mixed_sizes"):
         out.append(("mixed_size_input", f"frames of several sizes {meta['mixed_sizes']} brought to one"))
     return out

@@ -454,6 +454,47 @@ def validate_corrupt_manifest(t):
     return ("controlbench", ["validate", str(t), "--out", str(t / "v")]), "error"
 
 
+@case
+def manifest_long_id(t):
+    (t / "m.csv").write_text(f"clip_id,path\n{'x' * 300},{FIX / 'frames'}\nok,{FIX / 'frames'}\n")
+    return _panel(t / "m.csv", t), "rejected"  # the long id is one rejected row, the other clip runs
+
+
+@case
+def manifest_unclosed_quote(t):
+    (t / "m.csv").write_text(f'clip_id,path\na,"{FIX / "frames"}\nb,{FIX / "frames"}\n')
+    return _panel(t / "m.csv", t), "error"
+
+
+@case
+def preset_unknown_camera(t):
+    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "smoke", "--set", "camera=bogus",
+                       "--out", str(t / "o")]), "error"
+
+
+@case
+def report_panel_with_infinity(t):
+    import pandas as pd
+
+    pd.DataFrame({"clip_id": ["a"], "model": ["m"], "preset": ["smoke"], "camera_backend": ["colmap"],
+                  "flow_backend": ["farneback"], "ok": [True], "config_hash": ["h"],
+                  "e_med": [float("-inf")]}).to_parquet(t / "panel.parquet")
+    return ("geot2v", ["report", str(t), "--out", str(t / "r"), "--unvalidated"]), "error"
+
+
+@case
+def build_absurd_plan(t):
+    (t / "s.toml").write_text('version = 1\nname = "x"\n[procedural]\nscenes = ["object_centric"]\n'
+                              'paths = ["orbit"]\nseeds = [' + ",".join(map(str, range(30000))) + "]\n")
+    return ("controlbench", ["build", str(t / "s.toml"), "--out", str(t / "suite"), "--quiet"]), "error"
+
+
+@case
+def report_validation_a_list(t):
+    (t / "v.json").write_text("[]")
+    return ("geot2v", ["report", str(t), "--out", str(t / "r"), "--validation", str(t / "v.json")]), "error"
+
+
 # ------------------------------------------------------------------------------ the check
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_hostile_input_is_handled(name, tmp_path, capsys):
@@ -473,6 +514,8 @@ def test_hostile_input_is_handled(name, tmp_path, capsys):
         got.add("error")
     if rc == 1:
         got.add("exit1")
+    if "rejected manifest row" in err:  # a row the panel could not use, named, the rest run
+        got.add("rejected")
     out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else None
     prof = out / "profile.json" if out is not None else None
     if prof is not None and prof.is_file():

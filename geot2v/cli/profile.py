@@ -26,7 +26,8 @@ def add(sub) -> None:
 
 
 def run(a) -> int:
-    """Profile one clip; print its headline metrics and gate (exit 1 when a stage failed)."""
+    """Profile one clip; print its headline metrics and gate (exit 1 when a stage failed, 0 for a stop that
+    ``--until`` asked for)."""
     from geot2v.profile import Profiler
 
     spec = run_spec(a, a.heldout_every and f"heldout_every={a.heldout_every}")
@@ -43,6 +44,10 @@ def run(a) -> int:
     prof = Profiler(spec, out=a.out, on_stage=say, progress=fit_progress).run(a.clip, gt_path=a.gt, fps=a.fps,
                                                                              prompt=a.prompt)
     m, s = prof.metrics, prof.status
+    if s.stopped_after:  # a deliberate stop (--until) is no failure: say so, exit 0
+        print(f"{a.clip}: stopped after {s.stopped_after} as asked; run again without --until to finish")
+        print(f"  wrote {Path(a.out) / 'profile.json'}")
+        return 0
     print(f"{a.clip}: {'ok' if s.ok else 'stopped at ' + str(s.failed_stage) + ': ' + str(s.reason)}")
     keys = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "camera_confidence")
     print("  " + "  ".join(f"{k}={m[k]:.4g}" if isinstance(m.get(k), float) else f"{k}={m.get(k)}" for k in keys))

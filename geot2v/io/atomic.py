@@ -98,11 +98,16 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
     write_bytes(path, (text + "\n").encode())
 
 
-def read_json(path: str | os.PathLike) -> Any:
-    """The JSON document at ``path``; an :class:`InputError` naming the file when it cannot be one."""
+def _refuse_constant(name: str):
+    raise ValueError(f"non-finite number {name}")
+
+
+def read_json(path: str | os.PathLike, finite: bool = False) -> Any:
+    """The JSON document at ``path``; an :class:`InputError` naming the file when it cannot be one.
+    ``finite``: a ``NaN`` or ``Infinity`` literal (which this project never writes: NaN is null) is refused too."""
     try:
         with open(path) as f:
-            return json.load(f)
+            return json.load(f, parse_constant=_refuse_constant) if finite else json.load(f)
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except IsADirectoryError:
@@ -111,6 +116,8 @@ def read_json(path: str | os.PathLike) -> Any:
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
     except (UnicodeDecodeError, OSError) as e:
         raise InputError(path, f"cannot read JSON ({type(e).__name__}: {e})") from None
+    except ValueError as e:  # a refused constant
+        raise InputError(path, f"not a file of this project: {e} (NaN is written as null)") from None
 
 
 def _read_parquet(path: str | os.PathLike, reader):

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 from geot2v.config import stage_versions_label
+from geot2v.errors import InputError
 from geot2v.io.atomic import atomic_path, read_json, safe_join
 
 SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "psnr_fit", "ssim_med",
@@ -16,11 +17,12 @@ SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr
 
 
 def _f(x):
+    """A number of a profile as a float; anything else, and a non-finite value, NaN (never aggregated)."""
     try:
         x = float(x)
     except (TypeError, ValueError):
         return float("nan")
-    return x if math.isfinite(x) or math.isinf(x) else float("nan")
+    return x if math.isfinite(x) else float("nan")
 
 
 def scale_label(preset_config: dict) -> str:
@@ -111,15 +113,17 @@ def collect(run) -> tuple[Path, int]:
     run = Path(run)
     rows_path = run / "manifest_rows.json"
     if not rows_path.exists():
-        from geot2v.errors import InputError
-
         raise InputError(run, "not a panel run directory (no manifest_rows.json)")
     manifest_rows = read_json(rows_path)
     out = []
     for r in sorted(manifest_rows, key=lambda r: r["clip_id"]):
         p = safe_join(run / "clips", r["clip_id"]) / "profile.json"
-        prof = read_json(p) if p.exists() else {"status": {"ok": False, "failed_stage": "not_run",
-                                                             "reason": "no profile yet (run interrupted?)"}}
+        prof = {"status": {"ok": False, "failed_stage": "not_run", "reason": "no profile yet (run interrupted?)"}}
+        if p.exists():
+            try:
+                prof = read_json(p, finite=True)
+            except InputError as e:  # one unreadable record is that clip's row, never a stopped collection
+                prof = {"status": {"ok": False, "failed_stage": "collect", "reason": str(e)}}
         out.append(profile_row(prof, r))
     # one column per key any row has (pyarrow would take the first row's keys only): a clip not run yet
     # has no e_fit_<distance> or cemr_<backend>, and reads NaN there

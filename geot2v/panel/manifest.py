@@ -56,6 +56,11 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
         long = next((i for i, r in enumerate(raw, start=2) if None in r), None)
         if long is not None:  # a row longer than the header: a stray delimiter or a broken quote
             raise InputError(p, f"row {long} has more fields than the header (an unclosed quote or a stray delimiter?)")
+        spans = next((i for i, r in enumerate(raw, start=2)
+                      if any(isinstance(v, str) and "\n" in v for v in r.values())), None)
+        if spans is not None:  # a quote left open takes the lines after it into one field: rows lost unseen
+            raise InputError(p, f"row {spans} has a field running over several lines (an unclosed quote?): "
+                                "the rows after it would be read as part of it")
     else:
         raise InputError(p, "manifest must be .csv, .tsv or .parquet")
     if not raw:
@@ -89,6 +94,9 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
     return good, bad
 
 
+MAX_ID_PART = 200  # bytes of one part of a clip id: a folder name, with room for the writers' temporary suffixes
+
+
 def normalize_clip_id(cid: str) -> tuple[str, str | None]:
     """The id's canonical POSIX form (empty and ``.`` parts dropped) and, where it cannot name a folder
     of its own under ``RUN/clips``, why (``..`` parts, absolute paths, backslashes, nothing left).
@@ -105,6 +113,9 @@ def normalize_clip_id(cid: str) -> tuple[str, str | None]:
     parts = [x for x in cid.split("/") if x not in ("", ".")]
     if ".." in parts:
         return cid, f"clip_id {cid!r} has a '..' part"
+    if any(len(x.encode()) > MAX_ID_PART for x in parts):
+        return cid, (f"clip_id {cid[:40]!r}... has a part longer than {MAX_ID_PART} bytes (a file name holds "
+                     f"at most 255)")
     if not parts:
         return cid, f"clip_id {cid!r} names no folder of its own"
     return "/".join(parts), None

@@ -239,6 +239,10 @@ def read_panel(run: Path) -> pd.DataFrame:
     need = {"clip_id", "model", "preset", "camera_backend", "flow_backend", "ok", "config_hash"}
     if need - set(df.columns):
         raise InputError(pp, f"not a collected panel table (no {', '.join(sorted(need - set(df.columns)))} column)")
+    num = df.select_dtypes("number")
+    bad = [c for c in num.columns if np.isinf(num[c].to_numpy(dtype=float)).any()]
+    if bad:  # collect writes an undefined value as NaN: an infinity is another program's table
+        raise InputError(pp, f"infinite values in column(s) {', '.join(bad)}: not a table 'geot2v panel collect' wrote")
     return df
 
 

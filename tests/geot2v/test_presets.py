@@ -29,3 +29,15 @@ def test_preset_settings_give_one_canonical_name():
                      ("name=x", "not a settable field"), ("tf32", "not FIELD=VALUE")):
         with pytest.raises(SpecError, match=why):
             preset_spec("offline", [bad])
+
+
+def test_an_unknown_backend_is_refused_when_the_preset_is_named():
+    import pytest
+
+    from geot2v.errors import SpecError
+    from geot2v.presets import preset_spec
+
+    with pytest.raises(SpecError, match="unknown camera backend 'bogus'"):
+        preset_spec("smoke", ["camera=bogus"])
+    with pytest.raises(SpecError, match="did you mean raft"):
+        preset_spec("smoke", ["cemr_flows='dis+rafft'"])

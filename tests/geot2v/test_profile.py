@@ -115,7 +115,7 @@ def test_profile_records_the_preset_settings(tmp_path):
 
     rc = geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--set", "train.iterations=100",
                       "--heldout-every", "4", "--out", str(tmp_path / "o"), "--until", "ingest"])
-    assert rc == 1  # stopped after ingest, not ok
+    assert rc == 0  # stopped after ingest as asked: not ok, no failure
     prov = read_json(tmp_path / "o" / "profile.json")["provenance"]
     assert prov["preset"] == "smoke:heldout_every=4,train.iterations=100"
 

@@ -341,3 +341,26 @@ def test_one_writer_per_run_folder(tmp_path, caplog):
             pass
     assert f"took over the lock left by PID {holder.pid}" in caplog.text
     assert run_panel(man, RunSpec.build("smoke", until="ingest"), out=run)["clips"] == 1
+
+
+def test_a_profile_with_non_finite_numbers_is_its_clip_row_and_an_infinite_table_is_refused(tmp_path):
+    """NaN/Infinity literals (which the profile writer never writes: NaN is null) make that clip's row a
+    failure naming the file, never a value aggregated; a panel table with an infinity is refused."""
+    from geot2v.io.atomic import write_json
+    from geot2v.panel.collect import collect
+    from geot2v.report.build import read_panel
+
+    run = tmp_path / "run"
+    write_json(run / "manifest_rows.json", [{"clip_id": "a", "path": "x"}, {"clip_id": "b", "path": "y"}])
+    (run / "clips" / "a").mkdir(parents=True)
+    (run / "clips" / "a" / "profile.json").write_text('{"metrics": {"e_med": Infinity}, "status": {"ok": true}}')
+    collect(run)
+    df = pd.read_parquet(run / "panel.parquet").set_index("clip_id")
+    assert not df.loc["a", "ok"] and df.loc["a", "failed_stage"] == "collect"
+    assert "non-finite number Infinity" in df.loc["a", "reason"] and "profile.json" in df.loc["a", "reason"]
+    assert df.loc["b", "failed_stage"] == "not_run"
+    df = df.reset_index().assign(model="m", preset="p", camera_backend="c", flow_backend="f", config_hash="h",
+                                 e_med=[float("inf"), 0.1])
+    df.to_parquet(run / "panel.parquet")
+    with pytest.raises(InputError, match="infinite values in column"):
+        read_panel(run)
