@@ -2,19 +2,39 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
 
 from geot2v.cli.common import positive, preset_arguments, run_spec
 
+MANIFEST_HELP = """\
+layout read:
+  ROOT/MODEL/PROMPTID_SEED.mp4 (or .gif, .webm, a frame folder): model MODEL, prompt PROMPTID, seed SEED
+  ROOT/CATEGORY/PROMPTID_SEED/frame_*.png: GeCo's layout (model "geco", its category)
+
+--prompts: a tab-separated table with (at least) the columns
+  path     the clip's last parts, MODEL/FILE or generated/MODEL/FILE
+  prompt   the prompt text (its speed words, slow or fast, fill the speed column)
+
+the manifest written (CSV or parquet by --out's suffix) has the columns
+  clip_id, path, model, prompt_id, prompt, category, speed, seed  (optional: gt_path, geco_fused)
+
+example:
+  geot2v panel manifest ../shared/data/generated --prompts ../shared/data/MANIFEST.tsv --out panel.csv
+  # ../shared/data/MANIFEST.tsv:  path<TAB>...<TAB>prompt
+  #                               generated/cogvideox-2b/2.mp4<TAB>...<TAB>A slow orbit around ...
+"""
+
 
 def add(sub) -> None:
     """``geot2v panel manifest | run | collect``."""
     pn = sub.add_parser("panel", help="panels: manifest, run, collect")
     ps = pn.add_subparsers(dest="panel_cmd", required=True)
-    m = ps.add_parser("manifest", help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders")
-    m.add_argument("root", nargs="?", default=None)
+    m = ps.add_parser("manifest", help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders",
+                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=MANIFEST_HELP)
+    m.add_argument("root", nargs="?", default=None, help="a folder of MODEL/ folders of clips (or GeCo's layout)")
     m.add_argument("--prompts", default=None, help="TSV with path and prompt columns (e.g. shared MANIFEST.tsv)")
     m.add_argument("--suite", default=None, help="also include a built ControlBench suite")
     m.add_argument("--out", required=True)
@@ -76,13 +96,37 @@ def run(a) -> int:
     for r in summary.get("rejected", []):
         print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)
     ok = summary["ran"] - summary["not_ok"]
-    usable = ok + summary["skipped_done_ok"] + summary["stopped"]  # a clip stopped by --until is on its way
-    print(f"panel: {usable} ok ({summary['skipped_done_ok']} done before), "
-          f"{summary['not_ok'] + summary['skipped_done'] - summary['skipped_done_ok']} not ok, "
-          f"{summary['rejected_rows']} rejected rows of {summary['clips'] + summary['rejected_rows']}")
+    stopped = summary["stopped"]  # stopped after --until's stage: on its way, neither ok nor failed
+    usable = ok + summary["skipped_done_ok"] + stopped
+    failed = summary["not_ok"] - stopped + summary["skipped_done"] - summary["skipped_done_ok"]
+    print(f"panel: {ok + summary['skipped_done_ok']} ok ({summary['skipped_done_ok']} done before), "
+          + (f"{stopped} stopped after {spec.until} as asked, " if stopped else "")
+          + f"{failed} not ok, {summary['rejected_rows']} rejected rows of {summary['clips'] + summary['rejected_rows']}")
     print(json.dumps({k: v for k, v in summary.items() if k != "rejected"}))
+    print("\n".join(next_steps(Path(out), spec)))
     # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip failed)
     return 0 if summary["failed_to_run"] == 0 and usable > 0 else 1
+
+
+def next_steps(out: Path, spec) -> list[str]:
+    """What a finished ``panel run`` tells its user last: the gate's count, where the table is, the command
+    that comes next."""
+    table = out / "panel.parquet"
+    if not table.exists():
+        return []
+    from geot2v.io.atomic import read_parquet_table
+
+    df = read_parquet_table(table)
+    gated, active = df["gated"].astype(bool), df["active"].astype(bool)
+    lines = [f"gate: {int(active.sum())} of {int(gated.sum())} gated clips active, {int((gated & ~active).sum())} "
+             f"under-acquired (the reconstruction columns of Table 1 read the active ones)"
+             + (f"; {int((~gated).sum())} not gated yet" if (~gated).any() else ""),
+             f"table: {table}"]
+    if spec.until:
+        return lines + ["next: the same command without --until finishes the clips from their stage caches"]
+    run = out.parents[1] if out.parent.name == "protocols" else out
+    return lines + [f"next: geot2v report {run} --out {run / 'report'}   (a committed validation of {spec.preset.name} "
+                    "is looked for; --validation FILE names one)"]
 
 
 def protocol_run(spec, run: Path, name: str, settings=()):

@@ -156,13 +156,23 @@ def infer_speed(prompt: str) -> str:
 
 
 def load_prompts(tsv) -> dict[str, str]:
-    """``path -> prompt`` from a TSV with ``path`` and ``prompt`` columns (the shared MANIFEST.tsv)."""
-    out = {}
-    with open(tsv, newline="") as f:
-        for r in csv.DictReader(f, delimiter="\t"):
-            if r.get("prompt"):
-                out[r["path"].strip().strip("/")] = r["prompt"].strip()
-    return out
+    """``path -> prompt`` from a TSV with ``path`` and ``prompt`` columns (the shared MANIFEST.tsv): ``path``
+    names a clip by its last parts (``MODEL/FILE`` or ``generated/MODEL/FILE``). A file that lacks either
+    column is a one-line :class:`InputError` naming what is missing."""
+    p = Path(tsv)
+    try:
+        with open(p, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f, delimiter="\t")
+            missing = [c for c in ("path", "prompt") if c not in (reader.fieldnames or [])]
+            if missing:
+                raise InputError(p, f"a prompts table needs the tab-separated columns path and prompt; it lacks "
+                                    f"{' and '.join(missing)} (has: {', '.join(reader.fieldnames or []) or 'no header'})")
+            rows = list(reader)
+    except FileNotFoundError:
+        raise InputError(p, "prompts table not found") from None
+    except (UnicodeDecodeError, csv.Error, OSError) as e:
+        raise InputError(p, f"not a readable prompts table ({type(e).__name__}: {e})") from None
+    return {r["path"].strip().strip("/"): r["prompt"].strip() for r in rows if r.get("prompt") and r.get("path")}
 
 
 def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
@@ -186,7 +196,8 @@ def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
                 prompt = prompts.get(rel) or prompts.get("/".join(item.parts[-2:])) or ""
                 cat = model_dir.name if is_frames and model_dir.name in CATEGORIES else ""
                 model = model_dir.name if not is_frames else "geco"
-                rows.append(_norm_row({"clip_id": f"{model}/{pid}_{seed}", "path": str(item.resolve()), "model": model,
+                # the path as the user named it (absolute, links kept): a manifest says what was given
+                rows.append(_norm_row({"clip_id": f"{model}/{pid}_{seed}", "path": os.path.abspath(item), "model": model,
                                        "prompt_id": pid, "prompt": prompt, "category": cat,
                                        "speed": infer_speed(prompt), "seed": seed}))
     if suite:

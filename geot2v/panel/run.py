@@ -306,27 +306,36 @@ def _collect_ray(ray, refs: dict, results: list, spec: RunSpec, clips_root, bar)
 
 
 class _Progress:
-    """Clips done of the total, failures, rate and ETA: a bar on a terminal, one line per clip (stderr)
-    otherwise, so that a long panel in a log or a batch job says where it is."""
+    """Clips done of the total, failures, rate and ETA: a bar on a terminal, lines on stderr otherwise (a
+    log, a batch job, a terminal whose width reads 0): one per clip finished and, while clips run, one at
+    least every ``heartbeat_s`` naming the stage each clip in flight is at."""
 
-    def __init__(self, total, skipped, stream=None, clip_dirs=()):
+    def __init__(self, total, skipped, stream=None, clip_dirs=(), heartbeat_s: float = 15.0):
+        import shutil
         import sys
 
         self.stream = stream or sys.stderr
-        self.clip_dirs = list(clip_dirs)  # the clips to run: on a terminal, the stage of those in flight
+        self.clip_dirs = list(clip_dirs)  # the clips to run: the stage of those in flight
         self.total, self.done, self.first, self.failed = total, skipped, skipped, 0
-        self.t0 = time.perf_counter()
+        self.t0 = self.last = time.perf_counter()
         self.bar = None
-        if getattr(self.stream, "isatty", lambda: False)():
+        self._stop = threading.Event()
+        tty = getattr(self.stream, "isatty", lambda: False)()
+        if tty and shutil.get_terminal_size((0, 0)).columns > 0:
             from tqdm import tqdm
 
             self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", file=self.stream)
-            import threading
-
-            self._stop = threading.Event()
             threading.Thread(target=self._watch, daemon=True).start()
         elif total:
             print(f"geot2v panel: {total} clips, {skipped} done before", file=self.stream, flush=True)
+            if total > skipped:
+                threading.Thread(target=self._heartbeat, args=(heartbeat_s,), daemon=True).start()
+
+    def _eta(self) -> str:
+        dt = time.perf_counter() - self.t0
+        if self.done == self.first:
+            return f"{dt:.0f} s"
+        return f"{dt:.0f} s, ETA {dt / (self.done - self.first) * (self.total - self.done):.0f} s"
 
     def update(self, res):
         self.done += 1
@@ -335,21 +344,30 @@ class _Progress:
             self.bar.set_postfix(failed=self.failed)
             self.bar.update()
             return
-        dt = time.perf_counter() - self.t0
-        eta = dt / (self.done - self.first) * (self.total - self.done)
         what = "ok" if res.get("ok") else f"not ok: {str(res.get('reason') or '')[:160]}"
-        print(f"[{self.done}/{self.total}] {res.get('clip_id')}: {what} ({dt:.0f} s, ETA {eta:.0f} s)",
-              file=self.stream, flush=True)
+        self.last = time.perf_counter()
+        print(f"[{self.done}/{self.total}] {res.get('clip_id')}: {what} ({self._eta()})", file=self.stream, flush=True)
+
+    def _running(self) -> list[str]:
+        return [s for s in (running_stage(d) for d in self.clip_dirs) if s]
+
+    def _heartbeat(self, every: float):  # a line at least every ``every`` s while clips run
+        while not self._stop.wait(1.0):
+            if time.perf_counter() - self.last >= every and self.done < self.total:
+                now = self._running()
+                self.last = time.perf_counter()
+                print(f"[{self.done}/{self.total}] {self.failed} failed; running: {', '.join(now[:4]) or 'starting'} "
+                      f"({self._eta()})", file=self.stream, flush=True)
 
     def _watch(self):  # every 2 s: the stage each clip in flight is running, from its unfinished record
         while not self._stop.wait(2.0):
-            now = [s for s in (running_stage(d) for d in self.clip_dirs) if s]
+            now = self._running()
             if now:
                 self.bar.set_postfix_str(f"failed={self.failed} running: " + ", ".join(now[:3]))
 
     def close(self):
+        self._stop.set()
         if self.bar is not None:
-            self._stop.set()
             self.bar.close()
 
 

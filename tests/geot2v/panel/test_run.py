@@ -364,3 +364,26 @@ def test_a_profile_with_non_finite_numbers_is_its_clip_row_and_an_infinite_table
     df.to_parquet(run / "panel.parquet")
     with pytest.raises(InputError, match="infinite values in column"):
         read_panel(run)
+
+
+def test_progress_in_a_log_says_where_the_run_is_at_least_every_few_seconds(tmp_path):
+    """Where stderr is not a terminal (a log, a batch job), the progress prints a line per finished clip and,
+    while clips run, one at least every heartbeat naming their stages."""
+    import io
+
+    from geot2v.io.atomic import write_json
+    from geot2v.panel.run import _Progress
+
+    d = tmp_path / "clips" / "a"
+    write_json(d / "profile.json", {"status": {"ok": False, "retry": True, "failed_stage": "fit",
+                                               "reason": "unfinished: fit running"}})
+    out = io.StringIO()
+    bar = _Progress(2, 0, stream=out, clip_dirs=[d], heartbeat_s=0.5)
+    time.sleep(2.2)
+    bar.update({"clip_id": "a", "ok": True})
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "geot2v panel: 2 clips, 0 done before"
+    beats = [ln for ln in lines if "running: a: fit" in ln]
+    assert len(beats) >= 2 and beats[0].startswith("[0/2] 0 failed;")
+    assert lines[-1].startswith("[1/2] a: ok (")
