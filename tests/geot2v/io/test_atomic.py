@@ -42,3 +42,42 @@ def test_append_json_grows_a_list_and_refuses_anything_else(tmp_path):
     with pytest.raises(InputError, match="bad.json.*not a JSON list"):
         append_json(bad, {"run": 3})
     assert bad.read_text() == '{"run": 0}\n'
+
+
+def test_results_get_the_users_umask(tmp_path):
+    """Atomic writes go through a private temporary file; the result has the mode a plain write would."""
+    import os
+
+    from geot2v.io.atomic import atomic_dir, write_bytes
+
+    old = os.umask(0o022)
+    try:
+        write_bytes(tmp_path / "a.txt", b"x")
+        with atomic_dir(tmp_path / "d") as d:
+            (d / "f").write_text("y")
+        os.umask(0o077)
+        write_bytes(tmp_path / "b.txt", b"x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o755
+    assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o600
+
+
+def test_a_write_the_file_system_refuses_names_its_file(tmp_path, monkeypatch, capsys):
+    """ENOSPC from a write names no file; the error the user reads names the one being written."""
+    import errno
+    from pathlib import Path
+
+    from geot2v.io.atomic import write_bytes
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    import pytest
+
+    with pytest.raises(OSError) as e:
+        write_bytes(tmp_path / "profile.json", b"x")
+    assert e.value.filename == str(tmp_path / "profile.json") and e.value.errno == errno.ENOSPC
+    assert not list(tmp_path.iterdir())  # no temporary left behind
