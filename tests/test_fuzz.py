@@ -455,6 +455,12 @@ def validate_corrupt_manifest(t):
 
 
 @case
+def clip_is_a_fifo(t):
+    os.mkfifo(t / "pipe.mp4")  # would block a decoder forever
+    return _profile(t / "pipe.mp4", t / "o"), "failed:ingest"
+
+
+@case
 def manifest_long_id(t):
     (t / "m.csv").write_text(f"clip_id,path\n{'x' * 300},{FIX / 'frames'}\nok,{FIX / 'frames'}\n")
     return _panel(t / "m.csv", t), "rejected"  # the long id is one rejected row, the other clip runs

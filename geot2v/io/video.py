@@ -13,6 +13,7 @@ PNG / JPEG frames (sorted by name; fps from the caller, default 8).
 from __future__ import annotations
 
 import os
+import stat
 from fractions import Fraction
 from pathlib import Path
 
@@ -249,6 +250,11 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
     if not os.access(p, os.R_OK):
         raise InputError(p, "not readable (permission denied)")
     ext = p.suffix.lower()
+    mode = p.stat().st_mode
+    if not stat.S_ISREG(mode):  # a FIFO would block the decode, /dev/zero never ends: neither is a clip
+        kind = ("a named pipe (FIFO)" if stat.S_ISFIFO(mode) else "a character device" if stat.S_ISCHR(mode)
+                else "a block device" if stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+        raise InputError(p, f"{kind}, not a video file or a folder of frames")
     if p.stat().st_size == 0:
         raise InputError(p, "empty file")
     if ext in VIDEO_EXT:
