@@ -382,7 +382,7 @@ CONTROLS: dict[str, Control] = {
                                            "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
                 "progressive sliding of bands of rows in opposite directions (or of one frame)"),
         Control("texture_repaint", _repaint, {"strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
-                                              "area": Param(0.5, 0.01, 0.9, "fraction of the image repainted"),
+                                              "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
                                               "regions": Param(3, 1, 12, "number of repainted regions")},
                 "time-varying re-texturing of image regions"),
         Control("tps_warp", _tps, {"strength": Param(0.035, 0.0, 0.2, "peak control-point displacement, fraction of width"),
