@@ -10,6 +10,10 @@ pieces, the deformation and the loss, around the eager rasterizer; on the GPU th
 backward capture failed, "operation would make the legacy stream depend on a capturing blocking
 stream", while the whole step captured and ran: one piece it is.)
 
+No garbage is collected during a capture (:func:`no_collection_during_capture`): a collection there
+destroyed an earlier capture's graphs mid-capture and invalidated it, between iterations 2,000 and
+3,000 of a graphed single-clip fit on an H100.
+
 A capture holds for the shapes, dtypes, autocast state and parameter tensors it was made with:
 :class:`GraphCache` keeps the last capture and captures again when any of those changes (after a
 densification, an opacity reset, a new SH band, the deformation's start, a new tile capacity: ~100
@@ -20,10 +24,30 @@ captured kernels on the same data, so a graphed fit follows the eager one (``tes
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import time
 from collections.abc import Callable, Hashable, Sequence
 
 import torch
+
+
+@contextlib.contextmanager
+def no_collection_during_capture():
+    """Collect the garbage before a capture and none during it. An earlier capture's graphs die with the
+    autograd graph of the iterations that replayed them, which reference cycles keep alive until the
+    cyclic collector runs; a collection that runs inside a capture destroys them there, and a CUDA
+    graph's ``reset`` is not permitted while a stream captures: the destructor only warns ("operation
+    not permitted when stream is capturing (function reset)"), but the capture is invalidated and fails
+    later ("operation failed due to a previous error during capture")."""
+    gc.collect()
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 class GraphCache:
@@ -65,7 +89,8 @@ class GraphCache:
                            for a in args)
             dev = args[0].device.type
             with torch.autocast(dev, enabled=torch.is_autocast_enabled(dev), dtype=torch.get_autocast_dtype(dev),
-                                cache_enabled=False):  # make_graphed_callables refuses autocast's weight cache
+                                cache_enabled=False), no_collection_during_capture():
+                # (make_graphed_callables refuses autocast's weight cache)
                 self._graphed = torch.cuda.make_graphed_callables(fn, sample, num_warmup_iters=self.warmup,
                                                                   allow_unused_input=True)
             self._sig = sig

@@ -402,3 +402,25 @@ def test_fixed_isect_and_graphed_step_fits_match_eager(small_orbit, small_latera
         assert abs(len(f.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"], extra
         pe, pf = (_fit_psnr(x, j.frames, c, "cuda", "gsplat") for x in (e, f))
         assert abs(pf - pe) < FIT_TOL["psnr_db"], (extra, pf, pe)
+
+
+def test_a_graphed_fit_survives_densification_and_the_deformation_start(small_orbit, small_lateral):
+    """The graphed single-clip fit at A6's schedule up to iteration 3,200: through densification every 100
+    iterations (captured again after each), an opacity reset, and the deformation's start at 3,000. It
+    finishes, and its loss curve follows the eager fit's (gsplat's atomics make two eager fits differ too)."""
+    _require_gsplat()
+    import dataclasses
+
+    import numpy as np
+
+    from geot2v.splat.train import TrainConfig, Trainer
+
+    jobs, _ = _two_clip_jobs(small_orbit, small_lateral)
+    cfg = dataclasses.replace(TrainConfig(), rasterizer="gsplat", iterations=3200)
+    eager = Trainer(cfg, "cuda").fit_pack(jobs[:1])[0]
+    graphed = Trainer(dataclasses.replace(cfg, cuda_graphs=True), "cuda").fit_pack(jobs[:1])[0]
+    assert graphed.timings["cuda_graph_captures_step"] > 2  # captured again after densifications
+    le = np.array([h["loss"] for h in eager.history])
+    lg = np.array([h["loss"] for h in graphed.history])
+    assert len(lg) == len(le) and graphed.history[-1]["iteration"] >= 3000
+    assert np.median(np.abs(lg - le) / le) < 0.1 and abs(lg[-5:].mean() / le[-5:].mean() - 1) < 0.15
