@@ -100,6 +100,7 @@ def table_a3(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
         untrusted = g["flags"].astype(str).str.contains("camera_untrusted|failed_camera_diagnostic")
         rows.append({by: key, "n": len(g), "flow": _median(g["flow"]), "turn": _median(g["turn"]),
                      **{c: _median(g[c]) for c in PROFILE_COLS},
+                     "frac_registered": _median(g["frac_registered"]) if "frac_registered" in g else float("nan"),
                      "frac_posed": _median(g["frac_posed"]), "camera_confidence": _median(g["camera_confidence"]),
                      "camera_untrusted_pct": 100 * float(untrusted.mean()) if len(g) else float("nan")})
     return pd.DataFrame(rows)

@@ -30,11 +30,44 @@ from geot2v.report import validation as V
 from geot2v.report.strata import assign_strata, table_strata
 
 _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n", "none"), "n": ("n", "none"),
-           "gated_n": ("Gated n", "none"),
+           "gated_n": ("n with a gate decision", "none"),
            "clips": ("Clips", "none"), "traj_comp_pct": ("Traj. comp. (%)", "higher"),
            "active_pct": ("Active (%)", "higher"), "low_motion_pct": ("Low motion (%)", "lower"),
            "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none"),
-           "frac_posed": ("Posed frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower")}
+           "frac_posed": ("Posed frac. (registered or filled)", "higher"),
+           "frac_registered": ("Registered frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower")}
+
+
+TITLES = {
+    "table1_active_profile": "Table 1 — active-only profile by model",
+    "tableA3_full_set": "Table A3 — full-set profile by model (no gate)",
+    "tableA2_categories": "Table A2 — prompt categories and speeds",
+    "tableA12_relationships": "Table A12 — metric relationships and GeCo quartiles",
+    "tableA15_failures": "Table A15 — non-exclusive failure breakdown",
+    "tableA8_prompt_families": "Table A8 — prompt-family trajectory compliance",
+    "rank_stability_seeds": "Rank stability across seeds",
+    "tableA4_controlbench": "Table A4 — ControlBench families",
+    "completion": "Completion",
+    "sanity_strata": "Diagnostic strata",
+    "sanity_static_baselines": "Static baselines against MedianGS (A11, Fig. A4)",
+    "sanity_tableA13_flow_backends": "Table A13 — CEMR by further flow backends",
+}
+
+
+def title(name: str) -> str:
+    """A table's heading: its paper name and what it holds (the file keeps ``name``).
+
+    >>> title("table1_active_profile"), title("protocol_heldout_pairs")
+    ('Table 1 — active-only profile by model', 'Protocol heldout pairs')
+    """
+    return TITLES.get(name) or name.replace("_", " ").capitalize()
+
+
+def _shown(t: pd.DataFrame) -> pd.DataFrame:
+    """The columns a page shows: a CI bound column with no finite value (one clip a model) folded away."""
+    empty = [c for c in t.columns if c.endswith(("_ci_lo", "_ci_hi"))
+             and not np.isfinite(pd.to_numeric(t[c], errors="coerce")).any()]
+    return t.drop(columns=empty)
 
 
 def _header(col: str) -> str:
@@ -61,6 +94,7 @@ def to_markdown(t: pd.DataFrame) -> str:
     """A table as Markdown, headers with their metric's arrow."""
     if t.empty:
         return "_(no rows)_"
+    t = _shown(t)
     cols = list(t.columns)
     out = ["| " + " | ".join(_header(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     for _, r in t.iterrows():
@@ -72,6 +106,7 @@ def to_html(t: pd.DataFrame) -> str:
     """A table as HTML, headers with their metric's arrow."""
     if t.empty:
         return "<p><em>(no rows)</em></p>"
+    t = _shown(t)
     h = "<table><thead><tr>" + "".join(f"<th>{_header(c)}</th>" for c in t.columns) + "</tr></thead><tbody>"
     for _, r in t.iterrows():
         h += "<tr>" + "".join(f"<td>{_fmt(r[c])}</td>" for c in t.columns) + "</tr>"
@@ -462,9 +497,11 @@ def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: 
           f"- weights: {h['weights']}", f"- run: `{h['run']}` (git {h['git']}, {h['n']} clips, {h['completed']} completed)",
           f"- completed clips profiled by: {h['code']}"] + ([f"- {h['geco']}"] if h.get("geco") else []) + [""]
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
-           "↑/↓ mark the better direction; descriptors carry none.", ""]
+           "↑/↓ mark the better direction; on the descriptors Flow and Turn they are the paper's (more motion, a "
+           "straighter path), context rather than a score.", ""]
     for name, t in tables.items():
-        md += [f"## {name}" + (" (UNVALIDATED)" if stamp else ""), "", f"_{t.attrs.get('source', '')}_", "",
+        md += [f"## {title(name)}" + (" (UNVALIDATED)" if stamp else ""), "",
+               f"_{t.attrs.get('source', '')}; `{name}.csv`_", "",
                to_markdown(t), ""]
     md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
     if no_previews:
@@ -485,7 +522,8 @@ def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str, appen
             f"<li>weights: {h['weights']}</li><li>{h['n']} clips, {h['completed']} completed</li>"
             f"<li>completed clips profiled by: {h['code']}</li></ul>"]
     for name, t in tables.items():
-        html.append(f"<h2>{name}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}</em></p>"
+        html.append(f"<h2>{title(name)}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}; "
+                    f"{name}.csv</em></p>"
                     f"{to_html(t)}")
     html.append("<h2>Figures</h2>")
     for p in figs:

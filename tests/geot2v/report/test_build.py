@@ -68,7 +68,8 @@ def test_report_without_validation_is_refused_or_marked(validated, tmp_path):
     assert main(["report", str(root / "validate"), "--out", str(tmp_path / "r5"), "--unvalidated"]) == 0
     md = (tmp_path / "r5" / "report.md").read_text()
     assert md.splitlines()[0].startswith("**NOT VALIDATED") and md.splitlines()[2] == "# GeoT2V-Bench report — UNVALIDATED"
-    assert all("(UNVALIDATED)" in h for h in md.splitlines() if h.startswith("## table"))
+    assert "## Table A4 — ControlBench families (UNVALIDATED)" in md.splitlines()  # human titles, files named
+    assert all("(UNVALIDATED)" in h for h in md.splitlines() if h.startswith("## Table"))
     assert "UNVALIDATED" in (tmp_path / "r5" / "index.html").read_text()[:400]
     for f in (tmp_path / "r5").glob("*.csv"):
         assert f.read_text().startswith("# UNVALIDATED"), f
