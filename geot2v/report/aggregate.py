@@ -225,14 +225,44 @@ def table_a12(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+#: the deformation-discipline warning (Sec. 3.2): a clip whose deformation energy and static-vs-flexible
+#: gap both reach this quantile of the panel's active clips needs, as an outlier, time-varying geometry
+DISCIPLINE_QUANTILE = 0.9
+
+
+def discipline_thresholds(df: pd.DataFrame, q: float = DISCIPLINE_QUANTILE) -> dict:
+    """The panel's thresholds of the deformation-discipline warning: the ``q`` quantiles of E_deform and
+    Delta_stat over its active clips (NaN where it has none)."""
+    act = df[active(df)] if len(df) else df
+    return {"quantile": q, **{c: float(pd.to_numeric(act[c], errors="coerce").quantile(q)) if len(act) else float("nan")
+                               for c in ("e_deform", "sf_gap")}}
+
+
+def discipline_flags(df: pd.DataFrame, q: float = DISCIPLINE_QUANTILE) -> pd.Series:
+    """Active clips with both a high deformation energy and a large static-vs-flexible gap (each at least
+    the panel's ``q`` quantile): "high deformation together with a large static reconstruction gap is an
+    outlier-level warning that the clip may require nonphysical time-varying geometry" (Sec. 3.2).
+
+    >>> d = pd.DataFrame({"active": True, "gated": True, "e_deform": [0.1] * 9 + [0.9],
+    ...                   "sf_gap": [0.01] * 9 + [0.2]})
+    >>> discipline_flags(d).tolist()[-2:]
+    [False, True]
+    """
+    t = discipline_thresholds(df, q)
+    num = {c: pd.to_numeric(df[c], errors="coerce") for c in ("e_deform", "sf_gap")}
+    return active(df) & (num["e_deform"] >= t["e_deform"]) & (num["sf_gap"] >= t["sf_gap"]) & (num["sf_gap"] > 0)
+
+
 def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     """Non-exclusive failure breakdown: per model, clips that fail the gate or sit in the panel's
     worst quartile of E_med, the MedianGS flow residual (A15's "Med. flow", when the panel has it),
-    CEMR, Delta_stat, deformation energy (and GeCo when present)."""
+    CEMR, Delta_stat, deformation energy (and GeCo when present), and the clips with the
+    deformation-discipline warning (:func:`discipline_flags`)."""
     cols = ("e_med", "flow_med_residual", "cemr", "sf_gap", "e_deform")
     q = {c: pd.to_numeric(df[c], errors="coerce").quantile(0.25 if c == "cemr" else 0.75) for c in cols if c in df}
     geco = pd.to_numeric(df.get("geco_fused", pd.Series(np.nan, index=df.index)), errors="coerce")
     gq = geco.quantile(0.75) if geco.notna().any() else np.nan
+    flags = discipline_flags(df)
     rows = []
     for key, g in df.groupby(by, sort=True):
         num = lambda c: pd.to_numeric(g[c], errors="coerce")
@@ -242,7 +272,8 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
                    if "flow_med_residual" in q else {}),
                 "cemr": int((num("cemr") <= q["cemr"]).sum()),
                 "sf_gap": int((num("sf_gap") >= q["sf_gap"]).sum()),
-                "deform": int((num("e_deform") >= q["e_deform"]).sum())}
+                "deform": int((num("e_deform") >= q["e_deform"]).sum()),
+                "discipline": int(flags[g.index].sum())}
         if np.isfinite(gq):
             cols["geco"] = int((geco[g.index] >= gq).sum())
         top = sorted((k for k in cols if k != "active_fail"), key=lambda k: -cols[k])[:2]

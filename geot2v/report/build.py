@@ -54,10 +54,10 @@ TITLES = {
 }
 
 
-def title(name: str) -> str:
+def table_title(name: str) -> str:
     """A table's heading: its paper name and what it holds (the file keeps ``name``).
 
-    >>> title("table1_active_profile"), title("protocol_heldout_pairs")
+    >>> table_title("table1_active_profile"), table_title("protocol_heldout_pairs")
     ('Table 1 — active-only profile by model', 'Protocol heldout pairs')
     """
     return TITLES.get(name) or name.replace("_", " ").capitalize()
@@ -174,6 +174,49 @@ def _figure_geco(df, path) -> bool:
     return True
 
 
+def _figure_discipline(df: pd.DataFrame, path: Path) -> bool:
+    """The compact diagnostics figure: static-vs-flexible gap against deformation energy over the active
+    clips, the deformation-discipline thresholds as lines and the clips past both marked (with their ids)."""
+    act = df[A.active(df)]
+    x, y = (pd.to_numeric(act[c], errors="coerce") for c in ("e_deform", "sf_gap"))
+    ok = x.notna() & y.notna()
+    if ok.sum() < 3:
+        return False
+    t, flag = A.discipline_thresholds(df), A.discipline_flags(df)[act.index]
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.scatter(x[ok & ~flag], y[ok & ~flag], s=10, c="0.5", label="active clips")
+    ax.scatter(x[ok & flag], y[ok & flag], s=18, c="tab:red", label=f"both past the {t['quantile']:.0%} quantile")
+    for cid, xi, yi in zip(act["clip_id"][flag], x[flag], y[flag]):
+        ax.annotate(str(cid)[-24:], (xi, yi), fontsize=6)
+    ax.axvline(t["e_deform"], c="tab:red", lw=0.6, ls="--")
+    ax.axhline(t["sf_gap"], c="tab:red", lw=0.6, ls="--")
+    ax.set_xlabel("deformation energy")
+    ax.set_ylabel("static-vs-flexible gap")
+    ax.set_title(f"deformation discipline (n = {int(ok.sum())} active clips)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, path)
+    return True
+
+
+def discipline_warnings(df: pd.DataFrame, most: int = 20) -> list[str]:
+    """One line per clip with the deformation-discipline warning (at most ``most``, the rest counted)."""
+    d = A.sanity_clips(df)
+    flag = A.discipline_flags(d)
+    if not flag.any():
+        return []
+    t = A.discipline_thresholds(d)
+    lines = [f"{int(flag.sum())} active clip(s) need time-varying geometry as outliers: deformation energy >= "
+             f"{t['e_deform']:.4g} and static-vs-flexible gap >= {t['sf_gap']:.4g} (the {t['quantile']:.0%} quantiles "
+             "of the panel's active clips; Sec. 3.2's deformation-discipline warning)"]
+    for _, r in d[flag].sort_values("sf_gap", ascending=False).head(most).iterrows():
+        lines.append(f"`{r['clip_id']}`: E_deform {r['e_deform']:.4g}, gap {r['sf_gap']:.4g}")
+    if flag.sum() > most:
+        lines.append(f"... and {int(flag.sum()) - most} more (tableA15_failures.csv, column discipline)")
+    return lines
+
+
 def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6,
              max_clips: int = 4) -> tuple[list[Path], list[str]]:
     """Per prompt (at most ``max_rows`` prompts): frames / MedianGS renders / |difference| for up to
@@ -252,7 +295,7 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
     tables = compile_tables(df, protos)
     write_tables(tables, out, stamp)
     figs, no_previews = select_figures(run, df, out, protos)
-    head = _page_header(run, df, vline) | {"geco": geco_line}
+    head = _page_header(run, df, vline) | {"geco": geco_line, "warnings": discipline_warnings(df)}
     appendix = _write_appendix(out, vouching)
     _render_markdown(out, head, tables, figs, no_previews, stamp, appendix)
     _render_html(out, head, tables, figs, stamp, appendix)
@@ -367,6 +410,8 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
         figs.append(p)
     if _figure_geco(df[~A.is_controlbench(df)], out / "fig_geco_vs_reconstruction.png"):
         figs.append(out / "fig_geco_vs_reconstruction.png")
+    if _figure_discipline(A.sanity_clips(df), out / "fig_gap_vs_deformation.png"):
+        figs.append(out / "fig_gap_vs_deformation.png")
     figs += _sanity_figures(df, out)
     if "capacity_stress" in (protocols or {}):
         figs += _capacity_stress_renders(run, df, protocols["capacity_stress"], out)
@@ -496,11 +541,13 @@ def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: 
           f"- preset: {h['presets']}", f"- backends: {h['backends']}",
           f"- weights: {h['weights']}", f"- run: `{h['run']}` (git {h['git']}, {h['n']} clips, {h['completed']} completed)",
           f"- completed clips profiled by: {h['code']}"] + ([f"- {h['geco']}"] if h.get("geco") else []) + [""]
+    if h.get("warnings"):
+        md += ["## Warnings", ""] + [f"- {w}" for w in h["warnings"]] + [""]
     md += ["Reconstruction columns of Table 1 are medians over active clips; 95% bootstrap CIs resample prompts. "
            "↑/↓ mark the better direction; on the descriptors Flow and Turn they are the paper's (more motion, a "
            "straighter path), context rather than a score.", ""]
     for name, t in tables.items():
-        md += [f"## {title(name)}" + (" (UNVALIDATED)" if stamp else ""), "",
+        md += [f"## {table_title(name)}" + (" (UNVALIDATED)" if stamp else ""), "",
                f"_{t.attrs.get('source', '')}; `{name}.csv`_", "",
                to_markdown(t), ""]
     md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
@@ -521,8 +568,10 @@ def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str, appen
             f"<ul><li>preset: {h['presets']}</li><li>backends: {h['backends']}</li>"
             f"<li>weights: {h['weights']}</li><li>{h['n']} clips, {h['completed']} completed</li>"
             f"<li>completed clips profiled by: {h['code']}</li></ul>"]
+    if h.get("warnings"):
+        html.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{_html_escape(w)}</li>" for w in h["warnings"]) + "</ul>")
     for name, t in tables.items():
-        html.append(f"<h2>{title(name)}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}; "
+        html.append(f"<h2>{table_title(name)}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}; "
                     f"{name}.csv</em></p>"
                     f"{to_html(t)}")
     html.append("<h2>Figures</h2>")

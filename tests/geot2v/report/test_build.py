@@ -110,6 +110,7 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
         "cemr": rng.uniform(-0.5, 1, n), "cemr_dis": rng.uniform(-0.5, 1, n), "sf_gap": rng.uniform(0, 0.1, n),
         "e_deform": rng.uniform(0, 1, n), "flow_med_residual": rng.uniform(0, 2, n), "prompt_family": "",
         "seed": 0})
+    df.loc[0, ["e_deform", "sf_gap"]] = [5.0, 0.5]  # an outlier in both: the deformation-discipline warning
     run = tmp_path / "run"
     for cid in ids:
         (run / "clips" / cid).mkdir(parents=True)
@@ -122,7 +123,10 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
     assert main(["report", str(run), "--out", str(out), "--unvalidated", "--geco", str(geco)]) == 0
     md = (out / "report.md").read_text()
     for name in ("sanity_strata", "sanity_static_baselines", "sanity_tableA13_flow_backends"):
-        assert (out / f"{name}.csv").exists() and f"## {name}" in md
+        assert (out / f"{name}.csv").exists() and f"`{name}.csv`" in md
+    # the outlier with the largest deformation and gap carries the deformation-discipline warning
+    assert "## Warnings" in md and f"`{ids[0]}`: E_deform 5" in md and (out / "fig_gap_vs_deformation.png").exists()
+    assert pd.read_csv(out / "tableA15_failures.csv", comment="#")["discipline"].sum() == 1
     assert "GeCo scores from" in md and "for 10 of 12 clips" in md
     a12 = pd.read_csv(out / "tableA12_relationships.csv", comment="#")
     assert (a12["comparison"] == "GeCo fused vs e_med").any() and "med_flow" in pd.read_csv(
@@ -172,7 +176,7 @@ def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_pa
     assert main(["report", str(run), "--out", str(out), "--unvalidated"]) == 0
     md = (out / "report.md").read_text()
     for name in ("protocol_tableA14_capacity_stress", "protocol_native_checks", "protocol_tableA16_native_reversal"):
-        assert (out / f"{name}.csv").exists() and f"## {name}" in md
+        assert (out / f"{name}.csv").exists() and f"`{name}.csv`" in md
     a16 = pd.read_csv(out / "protocol_tableA16_native_reversal.csv", comment="#")
     assert a16["n"].sum() == n
     checks = pd.read_csv(out / "protocol_native_checks.csv", comment="#").set_index("metric")
