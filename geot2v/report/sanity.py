@@ -56,11 +56,22 @@ def _agreement(a: pd.Series, b: pd.Series) -> dict:
 def table_flow_backends(df: pd.DataFrame) -> pd.DataFrame:
     """CEMR of the panel's flow backend against each further backend's CEMR on the same renders, per
     group: Spearman, Pearson, agreement of sign around zero, and the share of clips with a primary CEMR
-    that the further backend completed."""
+    that the further backend completed; each row says which kind of pair it compares and the paper's row
+    of the same pair, if any (a backend with no value at all, RAFT without its weights, has no row)."""
     primary = sorted(set(df.get("flow_backend", pd.Series(["?"])).astype(str)) - {""}) or ["?"]
     rows, strata = [], assign_strata(df)
     for b in cemr_backends(df):
+        pair = {*primary, b}
+        kind = "learned vs classical" if pair & LEARNED_FLOWS and pair - LEARNED_FLOWS else \
+            "two learned flows" if pair <= LEARNED_FLOWS else "two classical flows"
+        paper = PAPER_A13.get(frozenset(pair), "no such row in the paper (it compares RAFT with Farneback and GMFlow)")
         for name, g in groups(df, strata):
-            rows.append({"comparison": f"{'/'.join(primary)} vs {b} CEMR", "group": name,
-                         **_agreement(g["cemr"], g[f"cemr_{b}"])})
+            rows.append({"comparison": f"{'/'.join(primary)} vs {b} CEMR", "pair": kind, "group": name,
+                         **_agreement(g["cemr"], g[f"cemr_{b}"]), "paper": paper})
     return pd.DataFrame(rows)
+
+
+LEARNED_FLOWS = {"raft", "gmflow"}
+#: the paper's A13 rows, by the pair of flows compared
+PAPER_A13 = {frozenset({"raft", "farneback"}): "RAFT vs Farneback: Spearman 0.91, Pearson 0.90 (3840 clips)",
+             frozenset({"raft", "gmflow"}): "RAFT vs GMFlow: Spearman 0.79, Pearson 0.80, sign 81% (100 clips)"}

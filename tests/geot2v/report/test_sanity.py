@@ -66,6 +66,12 @@ def test_flow_backend_agreement_statistics():
     assert r["spearman"] == pytest.approx(3 / np.sqrt(22.5))
     assert r["pearson"] == pytest.approx(0.0675 / np.sqrt(0.0875 * 0.1075))
     assert r["sign_agreement_pct"] == pytest.approx(75.0) and r["completion_pct"] == pytest.approx(80.0)
+    # two classical flows: named so, and not set beside the paper's RAFT rows
+    assert r["pair"] == "two classical flows" and r["paper"].startswith("no such row in the paper")
+    raft = sanity.table_flow_backends(df.assign(cemr_raft=[0.1, 0.2, 0.3, -0.1, 0.4]))
+    row = raft[(raft["comparison"] == "farneback vs raft CEMR") & (raft["group"] == "All")].iloc[0]
+    assert row["pair"] == "learned vs classical" and "0.91" in row["paper"]
+    assert "raft" not in sanity.cemr_backends(df.assign(cemr_raft=np.nan))  # no weights, no row
 
 
 def test_a15_median_flow_column_counts_the_worst_quartile():
