@@ -143,7 +143,9 @@ def metric_by_group(df, metric: str, by: str, path):
         ax.scatter(i + np.random.default_rng(i).uniform(-0.15, 0.15, len(d)), d, s=10, alpha=0.7)
         if len(d):
             ax.hlines(np.median(d), i - 0.3, i + 0.3, color="k")
-    ax.set_xticks(range(len(groups)), groups, rotation=30, ha="right", fontsize=7)
+    counts = [int(pd.to_numeric(df[df[by].astype(str) == g][metric], errors="coerce").notna().sum()) for g in groups]
+    ax.set_xticks(range(len(groups)), [f"{g} (n={n})" for g, n in zip(groups, counts)], rotation=30, ha="right",
+                  fontsize=7)  # a median line over one point is that point: n says so
     m = METRICS.get(metric)
     ax.set_title(f"{m.label if m else metric} {m.arrow if m else ''} by {by}", fontsize=9)
     fig.tight_layout()

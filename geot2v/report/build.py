@@ -38,6 +38,9 @@ _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n"
            "frac_registered": ("Registered frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower")}
 
 
+#: the report's per-clip figures are drawn for at most this many models, its galleries for this many prompts
+MAX_CLIP_FIGURE_MODELS, MAX_GALLERY_PROMPTS = 12, 6
+
 TITLES = {
     "table1_active_profile": "Table 1 — active-only profile by model",
     "tableA3_full_set": "Table A3 — full-set profile by model (no gate)",
@@ -217,7 +220,7 @@ def discipline_warnings(df: pd.DataFrame, most: int = 20) -> list[str]:
     return lines
 
 
-def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = 6,
+def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = MAX_GALLERY_PROMPTS,
              max_clips: int = 4) -> tuple[list[Path], list[str]]:
     """Per prompt (at most ``max_rows`` prompts): frames / MedianGS renders / |difference| for up to
     ``max_clips`` clips, from the clips' ``previews.npz``, as JPEG. Returns the figures and the clip ids
@@ -295,7 +298,8 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
     tables = compile_tables(df, protos)
     write_tables(tables, out, stamp)
     figs, no_previews = select_figures(run, df, out, protos)
-    head = _page_header(run, df, vline) | {"geco": geco_line, "warnings": discipline_warnings(df)}
+    head = _page_header(run, df, vline) | {"geco": geco_line, "warnings": discipline_warnings(df),
+                                           "subsets": subset_notes(df)}
     appendix = _write_appendix(out, vouching)
     _render_markdown(out, head, tables, figs, no_previews, stamp, appendix)
     _render_html(out, head, tables, figs, stamp, appendix)
@@ -419,10 +423,26 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
     for _, g in df[df["ok"].astype(bool)].groupby("model"):
         g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
         sel.append(g.iloc[len(g) // 2])
-    for r in sel[:12]:
+    for r in sel[:MAX_CLIP_FIGURE_MODELS]:
         figs += _clip_figures(run, r, out)
     gal, no_previews = _gallery(run, df, out)
     return figs + gal, no_previews
+
+
+def subset_notes(df: pd.DataFrame) -> list[str]:
+    """What the figures leave out where a panel has more models or prompts than they draw."""
+    done = df[df["ok"].astype(bool)]
+    notes = []
+    models = sorted(done["model"].astype(str).unique())
+    if len(models) > MAX_CLIP_FIGURE_MODELS:
+        notes.append(f"CEMR contact sheets and trajectory panels show {MAX_CLIP_FIGURE_MODELS} of {len(models)} models "
+                     f"(the first by name: {models[0]} to {models[MAX_CLIP_FIGURE_MODELS - 1]}); the others are left out")
+    key = "prompt_id" if "prompt_id" in done else "clip_id"
+    prompts = sorted(done[key].astype(str).unique())
+    if len(prompts) > MAX_GALLERY_PROMPTS:
+        notes.append(f"galleries show {MAX_GALLERY_PROMPTS} of {len(prompts)} prompts (the first by id); the others "
+                     "are left out")
+    return notes
 
 
 def _sanity_figures(df: pd.DataFrame, out: Path) -> list[Path]:
@@ -550,7 +570,7 @@ def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: 
         md += [f"## {table_title(name)}" + (" (UNVALIDATED)" if stamp else ""), "",
                f"_{t.attrs.get('source', '')}; `{name}.csv`_", "",
                to_markdown(t), ""]
-    md += ["## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
+    md += ["## Figures", ""] + [f"_{n}._" for n in h.get("subsets", [])] + [f"![{p.stem}]({p.name})" for p in figs]
     if no_previews:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
                f"the previews existed): {', '.join(no_previews[:10])}{' ...' if len(no_previews) > 10 else ''}"]
@@ -574,7 +594,7 @@ def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str, appen
         html.append(f"<h2>{table_title(name)}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}; "
                     f"{name}.csv</em></p>"
                     f"{to_html(t)}")
-    html.append("<h2>Figures</h2>")
+    html.append("<h2>Figures</h2>" + "".join(f"<p><em>{_html_escape(n)}.</em></p>" for n in h.get("subsets", [])))
     for p in figs:
         mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"
         html.append(f"<h3>{p.stem}</h3><img src='data:{mime};base64,{base64.b64encode(p.read_bytes()).decode()}'>")

@@ -183,3 +183,14 @@ def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_pa
     assert float(checks.loc["E_med Spearman rho", "value"]) == pytest.approx(1.0)
     fig = cv2.imread(str(out / "fig_capacity_stress_renders.jpg"))
     assert "fig_capacity_stress_renders.jpg" in md and fig.shape[0] > 2 * fig.shape[1]  # 4 x 6 rows of 6 previews
+
+
+def test_the_report_says_which_subset_its_figures_show():
+    from geot2v.report.build import subset_notes
+
+    df = pd.DataFrame({"ok": True, "model": [f"m{i:02d}" for i in range(14)], "prompt_id": [f"p{i}" for i in range(14)]})
+    notes = subset_notes(df)
+    assert notes[0].startswith("CEMR contact sheets and trajectory panels show 12 of 14 models (the first by name: "
+                               "m00 to m11)")
+    assert notes[1].startswith("galleries show 6 of 14 prompts")
+    assert subset_notes(df.head(3)) == []
