@@ -23,8 +23,10 @@ Deterministic: one thread, fixed seeds. A failed reconstruction is a record with
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,6 +39,16 @@ from geot2v.geometry import focal_from_fov, to_reference_frame
 from geot2v.records import Cameras
 
 log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _phase(clock: dict, name: str):
+    """Add the block's wall time to ``clock[name]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        clock[name] = clock.get(name, 0.0) + time.perf_counter() - t0
 
 
 def is_static(frames: np.ndarray, tolerance: float = 1.0) -> bool:
@@ -333,21 +345,24 @@ class ColmapCameras:
                                     colors=np.zeros((0, 3), np.uint8), backend="colmap",
                                     provenance=prov | {"error": err},
                                     evidence={"camera_confidence": 0.0, "frac_registered": 0.0})
+        clock = prov["timings"] = {}  # seconds of each phase (where the cameras stage's time goes)
         try:
-            recs, db, names = self._reconstruct(frames, Path(workdir), f0)
+            recs, db, names = self._reconstruct(frames, Path(workdir), f0, clock)
         except Exception as e:  # pycolmap raises RuntimeError/ValueError on degenerate input
             log.warning("COLMAP failed: %s", e)
             return empty(f"{type(e).__name__}: {e}")
         if not recs:
             return empty("no reconstruction: too few verified matches or no valid initial pair")
         rec = max(recs.values(), key=lambda r: r.num_reg_images())
-        ba = self._final_ba(rec, f0)
-        if "restore" in ba:
-            rec = ba.pop("restore")
-            self._bundle_adjust_fixed_intrinsics(rec)
-            ba["reproj_after"] = rec.compute_mean_reprojection_error()
-        ba["points_filtered"] = self._filter_points(rec)
-        n_sfm = self._poses(rec, db, names, K, T, status, prov)
+        with _phase(clock, "bundle_adjustment_s"):
+            ba = self._final_ba(rec, f0)
+            if "restore" in ba:
+                rec = ba.pop("restore")
+                self._bundle_adjust_fixed_intrinsics(rec)
+                ba["reproj_after"] = rec.compute_mean_reprojection_error()
+            ba["points_filtered"] = self._filter_points(rec)
+        with _phase(clock, "register_late_s"):
+            n_sfm = self._poses(rec, db, names, K, T, status, prov)
         if c.fill == "interpolate":
             Kref = K[[i for i, s in enumerate(status) if s != "unposed"]]
             T, status = fill_missing(T, status)
@@ -367,8 +382,10 @@ class ColmapCameras:
         return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap",
                        provenance=prov, evidence=evidence)
 
-    def _reconstruct(self, frames: np.ndarray, workdir: Path, f0: float):
-        """Features, matches and mapping of ``frames`` in ``workdir``: (models, database path, image names)."""
+    def _reconstruct(self, frames: np.ndarray, workdir: Path, f0: float, clock: dict | None = None):
+        """Features, matches and mapping of ``frames`` in ``workdir``: (models, database path, image names);
+        the seconds of each phase go to ``clock``."""
+        clock = {} if clock is None else clock
         from geot2v._pycolmap import log_into, pycolmap
 
         c = self.cfg
@@ -385,17 +402,22 @@ class ColmapCameras:
         pycolmap.set_random_seed(c.seed)
         reader, ext, match = self._options(f0, w, h)
         mode = pycolmap.CameraMode.SINGLE if c.camera_mode == "single" else pycolmap.CameraMode.PER_IMAGE
-        pycolmap.extract_features(str(db), str(img_dir), camera_mode=mode, reader_options=reader,
-                                  extraction_options=ext, device=pycolmap.Device.cpu)
-        if c.matching == "sequential":
-            pair = pycolmap.SequentialPairingOptions()
-            pair.overlap = c.overlap
-            pair.quadratic_overlap = False
-            pair.loop_detection = c.loop_detection
-            pycolmap.match_sequential(str(db), matching_options=match, pairing_options=pair, device=pycolmap.Device.cpu)
-        else:
-            pycolmap.match_exhaustive(str(db), matching_options=match, device=pycolmap.Device.cpu)
-        return self._map(db, img_dir, workdir / "sparse"), db, names
+        with _phase(clock, "extraction_s"):
+            pycolmap.extract_features(str(db), str(img_dir), camera_mode=mode, reader_options=reader,
+                                      extraction_options=ext, device=pycolmap.Device.cpu)
+        with _phase(clock, "matching_s"):
+            if c.matching == "sequential":
+                pair = pycolmap.SequentialPairingOptions()
+                pair.overlap = c.overlap
+                pair.quadratic_overlap = False
+                pair.loop_detection = c.loop_detection
+                pycolmap.match_sequential(str(db), matching_options=match, pairing_options=pair,
+                                          device=pycolmap.Device.cpu)
+            else:
+                pycolmap.match_exhaustive(str(db), matching_options=match, device=pycolmap.Device.cpu)
+        with _phase(clock, "mapping_s"):
+            models = self._map(db, img_dir, workdir / "sparse")
+        return models, db, names
 
     def _bundle_adjust_fixed_intrinsics(self, rec) -> None:
         """A bundle adjustment of ``rec`` that keeps its focal lengths and principal points."""

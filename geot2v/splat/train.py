@@ -16,6 +16,7 @@ A single fit is a pack of one: there is one training loop.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -515,6 +516,7 @@ class _PackRun:
         if self.dev_type == "cuda":
             torch.cuda.reset_peak_memory_stats(dev)
         self.graph = _step_graph(c, self.dev_type)
+        self.phases: dict[str, float] = {}  # CPU seconds of the step's phases (forward, backward, densify, optimizer)
         # cuda_graphs needs the fixed-capacity tile lists (gsplat's own read their size back inside the render);
         # the reference rasterizer has no tile lists and reports 0 pairs
         self.capacity = Capacity(sum(self.pack.counts)) if c.fixed_isect or c.cuda_graphs else None
@@ -596,18 +598,21 @@ class _PackRun:
         use_deform = self.field is not None and it >= c.warmup  # the reference's `iteration < warm_up` test
         if use_deform and self.t_warm is None:
             self.t_warm = time.perf_counter() - self.t0
-        loss, l1, radii, screen_grad = self._render(it, use_deform)
+        with self._phase("forward"):
+            loss, l1, radii, screen_grad = self._render(it, use_deform)
         self.loss, self.l1 = loss, l1
         self.seen += (radii > 0).any(1)
         if not loss.requires_grad:  # no Gaussian of any clip is visible: nothing to learn this step
             return
-        loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
-        with torch.no_grad():
+        with self._phase("backward"):
+            loss.sum().backward()  # parameters are disjoint: each clip gets exactly its own gradient
+        with torch.no_grad(), self._phase("densify"):
             self.densifier.observe(it, radii, screen_grad, self.W, self.H)
             if self.densifier.due(it):
                 self.densifier.densify(it, self)
             if it % c.opacity_reset_every == 0:
                 self.pack.reset_opacities(0.01)
+        with torch.no_grad(), self._phase("optimizer"):
             self.pack.opt.step()
             self.pack.opt.zero_grad(set_to_none=True)
             if self.probe is not None:
@@ -616,6 +621,19 @@ class _PackRun:
                 if use_deform:
                     self.dopt.step()
                 self.dopt.zero_grad(set_to_none=True)
+
+    @contextlib.contextmanager
+    def _phase(self, name: str):
+        """On the CPU, add the block's wall time to the fit's ``phase_<name>_s`` timing (where a fit's time
+        goes; on a GPU a host clock would need a synchronisation per phase, so none is taken)."""
+        if self.dev_type != "cpu":
+            yield
+            return
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.phases[name] = self.phases.get(name, 0.0) + time.perf_counter() - t0
 
     def check(self, it: int, progress) -> None:
         """Every 100 iterations and at the end (one host sync): each clip's history, and the failures
@@ -673,7 +691,8 @@ class _PackRun:
         c = self.cfg
         total = time.perf_counter() - self.t0
         warm = self.t_warm if self.t_warm is not None else total
-        timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": self.B0}
+        timings = {"fit_s": total, "warmup_s": warm, "deform_s": total - warm, "clips_in_pack": self.B0,
+                   **{f"phase_{k}_s": v for k, v in self.phases.items()}}
         if self.graph is not None:
             timings |= {"cuda_graph_captures_step": self.graph.captures, "cuda_graph_capture_s": self.graph.capture_s}
         if self.capacity is not None:
