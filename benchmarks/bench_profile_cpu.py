@@ -1,7 +1,8 @@
 """CPU benchmark: where a ``smoke:camera=colmap`` profile's time goes, on one core.
 
-Profiles a fixed set of shared clips (the generated clips of ``../shared/data/generated``, sorted, and
-one public-real run of each real source with enough frames, up to ``--clips``) one after another, each
+Profiles a fixed set of shared clips (generated clips round-robin over the models of
+``../shared/data/generated`` alternating with real sources of at least 49 frames, ``--clips`` in all;
+:func:`clip_set`) one after another, each
 in a fresh work folder, with every numerical library on one thread, and reports the per-stage medians
 and, inside the two costly stages, the medians of their phases: COLMAP's feature extraction, matching,
 mapping, bundle adjustment and late registration; the fit's forward (deformation, rasterizer, loss),
@@ -30,10 +31,15 @@ FIT = ("phase_forward_s", "phase_backward_s", "phase_densify_s", "phase_optimize
 
 
 def clip_set(n: int) -> list[Path]:
-    """The benchmark's clips: the shared generated clips (sorted), then real sources' frame folders."""
-    gen = sorted(p for p in (SHARED / "data" / "generated").glob("*/*") if p.suffix in (".mp4", ".gif", ".webm"))
+    """The benchmark's clips, fixed: generated clips taken round-robin over the models (sorted) and real
+    sources' frame folders of at least 49 frames (sorted), alternating, ``n`` in all."""
+    gen_root = SHARED / "data" / "generated"
+    by_model = [sorted(p for p in d.iterdir() if p.suffix in (".mp4", ".gif", ".webm"))
+                for d in sorted(gen_root.iterdir()) if d.is_dir()] if gen_root.is_dir() else []
+    gen = [clips[i] for i in range(max(map(len, by_model), default=0)) for clips in by_model if i < len(clips)]
     real = sorted(p for p in (SHARED / "data" / "real_static").glob("*/images") if len(list(p.iterdir())) >= 49)
-    return (gen + real)[:n]
+    mixed = [c for pair in zip(gen, real) for c in pair] + gen[len(real):] + real[len(gen):]
+    return mixed[:n]
 
 
 def profile_one(clip: Path, work: Path, preset: str) -> dict:
