@@ -117,6 +117,8 @@ def next_steps(out: Path, spec) -> list[str]:
     from geot2v.io.atomic import read_parquet_table
 
     df = read_parquet_table(table)
+    if df.empty or not {"gated", "active"} <= set(df.columns):
+        return [f"table: {table} (no profiled clip)"]
     gated, active = df["gated"].astype(bool), df["active"].astype(bool)
     lines = [f"gate: {int(active.sum())} of {int(gated.sum())} gated clips active, {int((gated & ~active).sum())} "
              f"under-acquired (the reconstruction columns of Table 1 read the active ones)"

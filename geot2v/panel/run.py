@@ -404,6 +404,10 @@ def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:
 def run_panel(manifest, spec: RunSpec | str = "offline", out="run", **kw) -> dict:
     """:func:`_run_panel` holding ``out``'s lock (:class:`~geot2v.io.lock.RunLock`): one writer per run
     folder, refused with the holder's PID and start time."""
+    if kw.get("executor", "local") not in ("local", "ray"):  # bad options fail before any output, the lock's too
+        raise InputError(kw["executor"], "executor must be local or ray")
+    if int(kw.get("pack", 1)) < 1:
+        raise SpecError("pack", f"must be at least 1 (got {kw['pack']})")
     with RunLock(out):
         return _run_panel(manifest, spec, out, **kw)
 
