@@ -424,11 +424,7 @@ def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: s
     (a protocol of :mod:`geot2v.protocols` reuses the panel's stages that its settings leave alone)."""
     from geot2v.profile import check_preset_ready, git_hash
 
-    spec = RunSpec.build(spec)
-    if executor not in ("local", "ray"):
-        raise InputError(executor, "executor must be local or ray")
-    if int(pack) < 1:
-        raise SpecError("pack", f"must be at least 1 (got {pack})")
+    spec = RunSpec.build(spec)  # (executor and pack were checked by run_panel, before the lock)
     out = Path(out)
     clips_root = out / "clips"
     rows, rejected = read_manifest(manifest)
