@@ -202,12 +202,14 @@ def _judge_paired(ex: Expectation, g, df, seed: int) -> dict:
     return out
 
 
-def _bootstrap_share(groups: list, stat, seed: int, n_boot: int = 2000) -> dict:
-    """The share of seeded bootstrap resamples (clips resampled within each group) in which ``stat > 0``,
-    and the statistic with its 95% interval."""
+def _bootstrap_share(groups: list, stat, sign: float, seed: int, n_boot: int = 2000) -> dict:
+    """A claim across families: the share of seeded bootstrap resamples (clips resampled within each group)
+    in which ``stat > 0`` (the pass rate), and the effect ``sign * stat`` with its 95% interval."""
     rng = np.random.default_rng(seed)
     boots = np.array([stat([x[rng.integers(0, len(x), len(x))] for x in groups]) for _ in range(n_boot)])
-    return {"pass_rate": float(np.mean(boots > 0)), "boots": boots, "stat": float(stat(groups))}
+    lo, hi = np.sort(sign * np.quantile(boots, [0.025, 0.975]))
+    return {"pass_rate": float(np.mean(boots > 0)), "effect_median": sign * float(stat(groups)),
+            "ci_lo": float(lo), "ci_hi": float(hi)}
 
 
 def _judge_compare(ex: Expectation, g, df, seed: int) -> dict:
@@ -217,9 +219,7 @@ def _judge_compare(ex: Expectation, g, df, seed: int) -> dict:
     if not len(a) or not len(b):
         return out
     sign = 1.0 if ex.direction == "higher" else -1.0
-    r = _bootstrap_share([a, b], lambda gs: sign * (np.median(gs[0]) - np.median(gs[1])), seed)
-    lo, hi = np.sort(sign * np.quantile(r["boots"], [0.025, 0.975]))
-    return out | {"pass_rate": r["pass_rate"], "effect_median": sign * r["stat"], "ci_lo": float(lo), "ci_hi": float(hi)}
+    return out | _bootstrap_share([a, b], lambda gs: sign * (np.median(gs[0]) - np.median(gs[1])), sign, seed)
 
 
 def _judge_extreme(ex: Expectation, g, df, seed: int, sign: float) -> dict:
@@ -241,9 +241,7 @@ def _judge_extreme(ex: Expectation, g, df, seed: int, sign: float) -> dict:
     def stat(gs):  # > 0 where the claim holds
         m0, ms = np.median(gs[0]), [np.median(x) for x in gs[1:]]
         return m0 - max(ms) if sign > 0 else min(ms) - m0
-    r = _bootstrap_share([a, *rest], stat, seed)
-    lo, hi = np.sort(sign * np.quantile(r["boots"], [0.025, 0.975]))
-    return out | {"pass_rate": r["pass_rate"], "effect_median": sign * r["stat"], "ci_lo": float(lo), "ci_hi": float(hi)}
+    return out | _bootstrap_share([a, *rest], stat, sign, seed)
 
 
 def _judge_lowest(ex: Expectation, g, df, seed: int) -> dict:

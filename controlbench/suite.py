@@ -497,10 +497,11 @@ def check_plan(jobs: list[Job], spec: SuiteSpec, out: Path, max_clips: int = MAX
 
 
 def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None = None,
-                workers: int = 1, progress: bool = True, max_clips: int = MAX_CLIPS) -> list[dict]:
+                workers: int = 1, progress: bool = True, max_clips: int = MAX_CLIPS, announce=None) -> list[dict]:
     """Build every clip of ``spec`` under ``out``; returns the manifest rows. The plan is checked first
-    (:func:`check_plan`: a cap on its clips, the free space); ``suite.json`` says ``complete: false`` until
-    the last clip is built, and a build run again resumes (clips whose records match are kept)."""
+    (:func:`check_plan`: a cap on its clips, the free space) and handed to ``announce(n_clips, bytes)``;
+    ``suite.json`` says ``complete: false`` until the last clip is built, and a build run again resumes
+    (clips whose records match are kept)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -510,6 +511,8 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
         raise SpecError("controls", "the spec produces duplicate clip ids", spec.origin)
     size = check_plan(jobs, spec, out, max_clips)
     log.info("building %d clips of %s (about %.2f GB) into %s", len(jobs), spec.name, size / 1e9, out)
+    if announce is not None:
+        announce(len(jobs), size)
     out.mkdir(parents=True, exist_ok=True)
     suite = {"spec": spec.as_dict(), "spec_version": SPEC_VERSION, "origin": spec.origin, "notes": notes,
              "n_clips": len(jobs), "estimated_bytes": size}

@@ -23,6 +23,7 @@ from typing import ClassVar
 from geot2v.clip import FairFormat
 from geot2v.config import LABEL, RESULT, Later
 from geot2v.errors import SpecError
+from geot2v.registry import check
 from geot2v.splat.train import TrainConfig
 from geot2v.trajectory import GateConfig
 
@@ -123,14 +124,10 @@ def _check_backends(p: Preset) -> None:
     from geot2v.camera import BACKENDS as CAMERAS
     from geot2v.flow import BACKENDS as FLOWS
 
-    for field_, name, table in [("camera", p.camera, CAMERAS), ("flow", p.flow, FLOWS)] + [
-            ("cemr_flows", b, FLOWS) for b in p.cemr_flows.split("+") if b]:
-        if name not in table:
-            import difflib
-
-            near = difflib.get_close_matches(name, table, n=1)
-            raise SpecError(field_, f"unknown {field_.split('_')[-1].rstrip('s')} backend {name!r}"
-                                    + (f"; did you mean {near[0]}?" if near else "") + f" (known: {', '.join(table)})")
+    check("camera", CAMERAS, p.camera)
+    check("flow", FLOWS, p.flow)
+    for b in [b for b in p.cemr_flows.split("+") if b]:
+        check("flow", FLOWS, b, field="cemr_flows")
 
 
 def _literal(v) -> str:  # a setting's value as written in a name: bare words stay bare

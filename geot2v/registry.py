@@ -9,11 +9,17 @@ import importlib
 from geot2v.errors import SpecError
 
 
-def resolve(kind: str, table: dict[str, str], name: str):
-    """The class registered as ``name`` in ``table`` (``"module:Class"``), imported now; a typed error with suggestions."""
+def check(kind: str, table: dict[str, str], name: str, field: str | None = None) -> None:
+    """Refuse a ``name`` that ``table`` does not register, without importing anything: a typed error naming
+    ``field`` (default ``kind``) with the near names."""
     if name not in table:
         near = difflib.get_close_matches(name, table, n=2)
         hint = f"; did you mean {' or '.join(near)}?" if near else ""
-        raise SpecError(f"{kind}", f"unknown {kind} backend {name!r}{hint} (known: {', '.join(table)})")
+        raise SpecError(field or kind, f"unknown {kind} backend {name!r}{hint} (known: {', '.join(table)})")
+
+
+def resolve(kind: str, table: dict[str, str], name: str):
+    """The class registered as ``name`` in ``table`` (``"module:Class"``), imported now; a typed error with suggestions."""
+    check(kind, table, name)
     mod, cls = table[name].split(":")
     return getattr(importlib.import_module(mod), cls)

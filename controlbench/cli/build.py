@@ -23,14 +23,14 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Build a suite; print its families and the line on its public-real sub-trajectories."""
-    from controlbench.suite import MAX_CLIPS, build_suite, check_plan, load_spec, plan_jobs
+    from controlbench.suite import MAX_CLIPS, build_suite, load_spec
 
     spec = load_spec(a.spec)
-    jobs, _ = plan_jobs(spec, a.real_root)
-    cap = a.max_clips or MAX_CLIPS
-    size = check_plan(jobs, spec, Path(a.out), cap)
-    print(f"planned {len(jobs)} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}")
-    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet, max_clips=cap)
+
+    def announce(n: int, size: int) -> None:  # the checked plan, before anything is built
+        print(f"planned {n} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}", flush=True)
+    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet,
+                       max_clips=a.max_clips or MAX_CLIPS, announce=announce)
     from collections import Counter
 
     c = Counter(r["family"] for r in rows)

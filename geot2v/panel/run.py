@@ -145,6 +145,24 @@ def stop_on_signals(signals=(signal.SIGTERM, signal.SIGINT)):
             signal.signal(s, h)
 
 
+def _record_unfinished(rows: list[dict], clip_dirs: list, spec: RunSpec, reason: str) -> list[dict]:
+    """Each clip of a pack whose worker ended without its result: a failure record marked for a retry,
+    unless the clip had finished; the pack's results."""
+    res = []
+    for row, clip_dir in zip(rows, clip_dirs):
+        if _done(clip_dir, spec.config_hash):  # a clip of the pack may have finished
+            res.append({"clip_id": row["clip_id"], "ok": True, "reason": None})
+        else:
+            write_failure(clip_dir, spec, row, reason, "worker", retry=True)
+            res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
+    return res
+
+
+def _stop_reason(e: BaseException) -> str:
+    """What a clip's retry record says when its run was stopped by ``e``."""
+    return str(e) if isinstance(e, Stopped) else f"stopped by {type(e).__name__}"
+
+
 def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) -> None:
     """Terminate every running worker (kill it after ``grace_s``) and record its unfinished clips for a
     retry: a resumed run redoes them from their stage caches."""
@@ -158,9 +176,7 @@ def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) 
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-        for row, clip_dir in zip(rows, clip_dirs):
-            if not _done(clip_dir, spec.config_hash):
-                write_failure(clip_dir, spec, row, why, "worker", retry=True)
+        _record_unfinished(rows, clip_dirs, spec, why)
     running.clear()
 
 
@@ -170,7 +186,7 @@ def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1)
     try:
         return _run_local_loop(todo, spec, clips_root, workers, bar, timeout_s, pack, running)
     except BaseException as e:
-        _stop_workers(running, spec, str(e) if isinstance(e, Stopped) else f"stopped by {type(e).__name__}")
+        _stop_workers(running, spec, _stop_reason(e))
         raise
 
 
@@ -237,13 +253,7 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
                 else:
                     reason = f"worker exited with code {rc}" + (f": {err.splitlines()[-1]}" if err else "") + \
                         f" (log: {log_path})"
-                res = []
-                for row, clip_dir in zip(rows, clip_dirs):
-                    if not _done(clip_dir, spec.config_hash):  # a clip of the pack may have finished
-                        write_failure(clip_dir, spec, row, reason, "worker", retry=True)
-                        res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
-                    else:
-                        res.append({"clip_id": row["clip_id"], "ok": True, "reason": None})
+                res = _record_unfinished(rows, clip_dirs, spec, reason)
             for r in res:
                 results.append(r)
                 bar.update(r)
@@ -274,11 +284,7 @@ def _run_ray(todo, spec: RunSpec, clips_root, address, gpus_per_clip, bar, pack=
         except BaseException as e:  # stopped: cancel the tasks in flight, record their clips for a retry
             for ref, rows in refs.items():
                 ray.cancel(ref, force=True)
-                for row in rows:
-                    d = safe_join(clips_root, row["clip_id"])
-                    if not _done(d, spec.config_hash):
-                        write_failure(d, spec, row, str(e) if isinstance(e, Stopped) else f"stopped by {type(e).__name__}",
-                                      "worker", retry=True)
+                _record_unfinished(rows, [safe_join(clips_root, r["clip_id"]) for r in rows], spec, _stop_reason(e))
             raise
         return results
     finally:
