@@ -54,6 +54,7 @@ from geot2v.io.atomic import (
     write_json,
 )
 from geot2v.io.video import write_mp4, write_png_folder
+from geot2v.trajectory import GateConfig, trajectory_descriptors
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
@@ -62,12 +63,13 @@ PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural
 
 # 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points;
 # 5: public-real runs are 49 distinct frames of continuous sources
-BUILDER_VERSION = 5
+BUILDER_VERSION = 6
 _TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
 _FORMAT_KEYS = {"n_frames", "fps", "size"}
 _RENDER_KEYS = {"ss"}
 _PROC_KEYS = {"scenes", "paths", "speeds", "seeds"}
-_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "control_exclude", "split", "split_salt", "kinds"}
+_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "control_exclude", "split", "split_salt", "kinds",
+              "single_sweep"}
 SPLITS = ("all", "calibration", "validation")
 _CTRL_KEYS = {"family", "count", "params", "seed", "from"}
 _OUT_KEYS = {"png"}
@@ -167,6 +169,10 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
         "split": str(re_.get("split", "all")), "split_salt": str(re_.get("split_salt", "controlbench-split-1")),
         # a source's kind where the spec decides it against the measured one: {name = "view_set"}
         "kinds": dict(re_.get("kinds", {})),
+        # where a source has poses, only the runs whose true path is one sweep (its cumulative turn, the
+        # gate's descriptor on the source's own cameras, within the gate's 360 deg) are public real: a run
+        # that circles twice is no acquisition the gate should keep (see gt_turns)
+        "single_sweep": bool(re_.get("single_sweep", True)),
     }
     if real["split"] not in SPLITS:
         raise SpecError("real.split", f"must be one of {', '.join(SPLITS)}, got {real['split']!r}", origin)
@@ -272,18 +278,46 @@ def real_sources(spec: SuiteSpec, real_root: str | None) -> tuple[Path, list[Rea
     return root, sources
 
 
+@functools.lru_cache(maxsize=64)
+def gt_turns(path: str, poses: str | None, order: str, windows: tuple) -> tuple | None:
+    """The cumulative turn (deg; the gate's descriptor, :func:`geot2v.trajectory.trajectory_descriptors`)
+    of each window's true camera path, ``windows`` given as (start, stride, length) triples; None for a
+    source without poses. A window the descriptor cannot read (missing poses) gets NaN."""
+    clip, gt = _load_source(path, poses, order)
+    if not gt.has_cameras:
+        return None
+    out = []
+    for start, stride, length in windows:
+        T = gt.T_w2c[Window(start, stride, length).indices]
+        out.append(trajectory_descriptors(T).turn_deg if np.isfinite(T).all() else float("nan"))
+    return tuple(out)
+
+
 def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict]:
-    """Each source's kind, split and distinct sub-trajectories under ``spec`` (what ``ls`` and ``build`` show)."""
+    """Each source's kind, split and distinct sub-trajectories under ``spec`` (what ``ls`` and ``build`` show).
+
+    With ``real.single_sweep`` a posed source keeps only the runs whose true path turns at most the gate's
+    threshold (``multi_sweep`` counts the others): the public-real expectation asks whether the estimated
+    cameras keep what the ground truth says is one camera sweep, and a run that circles the scene twice
+    fails the gate by the paper's own rule, whatever the cameras. A source without poses keeps every run."""
     rr = spec.real
+    limit = GateConfig().turn_threshold
     out = []
     for si, src in enumerate(sources):
         k = source_kind(src.name, src.path, src.poses, src.order, rr["kinds"].get(src.name, ""))
         ws = distinct_windows(k.n_frames, tuple(rr["strides"]), length, seed=rr["seed"] + si) \
             if k.kind == "continuous" else []
+        turns = gt_turns(src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in ws)) \
+            if ws and k.posed else None
+        n_multi = 0
+        if turns is not None and rr["single_sweep"]:
+            keep = [w for w, t in zip(ws, turns) if not t > limit]
+            n_multi, ws = len(ws) - len(keep), keep
+        why = "" if ws else (k.reason if k.kind != "continuous" else
+                             f"every run circles: its true turn over {limit:g} deg" if n_multi else
+                             f"too short: {k.n_frames} frames, fewer than {length} at stride {min(rr['strides'])}")
         out.append({"source": src, "kind": k, "split": split_of(src.name, rr["split_salt"]), "windows": ws,
-                    "why_none": "" if ws else (k.reason if k.kind != "continuous" else
-                                               f"too short: {k.n_frames} frames, fewer than {length} at stride "
-                                               f"{min(rr['strides'])}")})
+                    "multi_sweep": n_multi, "why_none": why})
     return out
 
 
@@ -323,7 +357,7 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
     note.update(sources=len(used), distinct_available=distinct, planned=len(jobs), split=rr["split"],
                 per_source={r["source"].name: k for r, k in zip(used, per)},
                 kinds={r["source"].name: {**r["kind"].to_dict(), "split": r["split"], "distinct": len(r["windows"]),
-                                          "why_none": r["why_none"]} for r in rows})
+                                          "multi_sweep": r["multi_sweep"], "why_none": r["why_none"]} for r in rows})
     if len(jobs) < rr["count"]:
         note["message"] = (f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct ones (49 "
                            f"frames, at most half shared, strides {rr['strides']}) exist in the {len(used)} continuous "

@@ -174,21 +174,31 @@ def horizontal_drift(frames: np.ndarray, size: int = 96, every: int = 4) -> floa
     return float(np.mean(acc)) if acc else 0.0
 
 
-def lateral_displacement(h: int, w: int, T: int, strength: float, bands: float, shear: float, sign: float = 1.0):
+def lateral_displacement(h: int, w: int, T: int, strength: float, bands: float, shear: float, sign: float = 1.0,
+                         opposed: float = 1.0):
     """The lateral warp's horizontal displacement (T, H, 1) in px: over the clip each row slides by
-    ``sign * s_t * strength * w * cos(pi * bands * (y + 0.5) / h)`` plus a shear ``sign * s_t * shear * (y - h/2)``,
-    ``s_t`` going from -1/2 to 1/2. With ``bands`` >= 1 neighbouring bands of rows slide in opposite
-    directions: no rigid camera moves the rows of a static scene so (a rotation moves them all one way, a
-    translation by an amount that falls with depth, never reversing it across bands of rows); ``bands =
-    0`` is a uniform shift, which a panning camera makes.
+    ``sign * s_t * strength * w * p(y)`` plus a shear ``sign * s_t * shear * (y - h/2)``, ``s_t`` going from
+    -1/2 to 1/2, with the row profile ``p(y) = opposed * c(y) + (1 - opposed) * (1 + c(y)) / 2`` of
+    ``c(y) = cos(pi * bands * (y + 0.5) / h)``. With ``opposed = 1`` and ``bands`` >= 1 neighbouring bands of
+    rows slide in opposite directions: no rigid camera moves the rows of a static scene so (a rotation
+    moves them all one way, a translation by an amount that falls with depth, never reversing it across
+    bands of rows). With ``opposed = 0`` every row slides one way, by an amount that rises and falls
+    down the image regardless of what the rows show (bands of rows standing still between bands that
+    travel the whole ``strength``): a translation would need each band's depth to follow the profile, a
+    depth the source's own parallax contradicts. ``bands = 0`` is a uniform shift, which a panning camera
+    makes.
 
     >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0)
     >>> d.shape, float(d[-1, 0, 0]) > 0 > float(d[-1, -1, 0])  # top and bottom rows slide apart
     ((3, 4, 1), True)
+    >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0, opposed=0.0)
+    >>> bool((d[-1] >= 0).all()), float(d[-1, 0, 0]) > 10 * float(d[-1, -1, 0])  # one way, unevenly
+    (True, True)
     """
     s = np.linspace(-0.5, 0.5, T)[:, None, None]
     y = (np.arange(h, dtype=np.float64) + 0.5)[None, :, None]
-    profile = np.cos(np.pi * bands * y / h)
+    c = np.cos(np.pi * bands * y / h)
+    profile = opposed * c + (1.0 - opposed) * 0.5 * (1.0 + c)
     return (sign * s * (strength * w * profile + shear * (y - h / 2.0))).astype(np.float32)
 
 
@@ -201,7 +211,7 @@ def _lateral(frames, gt, p, rng):
     # apparent motion (Table A4: lateral warp 5.64 px/frame against public real's 2.66) instead of cancelling it
     coin = 1.0 if rng.random() < 0.5 else -1.0
     sign = float(np.sign(drift)) if abs(drift) >= 0.05 else coin
-    d = lateral_displacement(h, w, T, p["strength"], p["bands"], p["shear"], sign)
+    d = lateral_displacement(h, w, T, p["strength"], p["bands"], p["shear"], sign, p["opposed"])
     jj, ii = _grid(h, w)
     # out(x, y) = frame(x - d_t(y), y)
     out = [_remap(frames[k if still else t], jj - d[t], ii) for t in range(T)]
@@ -378,6 +388,9 @@ CONTROLS: dict[str, Control] = {
                                            "bands": Param(2.0, 0.0, 6.0, "half-periods of the travel's cosine profile "
                                                                          "down the image (0: a uniform shift)"),
                                            "shear": Param(0.0, 0.0, 1.0, "total shear dx/dy"),
+                                           "opposed": Param(1.0, 0.0, 1.0, "1: neighbouring bands slide in opposite "
+                                                            "directions; 0: all one way (with the source's motion), "
+                                                            "by an amount that varies down the image"),
                                            "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
                                            "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
                 "progressive sliding of bands of rows in opposite directions (or of one frame)"),

@@ -657,11 +657,11 @@ def write_artifacts(ctx: Context, profile: ClipProfile) -> None:
 STAGES = (
     Stage("ingest", 1, ingest),
     Stage("flow", 2, flow),
-    Stage("cameras", 4, cameras),
+    Stage("cameras", 5, cameras),
     Stage("trajectory", 2, trajectory),
     Stage("fit", 3, fit),
     Stage("static", 2, static),
-    Stage("metrics", 3, metrics),
+    Stage("metrics", 4, metrics),
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}
 assert tuple(STAGE_VERSIONS) == STAGE_NAMES, "geot2v.runspec.STAGE_NAMES must list the stages in order"

@@ -10,7 +10,9 @@ Recipe (measured on real clips; see docs/DESIGN.md and issue notes):
    mapping as the configurable alternative);
 4. a final bundle adjustment that refines the focal length only when the refined value stays
    plausible (within ``focal_ratio_bounds`` of the prior) and does not worsen reprojection;
-5. frames left unregistered are registered late by absolute pose estimation against the model
+5. a posed frame thrown off the path of its temporal neighbours (``path_outliers``: a misregistration
+   of the global mapper, which bundle adjustment keeps) is unposed again and listed in the evidence;
+   frames left unregistered are registered late by absolute pose estimation against the model
    (2D-3D correspondences through their verified matches), else filled by a documented, flagged
    rule: slerp/lerp between the nearest posed neighbours (``interpolated``), or the nearest
    pose at the ends (``held``). Nothing is filled silently: ``frame_status`` says what happened;
@@ -105,6 +107,12 @@ class ColmapConfig:
     camera_mode: str = "single"  # single | per_frame
     max_num_features: int = 8192
     register_late: bool = True
+    # one or two posed frames whose camera centres lie this many median steps off the path where it goes
+    # on (``path_outliers``) are a misregistration (the global mapper places a weakly connected frame far
+    # off and bundle adjustment keeps it there): they are unposed again, then filled. The calibration
+    # split's clips whose estimated path follows the ground truth reach 3.5 at most; misplaced frames
+    # seen on other clips 20 to 10^5 (0 turns the check off)
+    outlier_steps: float = 10.0
     fill: str = "interpolate"  # interpolate | none
     max_points: int = 120_000
     # "first_camera": the model re-expressed as VGGT returns its output (world = first posed camera,
@@ -125,7 +133,7 @@ class ColmapConfig:
                            ("world_frame", ("first_camera", "colmap"))):
             if getattr(self, f) not in allowed:
                 raise SpecError(f"colmap.{f}", f"must be one of {allowed}, got {getattr(self, f)!r}")
-        for f in ("filter_max_reproj_error", "filter_min_tri_angle"):
+        for f in ("filter_max_reproj_error", "filter_min_tri_angle", "outlier_steps"):
             if not getattr(self, f) >= 0:
                 raise SpecError(f"colmap.{f}", f"must be >= 0, got {getattr(self, f)}")
         if not 10 <= self.fov_prior_deg <= 150:
@@ -151,6 +159,43 @@ def confidence(frac_registered: float, reproj: float, focal_ratio: float, n_poin
         "tracks": float(np.clip((track - 2.0) / 2.0, 0, 1)) if np.isfinite(track) else 0.0,
     }
     return float(np.prod(list(f.values()))), f
+
+
+def path_outliers(T: np.ndarray, status: list, steps: float, longest: int = 2) -> list[int]:
+    """Posed frames thrown off the camera path: runs of at most ``longest`` consecutive posed frames, each
+    farther than ``steps`` median steps (between consecutive posed frames) from the midpoint of the posed
+    frames around the run and more than twice as far as those two lie apart (the path goes on near where
+    it left off: an excursion a continuous video cannot make, not a jump of the whole path after it). At
+    the clip's ends a frame is compared with the two posed frames next to it.
+
+    >>> T = np.repeat(np.eye(3, 4)[None], 9, 0); T[:, 0, 3] = -np.arange(9.0)  # a straight path, unit steps
+    >>> T[4, 1, 3] = -50.0  # one centre thrown 50 steps off it
+    >>> path_outliers(T, ["registered"] * 9, steps=10.0)
+    [4]
+    >>> path_outliers(T, ["registered"] * 4 + ["unposed"] + ["registered"] * 4, steps=10.0)
+    []
+    >>> T[5:, 1, 3] = -50.0  # the path continues from there: a jump, no excursion
+    >>> path_outliers(T, ["registered"] * 9, steps=10.0)
+    []
+    """
+    posed = [i for i, s in enumerate(status) if s in ("registered", "registered_late")]
+    if steps <= 0 or len(posed) < 3:
+        return []
+    C = np.stack([-T[i, :, :3].T @ T[i, :, 3] for i in posed])
+    step = float(np.median(np.linalg.norm(np.diff(C, axis=0), axis=1)))
+    if step <= 0:
+        return []
+    n, far, out = len(C), steps * step, set()
+    for L in range(1, longest + 1):
+        for k in range(1, n - L):  # the run k .. k+L-1 between k-1 and k+L
+            a, b = C[k - 1], C[k + L]
+            least = max(far, 2 * np.linalg.norm(a - b))
+            if all(np.linalg.norm(C[k + j] - (a + b) / 2) > least for j in range(L)):
+                out.update(range(k, k + L))
+    for k, (a, b) in ((0, (1, 2)), (n - 1, (n - 2, n - 3))):  # the ends
+        if np.linalg.norm(C[k] - C[a]) > max(far, 2 * np.linalg.norm(C[a] - C[b])):
+            out.add(k)
+    return sorted(posed[k] for k in out)
 
 
 def fill_missing(T: np.ndarray, status: list) -> tuple[np.ndarray, list]:
@@ -363,6 +408,10 @@ class ColmapCameras:
             ba["points_filtered"] = self._filter_points(rec)
         with _phase(clock, "register_late_s"):
             n_sfm = self._poses(rec, db, names, K, T, status, prov)
+        outliers = path_outliers(T, status, c.outlier_steps)
+        for i in outliers:
+            n_sfm -= status[i] == "registered"
+            T[i], status[i] = np.nan, "unposed"
         if c.fill == "interpolate":
             Kref = K[[i for i, s in enumerate(status) if s != "unposed"]]
             T, status = fill_missing(T, status)
@@ -378,7 +427,8 @@ class ColmapCameras:
             T, pts, scale = to_reference_frame(T, pts, ref)
             prov["world_frame"] = {"rule": "first posed camera, median point distance 1", "frame": ref,
                                    "scale": scale}
-        evidence = self._evidence(rec, K, status, n_sfm, f0, len(pts)) | {"n_models": len(recs), "bundle_adjustment": ba}
+        evidence = self._evidence(rec, K, status, n_sfm, f0, len(pts)) | {"n_models": len(recs), "bundle_adjustment": ba,
+                                                                           "path_outliers": outliers}
         return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap",
                        provenance=prov, evidence=evidence)
 

@@ -10,10 +10,12 @@ import numpy as np
 from geot2v.check import check_shape
 
 CEMR_EPS = 1e-6  # Sec. 4.5
-# mean flow (px/frame at 256^2) at or under which a field shows no motion: a frozen video's codec noise is
-# 0.003-0.03 px/frame (H.264 at 256^2; eight real-derived frozen controls), the active gate's threshold 0.26
-# (our extension of the paper's 0/eps rule)
-CEMR_STILL_PX = 0.05
+# mean flow (px/frame at 256^2) at or under which a field shows no motion (our extension of the paper's
+# 0/eps rule): above the encoder's noise, under the active gate's 0.26. Chosen on the calibration split's
+# frozen clips (benchmarks/codec_noise.py, codec_noise.json: H.264 crf 12 read back at 64^2, largest pair
+# flow 0.087 px/frame, x264 alternating two reconstructions of a still frame): 1.5x that, half the gate's
+# threshold. The earlier 0.05 lay under the noise of 3 of those 30 clips.
+CEMR_STILL_PX = 0.13
 FLOW_REFERENCE_SIZE = 256  # A5 states flows (and the gate's threshold) in px/frame at 256^2
 
 

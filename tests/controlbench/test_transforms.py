@@ -203,9 +203,11 @@ def test_no_rigid_camera_explains_the_lateral_warp(scene, path):
     ts = range(0, 48, 6)
     source = np.median([rigid_flow_residual(gt.flow[t], gt.depth[t], gt.K[t], gt.flow_valid[t]) for t in ts])
     res = {}
-    for bands in (0.0, 2.0):  # 0: the former uniform shift; 2: the control's default
-        d = lateral_displacement(h, w, 49, 0.5, bands, 0.0)[..., 0]
-        res[bands] = np.median([rigid_flow_residual(*_warped_flow(gt, d, t)[:2], gt.K[t], _warped_flow(gt, d, t)[2])
-                                for t in ts])
+    # 0: the former uniform shift; 2: bands sliding apart; "one way": bands sliding one way, unevenly
+    for key, bands, opposed in ((0.0, 0.0, 1.0), (2.0, 2.0, 1.0), ("one way", 2.0, 0.0)):
+        d = lateral_displacement(h, w, 49, 0.5, bands, 0.0, opposed=opposed)[..., 0]
+        res[key] = np.median([rigid_flow_residual(*_warped_flow(gt, d, t)[:2], gt.K[t], _warped_flow(gt, d, t)[2])
+                              for t in ts])
     assert source < 0.02 and res[0.0] < 0.15
     assert res[2.0] > 0.25 and res[2.0] > 3 * res[0.0], (source, res)
+    assert res["one way"] > 2 * res[0.0], (source, res)

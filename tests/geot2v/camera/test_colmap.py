@@ -23,6 +23,39 @@ def test_colmap_fill_rule():
     assert np.allclose(camera_centers(Tf)[1], [1, 0, 0]) and np.allclose(camera_centers(Tf)[4], [3, 0, 0])
 
 
+def _poses_along(C: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    R = np.repeat(np.eye(3)[None], len(C), 0) if R is None else R
+    return np.concatenate([R, -np.einsum("nij,nj->ni", R, C)[..., None]], 2)
+
+
+def test_path_outliers_find_misplaced_frames_and_spare_a_jittery_orbit():
+    """A hand-held orbit (steps jittered by up to half their length) keeps every frame; one frame thrown
+    30 steps off and two neighbours thrown together are unposed; the rejected frames are then filled
+    between their neighbours, so the path's turn returns to the orbit's."""
+    from geot2v.camera.colmap import fill_missing, path_outliers
+    from geot2v.trajectory import trajectory_descriptors
+
+    rng = np.random.default_rng(0)
+    a = np.linspace(0, np.pi / 2, 49)
+    C = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
+    step = np.linalg.norm(C[1] - C[0])
+    C += rng.uniform(-0.25, 0.25, C.shape) * step
+    status = ["registered"] * 49
+    assert path_outliers(_poses_along(C), status, steps=10.0) == []
+    bad = C.copy()
+    bad[20] += [0, 0, 30 * step]
+    bad[33:35] += [30 * step, 0, 0]
+    T = _poses_along(bad)
+    out = path_outliers(T, status, steps=10.0)
+    assert out == [20, 33, 34]
+    assert path_outliers(T, status, steps=0.0) == []  # the check off
+    T[out] = np.nan
+    Tf, st = fill_missing(T, ["unposed" if i in out else s for i, s in enumerate(status)])
+    assert [st[i] for i in out] == ["interpolated"] * 3
+    clean, thrown = trajectory_descriptors(_poses_along(C)).turn_deg, trajectory_descriptors(_poses_along(bad)).turn_deg
+    assert abs(trajectory_descriptors(Tf).turn_deg - clean) < 0.25 * abs(thrown - clean)
+
+
 def test_confidence_rule():
     from geot2v.camera.colmap import confidence
 
