@@ -58,7 +58,8 @@ from geot2v.trajectory import GateConfig, trajectory_descriptors
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
-PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "calibration-cpu", "gpu-check")
+PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "calibration-cpu",
+           "calibration-lateral-cpu", "gpu-check")
 PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 
 # 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points;
