@@ -73,7 +73,7 @@ _REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "contro
               "single_sweep"}
 SPLITS = ("all", "calibration", "validation")
 _CTRL_KEYS = {"family", "count", "params", "seed", "from"}
-_OUT_KEYS = {"png"}
+_OUT_KEYS = {"png", "crf"}
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,7 @@ class SuiteSpec:
     real: dict
     controls: tuple
     png: bool = False
+    crf: int = 12  # the H.264 quality of every clip (x264's constant rate factor: lower is finer)
     description: str = ""
     origin: str = ""
 
@@ -96,7 +97,7 @@ class SuiteSpec:
             "name": self.name, "version": self.version, "description": self.description,
             "format": {"n_frames": self.fmt.n_frames, "fps": self.fmt.fps, "size": self.fmt.size},
             "render": {"ss": self.render.ss}, "procedural": self.procedural, "real": self.real,
-            "controls": list(self.controls), "output": {"png": self.png},
+            "controls": list(self.controls), "output": {"png": self.png, "crf": self.crf},
         }
 
 
@@ -206,6 +207,7 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     _check_keys(o, _OUT_KEYS, "output", origin)
     return SuiteSpec(name=str(data.get("name", "custom")), version=version, fmt=fmt, render=render,
                      procedural=proc, real=real, controls=tuple(ctrls), png=bool(o.get("png", False)),
+                     crf=_int_in(o.get("crf", 12), 0, 51, "output.crf", origin),
                      description=str(data.get("description", "")), origin=origin)
 
 
@@ -433,31 +435,31 @@ def make_clip(job: Job) -> tuple[np.ndarray, GroundTruth]:
     return get_control(job.params["control"])(frames, gt, job.params["params"], job.params["seed"])
 
 
-def _record_ok(out: Path, job: Job) -> bool:
+def _record_ok(out: Path, job: Job, crf: int) -> bool:
     meta = out / "meta" / f"{job.clip_id}.json"
     if not meta.exists():
         return False
     try:
         rec = read_json(meta)
-        return (rec.get("key") == job.key
+        return (rec.get("key") == job.key and rec.get("crf", 12) == crf
                 and sha256_file(out / rec["video_path"]) == rec["sha256"]
                 and sha256_file(out / rec["gt_path"]) == rec["gt_sha256"])
     except (InputError, OSError, KeyError):
         return False
 
 
-def build_one(job: Job, out: Path, fps: float, png: bool) -> dict:
-    """Build (or verify) one clip; returns its manifest row."""
+def build_one(job: Job, out: Path, fps: float, png: bool, crf: int = 12) -> dict:
+    """Build (or verify) one clip, encoded at quality ``crf``; returns its manifest row."""
     video_rel, gt_rel = f"clips/{job.clip_id}.mp4", f"gt/{job.clip_id}.npz"
     safe_join(out, video_rel)
-    if not _record_ok(out, job):
+    if not _record_ok(out, job, crf):
         frames, gt = make_clip(job)
-        codec = write_mp4(out / video_rel, frames, fps)
+        codec = write_mp4(out / video_rel, frames, fps, crf=crf)
         gt.save(out / gt_rel)
         if png:
             write_png_folder(out / "frames" / job.clip_id, frames)
         rec = {"clip_id": job.clip_id, "key": job.key, "family": job.family, "kind": job.kind,
-               "params": job.params, "video_path": video_rel, "gt_path": gt_rel, "codec": codec,
+               "params": job.params, "video_path": video_rel, "gt_path": gt_rel, "codec": codec, "crf": crf,
                "frames_sha256": sha256_bytes(frames.tobytes()), "sha256": sha256_file(out / video_rel),
                "gt_sha256": sha256_file(out / gt_rel), "n_frames": int(frames.shape[0]),
                "size": int(frames.shape[1]), "gt_fields": [k for k in ("K", "T_w2c", "depth", "flow")
@@ -480,7 +482,7 @@ def build_one(job: Job, out: Path, fps: float, png: bool) -> dict:
         "seed": int(p.get("seed", 0)), "spec_version": SPEC_VERSION, "sha256": rec["sha256"],
         "frames_sha256": rec["frames_sha256"], "video_path": rec["video_path"], "gt_path": rec["gt_path"],
         "gt_fields": ",".join(rec["gt_fields"]), "png_dir": rec["png_dir"], "n_frames": rec["n_frames"],
-        "size": rec["size"], "key": job.key,
+        "size": rec["size"], "crf": int(rec.get("crf", 12)), "key": job.key,
     }
 
 
@@ -556,7 +558,7 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
     bar = tqdm(total=len(jobs), desc=f"controlbench build {spec.name}", disable=not progress, unit="clip")
     if workers <= 1:
         for j in jobs:
-            rows.append(build_one(j, out, spec.fmt.fps, spec.png))
+            rows.append(build_one(j, out, spec.fmt.fps, spec.png, spec.crf))
             bar.update()
     else:
         import multiprocessing
@@ -565,7 +567,7 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
         # spawned, not forked: planning decoded the real sources here, and a fork inherits the decoders' and
         # OpenCV's thread-pool locks in whatever state they were (the workers then wait on them forever)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-            futs = [ex.submit(build_one, j, out, spec.fmt.fps, spec.png) for j in jobs]
+            futs = [ex.submit(build_one, j, out, spec.fmt.fps, spec.png, spec.crf) for j in jobs]
             for f in futs:
                 rows.append(f.result())
                 bar.update()

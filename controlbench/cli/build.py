@@ -16,6 +16,9 @@ def add(sub) -> None:
     b.add_argument("--real-root", default=None, help="override the spec's real.root")
     b.add_argument("--workers", type=positive(), default=1)
     b.add_argument("--quiet", action="store_true")
+    b.add_argument("--crf", type=int, default=None, metavar="N",
+                   help="encode at H.264 quality N (x264 crf, 0-51) instead of the spec's output.crf (12): a second "
+                        "encode of the same clips, to see which verdicts move with the codec")
     b.add_argument("--max-clips", type=positive(), default=None,
                    help="refuse a plan of more clips than this (default 20000)")
     b.set_defaults(fn=run)
@@ -26,6 +29,14 @@ def run(a) -> int:
     from controlbench.suite import MAX_CLIPS, build_suite, load_spec
 
     spec = load_spec(a.spec)
+    if a.crf is not None:
+        import dataclasses
+
+        if not 0 <= a.crf <= 51:
+            from geot2v.errors import SpecError
+
+            raise SpecError("--crf", f"must be in 0..51, got {a.crf}")
+        spec = dataclasses.replace(spec, crf=a.crf)
 
     def announce(n: int, size: int) -> None:  # the checked plan, before anything is built
         print(f"planned {n} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}", flush=True)

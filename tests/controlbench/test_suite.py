@@ -65,6 +65,20 @@ def test_rebuild_skips_and_repairs(tmp_path):
     assert rows2 == rows  # rebuilt to the same bytes
 
 
+def test_a_second_encode_rebuilds_every_clip_at_its_quality(tmp_path):
+    """``output.crf`` (or ``build --crf``) re-encodes the same frames: a suite built at 12 and rebuilt at 18
+    keeps its frames and ground truth, changes its videos, and records the quality in every row."""
+    spec = parse_spec(TINY)
+    rows = build_suite(spec, tmp_path, progress=False)
+    again = build_suite(dataclasses.replace(spec, crf=18), tmp_path, progress=False)
+    assert [r["crf"] for r in rows] == [12] * 3 and [r["crf"] for r in again] == [18] * 3
+    assert [r["frames_sha256"] for r in rows] == [r["frames_sha256"] for r in again]
+    assert all(a["sha256"] != b["sha256"] for a, b in zip(rows, again))
+    gt = lambda r: GroundTruth.load(tmp_path / r["gt_path"]).T_w2c
+    assert all(np.array_equal(gt(a), gt(b)) for a, b in zip(rows[:1], again[:1]))
+    assert cb_main(["build", "smoke", "--out", str(tmp_path / "x"), "--crf", "99"]) == 2
+
+
 def test_no_partial_files_after_failure(tmp_path, monkeypatch):
     import controlbench.suite as S
 
@@ -253,6 +267,36 @@ def test_a_split_draws_from_its_own_sources_only(shared_data):
     cal_sources = {j.params["source"] for j in cal if j.family == "public_real"}
     assert cal_sources and not cal_sources & {j.params["source"] for j in real}
     assert max(Counter(j.params["source"] for j in real).values()) <= 25
+
+
+@pytest.mark.realdata
+def test_a_posed_source_gives_only_runs_whose_true_path_is_one_sweep(shared_data):
+    """With ``real.single_sweep`` (the default) a posed source keeps the runs whose ground-truth path turns
+    at most the gate's 360 deg, and the others are counted; without it every distinct run is kept."""
+    from controlbench.sources import discover_sources
+    from controlbench.suite import gt_turns, survey
+    from geot2v.trajectory import TURN_THRESHOLD
+
+    spec = parse_spec({"name": "x", "real": {"count": 10, "strides": [1, 2, 3, 4]}})
+    sources = [s for s in discover_sources(shared_data / "real_static")]
+    rows = {r["source"].name: r for r in survey(spec, sources, 49)}
+    every = {r["source"].name: r for r in survey(
+        dataclasses.replace(spec, real={**spec.real, "single_sweep": False}), sources, 49)}
+    posed = [n for n, r in every.items() if r["windows"] and r["kind"].posed]
+    if not posed:
+        pytest.skip("no posed continuous source in the shared data")
+    for n in every:
+        r, e = rows[n], every[n]
+        assert len(r["windows"]) + r["multi_sweep"] == len(e["windows"])
+        if not r["kind"].posed:
+            assert r["windows"] == e["windows"] and r["multi_sweep"] == 0
+            continue
+        src = r["source"]
+        kept = gt_turns(src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in r["windows"]))
+        assert all(t <= TURN_THRESHOLD for t in kept)
+        dropped = [w for w in e["windows"] if w not in r["windows"]]
+        out = gt_turns(src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in dropped))
+        assert all(t > TURN_THRESHOLD for t in out)
 
 
 @pytest.mark.realdata
