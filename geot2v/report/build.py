@@ -57,6 +57,36 @@ TITLES = {
 }
 
 
+#: the table a figure stands beside (by the figure file's stem); every other figure is under "Figures"
+FIGURE_HOME = {
+    "fig_e_med_by_model": "table1_active_profile", "fig_cemr_by_model": "table1_active_profile",
+    "fig_sf_gap_by_model": "table1_active_profile", "fig_e_deform_by_model": "table1_active_profile",
+    "fig_flow_by_model": "tableA3_full_set", "fig_turn_by_model": "tableA3_full_set",
+    "fig_geco_vs_reconstruction": "tableA12_relationships", "fig_gap_vs_deformation": "tableA15_failures",
+    "fig_cemr_flow_backends": "sanity_tableA13_flow_backends", "fig_static_baselines": "sanity_static_baselines",
+}
+
+
+def figures_beside(tables, figs: list[Path]) -> tuple[dict[str, list[Path]], list[Path]]:
+    """The figures placed beside the report's tables (``FIGURE_HOME``; a table the report does not have
+    leaves its figures with the rest) and the rest, each in the given order.
+
+    >>> beside, rest = figures_beside(["table1_active_profile"], [Path("fig_cemr_by_model.png"),
+    ...                               Path("fig_flow_by_model.png"), Path("gallery_x.jpg")])
+    >>> {k: [p.name for p in v] for k, v in beside.items()}, [p.name for p in rest]
+    ({'table1_active_profile': ['fig_cemr_by_model.png']}, ['fig_flow_by_model.png', 'gallery_x.jpg'])
+    """
+    beside: dict[str, list[Path]] = {}
+    rest = []
+    for p in figs:
+        home = FIGURE_HOME.get(p.stem)
+        if home in tables:
+            beside.setdefault(home, []).append(p)
+        else:
+            rest.append(p)
+    return beside, rest
+
+
 def table_title(name: str) -> str:
     """A table's heading: its paper name and what it holds (the file keeps ``name``).
 
@@ -557,6 +587,7 @@ def _write_appendix(out: Path, vouching: Vouching) -> str:
 
 def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: list, stamp: str,
                      appendix: str = "") -> None:
+    beside, figs = figures_beside(tables, figs)
     md = [f"**{h['vline']}**", "", "# GeoT2V-Bench report" + (" — UNVALIDATED" if stamp else ""), "",
           f"- preset: {h['presets']}", f"- backends: {h['backends']}",
           f"- weights: {h['weights']}", f"- run: `{h['run']}` (git {h['git']}, {h['n']} clips, {h['completed']} completed)",
@@ -569,7 +600,7 @@ def _render_markdown(out: Path, h: dict, tables: dict, figs: list, no_previews: 
     for name, t in tables.items():
         md += [f"## {table_title(name)}" + (" (UNVALIDATED)" if stamp else ""), "",
                f"_{t.attrs.get('source', '')}; `{name}.csv`_", "",
-               to_markdown(t), ""]
+               to_markdown(t), ""] + [f"![{p.stem}]({p.name})" for p in beside.get(name, [])] + [""] * bool(beside.get(name))
     md += ["## Figures", ""] + [f"_{n}._" for n in h.get("subsets", [])] + [f"![{p.stem}]({p.name})" for p in figs]
     if no_previews:
         md += ["", f"Galleries leave out {len(no_previews)} completed clip(s) without `previews.npz` (profiled before "
@@ -590,14 +621,17 @@ def _render_html(out: Path, h: dict, tables: dict, figs: list, stamp: str, appen
             f"<li>completed clips profiled by: {h['code']}</li></ul>"]
     if h.get("warnings"):
         html.append("<h2>Warnings</h2><ul>" + "".join(f"<li>{_html_escape(w)}</li>" for w in h["warnings"]) + "</ul>")
+    def img(p: Path) -> str:
+        mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"
+        return f"<h3>{p.stem}</h3><img src='data:{mime};base64,{base64.b64encode(p.read_bytes()).decode()}'>"
+
+    beside, figs = figures_beside(tables, figs)
     for name, t in tables.items():
         html.append(f"<h2>{table_title(name)}{' (UNVALIDATED)' if stamp else ''}</h2><p><em>{t.attrs.get('source', '')}; "
                     f"{name}.csv</em></p>"
-                    f"{to_html(t)}")
+                    f"{to_html(t)}" + "".join(img(p) for p in beside.get(name, [])))
     html.append("<h2>Figures</h2>" + "".join(f"<p><em>{_html_escape(n)}.</em></p>" for n in h.get("subsets", [])))
-    for p in figs:
-        mime = "image/jpeg" if p.suffix == ".jpg" else "image/png"
-        html.append(f"<h3>{p.stem}</h3><img src='data:{mime};base64,{base64.b64encode(p.read_bytes()).decode()}'>")
+    html += [img(p) for p in figs]
     if appendix:
         html.append(f"<h2>Appendix: metric-semantics validation</h2><pre>{_html_escape(appendix)}</pre>")
     html.append("</body></html>")

@@ -27,6 +27,16 @@ def test_report_states_validation_first(validated, tmp_path, shared_data):
     assert lines[0].startswith(f"**Metric semantics validated by {tmp_path / 'reg'}") and " clips, 20" in lines[0]
     assert (tmp_path / "r" / "index.html").stat().st_size > 10_000
     assert (tmp_path / "r" / "tableA4_controlbench.csv").exists()
+    # each figure of a table stands beside it, before the next table and before the other figures
+    from geot2v.report.build import FIGURE_HOME, table_title
+
+    page, placed = (tmp_path / "r" / "index.html").read_text(), 0
+    for stem, home in FIGURE_HOME.items():
+        if f"<h3>{stem}</h3>" in page and f"<h2>{table_title(home)}" in page:
+            at, table = page.index(f"<h3>{stem}</h3>"), page.index(f"<h2>{table_title(home)}")
+            assert table < at < page.index("<h2>Figures</h2>") and "<h2>" not in page[table + 4:at], stem
+            placed += 1
+    assert placed >= 1
     assert list((tmp_path / "r").glob("gallery_*.jpg")) and "without `previews.npz`" not in rep.read_text()
     assert "UNVALIDATED" not in rep.read_text() and not (tmp_path / "r" / "tableA4_controlbench.csv").read_text().startswith("#")
     appendix = (tmp_path / "r" / "validation.md").read_text()
