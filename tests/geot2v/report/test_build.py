@@ -97,10 +97,9 @@ def test_a_malformed_validation_is_a_one_line_error(validated, tmp_path, capsys)
     assert err.count("\n") == 0 and str(bad) in err and "not a validation file" in err
 
 
-def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
-    """A made-up two-model panel with a second flow backend's CEMR, static baselines and a GeCo file:
-    the report carries the strata, static-baseline, flow-backend and GeCo tables and figures, and every
-    table says which preset and scale its rows came from."""
+def _made_up_report(tmp_path):
+    """A report of a made-up two-model panel with a second flow backend's CEMR, static baselines and a GeCo
+    file: (its folder, the clip ids)."""
     import numpy as np
 
     from geot2v.cli import main
@@ -131,6 +130,16 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
                   "fused": rng.uniform(0, 1, 10)}).to_csv(geco, index=False)
     out = tmp_path / "rep"
     assert main(["report", str(run), "--out", str(out), "--unvalidated", "--geco", str(geco)]) == 0
+    return out, ids
+
+
+def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
+    """The made-up panel's report carries the strata, static-baseline, flow-backend and GeCo tables and
+    figures, every table says which preset and scale its rows came from, and each figure of a table
+    stands beside it."""
+    from geot2v.report.build import FIGURE_HOME, table_title
+
+    out, ids = _made_up_report(tmp_path)
     md = (out / "report.md").read_text()
     for name in ("sanity_strata", "sanity_static_baselines", "sanity_tableA13_flow_backends"):
         assert (out / f"{name}.csv").exists() and f"`{name}.csv`" in md
@@ -146,6 +155,43 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
     assert all(s.startswith("preset smoke at 8 frames, 64 px") for s in sources.values())
     assert md.count("_preset smoke at 8 frames, 64 px, 8 fps, 240 iterations") == len(sources)
     assert (out / "fig_cemr_flow_backends.png").exists() and (out / "fig_static_baselines.png").exists()
+    page, placed = (out / "index.html").read_text(), 0
+    for stem, home in FIGURE_HOME.items():
+        if f"<h3>{stem}</h3>" in page:
+            at, table = page.index(f"<h3>{stem}</h3>"), page.index(f"<h2>{table_title(home)}")
+            assert table < at < page.index("<h2>Figures</h2>") and "<h2>" not in page[table + 4:at], stem
+            assert f"![{stem}]" in md.split(f"## {table_title(home)}")[1].split("## ")[0]
+            placed += 1
+    assert placed >= 6
+
+
+def _browser():
+    import shutil
+
+    return next((b for b in ("chromium", "chromium-browser", "google-chrome", "chrome-headless-shell")
+                 if shutil.which(b)), None)
+
+
+@pytest.mark.skipif(_browser() is None, reason="no headless Chromium installed")
+def test_the_html_report_renders_in_a_headless_browser(tmp_path):
+    """The page a user opens: Chromium loads index.html, keeps its human section titles and decodes every
+    embedded figure (the DOM after load, and a screenshot that is not blank)."""
+    import subprocess
+
+    import numpy as np
+    from PIL import Image
+
+    out, _ = _made_up_report(tmp_path)
+    page = (out / "index.html").as_uri()
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"]
+    dom = subprocess.run([_browser(), *flags, "--dump-dom", page], capture_output=True, text=True, timeout=120).stdout
+    assert "<h2>Table 1 — active-only profile by model" in dom and "table1_active_profile (" not in dom
+    assert dom.count("<img") == (out / "index.html").read_text().count("<img") > 6
+    shot = tmp_path / "shot.png"
+    subprocess.run([_browser(), *flags, f"--screenshot={shot}", "--window-size=1200,2000", page],
+                   capture_output=True, timeout=120)
+    px = np.asarray(Image.open(shot).convert("L"))
+    assert px.std() > 10  # text, tables and figures, not a blank page
 
 
 def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_path):
