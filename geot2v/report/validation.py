@@ -385,7 +385,7 @@ PLANS = {
         "estimated-cpu",
         "controlbench build estimated-cpu --out suite && controlbench validate suite --preset smoke "
         "--set camera=colmap --out validate --workers 2",
-        "228 clips: 58 min on 2 CPU cores"),
+        "215 clips: 55 min on 2 CPU cores (build 9 min, validate 47 min)"),
     "smoke": Plan("default-cpu", "controlbench build default-cpu --out suite && controlbench validate suite "
                   "--preset smoke --out validate --workers 2",
                   "not timed; its 6 clips a control family are below the least n of 20, so raise its counts"),

@@ -23,10 +23,16 @@ def estimated(tmp_path_factory, shared_data):
     return root, rc, json.loads((root / "validate" / "validation.json").read_text())
 
 
-#: required claims the powered estimated-camera validation found failing, each with a finding
-#: (reports/controlbench/estimated-cpu/README.md): a smoke suite is not asked to show them
-POWERED_FINDINGS = {"lateral_warp.flow_rises", "texture_repaint.e_med_highest", "tps_warp.gap_rises",
-                    "public_real.active", "frozen.cemr_collapses"}
+def _powered_findings() -> set[str]:
+    """The required claims the committed powered estimated-camera validation does not pass (failed or
+    underpowered), each with a finding in its README: a smoke suite is not asked to show them."""
+    from pathlib import Path
+
+    doc = json.loads((Path(__file__).parents[2] / "reports/controlbench/estimated-cpu/validation.json").read_text())
+    return set(doc["failed_required"]) | set(doc["underpowered_required"])
+
+
+POWERED_FINDINGS = _powered_findings()
 
 
 def _by_family(root):
