@@ -80,6 +80,20 @@ def _fragment_alpha(f: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
     return power, (o * torch.exp(power)).clamp(max=ALPHA_MAX)
 
 
+def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
+    """Each fragment's transmittance in front of it, prod (1 - alpha) over the fragments before it in its
+    pixel; fragments sorted by pixel ``pid``, front to back inside each."""
+    # float64: a global running sum over millions of fragments must survive the subtraction
+    # of each pixel's base value without losing the few digits that matter
+    logq = torch.log1p(-alpha).double()
+    cs = torch.cumsum(logq, 0)
+    first = torch.ones_like(pid, dtype=torch.bool)
+    first[1:] = pid[1:] != pid[:-1]
+    seg_id = torch.cumsum(first.long(), 0) - 1
+    base = (cs - logq)[first]  # cumulative sum just before each segment
+    return torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
+
+
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
               max_fragments: int = 60_000_000, screen_probe: torch.Tensor | None = None):
     """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with
@@ -136,18 +150,17 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
         rank[by_depth] = torch.arange(len(by_depth), device=dev)
         order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
         gi, pid = gi.index_select(0, order), pid.index_select(0, order)
+        # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no
+        # gradient to the ones before them: drop them before the differentiable pass (each pixel keeps a
+        # prefix of its list, so every kept fragment's transmittance is unchanged)
+        live = _transmittance(alpha.index_select(0, ok).index_select(0, order), pid) >= T_MIN
+        if not bool(live.all()):
+            keep_ = torch.nonzero(live, as_tuple=True)[0]
+            gi, pid = gi.index_select(0, keep_), pid.index_select(0, keep_)
     f = table.index_select(0, gi)  # the surviving fragments' quantities, differentiable, in compositing order
     f_shape, f_rgb, f_z = f.split([6, 3, 1], 1)
     _, alpha = _fragment_alpha(f_shape, pid % W, pid // W)
-    # float64: a global running sum over millions of fragments must survive the subtraction
-    # of each pixel's base value without losing the few digits that matter
-    logq = torch.log1p(-alpha).double()
-    cs = torch.cumsum(logq, 0)
-    first = torch.ones_like(pid, dtype=torch.bool)
-    first[1:] = pid[1:] != pid[:-1]
-    seg_id = torch.cumsum(first.long(), 0) - 1
-    base = (cs - logq)[first]  # cumulative sum just before each segment
-    Tk = torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
+    Tk = _transmittance(alpha, pid)
     w = (alpha * Tk * (Tk.detach() >= T_MIN))[:, None]
     # colour, alpha and depth accumulated in one pass
     vals = w * torch.cat([f_rgb, torch.ones_like(w), f_z], 1)

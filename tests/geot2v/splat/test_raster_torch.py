@@ -72,6 +72,32 @@ def test_faint_and_elongated_gaussians_match_brute_force(seed):
     assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
 
 
+def _opaque_stack(n=10, seed=7):
+    """Large, nearly opaque Gaussians stacked in depth: most pixels saturate (transmittance under T_MIN)."""
+    means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=n, seed=seed)
+    means = means * 0.2 + torch.tensor([0.0, 0.0, 0.0], dtype=means.dtype)
+    return means, quats, scales * 3, torch.full_like(opac, 0.97), colors, V, K, W, H
+
+
+def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped():
+    """Behind a saturated pixel's front the fragments carry no weight: dropped before the differentiable
+    pass, the image still matches the dense reference and the gradients stay exact (gradcheck)."""
+    s = _opaque_stack()
+    out = rasterize(*s)
+    ref_img, ref_acc = brute_force(*s)
+    assert float((ref_acc > 1 - T_MIN).float().mean()) > 0.2  # the scene saturates
+    assert torch.allclose(out["rgb"], ref_img, atol=1e-9) and torch.allclose(out["alpha"], ref_acc, atol=1e-9)
+    means, quats, scales, opac, colors, V, K, W, H = _opaque_stack(n=6)
+    m, c = means.clone().requires_grad_(True), colors.clone().requires_grad_(True)
+    o = torch.full_like(opac, 0.9).requires_grad_(True)
+
+    def f(m, c, o):
+        r = rasterize(m, quats, scales, o, c, V, K, W, H)
+        return r["rgb"].sum(-1), r["alpha"]
+
+    assert torch.autograd.gradcheck(f, (m, c, o), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
 def test_rasterizer_gradcheck():
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
     m = means.clone().requires_grad_(True)
