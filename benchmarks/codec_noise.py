@@ -14,7 +14,6 @@ prints and writes the distribution. The floor is chosen on the calibration split
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 
@@ -27,14 +26,14 @@ def frozen_pair_flows(frame: np.ndarray, size: int, crf: int) -> list[float]:
     from geot2v.clip import FairFormat, spatial_fair
     from geot2v.flow import get_flow_backend
     from geot2v.io.video import load_fair, write_mp4
-    from geot2v.metrics.flow import FLOW_REFERENCE_SIZE, mean_flow_magnitude
+    from geot2v.metrics.flow import flow_in_reference_units, mean_flow_magnitude
 
     fb = get_flow_backend("farneback")
     with tempfile.TemporaryDirectory() as d:
         write_mp4(f"{d}/frozen.mp4", np.stack([spatial_fair(frame, 256)] * 49), 8.0, crf=crf)
         c = load_fair(f"{d}/frozen.mp4", FairFormat(size=size))
-    scale = FLOW_REFERENCE_SIZE / size
-    return [scale * mean_flow_magnitude(fb(c.frames[k], c.frames[k + 1])) for k in range(len(c.frames) - 1)]
+    mags = [mean_flow_magnitude(fb(c.frames[k], c.frames[k + 1])) for k in range(len(c.frames) - 1)]
+    return flow_in_reference_units(mags, size)[1]
 
 
 def main(argv=None) -> int:

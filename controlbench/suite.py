@@ -53,7 +53,7 @@ from geot2v.io.atomic import (
     sha256_file,
     write_json,
 )
-from geot2v.io.video import write_mp4, write_png_folder
+from geot2v.io.video import DEFAULT_CRF, write_mp4, write_png_folder
 from geot2v.trajectory import GateConfig, trajectory_descriptors
 
 log = logging.getLogger(__name__)
@@ -87,7 +87,7 @@ class SuiteSpec:
     real: dict
     controls: tuple
     png: bool = False
-    crf: int = 12  # the H.264 quality of every clip (x264's constant rate factor: lower is finer)
+    crf: int = DEFAULT_CRF  # the H.264 quality of every clip (x264's constant rate factor: lower is finer)
     description: str = ""
     origin: str = ""
 
@@ -207,7 +207,7 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     _check_keys(o, _OUT_KEYS, "output", origin)
     return SuiteSpec(name=str(data.get("name", "custom")), version=version, fmt=fmt, render=render,
                      procedural=proc, real=real, controls=tuple(ctrls), png=bool(o.get("png", False)),
-                     crf=_int_in(o.get("crf", 12), 0, 51, "output.crf", origin),
+                     crf=_int_in(o.get("crf", DEFAULT_CRF), 0, 51, "output.crf", origin),
                      description=str(data.get("description", "")), origin=origin)
 
 
@@ -286,7 +286,7 @@ def gt_turns(path: str, poses: str | None, order: str, windows: tuple) -> tuple 
     """The cumulative turn (deg; the gate's descriptor, :func:`geot2v.trajectory.trajectory_descriptors`)
     of each window's true camera path, ``windows`` given as (start, stride, length) triples; None for a
     source without poses. A window the descriptor cannot read (missing poses) gets NaN."""
-    clip, gt = _load_source(path, poses, order)
+    _, gt = _load_source(path, poses, order)
     if not gt.has_cameras:
         return None
     out = []
@@ -441,14 +441,14 @@ def _record_ok(out: Path, job: Job, crf: int) -> bool:
         return False
     try:
         rec = read_json(meta)
-        return (rec.get("key") == job.key and rec.get("crf", 12) == crf
+        return (rec.get("key") == job.key and rec.get("crf", DEFAULT_CRF) == crf
                 and sha256_file(out / rec["video_path"]) == rec["sha256"]
                 and sha256_file(out / rec["gt_path"]) == rec["gt_sha256"])
     except (InputError, OSError, KeyError):
         return False
 
 
-def build_one(job: Job, out: Path, fps: float, png: bool, crf: int = 12) -> dict:
+def build_one(job: Job, out: Path, fps: float, png: bool, crf: int) -> dict:
     """Build (or verify) one clip, encoded at quality ``crf``; returns its manifest row."""
     video_rel, gt_rel = f"clips/{job.clip_id}.mp4", f"gt/{job.clip_id}.npz"
     safe_join(out, video_rel)
@@ -482,7 +482,7 @@ def build_one(job: Job, out: Path, fps: float, png: bool, crf: int = 12) -> dict
         "seed": int(p.get("seed", 0)), "spec_version": SPEC_VERSION, "sha256": rec["sha256"],
         "frames_sha256": rec["frames_sha256"], "video_path": rec["video_path"], "gt_path": rec["gt_path"],
         "gt_fields": ",".join(rec["gt_fields"]), "png_dir": rec["png_dir"], "n_frames": rec["n_frames"],
-        "size": rec["size"], "crf": int(rec.get("crf", 12)), "key": job.key,
+        "size": rec["size"], "crf": int(rec.get("crf", DEFAULT_CRF)), "key": job.key,
     }
 
 

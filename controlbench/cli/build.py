@@ -68,7 +68,8 @@ def source_lines(note: dict) -> list[str]:
     for name, k in sorted(note.get("kinds", {}).items()):
         why = f"; none: {k['why_none']}" if k["why_none"] else ""
         multi = f" +{k['multi_sweep']} circling" if k.get("multi_sweep") else ""
-        out.append(f"  {name:28s} {k['kind']:10s} {k['n_frames']:4d} frames  {k['split']:11s} {k['distinct']:3d} distinct{multi}  "
+        out.append(f"  {name:28s} {k['kind']:10s} {k['n_frames']:4d} frames  {k['split']:11s} "
+                   f"{k['distinct']:3d} distinct{multi}  "
                    f"(step ratio {k['continuity']:.2f}, largest step {k['break_ratio']:.1f}x"
                    f"{', posed' if k['posed'] else ''}{', reordered' if k['reordered'] else ''}"
                    f"{', kind set by the spec' if k['override'] else ''}){why}")

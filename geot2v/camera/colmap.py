@@ -37,7 +37,7 @@ import numpy as np
 
 from geot2v.camera import subsample_points
 from geot2v.errors import SpecError
-from geot2v.geometry import focal_from_fov, to_reference_frame
+from geot2v.geometry import camera_centers, focal_from_fov, to_reference_frame
 from geot2v.records import Cameras
 
 log = logging.getLogger(__name__)
@@ -181,7 +181,7 @@ def path_outliers(T: np.ndarray, status: list, steps: float, longest: int = 2) -
     posed = [i for i, s in enumerate(status) if s in ("registered", "registered_late")]
     if steps <= 0 or len(posed) < 3:
         return []
-    C = np.stack([-T[i, :, :3].T @ T[i, :, 3] for i in posed])
+    C = camera_centers(T[posed])
     step = float(np.median(np.linalg.norm(np.diff(C, axis=0), axis=1)))
     if step <= 0:
         return []

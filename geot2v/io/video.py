@@ -295,7 +295,11 @@ def _pick_codec():
     raise RuntimeError("no usable video encoder in this PyAV build")
 
 
-def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = 12) -> str:
+#: x264 constant rate factor of every written clip unless a caller chooses another (lower is finer)
+DEFAULT_CRF = 12
+
+
+def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = DEFAULT_CRF) -> str:
     """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the codec
     used. Atomic."""
     import av

@@ -27,16 +27,7 @@ def test_report_states_validation_first(validated, tmp_path, shared_data):
     assert lines[0].startswith(f"**Metric semantics validated by {tmp_path / 'reg'}") and " clips, 20" in lines[0]
     assert (tmp_path / "r" / "index.html").stat().st_size > 10_000
     assert (tmp_path / "r" / "tableA4_controlbench.csv").exists()
-    # each figure of a table stands beside it, before the next table and before the other figures
-    from geot2v.report.build import FIGURE_HOME, table_title
-
-    page, placed = (tmp_path / "r" / "index.html").read_text(), 0
-    for stem, home in FIGURE_HOME.items():
-        if f"<h3>{stem}</h3>" in page and f"<h2>{table_title(home)}" in page:
-            at, table = page.index(f"<h3>{stem}</h3>"), page.index(f"<h2>{table_title(home)}")
-            assert table < at < page.index("<h2>Figures</h2>") and "<h2>" not in page[table + 4:at], stem
-            placed += 1
-    assert placed >= 1
+    assert _figures_beside_their_tables(tmp_path / "r", require_home=False) >= 1
     assert list((tmp_path / "r").glob("gallery_*.jpg")) and "without `previews.npz`" not in rep.read_text()
     assert "UNVALIDATED" not in rep.read_text() and not (tmp_path / "r" / "tableA4_controlbench.csv").read_text().startswith("#")
     appendix = (tmp_path / "r" / "validation.md").read_text()
@@ -97,6 +88,23 @@ def test_a_malformed_validation_is_a_one_line_error(validated, tmp_path, capsys)
     assert err.count("\n") == 0 and str(bad) in err and "not a validation file" in err
 
 
+def _figures_beside_their_tables(out, require_home: bool) -> int:
+    """How many of a report's figures stand beside their tables (``FIGURE_HOME``), each asserted to sit
+    after its table's heading and before the next table and the other figures, in index.html and
+    report.md; ``require_home``: every figure shown has its table in the report."""
+    from geot2v.report.build import FIGURE_HOME, table_title
+
+    page, md, placed = (out / "index.html").read_text(), (out / "report.md").read_text(), 0
+    for stem, home in FIGURE_HOME.items():
+        if f"<h3>{stem}</h3>" not in page or (not require_home and f"<h2>{table_title(home)}" not in page):
+            continue
+        at, table = page.index(f"<h3>{stem}</h3>"), page.index(f"<h2>{table_title(home)}")
+        assert table < at < page.index("<h2>Figures</h2>") and "<h2>" not in page[table + 4:at], stem
+        assert f"![{stem}]" in md.split(f"## {table_title(home)}")[1].split("## ")[0], stem
+        placed += 1
+    return placed
+
+
 def _made_up_report(tmp_path):
     """A report of a made-up two-model panel with a second flow backend's CEMR, static baselines and a GeCo
     file: (its folder, the clip ids)."""
@@ -137,8 +145,6 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
     """The made-up panel's report carries the strata, static-baseline, flow-backend and GeCo tables and
     figures, every table says which preset and scale its rows came from, and each figure of a table
     stands beside it."""
-    from geot2v.report.build import FIGURE_HOME, table_title
-
     out, ids = _made_up_report(tmp_path)
     md = (out / "report.md").read_text()
     for name in ("sanity_strata", "sanity_static_baselines", "sanity_tableA13_flow_backends"):
@@ -155,14 +161,7 @@ def test_report_holds_the_sanity_tables_geco_block_and_their_sources(tmp_path):
     assert all(s.startswith("preset smoke at 8 frames, 64 px") for s in sources.values())
     assert md.count("_preset smoke at 8 frames, 64 px, 8 fps, 240 iterations") == len(sources)
     assert (out / "fig_cemr_flow_backends.png").exists() and (out / "fig_static_baselines.png").exists()
-    page, placed = (out / "index.html").read_text(), 0
-    for stem, home in FIGURE_HOME.items():
-        if f"<h3>{stem}</h3>" in page:
-            at, table = page.index(f"<h3>{stem}</h3>"), page.index(f"<h2>{table_title(home)}")
-            assert table < at < page.index("<h2>Figures</h2>") and "<h2>" not in page[table + 4:at], stem
-            assert f"![{stem}]" in md.split(f"## {table_title(home)}")[1].split("## ")[0]
-            placed += 1
-    assert placed >= 6
+    assert _figures_beside_their_tables(out, require_home=True) >= 6
 
 
 def _browser():
