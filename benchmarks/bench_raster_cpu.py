@@ -19,7 +19,8 @@ from pathlib import Path
 
 import torch
 
-SCENES = [(5_500, 0.02, 64), (5_500, 0.05, 64), (20_000, 0.02, 64), (20_000, 0.02, 256)]  # (N, max scale, side)
+SCENES = [(5_500, 0.02, 64), (5_500, 0.05, 64), (20_000, 0.02, 64), (20_000, 0.02, 256),
+          (3_000, 0.3, 64), (4_000, 0.6, 64)]  # (N, max scale, side); the last two overlap deeply and saturate
 
 
 def _scene(n: int, scale: float, seed: int = 0):

@@ -14,6 +14,8 @@ Pixel convention: pixel (row i, col j) is sampled at image point (j + 0.5, i + 0
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 ALPHA_MIN = 1.0 / 255.0
@@ -21,6 +23,10 @@ ALPHA_MAX = 0.99
 T_MIN = 1e-4
 NEAR = 0.01
 EPS2D = 0.3
+LOG_T_MIN = math.log(T_MIN)
+PASS_FRAGMENTS = 16  # a front-to-back slice's live box pixels per image pixel (see _live_fragments)
+TILE = 8  # the pieces a box is cut into behind a slice (see _live_fragments)
+SLICE_ABOVE = 64  # fragments a pixel over which rasterize slices front to back (fewer seldom saturate)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -94,11 +100,114 @@ def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
     return torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
 
 
+def _box_fragments(gidx: torch.Tensor, x0, x1, y0, y1):
+    """Every pixel (px, py) of the screen boxes [x0, x1) x [y0, y1) and the Gaussian ``gidx`` it belongs to.
+    Gathers are ``index_select`` (a contiguous row copy; the advanced-indexing kernel is several times
+    slower on the CPU)."""
+    bw, n = x1 - x0, (x1 - x0) * (y1 - y0)
+    total = int(n.sum())
+    g = torch.repeat_interleave(torch.arange(len(gidx), device=gidx.device), n)
+    box = torch.stack([x0, y0, bw, torch.cumsum(n, 0) - n, gidx], 1).index_select(0, g)
+    local = torch.arange(total, device=gidx.device) - box[:, 3]
+    return box[:, 0] + local % box[:, 2], box[:, 1] + local // box[:, 2], box[:, 4]
+
+
+def _counting(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int, live: torch.Tensor | None = None):
+    """The fragments of these boxes that count (alpha >= 1/255 inside the footprint, and on a ``live``
+    pixel where given): Gaussian, pixel id and alpha of each."""
+    px, py, gi = _box_fragments(gidx, x0, x1, y0, y1)
+    power, alpha = _fragment_alpha(shape.index_select(0, gi), px, py)
+    pid = py * W + px
+    ok = (power <= 0) & (alpha >= ALPHA_MIN)
+    if live is not None:
+        ok &= live.index_select(0, pid)
+    ok = torch.nonzero(ok, as_tuple=True)[0]
+    return gi.index_select(0, ok), pid.index_select(0, ok), alpha.index_select(0, ok)
+
+
+def _box_sums(sat: torch.Tensor, x0, x1, y0, y1) -> torch.Tensor:
+    """Sums over the boxes [x0, x1) x [y0, y1) from a summed-area table ``sat`` (H + 1, W + 1)."""
+    return sat[y1, x1] - sat[y0, x1] - sat[y1, x0] + sat[y0, x0]
+
+
+def _tiles(boxes: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
+    """The boxes (rows Gaussian, x0, x1, y0, y1) cut along a grid of ``TILE``-pixel tiles, keeping the pieces
+    that hold a live pixel (``sat``: summed-area table of the live pixels)."""
+    g, x0, x1, y0, y1 = boxes.unbind(1)
+    tx0, ty0 = x0 // TILE, y0 // TILE
+    ntx, nty = (x1 - 1) // TILE - tx0 + 1, (y1 - 1) // TILE - ty0 + 1
+    n = ntx * nty
+    k = torch.repeat_interleave(torch.arange(len(g), device=g.device), n)
+    local = torch.arange(int(n.sum()), device=g.device) - (torch.cumsum(n, 0) - n).index_select(0, k)
+    row = boxes.index_select(0, k)
+    tx = tx0.index_select(0, k) + local % ntx.index_select(0, k)
+    ty = ty0.index_select(0, k) + local // ntx.index_select(0, k)
+    px0, px1 = torch.maximum(row[:, 1], tx * TILE), torch.minimum(row[:, 2], (tx + 1) * TILE)
+    py0, py1 = torch.maximum(row[:, 3], ty * TILE), torch.minimum(row[:, 4], (ty + 1) * TILE)
+    pieces = torch.stack([row[:, 0], px0, px1, py0, py1], 1)
+    return pieces[_box_sums(sat, px0, px1, py0, py1) > 0]
+
+
+def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: bool):
+    """The fragments that carry weight, sorted by pixel and front to back inside each: (Gaussian, pixel id).
+
+    ``front_pass``: the Gaussians go front to back in slices of about ``PASS_FRAGMENTS`` live pixels a
+    pixel; after each slice, the pixels whose transmittance fell under ``T_MIN`` (less a rounding margin)
+    are dead: a Gaussian whose box holds no live pixel is skipped whole, the ``TILE``-pixel pieces of a box
+    without one are not generated, and a fragment on a dead pixel is not kept. Every fragment skipped so
+    lies behind a saturated front, where the exact cut below drops it anyway.
+    """
+    # front to back inside every pixel: one sort of (pixel, depth rank) keys, where the rank orders the
+    # Gaussians by depth with ties by index (the order a stable depth sort, then a stable pixel sort gives)
+    by_depth = torch.argsort(z, stable=True)
+    rank = torch.empty_like(by_depth)
+    rank[by_depth] = torch.arange(len(by_depth), device=z.device)
+    if not front_pass:
+        gi, pid, alpha = _counting(shape, idx, x0, x1, y0, y1, W)
+    else:
+        order = torch.argsort(rank.index_select(0, idx))
+        rest = torch.stack([idx, x0, x1, y0, y1], 1).index_select(0, order)  # visible boxes, front first
+        log_t = torch.zeros(H * W, dtype=torch.float64, device=z.device)
+        live, sat = None, torch.zeros(H + 1, W + 1, dtype=torch.long, device=z.device)
+        parts = []
+        while len(rest):
+            if live is None:  # no pixel dead yet: the boxes as they are
+                n = (rest[:, 2] - rest[:, 1]) * (rest[:, 4] - rest[:, 3])
+            else:  # each box's live pixels, from a summed-area table
+                sat[1:, 1:] = live.view(H, W).long().cumsum(0).cumsum(1)
+                n = _box_sums(sat, *rest[:, 1:].unbind(1))
+                rest, n = rest[n > 0], n[n > 0]
+                if not len(rest):
+                    break
+            m = max(1, int(torch.searchsorted(torch.cumsum(n, 0), PASS_FRAGMENTS * H * W, right=True)))
+            part, rest = rest[:m], rest[m:]
+            gi, pid, alpha = _counting(shape, *(part if live is None else _tiles(part, sat)).unbind(1), W, live)
+            parts.append((gi, pid, alpha))
+            log_t.index_add_(0, pid, torch.log1p(-alpha).double())
+            live = log_t >= LOG_T_MIN - 1e-6
+            if bool(live.all()):
+                live = None
+        gi, pid, alpha = (torch.cat(c) for c in zip(*parts))
+    order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
+    gi, pid, alpha = gi.index_select(0, order), pid.index_select(0, order), alpha.index_select(0, order)
+    # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no
+    # gradient to the ones before them: drop them before the differentiable pass (each pixel keeps a
+    # prefix of its list, so every kept fragment's transmittance is unchanged)
+    live_ = _transmittance(alpha, pid) >= T_MIN
+    if not bool(live_.all()):
+        keep = torch.nonzero(live_, as_tuple=True)[0]
+        gi, pid = gi.index_select(0, keep), pid.index_select(0, keep)
+    return gi, pid
+
+
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
-              max_fragments: int = 60_000_000, screen_probe: torch.Tensor | None = None):
+              max_fragments: int = 60_000_000, screen_probe: torch.Tensor | None = None, front_pass: bool = True):
     """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with
     ``rgb`` (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,).
-    ``screen_probe``: zeros (N, 2) added to the projected centres, so that its gradient is theirs."""
+    ``screen_probe``: zeros (N, 2) added to the projected centres, so that its gradient is theirs.
+    ``front_pass``: where the screen boxes hold over ``SLICE_ABOVE`` fragments a pixel, generate them
+    front to back in depth slices and skip what lies behind saturated pixels (same image and gradients;
+    False: all at once, the plain form the tests compare against)."""
     dev = means.device
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
     if screen_probe is not None:
@@ -122,41 +231,15 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     x1 = torch.ceil(u + rx).clamp(0, W).long()
     y0 = torch.floor(v - ry).clamp(0, H).long()
     y1 = torch.ceil(v + ry).clamp(0, H).long()
-    bw, bh = (x1 - x0), (y1 - y0)
-    n = bw * bh
-    keep = n > 0
-    idx, x0, y0, bw, n = idx[keep], x0[keep], y0[keep], bw[keep], n[keep]
-    total = int(n.sum())
+    keep = (x1 > x0) & (y1 > y0)
+    idx, x0, x1, y0, y1 = idx[keep], x0[keep], x1[keep], y0[keep], y1[keep]
+    total = int(((x1 - x0) * (y1 - y0)).sum())
     if total > max_fragments:
         raise RuntimeError(f"rasterize: {total} fragments exceed max_fragments={max_fragments}")
-    # fragments: every pixel of every visible Gaussian's screen box. Gathers are ``index_select`` (a
-    # contiguous row copy; the advanced-indexing kernel is several times slower on the CPU), and each
-    # per-Gaussian quantity a fragment reads sits in one table: one gather forward, one index_add backward
-    g = torch.repeat_interleave(torch.arange(len(idx), device=dev), n)
-    box = torch.stack([x0, y0, bw, torch.cumsum(n, 0) - n, idx], 1).index_select(0, g)
-    local = torch.arange(total, device=dev) - box[:, 3]
-    px = box[:, 0] + local % box[:, 2]
-    py = box[:, 1] + local // box[:, 2]
-    gi = box[:, 4]
     table = torch.cat([uv, conic, opacities[:, None], colors, z[:, None]], 1)  # (N, 10)
-    with torch.no_grad():  # which fragments count (alpha >= 1/255 inside the footprint), without autograd
-        power, alpha = _fragment_alpha(table[:, :6].contiguous().index_select(0, gi), px, py)
-        ok = torch.nonzero((power <= 0) & (alpha >= ALPHA_MIN), as_tuple=True)[0]
-        gi, pid = gi.index_select(0, ok), (py * W + px).index_select(0, ok)
-        # front to back inside every pixel: one sort of (pixel, depth rank) keys, where the rank orders the
-        # Gaussians by depth with ties by index (the order a stable depth sort, then a stable pixel sort gives)
-        by_depth = torch.argsort(z.detach(), stable=True)
-        rank = torch.empty_like(by_depth)
-        rank[by_depth] = torch.arange(len(by_depth), device=dev)
-        order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
-        gi, pid = gi.index_select(0, order), pid.index_select(0, order)
-        # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no
-        # gradient to the ones before them: drop them before the differentiable pass (each pixel keeps a
-        # prefix of its list, so every kept fragment's transmittance is unchanged)
-        live = _transmittance(alpha.index_select(0, ok).index_select(0, order), pid) >= T_MIN
-        if not bool(live.all()):
-            keep_ = torch.nonzero(live, as_tuple=True)[0]
-            gi, pid = gi.index_select(0, keep_), pid.index_select(0, keep_)
+    with torch.no_grad():  # which fragments count, in compositing order, without autograd
+        gi, pid = _live_fragments(table[:, :6].detach().contiguous(), z.detach(), idx, x0, x1, y0, y1, W, H,
+                                  front_pass and total > SLICE_ABOVE * H * W)
     f = table.index_select(0, gi)  # the surviving fragments' quantities, differentiable, in compositing order
     f_shape, f_rgb, f_z = f.split([6, 3, 1], 1)
     _, alpha = _fragment_alpha(f_shape, pid % W, pid // W)

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from geot2v.splat import raster_torch
 from geot2v.splat.raster_torch import ALPHA_MAX, ALPHA_MIN, EPS2D, T_MIN, project_gaussians, quat_to_rotmat, rasterize
 
 
@@ -79,9 +80,15 @@ def _opaque_stack(n=10, seed=7):
     return means, quats, scales * 3, torch.full_like(opac, 0.97), colors, V, K, W, H
 
 
-def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped():
+@pytest.mark.parametrize("slice_fragments", [None, 1, 4])
+def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped(slice_fragments, monkeypatch):
     """Behind a saturated pixel's front the fragments carry no weight: dropped before the differentiable
-    pass, the image still matches the dense reference and the gradients stay exact (gradcheck)."""
+    pass, the image still matches the dense reference and the gradients stay exact (gradcheck). With
+    ``slice_fragments`` the front-to-back slicing runs (slices of that many fragments a pixel, so several
+    slices here, and Gaussians behind a saturated front are skipped whole)."""
+    if slice_fragments is not None:
+        monkeypatch.setattr(raster_torch, "PASS_FRAGMENTS", slice_fragments)
+        monkeypatch.setattr(raster_torch, "SLICE_ABOVE", 0)
     s = _opaque_stack()
     out = rasterize(*s)
     ref_img, ref_acc = brute_force(*s)
@@ -133,3 +140,31 @@ def test_behind_camera_and_offscreen_are_culled():
     out = rasterize(means, torch.tensor([[1.0, 0, 0, 0]] * 2), torch.full((2, 3), 0.1), torch.ones(2),
                     torch.ones(2, 3), torch.eye(4)[:3], torch.tensor([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]]), 32, 32)
     assert out["alpha"].sum() == 0 and (out["radii"] == 0).all()
+
+
+def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monkeypatch):
+    """A deeply overlapping scene (a thousand fragments a pixel, most behind saturated fronts, like the
+    fit of a blank white clip): the sliced fragment generation makes under a fifth of the fragments and
+    returns the one-pass image and gradients bit for bit."""
+    made = []
+    box_fragments = raster_torch._box_fragments
+    monkeypatch.setattr(raster_torch, "_box_fragments", lambda *a: made.append(box_fragments(*a)[0].numel()) or
+                        box_fragments(*a))
+    g = torch.Generator().manual_seed(3)
+    n = 4000
+    means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.5, 0.5]) + torch.tensor([0.0, 0.0, 3.0])
+    quats, scales = torch.randn(n, 4, generator=g), torch.rand(n, 3, generator=g) * 0.3 + 0.2
+    opac, colors = torch.rand(n, generator=g), torch.rand(n, 3, generator=g)
+    V, K = torch.eye(4)[:3], torch.tensor([[30.0, 0, 16], [0, 30, 16], [0, 0, 1]])
+    res, counts = [], []
+    for front in (False, True):
+        made.clear()
+        ps = [t.clone().requires_grad_() for t in (means, quats, scales, opac, colors)]
+        out = rasterize(*ps, V, K, 32, 32, front_pass=front)
+        (out["rgb"].sum() + out["alpha"].sum() + out["depth"].sum()).backward()
+        res.append((out["rgb"].detach(), out["alpha"].detach(), [p.grad for p in ps]))
+        counts.append(sum(made))
+    assert counts[1] < counts[0] / 5, counts
+    assert float((res[0][1] > 1 - T_MIN).float().mean()) > 0.95  # nearly every pixel saturates
+    assert torch.equal(res[0][0], res[1][0]) and torch.equal(res[0][1], res[1][1])
+    assert all(torch.equal(a, b) for a, b in zip(res[0][2], res[1][2]))
