@@ -145,6 +145,18 @@ def clip_one_frame(t):
 
 
 @case
+def clip_all_white(t):
+    # blank clips: no flow, no features; the fit of a white one grows deep overlapping Gaussians, whose
+    # renders the rasterizer bounds (tests/geot2v/splat/test_raster_torch.py, the front-to-back slices)
+    return _profile(_png_folder(t / "f", np.full((12, 40, 40, 3), 255, np.uint8)), t / "o"), "flag:low_evidence"
+
+
+@case
+def clip_all_black(t):
+    return _profile(_png_folder(t / "f", np.zeros((12, 40, 40, 3), np.uint8)), t / "o"), "flag:low_evidence"
+
+
+@case
 def clip_grey_and_rgba(t):
     import cv2
 
