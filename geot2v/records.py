@@ -157,8 +157,9 @@ class ClipProfile:
 
     ``metrics`` maps the schema's metric names (``geot2v.schema.METRIC_FIELDS`` and the per-distance
     variants) to numbers (NaN: not computed, ``status.notes`` says why); ``per_frame`` maps names to
-    per-frame lists; the sections ``gate``, ``trajectory``, ``cameras``, ``cemr``, ``fit`` and
-    ``prompt_family`` are the JSON forms of their stages' records, None until those ran. Each stage's
+    per-frame lists; the sections ``gate``, ``trajectory``, ``cameras``, ``cemr``, ``fit``,
+    ``prompt_family`` and ``video_evidence`` (context descriptors, :mod:`geot2v.metrics.evidence`) are the
+    JSON forms of their stages' records, None until those ran. Each stage's
     record adds its part (``apply``); :func:`geot2v.profile.write_profile` is the one writer.
     """
 
@@ -175,6 +176,7 @@ class ClipProfile:
     cemr: dict | None = None
     fit: dict | None = None
     prompt_family: dict | None = None
+    video_evidence: dict | None = None
     timings: dict = field(default_factory=dict)
     evaluation_frames: list | None = None
     schema_version: int = PROFILE_SCHEMA_VERSION
@@ -192,7 +194,8 @@ class ClipProfile:
         d = {"schema_version": self.schema_version, "clip_id": self.clip_id, "input": self.input.to_dict(),
              "prompt": self.prompt, "metrics": dict(self.metrics), "per_frame": _json_value(self.per_frame),
              "status": self.status.to_dict(), "gate": self.gate, "trajectory": self.trajectory, "cameras": self.cameras,
-             "cemr": self.cemr, "fit": self.fit, "prompt_family": self.prompt_family, "timings": dict(self.timings),
+             "cemr": self.cemr, "fit": self.fit, "prompt_family": self.prompt_family,
+             "video_evidence": self.video_evidence, "timings": dict(self.timings),
              "provenance": self.provenance.to_dict()}
         if self.evaluation_frames is not None:
             d["evaluation_frames"] = list(self.evaluation_frames)
@@ -204,7 +207,7 @@ class ClipProfile:
         st = d["status"]
         status = Status(**{**st, **{k: tuple(st.get(k, ())) for k in ("completed", "skipped", "flags", "notes")}})
         kw = {k: d.get(k) for k in ("prompt", "gate", "trajectory", "cameras", "cemr", "fit", "prompt_family",
-                                    "evaluation_frames")}
+                                    "video_evidence", "evaluation_frames")}
         return cls(clip_id=d["clip_id"], input=InputInfo(**d["input"]), provenance=Provenance(**d["provenance"]),
                    metrics=dict(d["metrics"]), per_frame=dict(d.get("per_frame", {})), status=status,
                    timings=dict(d.get("timings", {})), schema_version=d.get("schema_version", PROFILE_SCHEMA_VERSION), **kw)

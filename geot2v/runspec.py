@@ -15,7 +15,7 @@ from geot2v.io.atomic import hash_obj
 from geot2v.presets import Preset, get_preset, preset_spec
 
 #: the stages of a profile, in order (``geot2v.stages`` declares them; ``until`` names one of them)
-STAGE_NAMES = ("ingest", "flow", "cameras", "trajectory", "fit", "static", "metrics")
+STAGE_NAMES = ("ingest", "flow", "evidence", "cameras", "trajectory", "fit", "static", "metrics")
 
 
 def check_until(until: str | None) -> None:

@@ -77,6 +77,8 @@ PROFILE_SCHEMA = {
             },
         },
         "gate": {"type": ["object", "null"], "properties": {"active": {"type": "boolean"}}},  # null before the gate
+        # the context descriptors of geot2v.metrics.evidence (DESCRIPTORS), null before their stage
+        "video_evidence": {"type": ["object", "null"], "additionalProperties": NUM},
         "provenance": {
             "type": "object",
             "required": ["preset", "backends", "versions", "weights", "config_hash", "seed", "git"],

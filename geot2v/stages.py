@@ -1,5 +1,5 @@
-"""The declared stages of a clip's profile (P(V, p), Sec. 3.1): fair format -> flow -> cameras ->
-trajectory and gate -> DeformableGS fit -> MedianGS (and mean collapse) renders -> metrics.
+"""The declared stages of a clip's profile (P(V, p), Sec. 3.1): fair format -> flow -> video evidence ->
+cameras -> trajectory and gate -> DeformableGS fit -> MedianGS (and mean collapse) renders -> metrics.
 
 A stage is a name, a version (in its cache key), and a function of the :class:`Context` (the run,
 the clip's folder and cache, the records of the stages before it) that returns a small frozen
@@ -260,6 +260,27 @@ def flow(ctx: Context) -> FlowRecord:
     f_orig, per_pair, scale = flow_in_reference_units(res["pair_mean_mag"], size)
     # evidence is a property of the video, known now
     return FlowRecord(res, f_orig, per_pair, scale, size, not f_orig >= pr.gate.flow_threshold, key)
+
+
+# ------------------------------------------------------------------------------------ video evidence
+@dataclass(frozen=True)
+class EvidenceRecord:
+    """The clip's video-evidence descriptors (context, :mod:`geot2v.metrics.evidence`)."""
+
+    descriptors: dict
+
+    def apply(self, p: ClipProfile) -> ClipProfile:
+        """The ``video_evidence`` section."""
+        return p.replace(video_evidence=dict(self.descriptors))
+
+
+def evidence(ctx: Context) -> EvidenceRecord:
+    """Frame differences, flow and dynamic degree, texture, colour and exposure, flicker and smoothness of
+    the fair-format frames (a few tens of ms; not cached)."""
+    from geot2v.metrics.evidence import video_evidence
+
+    fl = ctx.records["flow"]
+    return EvidenceRecord(video_evidence(ctx.records["ingest"].clip.frames, np.asarray(fl.per_pair), fl.f_orig))
 
 
 # --------------------------------------------------------------------------------------------- cameras
@@ -657,6 +678,7 @@ def write_artifacts(ctx: Context, profile: ClipProfile) -> None:
 STAGES = (
     Stage("ingest", 1, ingest),
     Stage("flow", 2, flow),
+    Stage("evidence", 1, evidence),
     Stage("cameras", 5, cameras),
     Stage("trajectory", 2, trajectory),
     Stage("fit", 3, fit),

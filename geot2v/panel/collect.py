@@ -61,6 +61,8 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     for k, v in m.items():
         if k.startswith(("e_fit_", "e_med_", "e_mean_", "cemr_")):  # every distance; CEMR by further flow backends
             row[k] = _f(v)
+    for k, v in (prof.get("video_evidence") or {}).items():  # context descriptors, ev_<name>
+        row[f"ev_{k}"] = _f(v)
     row["distance"] = str(m.get("distance", ""))
     row["ok"] = bool(st.get("ok"))
     row["failed_stage"] = str(st.get("failed_stage") or "")

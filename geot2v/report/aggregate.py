@@ -12,7 +12,11 @@ import numpy as np
 import pandas as pd
 from scipy.stats import spearmanr
 
+from geot2v.metrics.evidence import GROUPS
+
 PROFILE_COLS = ["e_med", "cemr", "sf_gap", "e_deform"]
+#: the panel-relative video-evidence group scores (:func:`evidence_scores`), context columns of the tables
+EVIDENCE_COLS = [f"evidence_{g}" for g in GROUPS]
 
 
 def is_controlbench(df: pd.DataFrame) -> pd.Series:
@@ -75,6 +79,25 @@ def bootstrap_ci(values, n_boot: int = 2000, seed: int = 0, alpha: float = 0.05,
     return float(np.quantile(meds, alpha / 2)), float(np.quantile(meds, 1 - alpha / 2))
 
 
+def evidence_scores(df: pd.DataFrame) -> pd.DataFrame:
+    """Per clip, the video-evidence group scores inside this panel (:data:`geot2v.metrics.evidence.GROUPS`):
+    the mean of the group's descriptors' percentile ranks among the panel's clips, in (0, 1] (a reversed
+    descriptor, stability's flicker and interpolation error, ranks the lowest value highest); NaN for a clip
+    with none of the group's descriptors.
+
+    >>> d = pd.DataFrame({"ev_flicker": [0.3, 0.1], "ev_interp_error": [0.2, 0.1], "ev_flow": [1.0, 2.0]})
+    >>> s = evidence_scores(d)
+    >>> s["evidence_stability"].tolist(), s["evidence_motion"].tolist()
+    ([0.5, 1.0], [0.5, 1.0])
+    """
+    out = pd.DataFrame(index=df.index)
+    for group, names in GROUPS.items():
+        ranks = [pd.to_numeric(df[f"ev_{n.lstrip('-')}"], errors="coerce").rank(pct=True, ascending=not n.startswith("-"))
+                 for n in names if f"ev_{n.lstrip('-')}" in df]
+        out[f"evidence_{group}"] = pd.concat(ranks, axis=1).mean(axis=1) if ranks else np.nan
+    return out
+
+
 def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame:
     """Per model: under-acquired %, active n, medians over active clips (+ bootstrap CIs over prompts)."""
     rows = []
@@ -94,7 +117,8 @@ def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame
 
 def table_a3(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     """Full set (no active filter): n, medians of flow, turn and the profile metrics, with the
-    camera evidence beside the trajectory descriptors (posed fraction, confidence, untrusted %)."""
+    camera evidence beside the trajectory descriptors (posed fraction, confidence, untrusted %) and the
+    video-evidence group scores where the panel has them (:func:`evidence_scores`, context)."""
     rows = []
     for key, g in df.groupby(by, sort=True):
         untrusted = g["flags"].astype(str).str.contains("camera_untrusted|failed_camera_diagnostic")
@@ -102,7 +126,8 @@ def table_a3(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
                      **{c: _median(g[c]) for c in PROFILE_COLS},
                      "frac_registered": _median(g["frac_registered"]) if "frac_registered" in g else float("nan"),
                      "frac_posed": _median(g["frac_posed"]), "camera_confidence": _median(g["camera_confidence"]),
-                     "camera_untrusted_pct": 100 * float(untrusted.mean()) if len(g) else float("nan")})
+                     "camera_untrusted_pct": 100 * float(untrusted.mean()) if len(g) else float("nan"),
+                     **{c: _median(g[c]) for c in EVIDENCE_COLS if c in g}})
     return pd.DataFrame(rows)
 
 

@@ -35,7 +35,10 @@ _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n"
            "active_pct": ("Active (%)", "higher"), "low_motion_pct": ("Low motion (%)", "lower"),
            "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none"),
            "frac_posed": ("Posed frac. (registered or filled)", "higher"),
-           "frac_registered": ("Registered frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower")}
+           "frac_registered": ("Registered frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower"),
+           # context: panel-relative ranks, no direction
+           "evidence_motion": ("Motion evidence (rank)", "none"), "evidence_texture": ("Texture (rank)", "none"),
+           "evidence_richness": ("Richness (rank)", "none"), "evidence_stability": ("Stability (rank)", "none")}
 
 
 #: the report's per-clip figures are drawn for at most this many models, its galleries for this many prompts
@@ -377,6 +380,7 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
     came from (a protocol table: the protocol's)."""
     is_cb = A.is_controlbench(df)
     models, cb = df[~is_cb], df[is_cb]
+    models = models.join(A.evidence_scores(models))  # ranked among the model clips alone
     tables: dict[str, pd.DataFrame] = {}
     if len(models):
         tables["table1_active_profile"] = A.table1(models)

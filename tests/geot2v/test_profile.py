@@ -81,7 +81,7 @@ def test_profile_until_stops_and_resumes(tmp_path):
                                                                                gt_path=tmp_path / "gt.npz").to_dict()
     st = p1["status"]
     assert not st["ok"] and st["retry"] and st["stopped_after"] == "cameras"
-    assert st["completed"] == ["ingest", "flow", "cameras"] and "fit" in st["skipped"]
+    assert st["completed"] == ["ingest", "flow", "evidence", "cameras"] and "fit" in st["skipped"]
     cached = sorted(p.name.split("-")[0] for p in (tmp_path / "out" / "stages").iterdir())
     assert "cameras" in cached and "fit" not in cached
     p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz").to_dict()
@@ -195,7 +195,7 @@ def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, mo
     # the record says how far the run got: what a panel's progress shows for a clip in flight
     from geot2v.panel.run import running_stage
 
-    assert st["completed"] == ["ingest", "flow", "cameras", "trajectory"] and running_stage(out) == "p: fit"
+    assert st["completed"] == ["ingest", "flow", "evidence", "cameras", "trajectory"] and running_stage(out) == "p: fit"
     assert running_stage(tiny_profile) is None  # a finished record
 
 
