@@ -53,6 +53,17 @@ def flow_to_rgb(flow: np.ndarray, max_mag: float) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
 
+def stack(blocks: list[np.ndarray], pad: int = 6) -> np.ndarray:
+    """RGB images one under another, left-aligned on a white background as wide as the widest."""
+    w = max(b.shape[1] for b in blocks)
+    out = np.full((sum(b.shape[0] for b in blocks) + pad * (len(blocks) - 1), w, 3), 255, np.uint8)
+    y = 0
+    for b in blocks:
+        out[y : y + b.shape[0], : b.shape[1]] = b
+        y += b.shape[0] + pad
+    return out
+
+
 def heat(err: np.ndarray, vmax: float) -> np.ndarray:
     """An error map as a heat-map RGB image on the scale [0, ``vmax``]."""
     e = np.clip(err / max(vmax, 1e-9), 0, 1)

@@ -98,6 +98,52 @@ def evidence_scores(df: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+def table_a7(df: pd.DataFrame) -> pd.DataFrame:
+    """Generation coverage per seed (Table A7): clips, models and prompts of each seed and all together;
+    the share whose cameras posed every frame (``frac_posed`` 1), whose backend registered every frame
+    itself (copied poses not counted), and whose profile completed.
+
+    >>> d = pd.DataFrame({"seed": ["0", "0", "1"], "model": ["a", "b", "a"], "prompt_id": ["p", "p", "p"],
+    ...                   "frac_posed": [1.0, 0.5, 1.0], "frac_registered": [1.0, 0.5, 0.9], "ok": [True, False, True]})
+    >>> t = table_a7(d).round(1)
+    >>> t[["scope", "clips", "pose_ok_pct", "registered_all_pct", "metrics_ok_pct"]].values.tolist()
+    [['seed 0', 2, 50.0, 50.0, 50.0], ['seed 1', 1, 100.0, 0.0, 100.0], ['all seeds', 3, 66.7, 33.3, 66.7]]
+    """
+    seeds = df["seed"].astype(str) if "seed" in df else pd.Series("", index=df.index)
+
+    def row(scope, g):
+        pct = lambda m: 100.0 * float(m.mean()) if len(g) else float("nan")
+        num = lambda c: pd.to_numeric(g[c], errors="coerce") if c in g else pd.Series(np.nan, index=g.index)
+        return {"scope": scope, "clips": len(g), "seeds": int(seeds[g.index].nunique()), "models": int(g["model"].nunique()),
+                "prompts": int(g["prompt_id"].nunique()) if "prompt_id" in g else 0,
+                "pose_ok_pct": pct(num("frac_posed") >= 1), "registered_all_pct": pct(num("frac_registered") >= 1),
+                "metrics_ok_pct": pct(g["ok"].astype(bool))}
+
+    rows = [row(f"seed {s}" if s else "no seed", g) for s, g in df.groupby(seeds, sort=True)]
+    return pd.DataFrame(rows + ([row("all seeds", df)] if len(rows) > 1 else []))
+
+
+def easy_hard_cases(df: pd.DataFrame) -> tuple:
+    """The easy-versus-hard acquisition pair of a panel's completed clips (index labels, None where none
+    qualifies): easy, the lowest MedianGS error at or under the median motion evidence; hard, the highest
+    MedianGS error among the active clips over the median of both motion and richness evidence.
+
+    >>> d = pd.DataFrame({"ok": [True] * 4, "active": [False, True, True, True], "e_med": [0.01, 0.05, 0.3, 0.2],
+    ...                   "ev_flow": [0.1, 0.2, 5, 6], "ev_entropy": [1, 2, 7, 8]})
+    >>> easy_hard_cases(d)
+    (0, 2)
+    """
+    d = df[df["ok"].astype(bool)]
+    if d.empty:
+        return None, None
+    sc = evidence_scores(d)
+    e = pd.to_numeric(d["e_med"], errors="coerce")
+    mot, rich = sc["evidence_motion"], sc["evidence_richness"]
+    easy = e[(mot <= mot.median()) & e.notna()]
+    hard = e[active(d) & (mot > mot.median()) & (rich > rich.median()) & e.notna()]
+    return (easy.idxmin() if len(easy) else None), (hard.idxmax() if len(hard) else None)
+
+
 def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame:
     """Per model: under-acquired %, active n, medians over active clips (+ bootstrap CIs over prompts)."""
     rows = []

@@ -36,6 +36,9 @@ _LABELS = {"under_acq_pct": ("Under-acq. (%)", "lower"), "active_n": ("Active n"
            "med_trans": ("Med. trans.", "none"), "med_rot": ("Med. rot.", "none"),
            "frac_posed": ("Posed frac. (registered or filled)", "higher"),
            "frac_registered": ("Registered frac.", "higher"), "camera_untrusted_pct": ("Cam. untrusted (%)", "lower"),
+           "pose_ok_pct": ("Pose ok (%)", "higher"), "registered_all_pct": ("All frames registered (%)", "higher"),
+           "metrics_ok_pct": ("Metrics ok (%)", "higher"), "seeds": ("Seeds", "none"), "models": ("Models", "none"),
+           "prompts": ("Prompts", "none"),
            # context: panel-relative ranks, no direction
            "evidence_motion": ("Motion evidence (rank)", "none"), "evidence_texture": ("Texture (rank)", "none"),
            "evidence_richness": ("Richness (rank)", "none"), "evidence_stability": ("Stability (rank)", "none")}
@@ -51,6 +54,7 @@ TITLES = {
     "tableA12_relationships": "Table A12 — metric relationships and GeCo quartiles",
     "tableA15_failures": "Table A15 — non-exclusive failure breakdown",
     "tableA8_prompt_families": "Table A8 — prompt-family trajectory compliance",
+    "tableA7_generation_coverage": "Table A7 — generation seeds and camera coverage",
     "rank_stability_seeds": "Rank stability across seeds",
     "tableA4_controlbench": "Table A4 — ControlBench families",
     "completion": "Completion",
@@ -67,6 +71,7 @@ FIGURE_HOME = {
     "fig_flow_by_model": "tableA3_full_set", "fig_turn_by_model": "tableA3_full_set",
     "fig_geco_vs_reconstruction": "tableA12_relationships", "fig_gap_vs_deformation": "tableA15_failures",
     "fig_cemr_flow_backends": "sanity_tableA13_flow_backends", "fig_static_baselines": "sanity_static_baselines",
+    "fig_easy_vs_hard": "tableA3_full_set", "fig_controlbench_families": "tableA4_controlbench",
 }
 
 
@@ -253,12 +258,70 @@ def discipline_warnings(df: pd.DataFrame, most: int = 20) -> list[str]:
     return lines
 
 
+def _preview_rows(run: Path, r, title: str) -> list | None:
+    """Three image rows of one clip from its ``previews.npz``: sampled frames (the first labelled ``title``
+    and each with its frame index), the MedianGS same-camera renders and the |difference|; None without
+    previews."""
+    from geot2v.io.images import heat, label
+
+    pv = safe_join(run / "clips", r["clip_id"]) / "previews.npz"
+    if not pv.exists():
+        return None
+    with np.load(pv) as z:
+        frames, med, idx = z["frames"], z["median"], z["index"]
+    diff = np.abs(frames.astype(int) - med.astype(int)).mean(-1)
+    return [[label(frames[k], f"{title} {i}") for k, i in enumerate(idx)],
+            [label(med[k], "MedianGS") for k in range(len(idx))],
+            [label(heat(diff[k], 64), "|diff|") for k in range(len(idx))]]
+
+
+def _figure_easy_hard(run: Path, df: pd.DataFrame, path: Path) -> bool:
+    """The easy-versus-hard acquisition case (:func:`aggregate.easy_hard_cases`): each case's frames,
+    MedianGS renders and |difference|, labelled with its motion and richness evidence and its error."""
+    from geot2v.io.images import grid, label, stack
+
+    cases = A.easy_hard_cases(df)
+    if any(c is None for c in cases):
+        return False
+    sc = A.evidence_scores(df[df["ok"].astype(bool)])
+    blocks = []
+    for name, i in zip(("easy", "hard"), cases):
+        r = df.loc[i]
+        three = _preview_rows(run, r, name)
+        if three is None:
+            return False
+        blocks.append(label(grid(three), f"{name}: {r['clip_id']} - motion rank {sc.loc[i, 'evidence_motion']:.2f}, "
+                                         f"richness rank {sc.loc[i, 'evidence_richness']:.2f}, E_med {r['e_med']:.3f}"))
+    write_image(path, stack(blocks))
+    return True
+
+
+def _figure_controlbench_families(run: Path, df: pd.DataFrame, path: Path) -> bool:
+    """ControlBench's qualitative figure: per family, its median-error completed clip's frames, MedianGS
+    renders and |difference|, with the family's diagnostics (flow, E_med, CEMR, gap) in the panel text."""
+    from geot2v.io.images import grid, label, stack
+
+    cb = df[A.is_controlbench(df) & df["ok"].astype(bool)]
+    blocks = []
+    for fam, g in cb.groupby("model", sort=True):
+        g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
+        r, name = g.iloc[len(g) // 2], str(fam).removeprefix("controlbench:")
+        three = _preview_rows(run, r, name[:16])
+        if three is not None:
+            blocks.append(label(grid(three), f"{name} (median of {len(g)}): {r['clip_id']} - flow {r['flow']:.2f}, "
+                                             f"E_med {r['e_med']:.3f}, CEMR {r['cemr']:.2f}, gap {r['sf_gap']:.4f}"))
+    if not blocks:
+        return False
+    write_image(path, stack(blocks))
+    return True
+
+
 def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = MAX_GALLERY_PROMPTS,
              max_clips: int = 4) -> tuple[list[Path], list[str]]:
     """Per prompt (at most ``max_rows`` prompts): frames / MedianGS renders / |difference| for up to
     ``max_clips`` clips, from the clips' ``previews.npz``, as JPEG. Returns the figures and the clip ids
     that had no previews (the report names them)."""
-    from geot2v.io.images import grid, heat, label
+    from geot2v.io.images import grid
 
     paths, missing = [], []
     ok = df[df["ok"].astype(bool)]
@@ -266,16 +329,10 @@ def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = MAX_GALLERY
     for pid, g in list(ok.groupby(key))[:max_rows]:
         rows = []
         for _, r in g.sort_values("clip_id").head(max_clips).iterrows():
-            pv = safe_join(run / "clips", r["clip_id"]) / "previews.npz"
-            if not pv.exists():
+            three = _preview_rows(run, r, f"{r.get('model', '')}"[:14])
+            if three is None:
                 missing.append(str(r["clip_id"]))
-                continue
-            z = np.load(pv)
-            frames, med, idx = z["frames"], z["median"], z["index"]
-            diff = np.abs(frames.astype(int) - med.astype(int)).mean(-1)
-            rows.append([label(frames[k], f"{r.get('model', '')}"[:14] + f" {i}") for k, i in enumerate(idx)])
-            rows.append([label(med[k], "MedianGS") for k in range(len(idx))])
-            rows.append([label(heat(diff[k], 64), "|diff|") for k in range(len(idx))])
+            rows += three or []
         if rows:
             p = out / f"gallery_{str(pid).replace('/', '_')[:40]}.jpg"
             write_image(p, grid(rows))
@@ -388,6 +445,7 @@ def compile_tables(df: pd.DataFrame, protocols: dict | None = None) -> dict[str,
         tables["tableA2_categories"] = A.table_a2(models)
         tables["tableA12_relationships"] = A.table_a12(models)
         tables["tableA15_failures"] = A.table_a15(models)
+        tables["tableA7_generation_coverage"] = A.table_a7(models)
         if (models["prompt_family"].astype(str) != "").any():
             tables["tableA8_prompt_families"] = A.table_a8(models)
         rs = A.rank_stability(models)
@@ -450,6 +508,10 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
         figs.append(out / "fig_geco_vs_reconstruction.png")
     if _figure_discipline(A.sanity_clips(df), out / "fig_gap_vs_deformation.png"):
         figs.append(out / "fig_gap_vs_deformation.png")
+    if _figure_easy_hard(run, A.sanity_clips(df), out / "fig_easy_vs_hard.jpg"):
+        figs.append(out / "fig_easy_vs_hard.jpg")
+    if _figure_controlbench_families(run, df, out / "fig_controlbench_families.jpg"):
+        figs.append(out / "fig_controlbench_families.jpg")
     figs += _sanity_figures(df, out)
     if "capacity_stress" in (protocols or {}):
         figs += _capacity_stress_renders(run, df, protocols["capacity_stress"], out)

@@ -249,3 +249,56 @@ def test_the_report_says_which_subset_its_figures_show():
                                "m00 to m11)")
     assert notes[1].startswith("galleries show 6 of 14 prompts")
     assert subset_notes(df.head(3)) == []
+
+
+def test_the_context_figures_and_tables_from_a_made_up_panel(tmp_path):
+    """Video-evidence context end to end on a made-up panel of two seeds plus one ControlBench clip per
+    family: Table A3 carries the group scores, Table A7 one row per seed and one for all, the easy-versus-hard
+    figure shows the expected two clips (two blocks of three preview rows) and the ControlBench figure one
+    block per family, each beside its table."""
+    import cv2
+    import numpy as np
+
+    from geot2v.cli import main
+    from geot2v.report import aggregate as A
+
+    rng = np.random.default_rng(2)
+    n = 12
+    ids = [f"m{i % 2}/c{i}" for i in range(n)] + [f"controlbench/{f}" for f in ("frozen", "tps_warp")]
+    motion = np.r_[np.linspace(0.1, 5, n), 0.0, 3.0]
+    e_med = np.r_[rng.uniform(0.1, 0.3, n), 0.01, 0.2]
+    e_med[1], e_med[11] = 0.02, 0.5  # c1: low motion and lowest error (easy); c11: most motion, rich, worst (hard)
+    df = pd.DataFrame({
+        "clip_id": ids, "model": [f"m{i % 2}" for i in range(n)] + ["controlbench:frozen", "controlbench:tps_warp"],
+        "prompt_id": [f"p{i // 2}" for i in range(n)] + ["", ""], "seed": [str(i % 2) for i in range(n)] + ["", ""],
+        "family": [""] * n + ["frozen", "tps_warp"],
+        "preset": "smoke", "scale": "49 frames, 64 px, 8 fps, 240 iterations", "camera_backend": "colmap",
+        "flow_backend": "farneback", "rasterizer": "torch", "distance": "dssim", "ok": True, "config_hash": "h",
+        "weights": "{}", "git": "g", "path": "", "gated": True, "active": True, "flags": "",
+        "frac_posed": [1.0] * (n - 1) + [0.5, 1.0, 1.0], "frac_registered": 1.0, "camera_confidence": 1.0,
+        "flow": motion, "flow_threshold": 0.5, "turn": 90.0, "e_med": e_med, "cemr": rng.uniform(-0.5, 1, n + 2),
+        "sf_gap": rng.uniform(0, 0.1, n + 2), "e_deform": rng.uniform(0, 1, n + 2), "prompt_family": "",
+        "ev_flow": motion, "ev_frame_diff": motion / 50, "ev_dynamic_degree": motion / 5,
+        "ev_entropy": np.r_[np.linspace(3, 7.5, n), 5, 5], "ev_sharpness": np.r_[np.linspace(0.01, 0.1, n), 0.05, 0.05]})
+    run = tmp_path / "run"
+    for cid in ids:
+        d = run / "clips" / cid
+        d.mkdir(parents=True)
+        (d / "profile.json").write_text("{}")
+        img = lambda: rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)  # noqa: E731
+        np.savez(d / "previews.npz", index=np.arange(6), frames=img(), flexible=img(), median=img())
+    df.to_parquet(run / "panel.parquet")
+    models = df.iloc[:n]
+    assert [models.loc[i, "clip_id"] for i in A.easy_hard_cases(models)] == ["m1/c1", "m1/c11"]
+    out = tmp_path / "rep"
+    assert main(["report", str(run), "--out", str(out), "--unvalidated"]) == 0
+    a3 = pd.read_csv(out / "tableA3_full_set.csv", comment="#")
+    assert {"evidence_motion", "evidence_texture", "evidence_richness", "evidence_stability"} <= set(a3.columns)
+    assert a3["evidence_motion"].between(0, 1).all() and a3["evidence_stability"].isna().all()  # no flicker columns
+    a7 = pd.read_csv(out / "tableA7_generation_coverage.csv", comment="#").set_index("scope")
+    assert a7.loc["seed 0", "clips"] == 6 and a7.loc["all seeds", "clips"] == n
+    assert a7.loc["seed 1", "pose_ok_pct"] == pytest.approx(100 * 5 / 6) and a7.loc["seed 0", "pose_ok_pct"] == 100
+    block = 3 * (16 + 32 + 2) + 2 + 16  # three labelled preview rows, the grid's padding and the caption
+    easy_hard, families = (cv2.imread(str(out / f)) for f in ("fig_easy_vs_hard.jpg", "fig_controlbench_families.jpg"))
+    assert easy_hard.shape[0] == 2 * block + 6 and families.shape[0] == 2 * block + 6
+    assert _figures_beside_their_tables(out, require_home=False) >= 2
