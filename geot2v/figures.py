@@ -79,12 +79,9 @@ def cemr_contact_sheet(path, frames, flexible, median, f_orig, f_med, pairs, met
     write_image(path, np.concatenate([banner, img], 0))
 
 
-def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title: str = ""):
-    """A1-style panel: PCA of raw/smoothed centres (first green, last red), per-frame horizontal
-    FOV, 10-point cumulative turn with the one-revolution line, seven sampled frames."""
-    plt = pyplot()
-    fig = plt.figure(figsize=(13, 3.2))
-    gs = fig.add_gridspec(1, 4, width_ratios=[1, 1, 1, 2.2])
+def _trajectory_row(fig, gs, traj: dict, frames: np.ndarray | None, title: str = "") -> None:
+    """One A1 row in the four cells of ``gs``: PCA of raw/smoothed centres (first green, last red),
+    per-frame horizontal FOV, 10-point cumulative turn with the one-revolution line, sampled frames."""
     ax = fig.add_subplot(gs[0])
     if traj.get("ok"):
         cs = np.asarray(traj["centers_smooth"])
@@ -100,7 +97,7 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
         ax.legend(fontsize=7)
     else:
         ax.text(0.5, 0.5, "failed camera\n" + traj.get("reason", ""), ha="center", va="center", fontsize=8, wrap=True)
-    ax.set_title("centres (PCA, relative)", fontsize=9)
+    ax.set_title(f"{title}\ncentres (PCA, relative)" if title else "centres (PCA, relative)", fontsize=8)
     ax.set_aspect("equal", adjustable="datalim")
     ax = fig.add_subplot(gs[1])
     hf = np.asarray(traj.get("hfov_deg") or [], float)
@@ -119,11 +116,25 @@ def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title:
     turn = traj.get("turn_deg")
     ax.set_title(f"cumulative turn {float('nan') if turn is None else turn:.0f} deg", fontsize=9)
     ax = fig.add_subplot(gs[3])
-    if frames is not None:
-        idx = np.round(np.linspace(0, len(frames) - 1, 7)).astype(int)
+    if frames is not None and len(frames):
+        idx = np.round(np.linspace(0, len(frames) - 1, min(7, len(frames)))).astype(int)
         ax.imshow(np.concatenate([_tile(frames[i], 96) for i in idx], 1))
     ax.axis("off")
-    fig.suptitle(title, fontsize=10)
+
+
+def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title: str = ""):
+    """The A1 panel of one clip (:func:`_trajectory_row`), ``frames`` sampled evenly (at most seven)."""
+    trajectory_composite(path, [(title, traj, frames)])
+
+
+def trajectory_composite(path, cases: list, suptitle: str = ""):
+    """The composite A1 figure: one :func:`_trajectory_row` per case ``(title, trajectory, frames)``."""
+    plt = pyplot()
+    fig = plt.figure(figsize=(13, 3.2 * len(cases)))
+    gs = fig.add_gridspec(len(cases), 4, width_ratios=[1, 1, 1, 2.2])
+    for i, (title, traj, frames) in enumerate(cases):
+        _trajectory_row(fig, [gs[i, j] for j in range(4)], traj, frames, title if len(cases) > 1 else "")
+    fig.suptitle(suptitle or (cases[0][0] if len(cases) == 1 else ""), fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
 

@@ -33,19 +33,21 @@ def run(a) -> int:
     print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
     preview_suite(out / "suite")
     rc = run_validation(out / "suite", run_spec(a), out=out / "validate", workers=a.workers)
+    from geot2v.report.validation import read_validation
+
+    v = read_validation(out / "validate" / "validation.json")
+    # the demo's job is done when every claim it could judge held: a smoke suite is underpowered by design,
+    # and a family it has no clip of (no real data under the real root) is said, not a failed claim
+    done = all(r.status in ("underpowered", "no_clips") for r in v.blocking)
     said = {0: "passed", FAILED: "FAILED", UNDERPOWERED: "ran, every direction judged but on too few clips to vouch "
             "(underpowered, as a smoke suite is)"}
-    print(f"[2/3] validation {said.get(rc, rc)}: {out / 'validate' / 'validation.md'}")
+    missing = [r.id for r in v.blocking if r.status == "no_clips"]
+    print(f"[2/3] validation {said[UNDERPOWERED] if done and rc != 0 else said.get(rc, rc)}: "
+          f"{out / 'validate' / 'validation.md'}")
+    if missing:
+        print(f"      not judged, no clips in this suite: {', '.join(missing)} (give --real-root to include real data)")
     # a validation that cannot vouch still gets its report, marked UNVALIDATED on every page
     rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",
                        unvalidated=rc != 0)
     print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
-    # the demo's job is done when every claim it could judge held: a smoke suite is underpowered by design,
-    # and a family it has no clip of (no real data under the real root) is said, not a failed claim
-    from geot2v.report.validation import read_validation
-
-    v = read_validation(out / "validate" / "validation.json")
-    missing = [r.id for r in v.blocking if r.status == "no_clips"]
-    if missing:
-        print(f"      not judged, no clips in this suite: {', '.join(missing)}")
-    return 0 if all(r.status in ("underpowered", "no_clips") for r in v.blocking) else rc
+    return 0 if done else rc
