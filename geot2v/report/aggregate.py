@@ -144,6 +144,47 @@ def easy_hard_cases(df: pd.DataFrame) -> tuple:
     return (easy.idxmin() if len(easy) else None), (hard.idxmax() if len(hard) else None)
 
 
+def trajectory_cases(df: pd.DataFrame, most: int = 8) -> list[tuple[str, object]]:
+    """The composite A1 figure's rows (title, index label), at most ``most``: a real acquisition (a
+    ControlBench static source, public real first) beside its frozen counterpart (the frozen control of
+    that source), then per prompt family an active example (its lower-median turn) and an inactive one (the
+    first gated out by id), over the completed clips.
+
+    >>> d = pd.DataFrame({"clip_id": ["cb/real_a", "cb/ctrl_frozen_a", "m/1", "m/2", "m/3"], "ok": True,
+    ...     "model": ["controlbench:public_real", "controlbench:frozen", "m", "m", "m"],
+    ...     "family": ["public_real", "frozen", "", "", ""], "base_clip_id": ["", "cb/real_a", "", "", ""],
+    ...     "prompt_family": ["", "", "orbit", "orbit", "orbit"], "active": [True, False, True, False, True],
+    ...     "gated": True, "turn": [90.0, 0.0, 30.0, 5.0, 60.0]})
+    >>> [t for t, _ in trajectory_cases(d)]
+    ['real acquisition: cb/real_a', 'its frozen control: cb/ctrl_frozen_a', 'orbit, active: m/1', 'orbit, inactive: m/2']
+    """
+    d = df[df["ok"].astype(bool)]
+    rows: list[tuple[str, object]] = []
+    fam = d["family"].astype(str) if "family" in d else pd.Series("", index=d.index)
+    base = d["base_clip_id"].astype(str) if "base_clip_id" in d else pd.Series("", index=d.index)
+    for kind in ("public_real", "procedural_static"):
+        src = d[fam == kind].sort_values("clip_id")
+        frozen = d[fam.str.startswith("frozen")]
+        pair = [(i, frozen.index[base[frozen.index] == c]) for i, c in src["clip_id"].items()]
+        pair = [(i, f) for i, f in pair if len(f)]
+        if pair:
+            i, f = pair[0]
+            rows += [(f"real acquisition: {d.loc[i, 'clip_id']}", i), (f"its frozen control: {d.loc[f[0], 'clip_id']}", f[0])]
+            break
+    models = d[~is_controlbench(d)]
+    pf = models["prompt_family"].astype(str) if "prompt_family" in models else pd.Series("", index=models.index)
+    for family in sorted(set(pf) - {""}):
+        g = models[pf == family]
+        act = g[active(g)].assign(_t=pd.to_numeric(g["turn"], errors="coerce")).sort_values(["_t", "clip_id"])
+        if len(act):
+            i = act.index[(len(act) - 1) // 2]
+            rows.append((f"{family}, active: {g.loc[i, 'clip_id']}", i))
+        ina = g[gated(g) & ~active(g)].sort_values("clip_id")
+        if len(ina):
+            rows.append((f"{family}, inactive: {ina['clip_id'].iloc[0]}", ina.index[0]))
+    return rows[:most]
+
+
 def table1(df: pd.DataFrame, by: str = "model", ci: bool = True) -> pd.DataFrame:
     """Per model: under-acquired %, active n, medians over active clips (+ bootstrap CIs over prompts)."""
     rows = []

@@ -72,6 +72,7 @@ FIGURE_HOME = {
     "fig_geco_vs_reconstruction": "tableA12_relationships", "fig_gap_vs_deformation": "tableA15_failures",
     "fig_cemr_flow_backends": "sanity_tableA13_flow_backends", "fig_static_baselines": "sanity_static_baselines",
     "fig_easy_vs_hard": "tableA3_full_set", "fig_controlbench_families": "tableA4_controlbench",
+    "fig_trajectories": "tableA8_prompt_families",
 }
 
 
@@ -512,6 +513,8 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
         figs.append(out / "fig_easy_vs_hard.jpg")
     if _figure_controlbench_families(run, df, out / "fig_controlbench_families.jpg"):
         figs.append(out / "fig_controlbench_families.jpg")
+    if _figure_trajectories(run, df, out / "fig_trajectories.png"):
+        figs.append(out / "fig_trajectories.png")
     figs += _sanity_figures(df, out)
     if "capacity_stress" in (protocols or {}):
         figs += _capacity_stress_renders(run, df, protocols["capacity_stress"], out)
@@ -598,11 +601,19 @@ def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, o
     return [p]
 
 
+def _preview_frames(cdir: Path):
+    """A clip's sampled fair-format frames from its ``previews.npz`` (None without one)."""
+    pv = cdir / "previews.npz"
+    if not pv.exists():
+        return None
+    with np.load(pv) as z:
+        return z["frames"]
+
+
 def _clip_figures(run: Path, r, out: Path) -> list[Path]:
-    """One clip's contact sheet (re-encoded as JPEG: a 49-frame sheet is ~1 MB as PNG) and trajectory panel."""
-    from geot2v.clip import FairFormat
+    """One clip's contact sheet (re-encoded as JPEG: a 49-frame sheet is ~1 MB as PNG) and trajectory panel
+    (its sampled frames from the clip's previews: the report never decodes a source video)."""
     from geot2v.figures import trajectory_figure
-    from geot2v.io.video import load_fair
 
     figs = []
     cdir = safe_join(run / "clips", r["clip_id"])
@@ -614,14 +625,28 @@ def _clip_figures(run: Path, r, out: Path) -> list[Path]:
         figs.append(dst)
     prof = read_json(cdir / "profile.json")
     if prof.get("trajectory"):
-        try:
-            frames = load_fair(r["path"], FairFormat(size=64)).frames
-        except Exception:
-            frames = None
         dst = out / f"traj_{tag}.png"
-        trajectory_figure(dst, prof["trajectory"], frames, title=r["clip_id"])
+        trajectory_figure(dst, prof["trajectory"], _preview_frames(cdir), title=r["clip_id"])
         figs.append(dst)
     return figs
+
+
+def _figure_trajectories(run: Path, df: pd.DataFrame, path: Path) -> bool:
+    """The composite A1 figure (:func:`aggregate.trajectory_cases`): a real acquisition beside its frozen
+    control, active and inactive examples per prompt family; each row its path, per-frame FOV, cumulative
+    turn and sampled frames."""
+    from geot2v.figures import trajectory_composite
+
+    cases = []
+    for title, i in A.trajectory_cases(df):
+        cdir = safe_join(run / "clips", df.loc[i, "clip_id"])
+        prof = read_json(cdir / "profile.json") if (cdir / "profile.json").exists() else {}
+        if prof.get("trajectory"):
+            cases.append((title, prof["trajectory"], _preview_frames(cdir)))
+    if len(cases) < 2:
+        return False
+    trajectory_composite(path, cases, suptitle=f"A1: trajectories ({len(cases)} clips)")
+    return True
 
 
 def _page_header(run: Path, df: pd.DataFrame, vline: str) -> dict:

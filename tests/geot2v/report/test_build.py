@@ -302,3 +302,43 @@ def test_the_context_figures_and_tables_from_a_made_up_panel(tmp_path):
     easy_hard, families = (cv2.imread(str(out / f)) for f in ("fig_easy_vs_hard.jpg", "fig_controlbench_families.jpg"))
     assert easy_hard.shape[0] == 2 * block + 6 and families.shape[0] == 2 * block + 6
     assert _figures_beside_their_tables(out, require_home=False) >= 2
+
+
+def test_the_composite_trajectory_figure_pairs_a_real_acquisition_with_its_frozen_control(tmp_path):
+    """The A1 composite of a made-up panel: the public-real clip, its frozen control (by base clip id), then
+    an active and an inactive clip of each prompt family: five rows of 3.2 inches at 90 dpi."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from geot2v.cli import main
+
+    t = np.linspace(0, np.pi, 49)
+    circle = np.stack([np.cos(t), np.sin(t), 0 * t], 1).tolist()
+    traj = {"ok": True, "centers_smooth": circle, "centers_norm": circle, "arc_points": circle[::5],
+            "hfov_deg": [50.0] * 49, "turn_deg": 180.0}
+    ids = ["controlbench/real_a", "controlbench/ctrl_frozen_a", "m/orbit_1", "m/orbit_2", "m/pan_1", "m/pan_2"]
+    df = pd.DataFrame({
+        "clip_id": ids, "model": ["controlbench:public_real", "controlbench:frozen", "m", "m", "m", "m"],
+        "family": ["public_real", "frozen", "", "", "", ""], "base_clip_id": ["", ids[0], "", "", "", ""],
+        "prompt_family": ["", "", "orbit", "orbit", "pan", "pan"], "active": [True, False, True, False, True, True],
+        "gated": True, "turn": [180.0, 0.0, 90.0, 2.0, 30.0, 40.0], "prompt_id": ["", "", "o", "o", "p", "p"],
+        "seed": "0", "preset": "smoke", "scale": "49 frames, 64 px, 8 fps, 240 iterations", "camera_backend": "colmap",
+        "flow_backend": "farneback", "rasterizer": "torch", "distance": "dssim", "ok": True, "config_hash": "h",
+        "weights": "{}", "git": "g", "path": "", "flags": "", "frac_posed": 1.0, "camera_confidence": 1.0,
+        "flow": 2.0, "flow_threshold": 0.5, "e_med": 0.1, "cemr": 0.5, "sf_gap": 0.01, "e_deform": 0.1,
+        "trans": 0.5, "rot": 0.5, "family_compliant": "True"})
+    run = tmp_path / "run"
+    for cid in ids:
+        d = run / "clips" / cid
+        d.mkdir(parents=True)
+        (d / "profile.json").write_text(json.dumps({"trajectory": traj}))
+        np.savez(d / "previews.npz", index=np.arange(6), frames=np.zeros((6, 32, 32, 3), np.uint8),
+                 flexible=np.zeros((6, 32, 32, 3), np.uint8), median=np.zeros((6, 32, 32, 3), np.uint8))
+    df.to_parquet(run / "panel.parquet")
+    out = tmp_path / "rep"
+    assert main(["report", str(run), "--out", str(out), "--unvalidated"]) == 0
+    fig = cv2.imread(str(out / "fig_trajectories.png"))
+    assert fig.shape[:2] == (round(5 * 3.2 * 90), 13 * 90)
+    assert "![fig_trajectories]" in (out / "report.md").read_text()
