@@ -23,6 +23,7 @@ from typing import ClassVar
 from geot2v.clip import FairFormat
 from geot2v.config import LABEL, RESULT, Later
 from geot2v.errors import SpecError
+from geot2v.metrics.discipline import SMOKE_DISCIPLINE, DisciplineConfig
 from geot2v.registry import check
 from geot2v.splat.train import TrainConfig
 from geot2v.trajectory import GateConfig
@@ -57,6 +58,8 @@ class Preset:
     # flow-backend sensitivity (Table A13): further flow backends, '+'-separated (e.g. "dis+raft"), whose
     # CEMR (``cemr_<backend>``) is computed on the same frames and the same MedianGS renders, no refit
     cemr_flows: str = ""
+    # the profile's deformation-discipline flag (geot2v.metrics.discipline): calibrated thresholds or none
+    discipline: DisciplineConfig = DisciplineConfig()
 
     # every field's role in config hashes (geot2v.config)
     HASHED: ClassVar[dict] = {
@@ -64,7 +67,7 @@ class Preset:
         **dict.fromkeys(("camera", "camera_config", "flow", "flow_config", "distances", "primary", "lpips", "fmt",
                          "train", "gate", "max_init_points", "min_init_points", "rasterizer", "deform_energy_times",
                          "deform_energy_max_gaussians", "deform_energy_chunk", "heldout_every"), RESULT),
-        "camera_size": Later(0), "cemr_flows": Later(""),
+        "camera_size": Later(0), "cemr_flows": Later(""), "discipline": Later(DisciplineConfig()),
     }
 
     def replace(self, **kw) -> Preset:
@@ -83,7 +86,7 @@ PRESETS = {
                                               densify_every=40, densify_until=200, sh_degree=1,
                                               sh_increase_every=80, deform_width=64, deform_depth=4,
                                               deform_out_scale=0.0),
-                    max_init_points=2_500, min_init_points=300, camera_size=256),
+                    max_init_points=2_500, min_init_points=300, camera_size=256, discipline=SMOKE_DISCIPLINE),
 }
 
 

@@ -27,6 +27,8 @@ import geot2v
 from geot2v.config import config_dict
 from geot2v.errors import BackendUnavailable, StageFailed, WeightsMissing
 from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, write_json, write_npz
+from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
+from geot2v.metrics.discipline import discipline_warning
 from geot2v.metrics.flow import CEMR_STILL_PX, FLOW_REFERENCE_SIZE, cemr, cemr_pairs, flow_in_reference_units, flow_residual
 from geot2v.metrics.image import DISTANCES, image_static_proxies, per_frame_errors, static_flexible_gap
 from geot2v.records import Cameras, ClipProfile
@@ -552,13 +554,14 @@ class MetricsRecord:
     evaluation_frames: list
     notes: tuple = ()
     weights: dict = field(default_factory=dict)
+    flags: tuple = ()  # the deformation-discipline flag where raised
 
     def apply(self, p: ClipProfile) -> ClipProfile:
-        """The metrics, per-frame errors, CEMR section, evaluation frames and notes."""
+        """The metrics, per-frame errors, CEMR section, evaluation frames, flags and notes."""
         prov = dataclasses.replace(p.provenance, weights={**p.provenance.weights, **self.weights})
         p = p.with_metrics(self.metrics, self.per_frame)
         return p.replace(cemr=self.cemr, evaluation_frames=self.evaluation_frames, provenance=prov,
-                         status=p.status.with_(notes=self.notes))
+                         status=p.status.with_(self.flags, self.notes))
 
 
 def _distances(ctx: Context) -> tuple[dict, dict, list]:
@@ -624,7 +627,13 @@ def metrics(ctx: Context) -> MetricsRecord:
     else:
         m["e_deform"] = float("nan")
         notes.append("deformation energy undefined: no deformation was trained")
-    return MetricsRecord(m, pf, sec, f_med, eval_idx, tuple(notes), weights)
+    flags = ()
+    if discipline_warning(ctx.records["trajectory"].gate.active, m["e_deform"], m["sf_gap"], pr.discipline):
+        flags = (DISCIPLINE_FLAG,)
+        notes.append(f"deformation discipline: E_deform {m['e_deform']:.4g} >= {pr.discipline.e_deform:g} and "
+                     f"static-vs-flexible gap {m['sf_gap']:.4g} >= {pr.discipline.sf_gap:g} (the preset's thresholds): "
+                     "the clip may need nonphysical time-varying geometry")
+    return MetricsRecord(m, pf, sec, f_med, eval_idx, tuple(notes), weights, flags)
 
 
 def _image_proxy_errors(frames, eval_idx, fitrec, distance) -> dict:
@@ -683,7 +692,7 @@ STAGES = (
     Stage("trajectory", 2, trajectory),
     Stage("fit", 3, fit),
     Stage("static", 2, static),
-    Stage("metrics", 4, metrics),
+    Stage("metrics", 5, metrics),
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}
 assert tuple(STAGE_VERSIONS) == STAGE_NAMES, "geot2v.runspec.STAGE_NAMES must list the stages in order"

@@ -10,6 +10,7 @@ from pathlib import Path
 from geot2v.config import stage_versions_label
 from geot2v.errors import InputError
 from geot2v.io.atomic import atomic_path, read_json, safe_join
+from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
 
 SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "psnr_fit", "ssim_med",
            "ssim_fit", "path_per_step", "jitter", "hfov_range", "camera_confidence", "e_mean", "e_image_median",
@@ -74,7 +75,7 @@ def profile_row(prof: dict, manifest_row: dict) -> dict:
     row["flags"] = ",".join(st.get("flags", []))
     from geot2v.stages import INPUT_FLAGS
 
-    for flag in INPUT_FLAGS:  # what the fair format did to the input, as columns of their own
+    for flag in INPUT_FLAGS + (DISCIPLINE_FLAG,):  # what the fair format did, the discipline warning: columns
         row[flag] = flag in st.get("flags", [])
     # a clip the gate never saw (not run yet, stopped before the trajectory stage, failed earlier) is
     # neither active nor under-acquired: the tables count it as not gated

@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import spearmanr
 
+from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
 from geot2v.metrics.evidence import GROUPS
 
 PROFILE_COLS = ["e_med", "cemr", "sf_gap", "e_deform"]
@@ -369,7 +370,8 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     """Non-exclusive failure breakdown: per model, clips that fail the gate or sit in the panel's
     worst quartile of E_med, the MedianGS flow residual (A15's "Med. flow", when the panel has it),
     CEMR, Delta_stat, deformation energy (and GeCo when present), and the clips with the
-    deformation-discipline warning (:func:`discipline_flags`)."""
+    deformation-discipline warning: the panel-relative one (:func:`discipline_flags`) and the profiles'
+    own flag against their preset's fixed thresholds (``discipline_fixed``, :mod:`geot2v.metrics.discipline`)."""
     cols = ("e_med", "flow_med_residual", "cemr", "sf_gap", "e_deform")
     q = {c: pd.to_numeric(df[c], errors="coerce").quantile(0.25 if c == "cemr" else 0.75) for c in cols if c in df}
     geco = pd.to_numeric(df.get("geco_fused", pd.Series(np.nan, index=df.index)), errors="coerce")
@@ -385,7 +387,8 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
                 "cemr": int((num("cemr") <= q["cemr"]).sum()),
                 "sf_gap": int((num("sf_gap") >= q["sf_gap"]).sum()),
                 "deform": int((num("e_deform") >= q["e_deform"]).sum()),
-                "discipline": int(flags[g.index].sum())}
+                "discipline": int(flags[g.index].sum()),
+                "discipline_fixed": int(g["flags"].astype(str).str.contains(DISCIPLINE_FLAG).sum()) if "flags" in g else 0}
         if np.isfinite(gq):
             cols["geco"] = int((geco[g.index] >= gq).sum())
         top = sorted((k for k in cols if k != "active_fail"), key=lambda k: -cols[k])[:2]

@@ -23,6 +23,7 @@ from geot2v.figures import metric_by_group, pyplot, save_figure, scatter_by_grou
 from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
 from geot2v.io.images import write_image
 from geot2v.metrics import METRICS
+from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
 from geot2v.report import aggregate as A
 from geot2v.report import protocols as P
 from geot2v.report import sanity
@@ -247,7 +248,7 @@ def discipline_warnings(df: pd.DataFrame, most: int = 20) -> list[str]:
     d = A.sanity_clips(df)
     flag = A.discipline_flags(d)
     if not flag.any():
-        return []
+        return _fixed_discipline_line(d)
     t = A.discipline_thresholds(d)
     lines = [f"{int(flag.sum())} active clip(s) need time-varying geometry as outliers: deformation energy >= "
              f"{t['e_deform']:.4g} and static-vs-flexible gap >= {t['sf_gap']:.4g} (the {t['quantile']:.0%} quantiles "
@@ -256,7 +257,17 @@ def discipline_warnings(df: pd.DataFrame, most: int = 20) -> list[str]:
         lines.append(f"`{r['clip_id']}`: E_deform {r['e_deform']:.4g}, gap {r['sf_gap']:.4g}")
     if flag.sum() > most:
         lines.append(f"... and {int(flag.sum()) - most} more (tableA15_failures.csv, column discipline)")
-    return lines
+    return lines + _fixed_discipline_line(d)
+
+
+def _fixed_discipline_line(d: pd.DataFrame) -> list[str]:
+    """The clips whose own profiles raised the deformation-discipline flag (their preset's fixed thresholds)."""
+    own = d[d["flags"].astype(str).str.contains(DISCIPLINE_FLAG)] if "flags" in d else d.iloc[:0]
+    if own.empty:
+        return []
+    ids = ", ".join(f"`{c}`" for c in own["clip_id"].head(20))
+    return [f"{len(own)} clip(s) raised the profile flag `{DISCIPLINE_FLAG}` against their preset's fixed thresholds "
+            f"(geot2v.metrics.discipline): {ids}" + (" ..." if len(own) > 20 else "")]
 
 
 def _preview_rows(run: Path, r, title: str) -> list | None:

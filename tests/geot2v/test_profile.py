@@ -237,3 +237,22 @@ def test_a_prompt_gets_its_family_judged_on_the_estimated_path_and_the_record_fi
     assert got["orbit"]["compliant"] is True and got["orbit"]["path_family"] == "orbit"
     assert got["orbit"]["unit"] == "scene depth" and got["orbit"]["rotation"] > np.radians(15)
     assert got["roll"]["compliant"] is False
+
+
+def test_the_deformation_discipline_flag_follows_the_presets_thresholds(tiny_profile, tmp_path):
+    """The smoke preset's calibrated thresholds leave the fixture orbit (a static scene) unflagged; thresholds
+    it exceeds (set as data, in the preset's name and hash) raise the flag, with its note, on the same fit."""
+    from geot2v.metrics.discipline import FLAG, SMOKE_DISCIPLINE
+
+    base = json.loads((tiny_profile / "profile.json").read_text())
+    m = base["metrics"]
+    assert base["gate"]["active"] and FLAG not in base["status"]["flags"]
+    assert m["e_deform"] < SMOKE_DISCIPLINE.e_deform or m["sf_gap"] < SMOKE_DISCIPLINE.sf_gap
+    out = tmp_path / "p"
+    shutil.copytree(tiny_profile, out)  # the fit and renders are reused: only the metrics stage runs again
+    below = ["--set", f"discipline.e_deform={m['e_deform'] / 2}", "--set", f"discipline.sf_gap={m['sf_gap'] - 1}"]
+    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
+                        "--out", str(out), *below]) == 0
+    p = json.loads((out / "profile.json").read_text())
+    assert FLAG in p["status"]["flags"] and any("deformation discipline" in n for n in p["status"]["notes"])
+    assert p["metrics"]["e_deform"] == m["e_deform"] and p["provenance"]["config_hash"] != base["provenance"]["config_hash"]
