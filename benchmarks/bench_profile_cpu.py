@@ -23,9 +23,11 @@ import sys
 import time
 from pathlib import Path
 
+from geot2v.io.profiles import read_profile
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("GEOT2V_SHARED", ROOT.parent / "shared"))
-STAGES = ("ingest_s", "flow_s", "cameras_s", "trajectory_s", "fit_s", "static_s", "metrics_s", "total_s")
+STAGES = ("ingest_s", "flow_s", "evidence_s", "cameras_s", "trajectory_s", "fit_s", "static_s", "metrics_s", "total_s")
 COLMAP = ("extraction_s", "matching_s", "mapping_s", "bundle_adjustment_s", "register_late_s")
 FIT = ("phase_forward_s", "phase_backward_s", "phase_densify_s", "phase_optimizer_s")
 
@@ -50,11 +52,11 @@ def profile_one(clip: Path, work: Path, preset: str) -> dict:
     rc = subprocess.run([sys.executable, "-m", "geot2v.cli", "profile", str(clip), "--preset", preset,
                          "--out", str(work)], env=env, capture_output=True, text=True).returncode
     wall = time.perf_counter() - t0
-    prof = json.loads((work / "profile.json").read_text())
-    cams = ((prof.get("cameras") or {}).get("provenance") or {}).get("timings") or {}
-    fit = ((prof.get("fit") or {}).get("timings") or {})
-    return {"clip": str(clip.relative_to(SHARED)), "ok": bool(prof["status"]["ok"]), "rc": rc, "wall_s": wall,
-            "stages": {k: prof.get("timings", {}).get(k) for k in STAGES},
+    prof = read_profile(work / "profile.json")
+    cams = ((prof.cameras or {}).get("provenance") or {}).get("timings") or {}
+    fit = ((prof.fit or {}).get("timings") or {})
+    return {"clip": str(clip.relative_to(SHARED)), "ok": prof.status.ok, "rc": rc, "wall_s": wall,
+            "stages": {k: prof.timings.get(k) for k in STAGES},
             "colmap": {k: cams.get(k) for k in COLMAP}, "fit": {k: fit.get(k) for k in FIT}}
 
 

@@ -14,37 +14,40 @@ import sys
 from pathlib import Path
 
 from geot2v.errors import GeoT2VError, InputError
-from geot2v.io.atomic import read_json, write_json
+from geot2v.io.atomic import write_json
+from geot2v.io.profiles import read_profile
+from geot2v.records import ClipProfile
 
 HEADLINE = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_fit", "psnr_med", "camera_confidence")
 
 
 def summarise(path: Path) -> dict:
+    prof = read_profile(path)  # a typed error naming the file when it is not a profile
     try:
-        return _summarise(read_json(path))
+        return _summarise(prof)
     except (KeyError, TypeError) as e:
-        raise InputError(path, f"not a geot2v profile.json (missing {e})") from None
+        raise InputError(path, f"a profile without a fit's record (missing {e})") from None
 
 
-def _summarise(prof: dict) -> dict:
-    fit = prof.get("fit") or {}
+def _summarise(prof: ClipProfile) -> dict:
+    fit = prof.fit or {}
     t = fit.get("timings") or {}
-    cfg = prof["provenance"]["preset_config"]["train"]
+    pv = prof.provenance
+    cfg = pv.preset_config["train"]
     warm_its = min(cfg["warmup"], cfg["iterations"]) if cfg["deform"] else cfg["iterations"]
     deform_its = cfg["iterations"] - warm_its
     per_it = {"warmup": 1e3 * t["warmup_s"] / warm_its if t.get("warmup_s") and warm_its else math.nan,
               "deform": 1e3 * t["deform_s"] / deform_its if t.get("deform_s") and deform_its else math.nan}
     hist = fit.get("history") or []
     return {
-        "clip": prof["input"]["source"], "clip_id": prof["clip_id"],
-        "card": prof["provenance"].get("device_name"), "rasterizer": prof["provenance"]["backends"].get("rasterizer"),
-        "git": prof["provenance"].get("git"), "preset": prof["provenance"]["preset"],
-        "iterations": cfg["iterations"], "size": prof["input"]["fair_format"]["size"], "tf32": cfg.get("tf32"),
-        "stage_s": prof.get("timings", {}), "fit_timings": t, "fit_ms_per_it": per_it,
+        "clip": prof.input.source, "clip_id": prof.clip_id, "card": pv.device_name,
+        "rasterizer": pv.backends.get("rasterizer"), "git": pv.git, "preset": pv.preset,
+        "iterations": cfg["iterations"], "size": prof.input.fair_format["size"], "tf32": cfg.get("tf32"),
+        "stage_s": prof.timings, "fit_timings": t, "fit_ms_per_it": per_it,
         "peak_gpu_gib": t.get("peak_gpu_gib", math.nan), "clips_in_pack": t.get("clips_in_pack", 1),
         "n_init_points": fit.get("n_init_points"), "final_gaussians": fit.get("n_gaussians"),
         "gaussians_every_1000": [h["n_gaussians"] for h in hist if h["iteration"] % 1000 == 0],
-        "metrics": {k: prof["metrics"].get(k) for k in HEADLINE}, "status_ok": prof["status"]["ok"],
+        "metrics": {k: prof.metrics.get(k) for k in HEADLINE}, "status_ok": prof.status.ok,
     }
 
 

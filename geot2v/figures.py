@@ -97,7 +97,7 @@ def _trajectory_row(fig, gs, traj: dict, frames: np.ndarray | None, title: str =
         ax.legend(fontsize=7)
     else:
         ax.text(0.5, 0.5, "failed camera\n" + traj.get("reason", ""), ha="center", va="center", fontsize=8, wrap=True)
-    ax.set_title(f"{title}\ncentres (PCA, relative)" if title else "centres (PCA, relative)", fontsize=8)
+    ax.set_title("centres (PCA, relative)", fontsize=9)
     ax.set_aspect("equal", adjustable="datalim")
     ax = fig.add_subplot(gs[1])
     hf = np.asarray(traj.get("hfov_deg") or [], float)
@@ -120,6 +120,8 @@ def _trajectory_row(fig, gs, traj: dict, frames: np.ndarray | None, title: str =
         idx = np.round(np.linspace(0, len(frames) - 1, min(7, len(frames)))).astype(int)
         ax.imshow(np.concatenate([_tile(frames[i], 96) for i in idx], 1))
     ax.axis("off")
+    if title:
+        ax.set_title(title, fontsize=9)
 
 
 def trajectory_figure(path, traj: dict, frames: np.ndarray | None = None, title: str = ""):

@@ -202,7 +202,7 @@ class Profiler:
 def _unfinished(profile: ClipProfile, stage: str, completed: list, timings: dict) -> ClipProfile:
     """The record a clip's folder holds while ``stage`` runs: never an older ok record, and it says which stage."""
     status = dataclasses.replace(profile.status, completed=tuple(completed), ok=False, failed_stage=stage, retry=True,
-                                 reason=f"unfinished: running the {stage} stage")
+                                 running=stage, reason=f"unfinished: running the {stage} stage")
     return profile.replace(status=status, timings=dict(timings))
 
 

@@ -6,10 +6,13 @@ They sit at the bottom of the package (they import nothing of it), so a reader (
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import MISSING, dataclass, field, fields, replace
 
 import numpy as np
 
+#: the status flags that say what the fair format had to do to a clip's input (``stages.input_flags``)
+INPUT_FLAGS = ("truncated_input", "short_input", "long_input", "upscaled_input", "cropped_input", "mixed_size_input")
 # "static": the images do not change, so the camera did not move (one pose for all, no geometry)
 FRAME_STATUS = ("registered", "registered_late", "interpolated", "held", "static", "unposed")
 
@@ -66,6 +69,35 @@ class Cameras:
 PROFILE_SCHEMA_VERSION = 1
 
 
+class ProfileFormatError(ValueError):
+    """A profile document without this schema's keys, or with keys it does not know (the message names them)."""
+
+
+def _check_keys(d, known: set, required: set, where: str) -> None:
+    """``d`` is an object holding every ``required`` key and no key outside ``known``."""
+    if not isinstance(d, dict):
+        raise ProfileFormatError(f"{where or 'the document'} is a {type(d).__name__}, not an object")
+    missing, unknown = sorted(required - set(d)), sorted(set(d) - known)
+    if missing or unknown:
+        raise ProfileFormatError("; ".join(
+            ([f"missing {', '.join(where + k for k in missing)}"] if missing else [])
+            + ([f"unknown {', '.join(where + k for k in unknown)}"] if unknown else [])))
+
+
+def _names(cls) -> set:
+    return {f.name for f in fields(cls)}
+
+
+def _required(cls) -> set:
+    """The fields of dataclass ``cls`` without a default."""
+    return {f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING}
+
+
+def _nan(x):
+    """None (how NaN is written) read back as NaN; anything else as it is."""
+    return math.nan if x is None else x
+
+
 def _json_value(x):
     """Tuples as lists, recursively (the JSON form of a record's fields)."""
     if isinstance(x, (list, tuple)):
@@ -79,7 +111,8 @@ def _json_value(x):
 class Status:
     """The status s of P(V, p): whether the profile is complete, which stages ran, what stopped it, and
     the flags and notes a reader of its numbers must see. ``retry``: a later run should do the clip
-    again (unfinished, stopped, or its worker died); ``stopped_after``: the ``until`` stage."""
+    again (unfinished, stopped, or its worker died); ``stopped_after``: the ``until`` stage; ``running``: the
+    stage an unfinished record was written before (its run is under way, or was cut there)."""
 
     ok: bool = False
     completed: tuple = ()
@@ -91,6 +124,7 @@ class Status:
     stopped_after: str | None = None
     retry: bool | None = None
     traceback: str | None = None
+    running: str | None = None
 
     def with_(self, flags=(), notes=()) -> Status:
         """This status with ``flags`` and ``notes`` appended."""
@@ -100,7 +134,8 @@ class Status:
         """The JSON form (the optional keys only when set)."""
         d = {"ok": self.ok, "completed": list(self.completed), "failed_stage": self.failed_stage, "reason": self.reason,
              "skipped": list(self.skipped), "flags": list(self.flags), "notes": list(self.notes)}
-        d.update({k: getattr(self, k) for k in ("stopped_after", "retry", "traceback") if getattr(self, k) is not None})
+        d.update({k: getattr(self, k) for k in ("stopped_after", "retry", "traceback", "running")
+                  if getattr(self, k) is not None})
         return d
 
 
@@ -149,6 +184,10 @@ class Provenance:
         if self.stage_versions is not None:
             d["stage_versions"] = dict(self.stage_versions)
         return d if self.flow_units is None else {**d, "flow_units": self.flow_units}
+
+
+#: a profile's sections: the JSON forms of their stages' records, None until those ran
+_SECTIONS = ("gate", "trajectory", "cameras", "cemr", "fit", "prompt_family", "video_evidence")
 
 
 @dataclass(frozen=True)
@@ -203,11 +242,15 @@ class ClipProfile:
 
     @classmethod
     def from_dict(cls, d: dict) -> ClipProfile:
-        """A profile read back from its JSON form (``to_dict``'s inverse)."""
-        st = d["status"]
-        status = Status(**{**st, **{k: tuple(st.get(k, ())) for k in ("completed", "skipped", "flags", "notes")}})
-        kw = {k: d.get(k) for k in ("prompt", "gate", "trajectory", "cameras", "cemr", "fit", "prompt_family",
-                                    "video_evidence", "evaluation_frames")}
-        return cls(clip_id=d["clip_id"], input=InputInfo(**d["input"]), provenance=Provenance(**d["provenance"]),
-                   metrics=dict(d["metrics"]), per_frame=dict(d.get("per_frame", {})), status=status,
-                   timings=dict(d.get("timings", {})), schema_version=d.get("schema_version", PROFILE_SCHEMA_VERSION), **kw)
+        """A profile read back from its JSON form (``to_dict``'s inverse; null numbers as NaN). A missing or
+        unknown key, here or in ``status``, ``input`` or ``provenance``, is a :class:`ProfileFormatError`."""
+        _check_keys(d, _names(cls), {"schema_version", "clip_id", "input", "metrics", "status", "provenance"}, "")
+        st, inp, pv = d["status"], d["input"], d["provenance"]
+        _check_keys(st, _names(Status), {"ok"}, "status.")
+        _check_keys(inp, _names(InputInfo), _required(InputInfo), "input.")
+        _check_keys(pv, _names(Provenance), _required(Provenance), "provenance.")
+        status = Status(**{**st, **{k: tuple(st.get(k) or ()) for k in ("completed", "skipped", "flags", "notes")}})
+        kw = {k: d.get(k) for k in _SECTIONS + ("prompt", "evaluation_frames")}
+        return cls(clip_id=d["clip_id"], input=InputInfo(**inp), provenance=Provenance(**pv),
+                   metrics={k: _nan(v) for k, v in d["metrics"].items()}, per_frame=dict(d.get("per_frame") or {}),
+                   status=status, timings=dict(d.get("timings") or {}), schema_version=d["schema_version"], **kw)

@@ -147,7 +147,6 @@ class IngestRecord:
         return p.replace(input=inp, status=p.status.with_([f for f, _ in self.flags], [n for _, n in self.flags]))
 
 
-INPUT_FLAGS = ("truncated_input", "short_input", "long_input", "upscaled_input", "cropped_input", "mixed_size_input")
 #: a centre crop that keeps less of the frame than this is flagged (a 16:9 frame keeps 0.56 of its width)
 CROP_KEEPS_AT_LEAST = 0.5
 

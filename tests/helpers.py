@@ -89,3 +89,19 @@ def powered_copy(doc: dict, n: int = 120) -> dict:
     rows = [restated(r) if r["required"] and r["n"] else r for r in doc["expectations"]
             if not (r["required"] and r["n"] and not r["holds"])]
     return doc | {"expectations": rows, "n_clips": max(doc["n_clips"], n)}
+
+
+def profile_doc(clip_id: str, **sections) -> dict:
+    """The JSON form of a made-up but well-formed profile of ``clip_id`` (placeholder provenance), with
+    ``sections`` (e.g. ``trajectory=...``, ``status=Status(...)``) set: what a report test writes as a clip's
+    ``profile.json``."""
+    import json
+
+    from geot2v.presets import get_preset
+    from geot2v.records import ClipProfile, InputInfo, Provenance
+
+    config = json.loads(json.dumps(dataclasses.asdict(get_preset("smoke")), default=str))
+    pv = Provenance(preset="smoke", preset_config=config, config_hash="h", backends={}, versions={}, weights={}, seed=0,
+                    git="g", code_sha256="c", device="cpu", device_name="cpu", torch_threads=1)
+    sections = {"metrics": {}, "input": InputInfo(source=""), "provenance": pv} | sections
+    return ClipProfile(clip_id=clip_id, **sections).to_dict()

@@ -10,7 +10,9 @@ from pathlib import Path
 from geot2v.config import stage_versions_label
 from geot2v.errors import InputError
 from geot2v.io.atomic import atomic_path, read_json, safe_join
+from geot2v.io.profiles import read_profile
 from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
+from geot2v.records import INPUT_FLAGS, ClipProfile, Provenance, Status
 
 SCALARS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "psnr_fit", "ssim_med",
            "ssim_fit", "path_per_step", "jitter", "hfov_range", "camera_confidence", "e_mean", "e_image_median",
@@ -35,76 +37,86 @@ def scale_label(preset_config: dict) -> str:
     >>> scale_label({"fmt": {"temporal": "native", "spatial": "aspect", "size": 64}, "train": {"iterations": 240}})
     'native frames and fps, 64 px shorter side, 240 iterations'
     """
-    fmt, train = preset_config.get("fmt") or {}, preset_config.get("train") or {}
-    if not fmt:
+    if not preset_config.get("fmt"):
         return ""
-    fps = f"{float(fmt['fps']):g}" if isinstance(fmt.get("fps"), (int, float)) else "?"
-    n, size, spatial = fmt.get("n_frames", "?"), fmt.get("size", "?"), fmt.get("spatial", "crop")
-    if fmt.get("temporal") != "native" and spatial == "crop":  # the fair format
-        return f"{n} frames, {size} px, {fps} fps, {train.get('iterations', '?')} iterations"
-    frames = "native frames and fps" if fmt.get("temporal") == "native" else f"{n} frames, {fps} fps"
-    pixels = {"native": "native size", "aspect": f"{size} px shorter side"}.get(spatial, f"{size} px")
-    return f"{frames}, {pixels}, {train.get('iterations', '?')} iterations"
+    fmt = {**_FMT_UNSTATED, **preset_config["fmt"]}
+    iterations = {"iterations": "?", **(preset_config.get("train") or {})}["iterations"]
+    n, size, spatial, temporal = fmt["n_frames"], fmt["size"], fmt["spatial"], fmt["temporal"]
+    fps = f"{float(fmt['fps']):g}" if isinstance(fmt["fps"], (int, float)) else "?"
+    if temporal != "native" and spatial == "crop":  # the fair format
+        return f"{n} frames, {size} px, {fps} fps, {iterations} iterations"
+    frames = "native frames and fps" if temporal == "native" else f"{n} frames, {fps} fps"
+    pixels = "native size" if spatial == "native" else f"{size} px shorter side" if spatial == "aspect" else f"{size} px"
+    return f"{frames}, {pixels}, {iterations} iterations"
 
 
-def profile_row(prof: dict, manifest_row: dict) -> dict:
-    """One panel-table row: the manifest row's columns and a profile's metrics, gate, status and provenance."""
-    m = prof.get("metrics", {}) or {}
-    st = prof.get("status", {}) or {}
-    gate = prof.get("gate") or {}
-    cams = prof.get("cameras") or {}
-    pv = prof.get("provenance", {}) or {}
-    pf = prof.get("prompt_family") or {}
+#: what a recorded fair format that leaves a field out is read as
+_FMT_UNSTATED = {"n_frames": "?", "size": "?", "fps": None, "spatial": "crop", "temporal": "fixed"}
+
+
+def _num(section: dict | None, key: str) -> float:
+    """A number of a profile's section (``_f``: NaN where the section or the key is absent)."""
+    return _f((section or {}).get(key))
+
+
+def profile_row(prof: ClipProfile | None, manifest_row: dict, missing: Status | None = None) -> dict:
+    """One panel-table row: the manifest row's columns and a profile's metrics, gate, status and provenance;
+    ``prof`` None (never run, or unreadable) with ``missing``, the status that says why."""
+    st = prof.status if prof is not None else missing
+    m = prof.metrics if prof is not None else {}
+    gate, cams, pf, ev = ((getattr(prof, k) if prof is not None else None) or {}
+                          for k in ("gate", "cameras", "prompt_family", "video_evidence"))
+    pv = prof.provenance if prof is not None else None
     row = {k: str(v) for k, v in manifest_row.items() if k not in ("path", "gt_path")}
-    row["path"] = str(manifest_row.get("path", ""))
+    row["path"] = str(manifest_row["path"])
     for k in SCALARS:
-        row[k] = _f(m.get(k))
+        row[k] = _num(m, k)
     for k, v in m.items():
         if k.startswith(("e_fit_", "e_med_", "e_mean_", "cemr_")):  # every distance; CEMR by further flow backends
             row[k] = _f(v)
-    for k, v in (prof.get("video_evidence") or {}).items():  # context descriptors, ev_<name>
+    for k, v in ev.items():  # context descriptors, ev_<name>
         row[f"ev_{k}"] = _f(v)
     row["distance"] = str(m.get("distance", ""))
-    row["ok"] = bool(st.get("ok"))
-    row["failed_stage"] = str(st.get("failed_stage") or "")
+    row["ok"] = st.ok
+    row["failed_stage"] = str(st.failed_stage or "")
     # not finished yet rather than failed: never run, stopped after a stage (--until), or a worker that
     # died or timed out (a resumed run redoes all three)
-    row["pending"] = not row["ok"] and bool(st.get("stopped_after") or st.get("retry")
-                                             or st.get("failed_stage") == "not_run")
-    row["reason"] = str(st.get("reason") or "")
-    row["flags"] = ",".join(st.get("flags", []))
-    from geot2v.stages import INPUT_FLAGS
-
+    row["pending"] = not st.ok and bool(st.stopped_after or st.retry or st.failed_stage == "not_run")
+    row["reason"] = str(st.reason or "")
+    row["flags"] = ",".join(st.flags)
     for flag in INPUT_FLAGS + (DISCIPLINE_FLAG,):  # what the fair format did, the discipline warning: columns
-        row[flag] = flag in st.get("flags", [])
+        row[flag] = flag in st.flags
     # a clip the gate never saw (not run yet, stopped before the trajectory stage, failed earlier) is
     # neither active nor under-acquired: the tables count it as not gated
-    row["gated"] = bool(prof.get("gate"))
-    row["active"] = bool(gate.get("active", False))
-    row["gate_reasons"] = "; ".join(gate.get("reasons", []))
-    row["frac_registered"] = _f(cams.get("frac_registered"))
-    row["frac_posed"] = _f(cams.get("frac_posed"))
-    row["reprojection_error"] = _f((cams.get("evidence") or {}).get("reprojection_error"))
-    row["n_points"] = _f(cams.get("n_points"))
+    row["gated"] = bool(gate)
+    row["active"] = bool(gate) and bool(gate["active"])
+    row["gate_reasons"] = "; ".join(gate["reasons"]) if gate else ""
+    row["frac_registered"], row["frac_posed"], row["n_points"] = (_num(cams, k) for k in
+                                                                  ("frac_registered", "frac_posed", "n_points"))
+    row["reprojection_error"] = _num(cams["evidence"] if cams else None, "reprojection_error")
     row["camera_ok"] = bool(row["frac_posed"] > 0 and row["n_points"] > 0)  # the backend made a model (NaN: no)
-    row["prompt_family"] = str(pf.get("family", ""))
-    row["family_compliant"] = "" if pf.get("compliant") is None else str(bool(pf.get("compliant")))
-    row["trans"] = _f(pf.get("translation"))
-    row["rot"] = _f(pf.get("rotation"))
-    row["preset"] = str(pv.get("preset", ""))
-    row["config_hash"] = str(pv.get("config_hash", ""))
-    # the gate's flow threshold of the preset that ran (tables and expectations read it from here)
-    row["flow_threshold"] = _f(((pv.get("preset_config") or {}).get("gate") or {}).get("flow_threshold"))
-    row["scale"] = scale_label(pv.get("preset_config") or {})
-    row["camera_backend"] = str((pv.get("backends") or {}).get("camera", ""))
-    row["flow_backend"] = str((pv.get("backends") or {}).get("flow", ""))
-    row["rasterizer"] = str((pv.get("backends") or {}).get("rasterizer", ""))
-    row["weights"] = json.dumps(pv.get("weights", {}), sort_keys=True)
-    row["git"] = str(pv.get("git", ""))
-    # which code made the numbers: a validation vouches only for panels of the same stage versions
-    row["stage_versions"] = stage_versions_label(pv.get("stage_versions") or {})
-    row["time_total_s"] = _f((prof.get("timings") or {}).get("total_s"))
+    row["prompt_family"] = str(pf["family"]) if pf else ""
+    row["family_compliant"] = "" if not pf or pf["compliant"] is None else str(bool(pf["compliant"]))
+    row["trans"], row["rot"] = _num(pf, "translation"), _num(pf, "rotation")
+    row |= _provenance_columns(pv)
+    row["time_total_s"] = _num(prof.timings if prof is not None else None, "total_s")
     return row
+
+
+def _provenance_columns(pv: Provenance | None) -> dict:
+    """Which preset, settings, backends, weights and code made a row's numbers ("" / NaN without a profile)."""
+    if pv is None:
+        return {"preset": "", "config_hash": "", "flow_threshold": float("nan"), "scale": "", "camera_backend": "",
+                "flow_backend": "", "rasterizer": "", "weights": "{}", "git": "", "stage_versions": ""}
+    return {"preset": pv.preset, "config_hash": pv.config_hash,
+            # the gate's flow threshold of the preset that ran (tables and expectations read it from here)
+            "flow_threshold": _num(pv.preset_config["gate"], "flow_threshold"),
+            "scale": scale_label(pv.preset_config),
+            "camera_backend": str(pv.backends.get("camera", "")), "flow_backend": str(pv.backends.get("flow", "")),
+            "rasterizer": str(pv.backends.get("rasterizer", "")),
+            "weights": json.dumps(pv.weights, sort_keys=True), "git": pv.git,
+            # which code made the numbers: a validation vouches only for panels of the same stage versions
+            "stage_versions": stage_versions_label(pv.stage_versions or {})}
 
 
 def collect(run) -> tuple[Path, int]:
@@ -121,13 +133,13 @@ def collect(run) -> tuple[Path, int]:
     out = []
     for r in sorted(manifest_rows, key=lambda r: r["clip_id"]):
         p = safe_join(run / "clips", r["clip_id"]) / "profile.json"
-        prof = {"status": {"ok": False, "failed_stage": "not_run", "reason": "no profile yet (run interrupted?)"}}
+        prof, missing = None, Status(failed_stage="not_run", reason="no profile yet (run interrupted?)")
         if p.exists():
             try:
-                prof = read_json(p, finite=True)
+                prof = read_profile(p)
             except InputError as e:  # one unreadable record is that clip's row, never a stopped collection
-                prof = {"status": {"ok": False, "failed_stage": "collect", "reason": str(e)}}
-        out.append(profile_row(prof, r))
+                missing = Status(failed_stage="collect", reason=str(e))
+        out.append(profile_row(prof, r, missing))
     # one column per key any row has (pyarrow would take the first row's keys only): a clip not run yet
     # has no e_fit_<distance> or cemr_<backend>, and reads NaN there
     keys = list(dict.fromkeys(k for row in out for k in row))

@@ -31,8 +31,9 @@ import time
 from pathlib import Path
 
 from geot2v.errors import InputError, SpecError, Stopped
-from geot2v.io.atomic import read_json, safe_join, sha256_file, write_json
+from geot2v.io.atomic import safe_join, sha256_file, write_json
 from geot2v.io.lock import RunLock
+from geot2v.io.profiles import read_profile
 from geot2v.panel.manifest import read_manifest
 from geot2v.profile import write_failure
 from geot2v.runspec import RunSpec
@@ -50,31 +51,30 @@ def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -
     if not p.exists():
         return False
     try:
-        prof = read_json(p)
+        prof = read_profile(p)
     except InputError:
         return False
-    status = prof.get("status", {})
-    pv = prof.get("provenance", {})
-    if pv.get("config_hash") != phash or status.get("retry") or pv.get("stage_versions") != STAGE_VERSIONS:
+    status, pv = prof.status, prof.provenance
+    if pv.config_hash != phash or status.retry or pv.stage_versions != STAGE_VERSIONS:
         return False
-    if retry_failed and not status.get("ok"):
+    if retry_failed and not status.ok:
         return False
     if source is not None:
         from geot2v.io.video import input_sha256
 
-        recorded = prof.get("input", {}).get("sha256")
+        recorded = prof.input.sha256
         try:
             now = input_sha256(source)
         except OSError:
             now = None
-        if recorded != now and (recorded is not None or not status.get("ok")):
+        if recorded != now and (recorded is not None or not status.ok):
             return False
     return True
 
 
 def _ok(clip_dir: Path) -> bool:
     try:
-        return bool(read_json(clip_dir / "profile.json").get("status", {}).get("ok"))
+        return read_profile(clip_dir / "profile.json").status.ok
     except (InputError, OSError):
         return False
 
@@ -380,12 +380,10 @@ class _Progress:
 def running_stage(clip_dir: Path) -> str | None:
     """``"<clip>: <stage>"`` for a clip whose run is under way (its unfinished record), else None."""
     try:
-        st = read_json(Path(clip_dir) / "profile.json").get("status", {})
+        st = read_profile(Path(clip_dir) / "profile.json").status
     except (InputError, OSError):
         return None
-    if st.get("ok") or not st.get("retry") or not str(st.get("reason", "")).startswith("unfinished"):
-        return None
-    return f"{Path(clip_dir).name}: {st.get('failed_stage')}"
+    return f"{Path(clip_dir).name}: {st.running}" if st.running and not st.ok else None
 
 
 def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:

@@ -146,9 +146,9 @@ def easy_hard_cases(df: pd.DataFrame) -> tuple:
 
 
 def trajectory_cases(df: pd.DataFrame, most: int = 8) -> list[tuple[str, object]]:
-    """The composite A1 figure's rows (title, index label), at most ``most``: a real acquisition (a
-    ControlBench static source, public real first) beside its frozen counterpart (the frozen control of
-    that source), then per prompt family an active example (its lower-median turn) and an inactive one (the
+    """The composite A1 figure's rows (title, index label), at most ``most``: a static acquisition (a
+    ControlBench source, public real before procedural) beside its frozen counterpart (the frozen control
+    of that source), then per prompt family an active example (its lower-median turn) and an inactive one (the
     first gated out by id), over the completed clips.
 
     >>> d = pd.DataFrame({"clip_id": ["cb/real_a", "cb/ctrl_frozen_a", "m/1", "m/2", "m/3"], "ok": True,
@@ -156,8 +156,12 @@ def trajectory_cases(df: pd.DataFrame, most: int = 8) -> list[tuple[str, object]
     ...     "family": ["public_real", "frozen", "", "", ""], "base_clip_id": ["", "cb/real_a", "", "", ""],
     ...     "prompt_family": ["", "", "orbit", "orbit", "orbit"], "active": [True, False, True, False, True],
     ...     "gated": True, "turn": [90.0, 0.0, 30.0, 5.0, 60.0]})
-    >>> [t for t, _ in trajectory_cases(d)]
-    ['real acquisition: cb/real_a', 'its frozen control: cb/ctrl_frozen_a', 'orbit, active: m/1', 'orbit, inactive: m/2']
+    >>> for title, _ in trajectory_cases(d):
+    ...     print(title)
+    static acquisition (public_real): cb/real_a
+    its frozen control: cb/ctrl_frozen_a
+    orbit, active: m/1
+    orbit, inactive: m/2
     """
     d = df[df["ok"].astype(bool)]
     rows: list[tuple[str, object]] = []
@@ -170,7 +174,8 @@ def trajectory_cases(df: pd.DataFrame, most: int = 8) -> list[tuple[str, object]
         pair = [(i, f) for i, f in pair if len(f)]
         if pair:
             i, f = pair[0]
-            rows += [(f"real acquisition: {d.loc[i, 'clip_id']}", i), (f"its frozen control: {d.loc[f[0], 'clip_id']}", f[0])]
+            rows += [(f"static acquisition ({kind}): {d.loc[i, 'clip_id']}", i),
+                     (f"its frozen control: {d.loc[f[0], 'clip_id']}", f[0])]
             break
     models = d[~is_controlbench(d)]
     pf = models["prompt_family"].astype(str) if "prompt_family" in models else pd.Series("", index=models.index)

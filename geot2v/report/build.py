@@ -22,6 +22,7 @@ from geot2v.errors import InputError, NotValidated
 from geot2v.figures import metric_by_group, pyplot, save_figure, scatter_by_group
 from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
 from geot2v.io.images import write_image
+from geot2v.io.profiles import read_profile
 from geot2v.metrics import METRICS
 from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
 from geot2v.report import aggregate as A
@@ -634,12 +635,21 @@ def _clip_figures(run: Path, r, out: Path) -> list[Path]:
         dst = out / f"cemr_{tag}.jpg"
         write_image(dst, cv2.imdecode(np.frombuffer(cs.read_bytes(), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1])
         figs.append(dst)
-    prof = read_json(cdir / "profile.json")
-    if prof.get("trajectory"):
+    traj = _trajectory_of(cdir)
+    if traj:
         dst = out / f"traj_{tag}.png"
-        trajectory_figure(dst, prof["trajectory"], _preview_frames(cdir), title=r["clip_id"])
+        trajectory_figure(dst, traj, _preview_frames(cdir), title=r["clip_id"])
         figs.append(dst)
     return figs
+
+
+def _trajectory_of(cdir: Path) -> dict | None:
+    """The trajectory section of a clip's profile (None where the profile has none or cannot be read:
+    the panel table says why, the report then draws no trajectory panel for the clip)."""
+    try:
+        return read_profile(cdir / "profile.json").trajectory
+    except InputError:
+        return None
 
 
 def _figure_trajectories(run: Path, df: pd.DataFrame, path: Path) -> bool:
@@ -651,9 +661,9 @@ def _figure_trajectories(run: Path, df: pd.DataFrame, path: Path) -> bool:
     cases = []
     for title, i in A.trajectory_cases(df):
         cdir = safe_join(run / "clips", df.loc[i, "clip_id"])
-        prof = read_json(cdir / "profile.json") if (cdir / "profile.json").exists() else {}
-        if prof.get("trajectory"):
-            cases.append((title, prof["trajectory"], _preview_frames(cdir)))
+        traj = _trajectory_of(cdir)
+        if traj:
+            cases.append((title, traj, _preview_frames(cdir)))
     if len(cases) < 2:
         return False
     trajectory_composite(path, cases, suptitle=f"A1: trajectories ({len(cases)} clips)")

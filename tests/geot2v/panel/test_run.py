@@ -16,8 +16,9 @@ from geot2v.cli import main as geot2v_main
 from geot2v.errors import InputError, SpecError
 from geot2v.io.video import write_png_folder
 from geot2v.panel.manifest import read_manifest, write_manifest
+from geot2v.records import InputInfo, Status
 from geot2v.runspec import RunSpec
-from tests.helpers import FIX
+from tests.helpers import FIX, profile_doc
 
 
 def test_a_failed_input_is_retried_once_it_is_there(tmp_path):
@@ -195,12 +196,13 @@ def test_resume_redoes_a_clip_replaced_under_the_same_id(tmp_path):
     src = tmp_path / "clip"
     write_png_folder(src, np.zeros((3, 8, 8, 3), np.uint8))
     cdir = tmp_path / "run" / "c"
-    prof = {"provenance": {"config_hash": "h", "stage_versions": STAGE_VERSIONS}, "status": {},
-            "input": {"sha256": input_sha256(src)}}
+    prof = profile_doc("c", input=InputInfo(source=str(src), sha256=input_sha256(src)))
+    prof["provenance"] |= {"config_hash": "h", "stage_versions": STAGE_VERSIONS}
     write_json(cdir / "profile.json", prof)
     assert _done(cdir, "h", src) and not _done(cdir, "other", src)
     # a profile of other code is redone (its unchanged stages come back from their caches)
-    write_json(cdir / "profile.json", prof | {"provenance": {"config_hash": "h"}})
+    older = {**prof, "provenance": {k: v for k, v in prof["provenance"].items() if k != "stage_versions"}}
+    write_json(cdir / "profile.json", older)
     assert not _done(cdir, "h", src)
     write_json(cdir / "profile.json", prof)
     write_png_folder(src, np.full((3, 8, 8, 3), 7, np.uint8))  # new content, same id
@@ -375,8 +377,8 @@ def test_progress_in_a_log_says_where_the_run_is_at_least_every_few_seconds(tmp_
     from geot2v.panel.run import _Progress
 
     d = tmp_path / "clips" / "a"
-    write_json(d / "profile.json", {"status": {"ok": False, "retry": True, "failed_stage": "fit",
-                                               "reason": "unfinished: fit running"}})
+    write_json(d / "profile.json", profile_doc("a", status=Status(retry=True, failed_stage="fit", running="fit",
+                                                                  reason="a reason in any words")))
     out = io.StringIO()
     bar = _Progress(2, 0, stream=out, clip_dirs=[d], heartbeat_s=0.5)
     time.sleep(2.2)

@@ -45,12 +45,20 @@ def test_tables_of_older_runs_without_the_gated_column_count_every_clip():
 
 
 def test_collected_row_of_a_profile_stopped_before_the_gate_is_not_gated():
-    stopped = {"status": {"ok": False, "stopped_after": "cameras"}, "gate": None, "metrics": {}}
-    gated = {"status": {"ok": True}, "gate": {"active": False, "reasons": ["low flow"]}, "metrics": {}}
-    failed = {"status": {"ok": False, "failed_stage": "cameras"}, "gate": None, "metrics": {}}
-    assert not profile_row(stopped, {"clip_id": "x"})["gated"]
-    assert profile_row(stopped, {"clip_id": "x"})["pending"] and not profile_row(failed, {"clip_id": "z"})["pending"]
-    row = profile_row(gated, {"clip_id": "y"})
+    from geot2v.records import ClipProfile, Status
+    from tests.helpers import profile_doc
+
+    def prof(cid, **kw):
+        return ClipProfile.from_dict(profile_doc(cid, **kw))
+
+    stopped = prof("x", status=Status(stopped_after="cameras"))
+    gated = prof("y", status=Status(ok=True), gate={"active": False, "reasons": ["low flow"]})
+    failed = prof("z", status=Status(failed_stage="cameras"))
+    row_of = {"clip_id": "x", "path": "x.mp4"}
+    assert not profile_row(stopped, row_of)["gated"]
+    assert profile_row(stopped, row_of)["pending"] and not profile_row(failed, row_of)["pending"]
+    assert profile_row(None, row_of, Status(failed_stage="not_run"))["pending"]
+    row = profile_row(gated, row_of)
     assert row["gated"] and not row["active"] and row["gate_reasons"] == "low flow"
 
 

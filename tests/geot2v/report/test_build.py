@@ -313,6 +313,7 @@ def test_the_composite_trajectory_figure_pairs_a_real_acquisition_with_its_froze
     import numpy as np
 
     from geot2v.cli import main
+    from tests.helpers import profile_doc
 
     t = np.linspace(0, np.pi, 49)
     circle = np.stack([np.cos(t), np.sin(t), 0 * t], 1).tolist()
@@ -333,7 +334,7 @@ def test_the_composite_trajectory_figure_pairs_a_real_acquisition_with_its_froze
     for cid in ids:
         d = run / "clips" / cid
         d.mkdir(parents=True)
-        (d / "profile.json").write_text(json.dumps({"trajectory": traj}))
+        (d / "profile.json").write_text(json.dumps(profile_doc(cid, trajectory=traj)))
         np.savez(d / "previews.npz", index=np.arange(6), frames=np.zeros((6, 32, 32, 3), np.uint8),
                  flexible=np.zeros((6, 32, 32, 3), np.uint8), median=np.zeros((6, 32, 32, 3), np.uint8))
     df.to_parquet(run / "panel.parquet")
