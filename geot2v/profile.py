@@ -31,7 +31,7 @@ from geot2v.io.atomic import read_json, write_json
 from geot2v.presets import Preset
 from geot2v.records import ClipProfile, InputInfo, Provenance, Status
 from geot2v.runspec import RunSpec
-from geot2v.stages import STAGE_VERSIONS, STAGES, Context, FitRequest, StageCache, write_artifacts
+from geot2v.stages import STAGE_VERSIONS, STAGES, Context, FitRequest, StageCache, wire, write_artifacts
 
 log = logging.getLogger(__name__)
 _START = object()  # _advance: start a generator rather than send it a fit
@@ -143,7 +143,9 @@ class Profiler:
             for stage in STAGES:
                 write_profile(self.out, _unfinished(profile, stage.name, completed, timings))
                 t = time.perf_counter()
-                rec = (yield from stage.run(ctx)) if inspect.isgeneratorfunction(stage.run) else stage.run(ctx)
+                args = wire(stage.run, ctx.records)
+                rec = (yield from stage.run(ctx, **args)) if inspect.isgeneratorfunction(stage.run) \
+                    else stage.run(ctx, **args)
                 timings[f"{stage.name}_s"] = time.perf_counter() - t
                 ctx.records[stage.name] = rec
                 profile = rec.apply(profile)
@@ -152,7 +154,7 @@ class Profiler:
                     self.on_stage(stage.name, time.perf_counter() - t_all)
                 if self.spec.until == stage.name:
                     raise _Stopped(stage.name)
-            write_artifacts(ctx, profile)
+            write_artifacts(ctx, profile, **wire(write_artifacts, ctx.records))
         except _Stopped as e:
             end = {"stopped_after": str(e), "retry": True,
                    "reason": f"stopped after the {e} stage (until={e}); a later run resumes from the stage cache",

@@ -2,8 +2,9 @@
 cameras -> trajectory and gate -> DeformableGS fit -> MedianGS (and mean collapse) renders -> metrics.
 
 A stage is a name, a version (in its cache key), and a function of the :class:`Context` (the run,
-the clip's folder and cache, the records of the stages before it) that returns a small frozen
-record; a record's ``apply`` adds its part to the :class:`~geot2v.records.ClipProfile`. The cached
+the clip's folder and cache) and of the records of the earlier stages it reads, declared as its
+parameters by stage name (``def fit(ctx, ingest, cameras)``; the driver wires them, :func:`wire`), that
+returns a small frozen record; a record's ``apply`` adds its part to the :class:`~geot2v.records.ClipProfile`. The cached
 stages (flow, cameras, fit, static) key their result on their inputs' keys and their own slice of the
 config, and store it through one :class:`Codec`. The fit stage is a generator: it yields one
 :class:`FitRequest` when the fit has to be trained, and :func:`geot2v.profile.profile_pack` sends the
@@ -13,6 +14,7 @@ fit back (so several clips' fits can train as one pack).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import logging
 import threading
@@ -101,7 +103,8 @@ class StageCache:
 @dataclass
 class Context:
     """What the stages of one clip share: the run, the resolved device and rasterizer, the clip's
-    folder and cache, its inputs, and the records of the stages that ran (``records[name]``)."""
+    folder and cache, its inputs, and the records of the stages that ran (``records``, which the driver
+    hands to each stage as the parameters it declares, :func:`wire`)."""
 
     run: RunSpec
     device: str
@@ -123,11 +126,28 @@ class Context:
 
 @dataclass(frozen=True)
 class Stage:
-    """A declared stage: its name, its version (part of its cache key) and its function."""
+    """A declared stage: its name, its version (part of its cache key) and its function, which takes the
+    context and, by parameter name, the records of the earlier stages it reads (:meth:`inputs`)."""
 
     name: str
     version: int
-    run: Callable  # (Context) -> record; the fit stage's is a generator (yields FitRequest)
+    run: Callable  # (Context, **records) -> record; the fit stage's is a generator (yields FitRequest)
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The stages whose records :attr:`run` takes: its parameters after the context."""
+        return inputs_of(self.run)
+
+
+def inputs_of(fn: Callable) -> tuple[str, ...]:
+    """The stage records a stage function (or :func:`write_artifacts`) takes: its parameters named after a
+    stage (the context, and the profile of ``write_artifacts``, are not)."""
+    return tuple(n for n in inspect.signature(fn).parameters if n in STAGE_NAMES)
+
+
+def wire(fn: Callable, records: dict) -> dict:
+    """The keyword arguments of ``fn``: the records of the stages it names, from ``records`` (stage -> record)."""
+    return {n: records[n] for n in inputs_of(fn)}
 
 
 # ---------------------------------------------------------------------------------------------- ingest
@@ -236,12 +256,12 @@ class FlowRecord:
         return p.replace(status=p.status.with_(["low_evidence"])) if self.low_evidence else p
 
 
-def flow(ctx: Context) -> FlowRecord:
+def flow(ctx: Context, ingest: IngestRecord) -> FlowRecord:
     """Apparent flow of every adjacent pair (cached): its mean magnitudes and the CEMR pairs' fields."""
     from geot2v.flow import get_flow_backend
     from geot2v.metrics.flow import mean_flow_magnitude
 
-    pr, ing = ctx.preset, ctx.records["ingest"]
+    pr, ing = ctx.preset, ingest
     frames = ing.clip.frames
     key = ctx.cache.key("flow", {"clip": ing.key}, {"flow": pr.flow, "cfg": pr.flow_config})
     res = ctx.cache.read("flow", key, NPZ)
@@ -275,13 +295,12 @@ class EvidenceRecord:
         return p.replace(video_evidence=dict(self.descriptors))
 
 
-def evidence(ctx: Context) -> EvidenceRecord:
+def evidence(ctx: Context, ingest: IngestRecord, flow: FlowRecord) -> EvidenceRecord:
     """Frame differences, flow and dynamic degree, texture, colour and exposure, flicker and smoothness of
     the fair-format frames (a few tens of ms; not cached)."""
     from geot2v.metrics.evidence import video_evidence
 
-    fl = ctx.records["flow"]
-    return EvidenceRecord(video_evidence(ctx.records["ingest"].clip.frames, np.asarray(fl.per_pair), fl.f_orig))
+    return EvidenceRecord(video_evidence(ingest.clip.frames, np.asarray(flow.per_pair), flow.f_orig))
 
 
 # --------------------------------------------------------------------------------------------- cameras
@@ -314,11 +333,11 @@ class CameraRecord:
         return p.replace(cameras=self.cams.summary()).with_metrics({"camera_confidence": conf})
 
 
-def cameras(ctx: Context) -> CameraRecord:
+def cameras(ctx: Context, ingest: IngestRecord) -> CameraRecord:
     """The clip's cameras (cached); estimated from the clip read at ``camera_size`` when that is larger
     than the fair format (the same centre crop, so only the intrinsics scale, up to the crop's rounding).
     Writes the COLMAP text model beside the profile; a frame left without a pose fails the stage."""
-    pr, ing = ctx.preset, ctx.records["ingest"]
+    pr, ing = ctx.preset, ingest
     frames = ing.clip.frames
     gt_key = hash_obj(str(ctx.gt_path)) if ctx.gt_path else None
     short = ing.clip.short_side
@@ -390,14 +409,14 @@ class TrajectoryRecord:
         return p.replace(status=p.status.with_(self.flags))
 
 
-def trajectory(ctx: Context) -> TrajectoryRecord:
+def trajectory(ctx: Context, ingest: IngestRecord, flow: FlowRecord, cameras: CameraRecord) -> TrajectoryRecord:
     """Trajectory descriptors of the cameras (A5) and the active gate on them and F_orig."""
     from geot2v.families import family_compliance, prompt_family, scene_depth
     from geot2v.trajectory import active_gate, trajectory_descriptors
 
-    cams, frames = ctx.records["cameras"].cams, ctx.records["ingest"].clip.frames
+    cams, frames = cameras.cams, ingest.clip.frames
     traj = trajectory_descriptors(cams.T_w2c, cams.K, frames.shape[2])
-    gate = active_gate(ctx.records["flow"].f_orig, traj, ctx.preset.gate)
+    gate = active_gate(flow.f_orig, traj, ctx.preset.gate)
     comp = None
     if ctx.prompt:
         depth = scene_depth(cams.T_w2c, cams.points) if cams.ok else None
@@ -463,17 +482,17 @@ def _fit_codec(ctx: Context, cfg) -> Codec:
     return Codec("pt", save, load)
 
 
-def fit(ctx: Context):
+def fit(ctx: Context, ingest: IngestRecord, cameras: CameraRecord):
     """The DeformableGS fit (cached), trained on every frame but the held-out ones: a generator that
     yields one :class:`FitRequest` when it has to be trained and expects the fit sent back."""
     from geot2v.splat.train import FitJob
 
     pr = ctx.preset
-    frames, cams = ctx.records["ingest"].clip.frames, ctx.records["cameras"].cams
+    frames, cams = ingest.clip.frames, cameras.cams
     cfg = dataclasses.replace(pr.train, rasterizer=ctx.rasterizer)
     n = len(frames)
     held = [i for i in range(n) if pr.heldout_every and i % pr.heldout_every == 0]
-    key = ctx.cache.key("fit", {"clip": ctx.records["ingest"].key, "cams": ctx.records["cameras"].key},
+    key = ctx.cache.key("fit", {"clip": ingest.key, "cams": cameras.key},
                         {"train": config_dict(pr.train), "rast": ctx.rasterizer, "held": held,
                          "init": [pr.max_init_points, pr.min_init_points]})
     codec = _fit_codec(ctx, cfg)
@@ -518,13 +537,13 @@ class StaticRecord:
         return p
 
 
-def static(ctx: Context) -> StaticRecord:
+def static(ctx: Context, ingest: IngestRecord, cameras: CameraRecord, fit: FitRecord) -> StaticRecord:
     """Renders of the flexible fit, its MedianGS static proxy and its mean collapse from every camera (cached)."""
     from geot2v.splat.static import collapse, flexible, render_views
 
-    g, cams = ctx.records["fit"].fit, ctx.records["cameras"].cams
-    size = ctx.records["ingest"].clip.frames.shape[1:3]
-    key = ctx.cache.key("static", {"fit": ctx.records["fit"].key}, {"rast": ctx.rasterizer})
+    g, cams = fit.fit, cameras.cams
+    size = ingest.clip.frames.shape[1:3]
+    key = ctx.cache.key("static", {"fit": fit.key}, {"rast": ctx.rasterizer})
     hit = ctx.cache.read("static", key, NPZ)
     if hit is not None:
         return StaticRecord(hit, None)
@@ -581,15 +600,16 @@ def _distances(ctx: Context) -> tuple[dict, dict, list]:
     return dists, weights, notes
 
 
-def metrics(ctx: Context) -> MetricsRecord:
+def metrics(ctx: Context, ingest: IngestRecord, flow: FlowRecord, trajectory: TrajectoryRecord, fit: FitRecord,
+            static: StaticRecord) -> MetricsRecord:
     """Rendering errors of the flexible fit, MedianGS and the mean collapse against the frames (the
     held-out ones when the protocol withholds frames), the gap, CEMR and the deformation energy."""
     from geot2v.flow import get_flow_backend
     from geot2v.splat.deform import deformation_energy
 
     pr = ctx.preset
-    frames, rend = ctx.records["ingest"].clip.frames, ctx.records["static"].renders
-    fl, fitrec = ctx.records["flow"], ctx.records["fit"]
+    frames, rend = ingest.clip.frames, static.renders
+    fl, fitrec = flow, fit
     eval_idx = list(fitrec.held) if fitrec.held else list(range(len(frames)))
     dists, weights, notes = _distances(ctx)
     m, pf = {}, {}
@@ -627,7 +647,7 @@ def metrics(ctx: Context) -> MetricsRecord:
         m["e_deform"] = float("nan")
         notes.append("deformation energy undefined: no deformation was trained")
     flags = ()
-    if discipline_warning(ctx.records["trajectory"].gate.active, m["e_deform"], m["sf_gap"], pr.discipline):
+    if discipline_warning(trajectory.gate.active, m["e_deform"], m["sf_gap"], pr.discipline):
         flags = (DISCIPLINE_FLAG,)
         notes.append(f"deformation discipline: E_deform {m['e_deform']:.4g} >= {pr.discipline.e_deform:g} and "
                      f"static-vs-flexible gap {m['sf_gap']:.4g} >= {pr.discipline.sf_gap:g} (the preset's thresholds): "
@@ -666,19 +686,20 @@ def _cemr_sensitivity(ctx: Context, frames, median, pairs, still: float) -> tupl
 
 
 # ------------------------------------------------------------------------------------------- artifacts
-def write_artifacts(ctx: Context, profile: ClipProfile) -> None:
+def write_artifacts(ctx: Context, profile: ClipProfile, ingest: IngestRecord, flow: FlowRecord, fit: FitRecord,
+                    static: StaticRecord, metrics: MetricsRecord) -> None:
     """The clip's user-facing files beside its profile: the CEMR contact sheet, the report's previews
     and the MedianGS proxy as a PLY (drawing lives in :mod:`geot2v.figures`)."""
     from geot2v.figures import cemr_contact_sheet, previews
     from geot2v.io.ply import write_ply
     from geot2v.splat.static import collapse
 
-    frames, rend = ctx.records["ingest"].clip.frames, ctx.records["static"].renders
-    fl, g = ctx.records["flow"].arrays, ctx.records["fit"].fit
+    frames, rend = ingest.clip.frames, static.renders
+    fl, g = flow.arrays, fit.fit
     cemr_contact_sheet(ctx.out / "contact_sheet.png", frames, rend["flexible"], rend["median"], fl["cemr_flows"],
-                       ctx.records["metrics"].f_med, [int(i) for i in fl["cemr_pairs"]], profile.metrics)
+                       metrics.f_med, [int(i) for i in fl["cemr_pairs"]], profile.metrics)
     write_npz(ctx.out / "previews.npz", **previews(frames, rend["flexible"], rend["median"]))
-    median_gs = ctx.records["static"].median_gs
+    median_gs = static.median_gs
     write_ply(ctx.out / "gaussians.ply", g.params, median_gs if median_gs is not None else collapse(g, "median"))
 
 
@@ -695,3 +716,4 @@ STAGES = (
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}
 assert tuple(STAGE_VERSIONS) == STAGE_NAMES, "geot2v.runspec.STAGE_NAMES must list the stages in order"
+assert all(set(s.inputs) <= set(STAGE_NAMES[:i]) for i, s in enumerate(STAGES)), "a stage reads only earlier stages"
