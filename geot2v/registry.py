@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import inspect
 
 from geot2v.errors import SpecError
 
@@ -23,3 +24,12 @@ def resolve(kind: str, table: dict[str, str], name: str):
     check(kind, table, name)
     mod, cls = table[name].split(":")
     return getattr(importlib.import_module(mod), cls)
+
+
+def build(kind: str, table: dict[str, str], name: str, weights_dir=None, **kw):
+    """An instance of the class registered as ``name``, built with ``kw``; ``weights_dir`` goes to the classes
+    whose constructor takes one (the backends with pretrained weights), and to no other."""
+    cls = resolve(kind, table, name)
+    if weights_dir is not None and "weights_dir" in inspect.signature(cls).parameters:
+        kw.setdefault("weights_dir", weights_dir)
+    return cls(**kw)

@@ -3,13 +3,13 @@ cameras -> trajectory and gate -> DeformableGS fit -> MedianGS (and mean collaps
 
 A stage is a name, a version (in its cache key), and a function of the :class:`Context` (the run,
 the clip's folder and cache) and of the records of the earlier stages it reads, declared as its
-parameters by stage name (``def fit(ctx, ingest, cameras)``; the driver wires them, :func:`wire`), that
-returns a small frozen record; a record's ``apply`` adds its part to the :class:`~geot2v.records.ClipProfile`. The cached
-stages (flow, cameras, fit, static) key their result on their inputs' keys and their own slice of the
-config, and store it through one :class:`Codec`. The fit stage is a generator: it yields one
+parameters by stage name (``def fit(ctx, ingest, cameras)``; the driver wires them, :func:`wire`),
+that returns a small frozen record; a record's ``apply`` adds its part to the
+:class:`~geot2v.records.ClipProfile`. The cached stages (flow, cameras, fit, static) key their result
+on their inputs' keys and their own slice of the config, and read and store it through one
+:class:`CacheEntry` (key, codec) each. The fit stage is a generator: it yields one
 :class:`FitRequest` when the fit has to be trained, and :func:`geot2v.profile.profile_pack` sends the
-fit back (so several clips' fits can train as one pack).
-"""
+fit back (so several clips' fits can train as one pack)."""
 
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ import numpy as np
 import geot2v
 from geot2v.config import config_dict
 from geot2v.errors import BackendUnavailable, StageFailed, WeightsMissing
+from geot2v.flow import flow_pairs, get_flow_backend
 from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, write_json, write_npz
 from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
 from geot2v.metrics.discipline import discipline_warning
@@ -97,6 +98,30 @@ class StageCache:
     def write(self, stage: str, key: str, codec: Codec, value) -> None:
         """Store a result (atomically: a reader never sees half a file)."""
         codec.save(self.path(stage, key, codec.ext), value)
+
+    def entry(self, stage: str, inputs: dict, config: dict, codec: Codec) -> CacheEntry:
+        """The cache entry of ``stage``'s result for these inputs' keys and this config: what every cached
+        stage uses (its key, reading it, storing it)."""
+        return CacheEntry(self, stage, self.key(stage, inputs, config), codec)
+
+
+@dataclass(frozen=True)
+class CacheEntry:
+    """One stage result's place in the cache: its key and codec; :meth:`read` it, or :meth:`store` it."""
+
+    cache: StageCache
+    stage: str
+    key: str
+    codec: Codec
+
+    def read(self):
+        """The stored result, or None (none yet, or unreadable: then discarded)."""
+        return self.cache.read(self.stage, self.key, self.codec)
+
+    def store(self, value):
+        """Store ``value`` (atomically) and return it."""
+        self.cache.write(self.stage, self.key, self.codec, value)
+        return value
 
 
 # ---------------------------------------------------------------------------------------- the context
@@ -258,25 +283,18 @@ class FlowRecord:
 
 def flow(ctx: Context, ingest: IngestRecord) -> FlowRecord:
     """Apparent flow of every adjacent pair (cached): its mean magnitudes and the CEMR pairs' fields."""
-    from geot2v.flow import get_flow_backend
     from geot2v.metrics.flow import mean_flow_magnitude
 
     pr, ing = ctx.preset, ingest
     frames = ing.clip.frames
-    key = ctx.cache.key("flow", {"clip": ing.key}, {"flow": pr.flow, "cfg": pr.flow_config})
-    res = ctx.cache.read("flow", key, NPZ)
+    entry = ctx.cache.entry("flow", {"clip": ing.key}, {"flow": pr.flow, "cfg": pr.flow_config}, NPZ)
+    key, res = entry.key, entry.read()
     if res is None:
-        fb = get_flow_backend(pr.flow, **pr.flow_config)
+        fb = get_flow_backend(pr.flow, ctx.run.weights_dir, **pr.flow_config)
         pairs = cemr_pairs(len(frames), source_indices=ing.clip.meta["fair_format"].get("source_indices"))
-        mags, sel = [], {}
-        for i in range(len(frames) - 1):
-            f = fb(frames[i], frames[i + 1])
-            mags.append(mean_flow_magnitude(f))
-            if i in pairs:
-                sel[i] = f
-        res = {"pair_mean_mag": np.array(mags), "cemr_pairs": np.array(pairs),
-               "cemr_flows": np.stack([sel[i] for i in pairs])}
-        ctx.cache.write("flow", key, NPZ, res)
+        flows = flow_pairs(fb, frames)  # every adjacent pair's
+        res = entry.store({"pair_mean_mag": np.array([mean_flow_magnitude(f) for f in flows]),
+                           "cemr_pairs": np.array(pairs), "cemr_flows": flows[pairs]})
     size = ing.clip.short_side  # the format's size (the source's own under the native format)
     f_orig, per_pair, scale = flow_in_reference_units(res["pair_mean_mag"], size)
     # evidence is a property of the video, known now
@@ -343,12 +361,11 @@ def cameras(ctx: Context, ingest: IngestRecord) -> CameraRecord:
     short = ing.clip.short_side
     larger = pr.camera != "oracle" and pr.fmt.spatial != "native" and pr.camera_size > short
     read_at = pr.camera_size if larger else None  # None: the backend reads the fair frames themselves
-    key = ctx.cache.key("cameras", {"clip": ing.key, "gt": gt_key},
-                        {"camera": pr.camera, "cfg": pr.camera_config, **({"size": read_at} if larger else {})})
-    cams = ctx.cache.read("cameras", key, CAMERAS)
+    entry = ctx.cache.entry("cameras", {"clip": ing.key, "gt": gt_key},
+                            {"camera": pr.camera, "cfg": pr.camera_config, **({"size": read_at} if larger else {})}, CAMERAS)
+    key, cams = entry.key, entry.read()
     if cams is None:
-        cams = _estimate(ctx, frames, ing.gt, read_at)
-        ctx.cache.write("cameras", key, CAMERAS, cams)
+        cams = entry.store(_estimate(ctx, frames, ing.gt, read_at))
     _write_colmap(cams, frames.shape[1:3], ctx.out / "colmap")
     if not cams.ok:  # the profile still shows what the backend found
         raise StageFailed("cameras", cams.provenance.get("error")
@@ -365,9 +382,7 @@ def _estimate(ctx: Context, frames, gt, read_at: int | None) -> Cameras:
     pr = ctx.preset
     kw = dict(pr.camera_config)
     kw.setdefault("max_points", pr.max_init_points)  # A6: at most 120k points
-    if pr.camera == "vggt":
-        kw.setdefault("weights_dir", ctx.run.weights_dir)
-    be = get_camera_backend(pr.camera, **kw)
+    be = get_camera_backend(pr.camera, ctx.run.weights_dir, **kw)
     src = frames if read_at is None else load_fair(ctx.source, dataclasses.replace(pr.fmt, size=read_at),
                                                    fps=ctx.fps).frames
     with ESTIMATE_LOCK:
@@ -492,20 +507,19 @@ def fit(ctx: Context, ingest: IngestRecord, cameras: CameraRecord):
     cfg = dataclasses.replace(pr.train, rasterizer=ctx.rasterizer)
     n = len(frames)
     held = [i for i in range(n) if pr.heldout_every and i % pr.heldout_every == 0]
-    key = ctx.cache.key("fit", {"clip": ingest.key, "cams": cameras.key},
-                        {"train": config_dict(pr.train), "rast": ctx.rasterizer, "held": held,
-                         "init": [pr.max_init_points, pr.min_init_points]})
-    codec = _fit_codec(ctx, cfg)
-    hit = ctx.cache.read("fit", key, codec)
+    entry = ctx.cache.entry("fit", {"clip": ingest.key, "cams": cameras.key},
+                            {"train": config_dict(pr.train), "rast": ctx.rasterizer, "held": held,
+                             "init": [pr.max_init_points, pr.min_init_points]}, _fit_codec(ctx, cfg))
+    hit = entry.read()
     if hit is not None:
-        return FitRecord(*hit, tuple(held), key)
+        return FitRecord(*hit, tuple(held), entry.key)
     pts, cols, notes = _init_points(pr, cams, frames.shape[2], cfg.seed)
     train_idx = [i for i in range(n) if i not in held]
     g = yield FitRequest(FitJob(frames, cams.K, cams.T_w2c, pts, cols, train_idx), cfg, ctx.device, ctx.progress)
     meta = {"n_frames": g.n_frames, "deform_active": g.deform_active, "history": g.history, "timings": g.timings,
             "train_frames": g.train_frames, "n_init_points": int(len(pts)), "notes": notes, "config": asdict(cfg)}
-    ctx.cache.write("fit", key, codec, (g, meta))
-    return FitRecord(g, meta, tuple(held), key)
+    entry.store((g, meta))
+    return FitRecord(g, meta, tuple(held), entry.key)
 
 
 def _init_points(pr, cams: Cameras, width: int, seed: int):
@@ -543,8 +557,8 @@ def static(ctx: Context, ingest: IngestRecord, cameras: CameraRecord, fit: FitRe
 
     g, cams = fit.fit, cameras.cams
     size = ingest.clip.frames.shape[1:3]
-    key = ctx.cache.key("static", {"fit": fit.key}, {"rast": ctx.rasterizer})
-    hit = ctx.cache.read("static", key, NPZ)
+    entry = ctx.cache.entry("static", {"fit": fit.key}, {"rast": ctx.rasterizer}, NPZ)
+    hit = entry.read()
     if hit is not None:
         return StaticRecord(hit, None)
     t0 = time.perf_counter()
@@ -555,8 +569,7 @@ def static(ctx: Context, ingest: IngestRecord, cameras: CameraRecord, fit: FitRe
     mean = render_views(g, collapse(g, "mean", offsets=offs), cams.K, cams.T_w2c, size, ctx.rasterizer)
     q = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
     res = {"flexible": q(flex), "median": q(med), "mean": q(mean), "render_s": np.array(time.perf_counter() - t0)}
-    ctx.cache.write("static", key, NPZ, res)
-    return StaticRecord(res, median_gs)
+    return StaticRecord(entry.store(res), median_gs)
 
 
 # --------------------------------------------------------------------------------------------- metrics
@@ -604,7 +617,6 @@ def metrics(ctx: Context, ingest: IngestRecord, flow: FlowRecord, trajectory: Tr
             static: StaticRecord) -> MetricsRecord:
     """Rendering errors of the flexible fit, MedianGS and the mean collapse against the frames (the
     held-out ones when the protocol withholds frames), the gap, CEMR and the deformation energy."""
-    from geot2v.flow import get_flow_backend
     from geot2v.splat.deform import deformation_energy
 
     pr = ctx.preset
@@ -624,9 +636,9 @@ def metrics(ctx: Context, ingest: IngestRecord, flow: FlowRecord, trajectory: Tr
     m["sf_gap"] = static_flexible_gap(m["e_med"], m["e_fit"])
     m.update(psnr_med=m["e_med_psnr"], psnr_fit=m["e_fit_psnr"], ssim_med=m["e_med_ssim"], ssim_fit=m["e_fit_ssim"])
     m.update(e_mean=m[f"e_mean_{prim}"], **_image_proxy_errors(frames, eval_idx, fitrec, dists[prim]))
-    fb = get_flow_backend(pr.flow, **pr.flow_config)
+    fb = get_flow_backend(pr.flow, ctx.run.weights_dir, **pr.flow_config)
     pairs = [int(i) for i in fl.arrays["cemr_pairs"]]
-    f_med = np.stack([fb(rend["median"][i], rend["median"][i + 1]) for i in pairs])
+    f_med = flow_pairs(fb, rend["median"], pairs)
     still = CEMR_STILL_PX * fl.measured_at / FLOW_REFERENCE_SIZE
     m["cemr"], per_pair = cemr(fl.arrays["cemr_flows"], f_med, still=still)
     m["flow_med_residual"] = flow_residual(fl.arrays["cemr_flows"], f_med, fl.measured_at)
@@ -668,14 +680,12 @@ def _cemr_sensitivity(ctx: Context, frames, median, pairs, still: float) -> tupl
     """CEMR by each of the preset's further flow backends (``cemr_flows``) on the same frame pairs and
     MedianGS renders, with the primary CEMR's ``still``; a backend that cannot run gives NaN and a note
     naming why."""
-    from geot2v.flow import get_flow_backend
 
     out, notes = {}, []
     for name in [b for b in ctx.preset.cemr_flows.split("+") if b]:
         try:
-            fb = get_flow_backend(name, **({"weights_dir": ctx.run.weights_dir} if name == "raft" else {}))
-            f_o = np.stack([fb(frames[i], frames[i + 1]) for i in pairs])
-            f_m = np.stack([fb(median[i], median[i + 1]) for i in pairs])
+            fb = get_flow_backend(name, ctx.run.weights_dir)
+            f_o, f_m = flow_pairs(fb, frames, pairs), flow_pairs(fb, median, pairs)
         except (WeightsMissing, BackendUnavailable) as e:
             out[name] = {"cemr": float("nan"), "per_pair": [], "reason": str(e)}
             notes.append(f"CEMR with {name} not computed: {e}")

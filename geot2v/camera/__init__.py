@@ -12,7 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from geot2v.records import Cameras
-from geot2v.registry import resolve
+from geot2v.registry import build
 
 BACKENDS = {
     "colmap": "geot2v.camera.colmap:ColmapCameras",
@@ -30,9 +30,10 @@ class CameraBackend(Protocol):
         """The settings that enter the cameras' cache key and provenance."""
 
 
-def get_camera_backend(name: str, **kw) -> CameraBackend:
-    """The camera backend registered as ``name`` (colmap, vggt, oracle), built with ``kw``."""
-    return resolve("camera", BACKENDS, name)(**kw)
+def get_camera_backend(name: str, weights_dir=None, **kw) -> CameraBackend:
+    """The camera backend registered as ``name`` (colmap, vggt, oracle), built with ``kw`` (and ``weights_dir``
+    where it loads weights)."""
+    return build("camera", BACKENDS, name, weights_dir, **kw)
 
 
 def subsample_points(points, colors, max_points: int, seed: int = 0):

@@ -10,7 +10,7 @@ from typing import Protocol
 
 import numpy as np
 
-from geot2v.registry import resolve
+from geot2v.registry import build
 
 BACKENDS = {
     "farneback": "geot2v.flow.opencv:Farneback",
@@ -30,9 +30,10 @@ class FlowBackend(Protocol):
         """The settings that enter the flow's cache key and provenance."""
 
 
-def get_flow_backend(name: str, **kw) -> FlowBackend:
-    """The flow backend registered as ``name`` (farneback, dis, raft), built with ``kw``."""
-    return resolve("flow", BACKENDS, name)(**kw)
+def get_flow_backend(name: str, weights_dir=None, **kw) -> FlowBackend:
+    """The flow backend registered as ``name`` (farneback, dis, raft), built with ``kw`` (and ``weights_dir``
+    where it loads weights)."""
+    return build("flow", BACKENDS, name, weights_dir, **kw)
 
 
 def flow_pairs(backend: FlowBackend, frames: np.ndarray, pairs=None) -> np.ndarray:

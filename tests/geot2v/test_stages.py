@@ -32,7 +32,7 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
         def config(self):
             return {}
 
-    monkeypatch.setattr(cam, "get_camera_backend", lambda name, **kw: Fake())
+    monkeypatch.setattr(cam, "get_camera_backend", lambda name, weights_dir=None, **kw: Fake())
     rng = np.random.default_rng(0)
     src = tmp_path / "clip"
     write_png_folder(src, rng.integers(0, 255, (49, 300, 400, 3), dtype=np.uint8))
