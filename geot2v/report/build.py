@@ -305,7 +305,7 @@ def _figure_easy_hard(run: Path, df: pd.DataFrame, path: Path) -> bool:
             return False
         blocks.append(label(grid(three), f"{name}: {r['clip_id']} - motion rank {sc.loc[i, 'evidence_motion']:.2f}, "
                                          f"richness rank {sc.loc[i, 'evidence_richness']:.2f}, E_med {r['e_med']:.3f}"))
-    write_image(path, stack(blocks))
+    write_image(path, stack(blocks), jpeg_quality=80)  # many tiles: the page embeds it too
     return True
 
 
@@ -325,7 +325,7 @@ def _figure_controlbench_families(run: Path, df: pd.DataFrame, path: Path) -> bo
                                              f"E_med {r['e_med']:.3f}, CEMR {r['cemr']:.2f}, gap {r['sf_gap']:.4f}"))
     if not blocks:
         return False
-    write_image(path, stack(blocks))
+    write_image(path, stack(blocks), jpeg_quality=80)  # many tiles: the page embeds it too
     return True
 
 
