@@ -25,10 +25,14 @@ import pandas as pd
 import tomllib
 
 import geot2v
+from controlbench.suite import read_manifest
 from controlbench.transforms import CONTROLS
 from geot2v.config import parse_stage_versions, stage_versions_label
 from geot2v.errors import SpecError
-from geot2v.io.atomic import read_json
+from geot2v.figures import metric_by_group
+from geot2v.io.atomic import read_json, write_bytes, write_json
+from geot2v.panel.manifest import manifest_from_layout, write_manifest
+from geot2v.report.aggregate import table_a4
 from geot2v.report.validation import ExpectationResult, ValidationRecord, expectations_markdown
 from geot2v.runspec import RunSpec
 
@@ -319,8 +323,6 @@ def _a4_markdown(t) -> str:
 
 
 def _figures(df, out: Path):
-    from geot2v.figures import metric_by_group
-
     paths = []
     for m in ("flow", "e_med", "cemr", "sf_gap", "turn", "e_deform"):
         metric_by_group(df, m, "family", out / f"family_{m}.png")
@@ -350,8 +352,7 @@ def run_validation(suite_dir, spec="smoke", out="validate", workers: int = 1, li
     judged on fewer clips than their least n (a validation that shows the directions, never one that
     vouches). The spec's ``until`` and ``first`` (profile only the manifest's first N clips) both return 0
     without judging (a later run resumes and judges)."""
-    from geot2v.panel.manifest import manifest_from_layout, write_manifest
-    from geot2v.panel.run import run_panel
+    from geot2v.panel.run import run_panel  # heavy
 
     spec = RunSpec.build(spec)
     suite_dir, out = Path(suite_dir), Path(out)
@@ -382,8 +383,6 @@ def exit_code(record: ValidationRecord) -> int:
 def judge(exps: list[Expectation], df, suite_dir: Path, camera: str) -> list[ExpectationResult]:
     """Every expectation's result on the panel table ``df`` of the suite at ``suite_dir``, whose clips
     were profiled with the ``camera`` backend (``df`` is not changed)."""
-    from controlbench.suite import read_manifest
-
     # which clips carry reference cameras: without them the oracle backend has nothing to return
     has_cams = {r["clip_id"]: {"K", "T_w2c"} <= set(str(r.get("gt_fields", "")).split(",")) for r in read_manifest(suite_dir)}
     gt = df["clip_id"].map(lambda c: has_cams.get(c.split("/", 1)[-1], has_cams.get(c, True)))
@@ -410,9 +409,7 @@ def validation_record(spec, suite_dir: Path, out: Path, df, summary: dict, resul
     """What was judged, with which preset, backends, config and code, and the outcome. A family the suite
     does not contain cannot be judged: its required expectations have no clips and the validation does
     not pass; a clip whose metric could not be computed still fails."""
-    from geot2v.profile import git_hash
-    from geot2v.report.aggregate import table_a4
-
+    from geot2v.profile import git_hash  # heavy
     p = spec.preset
     suite_json = suite_dir / "suite.json"
     return ValidationRecord(
@@ -430,8 +427,6 @@ def validation_record(spec, suite_dir: Path, out: Path, df, summary: dict, resul
 def render_validation(out: Path, record: ValidationRecord, df) -> None:
     """``validation.json``, ``validation.md`` (Table A4, the expectations with n, rate, effect, CI and
     power, the figures) and ``table_a4.*``."""
-    from geot2v.io.atomic import write_bytes, write_json
-
     write_json(out / "validation.json", record.to_dict())
     t, b = pd.DataFrame(record.table_a4), record.backends
     md = [f"# ControlBench validation ({record.preset} preset: cameras {b['camera']}, flow {b['flow']}, "

@@ -16,22 +16,25 @@ calibration and a validation split by name (:func:`split_of`).
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from geot2v.clip import Clip, FairFormat, fair_intrinsics, spatial_fair
 from geot2v.errors import InputError
+from geot2v.geometry import camera_centers, rotation_angle_deg
 from geot2v.groundtruth import GroundTruth
+from geot2v.io.colmap_model import read_colmap_model
 from geot2v.io.video import list_frames, read_clip
 
 
 # ----------------------------------------------------------------------------- pose readers
 def read_colmap_poses(model_dir: str | Path, names: list[str]):
     """(K (N,3,3), T (N,3,4), hw) for image ``names`` from a COLMAP model; NaN where absent."""
-    from geot2v.io.colmap_model import read_colmap_model
-
     cams = read_colmap_model(model_dir, len(names), names)
     return cams.K, cams.T_w2c, cams.provenance.get("hw")
 
@@ -90,8 +93,6 @@ def read_nerf_poses(path: str | Path, names: list[str], image_hw: tuple[int, int
     from ``fl_x``/``fl_y``/``cx``/``cy`` (with ``w``/``h``) or ``camera_angle_x``, at top level or per
     frame. Returns K (N,3,3), T (N,3,4) for images ``names`` of ``image_hw``; NaN where a name has
     no frame."""
-    import json
-
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -136,8 +137,6 @@ def trajectory_order(T_w2c: np.ndarray) -> np.ndarray:
     """Order the views of an unordered multi-view set along a path: a greedy nearest-neighbour
     chain over camera centres (normalised by the median neighbour spacing) plus viewing-direction
     change (radians), started at the view farthest from the centroid."""
-    from geot2v.geometry import camera_centers, rotation_angle_deg
-
     C = camera_centers(T_w2c[:, :3])
     R = T_w2c[:, :3, :3]
     D = np.linalg.norm(C[:, None] - C[None], axis=-1)
@@ -155,8 +154,6 @@ def trajectory_order(T_w2c: np.ndarray) -> np.ndarray:
 
 def image_step(frames: np.ndarray, order=None) -> float:
     """Median mean absolute difference between consecutive frames (grey, 32x32), in ``order``."""
-    import cv2
-
     g = np.stack([cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
                   for f in frames]).astype(np.float32)
     g = g if order is None else g[np.asarray(order)]
@@ -179,8 +176,6 @@ def pose_breaks(T_w2c: np.ndarray, max_turn_deg: float = 60.0) -> list[int]:
     """Indices ``i`` where the reference rotation jumps by more than ``max_turn_deg`` from view ``i``
     to ``i + 1``: no hand-held or video path turns that far between neighbouring views, so the poses
     there are wrong (a sub-trajectory across one gets no reference cameras)."""
-    from geot2v.geometry import rotation_angle_deg
-
     R = T_w2c[:, :3, :3]
     return [int(i) for i in np.flatnonzero(rotation_angle_deg(R[1:], R[:-1]) > max_turn_deg)]
 
@@ -332,8 +327,6 @@ class SourceKind:
 
 
 def _grey_thumbs(frames: np.ndarray) -> np.ndarray:
-    import cv2
-
     return np.stack([cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
                      for f in frames]).astype(np.float32)
 
@@ -371,8 +364,6 @@ def split_of(name: str, salt: str = "controlbench-split-1", calibration_share: i
     >>> split_of("bird"), split_of("batmobile")
     ('calibration', 'validation')
     """
-    import hashlib
-
     h = int(hashlib.sha256(f"{salt}:{name}".encode()).hexdigest()[:8], 16)
     return "calibration" if h % calibration_share == 0 else "validation"
 

@@ -16,16 +16,21 @@ record matches the job key and whose files still hash to the recorded values. Th
 
 from __future__ import annotations
 
+import difflib
 import functools
 import json
 import logging
+import multiprocessing
 import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import tomllib
+from tqdm import tqdm
 
 from controlbench import SPEC_VERSION
 from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, RenderSpec, render_clip
@@ -44,6 +49,7 @@ from geot2v.clip import FairFormat
 from geot2v.errors import InputError, SpecError
 from geot2v.groundtruth import GroundTruth
 from geot2v.io.atomic import (
+    atomic_path,
     canonical_json,
     hash_obj,
     read_json,
@@ -106,8 +112,6 @@ def _check_keys(d: dict, allowed: set, where: str, origin: str):
         raise SpecError(where, f"must be a table, got {type(d).__name__}", origin)
     for k in d:
         if k not in allowed:
-            import difflib
-
             near = difflib.get_close_matches(k, allowed, n=1)
             hint = f" (did you mean '{near[0]}'?)" if near else ""
             raise SpecError(f"{where}.{k}" if where else k, f"unknown key{hint}; allowed: {', '.join(sorted(allowed))}", origin)
@@ -488,10 +492,8 @@ def build_one(job: Job, out: Path, fps: float, png: bool, crf: int) -> dict:
 
 def write_manifest(rows: list[dict], path: Path) -> None:
     """Write the suite's manifest (parquet) atomically."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from geot2v.io.atomic import atomic_path
+    import pyarrow as pa  # heavy
+    import pyarrow.parquet as pq  # heavy
 
     table = pa.Table.from_pylist(rows)
     with atomic_path(path, suffix=".parquet") as tmp:
@@ -517,8 +519,6 @@ def estimate_bytes(jobs: list[Job], fmt: FairFormat) -> int:
 def check_plan(jobs: list[Job], spec: SuiteSpec, out: Path, max_clips: int = MAX_CLIPS) -> int:
     """Refuse a plan over ``max_clips`` clips or larger than the free space at ``out`` (with half again
     as margin); returns its estimated size in bytes."""
-    import shutil
-
     size = estimate_bytes(jobs, spec.fmt)
     if len(jobs) > max_clips:
         raise SpecError("controls", f"the spec plans {len(jobs)} clips (about {size / 1e9:.1f} GB), over the cap of "
@@ -539,8 +539,6 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
     (:func:`check_plan`: a cap on its clips, the free space) and handed to ``announce(n_clips, bytes)``;
     ``suite.json`` says ``complete: false`` until the last clip is built, and a build run again resumes
     (clips whose records match are kept)."""
-    from tqdm import tqdm
-
     out = Path(out)
     jobs, notes = plan_jobs(spec, real_root)
     ids = [j.clip_id for j in jobs]
@@ -561,9 +559,6 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
             rows.append(build_one(j, out, spec.fmt.fps, spec.png, spec.crf))
             bar.update()
     else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         # spawned, not forked: planning decoded the real sources here, and a fork inherits the decoders' and
         # OpenCV's thread-pool locks in whatever state they were (the workers then wait on them forever)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:

@@ -20,12 +20,14 @@ shuffled           frame order permuted (qualitative)
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from geot2v.camera import backproject_depth
 from geot2v.errors import SpecError
 from geot2v.groundtruth import GroundTruth
 
@@ -82,8 +84,6 @@ def _scene_points(gt: GroundTruth, frames: np.ndarray) -> dict:
         return {"points": gt.points, "point_colors": gt.point_colors}
     if gt.depth is None or not gt.has_cameras:
         return {}
-    from geot2v.camera import backproject_depth
-
     pts, cols = backproject_depth(frames, gt.K, gt.T_w2c, gt.depth)
     return {"points": pts, "point_colors": cols}
 
@@ -412,8 +412,6 @@ CONTROLS: dict[str, Control] = {
 def get_control(name: str) -> Control:
     """The control registered as ``name`` (a typed error naming the known ones)."""
     if name not in CONTROLS:
-        import difflib
-
         near = difflib.get_close_matches(name, CONTROLS, n=2)
         hint = f"; did you mean {', '.join(near)}?" if near else ""
         raise SpecError("control", f"unknown control {name!r}{hint} (known: {', '.join(CONTROLS)})")

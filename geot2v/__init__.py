@@ -1,11 +1,7 @@
 """GeoT2V-Bench: is a generated clip a real 3D acquisition of one static scene?
 
-Layers (imports flow downward only; see docs/DESIGN.md):
-  metrics, trajectory          pure numerics, no I/O
-  clip, io                     the Clip type, fair format, readers/writers
-  flow, camera, splat          backends
-  profile                      the staged per-clip pipeline
-  panel, report, cli           on top
+Layers, imports flowing downward only: docs/DESIGN.md ("Layers and import direction") is their one
+statement, and tests/test_architecture.py holds them as data.
 """
 
 __version__ = "0.1.0"

@@ -6,6 +6,8 @@ PNG writer later frees memory with the other library's allocator and the process
 imports pycolmap through here.
 """
 
+from pathlib import Path
+
 import cv2  # noqa: F401  (must be loaded before pycolmap)
 import pycolmap  # noqa: E402
 
@@ -14,8 +16,6 @@ pycolmap.logging.minloglevel = 2  # COLMAP's own INFO log is noise inside a pane
 
 def log_into(folder) -> None:
     """Send COLMAP's log files (glog: one per level and process, in /tmp by default) into ``folder``."""
-    from pathlib import Path
-
     Path(folder).mkdir(parents=True, exist_ok=True)
     for level in (pycolmap.logging.INFO, pycolmap.logging.WARNING, pycolmap.logging.ERROR):
         pycolmap.logging.set_log_destination(level, str(Path(folder) / "colmap."))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 
 class GeoT2VError(Exception):
     """Base class of all errors this project raises on purpose."""
@@ -89,8 +91,6 @@ class Stopped(GeoT2VError):
     """
 
     def __init__(self, signum: int):
-        import signal
-
         self.signum = signum
         self.exit_code = 128 + signum
         super().__init__(f"stopped by signal {signum} ({signal.Signals(signum).name}); the clips in flight are "

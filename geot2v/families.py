@@ -22,6 +22,7 @@ import re
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from geot2v.geometry import camera_centers, rotation_angle_deg
 
@@ -117,8 +118,6 @@ def _rot_axis(R: np.ndarray) -> np.ndarray:
 def path_motion(T_w2c: np.ndarray, depth: float | None = None) -> PathMotion | None:
     """The rotation, travel and displacement shares of a path of (T, 3, 4) world-to-camera poses, or
     None when a pose is missing or there are fewer than two."""
-    from scipy.stats import spearmanr
-
     T = np.asarray(T_w2c, np.float64)
     if T.ndim != 3 or len(T) < 2 or not np.isfinite(T).all():
         return None

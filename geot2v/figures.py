@@ -5,23 +5,23 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from geot2v.io.atomic import atomic_path
 from geot2v.io.images import flow_to_rgb, grid, heat, label, write_image
+from geot2v.metrics import METRICS
 
 
 def pyplot():
     """matplotlib's pyplot on the Agg backend (files only, no display): what every plot here draws with."""
-    import matplotlib
+    import matplotlib  # heavy
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # heavy
 
     return plt
 
 
 def save_figure(fig, path) -> None:
     """Write ``fig`` to ``path`` as a PNG (atomically) and close it."""
-    from geot2v.io.atomic import atomic_path
-
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=90, format="png")
     pyplot().close(fig)
@@ -144,9 +144,7 @@ def trajectory_composite(path, cases: list, suptitle: str = ""):
 def metric_by_group(df, metric: str, by: str, path):
     """Strip plot of one metric per group (model, family) with the group medians; the metric
     metadata supplies the label and the better-direction arrow."""
-    import pandas as pd
-
-    from geot2v.metrics import METRICS
+    import pandas as pd  # heavy
 
     plt = pyplot()
     groups = sorted(df[by].astype(str).unique())
@@ -168,7 +166,7 @@ def metric_by_group(df, metric: str, by: str, path):
 def scatter_by_group(path, panels, groups, diagonal: bool = False) -> None:
     """A row of scatter plots, one per ``(x, y, xlabel, ylabel)`` of ``panels`` (aligned pandas Series),
     the points coloured by ``groups`` (a Series of labels, ``""`` for none); ``diagonal`` draws y = x."""
-    import pandas as pd
+    import pandas as pd  # heavy
 
     plt = pyplot()
     labels = [g for g in dict.fromkeys(groups.astype(str)) if g]

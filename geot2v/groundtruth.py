@@ -11,11 +11,16 @@ in pixels (dx, dy); ``flow_valid`` (T-1,H,W) True where the point is visible in 
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
+from geot2v.clip import FairFormat, SpatialMap
 from geot2v.errors import InputError
+from geot2v.io.atomic import canonical_json, write_npz
+from geot2v.io.colmap_model import read_colmap_model
 
 _FIELDS = ("K", "T_w2c", "depth", "flow", "flow_valid", "points", "point_colors")
 
@@ -61,16 +66,12 @@ class GroundTruth:
     def to_fair(self, fair_meta: dict) -> GroundTruth:
         """Ground truth of the fair-format clip: the same source frames (``source_indices``), the
         intrinsics mapped through the format's resize and crop, depth resampled (nearest)."""
-        from geot2v.clip import FairFormat, SpatialMap
-
         g = self.select(fair_meta["source_indices"])
         src_hw = tuple(fair_meta["source_hw"])
         spatial = fair_meta.get("spatial", "crop")
         sm = SpatialMap.of(src_hw, FairFormat(size=int(fair_meta["size"]), spatial=spatial))
         if sm.identity:
             return g
-        import cv2
-
         K = None if g.K is None else sm.intrinsics(g.K)
         depth = None if g.depth is None else np.stack([sm.frame(d, cv2.INTER_NEAREST) for d in g.depth])
         return g.replace(K=K, depth=depth, flow=None, flow_valid=None,
@@ -78,8 +79,6 @@ class GroundTruth:
 
     def save(self, path) -> None:
         """Write it as one npz (atomically)."""
-        from geot2v.io.atomic import canonical_json, write_npz
-
         arrays = {k: getattr(self, k) for k in _FIELDS if getattr(self, k) is not None}
         if "depth" in arrays:
             arrays["depth"] = arrays["depth"].astype(np.float32)
@@ -90,8 +89,6 @@ class GroundTruth:
     @classmethod
     def from_colmap_model(cls, model_dir, names: list[str]) -> GroundTruth:
         """K, T_w2c and sparse points from a COLMAP model, frames in ``names`` order."""
-        from geot2v.io.colmap_model import read_colmap_model
-
         cams = read_colmap_model(model_dir, len(names), names)
         return cls(K=cams.K, T_w2c=cams.T_w2c, points=cams.points, point_colors=cams.colors,
                    notes={"source": "colmap model", "model": str(model_dir)})
@@ -99,8 +96,6 @@ class GroundTruth:
     @classmethod
     def load(cls, path) -> GroundTruth:
         """Read a saved ground truth (typed errors naming the file)."""
-        import json
-
         try:
             with np.load(path, allow_pickle=False) as z:
                 kw = {k: z[k] for k in _FIELDS if k in z.files}

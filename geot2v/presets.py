@@ -16,13 +16,17 @@ gsplat installed, else the PyTorch reference; the resolved choice is recorded in
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import difflib
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+from geot2v.camera import BACKENDS as CAMERAS
 from geot2v.clip import FairFormat
 from geot2v.config import LABEL, RESULT, Later
 from geot2v.errors import SpecError
+from geot2v.flow import BACKENDS as FLOWS
 from geot2v.metrics.discipline import SMOKE_DISCIPLINE, DisciplineConfig
 from geot2v.registry import check
 from geot2v.splat.train import TrainConfig
@@ -124,9 +128,6 @@ def _resolve(name: str, settings=()) -> Preset:
 
 def _check_backends(p: Preset) -> None:
     """Refuse a backend name no registry knows when the preset is named, not when its stage runs."""
-    from geot2v.camera import BACKENDS as CAMERAS
-    from geot2v.flow import BACKENDS as FLOWS
-
     check("camera", CAMERAS, p.camera)
     check("flow", FLOWS, p.flow)
     for b in [b for b in p.cemr_flows.split("+") if b]:
@@ -140,8 +141,6 @@ def _literal(v) -> str:  # a setting's value as written in a name: bare words st
 
 def _base_preset(base: str) -> Preset:
     if base not in PRESETS:
-        import difflib
-
         near = difflib.get_close_matches(base, PRESETS, n=1)
         raise SpecError("preset", f"unknown preset {base!r}" + (f"; did you mean {near[0]}?" if near else "")
                         + f" (known: {', '.join(PRESETS)})")
@@ -149,8 +148,6 @@ def _base_preset(base: str) -> Preset:
 
 
 def _parse_settings(items) -> dict:
-    import ast
-
     kv = {}
     for item in items:
         key, eq, raw = item.partition("=")

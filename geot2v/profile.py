@@ -22,16 +22,24 @@ import shutil
 import subprocess
 import time
 import traceback
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
+
+import cv2
+import torch
 
 import geot2v
 from geot2v.errors import BackendUnavailable, GeoT2VError, StageFailed, WeightsMissing
 from geot2v.io.atomic import read_json, write_json
+from geot2v.io.video import input_sha256
 from geot2v.presets import Preset
 from geot2v.records import ClipProfile, InputInfo, Provenance, Status
 from geot2v.runspec import RunSpec
+from geot2v.schema import METRIC_FIELDS
+from geot2v.splat.train import Trainer
 from geot2v.stages import STAGE_VERSIONS, STAGES, Context, FitRequest, StageCache, wire, write_artifacts
+from geot2v.weights import ALEXNET, LPIPS_ALEX, RAFT_LARGE, VGGT_1B, find_all
 
 log = logging.getLogger(__name__)
 _START = object()  # _advance: start a generator rather than send it a fit
@@ -78,8 +86,6 @@ def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
     """Fail up front when a required backend package or weight is missing."""
     found = {}
     if preset.lpips == "required" or preset.flow == "raft" or preset.camera == "vggt":
-        from geot2v.weights import ALEXNET, LPIPS_ALEX, RAFT_LARGE, VGGT_1B, find_all
-
         need = []
         if preset.lpips == "required":
             need += [ALEXNET, LPIPS_ALEX]
@@ -90,7 +96,7 @@ def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
         found.update(find_all(need, weights_dir))  # every missing or unverified file named at once
         if preset.camera == "vggt":
             try:
-                import vggt  # noqa: F401
+                import vggt  # noqa: F401 - optional
             except ImportError as e:
                 raise BackendUnavailable(f"preset {preset.name!r} needs the 'vggt' package: {e}") from None
     return found
@@ -179,8 +185,6 @@ class Profiler:
         """Remove the user-facing files of an earlier run of another input (or of an unreadable record)
         from this folder, so that it never shows one clip's renders beside another's profile. The stage
         cache stays: it is content-addressed."""
-        from geot2v.io.video import input_sha256
-
         p = self.out / "profile.json"
         if not p.exists():
             return
@@ -228,10 +232,6 @@ def new_profile(spec: RunSpec, source, clip_id=None, prompt=None, gt_path=None, 
                 weight_hashes: dict | None = None, device: str | None = None) -> ClipProfile:
     """A profile before any stage ran (every metric NaN, status not ok): the skeleton of the Profiler's
     records and of the panel's records of clips whose worker died."""
-    import torch
-
-    from geot2v.schema import METRIC_FIELDS
-
     pr = spec.preset
     prov = Provenance(
         preset=pr.name, preset_config=json.loads(json.dumps(asdict(pr), default=str)), config_hash=spec.config_hash,
@@ -272,12 +272,6 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     threads``), not all of them each (16 clips' metrics on 16 threads had taken 26x their time alone,
     benchmarks/RESULTS.md, 2026-12-14); the fit between the two phases gets every core back.
     Camera estimation (COLMAP, VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    import torch
-
-    from geot2v.splat.train import Trainer
-
     n = len(items)
     cores = torch.get_num_threads()
     threads = max(1, min(n, threads or cores))
@@ -287,8 +281,6 @@ def profile_pack(items: list, threads: int | None = None) -> list:
     def run(fn, *its):  # one phase of the clips' own stages, each thread on its share of the cores
         if pool is None:
             return list(map(fn, *its))
-        import cv2
-
         cv_threads = cv2.getNumThreads()
         cv2.setNumThreads(share)
         try:
@@ -324,8 +316,6 @@ def profile_pack(items: list, threads: int | None = None) -> list:
 
 def _on_threads(n: int, fn, *args):
     """``fn(*args)`` with this thread's torch kernels on ``n`` threads (profile_pack's workers)."""
-    import torch
-
     torch.set_num_threads(n)
     return fn(*args)
 
@@ -345,8 +335,6 @@ def _advance(gen, fit=_START):
 
 def _device_name(device) -> str:
     """The accelerator's name (e.g. "NVIDIA H200") for timings to be read against, or the CPU's architecture."""
-    import torch
-
     if device is not None and str(device).startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
     return f"cpu ({platform.machine()})"

@@ -9,10 +9,13 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import torch
+
 from geot2v.config import config_dict
 from geot2v.errors import SpecError
 from geot2v.io.atomic import hash_obj
 from geot2v.presets import Preset, get_preset, preset_spec
+from geot2v.splat.render import gsplat_available
 
 #: the stages of a profile, in order (``geot2v.stages`` declares them; ``until`` names one of them)
 STAGE_NAMES = ("ingest", "flow", "evidence", "cameras", "trajectory", "fit", "static", "metrics")
@@ -72,14 +75,10 @@ class RunSpec:
         """``device``, or CUDA when this process has it, else the CPU."""
         if self.device:
             return self.device
-        import torch
-
         return "cuda" if torch.cuda.is_available() else "cpu"
 
     def rasterizer(self, device: str) -> str:
         """The preset's rasterizer on ``device``: ``auto`` is gsplat on CUDA with gsplat installed, else torch."""
         if self.preset.rasterizer != "auto":
             return self.preset.rasterizer
-        from geot2v.splat.render import gsplat_available
-
         return "gsplat" if device.startswith("cuda") and gsplat_available() else "torch"

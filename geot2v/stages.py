@@ -24,18 +24,41 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
 import geot2v
+from geot2v.camera import get_camera_backend
 from geot2v.config import config_dict
 from geot2v.errors import BackendUnavailable, StageFailed, WeightsMissing
+from geot2v.families import family_compliance, prompt_family, scene_depth
+from geot2v.figures import cemr_contact_sheet, previews
 from geot2v.flow import flow_pairs, get_flow_backend
+from geot2v.groundtruth import GroundTruth
 from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, write_json, write_npz
+from geot2v.io.colmap_model import write_colmap_text
+from geot2v.io.ply import write_ply
+from geot2v.io.video import load_fair
 from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
 from geot2v.metrics.discipline import discipline_warning
-from geot2v.metrics.flow import CEMR_STILL_PX, FLOW_REFERENCE_SIZE, cemr, cemr_pairs, flow_in_reference_units, flow_residual
+from geot2v.metrics.evidence import video_evidence
+from geot2v.metrics.flow import (
+    CEMR_STILL_PX,
+    FLOW_REFERENCE_SIZE,
+    cemr,
+    cemr_pairs,
+    flow_in_reference_units,
+    flow_residual,
+    mean_flow_magnitude,
+)
 from geot2v.metrics.image import DISTANCES, image_static_proxies, per_frame_errors, static_flexible_gap
 from geot2v.records import Cameras, ClipProfile
 from geot2v.runspec import STAGE_NAMES, RunSpec
+from geot2v.splat.deform import DeformField, deformation_energy
+from geot2v.splat.gaussians import random_points_in_frusta, scene_extent
+from geot2v.splat.static import collapse, flexible, render_views
+from geot2v.splat.train import FitJob, GaussianFit
+from geot2v.trajectory import active_gate, trajectory_descriptors
+from geot2v.weights import load_lpips
 
 log = logging.getLogger(__name__)
 # camera backends use every core themselves (COLMAP's mapper, VGGT on the GPU): the clips of a pack
@@ -238,14 +261,10 @@ def input_flags(meta: dict, fmt) -> list[tuple[str, str]]:
 
 def ingest(ctx: Context) -> IngestRecord:
     """The clip in the preset's fair format, and its ground truth brought to that format."""
-    from geot2v.io.video import load_fair
-
     fmt = ctx.preset.fmt
     clip = load_fair(ctx.source, fmt, fps=ctx.fps)
     gt = None
     if ctx.gt_path:
-        from geot2v.groundtruth import GroundTruth
-
         gt = GroundTruth.load(ctx.gt_path)
         n_src = clip.meta["fair_format"]["source_n_frames"]
         if gt.K is not None and len(gt.K) != n_src:
@@ -283,8 +302,6 @@ class FlowRecord:
 
 def flow(ctx: Context, ingest: IngestRecord) -> FlowRecord:
     """Apparent flow of every adjacent pair (cached): its mean magnitudes and the CEMR pairs' fields."""
-    from geot2v.metrics.flow import mean_flow_magnitude
-
     pr, ing = ctx.preset, ingest
     frames = ing.clip.frames
     entry = ctx.cache.entry("flow", {"clip": ing.key}, {"flow": pr.flow, "cfg": pr.flow_config}, NPZ)
@@ -316,8 +333,6 @@ class EvidenceRecord:
 def evidence(ctx: Context, ingest: IngestRecord, flow: FlowRecord) -> EvidenceRecord:
     """Frame differences, flow and dynamic degree, texture, colour and exposure, flicker and smoothness of
     the fair-format frames (a few tens of ms; not cached)."""
-    from geot2v.metrics.evidence import video_evidence
-
     return EvidenceRecord(video_evidence(ingest.clip.frames, np.asarray(flow.per_pair), flow.f_orig))
 
 
@@ -376,9 +391,6 @@ def cameras(ctx: Context, ingest: IngestRecord) -> CameraRecord:
 def _estimate(ctx: Context, frames, gt, read_at: int | None) -> Cameras:
     """The backend's cameras of the clip: from its fair frames, or from the source read again with the
     shorter side ``read_at`` (the intrinsics then scaled back to the frames' size)."""
-    from geot2v.camera import get_camera_backend
-    from geot2v.io.video import load_fair
-
     pr = ctx.preset
     kw = dict(pr.camera_config)
     kw.setdefault("max_points", pr.max_init_points)  # A6: at most 120k points
@@ -396,8 +408,6 @@ def _estimate(ctx: Context, frames, gt, read_at: int | None) -> Cameras:
 
 
 def _write_colmap(cams: Cameras, hw, out: Path) -> None:
-    from geot2v.io.colmap_model import write_colmap_text
-
     if cams.posed.any():
         try:
             write_colmap_text(cams, tuple(hw), out)
@@ -426,9 +436,6 @@ class TrajectoryRecord:
 
 def trajectory(ctx: Context, ingest: IngestRecord, flow: FlowRecord, cameras: CameraRecord) -> TrajectoryRecord:
     """Trajectory descriptors of the cameras (A5) and the active gate on them and F_orig."""
-    from geot2v.families import family_compliance, prompt_family, scene_depth
-    from geot2v.trajectory import active_gate, trajectory_descriptors
-
     cams, frames = cameras.cams, ingest.clip.frames
     traj = trajectory_descriptors(cams.T_w2c, cams.K, frames.shape[2])
     gate = active_gate(flow.f_orig, traj, ctx.preset.gate)
@@ -473,11 +480,6 @@ class FitRecord:
 
 def _fit_codec(ctx: Context, cfg) -> Codec:
     """The fit's codec: a ``.pt`` state dict (``weights_only``) and a ``.json`` of its metadata beside it."""
-    import torch
-
-    from geot2v.splat.deform import DeformField
-    from geot2v.splat.train import GaussianFit
-
     def save(path, value):
         fit, meta = value
         with atomic_path(path, suffix=".pt") as tmp:
@@ -500,8 +502,6 @@ def _fit_codec(ctx: Context, cfg) -> Codec:
 def fit(ctx: Context, ingest: IngestRecord, cameras: CameraRecord):
     """The DeformableGS fit (cached), trained on every frame but the held-out ones: a generator that
     yields one :class:`FitRequest` when it has to be trained and expects the fit sent back."""
-    from geot2v.splat.train import FitJob
-
     pr = ctx.preset
     frames, cams = ingest.clip.frames, cameras.cams
     cfg = dataclasses.replace(pr.train, rasterizer=ctx.rasterizer)
@@ -524,8 +524,6 @@ def fit(ctx: Context, ingest: IngestRecord, cameras: CameraRecord):
 
 def _init_points(pr, cams: Cameras, width: int, seed: int):
     """The backend's points, supplemented by random frustum points when there are too few (noted)."""
-    from geot2v.splat.gaussians import random_points_in_frusta, scene_extent
-
     pts, cols = cams.points, cams.colors
     notes = {}
     if len(pts) < pr.min_init_points:
@@ -553,8 +551,6 @@ class StaticRecord:
 
 def static(ctx: Context, ingest: IngestRecord, cameras: CameraRecord, fit: FitRecord) -> StaticRecord:
     """Renders of the flexible fit, its MedianGS static proxy and its mean collapse from every camera (cached)."""
-    from geot2v.splat.static import collapse, flexible, render_views
-
     g, cams = fit.fit, cameras.cams
     size = ingest.clip.frames.shape[1:3]
     entry = ctx.cache.entry("static", {"fit": fit.key}, {"rast": ctx.rasterizer}, NPZ)
@@ -601,8 +597,6 @@ def _distances(ctx: Context) -> tuple[dict, dict, list]:
     dists, weights, notes = dict(DISTANCES), {}, []
     if "lpips" in pr.distances or pr.lpips in ("required", "if-available"):
         try:
-            from geot2v.weights import load_lpips
-
             lp = load_lpips(ctx.run.weights_dir, device=ctx.device)
             weights = {f"lpips:{k}": v for k, v in lp.hashes.items()}
             dists["lpips"] = lp.per_frame
@@ -617,8 +611,6 @@ def metrics(ctx: Context, ingest: IngestRecord, flow: FlowRecord, trajectory: Tr
             static: StaticRecord) -> MetricsRecord:
     """Rendering errors of the flexible fit, MedianGS and the mean collapse against the frames (the
     held-out ones when the protocol withholds frames), the gap, CEMR and the deformation energy."""
-    from geot2v.splat.deform import deformation_energy
-
     pr = ctx.preset
     frames, rend = ingest.clip.frames, static.renders
     fl, fitrec = flow, fit
@@ -700,10 +692,6 @@ def write_artifacts(ctx: Context, profile: ClipProfile, ingest: IngestRecord, fl
                     static: StaticRecord, metrics: MetricsRecord) -> None:
     """The clip's user-facing files beside its profile: the CEMR contact sheet, the report's previews
     and the MedianGS proxy as a PLY (drawing lives in :mod:`geot2v.figures`)."""
-    from geot2v.figures import cemr_contact_sheet, previews
-    from geot2v.io.ply import write_ply
-    from geot2v.splat.static import collapse
-
     frames, rend = ingest.clip.frames, static.renders
     fl, g = flow.arrays, fit.fit
     cemr_contact_sheet(ctx.out / "contact_sheet.png", frames, rend["flexible"], rend["median"], fl["cemr_flows"],

@@ -11,12 +11,16 @@ if it loads (``torch.load(weights_only=True)``, memory-mapped) as a state dict h
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from geot2v.errors import WeightsMissing
 from geot2v.io.atomic import sha256_file
+from geot2v.metrics.lpips import LPIPSAlex
 
 
 @dataclass(frozen=True)
@@ -71,8 +75,6 @@ def _candidates(spec: WeightSpec, weights_dir) -> list[Path]:
     if spec.package_path:
         pkg, rel = spec.package_path.split(":")
         try:
-            import importlib.util
-
             s = importlib.util.find_spec(pkg)
             if s and s.origin:
                 c.append(Path(s.origin).parent / rel)
@@ -83,8 +85,6 @@ def _candidates(spec: WeightSpec, weights_dir) -> list[Path]:
 
 def probe(spec: WeightSpec, path: Path) -> str | None:
     """Why ``path`` is not a state dict holding every prefix of ``spec.probe_keys`` (None when it is)."""
-    import torch
-
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as e:  # unpickling, zip and mmap errors alike mean "not this checkpoint"
@@ -148,10 +148,6 @@ def weights_status(weights_dir=None) -> list[dict]:
 def load_lpips(weights_dir=None, device: str = "cpu"):
     """LPIPS-AlexNet (:class:`geot2v.metrics.lpips.LPIPSAlex`) from its two weight files, found by
     :func:`find_all` (both missing files named at once) and loaded with ``weights_only=True``."""
-    import torch
-
-    from geot2v.metrics.lpips import LPIPSAlex
-
     try:
         (pa, ha), (pl, hl) = find_weights(ALEXNET, weights_dir), find_weights(LPIPS_ALEX, weights_dir)
     except WeightsMissing:

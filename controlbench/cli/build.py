@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections import Counter
 from pathlib import Path
 
 from geot2v.cli.common import positive
+from geot2v.errors import SpecError
 from geot2v.io.atomic import read_json
 
 
@@ -26,15 +29,11 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Build a suite; print its families and the line on its public-real sub-trajectories."""
-    from controlbench.suite import MAX_CLIPS, build_suite, load_spec
+    from controlbench.suite import MAX_CLIPS, build_suite, load_spec  # startup
 
     spec = load_spec(a.spec)
     if a.crf is not None:
-        import dataclasses
-
         if not 0 <= a.crf <= 51:
-            from geot2v.errors import SpecError
-
             raise SpecError("--crf", f"must be in 0..51, got {a.crf}")
         spec = dataclasses.replace(spec, crf=a.crf)
 
@@ -42,8 +41,6 @@ def run(a) -> int:
         print(f"planned {n} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}", flush=True)
     rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet,
                        max_clips=a.max_clips or MAX_CLIPS, announce=announce)
-    from collections import Counter
-
     c = Counter(r["family"] for r in rows)
     print(f"built {len(rows)} clips into {a.out}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
     print(real_line(read_json(Path(a.out) / "suite.json")["notes"].get("real", {})))

@@ -22,10 +22,10 @@ def add(sub) -> None:
 def run(a) -> int:
     """The main job on the embedded default: smoke suite -> validation (profiles every clip as a
     panel) -> report of that panel, vouched for by the validation it came with."""
-    from controlbench.expectations import FAILED, UNDERPOWERED, run_validation
-    from controlbench.preview import preview_suite
-    from controlbench.suite import build_suite, load_spec
-    from geot2v.report.build import build_report
+    from controlbench.expectations import FAILED, UNDERPOWERED, run_validation  # startup
+    from controlbench.preview import preview_suite  # startup
+    from controlbench.suite import build_suite, load_spec  # startup
+    from geot2v.report.build import build_report  # startup
 
     out = Path(a.out)
     spec = load_spec(a.spec)
@@ -33,7 +33,7 @@ def run(a) -> int:
     print(f"[1/3] built {len(rows)} clips into {out / 'suite'}")
     preview_suite(out / "suite")
     rc = run_validation(out / "suite", run_spec(a), out=out / "validate", workers=a.workers)
-    from geot2v.report.validation import read_validation
+    from geot2v.report.validation import read_validation  # startup
 
     v = read_validation(out / "validate" / "validation.json")
     # the demo's job is done when every claim it could judge held: a smoke suite is underpowered by design,

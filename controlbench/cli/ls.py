@@ -15,9 +15,9 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """List what a suite can be built from, with each preset's public-real plan."""
-    from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS
-    from controlbench.suite import PRESETS, load_spec, plan_jobs
-    from controlbench.transforms import CONTROLS
+    from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS  # startup
+    from controlbench.suite import PRESETS, load_spec, plan_jobs  # startup
+    from controlbench.transforms import CONTROLS  # startup
 
     print("control families:")
     for c in CONTROLS.values():

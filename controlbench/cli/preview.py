@@ -13,7 +13,7 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Write the contact sheets; print their paths."""
-    from controlbench.preview import preview_suite
+    from controlbench.preview import preview_suite  # startup
 
     for p in preview_suite(a.suite, a.out):
         print(p)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from geot2v.cli.common import positive, preset_arguments, run_spec
 
 
@@ -27,10 +29,8 @@ def add(sub) -> None:
 def run(a) -> int:
     """Profile the suite's clips as a panel and judge them (exit 0 passed, 1 a required expectation failed,
     3 underpowered: nothing failed, but some were judged on fewer clips than their least n)."""
-    from pathlib import Path
-
-    from controlbench.expectations import run_validation
-    from geot2v.report.validation import read_validation, summary_lines
+    from controlbench.expectations import run_validation  # startup
+    from geot2v.report.validation import read_validation, summary_lines  # startup
 
     rc = run_validation(a.suite, run_spec(a), out=a.out, workers=a.workers, limit=a.limit, pack=a.pack,
                         first=a.first)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controlbench.scenes.raycast import Cylinder, Disc, Rect, Sphere, Texture, box
+from geot2v.errors import SpecError
 
 SCENE_KINDS = ("object_centric", "indoor_room", "outdoor_street", "repeated_structure", "appearance_stress")
 
@@ -155,8 +156,6 @@ BUILDERS = {
 
 def build_scene(kind: str, seed: int) -> Scene:
     """The scene of ``kind`` for ``seed``."""
-    from geot2v.errors import SpecError
-
     if kind not in BUILDERS:
         raise SpecError("scene", f"unknown scene kind {kind!r}; known: {', '.join(SCENE_KINDS)}")
     return BUILDERS[kind](int(seed))

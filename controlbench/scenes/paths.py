@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geot2v.errors import SpecError
-from geot2v.geometry import look_at, rot_axis_angle
+from geot2v.geometry import camera_centers, look_at, rot_axis_angle
 
 PATH_FAMILIES = ("orbit", "dolly", "lateral", "pan", "roll", "tilt")
 SPEEDS = ("slow", "fast")
@@ -91,8 +91,6 @@ def camera_path(spec: PathSpec, eye, target, orbit_center) -> np.ndarray:
         poses.append(T)
     poses = np.stack(poses)
     if spec.jitter > 0:
-        from geot2v.geometry import camera_centers
-
         c = camera_centers(poses) + rng.normal(0, spec.jitter * dist, (spec.n_frames, 3))
         R = poses[:, :, :3]
         poses = np.concatenate([R, -np.einsum("nij,nj->ni", R, c)[..., None]], 2)

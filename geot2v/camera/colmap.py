@@ -34,7 +34,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
+from geot2v._pycolmap import log_into, pycolmap
 from geot2v.camera import subsample_points
 from geot2v.errors import SpecError
 from geot2v.geometry import camera_centers, focal_from_fov, to_reference_frame
@@ -200,8 +202,6 @@ def path_outliers(T: np.ndarray, status: list, steps: float, longest: int = 2) -
 
 def fill_missing(T: np.ndarray, status: list) -> tuple[np.ndarray, list]:
     """Slerp/lerp unposed frames between posed neighbours; hold the nearest pose at the ends."""
-    from scipy.spatial.transform import Rotation, Slerp
-
     posed = [i for i, s in enumerate(status) if s != "unposed"]
     if len(posed) < 2:
         return T, status
@@ -241,14 +241,10 @@ class ColmapCameras:
     @property
     def version(self) -> str:
         """pycolmap's version and this backend's, recorded with every estimate."""
-        from geot2v._pycolmap import pycolmap
-
         return f"pycolmap-{pycolmap.__version__}"
 
     # ------------------------------------------------------------------ pipeline pieces
     def _options(self, f0: float, w: int, h: int):
-        from geot2v._pycolmap import pycolmap
-
         c = self.cfg
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = "SIMPLE_PINHOLE"
@@ -263,8 +259,6 @@ class ColmapCameras:
         return reader, ext, match
 
     def _map(self, db: Path, img_dir: Path, out: Path):
-        from geot2v._pycolmap import pycolmap
-
         c = self.cfg
         if c.mapper == "global":
             o = pycolmap.GlobalPipelineOptions()
@@ -289,8 +283,6 @@ class ColmapCameras:
 
     def _final_ba(self, rec, f0: float) -> dict:
         """Bundle adjustment; the focal is refined only if it stays plausible."""
-        from geot2v._pycolmap import pycolmap
-
         info = {"focal_prior": f0}
         before = rec.compute_mean_reprojection_error()
 
@@ -323,8 +315,6 @@ class ColmapCameras:
         further than ``filter_max_reproj_error`` px, behind a camera, or whose rays meet at less than
         ``filter_min_tri_angle`` degrees lose it (a point left with fewer than two goes). Returns the
         number of points removed."""
-        from geot2v._pycolmap import pycolmap
-
         before = rec.num_points3D()
         pycolmap.ObservationManager(rec).filter_all_points3D(self.cfg.filter_max_reproj_error,
                                                              self.cfg.filter_min_tri_angle)
@@ -332,8 +322,6 @@ class ColmapCameras:
 
     def _register_late(self, rec, db: Path, names: list[str], missing: list[int]) -> list[int]:
         """Absolute pose for unregistered frames from their matches to registered frames."""
-        from geot2v._pycolmap import pycolmap
-
         done = []
         database = pycolmap.Database.open(str(db)) if hasattr(pycolmap.Database, "open") else pycolmap.Database(str(db))
         try:
@@ -436,8 +424,6 @@ class ColmapCameras:
         """Features, matches and mapping of ``frames`` in ``workdir``: (models, database path, image names);
         the seconds of each phase go to ``clock``."""
         clock = {} if clock is None else clock
-        from geot2v._pycolmap import log_into, pycolmap
-
         c = self.cfg
         if workdir.exists():
             shutil.rmtree(workdir)
@@ -471,8 +457,6 @@ class ColmapCameras:
 
     def _bundle_adjust_fixed_intrinsics(self, rec) -> None:
         """A bundle adjustment of ``rec`` that keeps its focal lengths and principal points."""
-        from geot2v._pycolmap import pycolmap
-
         o = pycolmap.BundleAdjustmentOptions()
         o.refine_focal_length = False
         o.refine_principal_point = False

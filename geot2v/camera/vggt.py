@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 from geot2v.camera import backproject_depth, subsample_points
 from geot2v.errors import BackendUnavailable
@@ -48,19 +50,17 @@ class VGGTCameras:
     def __init__(self, weights_dir=None, device: str | None = None, model=None, **kw):
         self.cfg = VGGTConfig(**kw)
         try:
-            import vggt  # noqa: F401
-            from vggt.utils.pose_enc import pose_encoding_to_extri_intri  # noqa: F401
+            import vggt  # noqa: F401 - optional
+            from vggt.utils.pose_enc import pose_encoding_to_extri_intri  # noqa: F401 - optional
         except ImportError as e:
             raise BackendUnavailable(
                 f"the vggt camera backend needs the 'vggt' package (github.com/facebookresearch/vggt, "
                 f"pip install it yourself): {e}") from None
-        import torch
-
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         if model is not None:  # an already built network (tests)
             self.model, self.weights_sha256 = model, "provided"
         else:
-            from vggt.models.vggt import VGGT
+            from vggt.models.vggt import VGGT  # optional
 
             path, self.weights_sha256 = find_weights(VGGT_1B, weights_dir)
             self.model = VGGT()
@@ -73,9 +73,7 @@ class VGGTCameras:
 
     def estimate(self, frames: np.ndarray, workdir=None, gt=None) -> Cameras:
         """VGGT's cameras and depth-backprojected points for ``frames``."""
-        import torch
-        import torch.nn.functional as F
-        from vggt.utils.pose_enc import pose_encoding_to_extri_intri
+        from vggt.utils.pose_enc import pose_encoding_to_extri_intri  # optional
 
         n, h, w = frames.shape[:3]
         r = self.cfg.resolution

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from geot2v.cli.common import positive
+from geot2v.io.atomic import write_json, write_npz
 
 
 def add(sub) -> None:
@@ -22,17 +23,16 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Estimate the cameras of one clip with one backend; write them as npz, JSON and a COLMAP model."""
-    from geot2v.camera import get_camera_backend
-    from geot2v.clip import FairFormat
-    from geot2v.io.atomic import write_json, write_npz
-    from geot2v.io.colmap_model import write_colmap_text
-    from geot2v.io.video import load_fair
+    from geot2v.camera import get_camera_backend  # startup
+    from geot2v.clip import FairFormat  # startup
+    from geot2v.io.colmap_model import write_colmap_text  # startup
+    from geot2v.io.video import load_fair  # startup
 
     out = Path(a.out)
     clip = load_fair(a.clip, FairFormat(size=a.size))
     gt = None
     if a.gt:
-        from geot2v.groundtruth import GroundTruth
+        from geot2v.groundtruth import GroundTruth  # startup
 
         gt = GroundTruth.load(a.gt).to_fair(clip.meta["fair_format"])
     kw = {"weights_dir": a.weights_dir} if a.backend == "vggt" else {}

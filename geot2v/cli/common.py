@@ -7,6 +7,8 @@ import argparse
 import logging
 import sys
 
+from geot2v.errors import GeoT2VError
+
 
 def positive(kind=int, zero: bool = False):
     """An argparse type: a number of ``kind`` above 0 (at least 0 with ``zero``), else a one-line usage error.
@@ -36,7 +38,7 @@ def preset_arguments(p, default: str) -> None:
 
 def preset_name(a, *extra) -> str:
     """The canonical preset name of ``--preset`` with ``--set`` settings and ``extra`` ones."""
-    from geot2v.presets import preset_spec
+    from geot2v.presets import preset_spec  # startup
 
     return preset_spec(a.preset, list(a.settings) + [x for x in extra if x])
 
@@ -45,7 +47,7 @@ def run_spec(a, *extra):
     """The one :class:`~geot2v.runspec.RunSpec` of a command: ``--preset`` with ``--set`` and ``extra``
     settings, ``--camera X`` as the setting ``camera=X``, and the weights folder, device and ``--until``
     where the command has them."""
-    from geot2v.runspec import RunSpec
+    from geot2v.runspec import RunSpec  # startup
 
     camera = getattr(a, "camera", None)
     return RunSpec.build(preset_name(a, *extra, camera and f"camera={camera}"),
@@ -57,8 +59,6 @@ def dispatch(ap: argparse.ArgumentParser, argv) -> int:
     """Parse ``argv`` and run the chosen sub-command (``fn`` of its parser): logging as ``-v`` says,
     and a :class:`GeoT2VError` (or the file system's refusal, an ``OSError`` naming its path) as one
     ``PROG: error: ...`` line on stderr and exit status 2. Both command lines end here."""
-    from geot2v.errors import GeoT2VError
-
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

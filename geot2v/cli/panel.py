@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 from geot2v.cli.common import positive, preset_arguments, run_spec
+from geot2v.errors import InputError, SpecError
+from geot2v.io.atomic import read_parquet_table
 
 MANIFEST_HELP = """\
 layout read:
@@ -71,7 +73,7 @@ def add(sub) -> None:
 
 def manifest(a) -> int:
     """Write a panel manifest from a MODEL/PROMPTID_SEED.mp4 layout (and a built suite)."""
-    from geot2v.panel.manifest import manifest_from_layout, write_manifest
+    from geot2v.panel.manifest import manifest_from_layout, write_manifest  # startup
 
     rows = manifest_from_layout(a.root, prompts_tsv=a.prompts, suite=a.suite)
     write_manifest(rows, a.out)
@@ -81,14 +83,12 @@ def manifest(a) -> int:
 
 def run(a) -> int:
     """Profile every clip of a manifest (resumable); exit 1 when a worker died or nothing usable came out."""
-    from geot2v.panel.run import run_panel
+    from geot2v.panel.run import run_panel  # startup
 
     spec, out, extra = run_spec(a), a.out, {}
     if a.protocol:
         spec, out, extra = protocol_run(spec, Path(a.out), a.protocol, a.protocol_set)
     elif a.protocol_set:
-        from geot2v.errors import SpecError
-
         raise SpecError("--protocol-set", "settings on top of a protocol need --protocol NAME")
     summary = run_panel(a.manifest, spec, out=out, executor=a.executor, workers=a.workers,
                         address=a.address, gpus_per_clip=a.gpus_per_clip, limit=a.limit, pack=a.pack,
@@ -114,8 +114,6 @@ def next_steps(out: Path, spec) -> list[str]:
     table = out / "panel.parquet"
     if not table.exists():
         return []
-    from geot2v.io.atomic import read_parquet_table
-
     df = read_parquet_table(table)
     if df.empty or not {"gated", "active"} <= set(df.columns):
         return [f"table: {table} (no profiled clip)"]
@@ -136,11 +134,9 @@ def protocol_run(spec, run: Path, name: str, settings=()):
     the protocol's settings (then ``settings``) on top of the panel's preset, ``run/protocols/<name>``, the
     stage caches of ``run/clips``, and a stratified subset of the collected panel where the protocol asks
     for one."""
-    from geot2v.errors import InputError
-    from geot2v.io.atomic import read_parquet_table
-    from geot2v.protocols import get_protocol
-    from geot2v.report.strata import stratified_subset
-    from geot2v.runspec import RunSpec
+    from geot2v.protocols import get_protocol  # startup
+    from geot2v.report.strata import stratified_subset  # startup
+    from geot2v.runspec import RunSpec  # startup
 
     proto = get_protocol(name)
     pspec = RunSpec.build(spec.preset.name, proto.settings(spec.preset) + list(settings), spec.weights_dir, spec.device,
@@ -157,7 +153,7 @@ def protocol_run(spec, run: Path, name: str, settings=()):
 
 def collect(a) -> int:
     """Compile a run's profiles into its panel.parquet."""
-    from geot2v.panel.collect import collect
+    from geot2v.panel.collect import collect  # startup
 
     p, n = collect(a.run)
     print(f"wrote {p} ({n} rows)")

@@ -28,7 +28,7 @@ def add(sub) -> None:
 def run(a) -> int:
     """Profile one clip; print its headline metrics and gate (exit 1 when a stage failed, 0 for a stop that
     ``--until`` asked for)."""
-    from geot2v.profile import Profiler
+    from geot2v.profile import Profiler  # startup
 
     spec = run_spec(a, a.heldout_every and f"heldout_every={a.heldout_every}")
     def say(stage, seconds):  # progress on stderr: the stage just finished, and the fit's iterations

@@ -18,7 +18,7 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Build the report of a collected panel."""
-    from geot2v.report.build import build_report
+    from geot2v.report.build import build_report  # startup
 
     p = build_report(a.run, a.out, validation=a.validation, unvalidated=a.unvalidated, geco=a.geco)
     print(f"wrote {p}")

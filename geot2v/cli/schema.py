@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from geot2v.io.atomic import read_json
+from geot2v.schema import PROFILE_SCHEMA, validate
+
 
 def add(sub) -> None:
     """``geot2v schema [FILES]``."""
@@ -15,9 +18,6 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Print the profile.json JSON Schema, or check profile files against it (exit 1 on a violation)."""
-    from geot2v.io.atomic import read_json
-    from geot2v.schema import PROFILE_SCHEMA, validate
-
     if not a.files:
         print(json.dumps(PROFILE_SCHEMA, indent=2))
         return 0

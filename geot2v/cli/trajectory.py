@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from geot2v.errors import InputError
+from geot2v.io.atomic import read_json, write_json
+
 
 def add(sub) -> None:
     """``geot2v trajectory DIR``."""
@@ -14,11 +17,10 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """A5 descriptors and the trajectory figure of the cameras in a folder (``geot2v cameras`` output or a COLMAP model)."""
-    import numpy as np
+    import numpy as np  # startup
 
-    from geot2v.figures import trajectory_figure
-    from geot2v.io.atomic import read_json, write_json
-    from geot2v.trajectory import trajectory_descriptors
+    from geot2v.figures import trajectory_figure  # startup
+    from geot2v.trajectory import trajectory_descriptors  # startup
 
     d = Path(a.dir)
     if (d / "cameras.npz").exists():
@@ -27,17 +29,13 @@ def run(a) -> int:
             K, T = z["K"], z["T"]
             frames = np.load(d / "frames.npz")["frames"] if (d / "frames.npz").exists() else None
         except Exception as e:  # zip, pickle and key errors alike: not what `geot2v cameras` wrote
-            from geot2v.errors import InputError
-
             raise InputError(d / "cameras.npz", f"not a readable cameras file ({type(e).__name__}: {e})") from None
     elif (d / "cameras.txt").exists() or (d / "colmap").exists():
-        from geot2v.io.colmap_model import read_colmap_model
+        from geot2v.io.colmap_model import read_colmap_model  # startup
 
         cams = read_colmap_model(d / "colmap" if (d / "colmap").exists() else d)
         K, T, frames = cams.K, cams.T_w2c, None
     else:
-        from geot2v.errors import InputError
-
         raise InputError(d, "no cameras.npz or COLMAP model here (run 'geot2v cameras' first)")
     width = frames.shape[2] if frames is not None else int(round(2 * K[0, 0, 2]))
     traj = trajectory_descriptors(T, K, width)

@@ -12,7 +12,7 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Print, for each known checkpoint, whether it is present and where (or what is missing)."""
-    from geot2v.weights import weights_status
+    from geot2v.weights import weights_status  # startup
 
     for w in weights_status(a.weights_dir):
         print(f"{'present' if w['present'] else 'missing':8s} {w['key']:11s} {w['name']}")

@@ -9,6 +9,8 @@ plumbing tests only, and says so in its version string.
 from __future__ import annotations
 
 import numpy as np
+import torch
+import torchvision
 
 from geot2v.errors import BackendUnavailable
 from geot2v.weights import RAFT_LARGE, find_weights
@@ -19,10 +21,8 @@ class RAFTLarge:
     name = "raft"
 
     def __init__(self, weights_dir=None, device: str | None = None, num_flow_updates: int = 12, random_init: bool = False):
-        import torch
-
         try:
-            from torchvision.models.optical_flow import raft_large
+            from torchvision.models.optical_flow import raft_large  # optional
         except ImportError as e:
             raise BackendUnavailable(f"RAFT-Large needs torchvision (pip install '.[paper]'): {e}") from None
         self.model = raft_large(weights=None, progress=False)
@@ -40,8 +40,6 @@ class RAFTLarge:
     @property
     def version(self) -> str:
         """torchvision's version, and whether the weights are random."""
-        import torchvision
-
         return f"torchvision-{torchvision.__version__}" + ("+random-init" if self.random_init else "")
 
     def config(self) -> dict:
@@ -49,8 +47,6 @@ class RAFTLarge:
         return {"num_flow_updates": self.num_flow_updates, "weights_sha256": self.weights_sha256}
 
     def __call__(self, img0, img1):
-        import torch
-
         def prep(im):
             t = torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float()[None] / 255.0
             return (t * 2 - 1).to(self.device)  # torchvision RAFT expects [-1, 1]

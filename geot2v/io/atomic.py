@@ -145,14 +145,14 @@ def _read_parquet(path: str | os.PathLike, reader):
 
 def read_parquet_rows(path: str | os.PathLike) -> list[dict]:
     """A parquet file's rows as dicts (pyarrow's types: None where a value is missing)."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # heavy
 
     return _read_parquet(path, lambda p: pq.read_table(p).to_pylist())
 
 
 def read_parquet_table(path: str | os.PathLike):
     """A parquet file as a pandas DataFrame."""
-    import pandas as pd
+    import pandas as pd  # heavy
 
     return _read_parquet(path, pd.read_parquet)
 

@@ -13,7 +13,7 @@ from geot2v.records import Cameras
 
 def to_reconstruction(cams: Cameras, hw: tuple[int, int], names: list[str] | None = None):
     """A pycolmap.Reconstruction with one PINHOLE camera per frame (posed frames only)."""
-    from geot2v._pycolmap import pycolmap
+    from geot2v._pycolmap import pycolmap  # heavy
 
     h, w = hw
     names = names or [f"{i:03d}.png" for i in range(cams.n_frames)]
@@ -42,7 +42,7 @@ def write_colmap_text(cams: Cameras, hw: tuple[int, int], out_dir, names=None) -
 
 def read_colmap_model(model_dir, n_frames: int | None = None, names=None) -> Cameras:
     """A COLMAP model (text or binary) as a Cameras record, frames ordered by image name."""
-    from geot2v._pycolmap import pycolmap
+    from geot2v._pycolmap import pycolmap  # heavy
 
     model_dir = Path(model_dir)
     try:

@@ -12,11 +12,14 @@ PNG / JPEG frames (sorted by name; fps from the caller, default 8).
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import stat
 from fractions import Fraction
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 
@@ -68,8 +71,6 @@ def _finish(frames: list[np.ndarray], fps: float, source: str, sha: str, meta: d
 
 
 def _read_av(path: Path, resize_short: int | None) -> Clip:
-    import av
-
     src = str(path)
     try:
         container = av.open(src)
@@ -177,8 +178,6 @@ def _read_pillow(path: Path, resize_short: int | None) -> Clip:
 
 def natural_key(name: str):
     """Sort key that orders ``2.jpg`` before ``10.jpg``."""
-    import re
-
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
@@ -218,8 +217,6 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
 
 def _folder_sha256(blobs) -> str:
     """A frame folder's identity: sha256 of its frame files' bytes, in natural order."""
-    import hashlib
-
     h = hashlib.sha256()
     for b in blobs:
         h.update(b)
@@ -259,7 +256,7 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
         raise InputError(p, "empty file")
     if ext in VIDEO_EXT:
         try:
-            import av  # noqa: F401
+            import av  # noqa: F401 - optional
         except ImportError:
             return _read_opencv(p, resize_short)
         return _read_av(p, resize_short)
@@ -284,8 +281,6 @@ def clip_from_frames(frames: np.ndarray, fps: float, source: str, meta: dict | N
 
 
 def _pick_codec():
-    import av
-
     for name in ("libx264", "h264", "libopenh264", "mpeg4"):
         try:
             av.codec.Codec(name, "w")
@@ -302,8 +297,6 @@ DEFAULT_CRF = 12
 def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = DEFAULT_CRF) -> str:
     """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the codec
     used. Atomic."""
-    import av
-
     frames = np.asarray(frames)
     codec = _pick_codec()
     h, w = frames.shape[1:3]

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from geot2v.check import check_shape
+from geot2v.errors import ShapeError
 
 CEMR_EPS = 1e-6  # Sec. 4.5
 # mean flow (px/frame at 256^2) at or under which a field shows no motion (our extension of the paper's
@@ -104,8 +105,6 @@ def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS, stil
     """
     f_orig, f_med = np.asarray(f_orig, np.float64), np.asarray(f_med, np.float64)
     if f_orig.shape != f_med.shape:
-        from geot2v.errors import ShapeError
-
         raise ShapeError(f"cemr_pair: flow shapes differ {f_orig.shape} vs {f_med.shape}")
     num = float(np.linalg.norm(f_orig - f_med, axis=-1).mean())
     den = float(np.linalg.norm(f_orig, axis=-1).mean())

@@ -14,6 +14,7 @@ import torch
 import torch.nn as nn
 
 from geot2v.errors import BackendUnavailable
+from geot2v.metrics.image import _to_nchw
 
 # LPIPS input scaling layer (constants of the published model)
 _SHIFT = torch.tensor([-0.030, -0.088, -0.188]).view(1, 3, 1, 1)
@@ -34,7 +35,7 @@ class LPIPSAlex(nn.Module):
         if not random_init and (backbone is None or heads is None):
             raise ValueError("LPIPSAlex needs both state dicts (geot2v.weights.load_lpips) or random_init=True")
         try:
-            from torchvision.models import alexnet
+            from torchvision.models import alexnet  # optional
         except ImportError as e:
             raise BackendUnavailable(f"LPIPS needs torchvision (pip install '.[paper]'): {e}") from None
         feats = alexnet(weights=None).features
@@ -62,8 +63,6 @@ class LPIPSAlex(nn.Module):
 
     def per_frame(self, video, render, batch: int = 16) -> np.ndarray:
         """Per-frame LPIPS of two uint8 (T,H,W,3) videos (float64), in batches of ``batch`` frames."""
-        from geot2v.metrics.image import _to_nchw
-
         a, b = _to_nchw(video), _to_nchw(render)
         out = []
         with torch.no_grad():

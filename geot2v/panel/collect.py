@@ -122,8 +122,8 @@ def _provenance_columns(pv: Provenance | None) -> dict:
 def collect(run) -> tuple[Path, int]:
     """Compile ``RUN/clips/*/profile.json`` into ``RUN/panel.parquet`` (and each protocol's
     ``RUN/protocols/<name>/`` likewise); returns the panel table's path and row count."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    import pyarrow as pa  # heavy
+    import pyarrow.parquet as pq  # heavy
 
     run = Path(run)
     rows_path = run / "manifest_rows.json"

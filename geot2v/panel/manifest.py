@@ -133,8 +133,8 @@ def write_manifest(rows: list[dict], path) -> None:
     p = Path(path)
     cols = list(COLUMNS) + sorted({k for r in rows for k in r} - set(COLUMNS))
     if p.suffix == ".parquet":
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+        import pyarrow as pa  # heavy
+        import pyarrow.parquet as pq  # heavy
 
         with atomic_path(p, suffix=".parquet") as tmp:
             pq.write_table(pa.Table.from_pylist([{c: str(r.get(c, "")) for c in cols} for r in rows]), tmp)

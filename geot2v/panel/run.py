@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,12 +31,17 @@ import threading
 import time
 from pathlib import Path
 
-from geot2v.errors import InputError, SpecError, Stopped
+from tqdm import tqdm
+
+import geot2v
+from geot2v.errors import BackendUnavailable, InputError, SpecError, Stopped
 from geot2v.io.atomic import safe_join, sha256_file, write_json
 from geot2v.io.lock import RunLock
 from geot2v.io.profiles import read_profile
+from geot2v.io.video import input_sha256
+from geot2v.panel.collect import collect
 from geot2v.panel.manifest import read_manifest
-from geot2v.profile import write_failure
+from geot2v.profile import Profiler, check_preset_ready, git_hash, profile_pack, write_failure
 from geot2v.runspec import RunSpec
 from geot2v.stages import STAGE_VERSIONS
 
@@ -60,8 +66,6 @@ def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -
     if retry_failed and not status.ok:
         return False
     if source is not None:
-        from geot2v.io.video import input_sha256
-
         recorded = prof.input.sha256
         try:
             now = input_sha256(source)
@@ -83,8 +87,6 @@ def profile_rows(rows: list[dict], spec: RunSpec, clip_dirs: list[str]) -> list[
     """Profile manifest rows together (the unit of work of every executor: one process or Ray task).
     Their fits train as one pack (``geot2v.profile.profile_pack``); every other stage is per clip.
     Never raises: a clip that fails past the profile's own handling gets a failure record."""
-    from geot2v.profile import Profiler, profile_pack
-
     items, slots, out = [], [], [None] * len(rows)
     for k, (row, clip_dir) in enumerate(zip(rows, clip_dirs)):
         try:
@@ -262,10 +264,8 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
 
 def _run_ray(todo, spec: RunSpec, clips_root, address, gpus_per_clip, bar, pack=1):
     try:
-        import ray
+        import ray  # optional
     except ImportError as e:
-        from geot2v.errors import BackendUnavailable
-
         raise BackendUnavailable(f"--executor ray needs the 'ray' extra (pip install '.[ray]'): {e}") from None
     started = False
     if not ray.is_initialized():
@@ -317,9 +317,6 @@ class _Progress:
     least every ``heartbeat_s`` naming the stage each clip in flight is at."""
 
     def __init__(self, total, skipped, stream=None, clip_dirs=(), heartbeat_s: float = 15.0):
-        import shutil
-        import sys
-
         self.stream = stream or sys.stderr
         self.clip_dirs = list(clip_dirs)  # the clips to run: the stage of those in flight
         self.total, self.done, self.first, self.failed = total, skipped, skipped, 0
@@ -328,8 +325,6 @@ class _Progress:
         self._stop = threading.Event()
         tty = getattr(self.stream, "isatty", lambda: False)()
         if tty and shutil.get_terminal_size((0, 0)).columns > 0:
-            from tqdm import tqdm
-
             self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", file=self.stream)
             threading.Thread(target=self._watch, daemon=True).start()
         elif total:
@@ -389,8 +384,6 @@ def running_stage(clip_dir: Path) -> str | None:
 def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:
     """Start each clip's stage cache from the same clip's in ``src_root`` (hard links where the file
     system allows, else copies): results are content-addressed, so those of other settings go unused."""
-    import shutil
-
     for r in todo:
         src = safe_join(src_root, r["clip_id"]) / "stages"
         dst = safe_join(clips_root, r["clip_id"]) / "stages"
@@ -426,8 +419,6 @@ def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: s
     trained together (one batched training loop). ``only``: profile just these clip ids of the
     manifest; ``stages_from``: another run's ``clips`` folder whose stage caches each clip starts from
     (a protocol of :mod:`geot2v.protocols` reuses the panel's stages that its settings leave alone)."""
-    from geot2v.profile import check_preset_ready, git_hash
-
     spec = RunSpec.build(spec)  # (executor and pack were checked by run_panel, before the lock)
     out = Path(out)
     clips_root = out / "clips"
@@ -442,8 +433,6 @@ def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: s
     # ``limit``: only the manifest's first rows are profiled this time; the run still records the whole
     # manifest, so a later run with a larger limit (or none) resumes it and collect lists every clip
     eligible = rows[:limit] if limit else rows
-    import geot2v
-
     write_json(out / "run.json", {"preset": spec.preset.name, "config_hash": spec.config_hash, "until": spec.until,
                                   "manifest": str(manifest), "manifest_sha256": sha256_file(manifest),
                                   "executor": executor, "workers": workers, "pack": pack, "gpus_per_clip": gpus_per_clip,
@@ -473,7 +462,5 @@ def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: s
                "not_ok": sum(1 for r in results if not r["ok"]), "rejected_rows": len(rejected),
                "wall_s": time.perf_counter() - t0, "rejected": rejected}
     if collect_after:
-        from geot2v.panel.collect import collect
-
         collect(out)
     return summary

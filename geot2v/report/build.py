@@ -19,9 +19,10 @@ import numpy as np
 import pandas as pd
 
 from geot2v.errors import InputError, NotValidated
-from geot2v.figures import metric_by_group, pyplot, save_figure, scatter_by_group
+from geot2v.figures import metric_by_group, pyplot, save_figure, scatter_by_group, trajectory_composite, trajectory_figure
 from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
-from geot2v.io.images import write_image
+from geot2v.io.geco import merge_geco, read_geco_csv
+from geot2v.io.images import grid, heat, label, stack, write_image
 from geot2v.io.profiles import read_profile
 from geot2v.metrics import METRICS
 from geot2v.metrics.discipline import FLAG as DISCIPLINE_FLAG
@@ -275,8 +276,6 @@ def _preview_rows(run: Path, r, title: str) -> list | None:
     """Three image rows of one clip from its ``previews.npz``: sampled frames (the first labelled ``title``
     and each with its frame index), the MedianGS same-camera renders and the |difference|; None without
     previews."""
-    from geot2v.io.images import heat, label
-
     pv = safe_join(run / "clips", r["clip_id"]) / "previews.npz"
     if not pv.exists():
         return None
@@ -291,8 +290,6 @@ def _preview_rows(run: Path, r, title: str) -> list | None:
 def _figure_easy_hard(run: Path, df: pd.DataFrame, path: Path) -> bool:
     """The easy-versus-hard acquisition case (:func:`aggregate.easy_hard_cases`): each case's frames,
     MedianGS renders and |difference|, labelled with its motion and richness evidence and its error."""
-    from geot2v.io.images import grid, label, stack
-
     cases = A.easy_hard_cases(df)
     if any(c is None for c in cases):
         return False
@@ -312,8 +309,6 @@ def _figure_easy_hard(run: Path, df: pd.DataFrame, path: Path) -> bool:
 def _figure_controlbench_families(run: Path, df: pd.DataFrame, path: Path) -> bool:
     """ControlBench's qualitative figure: per family, its median-error completed clip's frames, MedianGS
     renders and |difference|, with the family's diagnostics (flow, E_med, CEMR, gap) in the panel text."""
-    from geot2v.io.images import grid, label, stack
-
     cb = df[A.is_controlbench(df) & df["ok"].astype(bool)]
     blocks = []
     for fam, g in cb.groupby("model", sort=True):
@@ -334,8 +329,6 @@ def _gallery(run: Path, df: pd.DataFrame, out: Path, max_rows: int = MAX_GALLERY
     """Per prompt (at most ``max_rows`` prompts): frames / MedianGS renders / |difference| for up to
     ``max_clips`` clips, from the clips' ``previews.npz``, as JPEG. Returns the figures and the clip ids
     that had no previews (the report names them)."""
-    from geot2v.io.images import grid
-
     paths, missing = [], []
     ok = df[df["ok"].astype(bool)]
     key = "prompt_id" if "prompt_id" in ok else "clip_id"
@@ -386,8 +379,6 @@ def build_report(run, out, validation=None, unvalidated: bool = False, geco=None
     df = read_panel(run)
     geco_line = ""
     if geco is not None:
-        from geot2v.io.geco import merge_geco, read_geco_csv
-
         df, n = merge_geco(df, read_geco_csv(geco))
         geco_line = f"GeCo scores from {geco} for {n} of {len(df)} clips"
     vouching = validation_status(df, validation, registry_dirs)
@@ -587,8 +578,6 @@ def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, o
     error the relaxed fit lowered most, the frames, the panel's and the relaxed fit's DeformableGS and
     MedianGS renders (labelled with their E) and the frames' difference to the relaxed DeformableGS render
     (from both runs' ``previews.npz``)."""
-    from geot2v.io.images import grid, heat, label
-
     d = A.sanity_clips(df)
     d = P.paired(d[d["ok"].astype(bool)], proto)
     d = d[d["ok_p"].astype(bool)]
@@ -625,8 +614,6 @@ def _preview_frames(cdir: Path):
 def _clip_figures(run: Path, r, out: Path) -> list[Path]:
     """One clip's contact sheet (re-encoded as JPEG: a 49-frame sheet is ~1 MB as PNG) and trajectory panel
     (its sampled frames from the clip's previews: the report never decodes a source video)."""
-    from geot2v.figures import trajectory_figure
-
     figs = []
     cdir = safe_join(run / "clips", r["clip_id"])
     cs = cdir / "contact_sheet.png"
@@ -656,8 +643,6 @@ def _figure_trajectories(run: Path, df: pd.DataFrame, path: Path) -> bool:
     """The composite A1 figure (:func:`aggregate.trajectory_cases`): a real acquisition beside its frozen
     control, active and inactive examples per prompt family; each row its path, per-frame FOV, cumulative
     turn and sampled frames."""
-    from geot2v.figures import trajectory_composite
-
     cases = []
     for title, i in A.trajectory_cases(df):
         cdir = safe_join(run / "clips", df.loc[i, "clip_id"])

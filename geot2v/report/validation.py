@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import pandas as pd
@@ -116,8 +116,6 @@ class ExpectationResult:
 
     def rejudged(self) -> ExpectationResult:
         """This result with its status and ``holds`` recomputed from its numbers."""
-        from dataclasses import replace
-
         return replace(self, status=verdict(self.kind, self.n, self.n_evaluable, self.min_n, self.pass_rate,
                                             self.rate, self.bound, self.direction, self.applicable),
                        holds=self.kind != "describe" and holds(self.kind, self.pass_rate, self.rate, self.bound,

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import torch
 
+from geot2v.geometry import camera_centers
 from geot2v.splat.sh import rgb_to_sh0
 
 PARAM_NAMES = ("means", "quats", "scales", "opacities", "sh0", "shN")
@@ -73,8 +74,6 @@ def scene_extent(T_w2c: np.ndarray, points: np.ndarray | None = None) -> float:
     When the cameras (nearly) coincide (frozen, zoom), that is no scale at all; the extent then
     falls back to the median distance of the points from the cameras, or 1.0 without points.
     """
-    from geot2v.geometry import camera_centers
-
     c = camera_centers(T_w2c[:, :3])
     if not len(c):
         return 1.0

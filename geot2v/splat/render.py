@@ -19,6 +19,8 @@ import functools
 import torch
 
 from geot2v.errors import BackendUnavailable
+from geot2v.splat.isect import isect_tiles_fixed
+from geot2v.splat.raster_torch import rasterize
 from geot2v.splat.sh import eval_sh
 
 BACKENDS = ("torch", "gsplat")
@@ -39,8 +41,6 @@ def render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, width, he
     """One scene, one camera: ``rgb`` (H, W, 3), ``alpha``, ``depth``, ``means2d``, ``radii``, ``visible``.
     ``screen_probe`` (reference only): see :func:`render_pack`."""
     if backend == "torch":
-        from geot2v.splat.raster_torch import rasterize
-
         colors = view_colors(means, sh, sh_degree, viewmat)
         return rasterize(means, quats, scales, opacities, colors, viewmat, K, width, height, screen_probe=screen_probe)
     if screen_probe is not None:
@@ -99,7 +99,7 @@ def probe_grad(screen_probe: torch.Tensor) -> torch.Tensor:
 def gsplat_available() -> bool:
     """Whether gsplat imports (its CUDA rasterizer can be used)."""
     try:
-        import gsplat  # noqa: F401
+        import gsplat  # noqa: F401 - optional
     except ImportError:
         return False
     return torch.cuda.is_available()
@@ -114,7 +114,7 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, wid
     contiguous image); the colours are the same either way. ``isect_capacity``, ``screen_probe``: see
     :func:`render_pack`."""
     try:
-        from gsplat import rasterization
+        from gsplat import rasterization  # optional
     except ImportError as e:
         raise BackendUnavailable(f"the gsplat rasterizer needs the 'gpu' extra (pip install '.[gpu]'): {e}") from None
     if not means.is_cuda:
@@ -156,9 +156,7 @@ def _rasterization_fixed(means, quats, scales, opacities, colors, viewmats, Ks, 
     with the tile lists of :func:`geot2v.splat.isect.isect_tiles_fixed` and the camera centres in closed
     form instead of a matrix inverse: nothing in it waits for the device, so it can run ahead of the GPU
     and be captured as a CUDA graph. Returns gsplat's (image, alpha, info) for one camera per scene."""
-    from gsplat.cuda._wrapper import fully_fused_projection, rasterize_to_pixels, spherical_harmonics
-
-    from geot2v.splat.isect import isect_tiles_fixed
+    from gsplat.cuda._wrapper import fully_fused_projection, rasterize_to_pixels, spherical_harmonics  # optional
 
     B, C, N = means.shape[0], viewmats.shape[1], means.shape[1]
     radii, means2d, depths, conics, _ = fully_fused_projection(

@@ -14,7 +14,7 @@ from geot2v.presets import PRESETS, Preset, get_preset
 PINNED = {
     "paper": "2e8dda3cfbb38516",
     "offline": "ed9f2e987127eec5",
-    "smoke": "114fe90515b10c1f",
+    "smoke": "9a709dd6ee54a76f",  # the deformation-discipline thresholds (voids the smoke validations before it)
 }
 
 

@@ -13,7 +13,7 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
     the clip at camera_size (256²) and scales K to 64² (the same centre crop): f and c divide by 4."""
     import glob
 
-    import geot2v.camera as cam
+    import geot2v.stages as stages
     from geot2v.profile import Profiler
 
     seen = []
@@ -32,7 +32,7 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
         def config(self):
             return {}
 
-    monkeypatch.setattr(cam, "get_camera_backend", lambda name, weights_dir=None, **kw: Fake())
+    monkeypatch.setattr(stages, "get_camera_backend", lambda name, weights_dir=None, **kw: Fake())
     rng = np.random.default_rng(0)
     src = tmp_path / "clip"
     write_png_folder(src, rng.integers(0, 255, (49, 300, 400, 3), dtype=np.uint8))
