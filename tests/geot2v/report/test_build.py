@@ -193,6 +193,19 @@ def test_the_html_report_renders_in_a_headless_browser(tmp_path):
     assert px.std() > 10  # text, tables and figures, not a blank page
 
 
+def _clip_folders(root, ids, rng, profile=lambda cid: "{}"):
+    """A made-up panel's clip folders: each a ``profile.json`` (``profile(clip_id)``'s text) and random
+    ``previews.npz`` (six 32² frames)."""
+    import numpy as np
+
+    for cid in ids:
+        d = root / "clips" / cid
+        d.mkdir(parents=True)
+        (d / "profile.json").write_text(profile(cid))
+        img = lambda: rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)  # noqa: E731
+        np.savez(d / "previews.npz", index=np.arange(6), frames=img(), flexible=img(), median=img())
+
+
 def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_path):
     """A made-up panel with capacity-stress and native-format protocol runs beside it: the report carries
     A14, the native-format checks and A16, and the render figure shows the clips the relaxed fit changed
@@ -220,12 +233,7 @@ def test_report_holds_the_protocol_tables_and_the_capacity_stress_renders(tmp_pa
     native = df.assign(e_med=df["e_med"] * 1.1, preset="smoke:fmt.spatial=native,fmt.temporal=native")
     protocols = run / "protocols"
     for root, table in ((run, df), (protocols / "capacity_stress", proto), (protocols / "native_format", native)):
-        for cid in ids:
-            d = root / "clips" / cid
-            d.mkdir(parents=True)
-            (d / "profile.json").write_text("{}")
-            img = lambda: rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)  # noqa: E731
-            np.savez(d / "previews.npz", index=np.arange(6), frames=img(), flexible=img(), median=img())
+        _clip_folders(root, ids, rng)
         table.to_parquet(root / "panel.parquet")
     out = tmp_path / "rep"
     assert main(["report", str(run), "--out", str(out), "--unvalidated"]) == 0
@@ -281,12 +289,7 @@ def test_the_context_figures_and_tables_from_a_made_up_panel(tmp_path):
         "ev_flow": motion, "ev_frame_diff": motion / 50, "ev_dynamic_degree": motion / 5,
         "ev_entropy": np.r_[np.linspace(3, 7.5, n), 5, 5], "ev_sharpness": np.r_[np.linspace(0.01, 0.1, n), 0.05, 0.05]})
     run = tmp_path / "run"
-    for cid in ids:
-        d = run / "clips" / cid
-        d.mkdir(parents=True)
-        (d / "profile.json").write_text("{}")
-        img = lambda: rng.integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)  # noqa: E731
-        np.savez(d / "previews.npz", index=np.arange(6), frames=img(), flexible=img(), median=img())
+    _clip_folders(run, ids, rng)
     df.to_parquet(run / "panel.parquet")
     models = df.iloc[:n]
     assert [models.loc[i, "clip_id"] for i in A.easy_hard_cases(models)] == ["m1/c1", "m1/c11"]
@@ -331,12 +334,7 @@ def test_the_composite_trajectory_figure_pairs_a_real_acquisition_with_its_froze
         "flow": 2.0, "flow_threshold": 0.5, "e_med": 0.1, "cemr": 0.5, "sf_gap": 0.01, "e_deform": 0.1,
         "trans": 0.5, "rot": 0.5, "family_compliant": "True"})
     run = tmp_path / "run"
-    for cid in ids:
-        d = run / "clips" / cid
-        d.mkdir(parents=True)
-        (d / "profile.json").write_text(json.dumps(profile_doc(cid, trajectory=traj)))
-        np.savez(d / "previews.npz", index=np.arange(6), frames=np.zeros((6, 32, 32, 3), np.uint8),
-                 flexible=np.zeros((6, 32, 32, 3), np.uint8), median=np.zeros((6, 32, 32, 3), np.uint8))
+    _clip_folders(run, ids, np.random.default_rng(3), lambda cid: json.dumps(profile_doc(cid, trajectory=traj)))
     df.to_parquet(run / "panel.parquet")
     out = tmp_path / "rep"
     assert main(["report", str(run), "--out", str(out), "--unvalidated"]) == 0
