@@ -24,7 +24,7 @@ import multiprocessing
 import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +59,7 @@ from geot2v.io.atomic import (
     sha256_file,
     write_json,
 )
-from geot2v.io.video import DEFAULT_CRF, write_mp4, write_png_folder
+from geot2v.io.video import CRF_RANGE, DEFAULT_CRF, write_mp4, write_png_folder
 from geot2v.trajectory import GateConfig, trajectory_descriptors
 
 log = logging.getLogger(__name__)
@@ -115,6 +115,11 @@ def _check_keys(d: dict, allowed: set, where: str, origin: str):
             near = difflib.get_close_matches(k, allowed, n=1)
             hint = f" (did you mean '{near[0]}'?)" if near else ""
             raise SpecError(f"{where}.{k}" if where else k, f"unknown key{hint}; allowed: {', '.join(sorted(allowed))}", origin)
+
+
+def with_crf(spec: SuiteSpec, crf: int, field_: str = "--crf") -> SuiteSpec:
+    """``spec`` encoding at H.264 quality ``crf`` instead of its ``output.crf`` (checked like the spec's own)."""
+    return replace(spec, crf=_int_in(crf, *CRF_RANGE, field_, None))
 
 
 def _int_in(v, lo, hi, field_, origin):
@@ -211,7 +216,7 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     _check_keys(o, _OUT_KEYS, "output", origin)
     return SuiteSpec(name=str(data.get("name", "custom")), version=version, fmt=fmt, render=render,
                      procedural=proc, real=real, controls=tuple(ctrls), png=bool(o.get("png", False)),
-                     crf=_int_in(o.get("crf", DEFAULT_CRF), 0, 51, "output.crf", origin),
+                     crf=_int_in(o.get("crf", DEFAULT_CRF), *CRF_RANGE, "output.crf", origin),
                      description=str(data.get("description", "")), origin=origin)
 
 

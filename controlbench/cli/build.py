@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections import Counter
 from pathlib import Path
 
 from geot2v.cli.common import positive
-from geot2v.errors import SpecError
 from geot2v.io.atomic import read_json
 
 
@@ -20,7 +18,7 @@ def add(sub) -> None:
     b.add_argument("--workers", type=positive(), default=1)
     b.add_argument("--quiet", action="store_true")
     b.add_argument("--crf", type=int, default=None, metavar="N",
-                   help="encode at H.264 quality N (x264 crf, 0-51) instead of the spec's output.crf (12): a second "
+                   help="encode at H.264 quality N (x264 crf, 0-51) instead of the spec's output.crf (default 12): a second "
                         "encode of the same clips, to see which verdicts move with the codec")
     b.add_argument("--max-clips", type=positive(), default=None,
                    help="refuse a plan of more clips than this (default 20000)")
@@ -29,13 +27,11 @@ def add(sub) -> None:
 
 def run(a) -> int:
     """Build a suite; print its families and the line on its public-real sub-trajectories."""
-    from controlbench.suite import MAX_CLIPS, build_suite, load_spec  # startup
+    from controlbench.suite import MAX_CLIPS, build_suite, load_spec, with_crf  # startup
 
     spec = load_spec(a.spec)
     if a.crf is not None:
-        if not 0 <= a.crf <= 51:
-            raise SpecError("--crf", f"must be in 0..51, got {a.crf}")
-        spec = dataclasses.replace(spec, crf=a.crf)
+        spec = with_crf(spec, a.crf)
 
     def announce(n: int, size: int) -> None:  # the checked plan, before anything is built
         print(f"planned {n} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}", flush=True)

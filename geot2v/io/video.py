@@ -292,6 +292,8 @@ def _pick_codec():
 
 #: x264 constant rate factor of every written clip unless a caller chooses another (lower is finer)
 DEFAULT_CRF = 12
+#: the constant rate factors x264 takes (0 lossless .. 51)
+CRF_RANGE = (0, 51)
 
 
 def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = DEFAULT_CRF) -> str:
