@@ -186,6 +186,29 @@ class Provenance:
         return d if self.flow_units is None else {**d, "flow_units": self.flow_units}
 
 
+@dataclass(frozen=True)
+class GateResult:
+    """The active gate's decision and its reasons (:func:`geot2v.trajectory.active_gate`): the profile's
+    ``gate`` section."""
+
+    active: bool
+    flow_ok: bool
+    turn_ok: bool
+    camera_ok: bool
+    reasons: tuple = ()
+
+    def as_dict(self) -> dict:
+        """The JSON form recorded in ``profile.json``."""
+        return {"active": self.active, "flow_ok": self.flow_ok, "turn_ok": self.turn_ok,
+                "camera_ok": self.camera_ok, "reasons": list(self.reasons)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GateResult:
+        """``as_dict``'s inverse (every key, no other: :class:`ProfileFormatError` naming it)."""
+        _check_keys(d, _names(cls), _names(cls), "gate.")
+        return cls(**{**d, "reasons": tuple(d["reasons"])})
+
+
 #: a profile's sections: the JSON forms of their stages' records, None until those ran
 _SECTIONS = ("gate", "trajectory", "cameras", "cemr", "fit", "prompt_family", "video_evidence")
 
@@ -196,10 +219,11 @@ class ClipProfile:
 
     ``metrics`` maps the schema's metric names (``geot2v.schema.METRIC_FIELDS`` and the per-distance
     variants) to numbers (NaN: not computed, ``status.notes`` says why); ``per_frame`` maps names to
-    per-frame lists; the sections ``gate``, ``trajectory``, ``cameras``, ``cemr``, ``fit``,
-    ``prompt_family`` and ``video_evidence`` (context descriptors, :mod:`geot2v.metrics.evidence`) are the
-    JSON forms of their stages' records, None until those ran. Each stage's
-    record adds its part (``apply``); :func:`geot2v.profile.write_profile` is the one writer.
+    per-frame lists; ``gate`` is the gate's :class:`GateResult`; the sections ``trajectory``, ``cameras``,
+    ``cemr``, ``fit``, ``prompt_family`` and ``video_evidence`` (context descriptors,
+    :mod:`geot2v.metrics.evidence`) are the JSON forms of their stages' records; each is None until its
+    stage ran. Each stage's record adds its part (``apply``); :func:`geot2v.profile.write_profile` is the
+    one writer.
     """
 
     clip_id: str
@@ -209,7 +233,7 @@ class ClipProfile:
     prompt: str | None = None
     per_frame: dict = field(default_factory=dict)
     status: Status = Status()
-    gate: dict | None = None
+    gate: GateResult | None = None
     trajectory: dict | None = None
     cameras: dict | None = None
     cemr: dict | None = None
@@ -232,7 +256,8 @@ class ClipProfile:
         """The JSON form written as ``profile.json`` (``geot2v.schema.PROFILE_SCHEMA`` describes it)."""
         d = {"schema_version": self.schema_version, "clip_id": self.clip_id, "input": self.input.to_dict(),
              "prompt": self.prompt, "metrics": dict(self.metrics), "per_frame": _json_value(self.per_frame),
-             "status": self.status.to_dict(), "gate": self.gate, "trajectory": self.trajectory, "cameras": self.cameras,
+             "status": self.status.to_dict(), "gate": self.gate.as_dict() if self.gate else None,
+             "trajectory": self.trajectory, "cameras": self.cameras,
              "cemr": self.cemr, "fit": self.fit, "prompt_family": self.prompt_family,
              "video_evidence": self.video_evidence, "timings": dict(self.timings),
              "provenance": self.provenance.to_dict()}
@@ -251,6 +276,7 @@ class ClipProfile:
         _check_keys(pv, _names(Provenance), _required(Provenance), "provenance.")
         status = Status(**{**st, **{k: tuple(st.get(k) or ()) for k in ("completed", "skipped", "flags", "notes")}})
         kw = {k: d.get(k) for k in _SECTIONS + ("prompt", "evaluation_frames")}
+        kw["gate"] = GateResult.from_dict(kw["gate"]) if kw["gate"] is not None else None
         return cls(clip_id=d["clip_id"], input=InputInfo(**inp), provenance=Provenance(**pv),
                    metrics={k: _nan(v) for k, v in d["metrics"].items()}, per_frame=dict(d.get("per_frame") or {}),
                    status=status, timings=dict(d.get("timings") or {}), schema_version=d["schema_version"], **kw)

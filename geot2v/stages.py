@@ -51,7 +51,7 @@ from geot2v.metrics.flow import (
     mean_flow_magnitude,
 )
 from geot2v.metrics.image import DISTANCES, image_static_proxies, per_frame_errors, static_flexible_gap
-from geot2v.records import Cameras, ClipProfile
+from geot2v.records import Cameras, ClipProfile, GateResult
 from geot2v.runspec import STAGE_NAMES, RunSpec
 from geot2v.splat.deform import DeformField, deformation_energy
 from geot2v.splat.gaussians import random_points_in_frusta, scene_extent
@@ -421,14 +421,14 @@ class TrajectoryRecord:
     """The A5 descriptors, the active gate, the prompt family's compliance, and the flags they raise."""
 
     trajectory: object  # geot2v.trajectory.Trajectory
-    gate: object  # geot2v.trajectory.GateResult
+    gate: GateResult
     compliance: dict | None
     flags: tuple
 
     def apply(self, p: ClipProfile) -> ClipProfile:
         """The trajectory and gate sections, their metrics and flags."""
         t = self.trajectory
-        p = p.replace(trajectory=t.as_dict(), gate=self.gate.as_dict(), prompt_family=self.compliance)
+        p = p.replace(trajectory=t.as_dict(), gate=self.gate, prompt_family=self.compliance)
         p = p.with_metrics({"turn": t.turn_deg, "path_per_step": t.path_per_step, "jitter": t.jitter,
                             "hfov_range": t.hfov_range_deg})
         return p.replace(status=p.status.with_(self.flags))

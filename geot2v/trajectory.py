@@ -32,6 +32,7 @@ from scipy.signal import savgol_filter
 
 from geot2v.config import RESULT
 from geot2v.geometry import camera_centers, hfov_deg
+from geot2v.records import GateResult
 
 EPS = 1e-8
 N_ARC = 10  # A5: 10 arc-length samples
@@ -170,21 +171,6 @@ class GateConfig:
     turn_threshold: float = TURN_THRESHOLD  # A5
 
     HASHED: ClassVar[dict] = {"flow_threshold": RESULT, "turn_threshold": RESULT}  # geot2v.config
-
-
-@dataclass(frozen=True)
-class GateResult:
-    """The active gate's decision and its reasons."""
-    active: bool
-    flow_ok: bool
-    turn_ok: bool
-    camera_ok: bool
-    reasons: tuple = ()
-
-    def as_dict(self) -> dict:
-        """The JSON form recorded in ``profile.json``."""
-        return {"active": self.active, "flow_ok": self.flow_ok, "turn_ok": self.turn_ok,
-                "camera_ok": self.camera_ok, "reasons": list(self.reasons)}
 
 
 def active_gate(mean_flow: float, traj: Trajectory, cfg: GateConfig = GateConfig()) -> GateResult:

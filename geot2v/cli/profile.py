@@ -52,6 +52,6 @@ def run(a) -> int:
     keys = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med", "camera_confidence")
     print("  " + "  ".join(f"{k}={m[k]:.4g}" if isinstance(m.get(k), float) else f"{k}={m.get(k)}" for k in keys))
     if prof.gate:
-        print(f"  active={prof.gate['active']} {'; '.join(prof.gate['reasons'])}")
+        print(f"  active={prof.gate.active} {'; '.join(prof.gate.reasons)}")
     print(f"  wrote {Path(a.out) / 'profile.json'}")
     return 0 if s.ok else 1

@@ -64,8 +64,9 @@ def profile_row(prof: ClipProfile | None, manifest_row: dict, missing: Status | 
     ``prof`` None (never run, or unreadable) with ``missing``, the status that says why."""
     st = prof.status if prof is not None else missing
     m = prof.metrics if prof is not None else {}
-    gate, cams, pf, ev = ((getattr(prof, k) if prof is not None else None) or {}
-                          for k in ("gate", "cameras", "prompt_family", "video_evidence"))
+    gate = prof.gate if prof is not None else None
+    cams, pf, ev = ((getattr(prof, k) if prof is not None else None) or {}
+                    for k in ("cameras", "prompt_family", "video_evidence"))
     pv = prof.provenance if prof is not None else None
     row = {k: str(v) for k, v in manifest_row.items() if k not in ("path", "gt_path")}
     row["path"] = str(manifest_row["path"])
@@ -88,9 +89,9 @@ def profile_row(prof: ClipProfile | None, manifest_row: dict, missing: Status | 
         row[flag] = flag in st.flags
     # a clip the gate never saw (not run yet, stopped before the trajectory stage, failed earlier) is
     # neither active nor under-acquired: the tables count it as not gated
-    row["gated"] = bool(gate)
-    row["active"] = bool(gate) and bool(gate["active"])
-    row["gate_reasons"] = "; ".join(gate["reasons"]) if gate else ""
+    row["gated"] = gate is not None
+    row["active"] = gate is not None and gate.active
+    row["gate_reasons"] = "; ".join(gate.reasons) if gate is not None else ""
     row["frac_registered"], row["frac_posed"], row["n_points"] = (_num(cams, k) for k in
                                                                   ("frac_registered", "frac_posed", "n_points"))
     row["reprojection_error"] = _num(cams["evidence"] if cams else None, "reprojection_error")

@@ -256,3 +256,17 @@ def test_the_deformation_discipline_flag_follows_the_presets_thresholds(tiny_pro
     p = json.loads((out / "profile.json").read_text())
     assert FLAG in p["status"]["flags"] and any("deformation discipline" in n for n in p["status"]["notes"])
     assert p["metrics"]["e_deform"] == m["e_deform"] and p["provenance"]["config_hash"] != base["provenance"]["config_hash"]
+
+
+def test_a_written_profile_reads_back_as_the_record_it_was(tiny_profile, tmp_path):
+    """``read_profile`` is ``write_profile``'s inverse: the typed record (the gate a ``GateResult``, NaN for
+    null) writes back to the same JSON."""
+    from geot2v.io.profiles import read_profile
+    from geot2v.profile import write_profile
+    from geot2v.records import GateResult
+
+    doc = json.loads((tiny_profile / "profile.json").read_text())
+    p = read_profile(tiny_profile / "profile.json")
+    assert isinstance(p.gate, GateResult) and p.gate.active == doc["gate"]["active"]
+    write_profile(tmp_path, p)
+    assert json.loads((tmp_path / "profile.json").read_text()) == doc

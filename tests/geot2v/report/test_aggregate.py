@@ -45,14 +45,14 @@ def test_tables_of_older_runs_without_the_gated_column_count_every_clip():
 
 
 def test_collected_row_of_a_profile_stopped_before_the_gate_is_not_gated():
-    from geot2v.records import ClipProfile, Status
+    from geot2v.records import ClipProfile, GateResult, Status
     from tests.helpers import profile_doc
 
     def prof(cid, **kw):
         return ClipProfile.from_dict(profile_doc(cid, **kw))
 
     stopped = prof("x", status=Status(stopped_after="cameras"))
-    gated = prof("y", status=Status(ok=True), gate={"active": False, "reasons": ["low flow"]})
+    gated = prof("y", status=Status(ok=True), gate=GateResult(False, False, True, True, ("low flow",)))
     failed = prof("z", status=Status(failed_stage="cameras"))
     row_of = {"clip_id": "x", "path": "x.mp4"}
     assert not profile_row(stopped, row_of)["gated"]
