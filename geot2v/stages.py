@@ -708,7 +708,7 @@ STAGES = (
     Stage("evidence", 1, evidence),
     Stage("cameras", 5, cameras),
     Stage("trajectory", 2, trajectory),
-    Stage("fit", 3, fit),
+    Stage("fit", 4, fit),  # 4: the CPU rasterizer's gradients sum over other fragment lists (float rounding)
     Stage("static", 2, static),
     Stage("metrics", 5, metrics),
 )

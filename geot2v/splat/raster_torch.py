@@ -26,7 +26,7 @@ EPS2D = 0.3
 LOG_T_MIN = math.log(T_MIN)
 PASS_FRAGMENTS = 16  # a front-to-back slice's live box pixels per image pixel (see _live_fragments)
 TILE = 8  # the pieces a box is cut into behind a slice (see _live_fragments)
-SLICE_ABOVE = 64  # fragments a pixel over which rasterize slices front to back (fewer seldom saturate)
+SLICE_ABOVE = 512  # fragments a pixel over which rasterize slices front to back (a fit of real frames: ~100-300)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -149,7 +149,8 @@ def _tiles(boxes: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
 
 
 def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: bool):
-    """The fragments that carry weight, sorted by pixel and front to back inside each: (Gaussian, pixel id).
+    """The fragments that count, sorted by pixel and front to back inside each: (Gaussian, pixel id); without
+    ``front_pass`` also those behind a saturated front (the differentiable pass gives them zero weight).
 
     ``front_pass``: the Gaussians go front to back in slices of about ``PASS_FRAGMENTS`` live pixels a
     pixel; after each slice, the pixels whose transmittance fell under ``T_MIN`` (less a rounding margin)
@@ -189,11 +190,14 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
                 live = None
         gi, pid, alpha = (torch.cat(c) for c in zip(*parts))
     order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
-    gi, pid, alpha = gi.index_select(0, order), pid.index_select(0, order), alpha.index_select(0, order)
+    gi, pid = gi.index_select(0, order), pid.index_select(0, order)
     # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no
-    # gradient to the ones before them: drop them before the differentiable pass (each pixel keeps a
-    # prefix of its list, so every kept fragment's transmittance is unchanged)
-    live_ = _transmittance(alpha, pid) >= T_MIN
+    # gradient to the ones before them: where the scene overlaps deeply (the sliced path), drop them before
+    # the differentiable pass (each pixel keeps a prefix of its list, so every kept fragment's transmittance
+    # is unchanged); in a shallow scene few are hidden and the extra pass would cost more than it saves
+    if not front_pass:
+        return gi, pid
+    live_ = _transmittance(alpha.index_select(0, order), pid) >= T_MIN
     if not bool(live_.all()):
         keep = torch.nonzero(live_, as_tuple=True)[0]
         gi, pid = gi.index_select(0, keep), pid.index_select(0, keep)

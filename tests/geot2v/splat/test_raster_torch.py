@@ -82,10 +82,11 @@ def _opaque_stack(n=10, seed=7):
 
 @pytest.mark.parametrize("slice_fragments", [None, 1, 4])
 def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped(slice_fragments, monkeypatch):
-    """Behind a saturated pixel's front the fragments carry no weight: dropped before the differentiable
-    pass, the image still matches the dense reference and the gradients stay exact (gradcheck). With
-    ``slice_fragments`` the front-to-back slicing runs (slices of that many fragments a pixel, so several
-    slices here, and Gaussians behind a saturated front are skipped whole)."""
+    """Behind a saturated pixel's front the fragments carry no weight: the image matches the dense reference
+    and the gradients stay exact (gradcheck), with them (the shallow path) and, with ``slice_fragments``,
+    without them: the front-to-back slicing runs (slices of that many fragments a pixel, so several slices
+    here), skips Gaussians behind a saturated front whole and drops hidden fragments before the
+    differentiable pass."""
     if slice_fragments is not None:
         monkeypatch.setattr(raster_torch, "PASS_FRAGMENTS", slice_fragments)
         monkeypatch.setattr(raster_torch, "SLICE_ABOVE", 0)
@@ -145,7 +146,7 @@ def test_behind_camera_and_offscreen_are_culled():
 def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monkeypatch):
     """A deeply overlapping scene (a thousand fragments a pixel, most behind saturated fronts, like the
     fit of a blank white clip): the sliced fragment generation makes under a fifth of the fragments and
-    returns the one-pass image and gradients bit for bit."""
+    returns the one-pass image bit for bit and its gradients to float rounding."""
     made = []
     box_fragments = raster_torch._box_fragments
     monkeypatch.setattr(raster_torch, "_box_fragments", lambda *a: made.append(box_fragments(*a)[0].numel()) or
@@ -167,4 +168,5 @@ def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monk
     assert counts[1] < counts[0] / 5, counts
     assert float((res[0][1] > 1 - T_MIN).float().mean()) > 0.95  # nearly every pixel saturates
     assert torch.equal(res[0][0], res[1][0]) and torch.equal(res[0][1], res[1][1])
-    assert all(torch.equal(a, b) for a, b in zip(res[0][2], res[1][2]))
+    # the gradients sum the same nonzero terms over other fragment lists: equal to float rounding
+    assert all(torch.allclose(a, b, rtol=1e-6, atol=1e-9) for a, b in zip(res[0][2], res[1][2]))
