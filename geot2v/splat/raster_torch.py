@@ -100,16 +100,21 @@ def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
     return torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
 
 
+def _cells(x0, y0, nx, ny):
+    """Every cell of ``nx`` x ``ny`` grids starting at (``x0``, ``y0``), row by row: the grid it belongs to
+    (its index) and its (x, y). Gathers are ``index_select`` (a contiguous row copy; the advanced-indexing
+    kernel is several times slower on the CPU)."""
+    n = nx * ny
+    k = torch.repeat_interleave(torch.arange(len(n), device=n.device), n)
+    start = torch.stack([x0, y0, nx, torch.cumsum(n, 0) - n], 1).index_select(0, k)
+    local = torch.arange(int(n.sum()), device=n.device) - start[:, 3]
+    return k, start[:, 0] + local % start[:, 2], start[:, 1] + local // start[:, 2]
+
+
 def _box_fragments(gidx: torch.Tensor, x0, x1, y0, y1):
-    """Every pixel (px, py) of the screen boxes [x0, x1) x [y0, y1) and the Gaussian ``gidx`` it belongs to.
-    Gathers are ``index_select`` (a contiguous row copy; the advanced-indexing kernel is several times
-    slower on the CPU)."""
-    bw, n = x1 - x0, (x1 - x0) * (y1 - y0)
-    total = int(n.sum())
-    g = torch.repeat_interleave(torch.arange(len(gidx), device=gidx.device), n)
-    box = torch.stack([x0, y0, bw, torch.cumsum(n, 0) - n, gidx], 1).index_select(0, g)
-    local = torch.arange(total, device=gidx.device) - box[:, 3]
-    return box[:, 0] + local % box[:, 2], box[:, 1] + local // box[:, 2], box[:, 4]
+    """Every pixel (px, py) of the screen boxes [x0, x1) x [y0, y1) and the Gaussian ``gidx`` it belongs to."""
+    k, px, py = _cells(x0, y0, x1 - x0, y1 - y0)
+    return px, py, gidx.index_select(0, k)
 
 
 def _counting(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int, live: torch.Tensor | None = None):
@@ -133,15 +138,10 @@ def _box_sums(sat: torch.Tensor, x0, x1, y0, y1) -> torch.Tensor:
 def _tiles(boxes: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
     """The boxes (rows Gaussian, x0, x1, y0, y1) cut along a grid of ``TILE``-pixel tiles, keeping the pieces
     that hold a live pixel (``sat``: summed-area table of the live pixels)."""
-    g, x0, x1, y0, y1 = boxes.unbind(1)
+    _, x0, x1, y0, y1 = boxes.unbind(1)
     tx0, ty0 = x0 // TILE, y0 // TILE
-    ntx, nty = (x1 - 1) // TILE - tx0 + 1, (y1 - 1) // TILE - ty0 + 1
-    n = ntx * nty
-    k = torch.repeat_interleave(torch.arange(len(g), device=g.device), n)
-    local = torch.arange(int(n.sum()), device=g.device) - (torch.cumsum(n, 0) - n).index_select(0, k)
+    k, tx, ty = _cells(tx0, ty0, (x1 - 1) // TILE - tx0 + 1, (y1 - 1) // TILE - ty0 + 1)
     row = boxes.index_select(0, k)
-    tx = tx0.index_select(0, k) + local % ntx.index_select(0, k)
-    ty = ty0.index_select(0, k) + local // ntx.index_select(0, k)
     px0, px1 = torch.maximum(row[:, 1], tx * TILE), torch.minimum(row[:, 2], (tx + 1) * TILE)
     py0, py1 = torch.maximum(row[:, 3], ty * TILE), torch.minimum(row[:, 4], (ty + 1) * TILE)
     pieces = torch.stack([row[:, 0], px0, px1, py0, py1], 1)
@@ -210,8 +210,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     ``rgb`` (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,).
     ``screen_probe``: zeros (N, 2) added to the projected centres, so that its gradient is theirs.
     ``front_pass``: where the screen boxes hold over ``SLICE_ABOVE`` fragments a pixel, generate them
-    front to back in depth slices and skip what lies behind saturated pixels (same image and gradients;
-    False: all at once, the plain form the tests compare against)."""
+    front to back in depth slices and skip what lies behind saturated pixels (the same image, the same
+    gradients to float rounding; False: all at once, the plain form the tests compare against)."""
     dev = means.device
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
     if screen_probe is not None:
