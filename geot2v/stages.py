@@ -34,7 +34,7 @@ from geot2v.families import family_compliance, prompt_family, scene_depth
 from geot2v.figures import cemr_contact_sheet, previews
 from geot2v.flow import flow_pairs, get_flow_backend
 from geot2v.groundtruth import GroundTruth
-from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, write_json, write_npz
+from geot2v.io.atomic import atomic_path, canonical_json, hash_obj, read_npz, write_json, write_npz
 from geot2v.io.colmap_model import write_colmap_text
 from geot2v.io.ply import write_ply
 from geot2v.io.video import load_fair
@@ -76,13 +76,7 @@ class Codec:
     load: Callable  # (path) -> value
 
 
-def load_npz(path) -> dict:
-    """Every array of an ``.npz`` stage file, read now (so a truncated file fails here, not later)."""
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
-
-
-NPZ = Codec("npz", lambda path, value: write_npz(path, **value), load_npz)
+NPZ = Codec("npz", lambda path, value: write_npz(path, **value), read_npz)
 
 
 class StageCache:
@@ -344,7 +338,7 @@ def _save_cameras(path, cams: Cameras) -> None:
 
 
 def _load_cameras(path) -> Cameras:
-    z = load_npz(path)
+    z = read_npz(path)
     meta = json.loads(str(z["meta"]))
     return Cameras(K=z["K"], T_w2c=z["T"], frame_status=meta["frame_status"], points=z["points"], colors=z["colors"],
                    backend=meta["backend"], provenance=meta["provenance"], evidence=meta["evidence"])

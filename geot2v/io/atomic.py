@@ -181,6 +181,12 @@ def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
                     np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
+def read_npz(path: str | os.PathLike) -> dict:
+    """Every array of an ``.npz`` file, read now (so a truncated file fails here, not later); no pickles."""
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Build a directory under a temporary name; it appears at ``path`` only when complete."""

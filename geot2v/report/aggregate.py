@@ -371,6 +371,17 @@ def discipline_flags(df: pd.DataFrame, q: float = DISCIPLINE_QUANTILE) -> pd.Ser
     return active(df) & (num["e_deform"] >= t["e_deform"]) & (num["sf_gap"] >= t["sf_gap"]) & (num["sf_gap"] > 0)
 
 
+def discipline_flagged(df: pd.DataFrame) -> pd.Series:
+    """The clips whose own profile raised the deformation-discipline flag (the panel column collect writes;
+    none in a panel collected before it)."""
+    return df[DISCIPLINE_FLAG].astype(bool) if DISCIPLINE_FLAG in df else pd.Series(False, index=df.index)
+
+
+def median_clip(g: pd.DataFrame, metric: str = "e_med") -> pd.Series:
+    """The row of ``g`` at the (upper) median of ``metric``: a group's representative clip in the figures."""
+    return g.assign(_m=pd.to_numeric(g[metric], errors="coerce")).sort_values("_m").iloc[len(g) // 2]
+
+
 def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
     """Non-exclusive failure breakdown: per model, clips that fail the gate or sit in the panel's
     worst quartile of E_med, the MedianGS flow residual (A15's "Med. flow", when the panel has it),
@@ -393,7 +404,7 @@ def table_a15(df: pd.DataFrame, by: str = "model") -> pd.DataFrame:
                 "sf_gap": int((num("sf_gap") >= q["sf_gap"]).sum()),
                 "deform": int((num("e_deform") >= q["e_deform"]).sum()),
                 "discipline": int(flags[g.index].sum()),
-                "discipline_fixed": int(g["flags"].astype(str).str.contains(DISCIPLINE_FLAG).sum()) if "flags" in g else 0}
+                "discipline_fixed": int(discipline_flagged(g).sum())}
         if np.isfinite(gq):
             cols["geco"] = int((geco[g.index] >= gq).sum())
         top = sorted((k for k in cols if k != "active_fail"), key=lambda k: -cols[k])[:2]

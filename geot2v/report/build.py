@@ -20,7 +20,7 @@ import pandas as pd
 
 from geot2v.errors import InputError, NotValidated
 from geot2v.figures import metric_by_group, pyplot, save_figure, scatter_by_group, trajectory_composite, trajectory_figure
-from geot2v.io.atomic import atomic_path, read_json, read_parquet_table, safe_join, write_bytes
+from geot2v.io.atomic import atomic_path, read_json, read_npz, read_parquet_table, safe_join, write_bytes
 from geot2v.io.geco import merge_geco, read_geco_csv
 from geot2v.io.images import grid, heat, label, stack, write_image
 from geot2v.io.profiles import read_profile
@@ -264,7 +264,7 @@ def discipline_warnings(df: pd.DataFrame, most: int = 20) -> list[str]:
 
 def _fixed_discipline_line(d: pd.DataFrame) -> list[str]:
     """The clips whose own profiles raised the deformation-discipline flag (their preset's fixed thresholds)."""
-    own = d[d["flags"].astype(str).str.contains(DISCIPLINE_FLAG)] if "flags" in d else d.iloc[:0]
+    own = d[A.discipline_flagged(d)]
     if own.empty:
         return []
     ids = ", ".join(f"`{c}`" for c in own["clip_id"].head(20))
@@ -276,11 +276,10 @@ def _preview_rows(run: Path, r, title: str) -> list | None:
     """Three image rows of one clip from its ``previews.npz``: sampled frames (the first labelled ``title``
     and each with its frame index), the MedianGS same-camera renders and the |difference|; None without
     previews."""
-    pv = safe_join(run / "clips", r["clip_id"]) / "previews.npz"
-    if not pv.exists():
+    z = _previews(safe_join(run / "clips", r["clip_id"]))
+    if z is None:
         return None
-    with np.load(pv) as z:
-        frames, med, idx = z["frames"], z["median"], z["index"]
+    frames, med, idx = z["frames"], z["median"], z["index"]
     diff = np.abs(frames.astype(int) - med.astype(int)).mean(-1)
     return [[label(frames[k], f"{title} {i}") for k, i in enumerate(idx)],
             [label(med[k], "MedianGS") for k in range(len(idx))],
@@ -312,8 +311,7 @@ def _figure_controlbench_families(run: Path, df: pd.DataFrame, path: Path) -> bo
     cb = df[A.is_controlbench(df) & df["ok"].astype(bool)]
     blocks = []
     for fam, g in cb.groupby("model", sort=True):
-        g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
-        r, name = g.iloc[len(g) // 2], str(fam).removeprefix("controlbench:")
+        r, name = A.median_clip(g), str(fam).removeprefix("controlbench:")
         three = _preview_rows(run, r, name[:16])
         if three is not None:
             blocks.append(label(grid(three), f"{name} (median of {len(g)}): {r['clip_id']} - flow {r['flow']:.2f}, "
@@ -523,8 +521,7 @@ def select_figures(run: Path, df: pd.DataFrame, out: Path, protocols: dict | Non
         figs += _capacity_stress_renders(run, df, protocols["capacity_stress"], out)
     sel = []
     for _, g in df[df["ok"].astype(bool)].groupby("model"):
-        g = g.assign(_e=pd.to_numeric(g["e_med"], errors="coerce")).sort_values("_e")
-        sel.append(g.iloc[len(g) // 2])
+        sel.append(A.median_clip(g))
     for r in sel[:MAX_CLIP_FIGURE_MODELS]:
         figs += _clip_figures(run, r, out)
     gal, no_previews = _gallery(run, df, out)
@@ -584,10 +581,9 @@ def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, o
     d = d.assign(_drop=pd.to_numeric(d["e_fit"], errors="coerce") - pd.to_numeric(d["e_fit_p"], errors="coerce"))
     rows, roots = [], (run / "clips", run / "protocols" / "capacity_stress" / "clips")
     for _, r in d.sort_values("_drop", ascending=False).head(max_clips).iterrows():
-        pv = [safe_join(root, r["clip_id"]) / "previews.npz" for root in roots]
-        if not all(p.exists() for p in pv):
+        base, relaxed = (_previews(safe_join(root, r["clip_id"])) for root in roots)
+        if base is None or relaxed is None:
             continue
-        base, relaxed = (np.load(p) for p in pv)
         diff = np.abs(base["frames"].astype(int) - relaxed["flexible"].astype(int)).mean(-1)
         for img, what in ((base["frames"], f"{r['clip_id']}"[-18:]), (base["flexible"], f"DeformGS {r['e_fit']:.3f}"),
                           (relaxed["flexible"], f"relaxed DeformGS {r['e_fit_p']:.3f}"),
@@ -602,13 +598,16 @@ def _capacity_stress_renders(run: Path, df: pd.DataFrame, proto: pd.DataFrame, o
     return [p]
 
 
+def _previews(cdir: Path) -> dict | None:
+    """A clip's ``previews.npz`` (sampled frames, DeformableGS and MedianGS renders, their indices), or None."""
+    pv = cdir / "previews.npz"
+    return read_npz(pv) if pv.exists() else None
+
+
 def _preview_frames(cdir: Path):
     """A clip's sampled fair-format frames from its ``previews.npz`` (None without one)."""
-    pv = cdir / "previews.npz"
-    if not pv.exists():
-        return None
-    with np.load(pv) as z:
-        return z["frames"]
+    z = _previews(cdir)
+    return None if z is None else z["frames"]
 
 
 def _clip_figures(run: Path, r, out: Path) -> list[Path]:
