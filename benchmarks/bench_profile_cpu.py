@@ -8,20 +8,30 @@ and, inside the two costly stages, the medians of their phases: COLMAP's feature
 mapping, bundle adjustment and late registration; the fit's forward (deformation, rasterizer, loss),
 backward, densification and optimizer steps. Prints a Markdown table and writes JSON (``--json``).
 
+``--baseline TREE`` (a checkout of other code, e.g. ``git worktree add /tmp/base <commit>``) profiles every
+clip with that code too, right before the current code on the same clip, so that both meet the same load
+on the machine; the table then shows both medians and the JSON adds, per metric, Spearman's correlation of
+the two codes' values over the clips and the median absolute change.
+
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --clips 12 --json benchmarks/profile_cpu.json
+    OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --clips 12 --baseline /tmp/base --json out.json
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from scipy.stats import spearmanr
 
 from geot2v.io.profiles import read_profile
 
@@ -44,20 +54,29 @@ def clip_set(n: int) -> list[Path]:
     return mixed[:n]
 
 
-def profile_one(clip: Path, work: Path, preset: str) -> dict:
-    """One clip profiled in a child process on one thread; its profile's timings and phases."""
-    env = dict(os.environ, **{v: "1" for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                                                "OPENCV_FOR_THREADS_NUM")})
+METRICS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med")
+
+
+def profile_one(clip: Path, work: Path, preset: str, tree: Path = ROOT) -> dict:
+    """One clip profiled in a child process on one thread by the code of ``tree``; its profile's timings,
+    phases and metrics."""
+    env = dict(os.environ, PYTHONPATH=str(tree),
+               **{v: "1" for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                   "OPENCV_FOR_THREADS_NUM")})
+    if work.exists():  # a fresh folder: no stage cache may answer for a timing
+        shutil.rmtree(work)
     t0 = time.perf_counter()
     rc = subprocess.run([sys.executable, "-m", "geot2v.cli", "profile", str(clip), "--preset", preset,
-                         "--out", str(work)], env=env, capture_output=True, text=True).returncode
+                         "--out", str(work)], env=env, cwd=tree, capture_output=True, text=True).returncode
     wall = time.perf_counter() - t0
     prof = read_profile(work / "profile.json")
     cams = ((prof.cameras or {}).get("provenance") or {}).get("timings") or {}
     fit = ((prof.fit or {}).get("timings") or {})
+    values = {k: (prof.metrics or {}).get(k) for k in METRICS}
     return {"clip": str(clip.relative_to(SHARED)), "ok": prof.status.ok, "rc": rc, "wall_s": wall,
             "stages": {k: prof.timings.get(k) for k in STAGES},
-            "colmap": {k: cams.get(k) for k in COLMAP}, "fit": {k: fit.get(k) for k in FIT}}
+            "colmap": {k: cams.get(k) for k in COLMAP}, "fit": {k: fit.get(k) for k in FIT},
+            "metrics": {k: v for k, v in values.items() if isinstance(v, (int, float))}}
 
 
 def _median(rows: list[dict], part: str, key: str):
@@ -65,15 +84,44 @@ def _median(rows: list[dict], part: str, key: str):
     return statistics.median(v) if v else None
 
 
-def table(rows: list[dict]) -> str:
-    """Per-stage and per-phase medians as Markdown."""
-    def fmt(v):
-        return "—" if v is None else f"{v:.2f}"
-    lines = ["| part | median s | n |", "|---|---:|---:|"]
+def _fmt(v, digits: int = 2) -> str:
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def table(rows: list[dict], base: list[dict] | None = None) -> str:
+    """Per-stage and per-phase medians as Markdown (with ``base``: the baseline's beside them)."""
+    head = "| part | baseline median s | median s | n |" if base else "| part | median s | n |"
+    lines = [head, "|---|---:|---:|---:|" if base else "|---|---:|---:|"]
     for part, keys in (("stages", STAGES), ("colmap", COLMAP), ("fit", FIT)):
         for k in keys:
             n = sum(r[part].get(k) is not None for r in rows)
-            lines.append(f"| {part}: {k.removesuffix('_s').removeprefix('phase_')} | {fmt(_median(rows, part, k))} | {n} |")
+            cells = ([_fmt(_median(base, part, k))] if base else []) + [_fmt(_median(rows, part, k)), str(n)]
+            lines.append(f"| {part}: {k.removesuffix('_s').removeprefix('phase_')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def agreement(rows: list[dict], base: list[dict]) -> dict:
+    """Per metric, over the clips both codes profiled: n, Spearman's rho of the two codes' values and the
+    median absolute change."""
+    out = {}
+    for k in METRICS:
+        pairs = [(b["metrics"][k], r["metrics"][k]) for r, b in zip(rows, base)
+                 if k in r["metrics"] and k in b["metrics"] and math.isfinite(r["metrics"][k])
+                 and math.isfinite(b["metrics"][k])]
+        if len(pairs) < 3:
+            out[k] = {"n": len(pairs), "spearman": None, "median_abs_change": None}
+            continue
+        old, new = map(list, zip(*pairs))
+        out[k] = {"n": len(pairs), "spearman": float(spearmanr(old, new)[0]),
+                  "median_abs_change": statistics.median(abs(a - b) for a, b in pairs)}
+    return out
+
+
+def agreement_table(agree: dict) -> str:
+    """The agreement of the two codes' metrics as Markdown."""
+    lines = ["| metric | n | Spearman | median abs change |", "|---|---:|---:|---:|"]
+    for k, a in agree.items():
+        lines.append(f"| {k} | {a['n']} | {_fmt(a['spearman'], 3)} | {_fmt(a['median_abs_change'], 4)} |")
     return "\n".join(lines)
 
 
@@ -83,30 +131,41 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="smoke:camera=colmap")
     ap.add_argument("--work", default="/tmp/bench_profile_cpu")
     ap.add_argument("--json", required=True)
+    ap.add_argument("--baseline", type=Path, default=None, help="a checkout of the code to compare against")
     a = ap.parse_args(argv)
     clips = clip_set(a.clips)
     if len(clips) < a.clips:
         print(f"only {len(clips)} clips found under {SHARED / 'data'}", file=sys.stderr)
-    rows = []
+    rows, base = [], []
     for i, c in enumerate(clips):
-        w = Path(a.work) / f"{i:02d}"
-        if w.exists():  # a fresh folder: no stage cache may answer for a timing
-            import shutil
-
-            shutil.rmtree(w)
-        rows.append(profile_one(c, w, a.preset))
+        if a.baseline:
+            base.append(profile_one(c, Path(a.work) / f"{i:02d}-base", a.preset, a.baseline))
+        rows.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset))
         r = rows[-1]
-        print(f"[{i + 1}/{len(clips)}] {r['clip']}: {'ok' if r['ok'] else 'not ok'} {r['stages']['total_s'] or 0:.1f} s",
-              file=sys.stderr, flush=True)
-    git = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                         text=True).stdout.strip()
+        was = f" (baseline {base[-1]['stages']['total_s'] or 0:.1f} s)" if a.baseline else ""
+        print(f"[{i + 1}/{len(clips)}] {r['clip']}: {'ok' if r['ok'] else 'not ok'} {r['stages']['total_s'] or 0:.1f} s"
+              f"{was}", file=sys.stderr, flush=True)
     out = {"preset": a.preset, "machine": platform.processor() or platform.machine(), "cores_used": 1,
-           "git": git, "date": time.strftime("%Y-%m-%d"), "clips": rows,
-           "median": {part: {k: _median(rows, part, k) for k in keys}
-                      for part, keys in (("stages", STAGES), ("colmap", COLMAP), ("fit", FIT))}}
+           "git": _git(ROOT), "date": time.strftime("%Y-%m-%d"), "clips": rows, "median": _medians(rows)}
+    if a.baseline:
+        out["baseline"] = {"git": _git(a.baseline), "clips": base, "median": _medians(base),
+                           "agreement": agreement(rows, base)}
     Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
-    print(table(rows))
-    return 0 if all(r["ok"] for r in rows) else 1
+    print(table(rows, base or None))
+    if a.baseline:
+        print()
+        print(agreement_table(out["baseline"]["agreement"]))
+    return 0 if all(r["ok"] for r in rows + base) else 1
+
+
+def _git(tree: Path) -> str:
+    return subprocess.run(["git", "-C", str(tree), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                          text=True).stdout.strip()
+
+
+def _medians(rows: list[dict]) -> dict:
+    return {part: {k: _median(rows, part, k) for k in keys}
+            for part, keys in (("stages", STAGES), ("colmap", COLMAP), ("fit", FIT))}
 
 
 if __name__ == "__main__":

@@ -702,8 +702,8 @@ STAGES = (
     Stage("evidence", 1, evidence),
     Stage("cameras", 5, cameras),
     Stage("trajectory", 2, trajectory),
-    Stage("fit", 4, fit),  # 4: the CPU rasterizer's gradients sum over other fragment lists (float rounding)
-    Stage("static", 2, static),
+    Stage("fit", 5, fit),  # 5: the CPU rasterizer's closed-form compositing gradient (float rounding)
+    Stage("static", 3, static),  # 3: the CPU rasterizer's alpha and transmittance in another order (float rounding)
     Stage("metrics", 5, metrics),
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}

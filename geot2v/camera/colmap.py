@@ -108,6 +108,11 @@ class ColmapConfig:
     focal_ratio_bounds: tuple = (0.5, 2.0)
     camera_mode: str = "single"  # single | per_frame
     max_num_features: int = 8192
+    # SIFT's first octave: -1 (COLMAP's default) detects on the frames upsampled twice, 0 on the frames as they
+    # are. Measured on the calibration split's posed runs at 256^2 (bird x6, juice): 0 makes the backend 2.2-2.6x
+    # faster but its relative-rotation error 1.0-1.8x larger (bird 0.49-0.97 -> 0.68-1.41 deg, juice 0.07 ->
+    # 0.29 deg, juice's centre error 0.2 -> 3.8 % of the path): kept at -1 (benchmarks/RESULTS.md)
+    first_octave: int = -1
     register_late: bool = True
     # one or two posed frames whose camera centres lie this many median steps off the path where it goes
     # on (``path_outliers``) are a misregistration (the global mapper places a weakly connected frame far
@@ -253,6 +258,7 @@ class ColmapCameras:
         ext.num_threads = c.num_threads
         ext.use_gpu = False
         ext.sift.max_num_features = c.max_num_features
+        ext.sift.first_octave = c.first_octave
         match = pycolmap.FeatureMatchingOptions()
         match.num_threads = c.num_threads
         match.use_gpu = False

@@ -2,12 +2,15 @@
 
 Per Gaussian: EWA projection of the 3D covariance (Zwicker et al. 2001) with the 3DGS 0.3 px
 low-pass dilation, a 3-sigma screen footprint (``radii``), and *fragments* only for the pixels of
-that footprint where the Gaussian's alpha can reach 1/255 (no dense Gaussian x pixel product; the
-box of that ellipse cuts faint and elongated footprints). Fragments are sorted by (pixel, depth) and
-composited front to back with a segmented exclusive cumulative product of (1 - alpha); the
-per-fragment alpha is capped at 0.99, fragments under 1/255 are dropped and compositing stops
-once transmittance falls below 1e-4, as in 3DGS. Returns colour, alpha and expected depth on a
-black background, plus the screen-space means (for densification statistics).
+that footprint where the Gaussian's alpha can reach 1/255 (no dense Gaussian x pixel product: each
+row of the footprint's box is cut to the span of that ellipse, in closed form). Fragments are sorted
+by (pixel, depth) and composited front to back with a segmented exclusive cumulative product of
+(1 - alpha); the per-fragment alpha is capped at 0.99, fragments under 1/255 are dropped and
+compositing stops once transmittance falls below 1e-4, as in 3DGS. Which fragments count, their
+order and their transmittance are found without autograd; the compositing's gradient is written in
+closed form (:class:`_Composite`), and autograd carries it from there through the projection.
+Returns colour, alpha and expected depth on a black background, plus the screen-space means (for
+densification statistics).
 
 Pixel convention: pixel (row i, col j) is sampled at image point (j + 0.5, i + 0.5).
 """
@@ -76,53 +79,76 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height):
     return uv, conic, torch.where(visible, radius, torch.zeros_like(radius)), z, visible
 
 
-def _fragment_alpha(f: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
-    """Gaussian exponent and alpha (capped at ``ALPHA_MAX``) of fragments at pixels (px, py), from
-    their rows of the fragment table (u, v, conic a, b, c, opacity, ...)."""
-    u, v, ca, cb, cc, o = f[:, :6].unbind(1)  # one backward for the six columns (a select each zero-fills)
-    dx = px.to(f.dtype) + 0.5 - u
-    dy = py.to(f.dtype) + 0.5 - v
-    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-    return power, (o * torch.exp(power)).clamp(max=ALPHA_MAX)
+def _segment_starts(pid: torch.Tensor) -> torch.Tensor:
+    """Where each pixel's run begins in fragments sorted by pixel ``pid``."""
+    first = torch.ones_like(pid, dtype=torch.bool)
+    first[1:] = pid[1:] != pid[:-1]
+    return first
+
+
+def _log_q(alpha: torch.Tensor) -> torch.Tensor:
+    """log(1 - alpha) at ``alpha``'s precision, held in float64: a running sum of such values over a
+    render's fragments is then exact (a float32 value keeps 29 spare bits in float64), so a pixel's sum
+    does not depend on the fragments before its pixel (the sliced and the one-pass fragment lists give
+    the same image bit for bit). Evaluated in float64, where ``log1p`` is vectorised (in float32 it is
+    not: six times slower)."""
+    return torch.log1p(-alpha.double()).to(alpha.dtype).double()
 
 
 def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
     """Each fragment's transmittance in front of it, prod (1 - alpha) over the fragments before it in its
     pixel; fragments sorted by pixel ``pid``, front to back inside each."""
-    # float64: a global running sum over millions of fragments must survive the subtraction
-    # of each pixel's base value without losing the few digits that matter
-    logq = torch.log1p(-alpha).double()
-    cs = torch.cumsum(logq, 0)
-    first = torch.ones_like(pid, dtype=torch.bool)
-    first[1:] = pid[1:] != pid[:-1]
-    seg_id = torch.cumsum(first.long(), 0) - 1
-    base = (cs - logq)[first]  # cumulative sum just before each segment
-    return torch.exp(cs - logq - base[seg_id]).to(alpha.dtype)
+    logq = _log_q(alpha)
+    before = torch.cumsum(logq, 0) - logq  # the running sum before each fragment
+    first = _segment_starts(pid)
+    seg = torch.cumsum(first, 0) - 1
+    return torch.exp(before - before[first].index_select(0, seg)).to(alpha.dtype)
 
 
 def _cells(x0, y0, nx, ny):
     """Every cell of ``nx`` x ``ny`` grids starting at (``x0``, ``y0``), row by row: the grid it belongs to
-    (its index) and its (x, y). Gathers are ``index_select`` (a contiguous row copy; the advanced-indexing
-    kernel is several times slower on the CPU)."""
+    (its index) and its (x, y). Gathers are ``index_select`` (a contiguous copy; the advanced-indexing
+    kernel is several times slower on the CPU), the row a float64 division (exact for these integers, and
+    vectorised where an integer one is not)."""
     n = nx * ny
     k = torch.repeat_interleave(torch.arange(len(n), device=n.device), n)
-    start = torch.stack([x0, y0, nx, torch.cumsum(n, 0) - n], 1).index_select(0, k)
-    local = torch.arange(int(n.sum()), device=n.device) - start[:, 3]
-    return k, start[:, 0] + local % start[:, 2], start[:, 1] + local // start[:, 2]
+    start = torch.stack([x0, y0, nx, torch.cumsum(n, 0) - n]).index_select(1, k)
+    local = torch.arange(int(n.sum()), device=n.device) - start[3]
+    row = torch.div(local.double(), start[2].double()).floor_().long()
+    return k, start[0] + local - row * start[2], start[1] + row
 
 
-def _box_fragments(gidx: torch.Tensor, x0, x1, y0, y1):
-    """Every pixel (px, py) of the screen boxes [x0, x1) x [y0, y1) and the Gaussian ``gidx`` it belongs to."""
-    k, px, py = _cells(x0, y0, x1 - x0, y1 - y0)
-    return px, py, gidx.index_select(0, k)
+def _span_cells(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int):
+    """The pixels of the screen boxes [x0, x1) x [y0, y1) on which Gaussian ``gidx`` can reach alpha 1/255,
+    found row by row: on row y, a fragment counts only where q = a dx^2 + 2 b dx dy + c dy^2 <= 2 ln(255 o)
+    (dx = x + 0.5 - u, dy = y + 0.5 - v), an interval of x in closed form; the bound is widened a little
+    against rounding, since the exact test is the caller's. Returns each pixel's Gaussian, pixel id and
+    exponent p = -q / 2, and the Gaussian's opacity there."""
+    k, _, y = _cells(torch.zeros_like(y0), y0, torch.ones_like(y0), y1 - y0)  # the boxes' rows
+    g = gidx.index_select(0, k)
+    u, v, ca, cb, cc, o = shape.index_select(1, g)
+    dy = y.to(shape.dtype) + 0.5 - v
+    q_max = 2 * torch.log((255.0 * o).clamp_min(1.0)) * (1 + 1e-4) + 1e-4
+    bdy, cdy2 = cb * dy, cc * dy * dy
+    half = torch.sqrt((bdy * bdy - ca * (cdy2 - q_max)).clamp_min(0.0)) / ca
+    mid = u - 0.5 - bdy / ca  # the span's centre in pixel indices
+    xs = torch.maximum(x0.index_select(0, k), torch.ceil(mid - half).long())
+    xe = torch.minimum(x1.index_select(0, k), torch.floor(mid + half).long() + 1)
+    n = (xe - xs).clamp_min(0)
+    r = torch.repeat_interleave(torch.arange(len(n), device=n.device), n)  # each pixel's row
+    px = torch.arange(int(n.sum()), device=n.device) + (xs - torch.cumsum(n, 0) + n).index_select(0, r)
+    ints = torch.stack([g, y * W]).index_select(1, r)
+    dx = px.to(shape.dtype) + (0.5 - u).index_select(0, r)
+    a_, bdy_, cdy2_, o_ = torch.stack([ca, bdy, cdy2, o]).index_select(1, r)
+    return ints[0], ints[1] + px, -0.5 * (a_ * dx * dx + cdy2_) - bdy_ * dx, o_
 
 
 def _counting(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int, live: torch.Tensor | None = None):
     """The fragments of these boxes that count (alpha >= 1/255 inside the footprint, and on a ``live``
-    pixel where given): Gaussian, pixel id and alpha of each."""
-    px, py, gi = _box_fragments(gidx, x0, x1, y0, y1)
-    power, alpha = _fragment_alpha(shape.index_select(0, gi), px, py)
-    pid = py * W + px
+    pixel where given): Gaussian, pixel id and alpha (capped at ``ALPHA_MAX``) of each (``shape``: the
+    table's first six rows)."""
+    gi, pid, power, o = _span_cells(shape, gidx, x0, x1, y0, y1, W)
+    alpha = (o * torch.exp(power)).clamp(max=ALPHA_MAX)
     ok = (power <= 0) & (alpha >= ALPHA_MIN)
     if live is not None:
         ok &= live.index_select(0, pid)
@@ -149,8 +175,8 @@ def _tiles(boxes: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
 
 
 def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: bool):
-    """The fragments that count, sorted by pixel and front to back inside each: (Gaussian, pixel id); without
-    ``front_pass`` also those behind a saturated front (the differentiable pass gives them zero weight).
+    """The fragments that count and are not hidden behind a saturated front (transmittance under ``T_MIN``),
+    sorted by pixel and front to back inside each: Gaussian, pixel id, alpha and transmittance of each.
 
     ``front_pass``: the Gaussians go front to back in slices of about ``PASS_FRAGMENTS`` live pixels a
     pixel; after each slice, the pixels whose transmittance fell under ``T_MIN`` (less a rounding margin)
@@ -184,24 +210,73 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
             part, rest = rest[:m], rest[m:]
             gi, pid, alpha = _counting(shape, *(part if live is None else _tiles(part, sat)).unbind(1), W, live)
             parts.append((gi, pid, alpha))
-            log_t.index_add_(0, pid, torch.log1p(-alpha).double())
+            log_t.index_add_(0, pid, _log_q(alpha))
             live = log_t >= LOG_T_MIN - 1e-6
             if bool(live.all()):
                 live = None
         gi, pid, alpha = (torch.cat(c) for c in zip(*parts))
     order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
-    gi, pid = gi.index_select(0, order), pid.index_select(0, order)
-    # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no
-    # gradient to the ones before them: where the scene overlaps deeply (the sliced path), drop them before
-    # the differentiable pass (each pixel keeps a prefix of its list, so every kept fragment's transmittance
-    # is unchanged); in a shallow scene few are hidden and the extra pass would cost more than it saves
-    if not front_pass:
-        return gi, pid
-    live_ = _transmittance(alpha.index_select(0, order), pid) >= T_MIN
+    gi, pid, alpha = gi.index_select(0, order), pid.index_select(0, order), alpha.index_select(0, order)
+    # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no gradient
+    # to the ones before them: drop them (each pixel keeps a prefix of its list, so every kept fragment's
+    # transmittance is unchanged)
+    Tk = _transmittance(alpha, pid)
+    live_ = Tk >= T_MIN
     if not bool(live_.all()):
         keep = torch.nonzero(live_, as_tuple=True)[0]
-        gi, pid = gi.index_select(0, keep), pid.index_select(0, keep)
-    return gi, pid
+        gi, pid, alpha, Tk = (t.index_select(0, keep) for t in (gi, pid, alpha, Tk))
+    return gi, pid, alpha, Tk
+
+
+class _Composite(torch.autograd.Function):
+    """Front-to-back compositing of the sorted, visible fragments into colour, alpha and depth (5, H * W),
+    with its gradient in closed form.
+
+    Fragment k of a pixel has weight w_k = alpha_k T_k, T_k = prod_{j<k} (1 - alpha_j), and adds
+    w_k (rgb_k, 1, z_k). With g the loss gradient at its pixel and v_k = (rgb_k, 1, z_k):
+    dL/d(rgb_k, z_k) = w_k (g_rgb, g_z), and, since every later T_j carries the factor (1 - alpha_k),
+    dL/dalpha_k = T_k <g, v_k> - S_k / (1 - alpha_k) with S_k = sum_{j>k} w_j <g, v_j>, a suffix sum inside
+    the pixel. alpha_k = min(o_k exp(p_k), ALPHA_MAX) with the Gaussian exponent
+    p_k = -(a dx^2 + c dy^2) / 2 - b dx dy at dx = x + 0.5 - u, dy = y + 0.5 - v; the chain rule through it
+    gives each fragment's gradient on its Gaussian's column of the table (u, v, a, b, c, o, rgb, z), summed
+    per Gaussian. Autograd would build a graph of some thirty operations over the fragments for the same
+    expressions; this is one pass (held to finite differences by ``tests/geot2v/splat/test_raster_torch.py``).
+    """
+
+    @staticmethod
+    def forward(ctx, table, gi, pid, alpha, Tk, width: int, height: int):
+        w = alpha * Tk
+        grad = ctx.needs_input_grad[0]
+        f = table.index_select(1, gi) if grad else table[6:].index_select(1, gi)
+        rgbz = f[6:] if grad else f
+        vals = torch.stack([w * rgbz[0], w * rgbz[1], w * rgbz[2], w, w * rgbz[3]])
+        img = torch.zeros(5, height * width, dtype=table.dtype, device=table.device).index_add_(1, pid, vals)
+        if grad:
+            ctx.save_for_backward(f, gi, pid, alpha, Tk, w)
+            ctx.width, ctx.n = width, table.shape[1]
+        return img
+
+    @staticmethod
+    def backward(ctx, g_img):
+        f, gi, pid, alpha, Tk, w = ctx.saved_tensors
+        g = g_img.contiguous().index_select(1, pid)  # (5, M): rgb, alpha, depth
+        gv = g[0] * f[6] + g[1] * f[7] + g[2] * f[8] + g[3] + g[4] * f[9]
+        # S_k: the pixel's total less the running sum through k, in float64 (a running sum over every fragment)
+        run = torch.cumsum((w * gv).double(), 0)
+        first = _segment_starts(pid)
+        last = torch.nonzero(torch.cat([first[1:], first.new_ones(1)]), as_tuple=True)[0]
+        S = (run[last].index_select(0, torch.cumsum(first, 0) - 1) - run).to(alpha.dtype)
+        d_raw = (Tk * gv - S / (1 - alpha)) * (alpha < ALPHA_MAX)  # the cap passes no gradient
+        u, v, ca, cb, cc, o = f[:6]
+        py = torch.div(pid.double(), ctx.width).floor_()
+        dx = (pid - py * ctx.width).to(f.dtype) + 0.5 - u
+        dy = py.to(f.dtype) + 0.5 - v
+        d_p = d_raw * alpha  # d alpha / d p = alpha below the cap
+        rows = torch.stack([d_p * (ca * dx + cb * dy), d_p * (cc * dy + cb * dx), -0.5 * d_p * dx * dx,
+                            -d_p * dx * dy, -0.5 * d_p * dy * dy, d_raw * alpha / o,
+                            w * g[0], w * g[1], w * g[2], w * g[4]])
+        grad = torch.zeros(10, ctx.n, dtype=f.dtype, device=f.device).index_add_(1, gi, rows)
+        return grad, None, None, None, None, None, None
 
 
 def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
@@ -240,16 +315,10 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     total = int(((x1 - x0) * (y1 - y0)).sum())
     if total > max_fragments:
         raise RuntimeError(f"rasterize: {total} fragments exceed max_fragments={max_fragments}")
-    table = torch.cat([uv, conic, opacities[:, None], colors, z[:, None]], 1)  # (N, 10)
-    with torch.no_grad():  # which fragments count, in compositing order, without autograd
-        gi, pid = _live_fragments(table[:, :6].detach().contiguous(), z.detach(), idx, x0, x1, y0, y1, W, H,
-                                  front_pass and total > SLICE_ABOVE * H * W)
-    f = table.index_select(0, gi)  # the surviving fragments' quantities, differentiable, in compositing order
-    f_shape, f_rgb, f_z = f.split([6, 3, 1], 1)
-    _, alpha = _fragment_alpha(f_shape, pid % W, pid // W)
-    Tk = _transmittance(alpha, pid)
-    w = (alpha * Tk * (Tk.detach() >= T_MIN))[:, None]
-    # colour, alpha and depth accumulated in one pass
-    vals = w * torch.cat([f_rgb, torch.ones_like(w), f_z], 1)
-    img = img.reshape(H * W, 5).index_add(0, pid, vals).reshape(H, W, 5)
+    # the table: one column a Gaussian (u, v, conic a, b, c, opacity, rgb, depth), gathered per fragment
+    table = torch.cat([uv.T, conic.T, opacities[None], colors.T, z[None]])
+    with torch.no_grad():  # which fragments count, in compositing order, their alpha and transmittance
+        frags = _live_fragments(table[:6].detach(), z.detach(), idx, x0, x1, y0, y1, W, H,
+                                front_pass and total > SLICE_ABOVE * H * W)
+    img = _Composite.apply(table, *frags, W, H).T.reshape(H, W, 5)  # colour, alpha, depth
     return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}

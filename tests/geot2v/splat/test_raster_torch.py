@@ -58,9 +58,13 @@ def test_rasterizer_matches_brute_force(seed):
 
 
 @pytest.mark.parametrize("seed", [4, 5])
-def test_faint_and_elongated_gaussians_match_brute_force(seed):
-    """Fragments are generated only inside the box outside which alpha < 1/255 (tighter than the
-    3-sigma square for faint or elongated Gaussians): nothing that the dense reference draws is cut."""
+def test_faint_and_elongated_gaussians_match_brute_force(seed, monkeypatch):
+    """Fragments are generated only inside the ellipse outside which alpha < 1/255, row by row (tighter than
+    the 3-sigma square and than that ellipse's box for faint or elongated Gaussians): nothing that the dense
+    reference draws is cut, and every pixel generated is one that counts, but for a rounding margin."""
+    made = []
+    span_cells = raster_torch._span_cells
+    monkeypatch.setattr(raster_torch, "_span_cells", lambda *a: made.append(span_cells(*a)) or made[-1])
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=16, seed=seed)
     g = torch.Generator().manual_seed(seed)
     scales = scales * torch.tensor([4.0, 0.3, 1.0], dtype=scales.dtype)  # elongated, at random orientations
@@ -69,6 +73,9 @@ def test_faint_and_elongated_gaussians_match_brute_force(seed):
     out = rasterize(*s)
     ref_img, ref_acc = brute_force(*s)
     assert ref_acc.sum() > 0
+    _, _, power, o = made[0]
+    counts = (o * torch.exp(power) >= ALPHA_MIN).sum()
+    assert len(power) - counts <= 0.02 * len(power), (len(power), int(counts))
     assert torch.allclose(out["rgb"], ref_img, atol=1e-9)
     assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
 
@@ -107,17 +114,16 @@ def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropp
 
 
 def test_rasterizer_gradcheck():
+    """The compositing's closed-form gradient (colour, alpha and depth; through the projection to means, scales,
+    rotations, opacities and colours) against finite differences."""
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
-    m = means.clone().requires_grad_(True)
-    c = colors.clone().requires_grad_(True)
-    o = opac.clone().requires_grad_(True)
-    s = scales.clone().requires_grad_(True)
+    ps = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
 
-    def f(m, c, o, s):
-        r = rasterize(m, quats, s, o, c, V, K, W, H)
-        return r["rgb"].sum(-1), r["alpha"]
+    def f(m, q, s, o, c):
+        r = rasterize(m, q, s, o, c, V, K, W, H)
+        return r["rgb"], r["alpha"], r["depth"]
 
-    assert torch.autograd.gradcheck(f, (m, c, o, s), eps=1e-6, atol=1e-5, rtol=1e-4)
+    assert torch.autograd.gradcheck(f, tuple(ps), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
 def test_projection_closed_form():
@@ -148,9 +154,9 @@ def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monk
     fit of a blank white clip): the sliced fragment generation makes under a fifth of the fragments and
     returns the one-pass image bit for bit and its gradients to float rounding."""
     made = []
-    box_fragments = raster_torch._box_fragments
-    monkeypatch.setattr(raster_torch, "_box_fragments", lambda *a: made.append(box_fragments(*a)[0].numel()) or
-                        box_fragments(*a))
+    span_cells = raster_torch._span_cells
+    monkeypatch.setattr(raster_torch, "_span_cells", lambda *a: made.append(span_cells(*a)[0].numel()) or
+                        span_cells(*a))
     g = torch.Generator().manual_seed(3)
     n = 4000
     means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.5, 0.5]) + torch.tensor([0.0, 0.0, 3.0])
