@@ -146,13 +146,15 @@ def _span_cells(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int):
 def _counting(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int, live: torch.Tensor | None = None):
     """The fragments of these boxes that count (alpha >= 1/255 inside the footprint, and on a ``live``
     pixel where given): Gaussian, pixel id and alpha (capped at ``ALPHA_MAX``) of each (``shape``: the
-    table's first six rows)."""
+    table's first six rows). Without ``live``, the few pixels of the spans' rounding margin that do not
+    count stay, with alpha 0: they add nothing, leave the transmittance as it is and receive no gradient,
+    which costs less than cutting them out."""
     gi, pid, power, o = _span_cells(shape, gidx, x0, x1, y0, y1, W)
     alpha = (o * torch.exp(power)).clamp(max=ALPHA_MAX)
     ok = (power <= 0) & (alpha >= ALPHA_MIN)
-    if live is not None:
-        ok &= live.index_select(0, pid)
-    ok = torch.nonzero(ok, as_tuple=True)[0]
+    if live is None:
+        return gi, pid, torch.where(ok, alpha, torch.zeros_like(alpha))
+    ok = torch.nonzero(ok & live.index_select(0, pid), as_tuple=True)[0]
     return gi.index_select(0, ok), pid.index_select(0, ok), alpha.index_select(0, ok)
 
 
@@ -215,7 +217,10 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
             if bool(live.all()):
                 live = None
         gi, pid, alpha = (torch.cat(c) for c in zip(*parts))
-    order = torch.argsort(pid * len(by_depth) + rank.index_select(0, gi))
+    key = pid * len(by_depth) + rank.index_select(0, gi)
+    if W * H * len(by_depth) < 2**31:  # a 32-bit sort where the keys fit: a third faster
+        key = key.int()
+    order = torch.argsort(key)
     gi, pid, alpha = gi.index_select(0, order), pid.index_select(0, order), alpha.index_select(0, order)
     # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no gradient
     # to the ones before them: drop them (each pixel keeps a prefix of its list, so every kept fragment's

@@ -127,15 +127,20 @@ class TrainConfig:
     }
 
 
-def _set_deterministic(mode: bool, warn_only: bool) -> None:
+def _set_deterministic(mode: bool, warn_only: bool, fill: bool | None = None) -> None:
     """``torch.use_deterministic_algorithms`` without its import of ``torch._inductor`` (to set that
     compiler's flag too; 1.5-3 s in every fresh worker process on the CPU, and the fit compiles nothing).
-    Falls back to the public call where this torch lacks the setter."""
+    Falls back to the public call where this torch lacks the setter. ``fill``: whether deterministic mode
+    also fills every new tensor's memory with NaN (torch's default; a check for reads of uninitialised
+    memory, which no operation of the fit makes, that costs a CPU fit about a tenth of its rasterizer time)."""
     setter = getattr(torch._C, "_set_deterministic_algorithms", None)
     if setter is None:
         torch.use_deterministic_algorithms(mode, warn_only=warn_only)
     else:
         setter(mode, warn_only=warn_only)
+    fill_setter = getattr(torch._C, "_set_deterministic_fill_uninitialized_memory", None)
+    if fill is not None and fill_setter is not None:
+        fill_setter(fill)
 
 
 def _fused(t: torch.Tensor):
@@ -389,13 +394,15 @@ class Trainer:
             raise ValueError(f"a pack needs one frame size, got {sorted(sizes)}")
         was = torch.are_deterministic_algorithms_enabled()
         was_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+        get_fill = getattr(torch._C, "_get_deterministic_fill_uninitialized_memory", None)
+        was_fill = get_fill() if get_fill is not None else None
         was_tf32 = torch.backends.cuda.matmul.allow_tf32
-        _set_deterministic(self.cfg.deterministic, warn_only=True)
+        _set_deterministic(self.cfg.deterministic, warn_only=True, fill=False)
         torch.backends.cuda.matmul.allow_tf32 = self.cfg.tf32
         try:
             return self._fit_pack(jobs, progress)
         finally:
-            _set_deterministic(was, warn_only=was_warn)
+            _set_deterministic(was, warn_only=was_warn, fill=was_fill)
             torch.backends.cuda.matmul.allow_tf32 = was_tf32
 
     def _fit_pack(self, jobs: list[FitJob], progress) -> list:
