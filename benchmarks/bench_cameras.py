@@ -28,7 +28,11 @@ def camera_errors(K_est, T_est, posed, K_gt, T_gt) -> dict:
 
     ok = np.asarray(posed) & np.isfinite(T_est).all((1, 2))
     if ok.sum() < 3:
-        return {"centre_err_pct": float("nan"), "rel_rot_err_deg": float("nan"), "focal_err_pct": float("nan")}
+        return {
+            "centre_err_pct": float("nan"),
+            "rel_rot_err_deg": float("nan"),
+            "focal_err_pct": float("nan"),
+        }
     ce, cg = camera_centers(T_est[ok]), camera_centers(T_gt[ok])
     s, R, t = umeyama_sim3(ce, cg)
     err = np.linalg.norm(s * ce @ R.T + t - cg, axis=1)
@@ -36,8 +40,11 @@ def camera_errors(K_est, T_est, posed, K_gt, T_gt) -> dict:
     Re, Rg = T_est[ok, :, :3], T_gt[ok, :, :3]
     rel = lambda Rs: np.einsum("nij,nkj->nik", Rs[1:], Rs[:-1])
     rot = rotation_angle_deg(rel(Re), rel(Rg))
-    return {"centre_err_pct": float(100 * err.mean() / max(L, 1e-12)), "rel_rot_err_deg": float(rot.mean()),
-            "focal_err_pct": float(100 * np.median(np.abs(K_est[ok, 0, 0] / K_gt[ok, 0, 0] - 1)))}
+    return {
+        "centre_err_pct": float(100 * err.mean() / max(L, 1e-12)),
+        "rel_rot_err_deg": float(rot.mean()),
+        "focal_err_pct": float(100 * np.median(np.abs(K_est[ok, 0, 0] / K_gt[ok, 0, 0] - 1))),
+    }
 
 
 def run_procedural(job):
@@ -53,24 +60,42 @@ def run_procedural(job):
     t0 = time.perf_counter()
     cams = ColmapCameras().estimate(frames, f"/tmp/bench_cam/{scene}_{fam}_{speed}")
     dt = time.perf_counter() - t0
-    r = {"kind": "procedural", "scene": scene, "path": fam, "speed": speed, "time_s": dt,
-         "frac_sfm": cams.evidence.get("frac_sfm", 0.0), "frac_registered": float(cams.registered.mean()),
-         "frac_posed": float(cams.posed.mean()), "confidence": cams.evidence.get("camera_confidence", 0.0),
-         "error": cams.provenance.get("error")}
+    r = {
+        "kind": "procedural",
+        "scene": scene,
+        "path": fam,
+        "speed": speed,
+        "time_s": dt,
+        "frac_sfm": cams.evidence.get("frac_sfm", 0.0),
+        "frac_registered": float(cams.registered.mean()),
+        "frac_posed": float(cams.posed.mean()),
+        "confidence": cams.evidence.get("camera_confidence", 0.0),
+        "error": cams.provenance.get("error"),
+    }
     r |= camera_errors(cams.K, cams.T_w2c, cams.registered, gt.K, gt.T_w2c)
     pairs = [0, 24, 47]
     for name in ("farneback", "dis"):
         fb = get_flow_backend(name)
-        r[f"epe_{name}"] = float(np.mean([endpoint_error(fb(frames[i], frames[i + 1]), gt.flow[i], gt.flow_valid[i])
-                                          for i in pairs]))
+        r[f"epe_{name}"] = float(
+            np.mean(
+                [
+                    endpoint_error(fb(frames[i], frames[i + 1]), gt.flow[i], gt.flow_valid[i])
+                    for i in pairs
+                ]
+            )
+        )
     fl = get_flow_backend("farneback")
     f_move = mean_flow_magnitude(np.stack([fl(frames[i], frames[i + 1]) for i in range(48)]))
     frozen, _ = apply_control("frozen", frames, gt)
-    f_frozen = mean_flow_magnitude(np.stack([fl(frozen[i], frozen[i + 1]) for i in range(0, 48, 8)]))
+    f_frozen = mean_flow_magnitude(
+        np.stack([fl(frozen[i], frozen[i + 1]) for i in range(0, 48, 8)])
+    )
     traj = trajectory_descriptors(gt.T_w2c, gt.K, size)
     r["gt_flow"] = f_move
     r["gate_moving_active"] = active_gate(f_move, traj).active
-    r["gate_frozen_active"] = active_gate(f_frozen, trajectory_descriptors(np.repeat(gt.T_w2c[:1], 49, 0))).active
+    r["gate_frozen_active"] = active_gate(
+        f_frozen, trajectory_descriptors(np.repeat(gt.T_w2c[:1], 49, 0))
+    ).active
     r["turn_gt"] = traj.turn_deg
     return r
 
@@ -88,9 +113,16 @@ def run_real(src_dict):
     frames, K, T = frames[np.sort(uniq)], g.K[np.sort(uniq)], g.T_w2c[np.sort(uniq)]
     t0 = time.perf_counter()
     cams = ColmapCameras().estimate(frames, f"/tmp/bench_cam/real_{src.name}")
-    r = {"kind": "real", "name": src.name, "n_frames": int(len(frames)), "time_s": time.perf_counter() - t0,
-         "frac_registered": float(cams.registered.mean()), "frac_posed": float(cams.posed.mean()),
-         "confidence": cams.evidence.get("camera_confidence", 0.0), "error": cams.provenance.get("error")}
+    r = {
+        "kind": "real",
+        "name": src.name,
+        "n_frames": int(len(frames)),
+        "time_s": time.perf_counter() - t0,
+        "frac_registered": float(cams.registered.mean()),
+        "frac_posed": float(cams.posed.mean()),
+        "confidence": cams.evidence.get("camera_confidence", 0.0),
+        "error": cams.provenance.get("error"),
+    }
     return r | camera_errors(cams.K, cams.T_w2c, cams.registered, K, T)
 
 
@@ -102,14 +134,25 @@ def run_generated(path):
     outs = []
     t0 = time.perf_counter()
     for k in range(2):
-        c = ColmapCameras().estimate(frames, f"/tmp/bench_cam/gen_{Path(path).parent.name}_{Path(path).stem}_{k}")
+        c = ColmapCameras().estimate(
+            frames, f"/tmp/bench_cam/gen_{Path(path).parent.name}_{Path(path).stem}_{k}"
+        )
         outs.append(c)
     a, b = outs
-    same = bool(a.frame_status == b.frame_status and np.array_equal(np.nan_to_num(a.T_w2c), np.nan_to_num(b.T_w2c)))
-    return {"kind": "generated", "name": f"{Path(path).parent.name}/{Path(path).name}",
-            "time_s": (time.perf_counter() - t0) / 2, "frac_registered": float(a.registered.mean()),
-            "frac_posed": float(a.posed.mean()), "confidence": a.evidence.get("camera_confidence", 0.0),
-            "repeatable": same, "error": a.provenance.get("error")}
+    same = bool(
+        a.frame_status == b.frame_status
+        and np.array_equal(np.nan_to_num(a.T_w2c), np.nan_to_num(b.T_w2c))
+    )
+    return {
+        "kind": "generated",
+        "name": f"{Path(path).parent.name}/{Path(path).name}",
+        "time_s": (time.perf_counter() - t0) / 2,
+        "frac_registered": float(a.registered.mean()),
+        "frac_posed": float(a.posed.mean()),
+        "confidence": a.evidence.get("camera_confidence", 0.0),
+        "repeatable": same,
+        "error": a.provenance.get("error"),
+    }
 
 
 def summarise(rows) -> dict:
@@ -119,7 +162,8 @@ def summarise(rows) -> dict:
         act = [r for r in proc if r["gate_moving_active"]]
         good = [r for r in act if r["frac_registered"] >= 0.95]
         s["procedural"] = {
-            "clips": len(proc), "active": len(act),
+            "clips": len(proc),
+            "active": len(act),
             "clips_with_ge95pct_registered": f"{len(good)}/{len(act)}",
             "median_centre_err_pct": float(np.nanmedian([r["centre_err_pct"] for r in proc])),
             "clips_centre_err_le_1pct": f"{sum(r['centre_err_pct'] <= 1 for r in good)}/{len(act)}",
@@ -132,14 +176,20 @@ def summarise(rows) -> dict:
         }
     real = [r for r in rows if r["kind"] == "real"]
     if real:
-        s["real"] = {"clips": len(real), "rel_rot_le_2deg": f"{sum(r['rel_rot_err_deg'] <= 2 for r in real)}/{len(real)}",
-                     "ge90pct_posed": f"{sum(r['frac_posed'] >= 0.9 for r in real)}/{len(real)}"}
+        s["real"] = {
+            "clips": len(real),
+            "rel_rot_le_2deg": f"{sum(r['rel_rot_err_deg'] <= 2 for r in real)}/{len(real)}",
+            "ge90pct_posed": f"{sum(r['frac_posed'] >= 0.9 for r in real)}/{len(real)}",
+        }
     gen = [r for r in rows if r["kind"] == "generated"]
     if gen:
-        s["generated"] = {"clips": len(gen), "ge95pct_posed": f"{sum(r['frac_posed'] >= 0.95 for r in gen)}/{len(gen)}",
-                          "ge95pct_registered": f"{sum(r['frac_registered'] >= 0.95 for r in gen)}/{len(gen)}",
-                          "repeatable": f"{sum(r['repeatable'] for r in gen)}/{len(gen)}",
-                          "median_time_s": float(np.median([r["time_s"] for r in gen]))}
+        s["generated"] = {
+            "clips": len(gen),
+            "ge95pct_posed": f"{sum(r['frac_posed'] >= 0.95 for r in gen)}/{len(gen)}",
+            "ge95pct_registered": f"{sum(r['frac_registered'] >= 0.95 for r in gen)}/{len(gen)}",
+            "repeatable": f"{sum(r['repeatable'] for r in gen)}/{len(gen)}",
+            "median_time_s": float(np.median([r["time_s"] for r in gen])),
+        }
     return s
 
 
@@ -169,32 +219,56 @@ def main(argv=None):
 
             for s in shared_sources(a.real):
                 if s.poses:
-                    futs.append(ex.submit(run_real, {"name": s.name, "path": s.path, "poses": s.poses, "order": s.order}))
+                    futs.append(
+                        ex.submit(
+                            run_real,
+                            {"name": s.name, "path": s.path, "poses": s.poses, "order": s.order},
+                        )
+                    )
         if a.generated:
             from geot2v.io.video import ANIM_EXT, VIDEO_EXT
 
             for p in sorted(Path(a.generated).glob("*/*")):
                 if p.suffix.lower() in VIDEO_EXT | ANIM_EXT:
                     futs.append(ex.submit(run_generated, str(p)))
-        for f in as_completed(futs):  # the JSON is rewritten after every clip: a killed run keeps what finished
+        # the JSON is rewritten after every clip: a killed run keeps what finished
+        for f in as_completed(futs):
             try:
                 rows.append(f.result())
             except Exception as e:
                 rows.append({"kind": "error", "error": f"{type(e).__name__}: {e}"})
             summary = summarise([r for r in rows if r["kind"] != "error"])
-            write_json(a.json, {"rows": rows, "summary": summary, "cpu_count": os.cpu_count(), "num_threads_per_colmap": 1,
-                                "complete": len(rows) == len(futs)})
+            write_json(
+                a.json,
+                {
+                    "rows": rows,
+                    "summary": summary,
+                    "cpu_count": os.cpu_count(),
+                    "num_threads_per_colmap": 1,
+                    "complete": len(rows) == len(futs),
+                },
+            )
     print(json.dumps(summary, indent=1))
     for r in rows:
         if r["kind"] == "procedural":
-            print(f"{r['scene']:18s} {r['path']:7s} {r['speed']:4s} reg {r['frac_registered']:.2f} "
-                  f"centre {r['centre_err_pct']:.3f}% rot {r['rel_rot_err_deg']:.3f} focal {r['focal_err_pct']:.2f}% "
-                  f"EPE fb {r['epe_farneback']:.3f} dis {r['epe_dis']:.3f} conf {r['confidence']:.2f} {r['time_s']:.0f}s")
+            print(
+                f"{r['scene']:18s} {r['path']:7s} {r['speed']:4s} reg {r['frac_registered']:.2f} "
+                f"centre {r['centre_err_pct']:.3f}% rot {r['rel_rot_err_deg']:.3f} "
+                f"focal {r['focal_err_pct']:.2f}% "
+                f"EPE fb {r['epe_farneback']:.3f} dis {r['epe_dis']:.3f} "
+                f"conf {r['confidence']:.2f} {r['time_s']:.0f}s"
+            )
         elif r["kind"] in ("real", "generated"):
-            print(f"{r['kind']:10s} {r['name']:40s} reg {r['frac_registered']:.2f} posed {r['frac_posed']:.2f} "
-                  + (f"rot {r.get('rel_rot_err_deg', float('nan')):.2f} " if r["kind"] == "real"
-                     else f"repeat {r.get('repeatable')} ")
-                  + f"conf {r['confidence']:.2f} {r['time_s']:.0f}s {r.get('error') or ''}")
+            print(
+                f"{r['kind']:10s} {r['name']:40s} reg {r['frac_registered']:.2f} "
+                f"posed {r['frac_posed']:.2f} "
+                + (
+                    f"rot {r.get('rel_rot_err_deg', float('nan')):.2f} "
+                    if r["kind"] == "real"
+                    else f"repeat {r.get('repeatable')} "
+                )
+                + f"conf {r['confidence']:.2f} {r['time_s']:.0f}s {r.get('error') or ''}"
+            )
 
 
 if __name__ == "__main__":

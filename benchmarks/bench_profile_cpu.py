@@ -1,20 +1,20 @@
 """CPU benchmark: where a ``smoke:camera=colmap`` profile's time goes, on one core.
 
 Profiles a fixed set of shared clips (generated clips round-robin over the models of
-``../shared/data/generated`` alternating with real sources of at least 49 frames, ``--clips`` in all;
-:func:`clip_set`) one after another, each
-in a fresh work folder, with every numerical library on one thread, and reports the per-stage medians
-and, inside the two costly stages, the medians of their phases: COLMAP's feature extraction, matching,
-mapping, bundle adjustment and late registration; the fit's forward (deformation, rasterizer, loss),
-backward, densification and optimizer steps. Prints a Markdown table and writes JSON (``--json``).
+``../shared/data/generated`` alternating with real sources of at least 49 frames, ``--clips`` in
+all; :func:`clip_set`) one after another, each in a fresh work folder, with every numerical library
+on one thread, and reports the per-stage medians and, inside the two costly stages, the medians of
+their phases: COLMAP's feature extraction, matching, mapping, bundle adjustment and late
+registration; the fit's forward (deformation, rasterizer, loss), backward, densification and
+optimizer steps. Prints a Markdown table and writes JSON (``--json``).
 
-``--baseline TREE`` (a checkout of other code, e.g. ``git worktree add /tmp/base <commit>``) profiles every
-clip with that code too, right before the current code on the same clip, so that both meet the same load
-on the machine; the table then shows both medians and the JSON adds, per metric, Spearman's correlation of
-the two codes' values over the clips and the median absolute change.
+``--baseline TREE`` (a checkout of other code, e.g. ``git worktree add /tmp/base <commit>``)
+profiles every clip with that code too, right before the current code on the same clip, so that both
+meet the same load on the machine; the table then shows both medians and the JSON adds, per metric,
+Spearman's correlation of the two codes' values over the clips and the median absolute change.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --clips 12 --json benchmarks/profile_cpu.json
-    OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --clips 12 --baseline /tmp/base --json out.json
+    OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --json benchmarks/profile_cpu.json
+    OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --baseline /tmp/base --json out.json
 """
 
 from __future__ import annotations
@@ -37,20 +37,46 @@ from geot2v.io.profiles import read_profile
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("GEOT2V_SHARED", ROOT.parent / "shared"))
-STAGES = ("ingest_s", "flow_s", "evidence_s", "cameras_s", "trajectory_s", "fit_s", "static_s", "metrics_s", "total_s")
+STAGES = (
+    "ingest_s",
+    "flow_s",
+    "evidence_s",
+    "cameras_s",
+    "trajectory_s",
+    "fit_s",
+    "static_s",
+    "metrics_s",
+    "total_s",
+)
 COLMAP = ("extraction_s", "matching_s", "mapping_s", "bundle_adjustment_s", "register_late_s")
 FIT = ("phase_forward_s", "phase_backward_s", "phase_densify_s", "phase_optimizer_s")
 
 
 def clip_set(n: int) -> list[Path]:
-    """The benchmark's clips, fixed: generated clips taken round-robin over the models (sorted) and real
-    sources' frame folders of at least 49 frames (sorted), alternating, ``n`` in all."""
+    """The benchmark's clips, fixed: generated clips taken round-robin over the models (sorted) and
+    real sources' frame folders of at least 49 frames (sorted), alternating, ``n`` in all."""
     gen_root = SHARED / "data" / "generated"
-    by_model = [sorted(p for p in d.iterdir() if p.suffix in (".mp4", ".gif", ".webm"))
-                for d in sorted(gen_root.iterdir()) if d.is_dir()] if gen_root.is_dir() else []
-    gen = [clips[i] for i in range(max(map(len, by_model), default=0)) for clips in by_model if i < len(clips)]
-    real = sorted(p for p in (SHARED / "data" / "real_static").glob("*/images") if len(list(p.iterdir())) >= 49)
-    mixed = [c for pair in zip(gen, real) for c in pair] + gen[len(real):] + real[len(gen):]
+    by_model = (
+        [
+            sorted(p for p in d.iterdir() if p.suffix in (".mp4", ".gif", ".webm"))
+            for d in sorted(gen_root.iterdir())
+            if d.is_dir()
+        ]
+        if gen_root.is_dir()
+        else []
+    )
+    gen = [
+        clips[i]
+        for i in range(max(map(len, by_model), default=0))
+        for clips in by_model
+        if i < len(clips)
+    ]
+    real = sorted(
+        p
+        for p in (SHARED / "data" / "real_static").glob("*/images")
+        if len(list(p.iterdir())) >= 49
+    )
+    mixed = [c for pair in zip(gen, real) for c in pair] + gen[len(real) :] + real[len(gen) :]
     return mixed[:n]
 
 
@@ -58,25 +84,56 @@ METRICS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr
 
 
 def profile_one(clip: Path, work: Path, preset: str, tree: Path = ROOT) -> dict:
-    """One clip profiled in a child process on one thread by the code of ``tree``; its profile's timings,
-    phases and metrics."""
-    env = dict(os.environ, PYTHONPATH=str(tree),
-               **{v: "1" for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                                   "OPENCV_FOR_THREADS_NUM")})
+    """One clip profiled in a child process on one thread by the code of ``tree``; its profile's
+    timings, phases and metrics."""
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(tree),
+        **{
+            v: "1"
+            for v in (
+                "OMP_NUM_THREADS",
+                "MKL_NUM_THREADS",
+                "OPENBLAS_NUM_THREADS",
+                "OPENCV_FOR_THREADS_NUM",
+            )
+        },
+    )
     if work.exists():  # a fresh folder: no stage cache may answer for a timing
         shutil.rmtree(work)
     t0 = time.perf_counter()
-    rc = subprocess.run([sys.executable, "-m", "geot2v.cli", "profile", str(clip), "--preset", preset,
-                         "--out", str(work)], env=env, cwd=tree, capture_output=True, text=True).returncode
+    rc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "geot2v.cli",
+            "profile",
+            str(clip),
+            "--preset",
+            preset,
+            "--out",
+            str(work),
+        ],
+        env=env,
+        cwd=tree,
+        capture_output=True,
+        text=True,
+    ).returncode
     wall = time.perf_counter() - t0
     prof = read_profile(work / "profile.json")
-    cams = ((prof.cameras or {}).get("provenance") or {}).get("timings") or {}
-    fit = ((prof.fit or {}).get("timings") or {})
+    cams = prof.cameras.provenance.get("timings") or {} if prof.cameras is not None else {}
+    fit = prof.fit.timings if prof.fit is not None else {}
     values = {k: (prof.metrics or {}).get(k) for k in METRICS}
-    return {"clip": str(clip.relative_to(SHARED)), "ok": prof.status.ok, "rc": rc, "wall_s": wall,
-            "stages": {k: prof.timings.get(k) for k in STAGES},
-            "colmap": {k: cams.get(k) for k in COLMAP}, "fit": {k: fit.get(k) for k in FIT},
-            "metrics": {k: v for k, v in values.items() if isinstance(v, (int, float))}}
+    return {
+        "clip": str(clip.relative_to(SHARED)),
+        "ok": prof.status.ok,
+        "rc": rc,
+        "wall_s": wall,
+        "stages": {k: prof.timings.get(k) for k in STAGES},
+        "colmap": {k: cams.get(k) for k in COLMAP},
+        "fit": {k: fit.get(k) for k in FIT},
+        "metrics": {k: v for k, v in values.items() if isinstance(v, (int, float))},
+    }
 
 
 def _median(rows: list[dict], part: str, key: str):
@@ -95,25 +152,40 @@ def table(rows: list[dict], base: list[dict] | None = None) -> str:
     for part, keys in (("stages", STAGES), ("colmap", COLMAP), ("fit", FIT)):
         for k in keys:
             n = sum(r[part].get(k) is not None for r in rows)
-            cells = ([_fmt(_median(base, part, k))] if base else []) + [_fmt(_median(rows, part, k)), str(n)]
-            lines.append(f"| {part}: {k.removesuffix('_s').removeprefix('phase_')} | " + " | ".join(cells) + " |")
+            cells = ([_fmt(_median(base, part, k))] if base else []) + [
+                _fmt(_median(rows, part, k)),
+                str(n),
+            ]
+            lines.append(
+                f"| {part}: {k.removesuffix('_s').removeprefix('phase_')} | "
+                + " | ".join(cells)
+                + " |"
+            )
     return "\n".join(lines)
 
 
 def agreement(rows: list[dict], base: list[dict]) -> dict:
-    """Per metric, over the clips both codes profiled: n, Spearman's rho of the two codes' values and the
-    median absolute change."""
+    """Per metric, over the clips both codes profiled: n, Spearman's rho of the two codes' values
+    and the median absolute change."""
     out = {}
     for k in METRICS:
-        pairs = [(b["metrics"][k], r["metrics"][k]) for r, b in zip(rows, base)
-                 if k in r["metrics"] and k in b["metrics"] and math.isfinite(r["metrics"][k])
-                 and math.isfinite(b["metrics"][k])]
+        pairs = [
+            (b["metrics"][k], r["metrics"][k])
+            for r, b in zip(rows, base)
+            if k in r["metrics"]
+            and k in b["metrics"]
+            and math.isfinite(r["metrics"][k])
+            and math.isfinite(b["metrics"][k])
+        ]
         if len(pairs) < 3:
             out[k] = {"n": len(pairs), "spearman": None, "median_abs_change": None}
             continue
         old, new = map(list, zip(*pairs))
-        out[k] = {"n": len(pairs), "spearman": float(spearmanr(old, new)[0]),
-                  "median_abs_change": statistics.median(abs(a - b) for a, b in pairs)}
+        out[k] = {
+            "n": len(pairs),
+            "spearman": float(spearmanr(old, new)[0]),
+            "median_abs_change": statistics.median(abs(a - b) for a, b in pairs),
+        }
     return out
 
 
@@ -121,7 +193,9 @@ def agreement_table(agree: dict) -> str:
     """The agreement of the two codes' metrics as Markdown."""
     lines = ["| metric | n | Spearman | median abs change |", "|---|---:|---:|---:|"]
     for k, a in agree.items():
-        lines.append(f"| {k} | {a['n']} | {_fmt(a['spearman'], 3)} | {_fmt(a['median_abs_change'], 4)} |")
+        lines.append(
+            f"| {k} | {a['n']} | {_fmt(a['spearman'], 3)} | {_fmt(a['median_abs_change'], 4)} |"
+        )
     return "\n".join(lines)
 
 
@@ -131,7 +205,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="smoke:camera=colmap")
     ap.add_argument("--work", default="/tmp/bench_profile_cpu")
     ap.add_argument("--json", required=True)
-    ap.add_argument("--baseline", type=Path, default=None, help="a checkout of the code to compare against")
+    ap.add_argument(
+        "--baseline", type=Path, default=None, help="a checkout of the code to compare against"
+    )
     a = ap.parse_args(argv)
     clips = clip_set(a.clips)
     if len(clips) < a.clips:
@@ -143,13 +219,29 @@ def main(argv=None) -> int:
         rows.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset))
         r = rows[-1]
         was = f" (baseline {base[-1]['stages']['total_s'] or 0:.1f} s)" if a.baseline else ""
-        print(f"[{i + 1}/{len(clips)}] {r['clip']}: {'ok' if r['ok'] else 'not ok'} {r['stages']['total_s'] or 0:.1f} s"
-              f"{was}", file=sys.stderr, flush=True)
-    out = {"preset": a.preset, "machine": platform.processor() or platform.machine(), "cores_used": 1,
-           "git": _git(ROOT), "date": time.strftime("%Y-%m-%d"), "clips": rows, "median": _medians(rows)}
+        print(
+            f"[{i + 1}/{len(clips)}] {r['clip']}: {'ok' if r['ok'] else 'not ok'} "
+            f"{r['stages']['total_s'] or 0:.1f} s"
+            f"{was}",
+            file=sys.stderr,
+            flush=True,
+        )
+    out = {
+        "preset": a.preset,
+        "machine": platform.processor() or platform.machine(),
+        "cores_used": 1,
+        "git": _git(ROOT),
+        "date": time.strftime("%Y-%m-%d"),
+        "clips": rows,
+        "median": _medians(rows),
+    }
     if a.baseline:
-        out["baseline"] = {"git": _git(a.baseline), "clips": base, "median": _medians(base),
-                           "agreement": agreement(rows, base)}
+        out["baseline"] = {
+            "git": _git(a.baseline),
+            "clips": base,
+            "median": _medians(base),
+            "agreement": agreement(rows, base),
+        }
     Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
     print(table(rows, base or None))
     if a.baseline:
@@ -159,13 +251,16 @@ def main(argv=None) -> int:
 
 
 def _git(tree: Path) -> str:
-    return subprocess.run(["git", "-C", str(tree), "rev-parse", "--short=12", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()
+    return subprocess.run(
+        ["git", "-C", str(tree), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
 
 
 def _medians(rows: list[dict]) -> dict:
-    return {part: {k: _median(rows, part, k) for k in keys}
-            for part, keys in (("stages", STAGES), ("colmap", COLMAP), ("fit", FIT))}
+    return {
+        part: {k: _median(rows, part, k) for k in keys}
+        for part, keys in (("stages", STAGES), ("colmap", COLMAP), ("fit", FIT))
+    }
 
 
 if __name__ == "__main__":

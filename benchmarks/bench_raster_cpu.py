@@ -4,7 +4,8 @@ the demo). ``--baseline FILE`` times another version of ``raster_torch.py`` besi
 in the same process and on the same scenes, e.g. the version before a change:
 
     git show 52ce903^:geot2v/splat/raster_torch.py > /tmp/raster_before.py
-    python benchmarks/bench_raster_cpu.py --baseline /tmp/raster_before.py --json benchmarks/raster_cpu.json
+    python benchmarks/bench_raster_cpu.py --baseline /tmp/raster_before.py \\
+        --json benchmarks/raster_cpu.json
 """
 
 from __future__ import annotations
@@ -19,8 +20,15 @@ from pathlib import Path
 
 import torch
 
-SCENES = [(5_500, 0.02, 64), (5_500, 0.05, 64), (20_000, 0.02, 64), (20_000, 0.02, 256),
-          (3_000, 0.3, 64), (4_000, 0.6, 64)]  # (N, max scale, side); the last two overlap deeply and saturate
+# (N, max scale, side); the last two overlap deeply and saturate
+SCENES = [
+    (5_500, 0.02, 64),
+    (5_500, 0.05, 64),
+    (20_000, 0.02, 64),
+    (20_000, 0.02, 256),
+    (3_000, 0.3, 64),
+    (4_000, 0.6, 64),
+]
 
 
 def _scene(n: int, scale: float, seed: int = 0):
@@ -65,7 +73,9 @@ def _smoke_profile() -> dict:
     from geot2v.profile import Profiler
 
     with tempfile.TemporaryDirectory() as d:
-        frames, gt = render_clip("indoor_room", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 2))
+        frames, gt = render_clip(
+            "indoor_room", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 2)
+        )
         clip, gt_path = Path(d) / "clip.mp4", Path(d) / "gt.npz"
         write_mp4(clip, frames, 8.0)
         gt.save(gt_path)
@@ -73,8 +83,13 @@ def _smoke_profile() -> dict:
         prof = Profiler("smoke", out=Path(d) / "p").run(str(clip), gt_path=str(gt_path)).to_dict()
         wall = time.perf_counter() - t
     tm, m = prof["timings"], prof["metrics"]
-    return {"wall_s": wall, "fit_s": tm.get("fit_s"), "static_s": tm.get("static_s"), "cemr": m.get("cemr"),
-            "e_med": m.get("e_med")}
+    return {
+        "wall_s": wall,
+        "fit_s": tm.get("fit_s"),
+        "static_s": tm.get("static_s"),
+        "cemr": m.get("cemr"),
+        "e_med": m.get("e_med"),
+    }
 
 
 def main(argv=None):
@@ -97,14 +112,26 @@ def main(argv=None):
         for name, fn in impls:
             row[f"{name}_ms"] = _time_view(fn, params, side, a.reps)
         rows.append(row)
-        print(f"| {n} | {scale} | {side}^2 | " + " | ".join(f"{row[f'{k}_ms']:.1f}" for k, _ in impls) + " |")
-    result = {"threads": torch.get_num_threads(), "cpu_count": os.cpu_count(), "machine": platform.processor(),
-              "torch": torch.__version__, "views": rows}
+        print(
+            f"| {n} | {scale} | {side}^2 | "
+            + " | ".join(f"{row[f'{k}_ms']:.1f}" for k, _ in impls)
+            + " |"
+        )
+    result = {
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.processor(),
+        "torch": torch.__version__,
+        "views": rows,
+    }
     if not a.no_profile:
         result["smoke_profile"] = _smoke_profile()
         sp = result["smoke_profile"]
-        print(f"smoke profile of one 49-frame 64^2 orbit: {sp['wall_s']:.1f} s (fit {sp['fit_s']:.1f} s, "
-              f"static {sp['static_s']:.1f} s), CEMR {sp['cemr']:.4f}")
+        print(
+            f"smoke profile of one 49-frame 64^2 orbit: {sp['wall_s']:.1f} "
+            f"s (fit {sp['fit_s']:.1f} s, "
+            f"static {sp['static_s']:.1f} s), CEMR {sp['cemr']:.4f}"
+        )
     write_json(a.json, result)
 
 

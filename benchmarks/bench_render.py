@@ -1,6 +1,6 @@
 """Render time of a 49-frame 256^2 procedural clip (with ground truth) per scene type, one core.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_render.py --json benchmarks/render.json
+OMP_NUM_THREADS=1 python benchmarks/bench_render.py --json benchmarks/render.json
 """
 
 from __future__ import annotations
@@ -28,8 +28,17 @@ def main(argv=None):
         dt = time.perf_counter() - t
         rows.append({"scene": kind, "path": "orbit", "seconds": dt})
         print(f"| {kind} | orbit | {dt:.1f} |")
-    write_json(a.json, {"rows": rows, "size": a.size, "ss": a.ss, "omp_threads": os.environ.get("OMP_NUM_THREADS"),
-                        "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()})
+    write_json(
+        a.json,
+        {
+            "rows": rows,
+            "size": a.size,
+            "ss": a.ss,
+            "omp_threads": os.environ.get("OMP_NUM_THREADS"),
+            "machine": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+        },
+    )
 
 
 if __name__ == "__main__":

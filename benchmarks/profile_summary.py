@@ -1,11 +1,13 @@
 """Per-stage wall time, fit speed, peak memory and headline metrics of finished profiles.
 
-    python benchmarks/profile_summary.py RUN/clips/M/x_0/profile.json [...] [--json OUT.json] [--note TEXT]
+    python benchmarks/profile_summary.py RUN/clips/M/x_0/profile.json [...] \\
+        [--json OUT.json] [--note TEXT]
 
-Reads only what ``geot2v profile`` wrote (``profile.json``), so a profile returned from the GPU machine
-summarises the same way as one made here. Prints one Markdown row per profile and, with ``--json``,
-writes the rows (plus ``--note``, e.g. how the camera stage was run) as a list.
+Reads only what ``geot2v profile`` wrote (``profile.json``), so a profile returned from the GPU
+machine summarises the same way as one made here. Prints one Markdown row per profile and, with
+``--json``, writes the rows (plus ``--note``, e.g. how the camera stage was run) as a list.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,7 +20,18 @@ from geot2v.io.atomic import write_json
 from geot2v.io.profiles import read_profile
 from geot2v.records import ClipProfile
 
-HEADLINE = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_fit", "psnr_med", "camera_confidence")
+HEADLINE = (
+    "flow",
+    "turn",
+    "e_fit",
+    "e_med",
+    "cemr",
+    "sf_gap",
+    "e_deform",
+    "psnr_fit",
+    "psnr_med",
+    "camera_confidence",
+)
 
 
 def summarise(path: Path) -> dict:
@@ -30,24 +43,41 @@ def summarise(path: Path) -> dict:
 
 
 def _summarise(prof: ClipProfile) -> dict:
-    fit = prof.fit or {}
-    t = fit.get("timings") or {}
+    fit = prof.fit
+    if fit is None:
+        raise KeyError("fit")
+    t = fit.timings or {}
     pv = prof.provenance
     cfg = pv.preset_config["train"]
     warm_its = min(cfg["warmup"], cfg["iterations"]) if cfg["deform"] else cfg["iterations"]
     deform_its = cfg["iterations"] - warm_its
-    per_it = {"warmup": 1e3 * t["warmup_s"] / warm_its if t.get("warmup_s") and warm_its else math.nan,
-              "deform": 1e3 * t["deform_s"] / deform_its if t.get("deform_s") and deform_its else math.nan}
-    hist = fit.get("history") or []
+    per_it = {
+        "warmup": 1e3 * t["warmup_s"] / warm_its if t.get("warmup_s") and warm_its else math.nan,
+        "deform": 1e3 * t["deform_s"] / deform_its
+        if t.get("deform_s") and deform_its
+        else math.nan,
+    }
+    hist = fit.history or []
     return {
-        "clip": prof.input.source, "clip_id": prof.clip_id, "card": pv.device_name,
-        "rasterizer": pv.backends.get("rasterizer"), "git": pv.git, "preset": pv.preset,
-        "iterations": cfg["iterations"], "size": prof.input.fair_format["size"], "tf32": cfg.get("tf32"),
-        "stage_s": prof.timings, "fit_timings": t, "fit_ms_per_it": per_it,
-        "peak_gpu_gib": t.get("peak_gpu_gib", math.nan), "clips_in_pack": t.get("clips_in_pack", 1),
-        "n_init_points": fit.get("n_init_points"), "final_gaussians": fit.get("n_gaussians"),
+        "clip": prof.input.source,
+        "clip_id": prof.clip_id,
+        "card": pv.device_name,
+        "rasterizer": pv.backends.get("rasterizer"),
+        "git": pv.git,
+        "preset": pv.preset,
+        "iterations": cfg["iterations"],
+        "size": prof.input.fair_format["size"],
+        "tf32": cfg.get("tf32"),
+        "stage_s": prof.timings,
+        "fit_timings": t,
+        "fit_ms_per_it": per_it,
+        "peak_gpu_gib": t.get("peak_gpu_gib", math.nan),
+        "clips_in_pack": t.get("clips_in_pack", 1),
+        "n_init_points": fit.n_init_points,
+        "final_gaussians": fit.n_gaussians,
         "gaussians_every_1000": [h["n_gaussians"] for h in hist if h["iteration"] % 1000 == 0],
-        "metrics": {k: prof.metrics.get(k) for k in HEADLINE}, "status_ok": prof.status.ok,
+        "metrics": {k: prof.metrics.get(k) for k in HEADLINE},
+        "status_ok": prof.status.ok,
     }
 
 
@@ -62,15 +92,23 @@ def main(argv=None) -> None:
     except GeoT2VError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    print("| clip | card | pack | whole s | fit s | warm-up ms/it | deform ms/it | peak GiB | Gaussians | "
-          "PSNR fit/med | CEMR | Δ_stat | E_deform |")
+    print(
+        "| clip | card | pack | whole s | fit s | warm-up "
+        "ms/it | deform ms/it | peak GiB | Gaussians | "
+        "PSNR fit/med | CEMR | Δ_stat | E_deform |"
+    )
     print("|" + "---|" * 13)
     for r in rows:
         m = r["metrics"]
-        print(f"| {r['clip_id']} | {r['card']} | {r['clips_in_pack']} | {r['stage_s'].get('total_s', math.nan):.1f} | "
-              f"{r['stage_s'].get('fit_s', math.nan):.1f} | {r['fit_ms_per_it']['warmup']:.1f} | "
-              f"{r['fit_ms_per_it']['deform']:.1f} | {r['peak_gpu_gib']:.2f} | {r['final_gaussians']} | "
-              f"{m['psnr_fit']:.2f}/{m['psnr_med']:.2f} | {m['cemr']:.3f} | {m['sf_gap']:.4f} | {m['e_deform']:.4g} |")
+        print(
+            f"| {r['clip_id']} | {r['card']} | {r['clips_in_pack']} "
+            f"| {r['stage_s'].get('total_s', math.nan):.1f} | "
+            f"{r['stage_s'].get('fit_s', math.nan):.1f} | {r['fit_ms_per_it']['warmup']:.1f} | "
+            f"{r['fit_ms_per_it']['deform']:.1f} | {r['peak_gpu_gib']:.2f} "
+            f"| {r['final_gaussians']} | "
+            f"{m['psnr_fit']:.2f}/{m['psnr_med']:.2f} | {m['cemr']:.3f} "
+            f"| {m['sf_gap']:.4f} | {m['e_deform']:.4g} |"
+        )
     if args.json:
         for r in rows:
             r["note"] = args.note

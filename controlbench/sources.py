@@ -51,12 +51,15 @@ def read_llff_poses(path: str | Path, image_hw: tuple[int, int]):
         raise InputError(path, f"expected an (N, 17) array, got {pb.shape}")
     m = pb[:, :15].reshape(-1, 3, 5)
     h0, w0, f0 = m[0, :, 4]
-    c2w = np.concatenate([m[:, :, 1:2], m[:, :, 0:1], -m[:, :, 2:3], m[:, :, 3:4]], 2)  # -> right, down, fwd
+    # -> right, down, fwd
+    c2w = np.concatenate([m[:, :, 1:2], m[:, :, 0:1], -m[:, :, 2:3], m[:, :, 3:4]], 2)
     R = np.transpose(c2w[:, :, :3], (0, 2, 1))
     t = -np.einsum("nij,nj->ni", R, c2w[:, :, 3])
     h, w = image_hw
     f = f0 * w / w0
-    K = np.repeat(np.array([[f, 0, w / 2.0], [0, f * h / h0 * h0 / h, h / 2.0], [0, 0, 1]])[None], len(pb), 0)
+    K = np.repeat(
+        np.array([[f, 0, w / 2.0], [0, f * h / h0 * h0 / h, h / 2.0], [0, 0, 1]])[None], len(pb), 0
+    )
     K[:, 1, 1] = f0 * h / h0
     return K, np.concatenate([R, t[..., None]], 2)
 
@@ -88,11 +91,11 @@ def read_re10k_poses(path: str | Path, image_hw: tuple[int, int]):
 
 
 def read_nerf_poses(path: str | Path, names: list[str], image_hw: tuple[int, int]):
-    """NeRF ``transforms.json`` (Blender / instant-ngp / nerfstudio layout): per frame a ``file_path``
-    and a camera-to-world ``transform_matrix`` with OpenGL axes (x right, y up, z back); intrinsics
-    from ``fl_x``/``fl_y``/``cx``/``cy`` (with ``w``/``h``) or ``camera_angle_x``, at top level or per
-    frame. Returns K (N,3,3), T (N,3,4) for images ``names`` of ``image_hw``; NaN where a name has
-    no frame."""
+    """NeRF ``transforms.json`` (Blender / instant-ngp / nerfstudio layout): per frame a
+    ``file_path`` and a camera-to-world ``transform_matrix`` with OpenGL axes (x right, y up, z
+    back); intrinsics from ``fl_x``/``fl_y``/``cx``/``cy`` (with ``w``/``h``) or ``camera_angle_x``,
+    at top level or per frame. Returns K (N,3,3), T (N,3,4) for images ``names`` of ``image_hw``;
+    NaN where a name has no frame."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -154,17 +157,21 @@ def trajectory_order(T_w2c: np.ndarray) -> np.ndarray:
 
 def image_step(frames: np.ndarray, order=None) -> float:
     """Median mean absolute difference between consecutive frames (grey, 32x32), in ``order``."""
-    g = np.stack([cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
-                  for f in frames]).astype(np.float32)
+    g = np.stack(
+        [
+            cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
+            for f in frames
+        ]
+    ).astype(np.float32)
     g = g if order is None else g[np.asarray(order)]
     return float(np.median(np.abs(np.diff(g, axis=0)).mean((1, 2))))
 
 
 def is_path_order(T_w2c: np.ndarray, frames: np.ndarray, chain: np.ndarray | None = None) -> bool:
-    """Whether views in their given (file) order already follow a path. Not so when the file order has
-    pose breaks (:func:`pose_breaks`) that the nearest-neighbour chain of poses removes *and* the
-    images change less along the chain: an unordered multi-view set. A video whose reference poses
-    jump stays in file order (its images are continuous there)."""
+    """Whether views in their given (file) order already follow a path. Not so when the file order
+    has pose breaks (:func:`pose_breaks`) that the nearest-neighbour chain of poses removes *and*
+    the images change less along the chain: an unordered multi-view set. A video whose reference
+    poses jump stays in file order (its images are continuous there)."""
     chain = trajectory_order(T_w2c) if chain is None else chain
     breaks = pose_breaks(T_w2c)
     if not breaks or len(pose_breaks(T_w2c[chain])) >= len(breaks):
@@ -173,9 +180,9 @@ def is_path_order(T_w2c: np.ndarray, frames: np.ndarray, chain: np.ndarray | Non
 
 
 def pose_breaks(T_w2c: np.ndarray, max_turn_deg: float = 60.0) -> list[int]:
-    """Indices ``i`` where the reference rotation jumps by more than ``max_turn_deg`` from view ``i``
-    to ``i + 1``: no hand-held or video path turns that far between neighbouring views, so the poses
-    there are wrong (a sub-trajectory across one gets no reference cameras)."""
+    """Indices ``i`` where the reference rotation jumps by more than ``max_turn_deg`` from view
+    ``i`` to ``i + 1``: no hand-held or video path turns that far between neighbouring views, so the
+    poses there are wrong (a sub-trajectory across one gets no reference cameras)."""
     R = T_w2c[:, :3, :3]
     return [int(i) for i in np.flatnonzero(rotation_angle_deg(R[1:], R[:-1]) > max_turn_deg)]
 
@@ -185,13 +192,15 @@ class RealSource:
     """A real static acquisition: a frame folder or video, with optional poses.
 
     ``order="file"`` keeps the file (or video) order; ``order="poses"`` reorders the views of an
-    unordered multi-view set along a path with :func:`trajectory_order` (needs poses); ``"auto"`` does
-    so only where the file order is not a path (:func:`is_path_order`).
+    unordered multi-view set along a path with :func:`trajectory_order` (needs poses); ``"auto"``
+    does so only where the file order is not a path (:func:`is_path_order`).
     """
 
     name: str
     path: str
-    poses: str | None = None  # path to a COLMAP model dir, poses_bounds.npy, transforms.json or RE10K .txt
+    poses: str | None = (
+        None  # path to a COLMAP model dir, poses_bounds.npy, transforms.json or RE10K .txt
+    )
     fps: float | None = None
     order: str = "file"
 
@@ -208,13 +217,22 @@ class RealSource:
                 clip = clip.replace(frames=clip.frames[:n])
                 K, T = K[:n], T[:n]
             ok = np.isfinite(K).all((1, 2)) & np.isfinite(T).all((1, 2))
-            gt = gt.replace(K=K, T_w2c=T, notes={**gt.notes, "pose_source": str(self.poses),
-                                                 "posed_frames": int(ok.sum())})
+            gt = gt.replace(
+                K=K,
+                T_w2c=T,
+                notes={**gt.notes, "pose_source": str(self.poses), "posed_frames": int(ok.sum())},
+            )
             if self.order in ("poses", "auto") and ok.all():
                 o = trajectory_order(T)
                 if self.order == "poses" or not is_path_order(T, clip.frames, o):
-                    clip = clip.replace(frames=clip.frames[o], meta={**clip.meta, "view_order": o.tolist()})
-                    gt = gt.replace(K=K[o], T_w2c=T[o], notes={**gt.notes, "order": "poses (nearest-neighbour chain)"})
+                    clip = clip.replace(
+                        frames=clip.frames[o], meta={**clip.meta, "view_order": o.tolist()}
+                    )
+                    gt = gt.replace(
+                        K=K[o],
+                        T_w2c=T[o],
+                        notes={**gt.notes, "order": "poses (nearest-neighbour chain)"},
+                    )
             if ok.all():
                 breaks = pose_breaks(gt.T_w2c)
                 if breaks:
@@ -245,7 +263,9 @@ class RealSource:
         if q.suffix == ".json":
             names = [f.name for f in list_frames(p)] if p.is_dir() else []
             return read_nerf_poses(q, names, clip.hw)
-        raise InputError(q, "unknown pose format (expected a COLMAP model dir, .npy, .json or .txt)")
+        raise InputError(
+            q, "unknown pose format (expected a COLMAP model dir, .npy, .json or .txt)"
+        )
 
 
 @dataclass(frozen=True)
@@ -265,11 +285,17 @@ class Window:
         return idx[::-1] if self.reverse else idx
 
 
-def distinct_windows(n_src: int, strides=(1, 2), length: int = 49, seed: int = 0, reverse: bool = True,
-                     max_shared: int | None = None) -> list[Window]:
-    """Sub-trajectories of ``length`` distinct source frames (no padding), no two of which share more
-    than ``max_shared`` source frames (default: half of ``length``, rounded down), in a seeded order,
-    each with a seeded direction.
+def distinct_windows(
+    n_src: int,
+    strides=(1, 2),
+    length: int = 49,
+    seed: int = 0,
+    reverse: bool = True,
+    max_shared: int | None = None,
+) -> list[Window]:
+    """Sub-trajectories of ``length`` distinct source frames (no padding), no two of which share
+    more than ``max_shared`` source frames (default: half of ``length``, rounded down), in a seeded
+    order, each with a seeded direction.
 
     Runs are taken greedily, stride by stride (smallest first) and start by start, so a source gives
     as many as the overlap rule allows along that order; a source shorter than ``length`` frames at
@@ -291,11 +317,16 @@ def distinct_windows(n_src: int, strides=(1, 2), length: int = 49, seed: int = 0
     rng = np.random.default_rng(seed)
     order = rng.permutation(len(taken))
     flips = rng.random(len(taken)) < 0.5
-    return [Window(taken[i][0].start, taken[i][0].stride, length, reverse=bool(reverse and flips[i])) for i in order]
+    return [
+        Window(taken[i][0].start, taken[i][0].stride, length, reverse=bool(reverse and flips[i]))
+        for i in order
+    ]
 
 
 # ------------------------------------------------------------------------------------ source kinds
-CONTINUITY_MAX = 0.6  # consecutive-frame step over the step between random frames: above it, views far apart
+CONTINUITY_MAX = (
+    0.6  # consecutive-frame step over the step between random frames: above it, views far apart
+)
 BREAK_MAX = 5.0  # a consecutive step this many times the median step is a cut in the capture
 
 
@@ -305,10 +336,10 @@ class SourceKind:
 
     ``continuous``: a continuous acquisition, consecutive frames close in image content (the median
     step between neighbours at most ``CONTINUITY_MAX`` of the step between random frames, none over
-    ``BREAK_MAX`` times the median) and in file order (an unordered set that had to be reordered along
-    its poses is not one); its 49-frame runs are public-real clips. ``view_set``: anything else (an
-    unordered multi-view set, views far apart); it gives no public-real clip. ``override`` names a
-    spec's decision where it replaced the measured one.
+    ``BREAK_MAX`` times the median) and in file order (an unordered set that had to be reordered
+    along its poses is not one); its 49-frame runs are public-real clips. ``view_set``: anything
+    else (an unordered multi-view set, views far apart); it gives no public-real clip. ``override``
+    names a spec's decision where it replaced the measured one.
     """
 
     name: str
@@ -327,12 +358,17 @@ class SourceKind:
 
 
 def _grey_thumbs(frames: np.ndarray) -> np.ndarray:
-    return np.stack([cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
-                     for f in frames]).astype(np.float32)
+    return np.stack(
+        [
+            cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (32, 32), interpolation=cv2.INTER_AREA)
+            for f in frames
+        ]
+    ).astype(np.float32)
 
 
 def classify(name: str, clip: Clip, gt: GroundTruth, override: str = "") -> SourceKind:
-    """The kind of source ``name`` (loaded as ``clip``, ``gt``) from its frames and poses (:class:`SourceKind`)."""
+    """The kind of source ``name`` (loaded as ``clip``, ``gt``) from its frames and poses
+    (:class:`SourceKind`)."""
     g = _grey_thumbs(clip.frames)
     steps = np.abs(np.diff(g, axis=0)).mean((1, 2))
     rng = np.random.default_rng(0)
@@ -344,22 +380,41 @@ def classify(name: str, clip: Clip, gt: GroundTruth, override: str = "") -> Sour
     if reordered:
         kind, reason = "view_set", "its file order is not a path (reordered along its poses)"
     elif continuity > CONTINUITY_MAX:
-        kind, reason = "view_set", f"neighbouring views far apart (step ratio {continuity:.2f} > {CONTINUITY_MAX})"
+        kind, reason = (
+            "view_set",
+            f"neighbouring views far apart (step ratio {continuity:.2f} > {CONTINUITY_MAX})",
+        )
     elif break_ratio > BREAK_MAX:
-        kind, reason = "view_set", f"a cut in the capture (a step {break_ratio:.1f}x the median > {BREAK_MAX})"
+        kind, reason = (
+            "view_set",
+            f"a cut in the capture (a step {break_ratio:.1f}x the median > {BREAK_MAX})",
+        )
     else:
-        kind, reason = "continuous", f"step ratio {continuity:.2f}, largest step {break_ratio:.1f}x the median"
+        kind, reason = (
+            "continuous",
+            f"step ratio {continuity:.2f}, largest step {break_ratio:.1f}x the median",
+        )
     if override and override != kind:
         reason = f"{override} by the spec (measured: {kind}, {reason})"
         kind = override
-    return SourceKind(name, kind, clip.n_frames, round(continuity, 4), round(break_ratio, 3), reordered,
-                      gt.has_cameras, reason, override)
+    return SourceKind(
+        name,
+        kind,
+        clip.n_frames,
+        round(continuity, 4),
+        round(break_ratio, 3),
+        reordered,
+        gt.has_cameras,
+        reason,
+        override,
+    )
 
 
 def split_of(name: str, salt: str = "controlbench-split-1", calibration_share: int = 4) -> str:
-    """The split of source ``name``: ``calibration`` for about one source in ``calibration_share`` (by a
-    salted hash of its name: deterministic, and a new source falls in a split of its own), else
-    ``validation``. Control strengths are chosen on the first, a committed validation judged on the second.
+    """The split of source ``name``: ``calibration`` for about one source in ``calibration_share``
+    (by a salted hash of its name: deterministic, and a new source falls in a split of its own),
+    else ``validation``. Control strengths are chosen on the first, a committed validation judged on
+    the second.
 
     >>> split_of("bird"), split_of("batmobile")
     ('calibration', 'validation')
@@ -368,7 +423,9 @@ def split_of(name: str, salt: str = "controlbench-split-1", calibration_share: i
     return "calibration" if h % calibration_share == 0 else "validation"
 
 
-def subtrajectory_clip(clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFormat = FairFormat()):
+def subtrajectory_clip(
+    clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFormat = FairFormat()
+):
     """Fair-size frames and ground truth for source frames ``idx`` (in order), each frame once.
 
     A run shorter than the fair format stays short: the profile's fair format spreads it over 49
@@ -381,7 +438,9 @@ def subtrajectory_clip(clip: Clip, gt: GroundTruth, idx: np.ndarray, cfg: FairFo
     lo, hi = int(src_idx.min()), int(src_idx.max())
     crossed = [b for b in gt.notes.get("pose_breaks", []) if lo <= b < hi]
     if crossed:
-        g.notes["cameras"] = f"reference poses dropped: the run crosses pose breaks after source frames {crossed}"
+        g.notes["cameras"] = (
+            f"reference poses dropped: the run crosses pose breaks after source frames {crossed}"
+        )
     elif gt.has_cameras:
         g = g.replace(K=fair_intrinsics(gt.K[src_idx], clip.hw, cfg.size), T_w2c=gt.T_w2c[src_idx])
     return frames, g
@@ -394,7 +453,12 @@ MIN_FRAMES = 8  # a folder with fewer images is not a source
 
 def _pose_file(scene: Path) -> Path | None:
     """The pose file of a scene folder: a COLMAP model first, then LLFF, then NeRF transforms."""
-    for cand in (scene / "sparse" / "0", scene / "sparse", scene / "poses_bounds.npy", scene / "transforms.json"):
+    for cand in (
+        scene / "sparse" / "0",
+        scene / "sparse",
+        scene / "poses_bounds.npy",
+        scene / "transforms.json",
+    ):
         if cand.is_dir() and ((cand / "images.bin").exists() or (cand / "images.txt").exists()):
             return cand
         if cand.is_file():
@@ -412,12 +476,12 @@ def _n_frames(folder: Path) -> int:
 def discover_sources(root: str | Path, max_depth: int = 3) -> list[RealSource]:
     """Every real static source under ``root``, sorted by name.
 
-    A scene folder with an ``images/`` folder (or itself holding at least ``MIN_FRAMES`` images) is a
-    frame-folder source, posed by the first of ``sparse/0`` (COLMAP), ``poses_bounds.npy`` (LLFF) or
-    ``transforms.json`` (NeRF) it holds. A video is a source, posed by a RealEstate10K ``.txt`` of the
-    same stem beside it. Folders named ``images_*`` / ``sparse`` are parts of a scene, never scenes.
-    Names are the path below ``root`` with ``/`` as ``_`` (videos under a folder: ``FOLDER_STEM``; the
-    RealEstate10K folder gives ``re10k_ID``).
+    A scene folder with an ``images/`` folder (or itself holding at least ``MIN_FRAMES`` images) is
+    a frame-folder source, posed by the first of ``sparse/0`` (COLMAP), ``poses_bounds.npy`` (LLFF)
+    or ``transforms.json`` (NeRF) it holds. A video is a source, posed by a RealEstate10K ``.txt``
+    of the same stem beside it. Folders named ``images_*`` / ``sparse`` are parts of a scene, never
+    scenes. Names are the path below ``root`` with ``/`` as ``_`` (videos under a folder:
+    ``FOLDER_STEM``; the RealEstate10K folder gives ``re10k_ID``).
     """
     root = Path(root)
     out: list[RealSource] = []
@@ -434,16 +498,29 @@ def discover_sources(root: str | Path, max_depth: int = 3) -> list[RealSource]:
             entries = sorted(d.iterdir())
         except OSError:
             return
-        frames_dir = d / "images" if (d / "images").is_dir() else d if _n_frames(d) >= MIN_FRAMES else None
+        frames_dir = (
+            d / "images" if (d / "images").is_dir() else d if _n_frames(d) >= MIN_FRAMES else None
+        )
         if frames_dir is not None and _n_frames(frames_dir) >= MIN_FRAMES and d != root:
             poses = _pose_file(d)
-            out.append(RealSource(name_of(d), str(frames_dir), str(poses) if poses else None,
-                                  order="auto" if poses else "file"))
+            out.append(
+                RealSource(
+                    name_of(d),
+                    str(frames_dir),
+                    str(poses) if poses else None,
+                    order="auto" if poses else "file",
+                )
+            )
         for e in entries:
             if e.is_file() and e.suffix.lower() in VIDEO_SUFFIXES:
                 txt = e.with_suffix(".txt")
                 out.append(RealSource(name_of(e), str(e), str(txt) if txt.exists() else None))
-            elif e.is_dir() and depth < max_depth and e.name != "images" and not e.name.startswith(("images_", "sparse")):
+            elif (
+                e.is_dir()
+                and depth < max_depth
+                and e.name != "images"
+                and not e.name.startswith(("images_", "sparse"))
+            ):
                 walk(e, depth + 1)
 
     if root.is_dir():

@@ -33,7 +33,14 @@ import tomllib
 from tqdm import tqdm
 
 from controlbench import SPEC_VERSION
-from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, RenderSpec, render_clip
+from controlbench.scenes import (
+    PATH_FAMILIES,
+    SCENE_KINDS,
+    SPEEDS,
+    PathSpec,
+    RenderSpec,
+    render_clip,
+)
 from controlbench.sources import (
     RealSource,
     SourceKind,
@@ -64,19 +71,51 @@ from geot2v.trajectory import GateConfig, trajectory_descriptors
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
-PRESETS = ("smoke", "smoke-estimated", "default", "paper", "default-cpu", "estimated-cpu", "calibration-cpu",
-           "calibration-lateral-cpu", "gpu-check")
-PROCEDURAL_SUFFIX = "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
+PRESETS = (
+    "smoke",
+    "smoke-estimated",
+    "default",
+    "paper",
+    "default-cpu",
+    "estimated-cpu",
+    "calibration-cpu",
+    "calibration-lateral-cpu",
+    "gpu-check",
+)
+PROCEDURAL_SUFFIX = (
+    "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
+)
 
 # 2: real runs keep each frame once; 3: one job per distinct window; 4: controls keep scene points;
 # 5: public-real runs are 49 distinct frames of continuous sources
 BUILDER_VERSION = 6
-_TOP_KEYS = {"version", "name", "description", "format", "render", "procedural", "real", "controls", "output"}
+_TOP_KEYS = {
+    "version",
+    "name",
+    "description",
+    "format",
+    "render",
+    "procedural",
+    "real",
+    "controls",
+    "output",
+}
 _FORMAT_KEYS = {"n_frames", "fps", "size"}
 _RENDER_KEYS = {"ss"}
 _PROC_KEYS = {"scenes", "paths", "speeds", "seeds"}
-_REAL_KEYS = {"root", "count", "strides", "seed", "required", "sources", "control_exclude", "split", "split_salt", "kinds",
-              "single_sweep"}
+_REAL_KEYS = {
+    "root",
+    "count",
+    "strides",
+    "seed",
+    "required",
+    "sources",
+    "control_exclude",
+    "split",
+    "split_salt",
+    "kinds",
+    "single_sweep",
+}
 SPLITS = ("all", "calibration", "validation")
 _CTRL_KEYS = {"family", "count", "params", "seed", "from"}
 _OUT_KEYS = {"png", "crf"}
@@ -85,6 +124,7 @@ _OUT_KEYS = {"png", "crf"}
 @dataclass(frozen=True)
 class SuiteSpec:
     """A suite specification (specs/*.toml): scenes, paths, real sources and controls to build."""
+
     name: str
     version: int
     fmt: FairFormat
@@ -93,17 +133,24 @@ class SuiteSpec:
     real: dict
     controls: tuple
     png: bool = False
-    crf: int = DEFAULT_CRF  # the H.264 quality of every clip (x264's constant rate factor: lower is finer)
+    crf: int = (
+        DEFAULT_CRF  # the H.264 quality of every clip (x264's constant rate factor: lower is finer)
+    )
     description: str = ""
     origin: str = ""
 
     def as_dict(self) -> dict:
         """The JSON form recorded in ``suite.json``."""
         return {
-            "name": self.name, "version": self.version, "description": self.description,
+            "name": self.name,
+            "version": self.version,
+            "description": self.description,
             "format": {"n_frames": self.fmt.n_frames, "fps": self.fmt.fps, "size": self.fmt.size},
-            "render": {"ss": self.render.ss}, "procedural": self.procedural, "real": self.real,
-            "controls": list(self.controls), "output": {"png": self.png, "crf": self.crf},
+            "render": {"ss": self.render.ss},
+            "procedural": self.procedural,
+            "real": self.real,
+            "controls": list(self.controls),
+            "output": {"png": self.png, "crf": self.crf},
         }
 
 
@@ -114,11 +161,16 @@ def _check_keys(d: dict, allowed: set, where: str, origin: str):
         if k not in allowed:
             near = difflib.get_close_matches(k, allowed, n=1)
             hint = f" (did you mean '{near[0]}'?)" if near else ""
-            raise SpecError(f"{where}.{k}" if where else k, f"unknown key{hint}; allowed: {', '.join(sorted(allowed))}", origin)
+            raise SpecError(
+                f"{where}.{k}" if where else k,
+                f"unknown key{hint}; allowed: {', '.join(sorted(allowed))}",
+                origin,
+            )
 
 
 def with_crf(spec: SuiteSpec, crf: int, field_: str = "--crf") -> SuiteSpec:
-    """``spec`` encoding at H.264 quality ``crf`` instead of its ``output.crf`` (checked like the spec's own)."""
+    """``spec`` encoding at H.264 quality ``crf`` instead of its ``output.crf`` (checked like the
+    spec's own)."""
     return replace(spec, crf=_int_in(crf, *CRF_RANGE, field_, None))
 
 
@@ -136,8 +188,11 @@ def _float_in(v, lo, hi, field_, origin):
 
 def _list_of(v, kind, field_, origin):
     if not isinstance(v, list) or not all(isinstance(x, kind) for x in v):
-        raise SpecError(field_, f"must be a list of {'tables' if kind is dict else kind.__name__ + 's'}, got {v!r}",
-                        origin)
+        raise SpecError(
+            field_,
+            f"must be a list of {'tables' if kind is dict else kind.__name__ + 's'}, got {v!r}",
+            origin,
+        )
     return v
 
 
@@ -146,54 +201,101 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
     _check_keys(data, _TOP_KEYS, "", origin)
     version = data.get("version", SPEC_VERSION)
     if version != SPEC_VERSION:
-        raise SpecError("version", f"this build reads spec version {SPEC_VERSION}, got {version!r}", origin)
+        raise SpecError(
+            "version", f"this build reads spec version {SPEC_VERSION}, got {version!r}", origin
+        )
     f = data.get("format", {})
     _check_keys(f, _FORMAT_KEYS, "format", origin)
-    fmt = FairFormat(n_frames=_int_in(f.get("n_frames", 49), 2, 1000, "format.n_frames", origin),
-                     fps=_float_in(f.get("fps", 8.0), 0.1, 240.0, "format.fps", origin),
-                     size=_int_in(f.get("size", 256), 16, 2048, "format.size", origin), temporal="uniform")
+    fmt = FairFormat(
+        n_frames=_int_in(f.get("n_frames", 49), 2, 1000, "format.n_frames", origin),
+        fps=_float_in(f.get("fps", 8.0), 0.1, 240.0, "format.fps", origin),
+        size=_int_in(f.get("size", 256), 16, 2048, "format.size", origin),
+        temporal="uniform",
+    )
     r = data.get("render", {})
     _check_keys(r, _RENDER_KEYS, "render", origin)
     render = RenderSpec(size=fmt.size, ss=_int_in(r.get("ss", 2), 1, 4, "render.ss", origin))
-    p = data.get("procedural", {})
+    proc = _parse_procedural(data.get("procedural", {}), origin)
+    real = _parse_real(data.get("real", {}), origin)
+    ctrls = _parse_controls(data.get("controls", []), origin)
+    o = data.get("output", {})
+    _check_keys(o, _OUT_KEYS, "output", origin)
+    return SuiteSpec(
+        name=str(data.get("name", "custom")),
+        version=version,
+        fmt=fmt,
+        render=render,
+        procedural=proc,
+        real=real,
+        controls=tuple(ctrls),
+        png=bool(o.get("png", False)),
+        crf=_int_in(o.get("crf", DEFAULT_CRF), *CRF_RANGE, "output.crf", origin),
+        description=str(data.get("description", "")),
+        origin=origin,
+    )
+
+
+def _parse_procedural(p: dict, origin: str) -> dict:
+    """The spec's ``[procedural]`` table: scene kinds, path families, speeds and seeds, checked."""
     _check_keys(p, _PROC_KEYS, "procedural", origin)
-    proc = {k: list(_list_of(p.get(k, d), str if k != "seeds" else int, f"procedural.{k}", origin))
-            for k, d in (("scenes", []), ("paths", []), ("speeds", ["slow"]), ("seeds", [0]))}
+    proc = {
+        k: list(_list_of(p.get(k, d), str if k != "seeds" else int, f"procedural.{k}", origin))
+        for k, d in (("scenes", []), ("paths", []), ("speeds", ["slow"]), ("seeds", [0]))
+    }
     for key, known in (("scenes", SCENE_KINDS), ("paths", PATH_FAMILIES), ("speeds", SPEEDS)):
         for v in proc[key]:
             if v not in known:
-                raise SpecError(f"procedural.{key}", f"unknown value {v!r}; known: {', '.join(known)}", origin)
+                raise SpecError(
+                    f"procedural.{key}", f"unknown value {v!r}; known: {', '.join(known)}", origin
+                )
     for s in proc["seeds"]:
         _int_in(s, 0, 2**31 - 1, "procedural.seeds", origin)
-    re_ = data.get("real", {})
+    return proc
+
+
+def _parse_real(re_: dict, origin: str) -> dict:
+    """The spec's ``[real]`` table: where the sources are, how many runs at which strides, the
+    split, the kinds decided by the spec, checked."""
     _check_keys(re_, _REAL_KEYS, "real", origin)
     real = {
-        "root": str(re_.get("root", "")), "count": _int_in(re_.get("count", 0), 0, 100000, "real.count", origin),
+        "root": str(re_.get("root", "")),
+        "count": _int_in(re_.get("count", 0), 0, 100000, "real.count", origin),
         "strides": list(_list_of(re_.get("strides", [1, 2]), int, "real.strides", origin)),
         "seed": _int_in(re_.get("seed", 0), 0, 2**31 - 1, "real.seed", origin),
         "required": bool(re_.get("required", False)),
         "sources": list(_list_of(re_.get("sources", []), str, "real.sources", origin)),
         # sources profiled as public real but never used as a control's base (a spec says why)
-        "control_exclude": list(_list_of(re_.get("control_exclude", []), str, "real.control_exclude", origin)),
-        # which sources the suite draws from: the calibration split (choosing control strengths), the
-        # validation split (judging them), or all (sources_split by a salted hash of the name)
-        "split": str(re_.get("split", "all")), "split_salt": str(re_.get("split_salt", "controlbench-split-1")),
+        "control_exclude": list(
+            _list_of(re_.get("control_exclude", []), str, "real.control_exclude", origin)
+        ),
+        # which sources the suite draws from: the calibration split (choosing control strengths),
+        # the validation split (judging them), or all (sources_split by a salted hash of the name)
+        "split": str(re_.get("split", "all")),
+        "split_salt": str(re_.get("split_salt", "controlbench-split-1")),
         # a source's kind where the spec decides it against the measured one: {name = "view_set"}
         "kinds": dict(re_.get("kinds", {})),
-        # where a source has poses, only the runs whose true path is one sweep (its cumulative turn, the
-        # gate's descriptor on the source's own cameras, within the gate's 360 deg) are public real: a run
-        # that circles twice is no acquisition the gate should keep (see gt_turns)
+        # where a source has poses, only the runs whose true path is one sweep (its cumulative turn,
+        # the gate's descriptor on the source's own cameras, within the gate's 360 deg) are public
+        # real: a run that circles twice is no acquisition the gate should keep (see gt_turns)
         "single_sweep": bool(re_.get("single_sweep", True)),
     }
     if real["split"] not in SPLITS:
-        raise SpecError("real.split", f"must be one of {', '.join(SPLITS)}, got {real['split']!r}", origin)
+        raise SpecError(
+            "real.split", f"must be one of {', '.join(SPLITS)}, got {real['split']!r}", origin
+        )
     for k, v in real["kinds"].items():
         if v not in ("continuous", "view_set"):
             raise SpecError(f"real.kinds.{k}", f"must be continuous or view_set, got {v!r}", origin)
     for s in real["strides"]:
         _int_in(s, 1, 16, "real.strides", origin)
+    return real
+
+
+def _parse_controls(items, origin: str) -> list[dict]:
+    """The spec's ``[[controls]]``: each family, count, parameters (checked by the family), seed and
+    what it is drawn from."""
     ctrls = []
-    for i, c in enumerate(_list_of(data.get("controls", []), dict, "controls", origin)):
+    for i, c in enumerate(_list_of(items, dict, "controls", origin)):
         where = f"controls[{i}]"
         _check_keys(c, _CTRL_KEYS, where, origin)
         if "family" not in c:
@@ -208,16 +310,19 @@ def parse_spec(data: dict, origin: str = "<dict>") -> SuiteSpec:
             raise SpecError(e.field, e.problem, origin) from None
         frm = c.get("from", "real")
         if frm not in ("all", "real", "procedural"):
-            raise SpecError(f"{where}.from", f"must be all, real or procedural, got {frm!r}", origin)
-        ctrls.append({"family": ctrl.name, "count": _int_in(c.get("count", 1), 0, 100000, f"{where}.count", origin),
-                      "params": params, "seed": _int_in(c.get("seed", 0), 0, 2**31 - 1, f"{where}.seed", origin),
-                      "from": frm})
-    o = data.get("output", {})
-    _check_keys(o, _OUT_KEYS, "output", origin)
-    return SuiteSpec(name=str(data.get("name", "custom")), version=version, fmt=fmt, render=render,
-                     procedural=proc, real=real, controls=tuple(ctrls), png=bool(o.get("png", False)),
-                     crf=_int_in(o.get("crf", DEFAULT_CRF), *CRF_RANGE, "output.crf", origin),
-                     description=str(data.get("description", "")), origin=origin)
+            raise SpecError(
+                f"{where}.from", f"must be all, real or procedural, got {frm!r}", origin
+            )
+        ctrls.append(
+            {
+                "family": ctrl.name,
+                "count": _int_in(c.get("count", 1), 0, 100000, f"{where}.count", origin),
+                "params": params,
+                "seed": _int_in(c.get("seed", 0), 0, 2**31 - 1, f"{where}.seed", origin),
+                "from": frm,
+            }
+        )
+    return ctrls
 
 
 def load_spec(name_or_path: str) -> SuiteSpec:
@@ -236,6 +341,7 @@ def load_spec(name_or_path: str) -> SuiteSpec:
 @dataclass(frozen=True)
 class Job:
     """One clip to build: its family, parameters and id."""
+
     clip_id: str
     family: str  # procedural_static | public_real | <control name>
     kind: str  # procedural | real | control
@@ -243,8 +349,16 @@ class Job:
 
     @property
     def key(self) -> str:
-        """The content key of the clip (spec and builder versions, family, parameters): a changed builder rebuilds."""
-        return hash_obj({"v": SPEC_VERSION, "builder": BUILDER_VERSION, "family": self.family, "params": self.params})
+        """The content key of the clip (spec and builder versions, family, parameters): a changed
+        builder rebuilds."""
+        return hash_obj(
+            {
+                "v": SPEC_VERSION,
+                "builder": BUILDER_VERSION,
+                "family": self.family,
+                "params": self.params,
+            }
+        )
 
 
 def _slug(s: str) -> str:
@@ -252,14 +366,17 @@ def _slug(s: str) -> str:
 
 
 @functools.lru_cache(maxsize=256)
-def source_kind(name: str, path: str, poses: str | None, order: str, override: str = "") -> SourceKind:
+def source_kind(
+    name: str, path: str, poses: str | None, order: str, override: str = ""
+) -> SourceKind:
     """A source's kind and its measurements (read once per process)."""
     clip, gt = _load_source(path, poses, order)
     return classify(name, clip, gt, override)
 
 
 def allocate(want: int, available: list[int]) -> list[int]:
-    """``want`` items spread as evenly as possible over bins holding ``available`` each (water-filling).
+    """``want`` items spread as evenly as possible over bins holding ``available`` each
+    (water-filling).
 
     >>> allocate(10, [2, 50, 50]), allocate(100, [2, 3]), allocate(5, [4, 4, 4])
     ([2, 4, 4], [2, 3], [2, 2, 1])
@@ -292,9 +409,10 @@ def real_sources(spec: SuiteSpec, real_root: str | None) -> tuple[Path, list[Rea
 
 @functools.lru_cache(maxsize=64)
 def gt_turns(path: str, poses: str | None, order: str, windows: tuple) -> tuple | None:
-    """The cumulative turn (deg; the gate's descriptor, :func:`geot2v.trajectory.trajectory_descriptors`)
-    of each window's true camera path, ``windows`` given as (start, stride, length) triples; None for a
-    source without poses. A window the descriptor cannot read (missing poses) gets NaN."""
+    """The cumulative turn (deg; the gate's descriptor,
+    :func:`geot2v.trajectory.trajectory_descriptors`) of each window's true camera path, ``windows``
+    given as (start, stride, length) triples; None for a source without poses. A window the
+    descriptor cannot read (missing poses) gets NaN."""
     _, gt = _load_source(path, poses, order)
     if not gt.has_cameras:
         return None
@@ -306,37 +424,64 @@ def gt_turns(path: str, poses: str | None, order: str, windows: tuple) -> tuple 
 
 
 def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict]:
-    """Each source's kind, split and distinct sub-trajectories under ``spec`` (what ``ls`` and ``build`` show).
+    """Each source's kind, split and distinct sub-trajectories under ``spec`` (what ``ls`` and
+    ``build`` show).
 
-    With ``real.single_sweep`` a posed source keeps only the runs whose true path turns at most the gate's
-    threshold (``multi_sweep`` counts the others): the public-real expectation asks whether the estimated
-    cameras keep what the ground truth says is one camera sweep, and a run that circles the scene twice
-    fails the gate by the paper's own rule, whatever the cameras. A source without poses keeps every run."""
+    With ``real.single_sweep`` a posed source keeps only the runs whose true path turns at most the
+    gate's threshold (``multi_sweep`` counts the others): the public-real expectation asks whether
+    the estimated cameras keep what the ground truth says is one camera sweep, and a run that
+    circles the scene twice fails the gate by the paper's own rule, whatever the cameras. A source
+    without poses keeps every run."""
     rr = spec.real
     limit = GateConfig().turn_threshold
     out = []
     for si, src in enumerate(sources):
         k = source_kind(src.name, src.path, src.poses, src.order, rr["kinds"].get(src.name, ""))
-        ws = distinct_windows(k.n_frames, tuple(rr["strides"]), length, seed=rr["seed"] + si) \
-            if k.kind == "continuous" else []
-        turns = gt_turns(src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in ws)) \
-            if ws and k.posed else None
+        ws = (
+            distinct_windows(k.n_frames, tuple(rr["strides"]), length, seed=rr["seed"] + si)
+            if k.kind == "continuous"
+            else []
+        )
+        turns = (
+            gt_turns(
+                src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in ws)
+            )
+            if ws and k.posed
+            else None
+        )
         n_multi = 0
         if turns is not None and rr["single_sweep"]:
             keep = [w for w, t in zip(ws, turns) if not t > limit]
             n_multi, ws = len(ws) - len(keep), keep
-        why = "" if ws else (k.reason if k.kind != "continuous" else
-                             f"every run circles: its true turn over {limit:g} deg" if n_multi else
-                             f"too short: {k.n_frames} frames, fewer than {length} at stride {min(rr['strides'])}")
-        out.append({"source": src, "kind": k, "split": split_of(src.name, rr["split_salt"]), "windows": ws,
-                    "multi_sweep": n_multi, "why_none": why})
+        why = (
+            ""
+            if ws
+            else (
+                k.reason
+                if k.kind != "continuous"
+                else f"every run circles: its true turn over {limit:g} deg"
+                if n_multi
+                else f"too short: {k.n_frames} frames, fewer than {length} at stride "
+                f"{min(rr['strides'])}"
+            )
+        )
+        out.append(
+            {
+                "source": src,
+                "kind": k,
+                "split": split_of(src.name, rr["split_salt"]),
+                "windows": ws,
+                "multi_sweep": n_multi,
+                "why_none": why,
+            }
+        )
     return out
 
 
 def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[Job], dict]:
-    """Public-real jobs: ``real.count`` sub-trajectories of 49 distinct frames from the continuous sources
-    of the spec's split, spread evenly and no source holding more than a quarter of them (fewer when
-    fewer exist; the note says how many, and why each other source gives none)."""
+    """Public-real jobs: ``real.count`` sub-trajectories of 49 distinct frames from the continuous
+    sources of the spec's split, spread evenly and no source holding more than a quarter of them
+    (fewer when fewer exist; the note says how many, and why each other source gives none)."""
     rr = spec.real
     note: dict[str, Any] = {"requested": rr["count"]}
     if rr["count"] <= 0:
@@ -362,18 +507,50 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
         src = r["source"]
         for w in r["windows"][:k]:
             cid = f"real__{_slug(src.name)}__s{w.stride}_{w.start:04d}{'r' if w.reverse else ''}"
-            jobs.append(Job(cid, "public_real", "real",
-                            {"source": src.name, "path": src.path, "poses": src.poses, "order": src.order,
-                             "start": w.start, "stride": w.stride, "length": w.length, "reverse": w.reverse, **fmt}))
+            jobs.append(
+                Job(
+                    cid,
+                    "public_real",
+                    "real",
+                    {
+                        "source": src.name,
+                        "path": src.path,
+                        "poses": src.poses,
+                        "order": src.order,
+                        "start": w.start,
+                        "stride": w.stride,
+                        "length": w.length,
+                        "reverse": w.reverse,
+                        **fmt,
+                    },
+                )
+            )
     distinct = sum(len(r["windows"]) for r in used)
-    note.update(sources=len(used), distinct_available=distinct, planned=len(jobs), split=rr["split"],
-                per_source={r["source"].name: k for r, k in zip(used, per)},
-                kinds={r["source"].name: {**r["kind"].to_dict(), "split": r["split"], "distinct": len(r["windows"]),
-                                          "multi_sweep": r["multi_sweep"], "why_none": r["why_none"]} for r in rows})
+    note.update(
+        sources=len(used),
+        distinct_available=distinct,
+        planned=len(jobs),
+        split=rr["split"],
+        per_source={r["source"].name: k for r, k in zip(used, per)},
+        kinds={
+            r["source"].name: {
+                **r["kind"].to_dict(),
+                "split": r["split"],
+                "distinct": len(r["windows"]),
+                "multi_sweep": r["multi_sweep"],
+                "why_none": r["why_none"],
+            }
+            for r in rows
+        },
+    )
     if len(jobs) < rr["count"]:
-        note["message"] = (f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct ones (49 "
-                           f"frames, at most half shared, strides {rr['strides']}) exist in the {len(used)} continuous "
-                           f"sources of split {rr['split']} under {root}, at most {cap} a source: {len(jobs)} planned")
+        note["message"] = (
+            f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct ones (49 "
+            f"frames, at most half shared, strides {rr['strides']}) "
+            f"exist in the {len(used)} continuous "
+            f"sources of split {rr['split']} under {root}, "
+            f"at most {cap} a source: {len(jobs)} planned"
+        )
         log.warning(note["message"])
     return jobs, note
 
@@ -389,9 +566,21 @@ def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job],
             for speed in pr["speeds"]:
                 for seed in pr["seeds"]:
                     cid = f"proc__{scene}__{path}__{speed}__s{seed}"
-                    base_jobs.append(Job(cid, "procedural_static", "procedural",
-                                         {"scene": scene, "path": path, "speed": speed, "seed": seed,
-                                          "ss": spec.render.ss, **fmt}))
+                    base_jobs.append(
+                        Job(
+                            cid,
+                            "procedural_static",
+                            "procedural",
+                            {
+                                "scene": scene,
+                                "path": path,
+                                "speed": speed,
+                                "seed": seed,
+                                "ss": spec.render.ss,
+                                **fmt,
+                            },
+                        )
+                    )
     real_jobs, notes["real"] = _real_jobs(spec, real_root, fmt)
     bases = [j for j in real_jobs if j.params["source"] not in spec.real["control_exclude"]]
     pools = {"procedural": base_jobs, "real": bases, "all": bases + base_jobs}
@@ -408,12 +597,27 @@ def plan_jobs(spec: SuiteSpec, real_root: str | None = None) -> tuple[list[Job],
             base = pool[order[i % len(pool)]]
             seed = int(c["seed"] * 100003 + i)
             cid = f"ctrl__{c['family']}__{base.clip_id}__s{seed}"
-            # the paper's controls are real-derived; one drawn from a procedural scene is its own family
+            # the paper's controls are real-derived; one drawn from a procedural scene is its own
+            # family
             family = c["family"] if base.kind == "real" else f"{c['family']}{PROCEDURAL_SUFFIX}"
-            ctrl_jobs.append(Job(cid, family, "control",
-                                 {"control": c["family"], "params": c["params"], "seed": seed,
-                                  "base": {"clip_id": base.clip_id, "family": base.family, "kind": base.kind,
-                                           "params": base.params}}))
+            ctrl_jobs.append(
+                Job(
+                    cid,
+                    family,
+                    "control",
+                    {
+                        "control": c["family"],
+                        "params": c["params"],
+                        "seed": seed,
+                        "base": {
+                            "clip_id": base.clip_id,
+                            "family": base.family,
+                            "kind": base.kind,
+                            "params": base.params,
+                        },
+                    },
+                )
+            )
     return base_jobs + real_jobs + ctrl_jobs, notes
 
 
@@ -450,9 +654,12 @@ def _record_ok(out: Path, job: Job, crf: int) -> bool:
         return False
     try:
         rec = read_json(meta)
-        return (rec.get("key") == job.key and rec.get("crf", DEFAULT_CRF) == crf
-                and sha256_file(out / rec["video_path"]) == rec["sha256"]
-                and sha256_file(out / rec["gt_path"]) == rec["gt_sha256"])
+        return (
+            rec.get("key") == job.key
+            and rec.get("crf", DEFAULT_CRF) == crf
+            and sha256_file(out / rec["video_path"]) == rec["sha256"]
+            and sha256_file(out / rec["gt_path"]) == rec["gt_sha256"]
+        )
     except (InputError, OSError, KeyError):
         return False
 
@@ -467,31 +674,59 @@ def build_one(job: Job, out: Path, fps: float, png: bool, crf: int) -> dict:
         gt.save(out / gt_rel)
         if png:
             write_png_folder(out / "frames" / job.clip_id, frames)
-        rec = {"clip_id": job.clip_id, "key": job.key, "family": job.family, "kind": job.kind,
-               "params": job.params, "video_path": video_rel, "gt_path": gt_rel, "codec": codec, "crf": crf,
-               "frames_sha256": sha256_bytes(frames.tobytes()), "sha256": sha256_file(out / video_rel),
-               "gt_sha256": sha256_file(out / gt_rel), "n_frames": int(frames.shape[0]),
-               "size": int(frames.shape[1]), "gt_fields": [k for k in ("K", "T_w2c", "depth", "flow")
-                                                            if getattr(gt, k) is not None],
-               "gt_notes": gt.notes, "png_dir": f"frames/{job.clip_id}" if png else ""}
+        rec = {
+            "clip_id": job.clip_id,
+            "key": job.key,
+            "family": job.family,
+            "kind": job.kind,
+            "params": job.params,
+            "video_path": video_rel,
+            "gt_path": gt_rel,
+            "codec": codec,
+            "crf": crf,
+            "frames_sha256": sha256_bytes(frames.tobytes()),
+            "sha256": sha256_file(out / video_rel),
+            "gt_sha256": sha256_file(out / gt_rel),
+            "n_frames": int(frames.shape[0]),
+            "size": int(frames.shape[1]),
+            "gt_fields": [k for k in ("K", "T_w2c", "depth", "flow") if getattr(gt, k) is not None],
+            "gt_notes": gt.notes,
+            "png_dir": f"frames/{job.clip_id}" if png else "",
+        }
         write_json(out / "meta" / f"{job.clip_id}.json", rec)
     rec = read_json(out / "meta" / f"{job.clip_id}.json")
     p = job.params
     base = p.get("base", {})
     src = base.get("clip_id", p.get("source", ""))
     return {
-        "clip_id": job.clip_id, "family": job.family, "kind": job.kind,
+        "clip_id": job.clip_id,
+        "family": job.family,
+        "kind": job.kind,
         "qualitative": bool(job.kind == "control" and CONTROLS[job.params["control"]].qualitative),
-        "source": src, "base_clip_id": base.get("clip_id", ""),
+        "source": src,
+        "base_clip_id": base.get("clip_id", ""),
         "scene": p.get("scene", base.get("params", {}).get("scene", "")),
-        "camera_path": (p.get("path", "") if job.kind == "procedural" else
-                        base.get("params", {}).get("path", "") if base.get("kind") == "procedural" else ""),
+        "camera_path": (
+            p.get("path", "")
+            if job.kind == "procedural"
+            else base.get("params", {}).get("path", "")
+            if base.get("kind") == "procedural"
+            else ""
+        ),
         "speed": p.get("speed", base.get("params", {}).get("speed", "")),
         "transform_params": canonical_json(p.get("params", {})) if job.kind == "control" else "{}",
-        "seed": int(p.get("seed", 0)), "spec_version": SPEC_VERSION, "sha256": rec["sha256"],
-        "frames_sha256": rec["frames_sha256"], "video_path": rec["video_path"], "gt_path": rec["gt_path"],
-        "gt_fields": ",".join(rec["gt_fields"]), "png_dir": rec["png_dir"], "n_frames": rec["n_frames"],
-        "size": rec["size"], "crf": int(rec.get("crf", DEFAULT_CRF)), "key": job.key,
+        "seed": int(p.get("seed", 0)),
+        "spec_version": SPEC_VERSION,
+        "sha256": rec["sha256"],
+        "frames_sha256": rec["frames_sha256"],
+        "video_path": rec["video_path"],
+        "gt_path": rec["gt_path"],
+        "gt_fields": ",".join(rec["gt_fields"]),
+        "png_dir": rec["png_dir"],
+        "n_frames": rec["n_frames"],
+        "size": rec["size"],
+        "crf": int(rec.get("crf", DEFAULT_CRF)),
+        "key": job.key,
     }
 
 
@@ -505,67 +740,98 @@ def write_manifest(rows: list[dict], path: Path) -> None:
         pq.write_table(table, tmp)
 
 
-#: the most clips one build makes unless told otherwise (the paper's suite is 1,600; 10^6 seeds would be
-#: a build of about 2 TB and 400 hours)
+#: the most clips one build makes unless told otherwise (the paper's suite is 1,600; 10^6 seeds
+#: would be a build of about 2 TB and 400 hours)
 MAX_CLIPS = 20_000
-# bytes per pixel-frame, measured on built suites (H.264 clips at 64-256 px: 0.2-0.4; ground truth with
-# depth and flow, the procedural scenes and their controls: about 9; a real source's: almost nothing)
+# bytes per pixel-frame, measured on built suites (H.264 clips at 64-256 px: 0.2-0.4; ground truth
+# with depth and flow, the procedural scenes and their controls: about 9; a real source's: almost
+# nothing)
 _VIDEO_BYTES, _DENSE_GT_BYTES, _SPARSE_GT_BYTES = 0.4, 9.5, 0.1
 
 
 def estimate_bytes(jobs: list[Job], fmt: FairFormat) -> int:
-    """About how many bytes a build of ``jobs`` writes (clips and ground truth), from measured rates."""
+    """About how many bytes a build of ``jobs`` writes (clips and ground truth), from measured
+    rates."""
     px = fmt.n_frames * fmt.size * fmt.size
-    dense = sum(1 for j in jobs if j.kind == "procedural" or (j.kind == "control"
-                                                              and j.params["base"]["kind"] == "procedural"))
+    dense = sum(
+        1
+        for j in jobs
+        if j.kind == "procedural"
+        or (j.kind == "control" and j.params["base"]["kind"] == "procedural")
+    )
     return int(px * (len(jobs) * (_VIDEO_BYTES + _SPARSE_GT_BYTES) + dense * _DENSE_GT_BYTES))
 
 
 def check_plan(jobs: list[Job], spec: SuiteSpec, out: Path, max_clips: int = MAX_CLIPS) -> int:
-    """Refuse a plan over ``max_clips`` clips or larger than the free space at ``out`` (with half again
-    as margin); returns its estimated size in bytes."""
+    """Refuse a plan over ``max_clips`` clips or larger than the free space at ``out`` (with half
+    again as margin); returns its estimated size in bytes."""
     size = estimate_bytes(jobs, spec.fmt)
     if len(jobs) > max_clips:
-        raise SpecError("controls", f"the spec plans {len(jobs)} clips (about {size / 1e9:.1f} GB), over the cap of "
-                                    f"{max_clips} (raise it with --max-clips if that is meant)", spec.origin)
+        raise SpecError(
+            "controls",
+            f"the spec plans {len(jobs)} clips (about {size / 1e9:.1f} GB), over the cap of "
+            f"{max_clips} (raise it with --max-clips if that is meant)",
+            spec.origin,
+        )
     probe = out
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
     free = shutil.disk_usage(probe).free
     if size * 1.5 > free:
-        raise InputError(out, f"not enough free space: the build needs about {size / 1e9:.2f} GB "
-                              f"({len(jobs)} clips), {free / 1e9:.2f} GB are free")
+        raise InputError(
+            out,
+            f"not enough free space: the build needs about {size / 1e9:.2f} GB "
+            f"({len(jobs)} clips), {free / 1e9:.2f} GB are free",
+        )
     return size
 
 
-def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None = None,
-                workers: int = 1, progress: bool = True, max_clips: int = MAX_CLIPS, announce=None) -> list[dict]:
-    """Build every clip of ``spec`` under ``out``; returns the manifest rows. The plan is checked first
-    (:func:`check_plan`: a cap on its clips, the free space) and handed to ``announce(n_clips, bytes)``;
-    ``suite.json`` says ``complete: false`` until the last clip is built, and a build run again resumes
-    (clips whose records match are kept)."""
+def build_suite(
+    spec: SuiteSpec,
+    out: str | os.PathLike,
+    real_root: str | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    max_clips: int = MAX_CLIPS,
+    announce=None,
+) -> list[dict]:
+    """Build every clip of ``spec`` under ``out``; returns the manifest rows. The plan is checked
+    first (:func:`check_plan`: a cap on its clips, the free space) and handed to ``announce(n_clips,
+    bytes)``; ``suite.json`` says ``complete: false`` until the last clip is built, and a build run
+    again resumes (clips whose records match are kept)."""
     out = Path(out)
     jobs, notes = plan_jobs(spec, real_root)
     ids = [j.clip_id for j in jobs]
     if len(set(ids)) != len(ids):
         raise SpecError("controls", "the spec produces duplicate clip ids", spec.origin)
     size = check_plan(jobs, spec, out, max_clips)
-    log.info("building %d clips of %s (about %.2f GB) into %s", len(jobs), spec.name, size / 1e9, out)
+    log.info(
+        "building %d clips of %s (about %.2f GB) into %s", len(jobs), spec.name, size / 1e9, out
+    )
     if announce is not None:
         announce(len(jobs), size)
     out.mkdir(parents=True, exist_ok=True)
-    suite = {"spec": spec.as_dict(), "spec_version": SPEC_VERSION, "origin": spec.origin, "notes": notes,
-             "n_clips": len(jobs), "estimated_bytes": size}
+    suite = {
+        "spec": spec.as_dict(),
+        "spec_version": SPEC_VERSION,
+        "origin": spec.origin,
+        "notes": notes,
+        "n_clips": len(jobs),
+        "estimated_bytes": size,
+    }
     write_json(out / "suite.json", suite | {"complete": False})
     rows: list[dict] = []
-    bar = tqdm(total=len(jobs), desc=f"controlbench build {spec.name}", disable=not progress, unit="clip")
+    bar = tqdm(
+        total=len(jobs), desc=f"controlbench build {spec.name}", disable=not progress, unit="clip"
+    )
     if workers <= 1:
         for j in jobs:
             rows.append(build_one(j, out, spec.fmt.fps, spec.png, spec.crf))
             bar.update()
     else:
-        # spawned, not forked: planning decoded the real sources here, and a fork inherits the decoders' and
-        # OpenCV's thread-pool locks in whatever state they were (the workers then wait on them forever)
+        # spawned, not forked: planning decoded the real sources here, and a fork inherits the
+        # decoders' and OpenCV's thread-pool locks in whatever state they were (the workers then
+        # wait on them forever)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
             futs = [ex.submit(build_one, j, out, spec.fmt.fps, spec.png, spec.crf) for j in jobs]
             for f in futs:
@@ -578,14 +844,18 @@ def build_suite(spec: SuiteSpec, out: str | os.PathLike, real_root: str | None =
 
 
 def read_manifest(suite_dir: str | os.PathLike) -> list[dict]:
-
-    """The rows of a built suite's manifest (typed errors naming the file; a build that stopped before
-    its end is one, whatever manifest an earlier build left)."""
+    """The rows of a built suite's manifest (typed errors naming the file; a build that stopped
+    before its end is one, whatever manifest an earlier build left)."""
     p = Path(suite_dir) / "manifest.parquet"
     sj = Path(suite_dir) / "suite.json"
     if sj.exists() and read_json(sj).get("complete") is False:
-        raise InputError(sj, "the build of this suite stopped before it finished: run the same controlbench build "
-                             "again to resume it")
+        raise InputError(
+            sj,
+            "the build of this suite stopped before it finished: run the same controlbench build "
+            "again to resume it",
+        )
     if not p.exists():
-        raise InputError(p, "no manifest.parquet: is this a built suite? (controlbench build SPEC --out DIR)")
+        raise InputError(
+            p, "no manifest.parquet: is this a built suite? (controlbench build SPEC --out DIR)"
+        )
     return read_parquet_rows(p)

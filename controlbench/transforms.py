@@ -35,6 +35,7 @@ from geot2v.groundtruth import GroundTruth
 @dataclass(frozen=True)
 class Param:
     """A control parameter: default, allowed range and meaning."""
+
     default: float
     lo: float
     hi: float
@@ -44,6 +45,7 @@ class Param:
 @dataclass(frozen=True)
 class Control:
     """A control transform: its name, parameters and function."""
+
     name: str
     fn: Callable
     params: dict
@@ -51,21 +53,28 @@ class Control:
     qualitative: bool = False
 
     def resolve(self, params: dict | None, where: str = "") -> dict:
-        """The control's parameters with defaults filled and ranges checked (typed errors naming the key)."""
+        """The control's parameters with defaults filled and ranges checked (typed errors naming the
+        key)."""
         params = dict(params or {})
         unknown = set(params) - set(self.params)
         if unknown:
-            raise SpecError(f"{where}params.{sorted(unknown)[0]}",
-                            f"unknown parameter for '{self.name}'; known: {', '.join(self.params) or '(none)'}")
+            raise SpecError(
+                f"{where}params.{sorted(unknown)[0]}",
+                f"unknown parameter for '{self.name}'; known: {', '.join(self.params) or '(none)'}",
+            )
         out = {}
         for k, spec in self.params.items():
             v = float(params.get(k, spec.default))
             if not (spec.lo <= v <= spec.hi):
-                raise SpecError(f"{where}params.{k}", f"{v} is outside [{spec.lo}, {spec.hi}] for '{self.name}'")
+                raise SpecError(
+                    f"{where}params.{k}", f"{v} is outside [{spec.lo}, {spec.hi}] for '{self.name}'"
+                )
             out[k] = v
         return out
 
-    def __call__(self, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0):
+    def __call__(
+        self, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0
+    ):
         p = self.resolve(params)
         gt = gt if gt is not None else GroundTruth()
         return self.fn(np.asarray(frames), gt, p, np.random.default_rng(seed))
@@ -77,9 +86,10 @@ def _grid(h, w):
 
 
 def _scene_points(gt: GroundTruth, frames: np.ndarray) -> dict:
-    """The source scene's points (back-projected depth) for a control whose own depth is undefined: what an
-    oracle-camera fit of the control initialises from, as a fit of its source does (without them it would
-    start from random points and its error would measure the initialisation, not the control)."""
+    """The source scene's points (back-projected depth) for a control whose own depth is undefined:
+    what an oracle-camera fit of the control initialises from, as a fit of its source does (without
+    them it would start from random points and its error would measure the initialisation, not the
+    control)."""
     if gt.points is not None:
         return {"points": gt.points, "point_colors": gt.point_colors}
     if gt.depth is None or not gt.has_cameras:
@@ -93,7 +103,13 @@ def _base_index(T: int, where: float) -> int:
 
 
 def _remap(img, mx, my):
-    return cv2.remap(img, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+    return cv2.remap(
+        img,
+        mx.astype(np.float32),
+        my.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT101,
+    )
 
 
 # ---------------------------------------------------------------------------------- frozen
@@ -103,8 +119,11 @@ def _frozen(frames, gt, p, rng):
     out = np.repeat(frames[k : k + 1], T, 0)
     sel = gt.select(np.full(T, k))
     new = GroundTruth(
-        K=sel.K, T_w2c=sel.T_w2c, depth=sel.depth,
-        flow=np.zeros((T - 1, h, w, 2), np.float32), flow_valid=np.ones((T - 1, h, w), bool),
+        K=sel.K,
+        T_w2c=sel.T_w2c,
+        depth=sel.depth,
+        flow=np.zeros((T - 1, h, w, 2), np.float32),
+        flow_valid=np.ones((T - 1, h, w), bool),
         notes={**gt.notes, "control": "frozen", "base_frame": k},
     )
     return out, new
@@ -126,11 +145,19 @@ def _zoom(frames, gt, p, rng):
         my = cy + (ii + 0.5 - cy) / zt - 0.5
         out.append(_remap(frames[src], mx, my))
         if gt.depth is not None:  # a zoom does not change which surface point a pixel sees
-            depths.append(cv2.remap(gt.depth[src].astype(np.float32), mx.astype(np.float32), my.astype(np.float32),
-                                    cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE))
+            depths.append(
+                cv2.remap(
+                    gt.depth[src].astype(np.float32),
+                    mx.astype(np.float32),
+                    my.astype(np.float32),
+                    cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_REPLICATE,
+                )
+            )
     notes = {**gt.notes, "control": "digital_zoom", "base_frame": k if still else "every frame"}
     flow = valid = None
-    if still:  # the zoom's own flow, in closed form; over a moving source it composes with the unknown source flow
+    # the zoom's own flow, in closed form; over a moving source it composes with the source's own
+    if still:
         flows, valids = [], []
         for t in range(T - 1):
             r = z[t + 1] / z[t]
@@ -144,8 +171,9 @@ def _zoom(frames, gt, p, rng):
         notes["flow"] = "undefined: the zoom's flow composed with the source's"
     new = GroundTruth(flow=flow, flow_valid=valid, notes=notes)
     if gt.has_cameras:
-        # A digital zoom is exactly a growing focal length about the principal point (no parallax), so the
-        # zoomed clip is the source's acquisition with those intrinsics: a static scene still explains it.
+        # A digital zoom is exactly a growing focal length about the principal point (no parallax),
+        # so the zoomed clip is the source's acquisition with those intrinsics: a static scene still
+        # explains it.
         sel = gt.select(np.full(T, k)) if still else gt
         K = sel.K.copy()
         K[:, 0, 0] *= z
@@ -157,13 +185,20 @@ def _zoom(frames, gt, p, rng):
 # ---------------------------------------------------------------------------- lateral warp
 def horizontal_drift(frames: np.ndarray, size: int = 96, every: int = 4) -> float:
     """Which way a horizontal image translation adds most apparent motion to the clip: the mean of
-    ``F_x / |F|`` over the pixels of its dense flow (Farneback at ``size``, every ``every``-th pair).
-    A small translation ``d`` changes a pixel's flow magnitude by about ``d F_x / |F|``, so the sign of
-    this mean is the direction that raises the mean magnitude (positive: to the right)."""
+    ``F_x / |F|`` over the pixels of its dense flow (Farneback at ``size``, every ``every``-th
+    pair). A small translation ``d`` changes a pixel's flow magnitude by about ``d F_x / |F|``, so
+    the sign of this mean is the direction that raises the mean magnitude (positive: to the
+    right)."""
     h, w = frames.shape[1:3]
     s = min(1.0, size / max(h, w))
-    g = [cv2.resize(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY), (max(8, round(w * s)), max(8, round(h * s))),
-                    interpolation=cv2.INTER_AREA) for f in frames]
+    g = [
+        cv2.resize(
+            cv2.cvtColor(f, cv2.COLOR_RGB2GRAY),
+            (max(8, round(w * s)), max(8, round(h * s))),
+            interpolation=cv2.INTER_AREA,
+        )
+        for f in frames
+    ]
     acc = []
     for t in range(0, len(g) - 1, every):
         fl = cv2.calcOpticalFlowFarneback(g[t], g[t + 1], None, 0.5, 3, 15, 3, 5, 1.2, 0)
@@ -174,19 +209,28 @@ def horizontal_drift(frames: np.ndarray, size: int = 96, every: int = 4) -> floa
     return float(np.mean(acc)) if acc else 0.0
 
 
-def lateral_displacement(h: int, w: int, T: int, strength: float, bands: float, shear: float, sign: float = 1.0,
-                         opposed: float = 1.0):
+def lateral_displacement(
+    h: int,
+    w: int,
+    T: int,
+    strength: float,
+    bands: float,
+    shear: float,
+    sign: float = 1.0,
+    opposed: float = 1.0,
+):
     """The lateral warp's horizontal displacement (T, H, 1) in px: over the clip each row slides by
-    ``sign * s_t * strength * w * p(y)`` plus a shear ``sign * s_t * shear * (y - h/2)``, ``s_t`` going from
+    ``sign * s_t * strength * w * p(y)`` plus a shear ``sign * s_t * shear * (y - h/2)``, ``s_t``
+    going from
     -1/2 to 1/2, with the row profile ``p(y) = opposed * c(y) + (1 - opposed) * (1 + c(y)) / 2`` of
-    ``c(y) = cos(pi * bands * (y + 0.5) / h)``. With ``opposed = 1`` and ``bands`` >= 1 neighbouring bands of
-    rows slide in opposite directions: no rigid camera moves the rows of a static scene so (a rotation
-    moves them all one way, a translation by an amount that falls with depth, never reversing it across
-    bands of rows). With ``opposed = 0`` every row slides one way, by an amount that rises and falls
-    down the image regardless of what the rows show (bands of rows standing still between bands that
-    travel the whole ``strength``): a translation would need each band's depth to follow the profile, a
-    depth the source's own parallax contradicts. ``bands = 0`` is a uniform shift, which a panning camera
-    makes.
+    ``c(y) = cos(pi * bands * (y + 0.5) / h)``. With ``opposed = 1`` and ``bands`` >= 1 neighbouring
+    bands of rows slide in opposite directions: no rigid camera moves the rows of a static scene so
+    (a rotation moves them all one way, a translation by an amount that falls with depth, never
+    reversing it across bands of rows). With ``opposed = 0`` every row slides one way, by an amount
+    that rises and falls down the image regardless of what the rows show (bands of rows standing
+    still between bands that travel the whole ``strength``): a translation would need each band's
+    depth to follow the profile, a depth the source's own parallax contradicts. ``bands = 0`` is a
+    uniform shift, which a panning camera makes.
 
     >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0)
     >>> d.shape, float(d[-1, 0, 0]) > 0 > float(d[-1, -1, 0])  # top and bottom rows slide apart
@@ -207,8 +251,9 @@ def _lateral(frames, gt, p, rng):
     k = _base_index(T, p["frame"])
     still = p["still"] >= 0.5
     drift = 0.0 if still else horizontal_drift(frames)
-    # over a moving clip the warp continues the source's own horizontal image motion, so that it adds to the
-    # apparent motion (Table A4: lateral warp 5.64 px/frame against public real's 2.66) instead of cancelling it
+    # over a moving clip the warp continues the source's own horizontal image motion, so that it
+    # adds to the apparent motion (Table A4: lateral warp 5.64 px/frame against public real's 2.66)
+    # instead of cancelling it
     coin = 1.0 if rng.random() < 0.5 else -1.0
     sign = float(np.sign(drift)) if abs(drift) >= 0.05 else coin
     d = lateral_displacement(h, w, T, p["strength"], p["bands"], p["shear"], sign, p["opposed"])
@@ -228,8 +273,9 @@ def _lateral(frames, gt, p, rng):
         flow, valid = np.stack(flows).astype(np.float32), np.stack(valids)
     new = GroundTruth(flow=flow, flow_valid=valid, notes=notes)
     if gt.has_cameras:
-        # The cameras that saw the content (the base frame's, held, for a still), not a camera of the warp:
-        # a 2D translation and shear has no moving pinhole camera, so no static scene explains it.
+        # The cameras that saw the content (the base frame's, held, for a still), not a camera of
+        # the warp: a 2D translation and shear has no moving pinhole camera, so no static scene
+        # explains it.
         sel = gt.select(np.full(T, k)) if still else gt
         new = new.replace(K=sel.K.copy(), T_w2c=sel.T_w2c.copy(), **_scene_points(gt, frames))
         new.notes["cameras"] = "the source's cameras; the warp is image-space only"
@@ -265,11 +311,13 @@ def _repaint(frames, gt, p, rng):
         u0, v0 = u.astype(int), v.astype(int)
         fu, fv = u - u0, v - v0
         L = lat[0] * (1 - ph) + lat[1] * ph
-        n = (L[v0, u0] * (1 - fu) + L[v0, u0 + 1] * fu) * (1 - fv) + (L[v0 + 1, u0] * (1 - fu) + L[v0 + 1, u0 + 1] * fu) * fv
+        n = (L[v0, u0] * (1 - fu) + L[v0, u0 + 1] * fu) * (1 - fv) + (
+            L[v0 + 1, u0] * (1 - fu) + L[v0 + 1, u0 + 1] * fu
+        ) * fv
         hsv = cv2.cvtColor(frames[t], cv2.COLOR_RGB2HSV).astype(np.float32)
         hsv[..., 0] = (hsv[..., 0] + hue0 + 90 * ph) % 180
-        # paint, not tint: at least 60 % saturation, so that the hue sweep shows on grey and beige surfaces
-        # (real interiors), where a rotated hue alone changes nothing
+        # paint, not tint: at least 60 % saturation, so that the hue sweep shows on grey and beige
+        # surfaces (real interiors), where a rotated hue alone changes nothing
         hsv[..., 1] = np.maximum(hsv[..., 1], 0.6 * 255 * p["strength"])
         hsv[..., 2] = np.clip(hsv[..., 2] * (0.6 + 0.8 * n), 0, 255)
         rep = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
@@ -298,7 +346,8 @@ def tps_fit(src: np.ndarray, dst_val: np.ndarray, reg: float = 1e-6):
 
 
 def tps_eval(src: np.ndarray, coef: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """A thin-plate spline with control points ``src`` and coefficients ``coef`` evaluated at ``pts``."""
+    """A thin-plate spline with control points ``src`` and coefficients ``coef`` evaluated at
+    ``pts``."""
     d = np.linalg.norm(pts[:, None] - src[None], axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         U = np.where(d > 0, d**2 * np.log(d), 0.0)
@@ -314,7 +363,9 @@ def _foreground_mask(gt: GroundTruth, t: int, h: int, w: int, rng) -> np.ndarray
         m = (d <= thr).astype(np.float32)
     else:
         jj, ii = _grid(h, w)
-        m = ((((jj - w / 2) / (0.28 * w)) ** 2 + ((ii - h * 0.55) / (0.3 * h)) ** 2) <= 1).astype(np.float32)
+        m = ((((jj - w / 2) / (0.28 * w)) ** 2 + ((ii - h * 0.55) / (0.3 * h)) ** 2) <= 1).astype(
+            np.float32
+        )
     return cv2.GaussianBlur(m, (0, 0), 4.0)
 
 
@@ -336,10 +387,18 @@ def _tps(frames, gt, p, rng):
         m = _foreground_mask(gt, t, h, w, rng)[..., None]
         field = field * m
         out.append(_remap(frames[t], jj - field[..., 0], ii - field[..., 1]))
-    new = gt.replace(flow=None, flow_valid=None, depth=None, **_scene_points(gt, frames),
-                     notes={**gt.notes, "control": "tps_warp",
-                            "flow": "undefined: the foreground moves non-rigidly",
-                            "depth": "undefined inside the warped foreground"})
+    new = gt.replace(
+        flow=None,
+        flow_valid=None,
+        depth=None,
+        **_scene_points(gt, frames),
+        notes={
+            **gt.notes,
+            "control": "tps_warp",
+            "flow": "undefined: the foreground moves non-rigidly",
+            "depth": "undefined inside the warped foreground",
+        },
+    )
     return np.stack(out), new
 
 
@@ -350,8 +409,10 @@ def _occlusion(frames, gt, p, rng):
     sy, sx = rng.integers(0, h - ph), rng.integers(0, w - pw)
     patch = frames[0, sy : sy + ph, sx : sx + pw].copy()
     patch = patch[::-1, ::-1]  # make it look unlike its surroundings
-    pos = [(int(rng.integers(0, h - ph)), int(rng.integers(0, w // 2 - pw // 2))),
-           (int(rng.integers(0, h - ph)), int(rng.integers(w // 2, w - pw)))]
+    pos = [
+        (int(rng.integers(0, h - ph)), int(rng.integers(0, w // 2 - pw // 2))),
+        (int(rng.integers(0, h - ph)), int(rng.integers(w // 2, w - pw))),
+    ]
     out = frames.copy()
     valid_mask = np.ones((T, h, w), bool)
     for t in range(T):
@@ -370,40 +431,91 @@ def _shuffled(frames, gt, p, rng):
     T = frames.shape[0]
     perm = rng.permutation(T)
     new = gt.select(perm)
-    new = new.replace(notes={**new.notes, "control": "shuffled", "permutation": perm.tolist(),
-                             "flow": "undefined: frame order permuted"})
+    new = new.replace(
+        notes={
+            **new.notes,
+            "control": "shuffled",
+            "permutation": perm.tolist(),
+            "flow": "undefined: frame order permuted",
+        }
+    )
     return frames[perm], new
 
 
 CONTROLS: dict[str, Control] = {
     c.name: c
     for c in (
-        Control("frozen", _frozen, {"frame": Param(0.0, 0.0, 1.0, "which frame, as a fraction of the clip")},
-                "one frame repeated"),
-        Control("digital_zoom", _zoom, {"strength": Param(0.35, 0.0, 2.0, "final zoom factor minus 1"),
-                                        "still": Param(0.0, 0.0, 1.0, "1: zoom into one frame; 0: into every frame"),
-                                        "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
-                "progressive centred crop-and-resize of the clip (or of one frame)"),
-        Control("lateral_warp", _lateral, {"strength": Param(0.5, 0.0, 1.0, "total travel of a row, fraction of width"),
-                                           "bands": Param(2.0, 0.0, 6.0, "half-periods of the travel's cosine profile "
-                                                                         "down the image (0: a uniform shift)"),
-                                           "shear": Param(0.0, 0.0, 1.0, "total shear dx/dy"),
-                                           "opposed": Param(1.0, 0.0, 1.0, "1: neighbouring bands slide in opposite "
-                                                            "directions; 0: all one way (with the source's motion), "
-                                                            "by an amount that varies down the image"),
-                                           "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
-                                           "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip")},
-                "progressive sliding of bands of rows in opposite directions (or of one frame)"),
-        Control("texture_repaint", _repaint, {"strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
-                                              "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
-                                              "regions": Param(3, 1, 12, "number of repainted regions")},
-                "time-varying re-texturing of image regions"),
-        Control("tps_warp", _tps, {"strength": Param(0.035, 0.0, 0.2, "peak control-point displacement, fraction of width"),
-                                   "grid": Param(4, 2, 8, "control points per side"),
-                                   "cycles": Param(1.0, 0.25, 4.0, "oscillations over the clip")},
-                "smoothly time-varying thin-plate-spline foreground warp"),
-        Control("occlusion_swap", _occlusion, {"size": Param(0.22, 0.05, 0.45, "patch side, fraction of the image")},
-                "occluding patch that jumps position mid-clip", qualitative=True),
+        Control(
+            "frozen",
+            _frozen,
+            {"frame": Param(0.0, 0.0, 1.0, "which frame, as a fraction of the clip")},
+            "one frame repeated",
+        ),
+        Control(
+            "digital_zoom",
+            _zoom,
+            {
+                "strength": Param(0.35, 0.0, 2.0, "final zoom factor minus 1"),
+                "still": Param(0.0, 0.0, 1.0, "1: zoom into one frame; 0: into every frame"),
+                "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip"),
+            },
+            "progressive centred crop-and-resize of the clip (or of one frame)",
+        ),
+        Control(
+            "lateral_warp",
+            _lateral,
+            {
+                "strength": Param(0.5, 0.0, 1.0, "total travel of a row, fraction of width"),
+                "bands": Param(
+                    2.0,
+                    0.0,
+                    6.0,
+                    "half-periods of the travel's cosine profile "
+                    "down the image (0: a uniform shift)",
+                ),
+                "shear": Param(0.0, 0.0, 1.0, "total shear dx/dy"),
+                "opposed": Param(
+                    1.0,
+                    0.0,
+                    1.0,
+                    "1: neighbouring bands slide in opposite "
+                    "directions; 0: all one way (with the source's motion), "
+                    "by an amount that varies down the image",
+                ),
+                "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
+                "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip"),
+            },
+            "progressive sliding of bands of rows in opposite directions (or of one frame)",
+        ),
+        Control(
+            "texture_repaint",
+            _repaint,
+            {
+                "strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
+                "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
+                "regions": Param(3, 1, 12, "number of repainted regions"),
+            },
+            "time-varying re-texturing of image regions",
+        ),
+        Control(
+            "tps_warp",
+            _tps,
+            {
+                "strength": Param(
+                    0.035, 0.0, 0.2, "peak control-point displacement, fraction of width"
+                ),
+                "grid": Param(4, 2, 8, "control points per side"),
+                "cycles": Param(1.0, 0.25, 4.0, "oscillations over the clip"),
+            },
+            "smoothly time-varying thin-plate-spline foreground warp",
+        ),
+        Control(
+            "occlusion_swap",
+            _occlusion,
+            {"size": Param(0.22, 0.05, 0.45, "patch side, fraction of the image")},
+            "occluding patch that jumps position mid-clip",
+            qualitative=True,
+        ),
         Control("shuffled", _shuffled, {}, "frame order permuted", qualitative=True),
     )
 }
@@ -418,6 +530,9 @@ def get_control(name: str) -> Control:
     return CONTROLS[name]
 
 
-def apply_control(name: str, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0):
-    """``name`` applied to a base clip's frames and ground truth: the control's frames and ground truth."""
+def apply_control(
+    name: str, frames: np.ndarray, gt: GroundTruth | None, params: dict | None = None, seed: int = 0
+):
+    """``name`` applied to a base clip's frames and ground truth: the control's frames and ground
+    truth."""
     return get_control(name)(frames, gt, params, seed)

@@ -15,7 +15,8 @@ pycolmap.logging.minloglevel = 2  # COLMAP's own INFO log is noise inside a pane
 
 
 def log_into(folder) -> None:
-    """Send COLMAP's log files (glog: one per level and process, in /tmp by default) into ``folder``."""
+    """Send COLMAP's log files (glog: one per level and process, in /tmp by default) into
+    ``folder``."""
     Path(folder).mkdir(parents=True, exist_ok=True)
     for level in (pycolmap.logging.INFO, pycolmap.logging.WARNING, pycolmap.logging.ERROR):
         pycolmap.logging.set_log_destination(level, str(Path(folder) / "colmap."))

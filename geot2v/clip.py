@@ -57,12 +57,16 @@ class FairFormat:
     temporal: str = "auto"  # see module docstring
     spatial: str = "crop"  # see module docstring
 
-    HASHED: ClassVar[dict] = {**dict.fromkeys(("n_frames", "fps", "size", "temporal"), RESULT),  # geot2v.config
-                              "spatial": Later("crop")}
+    HASHED: ClassVar[dict] = {
+        **dict.fromkeys(("n_frames", "fps", "size", "temporal"), RESULT),  # geot2v.config
+        "spatial": Later("crop"),
+    }
 
     def __post_init__(self):
         if self.temporal not in TEMPORAL_POLICIES:
-            raise SpecError("temporal", f"must be one of {TEMPORAL_POLICIES}, got {self.temporal!r}")
+            raise SpecError(
+                "temporal", f"must be one of {TEMPORAL_POLICIES}, got {self.temporal!r}"
+            )
         if self.spatial not in SPATIAL_POLICIES:
             raise SpecError("spatial", f"must be one of {SPATIAL_POLICIES}, got {self.spatial!r}")
         if self.n_frames < 2:
@@ -113,7 +117,9 @@ class Clip:
         return dataclasses.replace(self, **kw)
 
 
-def temporal_indices(n_src: int, src_fps: float, cfg: FairFormat, source: str = "clip") -> tuple[np.ndarray, str]:
+def temporal_indices(
+    n_src: int, src_fps: float, cfg: FairFormat, source: str = "clip"
+) -> tuple[np.ndarray, str]:
     """Source frame indices of the fair-format frames, and the policy that produced them.
 
     >>> idx, how = temporal_indices(240, 24.0, FairFormat())  # 10 s: the first 6 s at 8 fps
@@ -148,7 +154,8 @@ def temporal_indices(n_src: int, src_fps: float, cfg: FairFormat, source: str = 
 
 
 def resize_short_side(frame: np.ndarray, size: int) -> np.ndarray:
-    """Resize so the shorter side equals ``size``, the whole frame kept (the ``aspect`` policy's map)."""
+    """Resize so the shorter side equals ``size``, the whole frame kept (the ``aspect`` policy's
+    map)."""
     return SpatialMap.of(frame.shape[:2], FairFormat(size=size, spatial="aspect")).frame(frame)
 
 
@@ -159,8 +166,9 @@ def _short_side_to(h: int, w: int, size: int) -> tuple[int, int]:
 
 @dataclass(frozen=True)
 class SpatialMap:
-    """Where the fair format's pixels come from: the ``src`` (h, w) frames resized to ``resized``, then
-    the window of ``out`` (h, w) at ``offset`` (y0, x0) kept. One home for the frames, intrinsics and depth.
+    """Where the fair format's pixels come from: the ``src`` (h, w) frames resized to ``resized``,
+    then the window of ``out`` (h, w) at ``offset`` (y0, x0) kept. One home for the frames,
+    intrinsics and depth.
 
     >>> SpatialMap.of((480, 720), FairFormat(size=256))
     SpatialMap(src=(480, 720), resized=(256, 384), offset=(0, 64), out=(256, 256))
@@ -184,7 +192,9 @@ class SpatialMap:
         nh, nw = _short_side_to(h, w, cfg.size)
         if cfg.spatial == "aspect":
             return cls((h, w), (nh, nw), (0, 0), (nh, nw))
-        return cls((h, w), (nh, nw), ((nh - cfg.size) // 2, (nw - cfg.size) // 2), (cfg.size, cfg.size))
+        return cls(
+            (h, w), (nh, nw), ((nh - cfg.size) // 2, (nw - cfg.size) // 2), (cfg.size, cfg.size)
+        )
 
     @property
     def identity(self) -> bool:
@@ -192,8 +202,8 @@ class SpatialMap:
         return self.src == self.resized == self.out
 
     def frame(self, img: np.ndarray, interpolation: int | None = None) -> np.ndarray:
-        """``img`` (of the source's size) mapped; ``interpolation`` defaults to area when shrinking, bicubic
-        when enlarging."""
+        """``img`` (of the source's size) mapped; ``interpolation`` defaults to area when shrinking,
+        bicubic when enlarging."""
         h, w = img.shape[:2]
         if (h, w) != self.src:
             raise ValueError(f"a {w}x{h} image for a map of {self.src[1]}x{self.src[0]} frames")
@@ -202,7 +212,7 @@ class SpatialMap:
                 interpolation = cv2.INTER_AREA if self.resized[0] < h else cv2.INTER_CUBIC
             img = cv2.resize(img, self.resized[::-1], interpolation=interpolation)
         (y0, x0), (oh, ow) = self.offset, self.out
-        return np.ascontiguousarray(img[y0:y0 + oh, x0:x0 + ow])
+        return np.ascontiguousarray(img[y0 : y0 + oh, x0 : x0 + ow])
 
     def intrinsics(self, K: np.ndarray) -> np.ndarray:
         """Intrinsics ``K`` (..., 3, 3) of the source frames mapped to the output pixels."""
@@ -227,8 +237,8 @@ def spatial_fair(frame: np.ndarray, size: int) -> np.ndarray:
 
 
 def to_fair_format(clip: Clip, cfg: FairFormat = FairFormat()) -> Clip:
-    """Normalise ``clip`` to the fair format (Table A6, or the policies of ``cfg``); records the source
-    indices and the policies in meta."""
+    """Normalise ``clip`` to the fair format (Table A6, or the policies of ``cfg``); records the
+    source indices and the policies in meta."""
     idx, how = temporal_indices(clip.n_frames, clip.fps, cfg, clip.source)
     sm = SpatialMap.of(clip.hw, cfg)
     frames = np.stack([clip.frames[i] if sm.identity else sm.frame(clip.frames[i]) for i in idx])

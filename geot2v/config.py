@@ -15,8 +15,8 @@ fields with one of three roles:
     before it existed: it is left out of the hash at that value (earlier runs resume, committed
     validations keep vouching) and hashed at any other value.
 
-:func:`config_dict` refuses a config with an undeclared field, and ``tests/geot2v/test_config.py`` finds
-the fields by introspection, so a field cannot be added without deciding its role.
+:func:`config_dict` refuses a config with an undeclared field, and ``tests/geot2v/test_config.py``
+finds the fields by introspection, so a field cannot be added without deciding its role.
 
 >>> from dataclasses import dataclass
 >>> @dataclass(frozen=True)
@@ -42,29 +42,35 @@ LABEL = "label"
 
 @dataclass(frozen=True)
 class Later:
-    """A field hashed only away from ``neutral``, the value that reproduces results from before it."""
+    """A field hashed only away from ``neutral``, the value that reproduces results from before
+    it."""
 
     neutral: Any
 
 
 def hash_roles(cls) -> dict:
-    """The declared role of every field of config dataclass ``cls``; raises naming undeclared ones."""
+    """The declared role of every field of config dataclass ``cls``; raises naming undeclared
+    ones."""
     roles = getattr(cls, "HASHED", None)
     names = [f.name for f in dataclasses.fields(cls)]
     missing = [n for n in names if not isinstance(roles, dict) or n not in roles]
     extra = sorted(set(roles or {}) - set(names))
     if missing or extra:
-        raise TypeError(f"{cls.__qualname__}.HASHED must declare every field's hash role (RESULT, LABEL or "
-                        f"Later(neutral)): undeclared {missing}" + (f", unknown {extra}" if extra else ""))
+        raise TypeError(
+            f"{cls.__qualname__}.HASHED must declare every field's hash role (RESULT, LABEL or "
+            f"Later(neutral)): undeclared {missing}" + (f", unknown {extra}" if extra else "")
+        )
     for n, r in roles.items():
         if not (r in (RESULT, LABEL) or isinstance(r, Later)):
-            raise TypeError(f"{cls.__qualname__}.HASHED[{n!r}] = {r!r} is not RESULT, LABEL or Later(...)")
+            raise TypeError(
+                f"{cls.__qualname__}.HASHED[{n!r}] = {r!r} is not RESULT, LABEL or Later(...)"
+            )
     return roles
 
 
 def config_dict(obj) -> dict:
-    """The fields of config ``obj`` as they enter hashes: nested configs likewise, ``Later`` fields at
-    their neutral value left out."""
+    """The fields of config ``obj`` as they enter hashes: nested configs likewise, ``Later`` fields
+    at their neutral value left out."""
     roles = hash_roles(type(obj))
     out = {}
     for f in dataclasses.fields(obj):
@@ -79,8 +85,8 @@ def config_dict(obj) -> dict:
 
 
 def stage_versions_label(versions: dict) -> str:
-    """A stage -> version table in one canonical line (a panel column, a validation's words): which code
-    made a result, beside the config hash that says which settings did.
+    """A stage -> version table in one canonical line (a panel column, a validation's words): which
+    code made a result, beside the config hash that says which settings did.
 
     >>> stage_versions_label({"flow": 2, "ingest": 1})
     'flow=2,ingest=1'

@@ -62,44 +62,56 @@ class WeightsMissing(BackendUnavailable):
         e.name = "; ".join(x.name for x in errors)
         e.filename = ", ".join(x.filename for x in errors)
         e.searched = [s for x in errors for s in x.searched]
-        Exception.__init__(e, f"{len(errors)} weight files missing or not verified: "
-                              + " | ".join(f"({i}) {x}" for i, x in enumerate(errors, 1)))
+        Exception.__init__(
+            e,
+            f"{len(errors)} weight files missing or not verified: "
+            + " | ".join(f"({i}) {x}" for i, x in enumerate(errors, 1)),
+        )
         return e
 
 
 class NotValidated(GeoT2VError):
-    """A model-panel report was asked for and no passing, powered validation of the panel's preset, config
-    and code vouches for it: ``problem`` says why and what validates the preset.
+    """A model-panel report was asked for and no passing, powered validation of the panel's preset,
+    config and code vouches for it: ``problem`` says why and what validates the preset.
 
-    >>> str(NotValidated("run/panel.parquet", "no committed validation of preset offline"))  # doctest: +ELLIPSIS
-    'run/panel.parquet: no committed validation of preset offline (or --unvalidated for a report ...)'
+    >>> e = NotValidated("run/panel.parquet", "no committed validation of preset offline")
+    >>> str(e)  # doctest: +ELLIPSIS
+    'run/panel.parquet: no committed validation of preset offline (or --unvalidated for a ...)'
     """
 
     def __init__(self, path, problem: str):
         self.path = str(path)
         self.problem = problem
-        super().__init__(f"{self.path}: {problem} (or --unvalidated for a report that says on every page it is "
-                         "not validated)")
+        super().__init__(
+            f"{self.path}: {problem} (or --unvalidated for a report that says on every page it is "
+            "not validated)"
+        )
 
 
 class Stopped(GeoT2VError):
-    """A run was asked to stop (SIGTERM, SIGINT): its workers were stopped and their clips recorded for a
-    retry; the command exits with ``128 + signum``, as a process ended by that signal does.
+    """A run was asked to stop (SIGTERM, SIGINT): its workers were stopped and their clips recorded
+    for a retry; the command exits with ``128 + signum``, as a process ended by that signal does.
 
-    >>> e = Stopped(15); (str(e), e.exit_code)
-    ('stopped by signal 15 (SIGTERM); the clips in flight are recorded for a retry: run again to resume', 143)
+    >>> e = Stopped(15)
+    >>> e.exit_code
+    143
+    >>> str(e)  # doctest: +ELLIPSIS
+    'stopped by signal 15 (SIGTERM); the clips in flight are recorded for a retry: run again ...'
     """
 
     def __init__(self, signum: int):
         self.signum = signum
         self.exit_code = 128 + signum
-        super().__init__(f"stopped by signal {signum} ({signal.Signals(signum).name}); the clips in flight are "
-                         "recorded for a retry: run again to resume")
+        super().__init__(
+            f"stopped by signal {signum} ({signal.Signals(signum).name}); the clips in flight are "
+            "recorded for a retry: run again to resume"
+        )
 
 
 class StageFailed(GeoT2VError):
     """A pipeline stage could not produce a result; carries the reason recorded in the profile and,
-    where the stage found something worth showing (the cameras of a clip with unposed frames), its record."""
+    where the stage found something worth showing (the cameras of a clip with unposed frames), its
+    record."""
 
     def __init__(self, stage: str, reason: str, record=None):
         self.stage = stage

@@ -56,7 +56,8 @@ def intrinsics(f: float, w: int, h: int) -> np.ndarray:
 
 
 def focal_from_fov(fov_deg: float, width: int) -> float:
-    """The focal length in pixels of a horizontal field of view of ``fov_deg`` over ``width`` pixels."""
+    """The focal length in pixels of a horizontal field of view of ``fov_deg`` over ``width``
+    pixels."""
     return 0.5 * width / np.tan(np.radians(fov_deg) / 2)
 
 
@@ -81,7 +82,9 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, n
     return s, R, t
 
 
-def to_reference_frame(T_w2c: np.ndarray, points: np.ndarray, ref: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
+def to_reference_frame(
+    T_w2c: np.ndarray, points: np.ndarray, ref: int = 0
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Re-express a reconstruction in the frame of camera ``ref`` with the median distance of its
     points to that camera scaled to 1 (VGGT's output convention: first camera as world, unit scene
     scale; the median rather than the mean, so a few far outliers of a sparse SfM model do not set
@@ -114,7 +117,9 @@ def project(K: np.ndarray, T: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np
     return uv, z
 
 
-def pixel_rays(K: np.ndarray, T: np.ndarray, h: int, w: int, ss: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def pixel_rays(
+    K: np.ndarray, T: np.ndarray, h: int, w: int, ss: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """World ray origins and unit directions through pixel (sub)samples, row-major.
 
     With ``ss`` > 1 each pixel gets ss x ss regularly spaced samples (the supersampling grid).
@@ -126,21 +131,25 @@ def pixel_rays(K: np.ndarray, T: np.ndarray, h: int, w: int, ss: int = 1) -> tup
     xs = (np.arange(w)[:, None] + offs[None, :]).reshape(-1)
     ys = (np.arange(h)[:, None] + offs[None, :]).reshape(-1)
     X, Y = np.meshgrid(xs, ys)
-    dc = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], -1).reshape(-1, 3)
+    dc = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], -1).reshape(
+        -1, 3
+    )
     d = dc @ R  # R^T dc for each row
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return np.broadcast_to(c, d.shape).copy(), d
 
 
-def rigid_flow_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, valid: np.ndarray | None = None) -> float:
+def rigid_flow_residual(
+    flow: np.ndarray, depth: np.ndarray, K: np.ndarray, valid: np.ndarray | None = None
+) -> float:
     """How much of a flow field no rigid camera motion explains: the RMS residual (px) of the best
     instantaneous rigid motion (angular velocity w, translation v) fitted by linear least squares to
     ``flow`` (H, W, 2) at pixels of known ``depth`` (H, W), intrinsics ``K`` (Longuet-Higgins and
-    Prazdny's motion field: with normalised coordinates (x, y) and depth Z, the flow is
-    u = (x y w_x - (1 + x^2) w_y + y w_z) + (-v_x + x v_z) / Z, v = ((1 + y^2) w_x - x y w_y - x w_z)
+    Prazdny's motion field: with normalised coordinates (x, y) and depth Z, the flow is u = (x y w_x
+    - (1 + x^2) w_y + y w_z) + (-v_x + x v_z) / Z, v = ((1 + y^2) w_x - x y w_y - x w_z)
     + (-v_y + y v_z) / Z, scaled by the focal lengths). Small for two views of one static scene (the
-    linearisation's error, second order in the rotation), large for a flow that varies across the image
-    as no camera makes it.
+    linearisation's error, second order in the rotation), large for a flow that varies across the
+    image as no camera makes it.
 
     >>> K = np.array([[50.0, 0, 32], [0, 50, 32], [0, 0, 1]])
     >>> jj, ii = np.meshgrid(np.arange(64) + 0.5, np.arange(64) + 0.5)
@@ -148,7 +157,8 @@ def rigid_flow_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, vali
     >>> f = np.stack([-50 * 0.01 / Z, np.zeros_like(Z)], -1)
     >>> round(rigid_flow_residual(f, Z, K), 6)
     0.0
-    >>> bands = np.stack([np.cos(np.pi * 2 * ii / 64), np.zeros_like(Z)], -1)  # rows sliding both ways
+    >>> # rows sliding both ways
+    >>> bands = np.stack([np.cos(np.pi * 2 * ii / 64), np.zeros_like(Z)], -1)
     >>> rigid_flow_residual(bands, Z, K) > 0.5
     True
     """
@@ -170,4 +180,4 @@ def rigid_flow_residual(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, vali
         return float("nan")
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
     r = A @ sol - b
-    return float(np.sqrt(np.mean(r[: len(x)] ** 2 + r[len(x):] ** 2)))
+    return float(np.sqrt(np.mean(r[: len(x)] ** 2 + r[len(x) :] ** 2)))

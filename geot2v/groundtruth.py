@@ -4,9 +4,9 @@ Every field may be ``None`` where it is unknown or undefined for that clip (e.g.
 repaint keeps the cameras but its rigid flow no longer describes the pixels). ``notes`` says why.
 
 Conventions: ``K`` (T,3,3) pixels; ``T_w2c`` (T,3,4) OpenCV world-to-camera; ``depth`` (T,H,W)
-camera z (inf where the ray hits nothing); ``flow`` (T-1,H,W,2) rigid flow from frame t to t+1
-in pixels (dx, dy); ``flow_valid`` (T-1,H,W) True where the point is visible in both frames; ``points`` (N,3) and
-``point_colors`` (N,3) optional world points (a reference model's sparse points).
+camera z (inf where the ray hits nothing); ``flow`` (T-1,H,W,2) rigid flow from frame t to t+1 in
+pixels (dx, dy); ``flow_valid`` (T-1,H,W) True where the point is visible in both frames; ``points``
+(N,3) and ``point_colors`` (N,3) optional world points (a reference model's sparse points).
 """
 
 from __future__ import annotations
@@ -27,7 +27,9 @@ _FIELDS = ("K", "T_w2c", "depth", "flow", "flow_valid", "points", "point_colors"
 
 @dataclass(frozen=True)
 class GroundTruth:
-    """A clip's ground truth: cameras (K, T_w2c), depth maps, sparse points and notes, saved as one npz."""
+    """A clip's ground truth: cameras (K, T_w2c), depth maps, sparse points and notes, saved as one
+    npz."""
+
     K: np.ndarray | None = None
     T_w2c: np.ndarray | None = None
     depth: np.ndarray | None = None
@@ -73,9 +75,16 @@ class GroundTruth:
         if sm.identity:
             return g
         K = None if g.K is None else sm.intrinsics(g.K)
-        depth = None if g.depth is None else np.stack([sm.frame(d, cv2.INTER_NEAREST) for d in g.depth])
-        return g.replace(K=K, depth=depth, flow=None, flow_valid=None,
-                         notes={**g.notes, "flow": "not resampled to the fair format"})
+        depth = (
+            None if g.depth is None else np.stack([sm.frame(d, cv2.INTER_NEAREST) for d in g.depth])
+        )
+        return g.replace(
+            K=K,
+            depth=depth,
+            flow=None,
+            flow_valid=None,
+            notes={**g.notes, "flow": "not resampled to the fair format"},
+        )
 
     def save(self, path) -> None:
         """Write it as one npz (atomically)."""
@@ -90,8 +99,13 @@ class GroundTruth:
     def from_colmap_model(cls, model_dir, names: list[str]) -> GroundTruth:
         """K, T_w2c and sparse points from a COLMAP model, frames in ``names`` order."""
         cams = read_colmap_model(model_dir, len(names), names)
-        return cls(K=cams.K, T_w2c=cams.T_w2c, points=cams.points, point_colors=cams.colors,
-                   notes={"source": "colmap model", "model": str(model_dir)})
+        return cls(
+            K=cams.K,
+            T_w2c=cams.T_w2c,
+            points=cams.points,
+            point_colors=cams.colors,
+            notes={"source": "colmap model", "model": str(model_dir)},
+        )
 
     @classmethod
     def load(cls, path) -> GroundTruth:

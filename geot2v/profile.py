@@ -1,6 +1,6 @@
-"""The per-clip pipeline's driver: runs the declared stages (:mod:`geot2v.stages`) of one clip, or of
-several whose fits train as one pack, into the clip's folder, and writes its ``profile.json``, the
-one place that file is written (:func:`write_profile`), failures and unfinished runs included.
+"""The per-clip pipeline's driver: runs the declared stages (:mod:`geot2v.stages`) of one clip, or
+of several whose fits train as one pack, into the clip's folder, and writes its ``profile.json``,
+the one place that file is written (:func:`write_profile`), failures and unfinished runs included.
 
 A stage's result is cached under ``OUT/stages/<stage>-<key>.*`` (the key hashes the stage, its
 version, its inputs' keys, its config slice and the package version), so a rerun or a killed run
@@ -38,7 +38,15 @@ from geot2v.records import ClipProfile, InputInfo, Provenance, Status
 from geot2v.runspec import RunSpec
 from geot2v.schema import METRIC_FIELDS
 from geot2v.splat.train import Trainer
-from geot2v.stages import STAGE_VERSIONS, STAGES, Context, FitRequest, StageCache, wire, write_artifacts
+from geot2v.stages import (
+    STAGE_VERSIONS,
+    STAGES,
+    Context,
+    FitRequest,
+    StageCache,
+    wire,
+    write_artifacts,
+)
 from geot2v.weights import ALEXNET, LPIPS_ALEX, RAFT_LARGE, VGGT_1B, find_all
 
 log = logging.getLogger(__name__)
@@ -46,26 +54,33 @@ _START = object()  # _advance: start a generator rather than send it a fit
 
 
 def git_hash() -> str:
-    """HEAD of the checkout this package runs from, with ``-dirty`` when tracked files differ from it
-    (a copied working tree, e.g. one sent to a GPU machine, is then not mistaken for that commit)."""
+    """HEAD of the checkout this package runs from, with ``-dirty`` when tracked files differ from
+    it (a copied working tree, e.g. one sent to a GPU machine, is then not mistaken for that
+    commit)."""
     here = Path(__file__).parent
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                              cwd=here).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, cwd=here
+        ).stdout.strip()
         if not head:
             return "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, timeout=10, cwd=here).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            cwd=here,
+        ).stdout.strip()
         return head + ("-dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
 
 def code_sha256(root: Path | None = None) -> str:
-    """Hash of the package's Python sources (paths and bytes; first 16 hex digits): names the code that
-    ran where ``git`` cannot, e.g. a copied tree whose ``.git`` is stale. Compare with the value at a
-    commit: ``python -c "from geot2v.profile import code_sha256; print(code_sha256())"``. The running
-    package's own hash is computed once per process (every profile records it)."""
+    """Hash of the package's Python sources (paths and bytes; first 16 hex digits): names the code
+    that ran where ``git`` cannot, e.g. a copied tree whose ``.git`` is stale. Compare with the
+    value at a commit: ``python -c "from geot2v.profile import code_sha256; print(code_sha256())"``.
+    The running package's own hash is computed once per process (every profile records it)."""
     return _own_code_sha256() if root is None else _sources_sha256(Path(root))
 
 
@@ -79,7 +94,6 @@ def _sources_sha256(root: Path) -> str:
     for f in sorted(root.rglob("*.py")):
         h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
     return h.hexdigest()[:16]
-
 
 
 def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
@@ -98,7 +112,9 @@ def check_preset_ready(preset: Preset, weights_dir=None) -> dict:
             try:
                 import vggt  # noqa: F401 - optional
             except ImportError as e:
-                raise BackendUnavailable(f"preset {preset.name!r} needs the 'vggt' package: {e}") from None
+                raise BackendUnavailable(
+                    f"preset {preset.name!r} needs the 'vggt' package: {e}"
+                ) from None
     return found
 
 
@@ -111,9 +127,18 @@ class Profiler:
     or its name is the spec of that preset); ``progress(it, total, row)`` hears from the fit,
     ``on_stage(stage, seconds)`` after each stage."""
 
-    OUTPUTS = ("contact_sheet.png", "previews.npz", "gaussians.ply", "colmap", "work")  # a clip's own files
+    # a clip's own files
+    OUTPUTS = (
+        "contact_sheet.png",
+        "previews.npz",
+        "gaussians.ply",
+        "colmap",
+        "work",
+    )
 
-    def __init__(self, spec: RunSpec | Preset | str = "offline", out=".", progress=None, on_stage=None):
+    def __init__(
+        self, spec: RunSpec | Preset | str = "offline", out=".", progress=None, on_stage=None
+    ):
         self.spec = RunSpec.build(spec) if isinstance(spec, (RunSpec, str)) else RunSpec(spec)
         self.preset = self.spec.preset
         self.out = Path(out)
@@ -124,24 +149,47 @@ class Profiler:
         self.on_stage = on_stage
         self.weight_hashes = check_preset_ready(self.preset, self.spec.weights_dir)
 
-    def run(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None) -> ClipProfile:
-        """Profile one clip; always returns (and writes) its profile, even on failure. With the spec's
-        ``until``, the profile stops after that stage, marked ``retry`` and not ok; a later run resumes
-        from the stage cache."""
+    def run(
+        self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None
+    ) -> ClipProfile:
+        """Profile one clip; always returns (and writes) its profile, even on failure. With the
+        spec's ``until``, the profile stops after that stage, marked ``retry`` and not ok; a later
+        run resumes from the stage cache."""
         res = profile_pack([(self, self.steps(source, gt_path, fps, prompt, clip_id))])[0]
         if isinstance(res, BaseException):
             raise res
         return res
 
-    def steps(self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None):
-        """:meth:`run` as a generator: it yields one :class:`~geot2v.stages.FitRequest` when its fit stage
-        needs the trainer (not when the fit is cached), expects the fit sent back (or the
-        :class:`StageFailed` thrown in), and returns the profile. :func:`profile_pack` drives several."""
+    def steps(
+        self, source, gt_path=None, fps=None, prompt: str | None = None, clip_id: str | None = None
+    ):
+        """:meth:`run` as a generator: it yields one :class:`~geot2v.stages.FitRequest` when its fit
+        stage needs the trainer (not when the fit is cached), expects the fit sent back (or the
+        :class:`StageFailed` thrown in), and returns the profile. :func:`profile_pack` drives
+        several."""
         t_all = time.perf_counter()
-        ctx = Context(self.spec, self.device, self.rasterizer, self.out, self.cache, source, gt_path, fps, prompt,
-                      self.progress)
-        profile = new_profile(self.spec, source, clip_id, prompt, gt_path, self.rasterizer, self.weight_hashes,
-                              self.device)
+        ctx = Context(
+            self.spec,
+            self.device,
+            self.rasterizer,
+            self.out,
+            self.cache,
+            source,
+            gt_path,
+            fps,
+            prompt,
+            self.progress,
+        )
+        profile = new_profile(
+            self.spec,
+            source,
+            clip_id,
+            prompt,
+            gt_path,
+            self.rasterizer,
+            self.weight_hashes,
+            self.device,
+        )
         self._clear_stale_outputs(source)
         timings, completed, end = {}, [], {}
         stage = STAGES[0]
@@ -150,8 +198,11 @@ class Profiler:
                 write_profile(self.out, _unfinished(profile, stage.name, completed, timings))
                 t = time.perf_counter()
                 args = wire(stage.run, ctx.records)
-                rec = (yield from stage.run(ctx, **args)) if inspect.isgeneratorfunction(stage.run) \
+                rec = (
+                    (yield from stage.run(ctx, **args))
+                    if inspect.isgeneratorfunction(stage.run)
                     else stage.run(ctx, **args)
+                )
                 timings[f"{stage.name}_s"] = time.perf_counter() - t
                 ctx.records[stage.name] = rec
                 profile = rec.apply(profile)
@@ -162,9 +213,13 @@ class Profiler:
                     raise _Stopped(stage.name)
             write_artifacts(ctx, profile, **wire(write_artifacts, ctx.records))
         except _Stopped as e:
-            end = {"stopped_after": str(e), "retry": True,
-                   "reason": f"stopped after the {e} stage (until={e}); a later run resumes from the stage cache",
-                   "skipped": tuple(s.name for s in STAGES if s.name not in completed)}
+            end = {
+                "stopped_after": str(e),
+                "retry": True,
+                "reason": f"stopped after the {e} stage (until={e}); a later run resumes from the "
+                "stage cache",
+                "skipped": tuple(s.name for s in STAGES if s.name not in completed),
+            }
         except (GeoT2VError, RuntimeError, ValueError, OSError) as e:
             if isinstance(e, (WeightsMissing, BackendUnavailable)):
                 raise
@@ -173,18 +228,33 @@ class Profiler:
                 profile = e.record.apply(profile)
             log.warning("profile of %s stopped at %s: %s", source, stage.name, end["reason"])
         timings["total_s"] = time.perf_counter() - t_all
-        notes = ("unreadable stage cache discarded and recomputed: " + "; ".join(self.cache.discarded),) \
-            if self.cache.discarded else ()
-        status = dataclasses.replace(profile.status, completed=tuple(completed), notes=profile.status.notes + notes,
-                                     ok=not end, **end)
-        profile = profile.replace(status=status, timings=timings)
+        profile = self._finished(profile, completed, end, timings)
         write_profile(self.out, profile)
         return profile
 
+    def _finished(
+        self, profile: ClipProfile, completed: list, end: dict, timings: dict
+    ) -> ClipProfile:
+        """The profile with its final status (the stages completed, how it ended, the stage cache's
+        notes) and its timings."""
+        notes = (
+            ("unreadable stage cache discarded and recomputed: " + "; ".join(self.cache.discarded),)
+            if self.cache.discarded
+            else ()
+        )
+        status = dataclasses.replace(
+            profile.status,
+            completed=tuple(completed),
+            notes=profile.status.notes + notes,
+            ok=not end,
+            **end,
+        )
+        return profile.replace(status=status, timings=timings)
+
     def _clear_stale_outputs(self, source) -> None:
-        """Remove the user-facing files of an earlier run of another input (or of an unreadable record)
-        from this folder, so that it never shows one clip's renders beside another's profile. The stage
-        cache stays: it is content-addressed."""
+        """Remove the user-facing files of an earlier run of another input (or of an unreadable
+        record) from this folder, so that it never shows one clip's renders beside another's
+        profile. The stage cache stays: it is content-addressed."""
         p = self.out / "profile.json"
         if not p.exists():
             return
@@ -206,16 +276,27 @@ class Profiler:
 
 
 def _unfinished(profile: ClipProfile, stage: str, completed: list, timings: dict) -> ClipProfile:
-    """The record a clip's folder holds while ``stage`` runs: never an older ok record, and it says which stage."""
-    status = dataclasses.replace(profile.status, completed=tuple(completed), ok=False, failed_stage=stage, retry=True,
-                                 running=stage, reason=f"unfinished: running the {stage} stage")
+    """The record a clip's folder holds while ``stage`` runs: never an older ok record, and it says
+    which stage."""
+    status = dataclasses.replace(
+        profile.status,
+        completed=tuple(completed),
+        ok=False,
+        failed_stage=stage,
+        retry=True,
+        running=stage,
+        reason=f"unfinished: running the {stage} stage",
+    )
     return profile.replace(status=status, timings=dict(timings))
 
 
 def _failure(e: Exception, stage: str, completed: list) -> dict:
     """The status fields of a profile that failed at ``stage`` with ``e``."""
-    end = {"failed_stage": stage, "reason": str(e.reason) if isinstance(e, StageFailed) else f"{type(e).__name__}: {e}",
-           "skipped": tuple(s.name for s in STAGES if s.name not in completed and s.name != stage)}
+    end = {
+        "failed_stage": stage,
+        "reason": str(e.reason) if isinstance(e, StageFailed) else f"{type(e).__name__}: {e}",
+        "skipped": tuple(s.name for s in STAGES if s.name not in completed and s.name != stage),
+    }
     if not isinstance(e, GeoT2VError):
         end["traceback"] = traceback.format_exc(limit=6)
     return end
@@ -228,28 +309,62 @@ def write_profile(out, profile: ClipProfile) -> Path:
     return path
 
 
-def new_profile(spec: RunSpec, source, clip_id=None, prompt=None, gt_path=None, rasterizer: str | None = None,
-                weight_hashes: dict | None = None, device: str | None = None) -> ClipProfile:
-    """A profile before any stage ran (every metric NaN, status not ok): the skeleton of the Profiler's
-    records and of the panel's records of clips whose worker died."""
+def new_profile(
+    spec: RunSpec,
+    source,
+    clip_id=None,
+    prompt=None,
+    gt_path=None,
+    rasterizer: str | None = None,
+    weight_hashes: dict | None = None,
+    device: str | None = None,
+) -> ClipProfile:
+    """A profile before any stage ran (every metric NaN, status not ok): the skeleton of the
+    Profiler's records and of the panel's records of clips whose worker died."""
     pr = spec.preset
     prov = Provenance(
-        preset=pr.name, preset_config=json.loads(json.dumps(asdict(pr), default=str)), config_hash=spec.config_hash,
-        backends={"camera": pr.camera, "flow": pr.flow, "rasterizer": rasterizer or pr.rasterizer, "distance": pr.primary},
-        versions={"geot2v": geot2v.__version__, "torch": torch.__version__, "python": platform.python_version(),
-                  **_pkg_versions()},
-        weights=dict(weight_hashes or {}), seed=pr.train.seed, git=git_hash(), code_sha256=code_sha256(),
-        device=device, device_name=_device_name(device),
+        preset=pr.name,
+        preset_config=json.loads(json.dumps(asdict(pr), default=str)),
+        config_hash=spec.config_hash,
+        backends={
+            "camera": pr.camera,
+            "flow": pr.flow,
+            "rasterizer": rasterizer or pr.rasterizer,
+            "distance": pr.primary,
+        },
+        versions={
+            "geot2v": geot2v.__version__,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            **_pkg_versions(),
+        },
+        weights=dict(weight_hashes or {}),
+        seed=pr.train.seed,
+        git=git_hash(),
+        code_sha256=code_sha256(),
+        device=device,
+        device_name=_device_name(device),
         # CPU results are bit-identical for the same seed *and* thread count (reduction order)
-        torch_threads=torch.get_num_threads(), stage_versions=dict(STAGE_VERSIONS))
-    metrics = dict.fromkeys(METRIC_FIELDS + ("psnr_fit", "ssim_fit", "path_per_step", "jitter", "hfov_range"), math.nan)
-    return ClipProfile(clip_id=clip_id or Path(str(source)).stem, prompt=prompt, provenance=prov, metrics=metrics,
-                       input=InputInfo(str(source), gt_path=str(gt_path) if gt_path else None))
+        torch_threads=torch.get_num_threads(),
+        stage_versions=dict(STAGE_VERSIONS),
+    )
+    metrics = dict.fromkeys(
+        METRIC_FIELDS + ("psnr_fit", "ssim_fit", "path_per_step", "jitter", "hfov_range"), math.nan
+    )
+    return ClipProfile(
+        clip_id=clip_id or Path(str(source)).stem,
+        prompt=prompt,
+        provenance=prov,
+        metrics=metrics,
+        input=InputInfo(str(source), gt_path=str(gt_path) if gt_path else None),
+    )
 
 
-def write_failure(out, spec: RunSpec, row: dict, reason: str, stage: str, retry: bool = False) -> Path:
-    """A failure record for a manifest row whose profile never ran to its own end (its worker died, or a
-    backend raised past the profile's handling)."""
+def write_failure(
+    out, spec: RunSpec, row: dict, reason: str, stage: str, retry: bool = False
+) -> Path:
+    """A failure record for a manifest row whose profile never ran to its own end (its worker died,
+    or a backend raised past the profile's handling)."""
     prof = new_profile(spec, row.get("path"), row["clip_id"], row.get("prompt") or None)
     prof = prof.replace(status=Status(failed_stage=stage, reason=reason, retry=retry))
     Path(out).mkdir(parents=True, exist_ok=True)
@@ -266,12 +381,12 @@ def profile_pack(items: list, threads: int | None = None) -> list:
 
     The clips' own stages before and after the fit are independent of each other and run on
     ``threads`` threads (default: one per clip, at most the process's torch threads, which a panel
-    worker gets as its share of the cores); decoding, Farneback, the
-    metrics and the artifacts' encoding release the GIL, and GPU renders queue on the device.
-    While they run, each thread's torch and OpenCV kernels get its share of the cores (``cores //
-    threads``), not all of them each (16 clips' metrics on 16 threads had taken 26x their time alone,
-    benchmarks/RESULTS.md, 2026-12-14); the fit between the two phases gets every core back.
-    Camera estimation (COLMAP, VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
+    worker gets as its share of the cores); decoding, Farneback, the metrics and the artifacts'
+    encoding release the GIL, and GPU renders queue on the device. While they run, each thread's
+    torch and OpenCV kernels get its share of the cores (``cores // threads``), not all of them each
+    (16 clips' metrics on 16 threads had taken 26x their time alone, benchmarks/RESULTS.md,
+    2026-12-14); the fit between the two phases gets every core back. Camera estimation (COLMAP,
+    VGGT) runs one clip at a time (:data:`_ESTIMATE_LOCK`)."""
     n = len(items)
     cores = torch.get_num_threads()
     threads = max(1, min(n, threads or cores))
@@ -286,7 +401,8 @@ def profile_pack(items: list, threads: int | None = None) -> list:
         try:
             return list(pool.map(functools.partial(_on_threads, share, fn), *its))
         finally:
-            torch.set_num_threads(cores)  # the workers' setting is process-wide for MKL: the fit gets all
+            # the workers' setting is process-wide for MKL: the fit gets all
+            torch.set_num_threads(cores)
             cv2.setNumThreads(cv_threads)
 
     try:
@@ -302,12 +418,20 @@ def profile_pack(items: list, threads: int | None = None) -> list:
             progress = group[0][1].progress if len(group) == 1 else None
             try:
                 fits = Trainer(cfg, device).fit_pack([req.job for _, req in group], progress)
-            except (RuntimeError, ValueError) as e:  # the pack as a whole (e.g. out of memory): each clip says so
+            # the pack as a whole (e.g. out of memory): each clip says so
+            except (
+                RuntimeError,
+                ValueError,
+            ) as e:
                 reason = f"the packed fit of {len(group)} clip(s) failed: {type(e).__name__}: {e}"
                 fits = [StageFailed("fit", reason)] * len(group)
             done = run(_advance, [items[i][1] for i, _ in group], fits)
             for (i, _), step in zip(group, done):
-                results[i] = RuntimeError("a profile asked for a second fit") if isinstance(step, FitRequest) else step
+                results[i] = (
+                    RuntimeError("a profile asked for a second fit")
+                    if isinstance(step, FitRequest)
+                    else step
+                )
         return results
     finally:
         if pool:
@@ -334,7 +458,8 @@ def _advance(gen, fit=_START):
 
 
 def _device_name(device) -> str:
-    """The accelerator's name (e.g. "NVIDIA H200") for timings to be read against, or the CPU's architecture."""
+    """The accelerator's name (e.g. "NVIDIA H200") for timings to be read against, or the CPU's
+    architecture."""
     if device is not None and str(device).startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
     return f"cpu ({platform.machine()})"
@@ -348,5 +473,3 @@ def _pkg_versions() -> dict:
         except Exception:
             pass
     return out
-
-

@@ -24,17 +24,19 @@ STAGE_NAMES = ("ingest", "flow", "evidence", "cameras", "trajectory", "fit", "st
 def check_until(until: str | None) -> None:
     """``until`` must name a stage that has a later one (a typed error, before any work)."""
     if until is not None and until not in STAGE_NAMES[:-1]:
-        raise SpecError("until", f"cannot stop after {until!r} (stages: {', '.join(STAGE_NAMES[:-1])})")
+        raise SpecError(
+            "until", f"cannot stop after {until!r} (stages: {', '.join(STAGE_NAMES[:-1])})"
+        )
 
 
 @dataclass(frozen=True)
 class RunSpec:
     """One run's whole configuration.
 
-    ``preset``: the resolved :class:`~geot2v.presets.Preset` (its name canonical, settings included);
-    ``weights_dir``: where pretrained weights are looked for first; ``device``: ``None`` picks CUDA when
-    the process running a clip has it (a panel worker pinned to one GPU sees ``cuda``); ``until``: stop
-    every clip after that stage.
+    ``preset``: the resolved :class:`~geot2v.presets.Preset` (its name canonical, settings
+    included); ``weights_dir``: where pretrained weights are looked for first; ``device``: ``None``
+    picks CUDA when the process running a clip has it (a panel worker pinned to one GPU sees
+    ``cuda``); ``until``: stop every clip after that stage.
 
     >>> RunSpec.build("smoke", settings=["camera=colmap"]).preset.name
     'smoke:camera=colmap'
@@ -49,12 +51,21 @@ class RunSpec:
         check_until(self.until)
 
     @classmethod
-    def build(cls, preset: Preset | str | RunSpec = "offline", settings=(), weights_dir=None, device=None,
-              until=None) -> RunSpec:
-        """A spec from a preset (object or name, with ``FIELD=VALUE`` settings); a spec is returned as is."""
+    def build(
+        cls,
+        preset: Preset | str | RunSpec = "offline",
+        settings=(),
+        weights_dir=None,
+        device=None,
+        until=None,
+    ) -> RunSpec:
+        """A spec from a preset (object or name, with ``FIELD=VALUE`` settings); a spec is returned
+        as is."""
         if isinstance(preset, RunSpec):
             if settings or weights_dir or device or until:
-                raise SpecError("run", "a RunSpec is already resolved: give its fields to RunSpec.build instead")
+                raise SpecError(
+                    "run", "a RunSpec is already resolved: give its fields to RunSpec.build instead"
+                )
             return preset
         if isinstance(preset, str):
             preset = get_preset(preset_spec(preset, settings))
@@ -68,7 +79,8 @@ class RunSpec:
 
     @property
     def config_hash(self) -> str:
-        """The preset's config hash: what a finished profile must carry to be reused, and a validation to vouch."""
+        """The preset's config hash: what a finished profile must carry to be reused, and a
+        validation to vouch."""
         return hash_obj(config_dict(self.preset))
 
     def resolved_device(self) -> str:
@@ -78,7 +90,8 @@ class RunSpec:
         return "cuda" if torch.cuda.is_available() else "cpu"
 
     def rasterizer(self, device: str) -> str:
-        """The preset's rasterizer on ``device``: ``auto`` is gsplat on CUDA with gsplat installed, else torch."""
+        """The preset's rasterizer on ``device``: ``auto`` is gsplat on CUDA with gsplat installed,
+        else torch."""
         if self.preset.rasterizer != "auto":
             return self.preset.rasterizer
         return "gsplat" if device.startswith("cuda") and gsplat_available() else "torch"

@@ -23,7 +23,16 @@ PROFILE_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "GeoT2V-Bench clip profile",
     "type": "object",
-    "required": ["schema_version", "clip_id", "input", "metrics", "per_frame", "status", "provenance", "timings"],
+    "required": [
+        "schema_version",
+        "clip_id",
+        "input",
+        "metrics",
+        "per_frame",
+        "status",
+        "provenance",
+        "timings",
+    ],
     "properties": {
         "schema_version": {"type": "integer", "minimum": 1},
         "clip_id": {"type": "string"},
@@ -31,9 +40,15 @@ PROFILE_SCHEMA = {
         "prompt_family": {  # A8 (geot2v.families.Compliance); null without a prompt
             "type": ["object", "null"],
             "required": ["family", "compliant", "translation", "rotation", "rule"],
-            "properties": {"family": {"type": "string"}, "compliant": {"type": ["boolean", "null"]},
-                           "translation": NUM, "rotation": NUM, "rule": {"type": "string"},
-                           "unit": {"type": "string"}, "path_family": {"type": "string"}},
+            "properties": {
+                "family": {"type": "string"},
+                "compliant": {"type": ["boolean", "null"]},
+                "translation": NUM,
+                "rotation": NUM,
+                "rule": {"type": "string"},
+                "unit": {"type": "string"},
+                "path_family": {"type": "string"},
+            },
         },
         "input": {
             "type": "object",
@@ -59,8 +74,7 @@ PROFILE_SCHEMA = {
         "metrics": {
             "type": "object",
             "required": list(METRIC_FIELDS),
-            "properties": {k: NUM for k in METRIC_FIELDS}
-            | {"distance": {"type": "string"}},
+            "properties": {k: NUM for k in METRIC_FIELDS} | {"distance": {"type": "string"}},
             "additionalProperties": {"type": ["number", "string", "null"]},
         },
         "per_frame": {"type": "object", "additionalProperties": NUM_LIST},
@@ -76,7 +90,10 @@ PROFILE_SCHEMA = {
                 "notes": {"type": ["array", "object"]},
             },
         },
-        "gate": {"type": ["object", "null"], "properties": {"active": {"type": "boolean"}}},  # null before the gate
+        "gate": {
+            "type": ["object", "null"],
+            "properties": {"active": {"type": "boolean"}},
+        },  # null before the gate
         # the context descriptors of geot2v.metrics.evidence (DESCRIPTORS), null before their stage
         "video_evidence": {"type": ["object", "null"], "additionalProperties": NUM},
         "provenance": {
@@ -119,7 +136,11 @@ def validate(doc, schema: dict = PROFILE_SCHEMA, path: str = "$") -> list[str]:
     if "minimum" in schema and _is(doc, "number") and doc < schema["minimum"]:
         errors.append(f"{path}: {doc} is below the minimum {schema['minimum']}")
     if isinstance(doc, dict):
-        errors += [f"{path}: missing required key {k!r}" for k in schema.get("required", ()) if k not in doc]
+        errors += [
+            f"{path}: missing required key {k!r}"
+            for k in schema.get("required", ())
+            if k not in doc
+        ]
         props = schema.get("properties", {})
         extra = schema.get("additionalProperties")
         for k, v in doc.items():

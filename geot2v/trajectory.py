@@ -1,4 +1,5 @@
-"""Trajectory descriptors and the active-evidence gate (prompt families and A8: :mod:`geot2v.families`).
+"""Trajectory descriptors and the active-evidence gate (prompt families and A8:
+:mod:`geot2v.families`).
 
 Pure functions (arrays in, numbers out). Settings are Table A5 and "Trajectory descriptor
 details" of the paper:
@@ -24,7 +25,7 @@ descriptor record says so (``ok=False`` and ``reason``) and carries NaN, never a
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
@@ -32,7 +33,7 @@ from scipy.signal import savgol_filter
 
 from geot2v.config import RESULT
 from geot2v.geometry import camera_centers, hfov_deg
-from geot2v.records import GateResult
+from geot2v.records import GateResult, Trajectory
 
 EPS = 1e-8
 N_ARC = 10  # A5: 10 arc-length samples
@@ -60,7 +61,9 @@ def sg_order(window: int) -> int:
 def normalize_centers(c: np.ndarray) -> tuple[np.ndarray, float]:
     """Centre by the mean and divide by ``s = max(P95 radius, max axis range, eps)``."""
     m = c - c.mean(0)
-    s = max(float(np.percentile(np.linalg.norm(m, axis=1), 95)), float(np.ptp(c, axis=0).max()), EPS)
+    s = max(
+        float(np.percentile(np.linalg.norm(m, axis=1), 95)), float(np.ptp(c, axis=0).max()), EPS
+    )
     return m / s, s
 
 
@@ -103,40 +106,22 @@ def cumulative_turn_deg(points: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(cross, dot)).sum())
 
 
-@dataclass(frozen=True)
-class Trajectory:
-    """A5's descriptors of a camera path (turn, path per step, jitter, FOV range), or why there are none."""
-    ok: bool
-    reason: str = ""
-    turn_deg: float = float("nan")  # Theta_s
-    path_per_step: float = float("nan")  # l_s / (T-1), normalised units
-    jitter: float = float("nan")  # rho_j
-    hfov_range_deg: float = float("nan")
-    scale: float = float("nan")
-    sg_window: int = 0
-    sg_order: int = 0
-    centers_norm: list = field(default_factory=list)  # (T,3) raw, normalised
-    centers_smooth: list = field(default_factory=list)  # (T,3)
-    arc_points: list = field(default_factory=list)  # (10,3)
-    hfov_deg: list = field(default_factory=list)  # (T,)
-
-    def as_dict(self) -> dict:
-        """The JSON form recorded in ``profile.json``."""
-        return asdict(self)
-
-
 def failed(reason: str, **kw) -> Trajectory:
     """A trajectory without descriptors, saying why."""
     return Trajectory(ok=False, reason=reason, **kw)
 
 
-def trajectory_descriptors(T_w2c: np.ndarray, K: np.ndarray | None = None, width: int = 256) -> Trajectory:
+def trajectory_descriptors(
+    T_w2c: np.ndarray, K: np.ndarray | None = None, width: int = 256
+) -> Trajectory:
     """A5 descriptors of a camera path given as (T,3,4) world-to-camera matrices."""
     T_w2c = np.asarray(T_w2c, np.float64)
     if T_w2c.ndim != 3 or T_w2c.shape[1:] not in ((3, 4), (4, 4)):
         return failed(f"poses have shape {T_w2c.shape}, expected (T, 3, 4)")
     if not np.isfinite(T_w2c).all():
-        return failed(f"{int((~np.isfinite(T_w2c)).any((1, 2)).sum())} pose(s) missing or non-finite")
+        return failed(
+            f"{int((~np.isfinite(T_w2c)).any((1, 2)).sum())} pose(s) missing or non-finite"
+        )
     n = len(T_w2c)
     w = sg_window(n)
     if w == 0:
@@ -145,20 +130,34 @@ def trajectory_descriptors(T_w2c: np.ndarray, K: np.ndarray | None = None, width
     c = camera_centers(T_w2c[:, :3])
     cn, s = normalize_centers(c)
     if s <= EPS:
-        return failed("degenerate trajectory: all camera centres coincide", hfov_deg=hf.tolist(), scale=s)
+        return failed(
+            "degenerate trajectory: all camera centres coincide", hfov_deg=hf.tolist(), scale=s
+        )
     cs = smooth(cn)
     ls, lr = path_length(cs), path_length(cn)
     if ls <= EPS:
-        return failed("degenerate trajectory: zero smoothed path length", hfov_deg=hf.tolist(), scale=s)
+        return failed(
+            "degenerate trajectory: zero smoothed path length", hfov_deg=hf.tolist(), scale=s
+        )
     arc = arc_resample(cs)
     turn = cumulative_turn_deg(arc)
     if not np.isfinite(turn):
-        return failed("degenerate trajectory: repeated arc-length samples", hfov_deg=hf.tolist(), scale=s)
+        return failed(
+            "degenerate trajectory: repeated arc-length samples", hfov_deg=hf.tolist(), scale=s
+        )
     return Trajectory(
-        ok=True, turn_deg=turn, path_per_step=ls / (n - 1), jitter=lr / (ls + EPS),
+        ok=True,
+        turn_deg=turn,
+        path_per_step=ls / (n - 1),
+        jitter=lr / (ls + EPS),
         hfov_range_deg=float(np.ptp(hf)) if np.isfinite(hf).all() else float("nan"),
-        scale=s, sg_window=w, sg_order=sg_order(w), centers_norm=cn.tolist(), centers_smooth=cs.tolist(),
-        arc_points=arc.tolist(), hfov_deg=hf.tolist(),
+        scale=s,
+        sg_window=w,
+        sg_order=sg_order(w),
+        centers_norm=cn.tolist(),
+        centers_smooth=cs.tolist(),
+        arc_points=arc.tolist(),
+        hfov_deg=hf.tolist(),
     )
 
 

@@ -4,9 +4,10 @@ Nothing is ever downloaded. A backend asks :func:`find_weights` for a :class:`We
 search order is the explicit ``weights_dir``, ``$GEOT2V_WEIGHTS``, ``$TORCH_HOME/hub/checkpoints``
 (default ``~/.cache/torch/hub/checkpoints``), the Hugging Face cache, and for the LPIPS heads the
 installed ``lpips`` package. A file is accepted only if its sha256 starts with the spec's prefix
-(torchvision names its files after that prefix); a file whose publisher gives no hash is accepted only
-if it loads (``torch.load(weights_only=True)``, memory-mapped) as a state dict holding the spec's
-``probe_keys``, so random bytes under the right name fail before any clip runs, not after a fit.
+(torchvision names its files after that prefix); a file whose publisher gives no hash is accepted
+only if it loads (``torch.load(weights_only=True)``, memory-mapped) as a state dict holding the
+spec's ``probe_keys``, so random bytes under the right name fail before any clip runs, not after a
+fit.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from geot2v.metrics.lpips import LPIPSAlex
 
 @dataclass(frozen=True)
 class WeightSpec:
-    """A pretrained weight file: its name, filename, published hash prefix, source and probe keys."""
+    """A pretrained weight file: its name, filename, published hash prefix, source and probe
+    keys."""
+
     name: str
     filename: str
     sha256_prefix: str  # "" when the publisher gives no hash
@@ -37,24 +40,48 @@ class WeightSpec:
     @property
     def expected(self) -> str:
         """What the file must hash to, as told to a user."""
-        return f"sha256 {self.sha256_prefix}..." if self.sha256_prefix else "no published hash; sha256 recorded"
+        return (
+            f"sha256 {self.sha256_prefix}..."
+            if self.sha256_prefix
+            else "no published hash; sha256 recorded"
+        )
 
 
-RAFT_LARGE = WeightSpec("RAFT-Large (torchvision, C_T_SKHT_V2)", "raft_large_C_T_SKHT_V2-ff5fadd5.pth", "ff5fadd5",
-                        "https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth")
-ALEXNET = WeightSpec("AlexNet backbone for LPIPS (torchvision)", "alexnet-owt-7be5be79.pth", "7be5be79",
-                     "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth")
-LPIPS_ALEX = WeightSpec("LPIPS v0.1 AlexNet linear heads", "alex.pth", "",
-                        "the lpips package (pip install lpips), file lpips/weights/v0.1/alex.pth",
-                        package_path="lpips:weights/v0.1/alex.pth", probe_keys=("lin0.", "lin4."))
-VGGT_1B = WeightSpec("VGGT-1B", "model.pt", "", "https://huggingface.co/facebook/VGGT-1B (model.pt)",
-                     hf_repo="facebook/VGGT-1B", probe_keys=("aggregator.", "camera_head."))
+RAFT_LARGE = WeightSpec(
+    "RAFT-Large (torchvision, C_T_SKHT_V2)",
+    "raft_large_C_T_SKHT_V2-ff5fadd5.pth",
+    "ff5fadd5",
+    "https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth",
+)
+ALEXNET = WeightSpec(
+    "AlexNet backbone for LPIPS (torchvision)",
+    "alexnet-owt-7be5be79.pth",
+    "7be5be79",
+    "https://download.pytorch.org/models/alexnet-owt-7be5be79.pth",
+)
+LPIPS_ALEX = WeightSpec(
+    "LPIPS v0.1 AlexNet linear heads",
+    "alex.pth",
+    "",
+    "the lpips package (pip install lpips), file lpips/weights/v0.1/alex.pth",
+    package_path="lpips:weights/v0.1/alex.pth",
+    probe_keys=("lin0.", "lin4."),
+)
+VGGT_1B = WeightSpec(
+    "VGGT-1B",
+    "model.pt",
+    "",
+    "https://huggingface.co/facebook/VGGT-1B (model.pt)",
+    hf_repo="facebook/VGGT-1B",
+    probe_keys=("aggregator.", "camera_head."),
+)
 
 ALL = {"raft_large": RAFT_LARGE, "alexnet": ALEXNET, "lpips_alex": LPIPS_ALEX, "vggt": VGGT_1B}
 
 
 def search_dirs(weights_dir: str | os.PathLike | None = None) -> list[Path]:
-    """Where weights are looked for, in order: ``weights_dir``, ``$GEOT2V_WEIGHTS``, the torch and Hugging Face caches."""
+    """Where weights are looked for, in order: ``weights_dir``, ``$GEOT2V_WEIGHTS``, the torch and
+    Hugging Face caches."""
     dirs = []
     if weights_dir:
         dirs.append(Path(weights_dir))
@@ -84,7 +111,8 @@ def _candidates(spec: WeightSpec, weights_dir) -> list[Path]:
 
 
 def probe(spec: WeightSpec, path: Path) -> str | None:
-    """Why ``path`` is not a state dict holding every prefix of ``spec.probe_keys`` (None when it is)."""
+    """Why ``path`` is not a state dict holding every prefix of ``spec.probe_keys`` (None when it
+    is)."""
     try:
         sd = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except Exception as e:  # unpickling, zip and mmap errors alike mean "not this checkpoint"
@@ -108,18 +136,25 @@ def find_weights(spec: WeightSpec, weights_dir=None) -> tuple[Path, str]:
         if p.is_file():
             h = sha256_file(p)
             if spec.sha256_prefix and not h.startswith(spec.sha256_prefix):
-                raise WeightsMissing(spec.name, spec.filename, [f"{p} (sha256 {h[:8]}... does not verify)"],
-                                     spec.expected, spec.source)
+                raise WeightsMissing(
+                    spec.name,
+                    spec.filename,
+                    [f"{p} (sha256 {h[:8]}... does not verify)"],
+                    spec.expected,
+                    spec.source,
+                )
             why = probe(spec, p) if not spec.sha256_prefix and spec.probe_keys else None
             if why:
-                raise WeightsMissing(spec.name, spec.filename, [f"{p} ({why})"], spec.expected, spec.source)
+                raise WeightsMissing(
+                    spec.name, spec.filename, [f"{p} ({why})"], spec.expected, spec.source
+                )
             return p, h
     raise WeightsMissing(spec.name, spec.filename, searched, spec.expected, spec.source)
 
 
 def find_all(specs, weights_dir=None) -> dict[str, str]:
-    """``{filename: sha256}`` of every spec's verified file; one :class:`WeightsMissing` naming every file
-    that is missing or does not verify (not only the first)."""
+    """``{filename: sha256}`` of every spec's verified file; one :class:`WeightsMissing` naming
+    every file that is missing or does not verify (not only the first)."""
     found, errors = {}, []
     for spec in specs:
         try:
@@ -139,7 +174,9 @@ def weights_status(weights_dir=None) -> list[dict]:
     for key, spec in ALL.items():
         try:
             p, h = find_weights(spec, weights_dir)
-            out.append({"key": key, "name": spec.name, "path": str(p), "sha256": h, "present": True})
+            out.append(
+                {"key": key, "name": spec.name, "path": str(p), "sha256": h, "present": True}
+            )
         except WeightsMissing as e:
             out.append({"key": key, "name": spec.name, "present": False, "error": str(e)})
     return out
@@ -149,10 +186,16 @@ def load_lpips(weights_dir=None, device: str = "cpu"):
     """LPIPS-AlexNet (:class:`geot2v.metrics.lpips.LPIPSAlex`) from its two weight files, found by
     :func:`find_all` (both missing files named at once) and loaded with ``weights_only=True``."""
     try:
-        (pa, ha), (pl, hl) = find_weights(ALEXNET, weights_dir), find_weights(LPIPS_ALEX, weights_dir)
+        (pa, ha), (pl, hl) = (
+            find_weights(ALEXNET, weights_dir),
+            find_weights(LPIPS_ALEX, weights_dir),
+        )
     except WeightsMissing:
         find_all([ALEXNET, LPIPS_ALEX], weights_dir)  # names every missing file at once
         raise
-    return LPIPSAlex(torch.load(pa, map_location="cpu", weights_only=True),
-                     torch.load(pl, map_location="cpu", weights_only=True),
-                     {"alexnet": ha, "lpips_alex": hl}, device=device)
+    return LPIPSAlex(
+        torch.load(pa, map_location="cpu", weights_only=True),
+        torch.load(pl, map_location="cpu", weights_only=True),
+        {"alexnet": ha, "lpips_alex": hl},
+        device=device,
+    )

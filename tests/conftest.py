@@ -1,4 +1,3 @@
-
 import os
 from pathlib import Path
 
@@ -26,7 +25,9 @@ def small_orbit():
     """A 64x64, 49-frame procedural orbit with ground truth (rendered once per test run)."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
 
-    return render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 2))
+    return render_clip(
+        "object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 2)
+    )
 
 
 @pytest.fixture(scope="session")
@@ -36,8 +37,8 @@ def small_lateral():
     return render_clip("indoor_room", 1, PathSpec("lateral", "slow", 9, seed=1), RenderSpec(64, 2))
 
 
-# the run-wide and module-wide fixtures that cost a validation, a profile or a fit: their tests share one
-# pytest-xdist worker, so that each is computed once (see pytest_collection_modifyitems)
+# the run-wide and module-wide fixtures that cost a validation, a profile or a fit: their tests
+# share one pytest-xdist worker, so that each is computed once (see pytest_collection_modifyitems)
 SHARED_COSTLY = ("validated", "estimated", "tiny_profile", "eager_pack")
 
 
@@ -60,8 +61,11 @@ def pytest_collection_modifyitems(config, items):
     """Under ``--dist loadgroup`` the tests of one costly shared fixture form one group (one worker
     computes it), and the groups go first: their long chains start while the rest spread over the
     other workers."""
+
     def rank(item):
-        return next((i for i, f in enumerate(SHARED_COSTLY) if f in item.fixturenames), len(SHARED_COSTLY))
+        return next(
+            (i for i, f in enumerate(SHARED_COSTLY) if f in item.fixturenames), len(SHARED_COSTLY)
+        )
 
     for item in items:
         if rank(item) < len(SHARED_COSTLY):
@@ -79,16 +83,31 @@ def backward_warp(img_next, flow):
 
     h, w = flow.shape[:2]
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    return cv2.remap(np.asarray(img_next, np.float32), jj + flow[..., 0], ii + flow[..., 1], cv2.INTER_LINEAR)
+    return cv2.remap(
+        np.asarray(img_next, np.float32), jj + flow[..., 0], ii + flow[..., 1], cv2.INTER_LINEAR
+    )
 
 
 @pytest.fixture(scope="session")
 def tiny_profile(tmp_path_factory):
-    """The committed 49-frame fixture profiled once with the smoke preset (oracle cameras); tests copy it
-    before they change anything."""
+    """The committed 49-frame fixture profiled once with the smoke preset (oracle cameras); tests
+    copy it before they change anything."""
     out = tmp_path_factory.mktemp("tiny") / "p"
-    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
-                        "--out", str(out)]) == 0
+    assert (
+        geot2v_main(
+            [
+                "profile",
+                str(FIX / "frames"),
+                "--preset",
+                "smoke",
+                "--gt",
+                str(FIX / "gt.npz"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -99,6 +118,11 @@ def validated(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("smoke")
     real = DATA / "real_static"
-    build_suite(load_spec("smoke"), root / "suite", real_root=str(real) if real.exists() else None, progress=False)
+    build_suite(
+        load_spec("smoke"),
+        root / "suite",
+        real_root=str(real) if real.exists() else None,
+        progress=False,
+    )
     rc = run_validation(root / "suite", "smoke", out=root / "validate", workers=2)
     return root, rc

@@ -1,9 +1,9 @@
-"""Hostile but fair inputs at every entry point: each gives a typed one-line error (``PROG: error: ...``,
-non-zero exit) or a flagged result (a profile that says what is wrong), never a traceback and never an
-output that claims success.
+"""Hostile but fair inputs at every entry point: each gives a typed one-line error (``PROG: error:
+...``, non-zero exit) or a flagged result (a profile that says what is wrong), never a traceback and
+never an output that claims success.
 
-The corpus is generated here, case by case (:data:`CASES`); every case is fast (profiles stop after the
-flow stage, no fit runs). Each case returns the command line to run and what counts as handled.
+The corpus is generated here, case by case (:data:`CASES`); every case is fast (profiles stop after
+the flow stage, no fit runs). Each case returns the command line to run and what counts as handled.
 """
 
 from __future__ import annotations
@@ -51,8 +51,22 @@ def _mp4(p: Path, frames) -> Path:
 
 
 def _profile(clip, out, *extra):
-    return ("geot2v", ["profile", str(clip), "--preset", "smoke", "--camera", "colmap", "--until", "flow",
-                       "--out", str(out), *extra])
+    return (
+        "geot2v",
+        [
+            "profile",
+            str(clip),
+            "--preset",
+            "smoke",
+            "--camera",
+            "colmap",
+            "--until",
+            "flow",
+            "--out",
+            str(out),
+            *extra,
+        ],
+    )
 
 
 # ------------------------------------------------------------------------------- clip inputs
@@ -146,14 +160,19 @@ def clip_one_frame(t):
 
 @case
 def clip_all_white(t):
-    # blank clips: no flow, no features; the fit of a white one grows deep overlapping Gaussians, whose
-    # renders the rasterizer bounds (tests/geot2v/splat/test_raster_torch.py, the front-to-back slices)
-    return _profile(_png_folder(t / "f", np.full((12, 40, 40, 3), 255, np.uint8)), t / "o"), "flag:low_evidence"
+    # blank clips: no flow, no features; the fit of a white one grows deep overlapping Gaussians,
+    # whose renders the rasterizer bounds (tests/geot2v/splat/test_raster_torch.py, the
+    # front-to-back slices)
+    return _profile(
+        _png_folder(t / "f", np.full((12, 40, 40, 3), 255, np.uint8)), t / "o"
+    ), "flag:low_evidence"
 
 
 @case
 def clip_all_black(t):
-    return _profile(_png_folder(t / "f", np.zeros((12, 40, 40, 3), np.uint8)), t / "o"), "flag:low_evidence"
+    return _profile(
+        _png_folder(t / "f", np.zeros((12, 40, 40, 3), np.uint8)), t / "o"
+    ), "flag:low_evidence"
 
 
 @case
@@ -195,32 +214,83 @@ def profile_fps_word(t):
 
 @case
 def profile_unknown_preset(t):
-    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "offlin", "--out", str(t / "o")]), "error"
+    return (
+        "geot2v",
+        ["profile", str(FIX / "frames"), "--preset", "offlin", "--out", str(t / "o")],
+    ), "error"
 
 
 @case
 def profile_bad_setting(t):
-    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "smoke", "--set", "train.iterations=many",
-                       "--out", str(t / "o")]), "error"
+    return (
+        "geot2v",
+        [
+            "profile",
+            str(FIX / "frames"),
+            "--preset",
+            "smoke",
+            "--set",
+            "train.iterations=many",
+            "--out",
+            str(t / "o"),
+        ],
+    ), "error"
 
 
 @case
 def profile_bad_until(t):
-    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "smoke", "--until", "dinner",
-                       "--out", str(t / "o")]), "error"
+    return (
+        "geot2v",
+        [
+            "profile",
+            str(FIX / "frames"),
+            "--preset",
+            "smoke",
+            "--until",
+            "dinner",
+            "--out",
+            str(t / "o"),
+        ],
+    ), "error"
 
 
 @case
 def profile_gt_missing(t):
-    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(t / "no.npz"),
-                       "--until", "flow", "--out", str(t / "o")]), "failed:ingest|error"
+    return (
+        "geot2v",
+        [
+            "profile",
+            str(FIX / "frames"),
+            "--preset",
+            "smoke",
+            "--gt",
+            str(t / "no.npz"),
+            "--until",
+            "flow",
+            "--out",
+            str(t / "o"),
+        ],
+    ), "failed:ingest|error"
 
 
 @case
 def profile_gt_corrupt(t):
     (t / "g.npz").write_bytes(os.urandom(100))
-    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(t / "g.npz"),
-                       "--until", "flow", "--out", str(t / "o")]), "failed:ingest|error"
+    return (
+        "geot2v",
+        [
+            "profile",
+            str(FIX / "frames"),
+            "--preset",
+            "smoke",
+            "--gt",
+            str(t / "g.npz"),
+            "--until",
+            "flow",
+            "--out",
+            str(t / "o"),
+        ],
+    ), "failed:ingest|error"
 
 
 # ---------------------------------------------------------------------------------- cameras
@@ -228,12 +298,18 @@ def profile_gt_corrupt(t):
 def cameras_of_noise(t):
     rng = np.random.default_rng(3)
     d = _png_folder(t / "f", (rng.random((10, 48, 48, 3)) * 255).astype(np.uint8))
-    return ("geot2v", ["cameras", str(d), "--backend", "colmap", "--size", "48", "--out", str(t / "o")]), "exit1"
+    return (
+        "geot2v",
+        ["cameras", str(d), "--backend", "colmap", "--size", "48", "--out", str(t / "o")],
+    ), "exit1"
 
 
 @case
 def cameras_unknown_backend(t):
-    return ("geot2v", ["cameras", str(FIX / "frames"), "--backend", "colmapp", "--out", str(t / "o")]), "error"
+    return (
+        "geot2v",
+        ["cameras", str(FIX / "frames"), "--backend", "colmapp", "--out", str(t / "o")],
+    ), "error"
 
 
 @case
@@ -269,8 +345,23 @@ def schema_on_a_list(t):
 
 # --------------------------------------------------------------------------------- manifests
 def _panel(man, t, *extra):
-    return ("geot2v", ["panel", "run", str(man), "--preset", "smoke", "--camera", "colmap", "--until", "flow",
-                       "--out", str(t / "run"), *extra])
+    return (
+        "geot2v",
+        [
+            "panel",
+            "run",
+            str(man),
+            "--preset",
+            "smoke",
+            "--camera",
+            "colmap",
+            "--until",
+            "flow",
+            "--out",
+            str(t / "run"),
+            *extra,
+        ],
+    )
 
 
 @case
@@ -329,7 +420,10 @@ def manifest_every_row_rejected(t):
 @case
 def manifest_every_clip_fails(t):
     (t / "m.csv").write_text(f"clip_id,path\na,{t}/a.mp4\nb,{t}/b.mp4\n")
-    return ("geot2v", ["panel", "run", str(t / "m.csv"), "--preset", "smoke", "--out", str(t / "run")]), "exit1"
+    return (
+        "geot2v",
+        ["panel", "run", str(t / "m.csv"), "--preset", "smoke", "--out", str(t / "run")],
+    ), "exit1"
 
 
 @case
@@ -388,10 +482,22 @@ def report_corrupt_validation(t):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    pq.write_table(pa.table({"clip_id": ["a"], "preset": ["smoke"], "camera_backend": ["oracle"],
-                             "flow_backend": ["farneback"]}), t / "panel.parquet")
+    pq.write_table(
+        pa.table(
+            {
+                "clip_id": ["a"],
+                "preset": ["smoke"],
+                "camera_backend": ["oracle"],
+                "flow_backend": ["farneback"],
+            }
+        ),
+        t / "panel.parquet",
+    )
     (t / "v.json").write_text("{")
-    return ("geot2v", ["report", str(t), "--out", str(t / "r"), "--validation", str(t / "v.json")]), "error"
+    return (
+        "geot2v",
+        ["report", str(t), "--out", str(t / "r"), "--validation", str(t / "v.json")],
+    ), "error"
 
 
 # ------------------------------------------------------------------------------ suite specs
@@ -422,7 +528,9 @@ def spec_size_too_small(t):
 
 @case
 def spec_negative_count(t):
-    return _spec(t, 'version = 1\nname = "x"\n[[controls]]\nfamily = "frozen"\ncount = -2\n'), "error"
+    return _spec(
+        t, 'version = 1\nname = "x"\n[[controls]]\nfamily = "frozen"\ncount = -2\n'
+    ), "error"
 
 
 @case
@@ -432,7 +540,9 @@ def spec_unknown_family(t):
 
 @case
 def spec_param_out_of_range(t):
-    return _spec(t, 'version = 1\nname = "x"\n[[controls]]\nfamily = "tps_warp"\nparams = { strength = 9 }\n'), "error"
+    return _spec(
+        t, 'version = 1\nname = "x"\n[[controls]]\nfamily = "tps_warp"\nparams = { strength = 9 }\n'
+    ), "error"
 
 
 @case
@@ -475,7 +585,8 @@ def clip_is_a_fifo(t):
 @case
 def manifest_long_id(t):
     (t / "m.csv").write_text(f"clip_id,path\n{'x' * 300},{FIX / 'frames'}\nok,{FIX / 'frames'}\n")
-    return _panel(t / "m.csv", t), "rejected"  # the long id is one rejected row, the other clip runs
+    # the long id is one rejected row, the other clip runs
+    return _panel(t / "m.csv", t), "rejected"
 
 
 @case
@@ -486,31 +597,59 @@ def manifest_unclosed_quote(t):
 
 @case
 def preset_unknown_camera(t):
-    return ("geot2v", ["profile", str(FIX / "frames"), "--preset", "smoke", "--set", "camera=bogus",
-                       "--out", str(t / "o")]), "error"
+    return (
+        "geot2v",
+        [
+            "profile",
+            str(FIX / "frames"),
+            "--preset",
+            "smoke",
+            "--set",
+            "camera=bogus",
+            "--out",
+            str(t / "o"),
+        ],
+    ), "error"
 
 
 @case
 def report_panel_with_infinity(t):
     import pandas as pd
 
-    pd.DataFrame({"clip_id": ["a"], "model": ["m"], "preset": ["smoke"], "camera_backend": ["colmap"],
-                  "flow_backend": ["farneback"], "ok": [True], "config_hash": ["h"],
-                  "e_med": [float("-inf")]}).to_parquet(t / "panel.parquet")
+    pd.DataFrame(
+        {
+            "clip_id": ["a"],
+            "model": ["m"],
+            "preset": ["smoke"],
+            "camera_backend": ["colmap"],
+            "flow_backend": ["farneback"],
+            "ok": [True],
+            "config_hash": ["h"],
+            "e_med": [float("-inf")],
+        }
+    ).to_parquet(t / "panel.parquet")
     return ("geot2v", ["report", str(t), "--out", str(t / "r"), "--unvalidated"]), "error"
 
 
 @case
 def build_absurd_plan(t):
-    (t / "s.toml").write_text('version = 1\nname = "x"\n[procedural]\nscenes = ["object_centric"]\n'
-                              'paths = ["orbit"]\nseeds = [' + ",".join(map(str, range(30000))) + "]\n")
-    return ("controlbench", ["build", str(t / "s.toml"), "--out", str(t / "suite"), "--quiet"]), "error"
+    (t / "s.toml").write_text(
+        'version = 1\nname = "x"\n[procedural]\nscenes = ["object_centric"]\n'
+        'paths = ["orbit"]\nseeds = [' + ",".join(map(str, range(30000))) + "]\n"
+    )
+    return (
+        "controlbench",
+        ["build", str(t / "s.toml"), "--out", str(t / "suite"), "--quiet"],
+    ), "error"
 
 
 @case
 def report_validation_a_list(t):
     (t / "v.json").write_text("[]")
-    return ("geot2v", ["report", str(t), "--out", str(t / "r"), "--validation", str(t / "v.json")]), "error"
+    return (
+        "geot2v",
+        ["report", str(t), "--out", str(t / "r"), "--validation", str(t / "v.json")],
+    ), "error"
 
 
 # ------------------------------------------------------------------------------ the check
@@ -527,7 +666,8 @@ def test_hostile_input_is_handled(name, tmp_path, capsys):
     outcomes = set(expect.split("|"))
     got = set()
     last = err.strip().splitlines()[-1] if err.strip() else ""
-    # one line says what is wrong (argparse prints its usage above it): "geot2v[ panel run]: error: ..."
+    # one line says what is wrong (argparse prints its usage above it): "geot2v[ panel run]: error:
+    # ..."
     if rc == 2 and re.match(rf"^{prog}( [\w-]+)*: error: ", last) and err.count(": error:") == 1:
         got.add("error")
     if rc == 1:
@@ -549,7 +689,9 @@ def test_hostile_input_is_handled(name, tmp_path, capsys):
             got.add("ok")
     assert got & outcomes, (name, rc, err[-400:], got)
     if "error" in got:  # a typed error leaves nothing that claims success
-        assert not (prof is not None and prof.is_file() and json.loads(prof.read_text())["status"]["ok"])
+        assert not (
+            prof is not None and prof.is_file() and json.loads(prof.read_text())["status"]["ok"]
+        )
 
 
 def test_the_corpus_is_large_enough():

@@ -1,4 +1,5 @@
-"""``controlbench build SPEC --out DIR``: a suite (clips, ground truth, manifest) from a preset or TOML spec."""
+"""``controlbench build SPEC --out DIR``: a suite (clips, ground truth, manifest) from a preset or
+TOML spec."""
 
 from __future__ import annotations
 
@@ -17,11 +18,21 @@ def add(sub) -> None:
     b.add_argument("--real-root", default=None, help="override the spec's real.root")
     b.add_argument("--workers", type=positive(), default=1)
     b.add_argument("--quiet", action="store_true")
-    b.add_argument("--crf", type=int, default=None, metavar="N",
-                   help="encode at H.264 quality N (x264 crf, 0-51) instead of the spec's output.crf (default 12): a second "
-                        "encode of the same clips, to see which verdicts move with the codec")
-    b.add_argument("--max-clips", type=positive(), default=None,
-                   help="refuse a plan of more clips than this (default 20000)")
+    b.add_argument(
+        "--crf",
+        type=int,
+        default=None,
+        metavar="N",
+        help="encode at H.264 quality N (x264 crf, 0-51) instead of the spec's output.crf "
+        "(default 12): a second encode of the same clips, to see which verdicts move with the "
+        "codec",
+    )
+    b.add_argument(
+        "--max-clips",
+        type=positive(),
+        default=None,
+        help="refuse a plan of more clips than this (default 20000)",
+    )
     b.set_defaults(fn=run)
 
 
@@ -34,11 +45,24 @@ def run(a) -> int:
         spec = with_crf(spec, a.crf)
 
     def announce(n: int, size: int) -> None:  # the checked plan, before anything is built
-        print(f"planned {n} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}", flush=True)
-    rows = build_suite(spec, a.out, real_root=a.real_root, workers=a.workers, progress=not a.quiet,
-                       max_clips=a.max_clips or MAX_CLIPS, announce=announce)
+        print(
+            f"planned {n} clips of {spec.name}, about {size / 1e6:.0f} MB, into {a.out}", flush=True
+        )
+
+    rows = build_suite(
+        spec,
+        a.out,
+        real_root=a.real_root,
+        workers=a.workers,
+        progress=not a.quiet,
+        max_clips=a.max_clips or MAX_CLIPS,
+        announce=announce,
+    )
     c = Counter(r["family"] for r in rows)
-    print(f"built {len(rows)} clips into {a.out}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())))
+    print(
+        f"built {len(rows)} clips into {a.out}: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(c.items()))
+    )
     print(real_line(read_json(Path(a.out) / "suite.json")["notes"].get("real", {})))
     return 0
 
@@ -49,21 +73,27 @@ def real_line(note: dict) -> str:
         return "public real: none asked for"
     if "distinct_available" not in note:
         return f"public real: {note.get('message', 'none')}"
-    return (f"public real: {note['planned']} distinct sub-trajectories planned of {note['requested']} asked for; "
-            f"{note['distinct_available']} distinct ones (49 frames, at most half shared) exist in {note['sources']} "
-            f"continuous sources (split {note.get('split', 'all')})")
+    return (
+        f"public real: {note['planned']} distinct sub-trajectories "
+        f"planned of {note['requested']} asked for; "
+        f"{note['distinct_available']} distinct ones (49 "
+        f"frames, at most half shared) exist in {note['sources']} "
+        f"continuous sources (split {note.get('split', 'all')})"
+    )
 
 
 def source_lines(note: dict) -> list[str]:
-    """One line per real source of a plan: kind, frames, split, distinct sub-trajectories, the measurements
-    behind the kind, and why a source gives none."""
+    """One line per real source of a plan: kind, frames, split, distinct sub-trajectories, the
+    measurements behind the kind, and why a source gives none."""
     out = []
     for name, k in sorted(note.get("kinds", {}).items()):
         why = f"; none: {k['why_none']}" if k["why_none"] else ""
         multi = f" +{k['multi_sweep']} circling" if k.get("multi_sweep") else ""
-        out.append(f"  {name:28s} {k['kind']:10s} {k['n_frames']:4d} frames  {k['split']:11s} "
-                   f"{k['distinct']:3d} distinct{multi}  "
-                   f"(step ratio {k['continuity']:.2f}, largest step {k['break_ratio']:.1f}x"
-                   f"{', posed' if k['posed'] else ''}{', reordered' if k['reordered'] else ''}"
-                   f"{', kind set by the spec' if k['override'] else ''}){why}")
+        out.append(
+            f"  {name:28s} {k['kind']:10s} {k['n_frames']:4d} frames  {k['split']:11s} "
+            f"{k['distinct']:3d} distinct{multi}  "
+            f"(step ratio {k['continuity']:.2f}, largest step {k['break_ratio']:.1f}x"
+            f"{', posed' if k['posed'] else ''}{', reordered' if k['reordered'] else ''}"
+            f"{', kind set by the spec' if k['override'] else ''}){why}"
+        )
     return out

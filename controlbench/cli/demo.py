@@ -9,7 +9,9 @@ from geot2v.cli.common import positive, preset_arguments, run_spec
 
 def add(sub) -> None:
     """``controlbench demo``."""
-    d = sub.add_parser("demo", help="the main job: build the smoke suite, validate it, write the report")
+    d = sub.add_parser(
+        "demo", help="the main job: build the smoke suite, validate it, write the report"
+    )
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--spec", default="smoke")
     preset_arguments(d, "smoke")
@@ -36,18 +38,32 @@ def run(a) -> int:
     from geot2v.report.validation import read_validation  # startup
 
     v = read_validation(out / "validate" / "validation.json")
-    # the demo's job is done when every claim it could judge held: a smoke suite is underpowered by design,
-    # and a family it has no clip of (no real data under the real root) is said, not a failed claim
+    # the demo's job is done when every claim it could judge held: a smoke suite is underpowered by
+    # design, and a family it has no clip of (no real data under the real root) is said, not a
+    # failed claim
     done = all(r.status in ("underpowered", "no_clips") for r in v.blocking)
-    said = {0: "passed", FAILED: "FAILED", UNDERPOWERED: "ran, every direction judged but on too few clips to vouch "
-            "(underpowered, as a smoke suite is)"}
+    said = {
+        0: "passed",
+        FAILED: "FAILED",
+        UNDERPOWERED: "ran, every direction judged but on too few clips to vouch "
+        "(underpowered, as a smoke suite is)",
+    }
     missing = [r.id for r in v.blocking if r.status == "no_clips"]
-    print(f"[2/3] validation {said[UNDERPOWERED] if done and rc != 0 else said.get(rc, rc)}: "
-          f"{out / 'validate' / 'validation.md'}")
+    print(
+        f"[2/3] validation {said[UNDERPOWERED] if done and rc != 0 else said.get(rc, rc)}: "
+        f"{out / 'validate' / 'validation.md'}"
+    )
     if missing:
-        print(f"      not judged, no clips in this suite: {', '.join(missing)} (give --real-root to include real data)")
+        print(
+            f"      not judged, no clips in this suite: {', '.join(missing)} "
+            f"(give --real-root to include real data)"
+        )
     # a validation that cannot vouch still gets its report, marked UNVALIDATED on every page
-    rep = build_report(out / "validate", out / "report", validation=out / "validate" / "validation.json",
-                       unvalidated=rc != 0)
+    rep = build_report(
+        out / "validate",
+        out / "report",
+        validation=out / "validate" / "validation.json",
+        unvalidated=rc != 0,
+    )
     print(f"[3/3] report: {rep} and {rep.parent / 'index.html'}")
     return 0 if done else rc

@@ -8,7 +8,10 @@ from geot2v.errors import InputError
 
 def add(sub) -> None:
     """``controlbench ls``."""
-    s = sub.add_parser("ls", help="list control families, scene kinds, paths, presets and their real sub-trajectories")
+    s = sub.add_parser(
+        "ls",
+        help="list control families, scene kinds, paths, presets and their real sub-trajectories",
+    )
     s.add_argument("--real-root", default=None, help="override the specs' real.root")
     s.set_defaults(fn=run)
 
@@ -21,7 +24,10 @@ def run(a) -> int:
 
     print("control families:")
     for c in CONTROLS.values():
-        ps = ", ".join(f"{k}={v.default} [{v.lo},{v.hi}]" for k, v in c.params.items()) or "no parameters"
+        ps = (
+            ", ".join(f"{k}={v.default} [{v.lo},{v.hi}]" for k, v in c.params.items())
+            or "no parameters"
+        )
         print(f"  {c.name:16s} {'(qualitative) ' if c.qualitative else ''}{c.doc}; {ps}")
     print("scene kinds:  " + ", ".join(SCENE_KINDS))
     print("camera paths: " + ", ".join(PATH_FAMILIES) + "  speeds: " + ", ".join(SPEEDS))
@@ -38,7 +44,10 @@ def run(a) -> int:
         print(f"  {p:14s} {s.description}\n  {'':14s} {real}")
     if every:
         total = sum(k["distinct"] for k in every["kinds"].values())
-        print(f"real sources (kind, frames, split, distinct 49-frame sub-trajectories at the widest spec's strides; "
-              f"{total} in all):")
+        print(
+            f"real sources (kind, frames, split, distinct "
+            f"49-frame sub-trajectories at the widest spec's strides; "
+            f"{total} in all):"
+        )
         print("\n".join(source_lines(every)))
     return 0

@@ -15,12 +15,19 @@ import numpy as np
 from controlbench.scenes.raycast import Cylinder, Disc, Rect, Sphere, Texture, box
 from geot2v.errors import SpecError
 
-SCENE_KINDS = ("object_centric", "indoor_room", "outdoor_street", "repeated_structure", "appearance_stress")
+SCENE_KINDS = (
+    "object_centric",
+    "indoor_room",
+    "outdoor_street",
+    "repeated_structure",
+    "appearance_stress",
+)
 
 
 @dataclass(frozen=True)
 class Scene:
     """A procedural static scene: its primitives, camera placement and orbit centre."""
+
     kind: str
     seed: int
     prims: tuple
@@ -36,7 +43,9 @@ class _Palette:
         self.rng = rng
         self.k = 0
 
-    def tex(self, scale=0.35, pattern="noise", pattern_scale=1.0, contrast=1.0, dark=0.1, bright=0.95):
+    def tex(
+        self, scale=0.35, pattern="noise", pattern_scale=1.0, contrast=1.0, dark=0.1, bright=0.95
+    ):
         r = self.rng
         base = r.random(3)
         cols = (
@@ -45,8 +54,14 @@ class _Palette:
             tuple(np.clip(bright - 0.3 * r.random(3), 0, 1)),
         )
         self.k += 1
-        return Texture(cols, scale=scale * (0.8 + 0.4 * r.random()), pattern=pattern,
-                       pattern_scale=pattern_scale, contrast=contrast, seed=int(r.integers(2**31)))
+        return Texture(
+            cols,
+            scale=scale * (0.8 + 0.4 * r.random()),
+            pattern=pattern,
+            pattern_scale=pattern_scale,
+            contrast=contrast,
+            seed=int(r.integers(2**31)),
+        )
 
 
 def _room(p: _Palette, hx, hy, hz, cz=0.0, wall_pattern="noise"):
@@ -68,7 +83,10 @@ def object_centric(seed: int) -> Scene:
     p = _Palette(rng)
     prims = _room(p, 5, 2.0, 5)
     ph = 0.8 + 0.3 * rng.random()
-    prims += [Cylinder((0, 0, 0), 0.4, -ph, 0.0, p.tex(0.12)), Disc((0, -ph, 0), (0, 1.0, 0), 0.4, p.tex(0.1))]
+    prims += [
+        Cylinder((0, 0, 0), 0.4, -ph, 0.0, p.tex(0.12)),
+        Disc((0, -ph, 0), (0, 1.0, 0), 0.4, p.tex(0.1)),
+    ]
     r = 0.3 + 0.1 * rng.random()
     prims.append(Sphere((0, -ph - r, 0), r, p.tex(0.08, "stripes", 0.15)))
     prims += box((0.25, -ph - 0.12, 0.15), (0.1, 0.12, 0.1), rng.random(), p.tex(0.06))
@@ -77,9 +95,21 @@ def object_centric(seed: int) -> Scene:
         if abs(x) < 1.5 and abs(z) < 1.5:
             z = 3.0
         h = rng.uniform(0.3, 1.2)
-        prims += box((x, -h, z), (rng.uniform(0.2, 0.5), h, rng.uniform(0.2, 0.5)), rng.random() * 3, p.tex(0.15))
+        prims += box(
+            (x, -h, z),
+            (rng.uniform(0.2, 0.5), h, rng.uniform(0.2, 0.5)),
+            rng.random() * 3,
+            p.tex(0.15),
+        )
     target = (0.0, -ph - 0.2, 0.0)
-    return Scene("object_centric", seed, tuple(prims), eye=(0.0, -ph - 0.9, -3.0), target=target, orbit_center=target)
+    return Scene(
+        "object_centric",
+        seed,
+        tuple(prims),
+        eye=(0.0, -ph - 0.9, -3.0),
+        target=target,
+        orbit_center=target,
+    )
 
 
 def indoor_room(seed: int) -> Scene:
@@ -87,12 +117,20 @@ def indoor_room(seed: int) -> Scene:
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = _room(p, 4, 1.5, 4)
-    prims += box((1.5, -0.4, 2.0), (0.8, 0.4, 0.5), 0.3 * rng.standard_normal(), p.tex(0.15))  # table
+    # table
+    prims += box((1.5, -0.4, 2.0), (0.8, 0.4, 0.5), 0.3 * rng.standard_normal(), p.tex(0.15))
     prims += box((-2.6, -1.0, 1.0), (0.5, 1.0, 0.9), 0.0, p.tex(0.2, "stripes", 0.4))  # cabinet
     prims += box((0.5, -0.25, -0.5), (0.3, 0.25, 0.3), rng.random(), p.tex(0.1))
     prims.append(Sphere((1.5, -1.05, 2.0), 0.25, p.tex(0.07)))
     prims.append(Cylinder((-1.0, 0, 2.8), 0.3, -1.6, 0.0, p.tex(0.1, "checker", 0.2)))
-    return Scene("indoor_room", seed, tuple(prims), eye=(0.0, -1.4, -2.8), target=(0.0, -1.0, 2.0), orbit_center=(0.0, -1.0, 0.6))
+    return Scene(
+        "indoor_room",
+        seed,
+        tuple(prims),
+        eye=(0.0, -1.4, -2.8),
+        target=(0.0, -1.0, 2.0),
+        orbit_center=(0.0, -1.0, 0.6),
+    )
 
 
 def outdoor_street(seed: int) -> Scene:
@@ -100,7 +138,11 @@ def outdoor_street(seed: int) -> Scene:
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = [Rect((0, 0, 20), (1.0, 0, 0), (0, 0, 1.0), 30, 40, p.tex(0.6, "bricks", 1.5))]
-    sky = Texture(((0.45, 0.6, 0.85), (0.65, 0.75, 0.9), (0.95, 0.95, 0.97)), scale=12.0, seed=int(rng.integers(2**31)))
+    sky = Texture(
+        ((0.45, 0.6, 0.85), (0.65, 0.75, 0.9), (0.95, 0.95, 0.97)),
+        scale=12.0,
+        seed=int(rng.integers(2**31)),
+    )
     prims.append(Sphere((0, 0, 0), 120.0, sky))
     for side in (-1, 1):
         z = 2.0
@@ -108,13 +150,21 @@ def outdoor_street(seed: int) -> Scene:
             depth = rng.uniform(2.5, 5.0)
             h = rng.uniform(3, 10)
             x = side * (5.0 + rng.uniform(0, 1.5) + 2.5)
-            prims += box((x, -h, z + depth / 2), (2.5, h, depth / 2), 0.0, p.tex(0.5, "bricks", 1.2))
+            prims += box(
+                (x, -h, z + depth / 2), (2.5, h, depth / 2), 0.0, p.tex(0.5, "bricks", 1.2)
+            )
             z += depth + rng.uniform(0.5, 2.0)
     for _ in range(4):
         z = rng.uniform(6, 25)
         prims.append(Cylinder((rng.choice([-1, 1]) * 3.5, 0, z), 0.15, -3.0, 0.0, p.tex(0.1)))
-    return Scene("outdoor_street", seed, tuple(prims), eye=(0.0, -1.7, -3.0), target=(0.0, -2.0, 12.0),
-                 orbit_center=(0.0, -1.7, 4.0))
+    return Scene(
+        "outdoor_street",
+        seed,
+        tuple(prims),
+        eye=(0.0, -1.7, -3.0),
+        target=(0.0, -2.0, 12.0),
+        orbit_center=(0.0, -1.7, 4.0),
+    )
 
 
 def repeated_structure(seed: int) -> Scene:
@@ -127,8 +177,14 @@ def repeated_structure(seed: int) -> Scene:
         for x in (-1.8, 1.8):
             prims.append(Cylinder((x, 0, z), 0.25, -3.5, 0.0, col_tex))
     prims += box((0.0, -0.5, 10.0), (0.5, 0.5, 0.5), rng.random(), p.tex(0.1))
-    return Scene("repeated_structure", seed, tuple(prims), eye=(0.0, -1.6, -2.0), target=(0.0, -1.6, 12.0),
-                 orbit_center=(0.0, -1.6, 3.0))
+    return Scene(
+        "repeated_structure",
+        seed,
+        tuple(prims),
+        eye=(0.0, -1.6, -2.0),
+        target=(0.0, -1.6, 12.0),
+        orbit_center=(0.0, -1.6, 3.0),
+    )
 
 
 def appearance_stress(seed: int) -> Scene:
@@ -136,13 +192,28 @@ def appearance_stress(seed: int) -> Scene:
     rng = np.random.default_rng(seed)
     p = _Palette(rng)
     prims = _room(p, 5, 2.0, 5, wall_pattern="stripes")
-    prims[0] = Rect((0, 0, 0), (1.0, 0, 0), (0, 0, 1.0), 5, 5, p.tex(0.05, "checker", 0.25, contrast=1.6))
+    prims[0] = Rect(
+        (0, 0, 0), (1.0, 0, 0), (0, 0, 1.0), 5, 5, p.tex(0.05, "checker", 0.25, contrast=1.6)
+    )
     # A "reflective-looking" sphere: a high-contrast, environment-like static texture.
-    prims.append(Sphere((0, -1.0, 0), 0.75, p.tex(0.05, "stripes", 0.12, contrast=2.0, dark=0.0, bright=1.0)))
-    prims.append(Cylinder((1.6, 0, 1.2), 0.3, -1.8, 0.0, p.tex(0.04, "checker", 0.08, contrast=1.8)))
-    prims += box((-1.6, -0.5, 0.8), (0.5, 0.5, 0.5), rng.random(), p.tex(0.04, "stripes", 0.07, contrast=1.8))
+    prims.append(
+        Sphere((0, -1.0, 0), 0.75, p.tex(0.05, "stripes", 0.12, contrast=2.0, dark=0.0, bright=1.0))
+    )
+    prims.append(
+        Cylinder((1.6, 0, 1.2), 0.3, -1.8, 0.0, p.tex(0.04, "checker", 0.08, contrast=1.8))
+    )
+    prims += box(
+        (-1.6, -0.5, 0.8), (0.5, 0.5, 0.5), rng.random(), p.tex(0.04, "stripes", 0.07, contrast=1.8)
+    )
     target = (0.0, -1.0, 0.0)
-    return Scene("appearance_stress", seed, tuple(prims), eye=(0.0, -1.6, -3.5), target=target, orbit_center=target)
+    return Scene(
+        "appearance_stress",
+        seed,
+        tuple(prims),
+        eye=(0.0, -1.6, -3.5),
+        target=target,
+        orbit_center=target,
+    )
 
 
 BUILDERS = {

@@ -1,4 +1,5 @@
-"""Parameterised, seeded camera paths: orbit, dolly (forward), lateral, pan, roll, tilt; slow and fast.
+"""Parameterised, seeded camera paths: orbit, dolly (forward), lateral, pan, roll, tilt; slow and
+fast.
 
 Every path is built from a scene's rig (start eye, target, orbit centre) and returns
 world-to-camera matrices (T, 3, 4) in the OpenCV convention.
@@ -31,6 +32,7 @@ AMOUNT = {
 @dataclass(frozen=True)
 class PathSpec:
     """A camera path: its family (orbit, dolly, pan, ...), speed, length and seed."""
+
     family: str
     speed: str = "slow"
     n_frames: int = 49
@@ -39,7 +41,9 @@ class PathSpec:
 
     def __post_init__(self):
         if self.family not in PATH_FAMILIES:
-            raise SpecError("path.family", f"unknown {self.family!r}; known: {', '.join(PATH_FAMILIES)}")
+            raise SpecError(
+                "path.family", f"unknown {self.family!r}; known: {', '.join(PATH_FAMILIES)}"
+            )
         if self.speed not in SPEEDS:
             raise SpecError("path.speed", f"must be one of {SPEEDS}, got {self.speed!r}")
         if self.n_frames < 2:
@@ -74,7 +78,8 @@ def camera_path(spec: PathSpec, eye, target, orbit_center) -> np.ndarray:
         elif spec.family == "lateral":
             e = eye + right * sign * dist * amount * (si - 0.5)
             T = look_at(e, e + fwd * dist)
-        elif spec.family == "pan":  # yaw about the camera's own vertical axis, the eye standing still
+        # yaw about the camera's own vertical axis, the eye standing still
+        elif spec.family == "pan":
             Rp = rot_axis_angle((0, 1.0, 0), np.radians(sign * amount * (si - 0.5)))
             T = look_at(eye, target)
             T = np.concatenate([Rp @ T[:, :3], (Rp @ T[:, 3])[:, None]], 1)

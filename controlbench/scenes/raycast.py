@@ -63,8 +63,11 @@ def shade_texture(tex: Texture, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     )
     n = np.clip(0.5 + (n - 0.5) * 1.8 * tex.contrast, 0, 1)
     c = np.asarray(tex.colors, np.float64)
-    col = np.where(n[..., None] < 0.5, c[0] + (c[1] - c[0]) * (2 * n[..., None]),
-                   c[1] + (c[2] - c[1]) * (2 * n[..., None] - 1))
+    col = np.where(
+        n[..., None] < 0.5,
+        c[0] + (c[1] - c[0]) * (2 * n[..., None]),
+        c[1] + (c[2] - c[1]) * (2 * n[..., None] - 1),
+    )
     ps = tex.pattern_scale
     if tex.pattern == "checker":
         m = ((np.floor(u / ps) + np.floor(v / ps)) % 2)[..., None]
@@ -75,7 +78,9 @@ def shade_texture(tex: Texture, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     elif tex.pattern == "bricks":
         row = np.floor(v / (0.5 * ps))
         uu = u + 0.5 * ps * (row % 2)
-        mortar = (np.abs(((uu / ps) % 1) - 0.5) > 0.46) | (np.abs(((v / (0.5 * ps)) % 1) - 0.5) > 0.43)
+        mortar = (np.abs(((uu / ps) % 1) - 0.5) > 0.46) | (
+            np.abs(((v / (0.5 * ps)) % 1) - 0.5) > 0.43
+        )
         col = np.where(mortar[..., None], 0.85 * np.array([0.8, 0.8, 0.78]), col)
     elif tex.pattern != "noise":
         raise ValueError(f"unknown texture pattern {tex.pattern!r}")
@@ -93,6 +98,7 @@ _EPS = 1e-6
 @dataclass(frozen=True)
 class Rect:
     """A textured rectangle (floors, walls, table tops)."""
+
     center: tuple
     axis_u: tuple  # unit vector
     axis_v: tuple  # unit vector, orthogonal to axis_u
@@ -113,7 +119,12 @@ class Rect:
             t = ((c - o) @ n) / denom
         p = o + t[:, None] * d
         pu, pv = (p - c) @ a, (p - c) @ b
-        hit = (np.abs(denom) > _EPS) & (t > _EPS) & (np.abs(pu) <= self.half_u) & (np.abs(pv) <= self.half_v)
+        hit = (
+            (np.abs(denom) > _EPS)
+            & (t > _EPS)
+            & (np.abs(pu) <= self.half_u)
+            & (np.abs(pv) <= self.half_v)
+        )
         t = np.where(hit, t, np.inf)
         return t, pu, pv, np.broadcast_to(n, d.shape)
 
@@ -121,6 +132,7 @@ class Rect:
 @dataclass(frozen=True)
 class Disc:
     """A textured disc."""
+
     center: tuple
     normal: tuple
     radius: float
@@ -145,6 +157,7 @@ class Disc:
 @dataclass(frozen=True)
 class Sphere:
     """A textured sphere."""
+
     center: tuple
     radius: float
     texture: Texture

@@ -24,6 +24,7 @@ OCCLUSION_RTOL = 0.02
 @dataclass(frozen=True)
 class RenderSpec:
     """How a clip is rendered: frame size and supersampling."""
+
     size: int = 256
     ss: int = 2  # supersampling factor per axis
 
@@ -80,6 +81,11 @@ def render_clip(scene_kind: str, scene_seed: int, path: PathSpec, spec: RenderSp
         depth=np.stack(depths).astype(np.float32),
         flow=np.stack(flows),
         flow_valid=np.stack(valids),
-        notes={"source": "procedural", "scene": scene_kind, "path": path.family, "speed": path.speed},
+        notes={
+            "source": "procedural",
+            "scene": scene_kind,
+            "path": path.family,
+            "speed": path.speed,
+        },
     )
     return np.stack(frames), gt

@@ -1,4 +1,5 @@
-"""Camera backends behind one protocol, all returning the same :class:`~geot2v.records.Cameras` record.
+"""Camera backends behind one protocol, all returning the same :class:`~geot2v.records.Cameras`
+record.
 
 ``estimate(frames, workdir, gt=None) -> Cameras`` on fair-format uint8 frames (T,H,W,3).
 Conventions: ``K`` (T,3,3) pixels with pixel centres at +0.5; ``T_w2c`` (T,3,4) OpenCV
@@ -19,20 +20,25 @@ BACKENDS = {
     "vggt": "geot2v.camera.vggt:VGGTCameras",
     "oracle": "geot2v.camera.oracle:OracleCameras",
 }
+
+
 class CameraBackend(Protocol):
-    """The protocol of a camera backend: ``estimate`` frames into a :class:`~geot2v.records.Cameras` record."""
+    """The protocol of a camera backend: ``estimate`` frames into a :class:`~geot2v.records.Cameras`
+    record."""
+
     name: str
 
     def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
-        """Cameras of fair-format uint8 frames (T,H,W,3), working in ``workdir``; ``gt`` for the oracle."""
+        """Cameras of fair-format uint8 frames (T,H,W,3), working in ``workdir``; ``gt`` for the
+        oracle."""
 
     def config(self) -> dict:
         """The settings that enter the cameras' cache key and provenance."""
 
 
 def get_camera_backend(name: str, weights_dir=None, **kw) -> CameraBackend:
-    """The camera backend registered as ``name`` (colmap, vggt, oracle), built with ``kw`` (and ``weights_dir``
-    where it loads weights)."""
+    """The camera backend registered as ``name`` (colmap, vggt, oracle), built with ``kw`` (and
+    ``weights_dir`` where it loads weights)."""
     return build("camera", BACKENDS, name, weights_dir, **kw)
 
 
@@ -44,13 +50,17 @@ def subsample_points(points, colors, max_points: int, seed: int = 0):
     return points[idx], colors[idx]
 
 
-def backproject_depth(frames, K, T_w2c, depth, frame_stride=4, pixel_stride=4, conf=None, conf_min=None):
+def backproject_depth(
+    frames, K, T_w2c, depth, frame_stride=4, pixel_stride=4, conf=None, conf_min=None
+):
     """World points and colours from per-frame depth maps (used by oracle and VGGT)."""
     pts, cols = [], []
     for t in range(0, len(frames), frame_stride):
         d = depth[t][::pixel_stride, ::pixel_stride]
         h, w = depth[t].shape
-        jj, ii = np.meshgrid(np.arange(0, w, pixel_stride) + 0.5, np.arange(0, h, pixel_stride) + 0.5)
+        jj, ii = np.meshgrid(
+            np.arange(0, w, pixel_stride) + 0.5, np.arange(0, h, pixel_stride) + 0.5
+        )
         ok = np.isfinite(d) & (d > 0)
         if conf is not None:
             ok &= conf[t][::pixel_stride, ::pixel_stride] >= conf_min

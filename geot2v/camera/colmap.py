@@ -10,8 +10,9 @@ Recipe (measured on real clips; see docs/DESIGN.md and issue notes):
    mapping as the configurable alternative);
 4. a final bundle adjustment that refines the focal length only when the refined value stays
    plausible (within ``focal_ratio_bounds`` of the prior) and does not worsen reprojection;
-5. a posed frame thrown off the path of its temporal neighbours (``path_outliers``: a misregistration
-   of the global mapper, which bundle adjustment keeps) is unposed again and listed in the evidence;
+5. a posed frame thrown off the path of its temporal neighbours (``path_outliers``: a
+   misregistration of the global mapper, which bundle adjustment keeps) is unposed again and listed
+   in the evidence;
    frames left unregistered are registered late by absolute pose estimation against the model
    (2D-3D correspondences through their verified matches), else filled by a documented, flagged
    rule: slerp/lerp between the nearest posed neighbours (``interpolated``), or the nearest
@@ -56,7 +57,8 @@ def _phase(clock: dict, name: str):
 
 
 def is_static(frames: np.ndarray, tolerance: float = 1.0) -> bool:
-    """Whether no frame's mean absolute grey difference from the first exceeds ``tolerance`` (0-255).
+    """Whether no frame's mean absolute grey difference from the first exceeds ``tolerance``
+    (0-255).
 
     >>> f = np.full((3, 8, 8, 3), 100, np.uint8)
     >>> is_static(f), is_static(np.concatenate([f, f[:1] + 9]))
@@ -67,11 +69,12 @@ def is_static(frames: np.ndarray, tolerance: float = 1.0) -> bool:
 
 
 def static_cameras(frames: np.ndarray, focal: float, provenance: dict, grid: int = 64) -> Cameras:
-    """The cameras of a clip whose images do not change: one pose (the identity) for every frame, the prior
-    focal length. Posed but not registered (nothing was matched), confidence 0 (it is a prior). One view
-    fixes no depth, so the points are the first frame's pixels (a ``grid`` x ``grid`` lattice) on the plane
-    at depth 1, the scale the offline backend gives every scene: any depth explains a single view, and a
-    feed-forward backend (VGGT) would likewise return a depth map for it.
+    """The cameras of a clip whose images do not change: one pose (the identity) for every frame,
+    the prior focal length. Posed but not registered (nothing was matched), confidence 0 (it is a
+    prior). One view fixes no depth, so the points are the first frame's pixels (a ``grid`` x
+    ``grid`` lattice) on the plane at depth 1, the scale the offline backend gives every scene: any
+    depth explains a single view, and a feed-forward backend (VGGT) would likewise return a depth
+    map for it.
 
     >>> c = static_cameras(np.zeros((3, 8, 8, 3), np.uint8), 7.0, {}, grid=4)
     >>> c.points.shape, float(c.points[:, 2].min()), c.frame_status[0]
@@ -80,45 +83,63 @@ def static_cameras(frames: np.ndarray, focal: float, provenance: dict, grid: int
     T_, h, w = frames.shape[:3]
     K = np.repeat(np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])[None], T_, 0)
     T = np.repeat(np.concatenate([np.eye(3), np.zeros((3, 1))], 1)[None], T_, 0)
-    ys, xs = np.meshgrid((np.arange(min(grid, h)) + 0.5) * h / min(grid, h),
-                         (np.arange(min(grid, w)) + 0.5) * w / min(grid, w), indexing="ij")
-    pts = np.stack([(xs - w / 2) / focal, (ys - h / 2) / focal, np.ones_like(xs)], -1).reshape(-1, 3)
+    ys, xs = np.meshgrid(
+        (np.arange(min(grid, h)) + 0.5) * h / min(grid, h),
+        (np.arange(min(grid, w)) + 0.5) * w / min(grid, w),
+        indexing="ij",
+    )
+    pts = np.stack([(xs - w / 2) / focal, (ys - h / 2) / focal, np.ones_like(xs)], -1).reshape(
+        -1, 3
+    )
     cols = frames[0][ys.astype(int).ravel(), xs.astype(int).ravel()]
-    return Cameras(K=K, T_w2c=T, frame_status=["static"] * T_, points=pts.astype(np.float32),
-                   colors=cols.astype(np.uint8), backend="colmap",
-                   provenance=provenance | {"note": "no image motion: a fixed camera and the first frame on the plane "
-                                                    "at depth 1 (no COLMAP run)"},
-                   evidence={"camera_confidence": 0.0, "frac_registered": 0.0, "static": True})
+    return Cameras(
+        K=K,
+        T_w2c=T,
+        frame_status=["static"] * T_,
+        points=pts.astype(np.float32),
+        colors=cols.astype(np.uint8),
+        backend="colmap",
+        provenance=provenance
+        | {
+            "note": "no image motion: a fixed camera and the first frame on the plane "
+            "at depth 1 (no COLMAP run)"
+        },
+        evidence={"camera_confidence": 0.0, "frac_registered": 0.0, "static": True},
+    )
 
 
 @dataclass(frozen=True)
 class ColmapConfig:
-    """Settings of the offline COLMAP backend (A6's FOV prior, matching, mapping, filling, confidence)."""
+    """Settings of the offline COLMAP backend (A6's FOV prior, matching, mapping, filling,
+    confidence)."""
+
     mapper: str = "global"  # global | incremental
     matching: str = "sequential"  # sequential | exhaustive
     overlap: int = 20
     loop_detection: bool = False
     fov_prior_deg: float = 60.0
     refine_focal: bool = True  # in the final BA, accepted only when plausible
-    # after the final BA, COLMAP's point filter with its incremental mapper's defaults: a bundle adjustment
-    # of an inconsistent (generated) clip can send points to ~10^13 units with rays meeting at 0 degrees,
-    # and a Gaussian started there feeds that raw position to the deformation MLP
+    # after the final BA, COLMAP's point filter with its incremental mapper's defaults: a bundle
+    # adjustment of an inconsistent (generated) clip can send points to ~10^13 units with rays
+    # meeting at 0 degrees, and a Gaussian started there feeds that raw position to the deformation
+    # MLP
     filter_max_reproj_error: float = 4.0  # pixels
     filter_min_tri_angle: float = 1.5  # degrees
     focal_ratio_bounds: tuple = (0.5, 2.0)
     camera_mode: str = "single"  # single | per_frame
     max_num_features: int = 8192
-    # SIFT's first octave: -1 (COLMAP's default) detects on the frames upsampled twice, 0 on the frames as they
-    # are. Measured on the calibration split's posed runs at 256^2 (bird x6, juice): 0 makes the backend 2.2-2.6x
-    # faster but its relative-rotation error 1.0-1.8x larger (bird 0.49-0.97 -> 0.68-1.41 deg, juice 0.07 ->
-    # 0.29 deg, juice's centre error 0.2 -> 3.8 % of the path): kept at -1 (benchmarks/RESULTS.md)
+    # SIFT's first octave: -1 (COLMAP's default) detects on the frames upsampled twice, 0 on the
+    # frames as they are. Measured on the calibration split's posed runs at 256^2 (bird x6, juice):
+    # 0 makes the backend 2.2-2.6x faster but its relative-rotation error 1.0-1.8x larger (bird
+    # 0.49-0.97 -> 0.68-1.41 deg, juice 0.07 -> 0.29 deg, juice's centre error 0.2 -> 3.8 % of the
+    # path): kept at -1 (benchmarks/RESULTS.md)
     first_octave: int = -1
     register_late: bool = True
-    # one or two posed frames whose camera centres lie this many median steps off the path where it goes
-    # on (``path_outliers``) are a misregistration (the global mapper places a weakly connected frame far
-    # off and bundle adjustment keeps it there): they are unposed again, then filled. The calibration
-    # split's clips whose estimated path follows the ground truth reach 3.5 at most; misplaced frames
-    # seen on other clips 20 to 10^5 (0 turns the check off)
+    # one or two posed frames whose camera centres lie this many median steps off the path where it
+    # goes on (``path_outliers``) are a misregistration (the global mapper places a weakly connected
+    # frame far off and bundle adjustment keeps it there): they are unposed again, then filled. The
+    # calibration split's clips whose estimated path follows the ground truth reach 3.5 at most;
+    # misplaced frames seen on other clips 20 to 10^5 (0 turns the check off)
     outlier_steps: float = 10.0
     fill: str = "interpolate"  # interpolate | none
     max_points: int = 120_000
@@ -129,26 +150,41 @@ class ColmapConfig:
     world_frame: str = "first_camera"
     seed: int = 0
     num_threads: int = 1
-    # frames that differ from the first by at most this mean grey level (0-255; codec noise is ~0.5) show
-    # no motion at all: their camera did not move, which COLMAP cannot say (it finds no two-view geometry
-    # without parallax), so every frame gets the first camera's pose and the prior focal, status "static"
+    # frames that differ from the first by at most this mean grey level (0-255; codec noise is ~0.5)
+    # show no motion at all: their camera did not move, which COLMAP cannot say (it finds no
+    # two-view geometry without parallax), so every frame gets the first camera's pose and the prior
+    # focal, status "static"
     static_tolerance: float = 1.0
 
     def __post_init__(self):
-        for f, allowed in (("mapper", ("global", "incremental")), ("matching", ("sequential", "exhaustive")),
-                           ("camera_mode", ("single", "per_frame")), ("fill", ("interpolate", "none")),
-                           ("world_frame", ("first_camera", "colmap"))):
+        for f, allowed in (
+            ("mapper", ("global", "incremental")),
+            ("matching", ("sequential", "exhaustive")),
+            ("camera_mode", ("single", "per_frame")),
+            ("fill", ("interpolate", "none")),
+            ("world_frame", ("first_camera", "colmap")),
+        ):
             if getattr(self, f) not in allowed:
-                raise SpecError(f"colmap.{f}", f"must be one of {allowed}, got {getattr(self, f)!r}")
+                raise SpecError(
+                    f"colmap.{f}", f"must be one of {allowed}, got {getattr(self, f)!r}"
+                )
         for f in ("filter_max_reproj_error", "filter_min_tri_angle", "outlier_steps"):
             if not getattr(self, f) >= 0:
                 raise SpecError(f"colmap.{f}", f"must be >= 0, got {getattr(self, f)}")
         if not 10 <= self.fov_prior_deg <= 150:
-            raise SpecError("colmap.fov_prior_deg", f"must be in [10, 150], got {self.fov_prior_deg}")
+            raise SpecError(
+                "colmap.fov_prior_deg", f"must be in [10, 150], got {self.fov_prior_deg}"
+            )
 
 
-def confidence(frac_registered: float, reproj: float, focal_ratio: float, n_points: int, track: float,
-               bounds=(0.5, 2.0)) -> tuple[float, dict]:
+def confidence(
+    frac_registered: float,
+    reproj: float,
+    focal_ratio: float,
+    n_points: int,
+    track: float,
+    bounds=(0.5, 2.0),
+) -> tuple[float, dict]:
     """``camera_confidence`` in [0, 1]: the product of five factors, each 1 when healthy.
 
     * registered fraction (frames posed by SfM itself, not filled);
@@ -160,7 +196,9 @@ def confidence(frac_registered: float, reproj: float, focal_ratio: float, n_poin
     """
     f = {
         "registered": float(frac_registered),
-        "reprojection": float(np.clip(1 - (reproj - 1.0) / 2.0, 0, 1)) if np.isfinite(reproj) else 0.0,
+        "reprojection": float(np.clip(1 - (reproj - 1.0) / 2.0, 0, 1))
+        if np.isfinite(reproj)
+        else 0.0,
         "focal": 1.0 if bounds[0] <= focal_ratio <= bounds[1] else 0.25,
         "structure": float(min(1.0, n_points / 300.0)),
         "tracks": float(np.clip((track - 2.0) / 2.0, 0, 1)) if np.isfinite(track) else 0.0,
@@ -169,13 +207,15 @@ def confidence(frac_registered: float, reproj: float, focal_ratio: float, n_poin
 
 
 def path_outliers(T: np.ndarray, status: list, steps: float, longest: int = 2) -> list[int]:
-    """Posed frames thrown off the camera path: runs of at most ``longest`` consecutive posed frames, each
-    farther than ``steps`` median steps (between consecutive posed frames) from the midpoint of the posed
-    frames around the run and more than twice as far as those two lie apart (the path goes on near where
-    it left off: an excursion a continuous video cannot make, not a jump of the whole path after it). At
-    the clip's ends a frame is compared with the two posed frames next to it.
+    """Posed frames thrown off the camera path: runs of at most ``longest`` consecutive posed
+    frames, each farther than ``steps`` median steps (between consecutive posed frames) from the
+    midpoint of the posed frames around the run and more than twice as far as those two lie apart
+    (the path goes on near where it left off: an excursion a continuous video cannot make, not a
+    jump of the whole path after it). At the clip's ends a frame is compared with the two posed
+    frames next to it.
 
-    >>> T = np.repeat(np.eye(3, 4)[None], 9, 0); T[:, 0, 3] = -np.arange(9.0)  # a straight path, unit steps
+    >>> T = np.repeat(np.eye(3, 4)[None], 9, 0)
+    >>> T[:, 0, 3] = -np.arange(9.0)  # a straight path, unit steps
     >>> T[4, 1, 3] = -50.0  # one centre thrown 50 steps off it
     >>> path_outliers(T, ["registered"] * 9, steps=10.0)
     [4]
@@ -233,7 +273,9 @@ def fill_missing(T: np.ndarray, status: list) -> tuple[np.ndarray, list]:
 
 
 class ColmapCameras:
-    """Offline cameras: pycolmap features, matching and global (or incremental) mapping with a FOV prior."""
+    """Offline cameras: pycolmap features, matching and global (or incremental) mapping with a FOV
+    prior."""
+
     name = "colmap"
 
     def __init__(self, **kw):
@@ -308,30 +350,43 @@ class ColmapCameras:
             ratio = float(np.median(fs)) / f0
             lo, hi = self.cfg.focal_ratio_bounds
             err = rec.compute_mean_reprojection_error()
-            if lo <= ratio <= hi and err <= 1.05 * before + 1e-9:  # robust-loss BA may nudge the mean
+            # robust-loss BA may nudge the mean
+            if lo <= ratio <= hi and err <= 1.05 * before + 1e-9:
                 info.update(focal_refined=True, focal_ratio=ratio)
                 return info | {"reproj_before": before, "reproj_after": err}
             info.update(focal_refined=False, focal_rejected_ratio=ratio)
             return info | {"restore": snapshot, "reproj_before": before}
         run(False)
-        return info | {"focal_refined": False, "reproj_before": before, "reproj_after": rec.compute_mean_reprojection_error()}
+        return info | {
+            "focal_refined": False,
+            "reproj_before": before,
+            "reproj_after": rec.compute_mean_reprojection_error(),
+        }
 
     def _filter_points(self, rec) -> int:
-        """COLMAP's filter of the points after a bundle adjustment: those with an observation reprojected
-        further than ``filter_max_reproj_error`` px, behind a camera, or whose rays meet at less than
-        ``filter_min_tri_angle`` degrees lose it (a point left with fewer than two goes). Returns the
-        number of points removed."""
+        """COLMAP's filter of the points after a bundle adjustment: those with an observation
+        reprojected further than ``filter_max_reproj_error`` px, behind a camera, or whose rays meet
+        at less than ``filter_min_tri_angle`` degrees lose it (a point left with fewer than two
+        goes). Returns the number of points removed."""
         before = rec.num_points3D()
-        pycolmap.ObservationManager(rec).filter_all_points3D(self.cfg.filter_max_reproj_error,
-                                                             self.cfg.filter_min_tri_angle)
+        pycolmap.ObservationManager(rec).filter_all_points3D(
+            self.cfg.filter_max_reproj_error, self.cfg.filter_min_tri_angle
+        )
         return before - rec.num_points3D()
 
     def _register_late(self, rec, db: Path, names: list[str], missing: list[int]) -> list[int]:
         """Absolute pose for unregistered frames from their matches to registered frames."""
         done = []
-        database = pycolmap.Database.open(str(db)) if hasattr(pycolmap.Database, "open") else pycolmap.Database(str(db))
+        database = (
+            pycolmap.Database.open(str(db))
+            if hasattr(pycolmap.Database, "open")
+            else pycolmap.Database(str(db))
+        )
         try:
-            by_name = {database.read_image_with_name(n).name: database.read_image_with_name(n) for n in names}
+            by_name = {
+                database.read_image_with_name(n).name: database.read_image_with_name(n)
+                for n in names
+            }
             reg = {im.name: im for im in rec.images.values() if im.has_pose}
             cam = next(iter(rec.cameras.values()))
             for i in missing:
@@ -357,7 +412,9 @@ class ColmapCameras:
                             p3.append(rec.points3D[p2d.point3D_id].xyz)
                 if len(p2) < 12:
                     continue
-                est = pycolmap.estimate_and_refine_absolute_pose(np.array(p2, np.float64), np.array(p3, np.float64), cam)
+                est = pycolmap.estimate_and_refine_absolute_pose(
+                    np.array(p2, np.float64), np.array(p3, np.float64), cam
+                )
                 if est is None or est.get("num_inliers", 0) < 12:
                     continue
                 done.append((i, np.array(est["cam_from_world"].matrix())))
@@ -367,10 +424,10 @@ class ColmapCameras:
 
     # ------------------------------------------------------------------------ estimate
     def estimate(self, frames: np.ndarray, workdir, gt=None) -> Cameras:
-        """Cameras of ``frames`` (T,H,W,3 uint8): features, matching and mapping in ``workdir`` (emptied
-        first), the largest model's poses, late registration and filling of the frames it left, the
-        scene re-expressed in the reference frame, and the evidence behind ``camera_confidence``. A clip
-        whose images do not change gets :func:`static_cameras`."""
+        """Cameras of ``frames`` (T,H,W,3 uint8): features, matching and mapping in ``workdir``
+        (emptied first), the largest model's poses, late registration and filling of the frames it
+        left, the scene re-expressed in the reference frame, and the evidence behind
+        ``camera_confidence``. A clip whose images do not change gets :func:`static_cameras`."""
         c = self.cfg
         prov = {"backend": "colmap", "version": self.version, "config": self.config()}
         if is_static(frames, c.static_tolerance):
@@ -380,10 +437,16 @@ class ColmapCameras:
         K = np.repeat(np.array([[f0, 0, w / 2], [0, f0, h / 2], [0, 0, 1.0]])[None], T_, 0)
         T = np.full((T_, 3, 4), np.nan)
         status = ["unposed"] * T_
-        empty = lambda err: Cameras(K=K, T_w2c=T, frame_status=status, points=np.zeros((0, 3), np.float32),
-                                    colors=np.zeros((0, 3), np.uint8), backend="colmap",
-                                    provenance=prov | {"error": err},
-                                    evidence={"camera_confidence": 0.0, "frac_registered": 0.0})
+        empty = lambda err: Cameras(
+            K=K,
+            T_w2c=T,
+            frame_status=status,
+            points=np.zeros((0, 3), np.float32),
+            colors=np.zeros((0, 3), np.uint8),
+            backend="colmap",
+            provenance=prov | {"error": err},
+            evidence={"camera_confidence": 0.0, "frac_registered": 0.0},
+        )
         clock = prov["timings"] = {}  # seconds of each phase (where the cameras stage's time goes)
         try:
             recs, db, names = self._reconstruct(frames, Path(workdir), f0, clock)
@@ -419,16 +482,30 @@ class ColmapCameras:
         if c.world_frame == "first_camera" and n_sfm:
             ref = next(i for i, s in enumerate(status) if s != "unposed")
             T, pts, scale = to_reference_frame(T, pts, ref)
-            prov["world_frame"] = {"rule": "first posed camera, median point distance 1", "frame": ref,
-                                   "scale": scale}
-        evidence = self._evidence(rec, K, status, n_sfm, f0, len(pts)) | {"n_models": len(recs), "bundle_adjustment": ba,
-                                                                           "path_outliers": outliers}
-        return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap",
-                       provenance=prov, evidence=evidence)
+            prov["world_frame"] = {
+                "rule": "first posed camera, median point distance 1",
+                "frame": ref,
+                "scale": scale,
+            }
+        evidence = self._evidence(rec, K, status, n_sfm, f0, len(pts)) | {
+            "n_models": len(recs),
+            "bundle_adjustment": ba,
+            "path_outliers": outliers,
+        }
+        return Cameras(
+            K=K,
+            T_w2c=T,
+            frame_status=status,
+            points=pts,
+            colors=cols,
+            backend="colmap",
+            provenance=prov,
+            evidence=evidence,
+        )
 
     def _reconstruct(self, frames: np.ndarray, workdir: Path, f0: float, clock: dict | None = None):
-        """Features, matches and mapping of ``frames`` in ``workdir``: (models, database path, image names);
-        the seconds of each phase go to ``clock``."""
+        """Features, matches and mapping of ``frames`` in ``workdir``: (models, database path, image
+        names); the seconds of each phase go to ``clock``."""
         clock = {} if clock is None else clock
         c = self.cfg
         if workdir.exists():
@@ -443,20 +520,36 @@ class ColmapCameras:
         db = workdir / "database.db"
         pycolmap.set_random_seed(c.seed)
         reader, ext, match = self._options(f0, w, h)
-        mode = pycolmap.CameraMode.SINGLE if c.camera_mode == "single" else pycolmap.CameraMode.PER_IMAGE
+        mode = (
+            pycolmap.CameraMode.SINGLE
+            if c.camera_mode == "single"
+            else pycolmap.CameraMode.PER_IMAGE
+        )
         with _phase(clock, "extraction_s"):
-            pycolmap.extract_features(str(db), str(img_dir), camera_mode=mode, reader_options=reader,
-                                      extraction_options=ext, device=pycolmap.Device.cpu)
+            pycolmap.extract_features(
+                str(db),
+                str(img_dir),
+                camera_mode=mode,
+                reader_options=reader,
+                extraction_options=ext,
+                device=pycolmap.Device.cpu,
+            )
         with _phase(clock, "matching_s"):
             if c.matching == "sequential":
                 pair = pycolmap.SequentialPairingOptions()
                 pair.overlap = c.overlap
                 pair.quadratic_overlap = False
                 pair.loop_detection = c.loop_detection
-                pycolmap.match_sequential(str(db), matching_options=match, pairing_options=pair,
-                                          device=pycolmap.Device.cpu)
+                pycolmap.match_sequential(
+                    str(db),
+                    matching_options=match,
+                    pairing_options=pair,
+                    device=pycolmap.Device.cpu,
+                )
             else:
-                pycolmap.match_exhaustive(str(db), matching_options=match, device=pycolmap.Device.cpu)
+                pycolmap.match_exhaustive(
+                    str(db), matching_options=match, device=pycolmap.Device.cpu
+                )
         with _phase(clock, "mapping_s"):
             models = self._map(db, img_dir, workdir / "sparse")
         return models, db, names
@@ -471,8 +564,9 @@ class ColmapCameras:
         pycolmap.bundle_adjustment(rec, o)
 
     def _poses(self, rec, db, names: list[str], K, T, status: list, prov: dict) -> int:
-        """Fill ``K``, ``T`` and ``status`` in place from ``rec``'s registered images, then register the
-        frames it left by absolute pose where it can; returns how many the mapper itself registered."""
+        """Fill ``K``, ``T`` and ``status`` in place from ``rec``'s registered images, then register
+        the frames it left by absolute pose where it can; returns how many the mapper itself
+        registered."""
         by_name = {im.name: im for im in rec.images.values()}
         for i, n in enumerate(names):
             im = by_name.get(n)
@@ -493,13 +587,30 @@ class ColmapCameras:
         return n_sfm
 
     def _evidence(self, rec, K, status: list, n_sfm: int, f0: float, n_points: int) -> dict:
-        """The numbers behind the camera confidence: registration, reprojection, focal ratio, structure, tracks."""
+        """The numbers behind the camera confidence: registration, reprojection, focal ratio,
+        structure, tracks."""
         T_ = len(status)
-        reproj = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
+        reproj = (
+            float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
+        )
         track = float(rec.compute_mean_track_length()) if rec.num_points3D() else float("nan")
-        fr = float(np.median(K[[i for i, s in enumerate(status) if s != "unposed"], 0, 0]) / f0) if n_sfm else float("nan")
+        fr = (
+            float(np.median(K[[i for i, s in enumerate(status) if s != "unposed"], 0, 0]) / f0)
+            if n_sfm
+            else float("nan")
+        )
         frac_reg = sum(s in ("registered", "registered_late") for s in status) / T_
-        conf, factors = confidence(frac_reg, reproj, fr, n_points, track, self.cfg.focal_ratio_bounds)
-        return {"frac_registered": frac_reg, "frac_sfm": n_sfm / T_, "frac_posed": sum(s != "unposed" for s in status) / T_,
-                "reprojection_error": reproj, "mean_track_length": track, "n_points": int(n_points),
-                "focal_ratio": fr, "camera_confidence": conf, "confidence_factors": factors}
+        conf, factors = confidence(
+            frac_reg, reproj, fr, n_points, track, self.cfg.focal_ratio_bounds
+        )
+        return {
+            "frac_registered": frac_reg,
+            "frac_sfm": n_sfm / T_,
+            "frac_posed": sum(s != "unposed" for s in status) / T_,
+            "reprojection_error": reproj,
+            "mean_track_length": track,
+            "n_points": int(n_points),
+            "focal_ratio": fr,
+            "camera_confidence": conf,
+            "confidence_factors": factors,
+        }

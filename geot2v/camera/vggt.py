@@ -26,6 +26,7 @@ VGGT_RES = 518  # A6
 @dataclass(frozen=True)
 class VGGTConfig:
     """Settings of the VGGT backend (weights, confidence threshold, points)."""
+
     resolution: int = VGGT_RES  # A6: 518x518 inference
     conf_threshold: float = 3.0  # A6: depth confidence threshold 3
     max_points: int = 120_000  # A6
@@ -44,7 +45,9 @@ def rescale_intrinsics(K: np.ndarray, from_size: int, to_size: int) -> np.ndarra
 
 
 class VGGTCameras:
-    """VGGT-1B feed-forward cameras and depth (the paper's backend); needs its package and weights."""
+    """VGGT-1B feed-forward cameras and depth (the paper's backend); needs its package and
+    weights."""
+
     name = "vggt"
 
     def __init__(self, weights_dir=None, device: str | None = None, model=None, **kw):
@@ -54,8 +57,10 @@ class VGGTCameras:
             from vggt.utils.pose_enc import pose_encoding_to_extri_intri  # noqa: F401 - optional
         except ImportError as e:
             raise BackendUnavailable(
-                f"the vggt camera backend needs the 'vggt' package (github.com/facebookresearch/vggt, "
-                f"pip install it yourself): {e}") from None
+                f"the vggt camera backend needs the 'vggt' "
+                f"package (github.com/facebookresearch/vggt, "
+                f"pip install it yourself): {e}"
+            ) from None
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         if model is not None:  # an already built network (tests)
             self.model, self.weights_sha256 = model, "provided"
@@ -78,25 +83,55 @@ class VGGTCameras:
         n, h, w = frames.shape[:3]
         r = self.cfg.resolution
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
-        x = F.interpolate(x, size=(r, r), mode="bicubic", align_corners=False).clamp(0, 1).to(self.device)
+        x = (
+            F.interpolate(x, size=(r, r), mode="bicubic", align_corners=False)
+            .clamp(0, 1)
+            .to(self.device)
+        )
         dtype = torch.bfloat16 if self.device.startswith("cuda") else torch.float32
-        with torch.inference_mode(), torch.autocast(self.device.split(":")[0], dtype=dtype, enabled=dtype != torch.float32):
+        with (
+            torch.inference_mode(),
+            torch.autocast(self.device.split(":")[0], dtype=dtype, enabled=dtype != torch.float32),
+        ):
             pred = self.model(x[None])
         extri, intri = pose_encoding_to_extri_intri(pred["pose_enc"], (r, r))
         T = extri[0].float().cpu().numpy().astype(np.float64)
         K = rescale_intrinsics(intri[0].float().cpu().numpy(), r, w)
         depth = pred["depth"][0, ..., 0].float().cpu().numpy()
         conf = pred["depth_conf"][0].float().cpu().numpy()
+
         def up(x):  # a map at the fair-format size
-            return np.asarray(F.interpolate(torch.from_numpy(x)[None, None], size=(h, w), mode="nearest")[0, 0])
+            return np.asarray(
+                F.interpolate(torch.from_numpy(x)[None, None], size=(h, w), mode="nearest")[0, 0]
+            )
+
         depth = np.stack([up(d) for d in depth])
         conf = np.stack([up(c) for c in conf])
-        pts, cols = backproject_depth(frames, K, T, depth, frame_stride=1, pixel_stride=2, conf=conf,
-                                      conf_min=self.cfg.conf_threshold)
+        pts, cols = backproject_depth(
+            frames,
+            K,
+            T,
+            depth,
+            frame_stride=1,
+            pixel_stride=2,
+            conf=conf,
+            conf_min=self.cfg.conf_threshold,
+        )
         pts, cols = subsample_points(pts, cols, self.cfg.max_points, self.cfg.seed)
         ok = np.isfinite(T).all((1, 2)) & np.isfinite(K).all((1, 2))
         status = ["registered" if o else "unposed" for o in ok]
-        return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="vggt",
-                       provenance={"backend": "vggt", "config": self.config()},
-                       evidence={"frac_registered": float(ok.mean()), "n_points": int(len(pts)),
-                                 "camera_confidence": float(ok.mean()), "rule": "fraction of finite poses"})
+        return Cameras(
+            K=K,
+            T_w2c=T,
+            frame_status=status,
+            points=pts,
+            colors=cols,
+            backend="vggt",
+            provenance={"backend": "vggt", "config": self.config()},
+            evidence={
+                "frac_registered": float(ok.mean()),
+                "n_points": int(len(pts)),
+                "camera_confidence": float(ok.mean()),
+                "rule": "fraction of finite poses",
+            },
+        )

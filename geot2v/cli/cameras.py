@@ -1,4 +1,5 @@
-"""``geot2v cameras CLIP --out DIR``: a clip's cameras only (any backend), as npz, JSON and COLMAP text."""
+"""``geot2v cameras CLIP --out DIR``: a clip's cameras only (any backend), as npz, JSON and COLMAP
+text."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ def add(sub) -> None:
 
 
 def run(a) -> int:
-    """Estimate the cameras of one clip with one backend; write them as npz, JSON and a COLMAP model."""
+    """Estimate the cameras of one clip with one backend; write them as npz, JSON and a COLMAP
+    model."""
     from geot2v.camera import get_camera_backend  # startup
     from geot2v.clip import FairFormat  # startup
     from geot2v.io.colmap_model import write_colmap_text  # startup
@@ -39,16 +41,24 @@ def run(a) -> int:
     cams = get_camera_backend(a.backend, **kw).estimate(clip.frames, out / "work", gt=gt)
     write_npz(out / "cameras.npz", K=cams.K, T=cams.T_w2c, points=cams.points, colors=cams.colors)
     write_npz(out / "frames.npz", frames=clip.frames)
-    write_json(out / "cameras.json", cams.summary() | {"clip": str(a.clip), "sha256": clip.sha256})
+    summary = cams.summary().to_dict()
+    write_json(out / "cameras.json", summary | {"clip": str(a.clip), "sha256": clip.sha256})
     if cams.posed.any():
         write_colmap_text(cams, clip.hw, out / "colmap")
     ev = cams.evidence
-    print(f"{a.clip}: {sum(cams.registered)}/{cams.n_frames} registered, {sum(cams.posed)}/{cams.n_frames} posed, "
-          f"confidence {ev.get('camera_confidence', float('nan')):.3f}"
-          + (f", error: {cams.provenance['error']}" if cams.provenance.get("error") else ""))
+    print(
+        f"{a.clip}: {sum(cams.registered)}/{cams.n_frames} "
+        f"registered, {sum(cams.posed)}/{cams.n_frames} posed, "
+        f"confidence {ev.get('camera_confidence', float('nan')):.3f}"
+        + (f", error: {cams.provenance['error']}" if cams.provenance.get("error") else "")
+    )
     print(f"  wrote {out}/cameras.json, cameras.npz" + (", colmap/" if cams.posed.any() else ""))
-    if not cams.ok:  # a frame without a pose is no usable camera path: say so in the exit status too
-        print(f"geot2v: error: {a.clip}: {int((~cams.posed).sum())} of {cams.n_frames} frames have no pose",
-              file=sys.stderr)
+    # a frame without a pose is no usable camera path: say so in the exit status too
+    if not cams.ok:
+        print(
+            f"geot2v: error: {a.clip}: {int((~cams.posed).sum())} "
+            f"of {cams.n_frames} frames have no pose",
+            file=sys.stderr,
+        )
         return 1
     return 0

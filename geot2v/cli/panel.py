@@ -1,4 +1,5 @@
-"""``geot2v panel manifest | run | collect``: a panel's manifest, its profiles (local or Ray), its table."""
+"""``geot2v panel manifest | run | collect``: a panel's manifest, its profiles (local or Ray), its
+table."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from geot2v.io.atomic import read_parquet_table
 
 MANIFEST_HELP = """\
 layout read:
-  ROOT/MODEL/PROMPTID_SEED.mp4 (or .gif, .webm, a frame folder): model MODEL, prompt PROMPTID, seed SEED
+  ROOT/MODEL/PROMPTID_SEED.mp4 (or .gif, .webm, a frame folder): model MODEL, prompt PROMPTID,
+    seed SEED
   ROOT/CATEGORY/PROMPTID_SEED/frame_*.png: GeCo's layout (model "geco", its category)
 
 --prompts: a tab-separated table with (at least) the columns
@@ -24,7 +26,8 @@ the manifest written (CSV or parquet by --out's suffix) has the columns
   clip_id, path, model, prompt_id, prompt, category, speed, seed  (optional: gt_path, geco_fused)
 
 example:
-  geot2v panel manifest ../shared/data/generated --prompts ../shared/data/MANIFEST.tsv --out panel.csv
+  geot2v panel manifest ../shared/data/generated --prompts ../shared/data/MANIFEST.tsv \\
+    --out panel.csv
   # ../shared/data/MANIFEST.tsv:  path<TAB>...<TAB>prompt
   #                               generated/cogvideox-2b/2.mp4<TAB>...<TAB>A slow orbit around ...
 """
@@ -34,41 +37,103 @@ def add(sub) -> None:
     """``geot2v panel manifest | run | collect``."""
     pn = sub.add_parser("panel", help="panels: manifest, run, collect")
     ps = pn.add_subparsers(dest="panel_cmd", required=True)
-    m = ps.add_parser("manifest", help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders",
-                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=MANIFEST_HELP)
-    m.add_argument("root", nargs="?", default=None, help="a folder of MODEL/ folders of clips (or GeCo's layout)")
-    m.add_argument("--prompts", default=None, help="TSV with path and prompt columns (e.g. shared MANIFEST.tsv)")
+    _add_manifest(ps)
+    _add_run(ps)
+    co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
+    co.add_argument("run")
+    co.set_defaults(fn=collect)
+
+
+def _add_manifest(ps) -> None:
+    """``geot2v panel manifest``."""
+    m = ps.add_parser(
+        "manifest",
+        help="build a panel manifest from MODEL/PROMPTID_SEED.mp4 folders",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=MANIFEST_HELP,
+    )
+    m.add_argument(
+        "root",
+        nargs="?",
+        default=None,
+        help="a folder of MODEL/ folders of clips (or GeCo's layout)",
+    )
+    m.add_argument(
+        "--prompts",
+        default=None,
+        help="TSV with path and prompt columns (e.g. shared MANIFEST.tsv)",
+    )
     m.add_argument("--suite", default=None, help="also include a built ControlBench suite")
     m.add_argument("--out", required=True)
     m.set_defaults(fn=manifest)
-    r = ps.add_parser("run", help="profile every clip of a manifest into RUN/clips/<id>/ (resumable)")
+
+
+def _add_run(ps) -> None:
+    """``geot2v panel run``."""
+    r = ps.add_parser(
+        "run", help="profile every clip of a manifest into RUN/clips/<id>/ (resumable)"
+    )
     r.add_argument("manifest")
     preset_arguments(r, "offline")
     r.add_argument("--out", required=True)
     r.add_argument("--executor", default="local", choices=["local", "ray"])
     r.add_argument("--workers", type=positive(), default=1)
-    r.add_argument("--address", default=None, help="Ray cluster address (default: start one locally)")
-    r.add_argument("--pack", type=positive(), default=1, help="clips per process (or Ray task) whose fits train together "
-                   "in one batched loop (one config, one frame size); on a GPU this is how several clips share it")
-    r.add_argument("--gpus-per-clip", type=positive(float), default=1.0, help="GPUs each process / Ray task requests "
-                   "(fractional: several packs share a GPU)")
-    r.add_argument("--camera", default=None, help="the preset's camera backend (same as --set camera=X)")
-    r.add_argument("--limit", type=positive(), default=None,
-                   help="profile only the manifest's first N rows this time (the run still records all of them)")
-    r.add_argument("--until", default=None, help="stop every clip after this stage (e.g. cameras on a CPU machine; "
-                   "a later run without it resumes from the stage cache)")
-    r.add_argument("--retry-failed", action="store_true",
-                   help="profile failed clips again (a failed clip whose input bytes changed is redone anyway)")
+    r.add_argument(
+        "--address", default=None, help="Ray cluster address (default: start one locally)"
+    )
+    r.add_argument(
+        "--pack",
+        type=positive(),
+        default=1,
+        help="clips per process (or Ray task) whose fits train together "
+        "in one batched loop (one config, one frame size); "
+        "on a GPU this is how several clips share it",
+    )
+    r.add_argument(
+        "--gpus-per-clip",
+        type=positive(float),
+        default=1.0,
+        help="GPUs each process / Ray task requests (fractional: several packs share a GPU)",
+    )
+    r.add_argument(
+        "--camera", default=None, help="the preset's camera backend (same as --set camera=X)"
+    )
+    r.add_argument(
+        "--limit",
+        type=positive(),
+        default=None,
+        help="profile only the manifest's first N rows this time (the run still records all of "
+        "them)",
+    )
+    r.add_argument(
+        "--until",
+        default=None,
+        help="stop every clip after this stage (e.g. cameras on a CPU machine; "
+        "a later run without it resumes from the stage cache)",
+    )
+    r.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="profile failed clips again (a failed clip whose input bytes changed is redone "
+        "anyway)",
+    )
     r.add_argument("--weights-dir", default=None)
-    r.add_argument("--protocol", default=None, help="profile a protocol check of the panel in RUN (geot2v.protocols: "
-                   "flow_backends, capacity_stress, static_3dgs, heldout, colmap_incremental, native_format) into "
-                   "RUN/protocols/NAME, with its settings on top of the preset")
-    r.add_argument("--protocol-set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="a setting on top of the protocol's own (repeatable), e.g. fmt.spatial=aspect")
+    r.add_argument(
+        "--protocol",
+        default=None,
+        help="profile a protocol check of the panel in RUN (geot2v.protocols: "
+        "flow_backends, capacity_stress, static_3dgs, heldout, "
+        "colmap_incremental, native_format) into "
+        "RUN/protocols/NAME, with its settings on top of the preset",
+    )
+    r.add_argument(
+        "--protocol-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a setting on top of the protocol's own (repeatable), e.g. fmt.spatial=aspect",
+    )
     r.set_defaults(fn=run)
-    co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
-    co.add_argument("run")
-    co.set_defaults(fn=collect)
 
 
 def manifest(a) -> int:
@@ -82,7 +147,8 @@ def manifest(a) -> int:
 
 
 def run(a) -> int:
-    """Profile every clip of a manifest (resumable); exit 1 when a worker died or nothing usable came out."""
+    """Profile every clip of a manifest (resumable); exit 1 when a worker died or nothing usable
+    came out."""
     from geot2v.panel.run import run_panel  # startup
 
     spec, out, extra = run_spec(a), a.out, {}
@@ -90,27 +156,44 @@ def run(a) -> int:
         spec, out, extra = protocol_run(spec, Path(a.out), a.protocol, a.protocol_set)
     elif a.protocol_set:
         raise SpecError("--protocol-set", "settings on top of a protocol need --protocol NAME")
-    summary = run_panel(a.manifest, spec, out=out, executor=a.executor, workers=a.workers,
-                        address=a.address, gpus_per_clip=a.gpus_per_clip, limit=a.limit, pack=a.pack,
-                        retry_failed=a.retry_failed, **extra)
+    summary = run_panel(
+        a.manifest,
+        spec,
+        out=out,
+        executor=a.executor,
+        workers=a.workers,
+        address=a.address,
+        gpus_per_clip=a.gpus_per_clip,
+        limit=a.limit,
+        pack=a.pack,
+        retry_failed=a.retry_failed,
+        **extra,
+    )
     for r in summary.get("rejected", []):
-        print(f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}", file=sys.stderr)
+        print(
+            f"rejected manifest row {r['row']} ({r.get('clip_id') or '-'}): {r['reason']}",
+            file=sys.stderr,
+        )
     ok = summary["ran"] - summary["not_ok"]
     stopped = summary["stopped"]  # stopped after --until's stage: on its way, neither ok nor failed
     usable = ok + summary["skipped_done_ok"] + stopped
     failed = summary["not_ok"] - stopped + summary["skipped_done"] - summary["skipped_done_ok"]
-    print(f"panel: {ok + summary['skipped_done_ok']} ok ({summary['skipped_done_ok']} done before), "
-          + (f"{stopped} stopped after {spec.until} as asked, " if stopped else "")
-          + f"{failed} not ok, {summary['rejected_rows']} rejected rows of {summary['clips'] + summary['rejected_rows']}")
+    print(
+        f"panel: {ok + summary['skipped_done_ok']} ok ({summary['skipped_done_ok']} done before), "
+        + (f"{stopped} stopped after {spec.until} as asked, " if stopped else "")
+        + f"{failed} not ok, {summary['rejected_rows']} rejected rows of "
+        f"{summary['clips'] + summary['rejected_rows']}"
+    )
     print(json.dumps({k: v for k, v in summary.items() if k != "rejected"}))
     print("\n".join(next_steps(Path(out), spec)))
-    # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip failed)
+    # non-zero when a worker died, or when nothing usable came out (every row rejected, every clip
+    # failed)
     return 0 if summary["failed_to_run"] == 0 and usable > 0 else 1
 
 
 def next_steps(out: Path, spec) -> list[str]:
-    """What a finished ``panel run`` tells its user last: the gate's count, where the table is, the command
-    that comes next."""
+    """What a finished ``panel run`` tells its user last: the gate's count, where the table is, the
+    command that comes next."""
     table = out / "panel.parquet"
     if not table.exists():
         return []
@@ -118,35 +201,51 @@ def next_steps(out: Path, spec) -> list[str]:
     if df.empty or not {"gated", "active"} <= set(df.columns):
         return [f"table: {table} (no profiled clip)"]
     gated, active = df["gated"].astype(bool), df["active"].astype(bool)
-    lines = [f"gate: {int(active.sum())} of {int(gated.sum())} gated clips active, {int((gated & ~active).sum())} "
-             f"under-acquired (the reconstruction columns of Table 1 read the active ones)"
-             + (f"; {int((~gated).sum())} not gated yet" if (~gated).any() else ""),
-             f"table: {table}"]
+    lines = [
+        f"gate: {int(active.sum())} of {int(gated.sum())} "
+        f"gated clips active, {int((gated & ~active).sum())} "
+        f"under-acquired (the reconstruction columns of Table 1 read the active ones)"
+        + (f"; {int((~gated).sum())} not gated yet" if (~gated).any() else ""),
+        f"table: {table}",
+    ]
     if spec.until:
-        return lines + ["next: the same command without --until finishes the clips from their stage caches"]
+        return lines + [
+            "next: the same command without --until finishes the clips from their stage caches"
+        ]
     run = out.parents[1] if out.parent.name == "protocols" else out
-    return lines + [f"next: geot2v report {run} --out {run / 'report'}   (a committed validation of {spec.preset.name} "
-                    "is looked for; --validation FILE names one)"]
+    return lines + [
+        f"next: geot2v report {run} --out {run / 'report'} "
+        f"  (a committed validation of {spec.preset.name} "
+        "is looked for; --validation FILE names one)"
+    ]
 
 
 def protocol_run(spec, run: Path, name: str, settings=()):
-    """The run specification, output folder and clip selection of protocol ``name`` of the panel in ``run``:
-    the protocol's settings (then ``settings``) on top of the panel's preset, ``run/protocols/<name>``, the
-    stage caches of ``run/clips``, and a stratified subset of the collected panel where the protocol asks
-    for one."""
+    """The run specification, output folder and clip selection of protocol ``name`` of the panel in
+    ``run``: the protocol's settings (then ``settings``) on top of the panel's preset,
+    ``run/protocols/<name>``, the stage caches of ``run/clips``, and a stratified subset of the
+    collected panel where the protocol asks for one."""
     from geot2v.protocols import get_protocol  # startup
     from geot2v.report.strata import stratified_subset  # startup
     from geot2v.runspec import RunSpec  # startup
 
     proto = get_protocol(name)
-    pspec = RunSpec.build(spec.preset.name, proto.settings(spec.preset) + list(settings), spec.weights_dir, spec.device,
-                          proto.until or spec.until)
+    pspec = RunSpec.build(
+        spec.preset.name,
+        proto.settings(spec.preset) + list(settings),
+        spec.weights_dir,
+        spec.device,
+        proto.until or spec.until,
+    )
     extra = {"stages_from": run / "clips"}
     if proto.per_stratum:
         table = run / "panel.parquet"
         if not table.exists():
-            raise InputError(table, f"protocol {name} profiles a stratified subset of the panel: run and collect "
-                             "the panel first")
+            raise InputError(
+                table,
+                f"protocol {name} profiles a stratified subset of the panel: run and collect "
+                "the panel first",
+            )
         extra["only"] = stratified_subset(read_parquet_table(table), proto.per_stratum)
     return pspec, run / "protocols" / name, extra
 

@@ -8,11 +8,21 @@ def add(sub) -> None:
     rp = sub.add_parser("report", help="tables and figures from a collected panel")
     rp.add_argument("run")
     rp.add_argument("--out", required=True)
-    rp.add_argument("--validation", default=None, help="validation.json that must vouch for the preset")
-    rp.add_argument("--unvalidated", action="store_true",
-                    help="write the report without a passing validation; every page, table and CSV says so")
-    rp.add_argument("--geco", default=None, metavar="CSV",
-                    help="GeCo scores (clip_id, category, motion, depth, fused) for Table A12's GeCo block and A15")
+    rp.add_argument(
+        "--validation", default=None, help="validation.json that must vouch for the preset"
+    )
+    rp.add_argument(
+        "--unvalidated",
+        action="store_true",
+        help="write the report without a passing validation; every page, table and CSV says so",
+    )
+    rp.add_argument(
+        "--geco",
+        default=None,
+        metavar="CSV",
+        help="GeCo scores (clip_id, category, motion, depth, fused) for Table A12's GeCo block "
+        "and A15",
+    )
     rp.set_defaults(fn=run)
 
 

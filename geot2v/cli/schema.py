@@ -1,4 +1,5 @@
-"""``geot2v schema [FILES]``: the profile.json JSON Schema, or a check of profile files against it."""
+"""``geot2v schema [FILES]``: the profile.json JSON Schema, or a check of profile files against
+it."""
 
 from __future__ import annotations
 
@@ -11,13 +12,16 @@ from geot2v.schema import PROFILE_SCHEMA, validate
 
 def add(sub) -> None:
     """``geot2v schema [FILES]``."""
-    sc = sub.add_parser("schema", help="print the profile.json JSON Schema, or check profile files against it")
+    sc = sub.add_parser(
+        "schema", help="print the profile.json JSON Schema, or check profile files against it"
+    )
     sc.add_argument("files", nargs="*")
     sc.set_defaults(fn=run)
 
 
 def run(a) -> int:
-    """Print the profile.json JSON Schema, or check profile files against it (exit 1 on a violation)."""
+    """Print the profile.json JSON Schema, or check profile files against it (exit 1 on a
+    violation)."""
     if not a.files:
         print(json.dumps(PROFILE_SCHEMA, indent=2))
         return 0

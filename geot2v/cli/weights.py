@@ -16,5 +16,8 @@ def run(a) -> int:
 
     for w in weights_status(a.weights_dir):
         print(f"{'present' if w['present'] else 'missing':8s} {w['key']:11s} {w['name']}")
-        print("         " + (w["path"] + "  sha256 " + w["sha256"][:16] if w["present"] else w["error"]))
+        print(
+            "         "
+            + (w["path"] + "  sha256 " + w["sha256"][:16] if w["present"] else w["error"])
+        )
     return 0

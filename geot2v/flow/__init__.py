@@ -20,7 +20,9 @@ BACKENDS = {
 
 
 class FlowBackend(Protocol):
-    """The protocol of a flow backend: called on two uint8 frames, returns (H,W,2) flow in pixels."""
+    """The protocol of a flow backend: called on two uint8 frames, returns (H,W,2) flow in
+    pixels."""
+
     name: str
     version: str
 
@@ -31,8 +33,8 @@ class FlowBackend(Protocol):
 
 
 def get_flow_backend(name: str, weights_dir=None, **kw) -> FlowBackend:
-    """The flow backend registered as ``name`` (farneback, dis, raft), built with ``kw`` (and ``weights_dir``
-    where it loads weights)."""
+    """The flow backend registered as ``name`` (farneback, dis, raft), built with ``kw`` (and
+    ``weights_dir`` where it loads weights)."""
     return build("flow", BACKENDS, name, weights_dir, **kw)
 
 

@@ -36,8 +36,18 @@ class Farneback(_OpenCVFlow):
     name: str = "farneback"
 
     def __call__(self, img0, img1):
-        f = cv2.calcOpticalFlowFarneback(_gray(img0), _gray(img1), None, self.pyr_scale, self.levels,
-                                         self.winsize, self.iterations, self.poly_n, self.poly_sigma, 0)
+        f = cv2.calcOpticalFlowFarneback(
+            _gray(img0),
+            _gray(img1),
+            None,
+            self.pyr_scale,
+            self.levels,
+            self.winsize,
+            self.iterations,
+            self.poly_n,
+            self.poly_sigma,
+            0,
+        )
         return f.astype(np.float32)
 
 
@@ -49,7 +59,10 @@ class DIS(_OpenCVFlow):
     name: str = "dis"
 
     def __call__(self, img0, img1):
-        p = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-             "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[self.preset]
+        p = {
+            "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+        }[self.preset]
         dis = cv2.DISOpticalFlow_create(p)
         return dis.calc(_gray(img0), _gray(img1), None).astype(np.float32)

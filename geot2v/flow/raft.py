@@ -1,4 +1,5 @@
-"""RAFT-Large through torchvision (the paper preset's flow, A6: "Torchvision RAFT-Large at 256x256").
+"""RAFT-Large through torchvision (the paper preset's flow, A6: "Torchvision RAFT-Large at
+256x256").
 
 The network comes from ``torchvision.models.optical_flow.raft_large(weights=None)``; its weights
 are loaded from a verified local file (``raft_large_C_T_SKHT_V2-ff5fadd5.pth``) with
@@ -17,14 +18,24 @@ from geot2v.weights import RAFT_LARGE, find_weights
 
 
 class RAFTLarge:
-    """RAFT-Large (torchvision) with weights found locally; ``random_init`` for plumbing tests only."""
+    """RAFT-Large (torchvision) with weights found locally; ``random_init`` for plumbing tests
+    only."""
+
     name = "raft"
 
-    def __init__(self, weights_dir=None, device: str | None = None, num_flow_updates: int = 12, random_init: bool = False):
+    def __init__(
+        self,
+        weights_dir=None,
+        device: str | None = None,
+        num_flow_updates: int = 12,
+        random_init: bool = False,
+    ):
         try:
             from torchvision.models.optical_flow import raft_large  # optional
         except ImportError as e:
-            raise BackendUnavailable(f"RAFT-Large needs torchvision (pip install '.[paper]'): {e}") from None
+            raise BackendUnavailable(
+                f"RAFT-Large needs torchvision (pip install '.[paper]'): {e}"
+            ) from None
         self.model = raft_large(weights=None, progress=False)
         if random_init:
             self.weights_sha256 = "random-init"
@@ -40,7 +51,9 @@ class RAFTLarge:
     @property
     def version(self) -> str:
         """torchvision's version, and whether the weights are random."""
-        return f"torchvision-{torchvision.__version__}" + ("+random-init" if self.random_init else "")
+        return f"torchvision-{torchvision.__version__}" + (
+            "+random-init" if self.random_init else ""
+        )
 
     def config(self) -> dict:
         """The backend's settings as a dict (cache key, provenance)."""

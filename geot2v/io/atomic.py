@@ -72,7 +72,8 @@ def hash_obj(obj: Any) -> str:
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; rename it onto ``path`` only if the block succeeds."""
+    """Yield a temporary path next to ``path``; rename it onto ``path`` only if the block
+    succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{suffix}", dir=path.parent)
@@ -80,7 +81,8 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     tmp = Path(tmp)
     try:
         yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a result gets the user's umask (0644 by default)
+        # mkstemp makes 0600; a result gets the user's umask (0644 by default)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except OSError as e:  # a full disk's ENOSPC names no file: name the one being written
         if e.filename is None:
@@ -116,7 +118,8 @@ def _refuse_constant(name: str):
 
 def read_json(path: str | os.PathLike, finite: bool = False) -> Any:
     """The JSON document at ``path``; an :class:`InputError` naming the file when it cannot be one.
-    ``finite``: a ``NaN`` or ``Infinity`` literal (which this project never writes: NaN is null) is refused too."""
+    ``finite``: a ``NaN`` or ``Infinity`` literal (which this project never writes: NaN is null) is
+    refused too."""
     try:
         with open(path) as f:
             return json.load(f, parse_constant=_refuse_constant) if finite else json.load(f)
@@ -129,17 +132,21 @@ def read_json(path: str | os.PathLike, finite: bool = False) -> Any:
     except (UnicodeDecodeError, OSError) as e:
         raise InputError(path, f"cannot read JSON ({type(e).__name__}: {e})") from None
     except ValueError as e:  # a refused constant
-        raise InputError(path, f"not a file of this project: {e} (NaN is written as null)") from None
+        raise InputError(
+            path, f"not a file of this project: {e} (NaN is written as null)"
+        ) from None
 
 
 def _read_parquet(path: str | os.PathLike, reader):
-    """``reader(path)`` of a parquet file; an :class:`InputError` naming the file when it is not one."""
+    """``reader(path)`` of a parquet file; an :class:`InputError` naming the file when it is not
+    one."""
     p = Path(path)
     if not p.is_file():
         raise InputError(p, "file not found" if not p.exists() else "not a file")
     try:
         return reader(p)
-    except Exception as e:  # pyarrow raises ArrowInvalid, OSError and others for foreign or truncated files
+    # pyarrow raises ArrowInvalid, OSError and others for foreign or truncated files
+    except Exception as e:
         raise InputError(p, f"not a readable parquet table ({type(e).__name__}: {e})") from None
 
 
@@ -175,14 +182,17 @@ def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     """A standard compressed ``.npz`` (``np.load`` reads it), written atomically, deflate level
     :data:`NPZ_LEVEL`, no pickled objects."""
     with atomic_path(path, suffix=".npz") as tmp:
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as zf:
+        with zipfile.ZipFile(
+            tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL
+        ) as zf:
             for name, a in arrays.items():
                 with zf.open(name + ".npy", "w", force_zip64=True) as f:
                     np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
 
 
 def read_npz(path: str | os.PathLike) -> dict:
-    """Every array of an ``.npz`` file, read now (so a truncated file fails here, not later); no pickles."""
+    """Every array of an ``.npz`` file, read now (so a truncated file fails here, not later); no
+    pickles."""
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
 

@@ -22,11 +22,18 @@ def to_reconstruction(cams: Cameras, hw: tuple[int, int], names: list[str] | Non
         if not cams.posed[i]:
             continue
         K = cams.K[i]
-        cam = pycolmap.Camera(model="PINHOLE", width=w, height=h,
-                              params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i + 1)
+        cam = pycolmap.Camera(
+            model="PINHOLE",
+            width=w,
+            height=h,
+            params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+            camera_id=i + 1,
+        )
         rec.add_camera_with_trivial_rig(cam)
         im = pycolmap.Image(name=names[i], camera_id=i + 1, image_id=i + 1)
-        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(np.asarray(cams.T_w2c[i], np.float64)))
+        rec.add_image_with_trivial_frame(
+            im, pycolmap.Rigid3d(np.asarray(cams.T_w2c[i], np.float64))
+        )
     for p, c in zip(cams.points, cams.colors):
         rec.add_point3D(np.asarray(p, np.float64), pycolmap.Track(), np.asarray(c, np.uint8))
     return rec
@@ -67,5 +74,12 @@ def read_colmap_model(model_dir, n_frames: int | None = None, names=None) -> Cam
         hw = (cam.height, cam.width)
     pts = np.array([p.xyz for p in rec.points3D.values()], np.float32).reshape(-1, 3)
     cols = np.array([p.color for p in rec.points3D.values()], np.uint8).reshape(-1, 3)
-    return Cameras(K=K, T_w2c=T, frame_status=status, points=pts, colors=cols, backend="colmap-model",
-                   provenance={"model_dir": str(model_dir), "hw": hw})
+    return Cameras(
+        K=K,
+        T_w2c=T,
+        frame_status=status,
+        points=pts,
+        colors=cols,
+        backend="colmap-model",
+        provenance={"model_dir": str(model_dir), "hw": hw},
+    )

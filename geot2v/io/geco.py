@@ -20,7 +20,8 @@ SCORES = ("motion", "depth", "fused")
 
 
 def read_geco_csv(path) -> pd.DataFrame:
-    """The GeCo scores of ``path`` as ``clip_id, geco_category, geco_motion, geco_depth, geco_fused``.
+    """The GeCo scores of ``path`` as ``clip_id, geco_category, geco_motion, geco_depth,
+    geco_fused``.
 
     Raises :class:`InputError` naming the file (and the row, where one is at fault) for a missing
     column, a duplicated clip id, or a score that is not a finite number."""
@@ -33,7 +34,10 @@ def read_geco_csv(path) -> pd.DataFrame:
         raise InputError(path, f"not a GeCo CSV ({e})") from None
     missing = [c for c in GECO_COLUMNS if c not in df.columns]
     if missing:
-        raise InputError(path, f"not in GeCo's layout ({', '.join(GECO_COLUMNS)}): no {', '.join(missing)} column")
+        raise InputError(
+            path,
+            f"not in GeCo's layout ({', '.join(GECO_COLUMNS)}): no {', '.join(missing)} column",
+        )
     empty = df.index[df["clip_id"].str.strip() == ""]
     if len(empty):
         raise InputError(path, f"row {int(empty[0]) + 2}: empty clip_id")
@@ -45,23 +49,28 @@ def read_geco_csv(path) -> pd.DataFrame:
         bad = df.index[~np.isfinite(v.to_numpy(float))]
         if len(bad):
             i = int(bad[0])
-            raise InputError(path, f"row {i + 2} ({df['clip_id'][i]}): {c} = {df[c][i]!r} is not a finite number")
+            raise InputError(
+                path, f"row {i + 2} ({df['clip_id'][i]}): {c} = {df[c][i]!r} is not a finite number"
+            )
         df[c] = v.astype(float)
     return df[list(GECO_COLUMNS)].rename(columns={c: f"geco_{c}" for c in GECO_COLUMNS[1:]})
 
 
 def merge_geco(panel: pd.DataFrame, geco: pd.DataFrame) -> tuple[pd.DataFrame, int]:
-    """``panel`` with the GeCo columns of ``geco`` (a :func:`read_geco_csv` table) joined on ``clip_id``.
-    The file is then the only source of GeCo scores (a panel clip it does not score has none, whatever
-    the manifest said). Also returns how many panel clips the file scored.
+    """``panel`` with the GeCo columns of ``geco`` (a :func:`read_geco_csv` table) joined on
+    ``clip_id``. The file is then the only source of GeCo scores (a panel clip it does not score has
+    none, whatever the manifest said). Also returns how many panel clips the file scored.
 
     >>> p = pd.DataFrame({"clip_id": ["a", "b"], "geco_fused": [np.nan, 9.0]})
-    >>> g = pd.DataFrame({"clip_id": ["b", "z"], "geco_category": ["x", "y"], "geco_motion": [1.0, 2.0],
-    ...                   "geco_depth": [3.0, 4.0], "geco_fused": [0.5, 0.7]})
+    >>> g = pd.DataFrame({"clip_id": ["b", "z"], "geco_category": ["x", "y"],
+    ...                   "geco_motion": [1.0, 2.0], "geco_depth": [3.0, 4.0],
+    ...                   "geco_fused": [0.5, 0.7]})
     >>> m, n = merge_geco(p, g)
     >>> n, m["geco_fused"].tolist()
     (1, [nan, 0.5])
     """
     cols = [c for c in geco.columns if c != "clip_id"]
-    out = panel.drop(columns=[c for c in cols if c in panel.columns]).merge(geco, on="clip_id", how="left")
+    out = panel.drop(columns=[c for c in cols if c in panel.columns]).merge(
+        geco, on="clip_id", how="left"
+    )
     return out, int(panel["clip_id"].isin(set(geco["clip_id"])).sum())

@@ -1,4 +1,5 @@
-"""Small image helpers for contact sheets and galleries (PNG or JPEG out, labels drawn with OpenCV)."""
+"""Small image helpers for contact sheets and galleries (PNG or JPEG out, labels drawn with
+OpenCV)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,16 @@ def label(img: np.ndarray, text: str, scale: float = 0.4) -> np.ndarray:
     """Return ``img`` with a text banner on top."""
     h, w = img.shape[:2]
     banner = np.full((16, w, 3), 255, np.uint8)
-    cv2.putText(banner, text[: max(4, w // 6)], (2, 12), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        banner,
+        text[: max(4, w // 6)],
+        (2, 12),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        scale,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
     return np.concatenate([banner, img], 0)
 
 
@@ -32,7 +42,8 @@ def grid(rows: list[list[np.ndarray]], pad: int = 2) -> np.ndarray:
 
 
 def write_image(path, rgb: np.ndarray, jpeg_quality: int = 90) -> None:
-    """An RGB image, PNG or JPEG by the path's suffix (JPEG for photographic sheets: ~10x smaller)."""
+    """An RGB image, PNG or JPEG by the path's suffix (JPEG for photographic sheets: ~10x
+    smaller)."""
     ext = Path(path).suffix.lower()
     if ext not in (".png", ".jpg", ".jpeg"):
         raise ValueError(f"{path}: write_image writes .png or .jpg, not {ext!r}")

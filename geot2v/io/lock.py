@@ -25,8 +25,8 @@ class RunInUse(InputError):
 
 
 class RunLock:
-    """``with RunLock(run):`` holds ``run/.lock`` exclusively, or raises :class:`RunInUse` naming the
-    holder (``RUN is in use by PID N on HOST since T``); re-entrant within one process."""
+    """``with RunLock(run):`` holds ``run/.lock`` exclusively, or raises :class:`RunInUse` naming
+    the holder (``RUN is in use by PID N on HOST since T``); re-entrant within one process."""
 
     _held: dict[str, int] = {}  # path -> depth, for nested runs of one process on one folder
 
@@ -47,16 +47,32 @@ class RunLock:
         except BlockingIOError:
             holder = _read_holder(fd)
             os.close(fd)
-            raise RunInUse(self.run, f"in use by PID {holder.get('pid', '?')} on {holder.get('host', '?')} since "
-                                     f"{holder.get('since', '?')} (one writer per run folder; wait for it or "
-                                     f"stop it)") from None
+            raise RunInUse(
+                self.run,
+                f"in use by PID {holder.get('pid', '?')} on {holder.get('host', '?')} since "
+                f"{holder.get('since', '?')} (one writer per run folder; wait for it or "
+                f"stop it)",
+            ) from None
         old = _read_holder(fd)
         if old.get("pid") and old.get("pid") != os.getpid():
-            log.warning("%s: took over the lock left by PID %s (since %s), which no longer holds it", self.run,
-                        old.get("pid"), old.get("since"))
+            log.warning(
+                "%s: took over the lock left by PID %s (since %s), which no longer holds it",
+                self.run,
+                old.get("pid"),
+                old.get("since"),
+            )
         os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                                  "since": time.strftime("%Y-%m-%d %H:%M:%S %Z")}).encode(), 0)
+        os.pwrite(
+            fd,
+            json.dumps(
+                {
+                    "pid": os.getpid(),
+                    "host": socket.gethostname(),
+                    "since": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+                }
+            ).encode(),
+            0,
+        )
         self.fd = fd
         RunLock._held[key] = 1
         return self

@@ -10,15 +10,19 @@ from geot2v.io.atomic import atomic_path
 
 
 def write_ply(path, params: dict, geometry: dict) -> None:
-    """Gaussians as a 3DGS PLY: colours (``sh0``, ``shN``) and ``opacities`` from a fit's ``params``, the
-    geometry (``means``, ``quats``, ``scales``) from ``geometry``, e.g. its MedianGS collapse
-    (``splat.static.collapse(fit, "median")``)."""
+    """Gaussians as a 3DGS PLY: colours (``sh0``, ``shN``) and ``opacities`` from a fit's
+    ``params``, the geometry (``means``, ``quats``, ``scales``) from ``geometry``, e.g. its MedianGS
+    collapse (``splat.static.collapse(fit, "median")``)."""
     g, p = geometry, params
     n = len(p["means"])
     q = g["quats"] / g["quats"].norm(dim=-1, keepdim=True).clamp_min(1e-12)
     cols = {
-        "x": g["means"][:, 0], "y": g["means"][:, 1], "z": g["means"][:, 2],
-        "nx": torch.zeros(n), "ny": torch.zeros(n), "nz": torch.zeros(n),
+        "x": g["means"][:, 0],
+        "y": g["means"][:, 1],
+        "z": g["means"][:, 2],
+        "nx": torch.zeros(n),
+        "ny": torch.zeros(n),
+        "nz": torch.zeros(n),
     }
     dc = p["sh0"][:, 0]
     for i in range(3):

@@ -140,8 +140,9 @@ def _read_opencv(path: Path, resize_short: int | None) -> Clip:
 
 
 def _original_hw(sizes: set) -> dict:
-    """``original_hw``: the decoded size before any resize (the fair format maps intrinsics from it);
-    ``mixed_sizes`` where the frames came in several (resized to one shorter side, then cropped)."""
+    """``original_hw``: the decoded size before any resize (the fair format maps intrinsics from
+    it); ``mixed_sizes`` where the frames came in several (resized to one shorter side, then
+    cropped)."""
     if len(sizes) == 1:
         return {"original_hw": list(next(iter(sizes)))}
     return {"mixed_sizes": sorted(list(s) for s in sizes)[:8], "original_hw": list(min(sizes))}
@@ -183,7 +184,10 @@ def natural_key(name: str):
 
 def list_frames(path: Path) -> list[Path]:
     """Frame files of a folder in natural order."""
-    return sorted((p for p in path.iterdir() if p.suffix.lower() in FRAME_EXT), key=lambda p: natural_key(p.name))
+    return sorted(
+        (p for p in path.iterdir() if p.suffix.lower() in FRAME_EXT),
+        key=lambda p: natural_key(p.name),
+    )
 
 
 def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Clip:
@@ -196,7 +200,9 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
     blobs = [p.read_bytes() for p in files]
     for p, data in zip(files, blobs):
         try:
-            arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+            arr = (
+                cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+            )
         except cv2.error:
             arr = None
         if arr is None:
@@ -211,7 +217,12 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
         if resize_short:
             img = resize_short_side(img, resize_short)
         frames.append(img)
-    meta = {"reader": "frames", "fps_assumed": fps is None, "files": [p.name for p in files], **_original_hw(orig_hw)}
+    meta = {
+        "reader": "frames",
+        "fps_assumed": fps is None,
+        "files": [p.name for p in files],
+        **_original_hw(orig_hw),
+    }
     return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, _folder_sha256(blobs), meta)
 
 
@@ -224,14 +235,17 @@ def _folder_sha256(blobs) -> str:
 
 
 def input_sha256(path: str | os.PathLike) -> str | None:
-    """The ``Clip.sha256`` that :func:`read_clip` gives this input, without decoding it (None if absent)."""
+    """The ``Clip.sha256`` that :func:`read_clip` gives this input, without decoding it (None if
+    absent)."""
     p = Path(path)
     if p.is_dir():
         return _folder_sha256(f.read_bytes() for f in list_frames(p))
     return sha256_file(p) if p.is_file() else None
 
 
-def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: int | None = None) -> Clip:
+def read_clip(
+    path: str | os.PathLike, fps: float | None = None, resize_short: int | None = None
+) -> Clip:
     """Read a video file, animated image or frame folder into a Clip (native frame rate).
 
     ``fps`` is used for frame folders only (default 8). ``resize_short`` shrinks frames while
@@ -248,9 +262,19 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
         raise InputError(p, "not readable (permission denied)")
     ext = p.suffix.lower()
     mode = p.stat().st_mode
-    if not stat.S_ISREG(mode):  # a FIFO would block the decode, /dev/zero never ends: neither is a clip
-        kind = ("a named pipe (FIFO)" if stat.S_ISFIFO(mode) else "a character device" if stat.S_ISCHR(mode)
-                else "a block device" if stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+    # a FIFO would block the decode, /dev/zero never ends: neither is a clip
+    if not stat.S_ISREG(mode):
+        kind = (
+            "a named pipe (FIFO)"
+            if stat.S_ISFIFO(mode)
+            else "a character device"
+            if stat.S_ISCHR(mode)
+            else "a block device"
+            if stat.S_ISBLK(mode)
+            else "a socket"
+            if stat.S_ISSOCK(mode)
+            else "not a file"
+        )
         raise InputError(p, f"{kind}, not a video file or a folder of frames")
     if p.stat().st_size == 0:
         raise InputError(p, "empty file")
@@ -264,20 +288,33 @@ def read_clip(path: str | os.PathLike, fps: float | None = None, resize_short: i
         return _read_pillow(p, resize_short)
     if ext in FRAME_EXT:
         raise InputError(p, "a single image is not a clip (give the folder of frames)")
-    raise InputError(p, f"unknown container '{ext or '(no extension)'}'; expected one of "
-                     f"{sorted(VIDEO_EXT | ANIM_EXT)} or a folder of frames")
+    raise InputError(
+        p,
+        f"unknown container '{ext or '(no extension)'}'; expected one of "
+        f"{sorted(VIDEO_EXT | ANIM_EXT)} or a folder of frames",
+    )
 
 
-def load_fair(path: str | os.PathLike, cfg: FairFormat = FairFormat(), fps: float | None = None) -> Clip:
-    """Read any supported input and normalise it to the fair format (shrunk while decoding unless the
-    format keeps the source's pixels)."""
-    return to_fair_format(read_clip(path, fps=fps, resize_short=None if cfg.spatial == "native" else cfg.size), cfg)
+def load_fair(
+    path: str | os.PathLike, cfg: FairFormat = FairFormat(), fps: float | None = None
+) -> Clip:
+    """Read any supported input and normalise it to the fair format (shrunk while decoding unless
+    the format keeps the source's pixels)."""
+    return to_fair_format(
+        read_clip(path, fps=fps, resize_short=None if cfg.spatial == "native" else cfg.size), cfg
+    )
 
 
 def clip_from_frames(frames: np.ndarray, fps: float, source: str, meta: dict | None = None) -> Clip:
     """An in-memory Clip; its sha256 is that of the frame bytes."""
     frames = np.ascontiguousarray(frames)
-    return Clip(frames=frames, fps=fps, source=source, sha256=sha256_bytes(frames.tobytes()), meta=meta or {})
+    return Clip(
+        frames=frames,
+        fps=fps,
+        source=source,
+        sha256=sha256_bytes(frames.tobytes()),
+        meta=meta or {},
+    )
 
 
 def _pick_codec():
@@ -296,9 +333,11 @@ DEFAULT_CRF = 12
 CRF_RANGE = (0, 51)
 
 
-def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = DEFAULT_CRF) -> str:
-    """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the codec
-    used. Atomic."""
+def write_mp4(
+    path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int = DEFAULT_CRF
+) -> str:
+    """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the
+    codec used. Atomic."""
     frames = np.asarray(frames)
     codec = _pick_codec()
     h, w = frames.shape[1:3]
@@ -308,15 +347,22 @@ def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float, crf: int 
             st.width, st.height = w + (w % 2), h + (h % 2)
             st.pix_fmt = "yuv420p"
             if codec == "libx264":
-                # x264's CPU-specific macroblock-tree code made its output differ from run to run on the
-                # same frames (up to 15 levels at crf 12); cpu-independent keeps mbtree, reproducibly
-                st.options = {"crf": str(crf), "preset": "medium", "x264-params": "cpu-independent=1"}
+                # x264's CPU-specific macroblock-tree code made its output differ from run to run on
+                # the same frames (up to 15 levels at crf 12); cpu-independent keeps mbtree,
+                # reproducibly
+                st.options = {
+                    "crf": str(crf),
+                    "preset": "medium",
+                    "x264-params": "cpu-independent=1",
+                }
             else:
                 st.bit_rate = 8_000_000
             for f in frames:
                 if f.shape[0] % 2 or f.shape[1] % 2:
                     f = np.pad(f, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
-                for pkt in st.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                for pkt in st.encode(
+                    av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+                ):
                     out.mux(pkt)
             for pkt in st.encode():
                 out.mux(pkt)

@@ -11,11 +11,12 @@ from geot2v.check import check_shape
 from geot2v.errors import ShapeError
 
 CEMR_EPS = 1e-6  # Sec. 4.5
-# mean flow (px/frame at 256^2) at or under which a field shows no motion (our extension of the paper's
-# 0/eps rule): above the encoder's noise, under the active gate's 0.26. Chosen on the calibration split's
-# frozen clips (benchmarks/codec_noise.py, codec_noise.json: H.264 crf 12 read back at 64^2, largest pair
-# flow 0.087 px/frame, x264 alternating two reconstructions of a still frame): 1.5x that, half the gate's
-# threshold. The earlier 0.05 lay under the noise of 3 of those 30 clips.
+# mean flow (px/frame at 256^2) at or under which a field shows no motion (our extension of the
+# paper's 0/eps rule): above the encoder's noise, under the active gate's 0.26. Chosen on the
+# calibration split's frozen clips (benchmarks/codec_noise.py, codec_noise.json: H.264 crf 12 read
+# back at 64^2, largest pair flow 0.087 px/frame, x264 alternating two reconstructions of a still
+# frame): 1.5x that, half the gate's threshold. The earlier 0.05 lay under the noise of 3 of those
+# 30 clips.
 CEMR_STILL_PX = 0.13
 FLOW_REFERENCE_SIZE = 256  # A5 states flows (and the gate's threshold) in px/frame at 256^2
 
@@ -34,8 +35,8 @@ def mean_flow_magnitude(flows: np.ndarray) -> float:
 
 def flow_in_reference_units(pair_mags, size: int) -> tuple[float, list[float], float]:
     """F_orig in A5's unit, px/frame at 256^2, from the mean flow magnitude of each adjacent pair
-    measured at ``size``^2 (flow in pixels scales linearly with the frame size): (F_orig, the per-pair
-    magnitudes in that unit, the scale applied).
+    measured at ``size``^2 (flow in pixels scales linearly with the frame size): (F_orig, the
+    per-pair magnitudes in that unit, the scale applied).
 
     >>> flow_in_reference_units([0.5, 1.5], 64)
     (4.0, [2.0, 6.0], 4.0)
@@ -79,19 +80,22 @@ def cemr_pairs(n_frames: int, n_pairs: int = 3, source_indices=None) -> list[int
     if len(src) != n_frames:
         raise ValueError(f"source_indices has {len(src)} entries for {n_frames} frames")
     moving = np.flatnonzero(src[1:] != src[:-1])
-    if len(moving) == 0:  # one source frame throughout: keep the nominal pairs (CEMR's 0/0 rule applies)
+    # one source frame throughout: keep the nominal pairs (CEMR's 0/0 rule applies)
+    if len(moving) == 0:
         return sorted(set(nominal))
     return sorted({int(moving[np.argmin(np.abs(moving - i))]) for i in nominal})
 
 
-def cemr_pair(f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS, still: float = 0.0) -> float:
+def cemr_pair(
+    f_orig: np.ndarray, f_med: np.ndarray, eps: float = CEMR_EPS, still: float = 0.0
+) -> float:
     """CEMR_i = 1 - mean_px ||F_orig - F_med||_2 / (mean_px ||F_orig||_2 + eps)  (Sec. 4.5).
 
     The norm is taken on the residual vector field before spatial averaging (an end-point-style
     residual, not a difference of magnitudes). When *both* fields carry no motion (mean magnitudes
     <= max(eps, still); ``still`` is the noise floor of the flow backend at this size, see
-    ``CEMR_STILL_PX``), no motion exists to be explained: the ratio is noise over noise, so the pair is
-    given the clipped low-evidence value -1 (the paper's frozen controls report CEMR = -1.00).
+    ``CEMR_STILL_PX``), no motion exists to be explained: the ratio is noise over noise, so the pair
+    is given the clipped low-evidence value -1 (the paper's frozen controls report CEMR = -1.00).
 
     >>> f = np.ones((4, 4, 2))
     >>> cemr_pair(f, f)
@@ -121,13 +125,18 @@ def cemr(f_orig: np.ndarray, f_med: np.ndarray, still: float = 0.0) -> tuple[flo
 
 
 def flow_residual(f_orig: np.ndarray, f_med: np.ndarray, size: int) -> float:
-    """The MedianGS flow residual (Table A15's "Med. flow"): the mean end-point error between the video's
-    flow and the MedianGS renders' flow over the CEMR pairs, in A5's px/frame at 256^2 (flows measured
-    at ``size``). A static scene seen by the estimated cameras moves as its renders do: zero.
+    """The MedianGS flow residual (Table A15's "Med. flow"): the mean end-point error between the
+    video's flow and the MedianGS renders' flow over the CEMR pairs, in A5's px/frame at 256^2
+    (flows measured at ``size``). A static scene seen by the estimated cameras moves as its renders
+    do: zero.
 
     >>> round(flow_residual(np.ones((3, 8, 8, 2)), np.zeros((3, 8, 8, 2)), 128), 4)
     2.8284
     """
     if len(f_orig) == 0:
         return float("nan")
-    return FLOW_REFERENCE_SIZE / size * float(np.mean([endpoint_error(a, b) for a, b in zip(f_orig, f_med)]))
+    return (
+        FLOW_REFERENCE_SIZE
+        / size
+        * float(np.mean([endpoint_error(a, b) for a, b in zip(f_orig, f_med)]))
+    )

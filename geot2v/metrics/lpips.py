@@ -2,9 +2,9 @@
 
 The architecture is built here (torchvision AlexNet features, five 1x1 linear heads) from the two
 state dicts it is given: the backbone's (``alexnet-owt-7be5be79.pth``) and the heads' (the ``lpips``
-package's ``weights/v0.1/alex.pth``). Finding and loading those files is :func:`geot2v.weights.load_lpips`'s
-job (``torch.load(..., weights_only=True)``), so this module does no I/O. ``random_init=True`` is for
-plumbing tests only.
+package's ``weights/v0.1/alex.pth``). Finding and loading those files is
+:func:`geot2v.weights.load_lpips`'s job (``torch.load(..., weights_only=True)``), so this module
+does no I/O. ``random_init=True`` is for plumbing tests only.
 """
 
 from __future__ import annotations
@@ -25,28 +25,49 @@ _SLICES = ((0, 2), (2, 5), (5, 8), (8, 10), (10, 12))  # relu1 .. relu5 of alexn
 
 class LPIPSAlex(nn.Module):
     """LPIPS-AlexNet as a per-image distance: built from the backbone's and the heads' state dicts
-    (``hashes`` names the files they came from, for provenance), or, with ``random_init``, from none."""
+    (``hashes`` names the files they came from, for provenance), or, with ``random_init``, from
+    none."""
 
     name = "lpips-alex"
 
-    def __init__(self, backbone: dict | None = None, heads: dict | None = None, hashes: dict | None = None,
-                 random_init: bool = False, device: str = "cpu"):
+    def __init__(
+        self,
+        backbone: dict | None = None,
+        heads: dict | None = None,
+        hashes: dict | None = None,
+        random_init: bool = False,
+        device: str = "cpu",
+    ):
         super().__init__()
         if not random_init and (backbone is None or heads is None):
-            raise ValueError("LPIPSAlex needs both state dicts (geot2v.weights.load_lpips) or random_init=True")
+            raise ValueError(
+                "LPIPSAlex needs both state dicts (geot2v.weights.load_lpips) or random_init=True"
+            )
         try:
             from torchvision.models import alexnet  # optional
         except ImportError as e:
-            raise BackendUnavailable(f"LPIPS needs torchvision (pip install '.[paper]'): {e}") from None
+            raise BackendUnavailable(
+                f"LPIPS needs torchvision (pip install '.[paper]'): {e}"
+            ) from None
         feats = alexnet(weights=None).features
         if not random_init:
-            feats.load_state_dict({k[len("features."):]: v for k, v in backbone.items() if k.startswith("features.")})
-        self.slices = nn.ModuleList([nn.Sequential(*[feats[i] for i in range(a, b)]) for a, b in _SLICES])
-        self.heads = nn.ModuleList([nn.Sequential(nn.Dropout(), nn.Conv2d(c, 1, 1, bias=False)) for c in _CHANNELS])
+            feats.load_state_dict(
+                {k[len("features.") :]: v for k, v in backbone.items() if k.startswith("features.")}
+            )
+        self.slices = nn.ModuleList(
+            [nn.Sequential(*[feats[i] for i in range(a, b)]) for a, b in _SLICES]
+        )
+        self.heads = nn.ModuleList(
+            [nn.Sequential(nn.Dropout(), nn.Conv2d(c, 1, 1, bias=False)) for c in _CHANNELS]
+        )
         if not random_init:
             for i, head in enumerate(self.heads):
                 head[1].weight.data.copy_(heads[f"lin{i}.model.1.weight"])
-        self.hashes = dict(hashes or {}) if not random_init else {"alexnet": "random-init", "lpips_alex": "random-init"}
+        self.hashes = (
+            dict(hashes or {})
+            if not random_init
+            else {"alexnet": "random-init", "lpips_alex": "random-init"}
+        )
         self.eval().requires_grad_(False).to(device)
         self.device = device
 
@@ -62,10 +83,13 @@ class LPIPSAlex(nn.Module):
         return total[:, 0]
 
     def per_frame(self, video, render, batch: int = 16) -> np.ndarray:
-        """Per-frame LPIPS of two uint8 (T,H,W,3) videos (float64), in batches of ``batch`` frames."""
+        """Per-frame LPIPS of two uint8 (T,H,W,3) videos (float64), in batches of ``batch``
+        frames."""
         a, b = _to_nchw(video), _to_nchw(render)
         out = []
         with torch.no_grad():
             for i in range(0, len(a), batch):
-                out.append(self(a[i : i + batch].to(self.device), b[i : i + batch].to(self.device)).cpu())
+                out.append(
+                    self(a[i : i + batch].to(self.device), b[i : i + batch].to(self.device)).cpu()
+                )
         return torch.cat(out).numpy().astype(np.float64)

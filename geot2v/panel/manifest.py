@@ -26,8 +26,20 @@ from pathlib import Path
 from geot2v.errors import InputError
 from geot2v.io.atomic import atomic_path, read_parquet_rows
 
-COLUMNS = ("clip_id", "path", "model", "prompt_id", "prompt", "category", "speed", "seed", "gt_path",
-           "base_clip_id", "family", "geco_fused")
+COLUMNS = (
+    "clip_id",
+    "path",
+    "model",
+    "prompt_id",
+    "prompt",
+    "category",
+    "speed",
+    "seed",
+    "gt_path",
+    "base_clip_id",
+    "family",
+    "geco_fused",
+)
 CATEGORIES = ("object-centric", "indoor", "outdoor", "appearance-stress")
 MEDIA = {".mp4", ".webm", ".mov", ".mkv", ".avi", ".gif", ".webp"}
 
@@ -55,12 +67,26 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
             raise InputError(p, f"not a readable CSV manifest ({type(e).__name__}: {e})") from None
         long = next((i for i, r in enumerate(raw, start=2) if None in r), None)
         if long is not None:  # a row longer than the header: a stray delimiter or a broken quote
-            raise InputError(p, f"row {long} has more fields than the header (an unclosed quote or a stray delimiter?)")
-        spans = next((i for i, r in enumerate(raw, start=2)
-                      if any(isinstance(v, str) and "\n" in v for v in r.values())), None)
-        if spans is not None:  # a quote left open takes the lines after it into one field: rows lost unseen
-            raise InputError(p, f"row {spans} has a field running over several lines (an unclosed quote?): "
-                                "the rows after it would be read as part of it")
+            raise InputError(
+                p,
+                f"row {long} has more fields than the header "
+                f"(an unclosed quote or a stray delimiter?)",
+            )
+        spans = next(
+            (
+                i
+                for i, r in enumerate(raw, start=2)
+                if any(isinstance(v, str) and "\n" in v for v in r.values())
+            ),
+            None,
+        )
+        # a quote left open takes the lines after it into one field: rows lost unseen
+        if spans is not None:
+            raise InputError(
+                p,
+                f"row {spans} has a field running over several lines (an unclosed quote?): "
+                "the rows after it would be read as part of it",
+            )
     else:
         raise InputError(p, "manifest must be .csv, .tsv or .parquet")
     if not raw:
@@ -79,9 +105,14 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
             why = "no clip_id and no model/prompt_id to derive one"
         elif not why and cid in seen:
             first_row, first_id = seen[cid]
-            why = (f"clip_id {raw_id!r} names the same folder clips/{cid} as {first_id!r} (row {first_row}); "
-                   f"ids must differ after normalisation")
-        elif str(r["seed"]).strip() not in ("",) and not re.fullmatch(r"-?\d+", str(r["seed"]).strip()):
+            why = (
+                f"clip_id {raw_id!r} names the same folder "
+                f"clips/{cid} as {first_id!r} (row {first_row}); "
+                f"ids must differ after normalisation"
+            )
+        elif str(r["seed"]).strip() not in ("",) and not re.fullmatch(
+            r"-?\d+", str(r["seed"]).strip()
+        ):
             why = f"seed {r['seed']!r} is not an integer"
         if why:
             bad.append({"row": i, "clip_id": cid, "reason": why, **{k: r[k] for k in ("path",)}})
@@ -94,12 +125,14 @@ def read_manifest(path) -> tuple[list[dict], list[dict]]:
     return good, bad
 
 
-MAX_ID_PART = 200  # bytes of one part of a clip id: a folder name, with room for the writers' temporary suffixes
+# bytes of one part of a clip id: a folder name, with room for the writers' temporary suffixes
+MAX_ID_PART = 200
 
 
 def normalize_clip_id(cid: str) -> tuple[str, str | None]:
-    """The id's canonical POSIX form (empty and ``.`` parts dropped) and, where it cannot name a folder
-    of its own under ``RUN/clips``, why (``..`` parts, absolute paths, backslashes, nothing left).
+    """The id's canonical POSIX form (empty and ``.`` parts dropped) and, where it cannot name a
+    folder of its own under ``RUN/clips``, why (``..`` parts, absolute paths, backslashes, nothing
+    left).
 
     >>> [normalize_clip_id(x)[0] for x in ("d", "d/", "./d", "a//b", "a/./b")]
     ['d', 'd', 'd', 'a/b', 'a/b']
@@ -109,13 +142,20 @@ def normalize_clip_id(cid: str) -> tuple[str, str | None]:
     if not cid:
         return "", None
     if cid.startswith("/") or "\\" in cid or any(ord(c) < 32 for c in cid):
-        return cid, f"clip_id {cid!r} must be a relative POSIX path without control characters (an unclosed quote?)"
+        return (
+            cid,
+            f"clip_id {cid!r} must be a relative POSIX path "
+            f"without control characters (an unclosed quote?)",
+        )
     parts = [x for x in cid.split("/") if x not in ("", ".")]
     if ".." in parts:
         return cid, f"clip_id {cid!r} has a '..' part"
     if any(len(x.encode()) > MAX_ID_PART for x in parts):
-        return cid, (f"clip_id {cid[:40]!r}... has a part longer than {MAX_ID_PART} bytes (a file name holds "
-                     f"at most 255)")
+        return cid, (
+            f"clip_id {cid[:40]!r}... has a part longer than "
+            f"{MAX_ID_PART} bytes (a file name holds "
+            f"at most 255)"
+        )
     if not parts:
         return cid, f"clip_id {cid!r} names no folder of its own"
     return "/".join(parts), None
@@ -137,7 +177,9 @@ def write_manifest(rows: list[dict], path) -> None:
         import pyarrow.parquet as pq  # heavy
 
         with atomic_path(p, suffix=".parquet") as tmp:
-            pq.write_table(pa.Table.from_pylist([{c: str(r.get(c, "")) for c in cols} for r in rows]), tmp)
+            pq.write_table(
+                pa.Table.from_pylist([{c: str(r.get(c, "")) for c in cols} for r in rows]), tmp
+            )
         return
     with atomic_path(p, suffix=".csv") as tmp:
         with open(tmp, "w", newline="") as f:
@@ -156,23 +198,31 @@ def infer_speed(prompt: str) -> str:
 
 
 def load_prompts(tsv) -> dict[str, str]:
-    """``path -> prompt`` from a TSV with ``path`` and ``prompt`` columns (the shared MANIFEST.tsv): ``path``
-    names a clip by its last parts (``MODEL/FILE`` or ``generated/MODEL/FILE``). A file that lacks either
-    column is a one-line :class:`InputError` naming what is missing."""
+    """``path -> prompt`` from a TSV with ``path`` and ``prompt`` columns (the shared MANIFEST.tsv):
+    ``path`` names a clip by its last parts (``MODEL/FILE`` or ``generated/MODEL/FILE``). A file
+    that lacks either column is a one-line :class:`InputError` naming what is missing."""
     p = Path(tsv)
     try:
         with open(p, newline="", encoding="utf-8") as f:
             reader = csv.DictReader(f, delimiter="\t")
             missing = [c for c in ("path", "prompt") if c not in (reader.fieldnames or [])]
             if missing:
-                raise InputError(p, f"a prompts table needs the tab-separated columns path and prompt; it lacks "
-                                    f"{' and '.join(missing)} (has: {', '.join(reader.fieldnames or []) or 'no header'})")
+                raise InputError(
+                    p,
+                    f"a prompts table needs the tab-separated columns path and prompt; it lacks "
+                    f"{' and '.join(missing)} "
+                    f"(has: {', '.join(reader.fieldnames or []) or 'no header'})",
+                )
             rows = list(reader)
     except FileNotFoundError:
         raise InputError(p, "prompts table not found") from None
     except (UnicodeDecodeError, csv.Error, OSError) as e:
         raise InputError(p, f"not a readable prompts table ({type(e).__name__}: {e})") from None
-    return {r["path"].strip().strip("/"): r["prompt"].strip() for r in rows if r.get("prompt") and r.get("path")}
+    return {
+        r["path"].strip().strip("/"): r["prompt"].strip()
+        for r in rows
+        if r.get("prompt") and r.get("path")
+    }
 
 
 def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
@@ -196,10 +246,22 @@ def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
                 prompt = prompts.get(rel) or prompts.get("/".join(item.parts[-2:])) or ""
                 cat = model_dir.name if is_frames and model_dir.name in CATEGORIES else ""
                 model = model_dir.name if not is_frames else "geco"
-                # the path as the user named it (absolute, links kept): a manifest says what was given
-                rows.append(_norm_row({"clip_id": f"{model}/{pid}_{seed}", "path": os.path.abspath(item), "model": model,
-                                       "prompt_id": pid, "prompt": prompt, "category": cat,
-                                       "speed": infer_speed(prompt), "seed": seed}))
+                # the path as the user named it (absolute, links kept): a manifest says what was
+                # given
+                rows.append(
+                    _norm_row(
+                        {
+                            "clip_id": f"{model}/{pid}_{seed}",
+                            "path": os.path.abspath(item),
+                            "model": model,
+                            "prompt_id": pid,
+                            "prompt": prompt,
+                            "category": cat,
+                            "speed": infer_speed(prompt),
+                            "seed": seed,
+                        }
+                    )
+                )
     if suite:
         suite = Path(suite)
         mp = suite / "manifest.parquet"
@@ -207,14 +269,27 @@ def manifest_from_layout(root=None, prompts_tsv=None, suite=None) -> list[dict]:
             raise InputError(mp, "not a built ControlBench suite (no manifest.parquet)")
         for r in read_parquet_rows(mp):
             try:
-                rows.append(_norm_row({"clip_id": f"controlbench/{r['clip_id']}",
-                                       "path": str((suite / r["video_path"]).resolve()),
-                                       "model": f"controlbench:{r['family']}", "prompt_id": r["clip_id"], "family": r["family"],
-                                       "gt_path": str((suite / r["gt_path"]).resolve()), "seed": r["seed"],
-                                       "base_clip_id": f"controlbench/{r['base_clip_id']}" if r["base_clip_id"] else "",
-                                       "speed": r.get("speed", "")}))
+                rows.append(
+                    _norm_row(
+                        {
+                            "clip_id": f"controlbench/{r['clip_id']}",
+                            "path": str((suite / r["video_path"]).resolve()),
+                            "model": f"controlbench:{r['family']}",
+                            "prompt_id": r["clip_id"],
+                            "family": r["family"],
+                            "gt_path": str((suite / r["gt_path"]).resolve()),
+                            "seed": r["seed"],
+                            "base_clip_id": f"controlbench/{r['base_clip_id']}"
+                            if r["base_clip_id"]
+                            else "",
+                            "speed": r.get("speed", ""),
+                        }
+                    )
+                )
             except (KeyError, TypeError) as e:
-                raise InputError(mp, f"not a ControlBench suite manifest (a row lacks {e})") from None
+                raise InputError(
+                    mp, f"not a ControlBench suite manifest (a row lacks {e})"
+                ) from None
     if not rows:
         raise InputError(root or suite or ".", "no clips found")
     return rows

@@ -49,10 +49,11 @@ log = logging.getLogger(__name__)
 
 
 def _done(clip_dir: Path, phash: str, source=None, retry_failed: bool = False) -> bool:
-    """A finished profile of the same preset config and stage versions and, when ``source`` is given, of
-    the same input bytes: a clip replaced under the same id is redone, and so is a failed clip whose input
-    changed (a missing or empty file that is now there), and a clip of other code (its unchanged stages
-    come back from their caches). ``retry_failed`` redoes every failed clip."""
+    """A finished profile of the same preset config and stage versions and, when ``source`` is
+    given, of the same input bytes: a clip replaced under the same id is redone, and so is a failed
+    clip whose input changed (a missing or empty file that is now there), and a clip of other code
+    (its unchanged stages come back from their caches). ``retry_failed`` redoes every failed
+    clip."""
     p = clip_dir / "profile.json"
     if not p.exists():
         return False
@@ -91,8 +92,17 @@ def profile_rows(rows: list[dict], spec: RunSpec, clip_dirs: list[str]) -> list[
     for k, (row, clip_dir) in enumerate(zip(rows, clip_dirs)):
         try:
             prof = Profiler(spec, out=clip_dir)
-            items.append((prof, prof.steps(row["path"], gt_path=row.get("gt_path") or None,
-                                           prompt=row.get("prompt") or None, clip_id=row["clip_id"])))
+            items.append(
+                (
+                    prof,
+                    prof.steps(
+                        row["path"],
+                        gt_path=row.get("gt_path") or None,
+                        prompt=row.get("prompt") or None,
+                        clip_id=row["clip_id"],
+                    ),
+                )
+            )
             slots.append(k)
         except Exception as e:  # noqa: BLE001 - recorded for this clip
             out[k] = e
@@ -104,7 +114,9 @@ def profile_rows(rows: list[dict], spec: RunSpec, clip_dirs: list[str]) -> list[
             write_failure(clip_dir, spec, row, f"{type(res).__name__}: {res}", "profile")
             results.append({"clip_id": row["clip_id"], "ok": False, "reason": str(res)})
         else:
-            results.append({"clip_id": row["clip_id"], "ok": res.status.ok, "reason": res.status.reason})
+            results.append(
+                {"clip_id": row["clip_id"], "ok": res.status.ok, "reason": res.status.reason}
+            )
     return results
 
 
@@ -113,7 +125,9 @@ def _gpu_count() -> int:
     if vis is not None:
         return len([v for v in vis.split(",") if v.strip()])
     try:
-        out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=10).stdout
+        out = subprocess.run(
+            ["nvidia-smi", "-L"], capture_output=True, text=True, timeout=10
+        ).stdout
         return sum(1 for ln in out.splitlines() if ln.startswith("GPU "))
     except (OSError, subprocess.SubprocessError):
         return 0
@@ -123,22 +137,30 @@ def _packs(todo: list[dict], pack: int) -> list[list[dict]]:
     return [todo[i : i + pack] for i in range(0, len(todo), pack)]
 
 
-#: the variables that set the thread pools of OpenMP, MKL, OpenBLAS and OpenCV in a process started with
-#: them: concurrent processes that each take every core oversubscribe them, and the pools spin-wait (~10x
-#: slower here); OpenCV's results do not depend on its thread count (Farneback, DIS, resize, remap)
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+#: the variables that set the thread pools of OpenMP, MKL, OpenBLAS and OpenCV in a process started
+#: with them: concurrent processes that each take every core oversubscribe them, and the pools
+#: spin-wait (~10x slower here); OpenCV's results do not depend on its thread count (Farneback, DIS,
+#: resize, remap)
+THREAD_VARS = (
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "OPENCV_FOR_THREADS_NUM",
+)
 
 
 @contextlib.contextmanager
 def stop_on_signals(signals=(signal.SIGTERM, signal.SIGINT)):
-    """SIGTERM and SIGINT raise :class:`~geot2v.errors.Stopped` in the main thread while the block runs (the
-    executors then stop their workers and record their clips for a retry); elsewhere a no-op."""
+    """SIGTERM and SIGINT raise :class:`~geot2v.errors.Stopped` in the main thread while the block
+    runs (the executors then stop their workers and record their clips for a retry); elsewhere a
+    no-op."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def stop(signum, frame):
         raise Stopped(signum)
+
     old = {s: signal.signal(s, stop) for s in signals}
     try:
         yield
@@ -148,8 +170,8 @@ def stop_on_signals(signals=(signal.SIGTERM, signal.SIGINT)):
 
 
 def _record_unfinished(rows: list[dict], clip_dirs: list, spec: RunSpec, reason: str) -> list[dict]:
-    """Each clip of a pack whose worker ended without its result: a failure record marked for a retry,
-    unless the clip had finished; the pack's results."""
+    """Each clip of a pack whose worker ended without its result: a failure record marked for a
+    retry, unless the clip had finished; the pack's results."""
     res = []
     for row, clip_dir in zip(rows, clip_dirs):
         if _done(clip_dir, spec.config_hash):  # a clip of the pack may have finished
@@ -166,8 +188,8 @@ def _stop_reason(e: BaseException) -> str:
 
 
 def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) -> None:
-    """Terminate every running worker (kill it after ``grace_s``) and record its unfinished clips for a
-    retry: a resumed run redoes them from their stage caches."""
+    """Terminate every running worker (kill it after ``grace_s``) and record its unfinished clips
+    for a retry: a resumed run redoes them from their stage caches."""
     for proc, *_ in running.values():
         if proc.poll() is None:
             proc.terminate()
@@ -183,7 +205,8 @@ def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) 
 
 
 def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1):
-    """:func:`_run_local_loop`, its workers stopped and recorded when the run is stopped (a signal, an error)."""
+    """:func:`_run_local_loop`, its workers stopped and recorded when the run is stopped (a signal,
+    an error)."""
     running: dict[int, tuple] = {}
     try:
         return _run_local_loop(todo, spec, clips_root, workers, bar, timeout_s, pack, running)
@@ -193,12 +216,19 @@ def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1)
 
 
 def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack, running: dict):
-    """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by slot."""
+    """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by
+    slot."""
     n_gpus = _gpu_count()
     if n_gpus and workers > n_gpus and spec.until is None:
-        log.warning("%d workers on %d GPU(s): processes sharing a GPU time-slice it; 8 full-settings fits on one "
-                    "H200 finished none in 330 s against ~167 s for one alone (benchmarks/RESULTS.md); --pack "
-                    "fits several clips in one process instead", workers, n_gpus)
+        log.warning(
+            "%d workers on %d GPU(s): processes sharing a "
+            "GPU time-slice it; 8 full-settings fits on one "
+            "H200 finished none in 330 s against ~167 s for "
+            "one alone (benchmarks/RESULTS.md); --pack "
+            "fits several clips in one process instead",
+            workers,
+            n_gpus,
+        )
     pending = _packs(todo, pack)
     results = []
     logs = Path(clips_root).parent / "logs"  # each worker's stderr (fit progress, warnings), kept
@@ -208,27 +238,11 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
         free = [s for s in range(workers) if s not in running]
         while pending and free:
             slot = free.pop(0)
-            rows = pending.pop(0)
-            clip_dirs = [safe_join(clips_root, r["clip_id"]) for r in rows]
-            env = dict(os.environ)
-            # concurrent children must not oversubscribe the cores
-            threads = str(max(1, (os.cpu_count() or 1) // workers))
-            for var in THREAD_VARS:
-                env.setdefault(var, threads)
-            if n_gpus:
-                env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
-            env["GEOT2V_PANEL_PARENT"] = str(os.getpid())  # the worker dies with this process
-            job = pickle.dumps({"rows": rows, "spec": spec, "clip_dirs": [str(d) for d in clip_dirs]})
             n_started += 1
             log_path = logs / f"worker-{os.getpid()}-{n_started:05d}.log"
-            with open(log_path, "w") as lf:
-                lf.write("clips: " + " ".join(r["clip_id"] for r in rows) + "\n")
-                lf.flush()
-                proc = subprocess.Popen([sys.executable, "-m", "geot2v.panel.worker"], stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, stderr=lf, env=env)
-            proc.stdin.write(job)
-            proc.stdin.close()
-            running[slot] = (proc, rows, clip_dirs, time.monotonic(), log_path)
+            running[slot] = _start_worker(
+                pending.pop(0), spec, clips_root, slot, workers, n_gpus, log_path
+            )
         time.sleep(0.2)
         for slot, (proc, rows, clip_dirs, t0, log_path) in list(running.items()):
             rc = proc.poll()
@@ -238,42 +252,90 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
                 rc = proc.wait()
             if rc is None:
                 continue
-            out = proc.stdout.read().decode(errors="replace")
-            err = log_path.read_text(errors="replace").strip()
             del running[slot]
-            res = None
-            if rc == 0:
-                try:
-                    res = json.loads(out.strip().splitlines()[-1])
-                except (ValueError, IndexError):
-                    pass
-            if res is None or len(res) != len(rows):
-                if timed_out:
-                    reason = f"timed out after {timeout_s} s"
-                elif rc == 0:
-                    reason = "worker printed no result"
-                else:
-                    reason = f"worker exited with code {rc}" + (f": {err.splitlines()[-1]}" if err else "") + \
-                        f" (log: {log_path})"
-                res = _record_unfinished(rows, clip_dirs, spec, reason)
-            for r in res:
+            reason = f"timed out after {timeout_s} s" if timed_out else None
+            for r in _worker_results(proc, rc, rows, clip_dirs, spec, log_path, reason):
                 results.append(r)
                 bar.update(r)
     return results
+
+
+def _start_worker(
+    rows, spec: RunSpec, clips_root, slot: int, workers: int, n_gpus: int, log_path: Path
+):
+    """A child process profiling one pack of clips, its stderr in ``log_path``: the entry of
+    ``running``."""
+    clip_dirs = [safe_join(clips_root, r["clip_id"]) for r in rows]
+    env = dict(os.environ)
+    # concurrent children must not oversubscribe the cores
+    threads = str(max(1, (os.cpu_count() or 1) // workers))
+    for var in THREAD_VARS:
+        env.setdefault(var, threads)
+    if n_gpus:
+        env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
+    env["GEOT2V_PANEL_PARENT"] = str(os.getpid())  # the worker dies with this process
+    job = pickle.dumps({"rows": rows, "spec": spec, "clip_dirs": [str(d) for d in clip_dirs]})
+    with open(log_path, "w") as lf:
+        lf.write("clips: " + " ".join(r["clip_id"] for r in rows) + "\n")
+        lf.flush()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "geot2v.panel.worker"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=lf,
+            env=env,
+        )
+    proc.stdin.write(job)
+    proc.stdin.close()
+    return proc, rows, clip_dirs, time.monotonic(), log_path
+
+
+def _worker_results(
+    proc, rc: int, rows, clip_dirs, spec: RunSpec, log_path: Path, reason: str | None
+):
+    """A finished worker's records: the ones it printed, or each clip recorded unfinished with why
+    (``reason``, else its exit)."""
+    out = proc.stdout.read().decode(errors="replace")
+    err = log_path.read_text(errors="replace").strip()
+    res = None
+    if rc == 0 and reason is None:
+        try:
+            res = json.loads(out.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            pass
+    if res is not None and len(res) == len(rows):
+        return res
+    if reason is None:
+        reason = (
+            "worker printed no result"
+            if rc == 0
+            else (
+                f"worker exited with code {rc}"
+                + (f": {err.splitlines()[-1]}" if err else "")
+                + f" (log: {log_path})"
+            )
+        )
+    return _record_unfinished(rows, clip_dirs, spec, reason)
 
 
 def _run_ray(todo, spec: RunSpec, clips_root, address, gpus_per_clip, bar, pack=1):
     try:
         import ray  # optional
     except ImportError as e:
-        raise BackendUnavailable(f"--executor ray needs the 'ray' extra (pip install '.[ray]'): {e}") from None
+        raise BackendUnavailable(
+            f"--executor ray needs the 'ray' extra (pip install '.[ray]'): {e}"
+        ) from None
     started = False
     if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+        ray.init(
+            address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True
+        )
         started = True
     try:
         gpus = ray.cluster_resources().get("GPU", 0)
-        remote = ray.remote(num_cpus=1, num_gpus=gpus_per_clip if gpus else 0, max_retries=0)(profile_rows)
+        remote = ray.remote(num_cpus=1, num_gpus=gpus_per_clip if gpus else 0, max_retries=0)(
+            profile_rows
+        )
         refs = {}
         for rows in _packs(todo, pack):
             dirs = [str(safe_join(clips_root, r["clip_id"])) for r in rows]
@@ -281,10 +343,13 @@ def _run_ray(todo, spec: RunSpec, clips_root, address, gpus_per_clip, bar, pack=
         results = []
         try:
             _collect_ray(ray, refs, results, spec, clips_root, bar)
-        except BaseException as e:  # stopped: cancel the tasks in flight, record their clips for a retry
+        # stopped: cancel the tasks in flight, record their clips for a retry
+        except BaseException as e:
             for ref, rows in refs.items():
                 ray.cancel(ref, force=True)
-                _record_unfinished(rows, [safe_join(clips_root, r["clip_id"]) for r in rows], spec, _stop_reason(e))
+                _record_unfinished(
+                    rows, [safe_join(clips_root, r["clip_id"]) for r in rows], spec, _stop_reason(e)
+                )
             raise
         return results
     finally:
@@ -304,7 +369,14 @@ def _collect_ray(ray, refs: dict, results: list, spec: RunSpec, clips_root, bar)
                 reason = f"ray task failed: {type(e).__name__}: {e}"
                 res = []
                 for row in rows:
-                    write_failure(safe_join(clips_root, row["clip_id"]), spec, row, reason, "worker", retry=True)
+                    write_failure(
+                        safe_join(clips_root, row["clip_id"]),
+                        spec,
+                        row,
+                        reason,
+                        "worker",
+                        retry=True,
+                    )
                     res.append({"clip_id": row["clip_id"], "ok": False, "reason": reason})
             for r in res:
                 results.append(r)
@@ -312,9 +384,9 @@ def _collect_ray(ray, refs: dict, results: list, spec: RunSpec, clips_root, bar)
 
 
 class _Progress:
-    """Clips done of the total, failures, rate and ETA: a bar on a terminal, lines on stderr otherwise (a
-    log, a batch job, a terminal whose width reads 0): one per clip finished and, while clips run, one at
-    least every ``heartbeat_s`` naming the stage each clip in flight is at."""
+    """Clips done of the total, failures, rate and ETA: a bar on a terminal, lines on stderr
+    otherwise (a log, a batch job, a terminal whose width reads 0): one per clip finished and, while
+    clips run, one at least every ``heartbeat_s`` naming the stage each clip in flight is at."""
 
     def __init__(self, total, skipped, stream=None, clip_dirs=(), heartbeat_s: float = 15.0):
         self.stream = stream or sys.stderr
@@ -325,10 +397,14 @@ class _Progress:
         self._stop = threading.Event()
         tty = getattr(self.stream, "isatty", lambda: False)()
         if tty and shutil.get_terminal_size((0, 0)).columns > 0:
-            self.bar = tqdm(total=total, initial=skipped, unit="clip", desc="geot2v panel", file=self.stream)
+            self.bar = tqdm(
+                total=total, initial=skipped, unit="clip", desc="geot2v panel", file=self.stream
+            )
             threading.Thread(target=self._watch, daemon=True).start()
         elif total:
-            print(f"geot2v panel: {total} clips, {skipped} done before", file=self.stream, flush=True)
+            print(
+                f"geot2v panel: {total} clips, {skipped} done before", file=self.stream, flush=True
+            )
             if total > skipped:
                 threading.Thread(target=self._heartbeat, args=(heartbeat_s,), daemon=True).start()
 
@@ -347,7 +423,11 @@ class _Progress:
             return
         what = "ok" if res.get("ok") else f"not ok: {str(res.get('reason') or '')[:160]}"
         self.last = time.perf_counter()
-        print(f"[{self.done}/{self.total}] {res.get('clip_id')}: {what} ({self._eta()})", file=self.stream, flush=True)
+        print(
+            f"[{self.done}/{self.total}] {res.get('clip_id')}: {what} ({self._eta()})",
+            file=self.stream,
+            flush=True,
+        )
 
     def _running(self) -> list[str]:
         return [s for s in (running_stage(d) for d in self.clip_dirs) if s]
@@ -357,10 +437,18 @@ class _Progress:
             if time.perf_counter() - self.last >= every and self.done < self.total:
                 now = self._running()
                 self.last = time.perf_counter()
-                print(f"[{self.done}/{self.total}] {self.failed} failed; running: {', '.join(now[:4]) or 'starting'} "
-                      f"({self._eta()})", file=self.stream, flush=True)
+                print(
+                    f"[{self.done}/{self.total}] {self.failed} "
+                    f"failed; running: {', '.join(now[:4]) or 'starting'} "
+                    f"({self._eta()})",
+                    file=self.stream,
+                    flush=True,
+                )
 
-    def _watch(self):  # every 2 s: the stage each clip in flight is running, from its unfinished record
+    # every 2 s: the stage each clip in flight is running, from its unfinished record
+    def _watch(
+        self,
+    ):
         while not self._stop.wait(2.0):
             now = self._running()
             if now:
@@ -373,7 +461,8 @@ class _Progress:
 
 
 def running_stage(clip_dir: Path) -> str | None:
-    """``"<clip>: <stage>"`` for a clip whose run is under way (its unfinished record), else None."""
+    """``"<clip>: <stage>"`` for a clip whose run is under way (its unfinished record), else
+    None."""
     try:
         st = read_profile(Path(clip_dir) / "profile.json").status
     except (InputError, OSError):
@@ -383,7 +472,8 @@ def running_stage(clip_dir: Path) -> str | None:
 
 def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:
     """Start each clip's stage cache from the same clip's in ``src_root`` (hard links where the file
-    system allows, else copies): results are content-addressed, so those of other settings go unused."""
+    system allows, else copies): results are content-addressed, so those of other settings go
+    unused."""
     for r in todo:
         src = safe_join(src_root, r["clip_id"]) / "stages"
         dst = safe_join(clips_root, r["clip_id"]) / "stages"
@@ -399,9 +489,13 @@ def _seed_stages(todo: list[dict], src_root: Path, clips_root: Path) -> None:
 
 
 def run_panel(manifest, spec: RunSpec | str = "offline", out="run", **kw) -> dict:
-    """:func:`_run_panel` holding ``out``'s lock (:class:`~geot2v.io.lock.RunLock`): one writer per run
-    folder, refused with the holder's PID and start time."""
-    if kw.get("executor", "local") not in ("local", "ray"):  # bad options fail before any output, the lock's too
+    """:func:`_run_panel` holding ``out``'s lock (:class:`~geot2v.io.lock.RunLock`): one writer per
+    run folder, refused with the holder's PID and start time."""
+    # bad options fail before any output, the lock's too
+    if kw.get("executor", "local") not in (
+        "local",
+        "ray",
+    ):
         raise InputError(kw["executor"], "executor must be local or ray")
     if int(kw.get("pack", 1)) < 1:
         raise SpecError("pack", f"must be at least 1 (got {kw['pack']})")
@@ -409,16 +503,29 @@ def run_panel(manifest, spec: RunSpec | str = "offline", out="run", **kw) -> dic
         return _run_panel(manifest, spec, out, **kw)
 
 
-def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: str = "local", workers: int = 1,
-               address=None, gpus_per_clip: float = 1.0, limit=None, timeout_s: float | None = None,
-               collect_after: bool = True, pack: int = 1, retry_failed: bool = False, only=None,
-               stages_from=None) -> dict:
+def _run_panel(
+    manifest,
+    spec: RunSpec | str = "offline",
+    out="run",
+    executor: str = "local",
+    workers: int = 1,
+    address=None,
+    gpus_per_clip: float = 1.0,
+    limit=None,
+    timeout_s: float | None = None,
+    collect_after: bool = True,
+    pack: int = 1,
+    retry_failed: bool = False,
+    only=None,
+    stages_from=None,
+) -> dict:
     """Profile every manifest row into ``out/clips/<id>/`` (resumable) as ``spec`` says (a
-    :class:`RunSpec`, or a preset name); its ``until`` stops each clip after that stage (CPU stages on
-    one machine, GPU stages later on another); ``pack`` clips per process (or Ray task) have their fits
-    trained together (one batched training loop). ``only``: profile just these clip ids of the
-    manifest; ``stages_from``: another run's ``clips`` folder whose stage caches each clip starts from
-    (a protocol of :mod:`geot2v.protocols` reuses the panel's stages that its settings leave alone)."""
+    :class:`RunSpec`, or a preset name); its ``until`` stops each clip after that stage (CPU stages
+    on one machine, GPU stages later on another); ``pack`` clips per process (or Ray task) have
+    their fits trained together (one batched training loop). ``only``: profile just these clip ids
+    of the manifest; ``stages_from``: another run's ``clips`` folder whose stage caches each clip
+    starts from (a protocol of :mod:`geot2v.protocols` reuses the panel's stages that its settings
+    leave alone)."""
     spec = RunSpec.build(spec)  # (executor and pack were checked by run_panel, before the lock)
     out = Path(out)
     clips_root = out / "clips"
@@ -427,25 +534,36 @@ def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: s
         only = set(only)
         rows = [r for r in rows if r["clip_id"] in only]
     check_preset_ready(spec.preset, spec.weights_dir)  # fail up front, not once per clip
-    for r in rows:
-        safe_join(clips_root, r["clip_id"])  # refuse escaping ids before any work (and before any output)
+    for r in rows:  # refuse escaping ids before any work (and before any output)
+        safe_join(clips_root, r["clip_id"])
     clips_root.mkdir(parents=True, exist_ok=True)
-    # ``limit``: only the manifest's first rows are profiled this time; the run still records the whole
-    # manifest, so a later run with a larger limit (or none) resumes it and collect lists every clip
+    # ``limit``: only the manifest's first rows are profiled this time; the run still records the
+    # whole manifest, so a later run with a larger limit (or none) resumes it and collect lists
+    # every clip
     eligible = rows[:limit] if limit else rows
-    write_json(out / "run.json", {"preset": spec.preset.name, "config_hash": spec.config_hash, "until": spec.until,
-                                  "manifest": str(manifest), "manifest_sha256": sha256_file(manifest),
-                                  "executor": executor, "workers": workers, "pack": pack, "gpus_per_clip": gpus_per_clip,
-                                  "geot2v": geot2v.__version__, "git": git_hash(), "rejected_rows": rejected,
-                                  "n_clips": len(rows)})
+    write_json(
+        out / "run.json",
+        _run_record(spec, manifest, executor, workers, pack, gpus_per_clip, rejected, len(rows)),
+    )
     write_json(out / "manifest_rows.json", rows)
-    todo = [r for r in eligible
-            if not _done(safe_join(clips_root, r["clip_id"]), spec.config_hash, r["path"], retry_failed)]
+    todo = [
+        r
+        for r in eligible
+        if not _done(safe_join(clips_root, r["clip_id"]), spec.config_hash, r["path"], retry_failed)
+    ]
     todo_ids = {r["clip_id"] for r in todo}
     if stages_from is not None:
         _seed_stages(todo, Path(stages_from), clips_root)
-    done_ok = sum(1 for r in eligible if r["clip_id"] not in todo_ids and _ok(safe_join(clips_root, r["clip_id"])))
-    bar = _Progress(len(eligible), len(eligible) - len(todo), clip_dirs=[safe_join(clips_root, r["clip_id"]) for r in todo])
+    done_ok = sum(
+        1
+        for r in eligible
+        if r["clip_id"] not in todo_ids and _ok(safe_join(clips_root, r["clip_id"]))
+    )
+    bar = _Progress(
+        len(eligible),
+        len(eligible) - len(todo),
+        clip_dirs=[safe_join(clips_root, r["clip_id"]) for r in todo],
+    )
     t0 = time.perf_counter()
     try:
         with stop_on_signals():
@@ -455,12 +573,50 @@ def _run_panel(manifest, spec: RunSpec | str = "offline", out="run", executor: s
                 results = _run_ray(todo, spec, clips_root, address, gpus_per_clip, bar, pack)
     finally:
         bar.close()
-    summary = {"clips": len(eligible), "ran": len(results), "skipped_done": len(eligible) - len(todo),
-               "skipped_done_ok": done_ok,
-               "stopped": sum(1 for r in results if str(r.get("reason") or "").startswith("stopped after")),
-               "failed_to_run": sum(1 for r in results if not r["ok"] and "worker" in str(r.get("reason", ""))),
-               "not_ok": sum(1 for r in results if not r["ok"]), "rejected_rows": len(rejected),
-               "wall_s": time.perf_counter() - t0, "rejected": rejected}
+    summary = _summary(results, len(eligible), len(eligible) - len(todo), done_ok, rejected, t0)
     if collect_after:
         collect(out)
     return summary
+
+
+def _run_record(
+    spec: RunSpec, manifest, executor, workers, pack, gpus_per_clip, rejected, n_clips
+) -> dict:
+    """``run.json``: how the run was asked for (preset, manifest and its hash, executor, code)."""
+    return {
+        "preset": spec.preset.name,
+        "config_hash": spec.config_hash,
+        "until": spec.until,
+        "manifest": str(manifest),
+        "manifest_sha256": sha256_file(manifest),
+        "executor": executor,
+        "workers": workers,
+        "pack": pack,
+        "gpus_per_clip": gpus_per_clip,
+        "geot2v": geot2v.__version__,
+        "git": git_hash(),
+        "rejected_rows": rejected,
+        "n_clips": n_clips,
+    }
+
+
+def _summary(
+    results: list, n_clips: int, skipped: int, done_ok: int, rejected: list, t0: float
+) -> dict:
+    """What a run did: clips asked for, run, skipped as done (and ok), stopped, failed, rejected."""
+    return {
+        "clips": n_clips,
+        "ran": len(results),
+        "skipped_done": skipped,
+        "skipped_done_ok": done_ok,
+        "stopped": sum(
+            1 for r in results if str(r.get("reason") or "").startswith("stopped after")
+        ),
+        "failed_to_run": sum(
+            1 for r in results if not r["ok"] and "worker" in str(r.get("reason", ""))
+        ),
+        "not_ok": sum(1 for r in results if not r["ok"]),
+        "rejected_rows": len(rejected),
+        "wall_s": time.perf_counter() - t0,
+        "rejected": rejected,
+    }

@@ -35,18 +35,32 @@ class Stratum:
 
 #: in order of precedence; Low-motion is not a quantile rule (see :func:`assign_strata`)
 STRATA = (
-    Stratum("Deformation-stress", "sf_gap", "high", 0.90, "active, static-vs-flexible gap in the top decile"),
-    Stratum("High-reconstruction-stress", "stress", "high", 0.75, "active, combined stress in the top quartile"),
+    Stratum(
+        "Deformation-stress",
+        "sf_gap",
+        "high",
+        0.90,
+        "active, static-vs-flexible gap in the top decile",
+    ),
+    Stratum(
+        "High-reconstruction-stress",
+        "stress",
+        "high",
+        0.75,
+        "active, combined stress in the top quartile",
+    ),
     Stratum("Low-static-error", "e_med", "low", 0.25, "active, E_med in the bottom quartile"),
     Stratum("Low-stress", "stress", "low", 0.25, "active, combined stress in the bottom quartile"),
 )
-LOW_MOTION = "Low-motion"  # gated and F_orig under the gate's flow threshold (the recorded preset's)
+LOW_MOTION = (
+    "Low-motion"  # gated and F_orig under the gate's flow threshold (the recorded preset's)
+)
 ORDER = tuple(s.name for s in STRATA) + (LOW_MOTION,)  # the rows of every sanity table
 
 
 def _columns(df: pd.DataFrame, cemr: bool = True) -> dict[str, pd.Series]:
-    """The columns the strata are read from, over the active clips (NaN elsewhere); the stress without
-    CEMR when ``cemr`` is false."""
+    """The columns the strata are read from, over the active clips (NaN elsewhere); the stress
+    without CEMR when ``cemr`` is false."""
     act = active(df)
     num = {c: pd.to_numeric(df[c], errors="coerce").where(act) for c in ("e_med", "sf_gap")}
     num["stress"] = pd.Series(float("nan"), index=df.index)
@@ -60,7 +74,8 @@ def _bounds(num: dict[str, pd.Series]) -> dict[str, float]:
 
 
 def stratum_bounds(df: pd.DataFrame) -> dict[str, float]:
-    """Each quantile stratum's bound on its column over the panel's active clips (NaN: no active clip)."""
+    """Each quantile stratum's bound on its column over the panel's active clips (NaN: no active
+    clip)."""
     return _bounds(_columns(df))
 
 
@@ -87,8 +102,8 @@ def _assign(df: pd.DataFrame, cemr: bool = True) -> tuple[pd.Series, dict[str, f
 
 
 def groups(df: pd.DataFrame, strata: pd.Series, first: str = "All"):
-    """``(first, every row)``, then ``(stratum, its rows)`` for each stratum of ``strata`` (aligned with
-    ``df``) that has clips, in :data:`ORDER`: the rows of every sanity table."""
+    """``(first, every row)``, then ``(stratum, its rows)`` for each stratum of ``strata`` (aligned
+    with ``df``) that has clips, in :data:`ORDER`: the rows of every sanity table."""
     yield first, df
     for name in ORDER:
         if (strata == name).any():
@@ -98,21 +113,50 @@ def groups(df: pd.DataFrame, strata: pd.Series, first: str = "All"):
 def table_strata(df: pd.DataFrame) -> pd.DataFrame:
     """The strata of the panel: rule, column, bound and number of clips, in :data:`ORDER`."""
     strata, bounds = _assign(df)
-    rows = [{"stratum": s.name, "rule": s.doc, "column": s.column,
-             "bound": f"{'>=' if s.side == 'high' else '<='} q{round(100 * s.quantile)} = {bounds[s.name]:.4g}",
-             "n": int((strata == s.name).sum())} for s in STRATA]
-    thr = sorted(set(pd.to_numeric(df.get("flow_threshold", pd.Series(dtype=float)), errors="coerce").dropna()))
-    rows.append({"stratum": LOW_MOTION, "rule": "gated, apparent flow under the gate's threshold", "column": "flow",
-                 "bound": "< " + "/".join(f"{t:g}" for t in thr) if thr else "no flow_threshold column",
-                 "n": int((strata == LOW_MOTION).sum())})
-    rows.append({"stratum": "(none)", "rule": "in no stratum", "column": "", "bound": "", "n": int((strata == "").sum())})
+    rows = [
+        {
+            "stratum": s.name,
+            "rule": s.doc,
+            "column": s.column,
+            "bound": f"{'>=' if s.side == 'high' else '<='} q{round(100 * s.quantile)} = "
+            f"{bounds[s.name]:.4g}",
+            "n": int((strata == s.name).sum()),
+        }
+        for s in STRATA
+    ]
+    thr = sorted(
+        set(
+            pd.to_numeric(
+                df.get("flow_threshold", pd.Series(dtype=float)), errors="coerce"
+            ).dropna()
+        )
+    )
+    rows.append(
+        {
+            "stratum": LOW_MOTION,
+            "rule": "gated, apparent flow under the gate's threshold",
+            "column": "flow",
+            "bound": "< " + "/".join(f"{t:g}" for t in thr) if thr else "no flow_threshold column",
+            "n": int((strata == LOW_MOTION).sum()),
+        }
+    )
+    rows.append(
+        {
+            "stratum": "(none)",
+            "rule": "in no stratum",
+            "column": "",
+            "bound": "",
+            "n": int((strata == "").sum()),
+        }
+    )
     return pd.DataFrame(rows)
 
 
 def stratified_subset(panel: pd.DataFrame, per_stratum: int, seed: int = 0) -> list[str]:
-    """Clip ids of up to ``per_stratum`` completed clips of each diagnostic stratum of ``panel`` (a seeded
-    random draw within each stratum), in stratum order: the subset a protocol check profiles. The strata
-    are those the report reads the protocol by: of the model clips (the controls of a panel of controls)."""
+    """Clip ids of up to ``per_stratum`` completed clips of each diagnostic stratum of ``panel`` (a
+    seeded random draw within each stratum), in stratum order: the subset a protocol check profiles.
+    The strata are those the report reads the protocol by: of the model clips (the controls of a
+    panel of controls)."""
     done = sanity_clips(panel)
     done = done[done["ok"].astype(bool)]
     strata = assign_strata(done)

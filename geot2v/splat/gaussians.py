@@ -32,8 +32,13 @@ def knn_mean_dist2(points: torch.Tensor, k: int = 3, chunk: int = 4096) -> torch
     return torch.cat(out)
 
 
-def init_gaussians(points: np.ndarray, colors: np.ndarray, sh_degree: int = 3, init_opacity: float = 0.1,
-                   device="cpu") -> dict[str, torch.nn.Parameter]:
+def init_gaussians(
+    points: np.ndarray,
+    colors: np.ndarray,
+    sh_degree: int = 3,
+    init_opacity: float = 0.1,
+    device="cpu",
+) -> dict[str, torch.nn.Parameter]:
     """3DGS initialisation: isotropic scales from the 3-NN distance, identity rotations,
     opacity 0.1, DC colour from the point colours, higher SH bands zero."""
     pts = torch.as_tensor(np.asarray(points), dtype=torch.float32, device=device)
@@ -48,13 +53,17 @@ def init_gaussians(points: np.ndarray, colors: np.ndarray, sh_degree: int = 3, i
         "means": torch.nn.Parameter(pts.clone()),
         "quats": torch.nn.Parameter(quats),
         "scales": torch.nn.Parameter(scales),
-        "opacities": torch.nn.Parameter(inverse_sigmoid(torch.full((n,), init_opacity, device=device))),
+        "opacities": torch.nn.Parameter(
+            inverse_sigmoid(torch.full((n,), init_opacity, device=device))
+        ),
         "sh0": torch.nn.Parameter(rgb_to_sh0(rgb)[:, None, :].contiguous()),
         "shN": torch.nn.Parameter(torch.zeros(n, k - 1, 3, device=device)),
     }
 
 
-def random_points_in_frusta(K: np.ndarray, T_w2c: np.ndarray, n: int, near: float, far: float, size: int, seed: int = 0):
+def random_points_in_frusta(
+    K: np.ndarray, T_w2c: np.ndarray, n: int, near: float, far: float, size: int, seed: int = 0
+):
     """Points uniformly in the camera frusta (used only to supplement a too-sparse init)."""
     rng = np.random.default_rng(seed)
     t = rng.integers(0, len(K), n)

@@ -29,18 +29,28 @@ EPS2D = 0.3
 LOG_T_MIN = math.log(T_MIN)
 PASS_FRAGMENTS = 16  # a front-to-back slice's live box pixels per image pixel (see _live_fragments)
 TILE = 8  # the pieces a box is cut into behind a slice (see _live_fragments)
-SLICE_ABOVE = 512  # fragments a pixel over which rasterize slices front to back (a fit of real frames: ~100-300)
+# fragments a pixel over which rasterize slices front to back (a fit of real frames: ~50-300)
+SLICE_ABOVE = 512
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     """(N,4) quaternions (w, x, y, z), normalised here, -> (N,3,3)."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(-1, 3, 3)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(-1, 3, 3)
 
 
 def project_gaussians(means, quats, scales, viewmat, K, width, height):
@@ -57,7 +67,9 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height):
     tx = (xc[:, 0] / zs).clamp(-lx, lx) * zs
     ty = (xc[:, 1] / zs).clamp(-ly, ly) * zs
     zero = torch.zeros_like(zs)
-    J = torch.stack([fx / zs, zero, -fx * tx / zs**2, zero, fy / zs, -fy * ty / zs**2], -1).reshape(-1, 2, 3)
+    J = torch.stack([fx / zs, zero, -fx * tx / zs**2, zero, fy / zs, -fy * ty / zs**2], -1).reshape(
+        -1, 2, 3
+    )
     Rg = quat_to_rotmat(quats)
     M = Rg * scales[:, None, :]
     cov3 = M @ M.transpose(1, 2)
@@ -88,16 +100,16 @@ def _segment_starts(pid: torch.Tensor) -> torch.Tensor:
 
 def _log_q(alpha: torch.Tensor) -> torch.Tensor:
     """log(1 - alpha) at ``alpha``'s precision, held in float64: a running sum of such values over a
-    render's fragments is then exact (a float32 value keeps 29 spare bits in float64), so a pixel's sum
-    does not depend on the fragments before its pixel (the sliced and the one-pass fragment lists give
-    the same image bit for bit). Evaluated in float64, where ``log1p`` is vectorised (in float32 it is
-    not: six times slower)."""
+    render's fragments is then exact (a float32 value keeps 29 spare bits in float64), so a pixel's
+    sum does not depend on the fragments before its pixel (the sliced and the one-pass fragment
+    lists give the same image bit for bit). Evaluated in float64, where ``log1p`` is vectorised (in
+    float32 it is not: six times slower)."""
     return torch.log1p(-alpha.double()).to(alpha.dtype).double()
 
 
 def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
-    """Each fragment's transmittance in front of it, prod (1 - alpha) over the fragments before it in its
-    pixel; fragments sorted by pixel ``pid``, front to back inside each."""
+    """Each fragment's transmittance in front of it, prod (1 - alpha) over the fragments before it
+    in its pixel; fragments sorted by pixel ``pid``, front to back inside each."""
     logq = _log_q(alpha)
     before = torch.cumsum(logq, 0) - logq  # the running sum before each fragment
     first = _segment_starts(pid)
@@ -106,10 +118,10 @@ def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
 
 
 def _cells(x0, y0, nx, ny):
-    """Every cell of ``nx`` x ``ny`` grids starting at (``x0``, ``y0``), row by row: the grid it belongs to
-    (its index) and its (x, y). Gathers are ``index_select`` (a contiguous copy; the advanced-indexing
-    kernel is several times slower on the CPU), the row a float64 division (exact for these integers, and
-    vectorised where an integer one is not)."""
+    """Every cell of ``nx`` x ``ny`` grids starting at (``x0``, ``y0``), row by row: the grid it
+    belongs to (its index) and its (x, y). Gathers are ``index_select`` (a contiguous copy; the
+    advanced-indexing kernel is several times slower on the CPU), the row a float64 division (exact
+    for these integers, and vectorised where an integer one is not)."""
     n = nx * ny
     k = torch.repeat_interleave(torch.arange(len(n), device=n.device), n)
     start = torch.stack([x0, y0, nx, torch.cumsum(n, 0) - n]).index_select(1, k)
@@ -119,11 +131,11 @@ def _cells(x0, y0, nx, ny):
 
 
 def _span_cells(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int):
-    """The pixels of the screen boxes [x0, x1) x [y0, y1) on which Gaussian ``gidx`` can reach alpha 1/255,
-    found row by row: on row y, a fragment counts only where q = a dx^2 + 2 b dx dy + c dy^2 <= 2 ln(255 o)
-    (dx = x + 0.5 - u, dy = y + 0.5 - v), an interval of x in closed form; the bound is widened a little
-    against rounding, since the exact test is the caller's. Returns each pixel's Gaussian, pixel id and
-    exponent p = -q / 2, and the Gaussian's opacity there."""
+    """The pixels of the screen boxes [x0, x1) x [y0, y1) on which Gaussian ``gidx`` can reach alpha
+    1/255, found row by row: on row y, a fragment counts only where q = a dx^2 + 2 b dx dy + c dy^2
+    <= 2 ln(255 o) (dx = x + 0.5 - u, dy = y + 0.5 - v), an interval of x in closed form; the bound
+    is widened a little against rounding, since the exact test is the caller's. Returns each pixel's
+    Gaussian, pixel id and exponent p = -q / 2, and the Gaussian's opacity there."""
     k, _, y = _cells(torch.zeros_like(y0), y0, torch.ones_like(y0), y1 - y0)  # the boxes' rows
     g = gidx.index_select(0, k)
     u, v, ca, cb, cc, o = shape.index_select(1, g)
@@ -136,7 +148,9 @@ def _span_cells(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int):
     xe = torch.minimum(x1.index_select(0, k), torch.floor(mid + half).long() + 1)
     n = (xe - xs).clamp_min(0)
     r = torch.repeat_interleave(torch.arange(len(n), device=n.device), n)  # each pixel's row
-    px = torch.arange(int(n.sum()), device=n.device) + (xs - torch.cumsum(n, 0) + n).index_select(0, r)
+    px = torch.arange(int(n.sum()), device=n.device) + (xs - torch.cumsum(n, 0) + n).index_select(
+        0, r
+    )
     ints = torch.stack([g, y * W]).index_select(1, r)
     dx = px.to(shape.dtype) + (0.5 - u).index_select(0, r)
     a_, bdy_, cdy2_, o_ = torch.stack([ca, bdy, cdy2, o]).index_select(1, r)
@@ -144,11 +158,11 @@ def _span_cells(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int):
 
 
 def _counting(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int, live: torch.Tensor | None = None):
-    """The fragments of these boxes that count (alpha >= 1/255 inside the footprint, and on a ``live``
-    pixel where given): Gaussian, pixel id and alpha (capped at ``ALPHA_MAX``) of each (``shape``: the
-    table's first six rows). Without ``live``, the few pixels of the spans' rounding margin that do not
-    count stay, with alpha 0: they add nothing, leave the transmittance as it is and receive no gradient,
-    which costs less than cutting them out."""
+    """The fragments of these boxes that count (alpha >= 1/255 inside the footprint, and on a
+    ``live`` pixel where given): Gaussian, pixel id and alpha (capped at ``ALPHA_MAX``) of each
+    (``shape``: the table's first six rows). Without ``live``, the few pixels of the spans' rounding
+    margin that do not count stay, with alpha 0: they add nothing, leave the transmittance as it is
+    and receive no gradient, which costs less than cutting them out."""
     gi, pid, power, o = _span_cells(shape, gidx, x0, x1, y0, y1, W)
     alpha = (o * torch.exp(power)).clamp(max=ALPHA_MAX)
     ok = (power <= 0) & (alpha >= ALPHA_MIN)
@@ -164,8 +178,8 @@ def _box_sums(sat: torch.Tensor, x0, x1, y0, y1) -> torch.Tensor:
 
 
 def _tiles(boxes: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
-    """The boxes (rows Gaussian, x0, x1, y0, y1) cut along a grid of ``TILE``-pixel tiles, keeping the pieces
-    that hold a live pixel (``sat``: summed-area table of the live pixels)."""
+    """The boxes (rows Gaussian, x0, x1, y0, y1) cut along a grid of ``TILE``-pixel tiles, keeping
+    the pieces that hold a live pixel (``sat``: summed-area table of the live pixels)."""
     _, x0, x1, y0, y1 = boxes.unbind(1)
     tx0, ty0 = x0 // TILE, y0 // TILE
     k, tx, ty = _cells(tx0, ty0, (x1 - 1) // TILE - tx0 + 1, (y1 - 1) // TILE - ty0 + 1)
@@ -177,17 +191,19 @@ def _tiles(boxes: torch.Tensor, sat: torch.Tensor) -> torch.Tensor:
 
 
 def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: bool):
-    """The fragments that count and are not hidden behind a saturated front (transmittance under ``T_MIN``),
-    sorted by pixel and front to back inside each: Gaussian, pixel id, alpha and transmittance of each.
+    """The fragments that count and are not hidden behind a saturated front (transmittance under
+    ``T_MIN``), sorted by pixel and front to back inside each: Gaussian, pixel id, alpha and
+    transmittance of each.
 
-    ``front_pass``: the Gaussians go front to back in slices of about ``PASS_FRAGMENTS`` live pixels a
-    pixel; after each slice, the pixels whose transmittance fell under ``T_MIN`` (less a rounding margin)
-    are dead: a Gaussian whose box holds no live pixel is skipped whole, the ``TILE``-pixel pieces of a box
-    without one are not generated, and a fragment on a dead pixel is not kept. Every fragment skipped so
-    lies behind a saturated front, where the exact cut below drops it anyway.
+    ``front_pass``: the Gaussians go front to back in slices of about ``PASS_FRAGMENTS`` live pixels
+    a pixel; after each slice, the pixels whose transmittance fell under ``T_MIN`` (less a rounding
+    margin) are dead: a Gaussian whose box holds no live pixel is skipped whole, the ``TILE``-pixel
+    pieces of a box without one are not generated, and a fragment on a dead pixel is not kept. Every
+    fragment skipped so lies behind a saturated front, where the exact cut below drops it anyway.
     """
-    # front to back inside every pixel: one sort of (pixel, depth rank) keys, where the rank orders the
-    # Gaussians by depth with ties by index (the order a stable depth sort, then a stable pixel sort gives)
+    # front to back inside every pixel: one sort of (pixel, depth rank) keys, where the rank orders
+    # the Gaussians by depth with ties by index (the order a stable depth sort, then a stable pixel
+    # sort gives)
     by_depth = torch.argsort(z, stable=True)
     rank = torch.empty_like(by_depth)
     rank[by_depth] = torch.arange(len(by_depth), device=z.device)
@@ -195,7 +211,8 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
         gi, pid, alpha = _counting(shape, idx, x0, x1, y0, y1, W)
     else:
         order = torch.argsort(rank.index_select(0, idx))
-        rest = torch.stack([idx, x0, x1, y0, y1], 1).index_select(0, order)  # visible boxes, front first
+        # visible boxes, front first
+        rest = torch.stack([idx, x0, x1, y0, y1], 1).index_select(0, order)
         log_t = torch.zeros(H * W, dtype=torch.float64, device=z.device)
         live, sat = None, torch.zeros(H + 1, W + 1, dtype=torch.long, device=z.device)
         parts = []
@@ -208,9 +225,13 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
                 rest, n = rest[n > 0], n[n > 0]
                 if not len(rest):
                     break
-            m = max(1, int(torch.searchsorted(torch.cumsum(n, 0), PASS_FRAGMENTS * H * W, right=True)))
+            m = max(
+                1, int(torch.searchsorted(torch.cumsum(n, 0), PASS_FRAGMENTS * H * W, right=True))
+            )
             part, rest = rest[:m], rest[m:]
-            gi, pid, alpha = _counting(shape, *(part if live is None else _tiles(part, sat)).unbind(1), W, live)
+            gi, pid, alpha = _counting(
+                shape, *(part if live is None else _tiles(part, sat)).unbind(1), W, live
+            )
             parts.append((gi, pid, alpha))
             log_t.index_add_(0, pid, _log_q(alpha))
             live = log_t >= LOG_T_MIN - 1e-6
@@ -221,10 +242,14 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
     if W * H * len(by_depth) < 2**31:  # a 32-bit sort where the keys fit: a third faster
         key = key.int()
     order = torch.argsort(key)
-    gi, pid, alpha = gi.index_select(0, order), pid.index_select(0, order), alpha.index_select(0, order)
-    # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no gradient
-    # to the ones before them: drop them (each pixel keeps a prefix of its list, so every kept fragment's
-    # transmittance is unchanged)
+    gi, pid, alpha = (
+        gi.index_select(0, order),
+        pid.index_select(0, order),
+        alpha.index_select(0, order),
+    )
+    # fragments behind a pixel's saturation (transmittance under T_MIN) get zero weight and pass no
+    # gradient to the ones before them: drop them (each pixel keeps a prefix of its list, so every
+    # kept fragment's transmittance is unchanged)
     Tk = _transmittance(alpha, pid)
     live_ = Tk >= T_MIN
     if not bool(live_.all()):
@@ -234,18 +259,19 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
 
 
 class _Composite(torch.autograd.Function):
-    """Front-to-back compositing of the sorted, visible fragments into colour, alpha and depth (5, H * W),
-    with its gradient in closed form.
+    """Front-to-back compositing of the sorted, visible fragments into colour, alpha and depth (5, H
+    * W), with its gradient in closed form.
 
-    Fragment k of a pixel has weight w_k = alpha_k T_k, T_k = prod_{j<k} (1 - alpha_j), and adds
-    w_k (rgb_k, 1, z_k). With g the loss gradient at its pixel and v_k = (rgb_k, 1, z_k):
-    dL/d(rgb_k, z_k) = w_k (g_rgb, g_z), and, since every later T_j carries the factor (1 - alpha_k),
-    dL/dalpha_k = T_k <g, v_k> - S_k / (1 - alpha_k) with S_k = sum_{j>k} w_j <g, v_j>, a suffix sum inside
-    the pixel. alpha_k = min(o_k exp(p_k), ALPHA_MAX) with the Gaussian exponent
-    p_k = -(a dx^2 + c dy^2) / 2 - b dx dy at dx = x + 0.5 - u, dy = y + 0.5 - v; the chain rule through it
-    gives each fragment's gradient on its Gaussian's column of the table (u, v, a, b, c, o, rgb, z), summed
-    per Gaussian. Autograd would build a graph of some thirty operations over the fragments for the same
-    expressions; this is one pass (held to finite differences by ``tests/geot2v/splat/test_raster_torch.py``).
+    Fragment k of a pixel has weight w_k = alpha_k T_k, T_k = prod_{j<k} (1 - alpha_j), and adds w_k
+    (rgb_k, 1, z_k). With g the loss gradient at its pixel and v_k = (rgb_k, 1, z_k): dL/d(rgb_k,
+    z_k) = w_k (g_rgb, g_z), and, since every later T_j carries the factor (1 - alpha_k),
+    dL/dalpha_k = T_k <g, v_k> - S_k / (1 - alpha_k) with S_k = sum_{j>k} w_j <g, v_j>, a suffix sum
+    inside the pixel. alpha_k = min(o_k exp(p_k), ALPHA_MAX) with the Gaussian exponent p_k = -(a
+    dx^2 + c dy^2) / 2 - b dx dy at dx = x + 0.5 - u, dy = y + 0.5 - v; the chain rule through it
+    gives each fragment's gradient on its Gaussian's column of the table (u, v, a, b, c, o, rgb, z),
+    summed per Gaussian. Autograd would build a graph of some thirty operations over the fragments
+    for the same expressions; this is one pass (held to finite differences by
+    ``tests/geot2v/splat/test_raster_torch.py``).
     """
 
     @staticmethod
@@ -255,7 +281,9 @@ class _Composite(torch.autograd.Function):
         f = table.index_select(1, gi) if grad else table[6:].index_select(1, gi)
         rgbz = f[6:] if grad else f
         vals = torch.stack([w * rgbz[0], w * rgbz[1], w * rgbz[2], w, w * rgbz[3]])
-        img = torch.zeros(5, height * width, dtype=table.dtype, device=table.device).index_add_(1, pid, vals)
+        img = torch.zeros(5, height * width, dtype=table.dtype, device=table.device).index_add_(
+            1, pid, vals
+        )
         if grad:
             ctx.save_for_backward(f, gi, pid, alpha, Tk, w)
             ctx.width, ctx.n = width, table.shape[1]
@@ -266,7 +294,8 @@ class _Composite(torch.autograd.Function):
         f, gi, pid, alpha, Tk, w = ctx.saved_tensors
         g = g_img.contiguous().index_select(1, pid)  # (5, M): rgb, alpha, depth
         gv = g[0] * f[6] + g[1] * f[7] + g[2] * f[8] + g[3] + g[4] * f[9]
-        # S_k: the pixel's total less the running sum through k, in float64 (a running sum over every fragment)
+        # S_k: the pixel's total less the running sum through k, in float64 (a running sum over
+        # every fragment)
         run = torch.cumsum((w * gv).double(), 0)
         first = _segment_starts(pid)
         last = torch.nonzero(torch.cat([first[1:], first.new_ones(1)]), as_tuple=True)[0]
@@ -277,21 +306,44 @@ class _Composite(torch.autograd.Function):
         dx = (pid - py * ctx.width).to(f.dtype) + 0.5 - u
         dy = py.to(f.dtype) + 0.5 - v
         d_p = d_raw * alpha  # d alpha / d p = alpha below the cap
-        rows = torch.stack([d_p * (ca * dx + cb * dy), d_p * (cc * dy + cb * dx), -0.5 * d_p * dx * dx,
-                            -d_p * dx * dy, -0.5 * d_p * dy * dy, d_raw * alpha / o,
-                            w * g[0], w * g[1], w * g[2], w * g[4]])
+        rows = torch.stack(
+            [
+                d_p * (ca * dx + cb * dy),
+                d_p * (cc * dy + cb * dx),
+                -0.5 * d_p * dx * dx,
+                -d_p * dx * dy,
+                -0.5 * d_p * dy * dy,
+                d_raw * alpha / o,
+                w * g[0],
+                w * g[1],
+                w * g[2],
+                w * g[4],
+            ]
+        )
         grad = torch.zeros(10, ctx.n, dtype=f.dtype, device=f.device).index_add_(1, gi, rows)
         return grad, None, None, None, None, None, None
 
 
-def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, height: int,
-              max_fragments: int = 60_000_000, screen_probe: torch.Tensor | None = None, front_pass: bool = True):
-    """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with
-    ``rgb`` (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,).
-    ``screen_probe``: zeros (N, 2) added to the projected centres, so that its gradient is theirs.
-    ``front_pass``: where the screen boxes hold over ``SLICE_ABOVE`` fragments a pixel, generate them
-    front to back in depth slices and skip what lies behind saturated pixels (the same image, the same
-    gradients to float rounding; False: all at once, the plain form the tests compare against)."""
+def rasterize(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmat,
+    K,
+    width: int,
+    height: int,
+    max_fragments: int = 60_000_000,
+    screen_probe: torch.Tensor | None = None,
+    front_pass: bool = True,
+):
+    """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with ``rgb``
+    (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,). ``screen_probe``:
+    zeros (N, 2) added to the projected centres, so that its gradient is theirs. ``front_pass``:
+    where the screen boxes hold over ``SLICE_ABOVE`` fragments a pixel, generate them front to back
+    in depth slices and skip what lies behind saturated pixels (the same image, the same gradients
+    to float rounding; False: all at once, the plain form the tests compare against)."""
     dev = means.device
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
     if screen_probe is not None:
@@ -304,8 +356,8 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
         return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
     u, v, r = uv[idx, 0].detach(), uv[idx, 1].detach(), radii[idx]
     # the screen box: the 3-sigma square, cut to the box of the ellipse outside which alpha < 1/255
-    # (opacity * exp(-q / 2) >= 1/255 needs q = d^T cov2^-1 d <= 2 ln(255 opacity), whose bounding box
-    # has half-widths sqrt(2 ln(255 opacity) cov2_xx) and .._yy); no fragment that counts is cut
+    # (opacity * exp(-q / 2) >= 1/255 needs q = d^T cov2^-1 d <= 2 ln(255 opacity), whose bounding
+    # box has half-widths sqrt(2 ln(255 opacity) cov2_xx) and .._yy); no fragment that counts is cut
     A, B, C = conic[idx].detach().unbind(-1)
     q_max = 2 * torch.log((255.0 * opacities[idx].detach()).clamp_min(1.0))
     det = (A * C - B * B).clamp_min(1e-30)
@@ -320,10 +372,22 @@ def rasterize(means, quats, scales, opacities, colors, viewmat, K, width: int, h
     total = int(((x1 - x0) * (y1 - y0)).sum())
     if total > max_fragments:
         raise RuntimeError(f"rasterize: {total} fragments exceed max_fragments={max_fragments}")
-    # the table: one column a Gaussian (u, v, conic a, b, c, opacity, rgb, depth), gathered per fragment
+    # the table: one column a Gaussian (u, v, conic a, b, c, opacity, rgb, depth), gathered per
+    # fragment
     table = torch.cat([uv.T, conic.T, opacities[None], colors.T, z[None]])
-    with torch.no_grad():  # which fragments count, in compositing order, their alpha and transmittance
-        frags = _live_fragments(table[:6].detach(), z.detach(), idx, x0, x1, y0, y1, W, H,
-                                front_pass and total > SLICE_ABOVE * H * W)
+    # which fragments count, in compositing order, their alpha and transmittance
+    with torch.no_grad():
+        frags = _live_fragments(
+            table[:6].detach(),
+            z.detach(),
+            idx,
+            x0,
+            x1,
+            y0,
+            y1,
+            W,
+            H,
+            front_pass and total > SLICE_ABOVE * H * W,
+        )
     img = _Composite.apply(table, *frags, W, H).T.reshape(H, W, 5)  # colour, alpha, depth
     return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}

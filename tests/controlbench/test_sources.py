@@ -28,15 +28,22 @@ def test_windows_are_runs_of_distinct_frames_sharing_at_most_half():
     sets = [set(w.indices.tolist()) for w in ws]
     for w, f in zip(ws, sets):
         d = np.diff(w.indices)
-        assert len(f) == 49 and len(set(d.tolist())) == 1 and abs(d[0]) == w.stride  # no frame twice, one stride
+        # no frame twice, one stride
+        assert len(f) == 49 and len(set(d.tolist())) == 1 and abs(d[0]) == w.stride
         assert w.indices.min() >= 0 and w.indices.max() < 300
-    assert max(len(a & b) for i, a in enumerate(sets) for b in sets[i + 1:]) <= 24
+    assert max(len(a & b) for i, a in enumerate(sets) for b in sets[i + 1 :]) <= 24
     assert 1 in {w.stride for w in ws} <= {1, 2, 3, 4} and len({w.stride for w in ws}) > 1
     assert {w.reverse for w in ws} == {True, False}
     assert ws == distinct_windows(300, strides=(1, 2, 3, 4), length=49, seed=0)  # seeded
-    # greedy along (stride, start): at stride 1 every 25th start is taken, and no later stride fits between
-    assert [w.start for w in sorted(ws, key=lambda w: (w.stride, w.start)) if w.stride == 1] == list(range(0, 252, 25))
-    assert distinct_windows(48, strides=(1,), length=49) == [] and len(distinct_windows(49, (1,), 49)) == 1
+    # greedy along (stride, start): at stride 1 every 25th start is taken, and no later stride fits
+    # between
+    assert [
+        w.start for w in sorted(ws, key=lambda w: (w.stride, w.start)) if w.stride == 1
+    ] == list(range(0, 252, 25))
+    assert (
+        distinct_windows(48, strides=(1,), length=49) == []
+        and len(distinct_windows(49, (1,), 49)) == 1
+    )
 
 
 def test_a_source_is_classified_from_its_frames():
@@ -50,7 +57,7 @@ def test_a_source_is_classified_from_its_frames():
     import cv2
 
     wide = cv2.normalize(cv2.GaussianBlur(wide, (0, 0), 8), None, 0, 255, cv2.NORM_MINMAX)
-    frames = np.stack([wide[:, i * 2:i * 2 + 64] for i in range(120)])
+    frames = np.stack([wide[:, i * 2 : i * 2 + 64] for i in range(120)])
     k = classify("pan", Clip(frames, 8.0, "pan", "0"), GroundTruth())
     assert k.kind == "continuous" and k.continuity < 0.3 and not k.posed
     shuffled = classify("set", Clip(frames[rng.permutation(120)], 8.0, "set", "0"), GroundTruth())
@@ -63,18 +70,29 @@ def test_a_source_is_classified_from_its_frames():
 
 
 def test_discovery_finds_every_layout(tmp_path):
-    """Frame folders (bare or under images/), videos, and their poses: COLMAP, LLFF, NeRF, RealEstate10K."""
+    """Frame folders (bare or under images/), videos, and their poses: COLMAP, LLFF, NeRF,
+    RealEstate10K."""
     import json
 
     from geot2v.io.video import write_mp4, write_png_folder
 
     frames = (np.random.default_rng(0).random((10, 16, 16, 3)) * 255).astype(np.uint8)
     write_png_folder(tmp_path / "a" / "images", frames)
-    write_png_folder(tmp_path / "a" / "images_4", frames[:, ::4, ::4])  # a downsampled copy, not a source
+    # a downsampled copy, not a source
+    write_png_folder(tmp_path / "a" / "images_4", frames[:, ::4, ::4])
     write_png_folder(tmp_path / "b", frames)
     write_png_folder(tmp_path / "c" / "images", frames)
-    (tmp_path / "c" / "transforms.json").write_text(json.dumps({"camera_angle_x": 1.0, "frames": [
-        {"file_path": f"images/{i:03d}", "transform_matrix": np.eye(4).tolist()} for i in range(10)]}))
+    (tmp_path / "c" / "transforms.json").write_text(
+        json.dumps(
+            {
+                "camera_angle_x": 1.0,
+                "frames": [
+                    {"file_path": f"images/{i:03d}", "transform_matrix": np.eye(4).tolist()}
+                    for i in range(10)
+                ],
+            }
+        )
+    )
     write_png_folder(tmp_path / "few", frames[:3])  # too few frames
     write_mp4(tmp_path / "vids" / "x.mp4", frames, 8.0)
     (tmp_path / "vids" / "x.txt").write_text("url\n")
@@ -83,7 +101,8 @@ def test_discovery_finds_every_layout(tmp_path):
     assert srcs["a"].path.endswith("a/images") and srcs["a"].poses is None
     assert srcs["c"].poses.endswith("transforms.json") and srcs["vids_x"].poses.endswith("x.txt")
     clip, gt = srcs["c"].load()
-    assert gt.has_cameras and np.allclose(gt.T_w2c[:, :, :3], np.diag([1, -1, -1]))  # OpenGL -> OpenCV
+    # OpenGL -> OpenCV
+    assert gt.has_cameras and np.allclose(gt.T_w2c[:, :, :3], np.diag([1, -1, -1]))
 
 
 def test_nerf_transforms_closed_form(tmp_path):
@@ -91,8 +110,19 @@ def test_nerf_transforms_closed_form(tmp_path):
 
     c2w = np.eye(4)
     c2w[:3, 3] = [1.0, 2.0, 3.0]
-    (tmp_path / "t.json").write_text(json.dumps({"fl_x": 100.0, "fl_y": 110.0, "cx": 40.0, "cy": 30.0, "w": 80, "h": 60,
-                                                 "frames": [{"file_path": "./im/0001.png", "transform_matrix": c2w.tolist()}]}))
+    (tmp_path / "t.json").write_text(
+        json.dumps(
+            {
+                "fl_x": 100.0,
+                "fl_y": 110.0,
+                "cx": 40.0,
+                "cy": 30.0,
+                "w": 80,
+                "h": 60,
+                "frames": [{"file_path": "./im/0001.png", "transform_matrix": c2w.tolist()}],
+            }
+        )
+    )
     K, T = read_nerf_poses(tmp_path / "t.json", ["0001.png", "0002.png"], (120, 160))
     assert np.allclose(K[0], [[200, 0, 80], [0, 220, 60], [0, 0, 1]]) and np.isnan(K[1]).all()
     R, t = T[0, :, :3], T[0, :, 3]
@@ -115,7 +145,8 @@ def test_shared_sources_load_with_poses(shared_data):
     files = list_frames(Path(srcs["cup"].path))
     names = sorted(f.name for f in files)
     order = [names.index(f.name) for f in files]
-    T2 = T2[order][np.array(clip.meta["view_order"])]  # the cup views are reordered along their path
+    # the cup views are reordered along their path
+    T2 = T2[order][np.array(clip.meta["view_order"])]
     c1, c2 = camera_centers(gt.T_w2c), camera_centers(T2)
     s, R, t = umeyama_sim3(c2, c1)
     assert np.abs(s * c2 @ R.T + t - c1).max() < 1e-6 * np.abs(c1).max()
@@ -130,7 +161,12 @@ def test_shared_sources_load_with_poses(shared_data):
 
     re = next(s for n, s in srcs.items() if n.startswith("re10k_"))
     c, g = re.load()
-    assert "pose_breaks" not in g.notes and c.n_frames == 25 and g.K.shape == (25, 3, 3) and np.isclose(g.K[0, 0, 2], c.hw[1] / 2)
+    assert (
+        "pose_breaks" not in g.notes
+        and c.n_frames == 25
+        and g.K.shape == (25, 3, 3)
+        and np.isclose(g.K[0, 0, 2], c.hw[1] / 2)
+    )
     frames, gf = subtrajectory_clip(c, g, np.arange(25))
     # a short run stays short (each frame once); the profile's fair format spreads it over 49 frames
     assert frames.shape == (25, 256, 256, 3) and gf.K.shape == (25, 3, 3)
@@ -148,13 +184,16 @@ def test_shared_sources_load_with_poses(shared_data):
 
 @pytest.mark.realdata
 def test_every_shared_source_is_found_and_a_video_with_pose_jumps_keeps_its_order(shared_data):
-    """Every folder of ../shared/data/real_static is a source; beer (a video whose reference poses jump by
-    ~170 degrees at three points) stays in file order and marks the jumps, so no sub-trajectory across one
-    gets reference cameras; cup (an unordered set) is put in path order."""
+    """Every folder of ../shared/data/real_static is a source; beer (a video whose reference poses
+    jump by ~170 degrees at three points) stays in file order and marks the jumps, so no
+    sub-trajectory across one gets reference cameras; cup (an unordered set) is put in path
+    order."""
     root = shared_data / "real_static"
     srcs = {s.name: s for s in discover_sources(root)}
     dirs = {d.name for d in root.iterdir() if d.is_dir() and d.name != "realestate10k"}
-    assert dirs <= set(srcs) and sum(n.startswith("re10k_") for n in srcs) == len(list((root / "realestate10k").glob("*.mp4")))
+    assert dirs <= set(srcs) and sum(n.startswith("re10k_") for n in srcs) == len(
+        list((root / "realestate10k").glob("*.mp4"))
+    )
     clip, gt = srcs["beer"].load()
     assert "view_order" not in clip.meta and gt.notes["pose_breaks"] == [13, 34, 52]
     _, g = subtrajectory_clip(clip, gt, np.arange(10, 20))

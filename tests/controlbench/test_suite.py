@@ -13,10 +13,16 @@ from geot2v.errors import InputError, SpecError
 from geot2v.groundtruth import GroundTruth
 
 TINY = {
-    "version": 1, "name": "tiny",
+    "version": 1,
+    "name": "tiny",
     "format": {"n_frames": 9, "size": 32},
     "render": {"ss": 1},
-    "procedural": {"scenes": ["object_centric"], "paths": ["orbit"], "speeds": ["slow"], "seeds": [0]},
+    "procedural": {
+        "scenes": ["object_centric"],
+        "paths": ["orbit"],
+        "speeds": ["slow"],
+        "seeds": [0],
+    },
     "controls": [{"family": "frozen", "count": 1}, {"family": "shuffled", "count": 1, "seed": 3}],
     "output": {"png": True},
 }
@@ -44,7 +50,11 @@ def test_build_is_deterministic(tmp_path):
 def test_manifest_rows_and_gt(tmp_path):
     rows = build_suite(parse_spec(TINY), tmp_path, progress=False)
     # no real source: the controls come from the procedural scene and are named as such
-    assert [r["family"] for r in rows] == ["procedural_static", "frozen_procedural", "shuffled_procedural"]
+    assert [r["family"] for r in rows] == [
+        "procedural_static",
+        "frozen_procedural",
+        "shuffled_procedural",
+    ]
     fro = rows[1]
     assert fro["base_clip_id"] == rows[0]["clip_id"] and fro["spec_version"] == 1
     gt = GroundTruth.load(tmp_path / fro["gt_path"])
@@ -66,8 +76,9 @@ def test_rebuild_skips_and_repairs(tmp_path):
 
 
 def test_a_second_encode_rebuilds_every_clip_at_its_quality(tmp_path):
-    """``output.crf`` (or ``build --crf``) re-encodes the same frames: a suite built at 12 and rebuilt at 18
-    keeps its frames and ground truth, changes its videos, and records the quality in every row."""
+    """``output.crf`` (or ``build --crf``) re-encodes the same frames: a suite built at 12 and
+    rebuilt at 18 keeps its frames and ground truth, changes its videos, and records the quality in
+    every row."""
     spec = parse_spec(TINY)
     rows = build_suite(spec, tmp_path, progress=False)
     again = build_suite(dataclasses.replace(spec, crf=18), tmp_path, progress=False)
@@ -96,16 +107,25 @@ def test_no_partial_files_after_failure(tmp_path, monkeypatch):
 
 
 def test_an_absurd_plan_is_refused_before_anything_is_written(tmp_path, capsys):
-    """10^6 seeds: the plan's clips and size are named and the cap refuses it; an output folder without the
-    room for a plan is refused likewise; nothing is written."""
+    """10^6 seeds: the plan's clips and size are named and the cap refuses it; an output folder
+    without the room for a plan is refused likewise; nothing is written."""
     huge = {**TINY, "procedural": {**TINY["procedural"], "seeds": list(range(1_000_000))}}
-    with pytest.raises(SpecError, match=r"plans 1000002 clips \(about .* GB\), over the cap of 20000"):
+    with pytest.raises(
+        SpecError, match=r"plans 1000002 clips \(about .* GB\), over the cap of 20000"
+    ):
         build_suite(parse_spec(huge), tmp_path / "s", progress=False)
     assert not (tmp_path / "s").exists()
     spec = tmp_path / "huge.toml"
-    spec.write_text('version = 1\nname = "huge"\n[format]\nsize = 32\nn_frames = 9\n[procedural]\n'
-                    'scenes = ["object_centric"]\npaths = ["orbit"]\nseeds = [' + ", ".join(map(str, range(30))) + ']\n')
-    assert cb_main(["build", str(spec), "--out", str(tmp_path / "s2"), "--max-clips", "10", "--quiet"]) == 2
+    spec.write_text(
+        'version = 1\nname = "huge"\n[format]\nsize = 32\nn_frames = 9\n[procedural]\n'
+        'scenes = ["object_centric"]\npaths = ["orbit"]\nseeds = ['
+        + ", ".join(map(str, range(30)))
+        + "]\n"
+    )
+    assert (
+        cb_main(["build", str(spec), "--out", str(tmp_path / "s2"), "--max-clips", "10", "--quiet"])
+        == 2
+    )
     assert "plans 30 clips" in capsys.readouterr().err and not (tmp_path / "s2").exists()
 
 
@@ -115,7 +135,9 @@ def test_a_build_needs_the_room_it_plans(tmp_path, monkeypatch):
 
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(sh, "disk_usage", lambda p: usage(10**9, 10**9 - 1000, 1000))
-    with pytest.raises(InputError, match=r"not enough free space: the build needs about .* GB \(3 clips\)"):
+    with pytest.raises(
+        InputError, match=r"not enough free space: the build needs about .* GB \(3 clips\)"
+    ):
         build_suite(parse_spec(TINY), tmp_path / "s", progress=False)
     assert not (tmp_path / "s").exists()
 
@@ -135,7 +157,9 @@ def test_an_interrupted_build_says_so_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(S, "build_one", stop_after_one)
     with pytest.raises(KeyboardInterrupt):
         build_suite(spec, tmp_path, progress=False)
-    with pytest.raises(InputError, match="stopped before it finished: run the same controlbench build again"):
+    with pytest.raises(
+        InputError, match="stopped before it finished: run the same controlbench build again"
+    ):
         read_manifest(tmp_path)
     monkeypatch.setattr(S, "build_one", real_build_one)
     rows = build_suite(spec, tmp_path, progress=False)
@@ -150,7 +174,10 @@ def test_an_interrupted_build_says_so_and_resumes(tmp_path, monkeypatch):
         ({"format": {"frames": 9}}, "format.frames"),
         ({"procedural": {"scenes": ["castle"]}}, "procedural.scenes"),
         ({"controls": [{"family": "frozn"}]}, "controls[0].family"),
-        ({"controls": [{"family": "tps_warp", "params": {"strength": 9.0}}]}, "controls[0].params.strength"),
+        (
+            {"controls": [{"family": "tps_warp", "params": {"strength": 9.0}}]},
+            "controls[0].params.strength",
+        ),
         ({"controls": [{"family": "frozen", "count": -1}]}, "controls[0].count"),
         ({"version": 99}, "version"),
     ],
@@ -165,10 +192,15 @@ def test_bad_specs_name_the_field(patch, field):
 def test_presets_parse_and_have_paper_proportions():
     d = load_spec("default")
     counts = {c["family"]: c["count"] for c in d.controls}
-    assert {k: counts[k] for k in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp")} == \
-        dict.fromkeys(("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"), 100)
+    assert {
+        k: counts[k]
+        for k in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp")
+    } == dict.fromkeys(
+        ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"), 100
+    )
     assert d.real["count"] == 1000 and d.real["strides"] == [1, 2, 3, 4]
-    assert all(c.get("from", "real") == "real" for c in d.controls)  # the paper's controls are real-derived
+    # the paper's controls are real-derived
+    assert all(c.get("from", "real") == "real" for c in d.controls)
     assert len(d.procedural["scenes"]) == 5 and len(d.procedural["paths"]) == 5
     assert load_spec("paper").real["required"]
 
@@ -183,7 +215,9 @@ def test_missing_spec_and_bad_toml(tmp_path):
 
 def test_cli_reports_spec_errors(tmp_path, capsys):
     (tmp_path / "s.toml").write_text('version = 1\nname = "x"\n[format]\nsize = 3\n')
-    assert cb_main(["build", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert (
+        cb_main(["build", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    )
     assert "format.size" in capsys.readouterr().err
 
 
@@ -196,13 +230,22 @@ def test_cli_ls(capsys):
 
 @pytest.mark.realdata
 def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
-    rows = build_suite(load_spec("smoke"), tmp_path, real_root=str(shared_data / "real_static"), progress=False)
+    rows = build_suite(
+        load_spec("smoke"), tmp_path, real_root=str(shared_data / "real_static"), progress=False
+    )
     fams = {r["family"] for r in rows}
     # the smoke suite draws its controls from procedural scenes: families of their own
-    assert {"public_real", "procedural_static", "frozen_procedural", "tps_warp_procedural", "shuffled_procedural"} <= fams
+    assert {
+        "public_real",
+        "procedural_static",
+        "frozen_procedural",
+        "tps_warp_procedural",
+        "shuffled_procedural",
+    } <= fams
     real = [r for r in rows if r["family"] == "public_real"][0]
     gt = GroundTruth.load(tmp_path / real["gt_path"])
-    # one camera per clip frame; a short source gives a short clip (the profile's fair format spreads it)
+    # one camera per clip frame; a short source gives a short clip (the profile's fair format
+    # spreads it)
     n = int(real["n_frames"])
     assert 2 <= n <= 49 and gt.has_cameras and gt.K.shape == (n, 3, 3)
 
@@ -214,8 +257,9 @@ def test_smoke_preset_builds_with_real_source(tmp_path, shared_data):
 
 @pytest.mark.realdata
 def test_default_preset_plans_paper_proportions(shared_data):
-    """Every distinct sub-trajectory of every continuous source (fewer than the paper's 1000 here: the plan
-    says so), no source with more than a quarter, no frame repeated; the controls in the paper's counts."""
+    """Every distinct sub-trajectory of every continuous source (fewer than the paper's 1000 here:
+    the plan says so), no source with more than a quarter, no frame repeated; the controls in the
+    paper's counts."""
     from collections import Counter
 
     from controlbench.sources import discover_sources
@@ -227,29 +271,39 @@ def test_default_preset_plans_paper_proportions(shared_data):
     real = [j for j in jobs if j.family == "public_real"]
     n = notes["real"]
     kinds = n["kinds"]
-    assert set(kinds) == {s.name for s in discover_sources(root)}  # every source found is classified
+    # every source found is classified
+    assert set(kinds) == {s.name for s in discover_sources(root)}
     continuous = {k for k, v in kinds.items() if v["kind"] == "continuous" and v["distinct"]}
     per = Counter(j.params["source"] for j in real)
     assert set(per) == continuous and max(per.values()) <= max(1, n["requested"] // 4)
-    assert c["public_real"] == n["planned"] == sum(min(kinds[s]["distinct"], n["requested"] // 4) for s in continuous)
+    assert (
+        c["public_real"]
+        == n["planned"]
+        == sum(min(kinds[s]["distinct"], n["requested"] // 4) for s in continuous)
+    )
     if n["planned"] < 1000:
         assert "1000" in n["message"]
     for j in real:  # 49 distinct source frames, from a continuous source long enough
-        assert j.params["length"] == 49 and kinds[j.params["source"]]["n_frames"] >= 1 + 48 * j.params["stride"]
+        assert (
+            j.params["length"] == 49
+            and kinds[j.params["source"]]["n_frames"] >= 1 + 48 * j.params["stride"]
+        )
     for v in kinds.values():
         assert v["distinct"] == 0 or v["kind"] == "continuous"
         assert v["why_none"] or v["distinct"] > 0
     assert c["procedural_static"] == 50
     for fam in ("frozen", "digital_zoom", "lateral_warp", "texture_repaint", "tps_warp"):
-        assert c[fam] == 100 and all(j.params["base"]["kind"] == "real" for j in jobs if j.family == fam)
+        assert c[fam] == 100 and all(
+            j.params["base"]["kind"] == "real" for j in jobs if j.family == fam
+        )
     assert c["occlusion_swap"] == c["shuffled"] == 20
     assert len({j.clip_id for j in jobs}) == len(jobs)
 
 
 @pytest.mark.realdata
 def test_a_split_draws_from_its_own_sources_only(shared_data):
-    """The powered CPU validation draws public real (and so its controls) from the validation split only;
-    the calibration split gives the same composition from the other sources."""
+    """The powered CPU validation draws public real (and so its controls) from the validation split
+    only; the calibration split gives the same composition from the other sources."""
     from collections import Counter
 
     from controlbench.sources import split_of
@@ -263,7 +317,9 @@ def test_a_split_draws_from_its_own_sources_only(shared_data):
     for j in jobs:
         if j.kind == "control" and j.params["base"]["kind"] == "real":
             assert split_of(j.params["base"]["params"]["source"]) == "validation"
-    cal, _ = plan_jobs(dataclasses.replace(spec, real={**spec.real, "split": "calibration"}), real_root=root)
+    cal, _ = plan_jobs(
+        dataclasses.replace(spec, real={**spec.real, "split": "calibration"}), real_root=root
+    )
     cal_sources = {j.params["source"] for j in cal if j.family == "public_real"}
     assert cal_sources and not cal_sources & {j.params["source"] for j in real}
     assert max(Counter(j.params["source"] for j in real).values()) <= 25
@@ -271,8 +327,9 @@ def test_a_split_draws_from_its_own_sources_only(shared_data):
 
 @pytest.mark.realdata
 def test_a_posed_source_gives_only_runs_whose_true_path_is_one_sweep(shared_data):
-    """With ``real.single_sweep`` (the default) a posed source keeps the runs whose ground-truth path turns
-    at most the gate's 360 deg, and the others are counted; without it every distinct run is kept."""
+    """With ``real.single_sweep`` (the default) a posed source keeps the runs whose ground-truth
+    path turns at most the gate's 360 deg, and the others are counted; without it every distinct run
+    is kept."""
     from controlbench.sources import discover_sources
     from controlbench.suite import gt_turns, survey
     from geot2v.trajectory import TURN_THRESHOLD
@@ -280,8 +337,12 @@ def test_a_posed_source_gives_only_runs_whose_true_path_is_one_sweep(shared_data
     spec = parse_spec({"name": "x", "real": {"count": 10, "strides": [1, 2, 3, 4]}})
     sources = [s for s in discover_sources(shared_data / "real_static")]
     rows = {r["source"].name: r for r in survey(spec, sources, 49)}
-    every = {r["source"].name: r for r in survey(
-        dataclasses.replace(spec, real={**spec.real, "single_sweep": False}), sources, 49)}
+    every = {
+        r["source"].name: r
+        for r in survey(
+            dataclasses.replace(spec, real={**spec.real, "single_sweep": False}), sources, 49
+        )
+    }
     posed = [n for n, r in every.items() if r["windows"] and r["kind"].posed]
     if not posed:
         pytest.skip("no posed continuous source in the shared data")
@@ -292,10 +353,17 @@ def test_a_posed_source_gives_only_runs_whose_true_path_is_one_sweep(shared_data
             assert r["windows"] == e["windows"] and r["multi_sweep"] == 0
             continue
         src = r["source"]
-        kept = gt_turns(src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in r["windows"]))
+        kept = gt_turns(
+            src.path,
+            src.poses,
+            src.order,
+            tuple((w.start, w.stride, w.length) for w in r["windows"]),
+        )
         assert all(t <= TURN_THRESHOLD for t in kept)
         dropped = [w for w in e["windows"] if w not in r["windows"]]
-        out = gt_turns(src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in dropped))
+        out = gt_turns(
+            src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in dropped)
+        )
         assert all(t > TURN_THRESHOLD for t in out)
 
 
@@ -321,13 +389,30 @@ def test_build_and_ls_report_the_distinct_real_subtrajectories(tmp_path, shared_
     from controlbench.sources import discover_sources
 
     spec = tmp_path / "s.toml"
-    spec.write_text('version = 1\nname = "x"\n[format]\nsize = 32\n[real]\ncount = 500\nstrides = [1]\n'
-                    'sources = ["juice", "re10k_0bf152ef84195293", "llff_fern"]\n')
-    assert cb_main(["build", str(spec), "--out", str(tmp_path / "suite"), "--quiet",
-                    "--real-root", str(shared_data / "real_static")]) == 0
+    spec.write_text(
+        'version = 1\nname = "x"\n[format]\nsize = 32\n[real]\ncount = 500\nstrides = [1]\n'
+        'sources = ["juice", "re10k_0bf152ef84195293", "llff_fern"]\n'
+    )
+    assert (
+        cb_main(
+            [
+                "build",
+                str(spec),
+                "--out",
+                str(tmp_path / "suite"),
+                "--quiet",
+                "--real-root",
+                str(shared_data / "real_static"),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
-    # 64 juice frames hold one 49-frame run; the 25-frame clip is too short, the 20 fern views a view set
-    assert "public real: 1 distinct sub-trajectories planned of 500 asked for; 1 distinct ones" in out
+    # 64 juice frames hold one 49-frame run; the 25-frame clip is too short, the 20 fern views a
+    # view set
+    assert (
+        "public real: 1 distinct sub-trajectories planned of 500 asked for; 1 distinct ones" in out
+    )
     rows = [r for r in read_manifest(tmp_path / "suite") if r["family"] == "public_real"]
     assert len(rows) == 1 and "juice" in rows[0]["clip_id"]
     assert cb_main(["ls", "--real-root", str(shared_data / "real_static")]) == 0

@@ -1,4 +1,5 @@
-"""Controls: identities at strength 0, closed-form behaviour, ground truth transformed or undefined."""
+"""Controls: identities at strength 0, closed-form behaviour, ground truth transformed or
+undefined."""
 
 import cv2
 import numpy as np
@@ -55,14 +56,18 @@ def test_shuffled_is_a_permutation(small_orbit):
 
 
 def test_zoom_has_no_parallax_and_the_lateral_warp_no_homography():
-    """A zoom into one frame is a homography between its frames (a focal change, no parallax); so was a
-    uniform lateral shift (bands = 0), which a panning camera makes; rows sliding in opposite directions
-    are not."""
+    """A zoom into one frame is a homography between its frames (a focal change, no parallax); so
+    was a uniform lateral shift (bands = 0), which a panning camera makes; rows sliding in opposite
+    directions are not."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
 
-    frames, gt = render_clip("indoor_room", 2, PathSpec("orbit", "slow", 9, seed=2), RenderSpec(128, 2))
+    frames, gt = render_clip(
+        "indoor_room", 2, PathSpec("orbit", "slow", 9, seed=2), RenderSpec(128, 2)
+    )
     zoom, _ = apply_control("digital_zoom", frames, gt, {"strength": 0.4, "still": 1.0}, seed=0)
-    uniform, _ = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "bands": 0.0, "still": 1.0}, seed=0)
+    uniform, _ = apply_control(
+        "lateral_warp", frames, gt, {"strength": 0.3, "bands": 0.0, "still": 1.0}, seed=0
+    )
     bands, _ = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "still": 1.0}, seed=0)
     for out in (zoom, uniform):
         for t in (0, 4, 7):
@@ -71,7 +76,10 @@ def test_zoom_has_no_parallax_and_the_lateral_warp_no_homography():
     # the source orbit itself has parallax: a single homography explains it worse
     res_src, _ = homography_residual(frames[0], frames[8])
     assert homography_residual(zoom[0], zoom[8])[0] < res_src
-    assert homography_residual(bands[0], bands[8])[0] > 2 * homography_residual(uniform[0], uniform[8])[0]
+    assert (
+        homography_residual(bands[0], bands[8])[0]
+        > 2 * homography_residual(uniform[0], uniform[8])[0]
+    )
 
 
 def test_zoom_gt_is_a_focal_change(small_orbit):
@@ -86,26 +94,33 @@ def test_zoom_gt_is_a_focal_change(small_orbit):
 
 def test_lateral_gt_flow(small_orbit):
     frames, gt = small_orbit
-    out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2, "still": 1.0}, seed=1)
+    out, g = apply_control(
+        "lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2, "still": 1.0}, seed=1
+    )
     assert np.allclose(g.T_w2c, gt.T_w2c[0]) and "image-space" in g.notes["cameras"]
     t = 10
     assert np.abs(backward_warp(out[t + 1], g.flow[t]) - out[t])[g.flow_valid[t]].mean() < 4
 
 
 def test_zoom_of_a_moving_clip_is_its_acquisition_with_growing_focal(small_orbit):
-    """Zooming every frame keeps the source's poses and scales the focal length: frame t of the control
-    is frame t of the source seen through K_t = diag(z_t, z_t, 1) K about the principal point."""
+    """Zooming every frame keeps the source's poses and scales the focal length: frame t of the
+    control is frame t of the source seen through K_t = diag(z_t, z_t, 1) K about the principal
+    point."""
     frames, gt = small_orbit
     out, g = apply_control("digital_zoom", frames, gt, {"strength": 0.5})
     z = g.K[:, 0, 0] / gt.K[:, 0, 0]
-    assert np.allclose(z, 1 + 0.5 * np.linspace(0, 1, len(frames))) and np.allclose(g.T_w2c, gt.T_w2c)
+    assert np.allclose(z, 1 + 0.5 * np.linspace(0, 1, len(frames))) and np.allclose(
+        g.T_w2c, gt.T_w2c
+    )
     assert g.flow is None and np.array_equal(out[0], frames[0])
     t, c = 30, np.array(frames.shape[1:3][::-1]) / 2.0
     # the source pixel at x lands at c + z (x - c) in the control: sample the centre region
     ys, xs = np.mgrid[20:44, 20:44]
     src = frames[t][ys, xs].astype(float)
-    dst = out[t][np.round(c[1] + z[t] * (ys + 0.5 - c[1]) - 0.5).astype(int),
-                 np.round(c[0] + z[t] * (xs + 0.5 - c[0]) - 0.5).astype(int)].astype(float)
+    dst = out[t][
+        np.round(c[1] + z[t] * (ys + 0.5 - c[1]) - 0.5).astype(int),
+        np.round(c[0] + z[t] * (xs + 0.5 - c[0]) - 0.5).astype(int),
+    ].astype(float)
     assert np.abs(src - dst).mean() < 12
 
 
@@ -114,7 +129,10 @@ def test_lateral_warp_of_a_moving_clip_keeps_the_source_cameras(small_orbit):
     out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
     assert np.allclose(g.T_w2c, gt.T_w2c) and np.allclose(g.K, gt.K) and g.flow is None
     mid = len(frames) // 2  # the warp is centred on the clip's middle
-    assert not np.array_equal(out[-1], frames[-1]) and np.abs(out[mid].astype(int) - frames[mid]).mean() < 8
+    assert (
+        not np.array_equal(out[-1], frames[-1])
+        and np.abs(out[mid].astype(int) - frames[mid]).mean() < 8
+    )
 
 
 def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):
@@ -136,7 +154,9 @@ def test_tps_fits_control_points_exactly():
     aff = src @ np.array([[0.1, 0.2], [-0.3, 0.05]]) + 1.5
     c2 = tps_fit(src, aff, reg=0)
     q = rng.uniform(0, 100, (20, 2))
-    assert np.allclose(tps_eval(src, c2, q), q @ np.array([[0.1, 0.2], [-0.3, 0.05]]) + 1.5, atol=1e-6)
+    assert np.allclose(
+        tps_eval(src, c2, q), q @ np.array([[0.1, 0.2], [-0.3, 0.05]]) + 1.5, atol=1e-6
+    )
 
 
 def test_tps_warp_moves_foreground_not_background(small_orbit):
@@ -154,7 +174,10 @@ def test_occlusion_swap_invalidates_patch_flow(small_orbit):
     frames, gt = small_orbit
     out, g = apply_control("occlusion_swap", frames, gt, seed=5)
     assert g.flow_valid.sum() < gt.flow_valid.sum()
-    assert np.abs(out[24].astype(int) - out[23]).sum() > np.abs(frames[24].astype(int) - frames[23]).sum()
+    assert (
+        np.abs(out[24].astype(int) - out[23]).sum()
+        > np.abs(frames[24].astype(int) - frames[23]).sum()
+    )
 
 
 def test_params_are_validated():
@@ -173,27 +196,42 @@ def test_controls_are_pure(small_orbit):
 
 
 def _warped_flow(gt, d, t):
-    """The flow of a lateral-warped moving clip from frame t to t+1, its depth and valid mask, in the warped
-    frame's pixels: the pixel q = (x, y) shows source pixel p = (x - d_t(y), y), which moves by the source
-    flow F(p) and is shown at p + F(p) + (d_{t+1}(y + F_y), 0)."""
+    """The flow of a lateral-warped moving clip from frame t to t+1, its depth and valid mask, in
+    the warped frame's pixels: the pixel q = (x, y) shows source pixel p = (x - d_t(y), y), which
+    moves by the source flow F(p) and is shown at p + F(p) + (d_{t+1}(y + F_y), 0)."""
     import cv2
 
     h, w = gt.depth.shape[1:]
     jj, ii = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     px = jj - d[t][:, None]
-    F = np.stack([cv2.remap(gt.flow[t][..., c].astype(np.float32), px, ii, cv2.INTER_LINEAR) for c in range(2)], -1)
+    F = np.stack(
+        [
+            cv2.remap(gt.flow[t][..., c].astype(np.float32), px, ii, cv2.INTER_LINEAR)
+            for c in range(2)
+        ],
+        -1,
+    )
     Z = cv2.remap(gt.depth[t].astype(np.float32), px, ii, cv2.INTER_NEAREST)
-    V = cv2.remap(gt.flow_valid[t].astype(np.uint8), px, ii, cv2.INTER_NEAREST).astype(bool) & (px >= 0) & (px <= w - 1)
-    F[..., 0] += np.interp((ii + F[..., 1]).ravel(), np.arange(h), d[t + 1]).reshape(h, w) - d[t][:, None]
+    V = (
+        cv2.remap(gt.flow_valid[t].astype(np.uint8), px, ii, cv2.INTER_NEAREST).astype(bool)
+        & (px >= 0)
+        & (px <= w - 1)
+    )
+    F[..., 0] += (
+        np.interp((ii + F[..., 1]).ravel(), np.arange(h), d[t + 1]).reshape(h, w) - d[t][:, None]
+    )
     return F, Z, V
 
 
-@pytest.mark.parametrize("scene, path", [("object_centric", "orbit"), ("indoor_room", "lateral"),
-                                         ("outdoor_street", "dolly")])
+@pytest.mark.parametrize(
+    "scene, path",
+    [("object_centric", "orbit"), ("indoor_room", "lateral"), ("outdoor_street", "dolly")],
+)
 def test_no_rigid_camera_explains_the_lateral_warp(scene, path):
-    """With the procedural ground truth (depth, flow, cameras), the best rigid camera motion explains a
-    static scene's flow exactly and a uniform shift nearly so (a pan makes it), but not rows sliding in
-    opposite directions: the lateral warp's residual is several times the uniform shift's."""
+    """With the procedural ground truth (depth, flow, cameras), the best rigid camera motion
+    explains a static scene's flow exactly and a uniform shift nearly so (a pan makes it), but not
+    rows sliding in opposite directions: the lateral warp's residual is several times the uniform
+    shift's."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
     from controlbench.transforms import lateral_displacement
     from geot2v.geometry import rigid_flow_residual
@@ -201,13 +239,20 @@ def test_no_rigid_camera_explains_the_lateral_warp(scene, path):
     frames, gt = render_clip(scene, 0, PathSpec(path, "slow", 49, seed=0), RenderSpec(64, 2))
     h, w = frames.shape[1:3]
     ts = range(0, 48, 6)
-    source = np.median([rigid_flow_residual(gt.flow[t], gt.depth[t], gt.K[t], gt.flow_valid[t]) for t in ts])
+    source = np.median(
+        [rigid_flow_residual(gt.flow[t], gt.depth[t], gt.K[t], gt.flow_valid[t]) for t in ts]
+    )
     res = {}
-    # 0: the former uniform shift; 2: bands sliding apart; "one way": bands sliding one way, unevenly
+    # 0: the former uniform shift; 2: bands sliding apart; "one way": bands sliding one way,
+    # unevenly
     for key, bands, opposed in ((0.0, 0.0, 1.0), (2.0, 2.0, 1.0), ("one way", 2.0, 0.0)):
         d = lateral_displacement(h, w, 49, 0.5, bands, 0.0, opposed=opposed)[..., 0]
-        res[key] = np.median([rigid_flow_residual(*_warped_flow(gt, d, t)[:2], gt.K[t], _warped_flow(gt, d, t)[2])
-                              for t in ts])
+        res[key] = np.median(
+            [
+                rigid_flow_residual(*_warped_flow(gt, d, t)[:2], gt.K[t], _warped_flow(gt, d, t)[2])
+                for t in ts
+            ]
+        )
     assert source < 0.02 and res[0.0] < 0.15
     assert res[2.0] > 0.25 and res[2.0] > 3 * res[0.0], (source, res)
     assert res["one way"] > 2 * res[0.0], (source, res)

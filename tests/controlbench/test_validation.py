@@ -18,17 +18,26 @@ def estimated(tmp_path_factory, shared_data):
     from controlbench.suite import build_suite, load_spec
 
     root = tmp_path_factory.mktemp("estimated")
-    build_suite(load_spec("smoke-estimated"), root / "suite", real_root=str(shared_data / "real_static"), progress=False)
+    build_suite(
+        load_spec("smoke-estimated"),
+        root / "suite",
+        real_root=str(shared_data / "real_static"),
+        progress=False,
+    )
     rc = run_validation(root / "suite", "smoke:camera=colmap", out=root / "validate", workers=2)
     return root, rc, json.loads((root / "validate" / "validation.json").read_text())
 
 
 def _powered_findings() -> set[str]:
-    """The required claims the committed powered estimated-camera validation does not pass (failed or
-    underpowered), each with a finding in its README: a smoke suite is not asked to show them."""
+    """The required claims the committed powered estimated-camera validation does not pass (failed
+    or underpowered), each with a finding in its README: a smoke suite is not asked to show them."""
     from pathlib import Path
 
-    doc = json.loads((Path(__file__).parents[2] / "reports/controlbench/estimated-cpu/validation.json").read_text())
+    doc = json.loads(
+        (
+            Path(__file__).parents[2] / "reports/controlbench/estimated-cpu/validation.json"
+        ).read_text()
+    )
     return set(doc["failed_required"]) | set(doc["underpowered_required"])
 
 
@@ -42,13 +51,20 @@ def _by_family(root):
 
 @pytest.mark.realdata
 def test_estimated_camera_validation_judges_every_claim(estimated):
-    """With COLMAP cameras nothing holds by construction: the frozen checks (the CEMR collapse included) are
-    judged, not skipped, and the zoom and lateral warp raise apparent flow against their source."""
+    """With COLMAP cameras nothing holds by construction: the frozen checks (the CEMR collapse
+    included) are judged, not skipped, and the zoom and lateral warp raise apparent flow against
+    their source."""
     root, rc, v = estimated
     assert v["preset"] == "smoke:camera=colmap" and v["backends"]["camera"] == "colmap"
     res = {r["id"]: r for r in v["expectations"]}
-    for eid in ("frozen.flow_zero", "frozen.gated_out", "frozen.cemr_collapses", "frozen.e_med_lowest",
-                "digital_zoom.flow_rises", "lateral_warp.e_med_rises"):
+    for eid in (
+        "frozen.flow_zero",
+        "frozen.gated_out",
+        "frozen.cemr_collapses",
+        "frozen.e_med_lowest",
+        "digital_zoom.flow_rises",
+        "lateral_warp.e_med_rises",
+    ):
         # one clip a family: the direction holds, and the verdict says it is too few to vouch
         assert res[eid]["status"] == "underpowered" and res[eid]["holds"], (eid, res[eid])
     for r in v["expectations"]:  # a required claim is never set aside for the camera backend
@@ -64,22 +80,31 @@ def test_estimated_camera_validation_judges_every_claim(estimated):
 
 
 def test_smoke_suite_validates_every_direction_and_is_underpowered(validated):
-    """The smoke suite shows that the pipeline runs and every required direction holds; with one or two
-    clips a family it is underpowered, so it can never vouch for a report."""
+    """The smoke suite shows that the pipeline runs and every required direction holds; with one or
+    two clips a family it is underpowered, so it can never vouch for a report."""
     root, rc = validated
     v = json.loads((root / "validate" / "validation.json").read_text())
-    # without the shared real data the suite has no public-real clip, so that required claim has none
+    # without the shared real data the suite has no public-real clip, so that required claim has
+    # none
     no_real = [] if DATA.exists() else ["public_real.active"]
-    assert rc == (FAILED if no_real else UNDERPOWERED) and not v["passed"] and v["underpowered_required"]
+    assert (
+        rc == (FAILED if no_real else UNDERPOWERED)
+        and not v["passed"]
+        and v["underpowered_required"]
+    )
     assert v["failed_required"] == no_real
     for r in v["expectations"]:
         base_id = r["id"].replace("_procedural.", ".")
         if r["required"] and r["id"] not in no_real and base_id not in POWERED_FINDINGS:
-            assert r["status"] in ("pass", "not_applicable") or (r["status"] == "underpowered" and r["holds"]), r
+            assert r["status"] in ("pass", "not_applicable") or (
+                r["status"] == "underpowered" and r["holds"]
+            ), r
     assert v["preset"] == "smoke" and v["backends"]["camera"] == "oracle"
     assert v["stage_versions"] == STAGE_VERSIONS and v["code"]["git"]
     assert v["split"]["split"] == "all" and all(k["kind"] for k in v["split"]["sources"].values())
-    assert (root / "validate" / "validation.md").exists() and (root / "validate" / "family_cemr.png").exists()
+    assert (root / "validate" / "validation.md").exists() and (
+        root / "validate" / "family_cemr.png"
+    ).exists()
 
 
 def test_semantics_static_scene_with_oracle_cameras(validated):
@@ -95,8 +120,11 @@ def test_semantics_controls_against_their_source(validated):
     df, fam = _by_family(validated[0])
     ids = df.set_index("clip_id")
     # (the lateral warp's flow rise is a finding of the powered validation, not asserted here)
-    for family, metric in (("texture_repaint_procedural", "e_med"), ("tps_warp_procedural", "sf_gap"),
-                           ("lateral_warp_procedural", "e_med")):
+    for family, metric in (
+        ("texture_repaint_procedural", "e_med"),
+        ("tps_warp_procedural", "sf_gap"),
+        ("lateral_warp_procedural", "e_med"),
+    ):
         for _, r in fam[family].iterrows():
             assert r[metric] > ids.loc[r["base_clip_id"], metric], (family, metric)
 
@@ -105,20 +133,24 @@ def test_semantics_frozen(validated):
     df, fam = _by_family(validated[0])
     f = fam["frozen_procedural"].iloc[0]
     assert f["flow"] < 0.26 and not f["active"] and "low_evidence" in f["flags"]
-    # no motion evidence: with oracle cameras the static render is frozen too, and both flows are noise (codec
-    # noise ~0.003 px/frame against an exactly still render), under CEMR's floor: the pair collapses to -1
+    # no motion evidence: with oracle cameras the static render is frozen too, and both flows are
+    # noise (codec noise ~0.003 px/frame against an exactly still render), under CEMR's floor: the
+    # pair collapses to -1
     assert f["cemr"] == -1.0
 
 
 def test_validation_stopped_early_judges_nothing_and_resumes(validated, tmp_path):
-    """``validate --until STAGE`` / ``--first N`` profile part of the suite and write no verdict; the
-    full command later resumes that run (the CPU-then-GPU workflow of the offline preset)."""
+    """``validate --until STAGE`` / ``--first N`` profile part of the suite and write no verdict;
+    the full command later resumes that run (the CPU-then-GPU workflow of the offline preset)."""
     from controlbench.expectations import run_validation
     from geot2v.io.atomic import read_json
 
     root, _ = validated
     out = tmp_path / "v"
-    assert run_validation(root / "suite", RunSpec.build("smoke", until="ingest"), out=out, first=2) == 0
+    assert (
+        run_validation(root / "suite", RunSpec.build("smoke", until="ingest"), out=out, first=2)
+        == 0
+    )
     assert not (out / "validation.json").exists()
     rows = read_json(out / "manifest_rows.json")
     assert len(rows) > 2 and len(list(out.glob("clips/**/profile.json"))) == 2

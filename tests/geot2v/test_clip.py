@@ -1,6 +1,5 @@
 """The fair format: temporal policy, spatial crop, the Clip record."""
 
-
 import numpy as np
 import pytest
 from hypothesis import given
@@ -14,8 +13,14 @@ from tests.helpers import random_frames
 
 @pytest.mark.parametrize(
     "n,fps,expect_policy",
-    [(49, 8.0, "head"), (400, 60.0, "head"), (300, 60.0, "uniform"), (16, 8.0, "uniform"), (20, 1.0, "head"),
-     (5, 1.0, "uniform")],
+    [
+        (49, 8.0, "head"),
+        (400, 60.0, "head"),
+        (300, 60.0, "uniform"),
+        (16, 8.0, "uniform"),
+        (20, 1.0, "head"),
+        (5, 1.0, "uniform"),
+    ],
 )
 def test_temporal_policy_auto(n, fps, expect_policy):
     idx, how = temporal_indices(n, fps, FairFormat())
@@ -74,7 +79,12 @@ def test_native_temporal_policy_keeps_every_frame_at_its_rate():
     f = to_fair_format(c, FairFormat(temporal="native", spatial="native"))
     assert f.fps == 10.0 and np.array_equal(f.frames, c.frames)
     ff = f.meta["fair_format"]
-    assert ff["n_frames"] == 20 and ff["fps"] == 10.0 and ff["temporal_applied"] == "native" and ff["size"] == 30
+    assert (
+        ff["n_frames"] == 20
+        and ff["fps"] == 10.0
+        and ff["temporal_applied"] == "native"
+        and ff["size"] == 30
+    )
 
 
 def test_aspect_policy_keeps_the_whole_frame():
@@ -85,14 +95,22 @@ def test_aspect_policy_keeps_the_whole_frame():
         FairFormat(spatial="stretch")
 
 
-@given(h=st.integers(8, 400), w=st.integers(8, 400), size=st.integers(8, 300),
-       spatial=st.sampled_from(SPATIAL_POLICIES), u=st.floats(0, 1), v=st.floats(0, 1))
+@given(
+    h=st.integers(8, 400),
+    w=st.integers(8, 400),
+    size=st.integers(8, 300),
+    spatial=st.sampled_from(SPATIAL_POLICIES),
+    u=st.floats(0, 1),
+    v=st.floats(0, 1),
+)
 def test_intrinsics_follow_the_pixels(h, w, size, spatial, u, v):
-    """A scene point's pixel in the source, carried through the format's resize and crop, is where the
-    mapped intrinsics project it: one map for frames and cameras (closed form of resize + offset)."""
+    """A scene point's pixel in the source, carried through the format's resize and crop, is where
+    the mapped intrinsics project it: one map for frames and cameras (closed form of resize +
+    offset)."""
     sm = SpatialMap.of((h, w), FairFormat(size=size, spatial=spatial))
     K = np.array([[1.3 * w, 0, w / 2], [0, 1.3 * w, h / 2], [0, 0, 1.0]])
-    X = np.linalg.inv(K) @ np.array([u * w, v * h, 1.0]) * 2.5  # the point seen at source pixel (u w, v h)
+    # the point seen at source pixel (u w, v h)
+    X = np.linalg.inv(K) @ np.array([u * w, v * h, 1.0]) * 2.5
     p = sm.intrinsics(K) @ X
     (nh, nw), (y0, x0) = sm.resized, sm.offset
     assert np.allclose(p[:2] / p[2], [u * w * nw / w - x0, v * h * nh / h - y0])

@@ -1,6 +1,5 @@
 """Similarity transforms of camera models."""
 
-
 import numpy as np
 
 
@@ -17,8 +16,10 @@ def test_reference_frame_keeps_every_projection():
     T2, P2, s = to_reference_frame(T, pts, ref=1)
     assert np.allclose(T2[1], np.eye(4)[:3]) and np.isnan(T2[4]).all()
     assert np.isclose(np.median(np.linalg.norm(P2, axis=1)), 1.0)
-    assert np.isclose(s * np.linalg.norm(np.diff(camera_centers(T[:2]), axis=0)),
-                      np.linalg.norm(np.diff(camera_centers(T2[:2]), axis=0)))
+    assert np.isclose(
+        s * np.linalg.norm(np.diff(camera_centers(T[:2]), axis=0)),
+        np.linalg.norm(np.diff(camera_centers(T2[:2]), axis=0)),
+    )
     for i in (0, 1, 2, 3, 5):
         uv, z = project(K, T[i], pts)
         uv2, z2 = project(K, T2[i], P2)

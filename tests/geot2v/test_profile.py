@@ -17,8 +17,8 @@ from tests.helpers import FIX
 
 
 def test_profile_pack_gives_each_clip_thread_its_share_of_the_cores():
-    """While the clips' own stages run on threads, each thread's torch and OpenCV kernels use its share
-    of the cores (not every core each); afterwards the process has all of them back."""
+    """While the clips' own stages run on threads, each thread's torch and OpenCV kernels use its
+    share of the cores (not every core each); afterwards the process has all of them back."""
     import cv2
 
     from geot2v.profile import profile_pack
@@ -34,7 +34,8 @@ def test_profile_pack_gives_each_clip_thread_its_share_of_the_cores():
 
         assert profile_pack([(None, clip(k)) for k in range(2)]) == [{"torch": 2, "cv2": 2}] * 2
         assert (torch.get_num_threads(), cv2.getNumThreads()) == (4, 4)
-        assert profile_pack([(None, clip(0))]) == [{"torch": 4, "cv2": 4}]  # one clip: no threads, every core
+        # one clip: no threads, every core
+        assert profile_pack([(None, clip(0))]) == [{"torch": 4, "cv2": 4}]
     finally:
         torch.set_num_threads(was)
         cv2.setNumThreads(cv_was)
@@ -42,7 +43,8 @@ def test_profile_pack_gives_each_clip_thread_its_share_of_the_cores():
 
 def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
     """profile_pack's per-clip stages (here: generators that finish before any fit) run on several
-    threads; results keep the order of the items, and a clip that raises is that clip's result only."""
+    threads; results keep the order of the items, and a clip that raises is that clip's result
+    only."""
     import threading
 
     from geot2v.profile import profile_pack
@@ -64,27 +66,46 @@ def test_profile_pack_runs_the_clips_own_stages_on_threads_in_order():
 
 
 def test_profile_until_stops_and_resumes(tmp_path):
-    """--until cameras stops after that stage (marked retry, not ok); a rerun finishes from the cache."""
+    """--until cameras stops after that stage (marked retry, not ok); a rerun finishes from the
+    cache."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
     from geot2v.profile import Profiler
     from geot2v.runspec import RunSpec
 
     preset = "smoke"
-    _, gt_small = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1))
-    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 1))
+    _, gt_small = render_clip(
+        "object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(32, 1)
+    )
+    frames, gt = render_clip(
+        "object_centric", 0, PathSpec("orbit", "fast", 49, seed=0), RenderSpec(64, 1)
+    )
     write_png_folder(tmp_path / "clip", frames)
     gt_small.save(tmp_path / "gt_small.npz")  # a ground truth that does not belong to these frames
-    bad = Profiler(preset, out=tmp_path / "bad").run(tmp_path / "clip", gt_path=tmp_path / "gt_small.npz").to_dict()
-    assert bad["status"]["failed_stage"] == "ingest" and "32x32 depth maps for 64x64" in bad["status"]["reason"]
+    bad = (
+        Profiler(preset, out=tmp_path / "bad")
+        .run(tmp_path / "clip", gt_path=tmp_path / "gt_small.npz")
+        .to_dict()
+    )
+    assert (
+        bad["status"]["failed_stage"] == "ingest"
+        and "32x32 depth maps for 64x64" in bad["status"]["reason"]
+    )
     gt.save(tmp_path / "gt.npz")
-    p1 = Profiler(RunSpec.build(preset, until="cameras"), out=tmp_path / "out").run(tmp_path / "clip",
-                                                                               gt_path=tmp_path / "gt.npz").to_dict()
+    p1 = (
+        Profiler(RunSpec.build(preset, until="cameras"), out=tmp_path / "out")
+        .run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
+        .to_dict()
+    )
     st = p1["status"]
     assert not st["ok"] and st["retry"] and st["stopped_after"] == "cameras"
     assert st["completed"] == ["ingest", "flow", "evidence", "cameras"] and "fit" in st["skipped"]
     cached = sorted(p.name.split("-")[0] for p in (tmp_path / "out" / "stages").iterdir())
     assert "cameras" in cached and "fit" not in cached
-    p2 = Profiler(preset, out=tmp_path / "out").run(tmp_path / "clip", gt_path=tmp_path / "gt.npz").to_dict()
+    p2 = (
+        Profiler(preset, out=tmp_path / "out")
+        .run(tmp_path / "clip", gt_path=tmp_path / "gt.npz")
+        .to_dict()
+    )
     assert p2["status"]["ok"] and p2["metrics"]["flow"] == p1["metrics"]["flow"]
     from geot2v.io.atomic import read_json
     from geot2v.schema import validate
@@ -113,8 +134,22 @@ def test_code_hash_names_the_sources_that_ran(tmp_path):
 def test_profile_records_the_preset_settings(tmp_path):
     from geot2v.io.atomic import read_json
 
-    rc = geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--set", "train.iterations=100",
-                      "--heldout-every", "4", "--out", str(tmp_path / "o"), "--until", "ingest"])
+    rc = geot2v_main(
+        [
+            "profile",
+            str(FIX / "frames"),
+            "--preset",
+            "smoke",
+            "--set",
+            "train.iterations=100",
+            "--heldout-every",
+            "4",
+            "--out",
+            str(tmp_path / "o"),
+            "--until",
+            "ingest",
+        ]
+    )
     assert rc == 0  # stopped after ingest as asked: not ok, no failure
     prov = read_json(tmp_path / "o" / "profile.json")["provenance"]
     assert prov["preset"] == "smoke:heldout_every=4,train.iterations=100"
@@ -127,8 +162,21 @@ def test_a_corrupt_stage_cache_is_named_discarded_and_recomputed(tiny_profile, t
     for stage in ("flow", "cameras"):
         f = next((out / "stages").glob(f"{stage}-*.npz"))
         f.write_bytes(f.read_bytes()[:100])  # truncated
-    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
-                        "--out", str(out)]) == 0
+    assert (
+        geot2v_main(
+            [
+                "profile",
+                str(FIX / "frames"),
+                "--preset",
+                "smoke",
+                "--gt",
+                str(FIX / "gt.npz"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     again = json.loads((out / "profile.json").read_text())
     notes = " ".join(again["status"]["notes"])
     assert "unreadable stage cache discarded" in notes and "cameras-" in notes and "flow-" in notes
@@ -138,8 +186,9 @@ def test_a_corrupt_stage_cache_is_named_discarded_and_recomputed(tiny_profile, t
 
 
 def test_a_foreign_fit_checkpoint_is_not_a_result(tiny_profile, tmp_path):
-    """The fit's codec (a weights-only torch checkpoint) refuses a file that is not one: the cache discards
-    it (and names it) instead of handing the stage a broken fit; the real checkpoint beside it loads."""
+    """The fit's codec (a weights-only torch checkpoint) refuses a file that is not one: the cache
+    discards it (and names it) instead of handing the stage a broken fit; the real checkpoint beside
+    it loads."""
     from types import SimpleNamespace
 
     from geot2v.presets import get_preset
@@ -163,16 +212,23 @@ def test_a_new_input_in_an_old_folder_leaves_none_of_the_old_files(tiny_profile,
     out = tmp_path / "p"
     shutil.copytree(tiny_profile, out)
     assert (out / "contact_sheet.png").exists() and (out / "colmap").exists()
-    assert geot2v_main(["profile", str(tmp_path / "other.mp4"), "--preset", "smoke", "--out", str(out)]) == 1
+    assert (
+        geot2v_main(
+            ["profile", str(tmp_path / "other.mp4"), "--preset", "smoke", "--out", str(out)]
+        )
+        == 1
+    )
     prof = json.loads((out / "profile.json").read_text())
-    assert prof["status"]["failed_stage"] == "ingest" and prof["input"]["source"].endswith("other.mp4")
+    assert prof["status"]["failed_stage"] == "ingest" and prof["input"]["source"].endswith(
+        "other.mp4"
+    )
     for name in ("contact_sheet.png", "previews.npz", "gaussians.ply", "colmap"):
         assert not (out / name).exists(), name
 
 
 def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, monkeypatch):
-    """A run that dies mid-way (here: a bug's exception in the fit stage) leaves the record that says so,
-    not the previous run's ok one."""
+    """A run that dies mid-way (here: a bug's exception in the fit stage) leaves the record that
+    says so, not the previous run's ok one."""
     from geot2v.profile import Profiler
 
     out = tmp_path / "p"
@@ -183,11 +239,16 @@ def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, mo
         raise KeyError("a bug")
         yield  # unreachable: a generator, like the real stage
 
-
     import geot2v.profile
 
-    monkeypatch.setattr(geot2v.profile, "STAGES", tuple(dataclasses.replace(s, run=boom) if s.name == "fit" else s
-                                                        for s in geot2v.profile.STAGES))
+    monkeypatch.setattr(
+        geot2v.profile,
+        "STAGES",
+        tuple(
+            dataclasses.replace(s, run=boom) if s.name == "fit" else s
+            for s in geot2v.profile.STAGES
+        ),
+    )
     with pytest.raises(KeyError):
         Profiler("smoke", out=out).run(str(FIX / "frames"), gt_path=str(FIX / "gt.npz"))
     st = json.loads((out / "profile.json").read_text())["status"]
@@ -195,7 +256,10 @@ def test_an_interrupted_run_never_leaves_an_ok_record(tiny_profile, tmp_path, mo
     # the record says how far the run got: what a panel's progress shows for a clip in flight
     from geot2v.panel.run import running_stage
 
-    assert st["completed"] == ["ingest", "flow", "evidence", "cameras", "trajectory"] and running_stage(out) == "p: fit"
+    assert (
+        st["completed"] == ["ingest", "flow", "evidence", "cameras", "trajectory"]
+        and running_stage(out) == "p: fit"
+    )
     assert running_stage(tiny_profile) is None  # a finished record
 
 
@@ -214,13 +278,17 @@ def test_input_flags_reach_the_profile_and_the_panel_table(tmp_path):
 
     run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
     st = json.loads((tmp_path / "run/clips/t/profile.json").read_text())["status"]
-    assert {"upscaled_input", "short_input"} <= set(st["flags"]) and any("10x10" in n for n in st["notes"])
+    assert {"upscaled_input", "short_input"} <= set(st["flags"]) and any(
+        "10x10" in n for n in st["notes"]
+    )
 
     row = pd.read_parquet(tmp_path / "run" / "panel.parquet").iloc[0]
     assert row["upscaled_input"] and row["short_input"] and not row["truncated_input"]
 
 
-def test_a_prompt_gets_its_family_judged_on_the_estimated_path_and_the_record_fits_the_schema(tmp_path):
+def test_a_prompt_gets_its_family_judged_on_the_estimated_path_and_the_record_fits_the_schema(
+    tmp_path,
+):
     """The fixture is an orbit: an orbit prompt complies (translation in scene-depth units, from the
     backend's points), a roll prompt does not, and both records are valid profile.json."""
     from geot2v.io.atomic import read_json
@@ -229,8 +297,22 @@ def test_a_prompt_gets_its_family_judged_on_the_estimated_path_and_the_record_fi
     got = {}
     for prompt in ("the camera slowly orbits around a small still life", "a dramatic barrel roll"):
         out = tmp_path / prompt.split()[3]
-        geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
-                     "--prompt", prompt, "--until", "trajectory", "--out", str(out)])
+        geot2v_main(
+            [
+                "profile",
+                str(FIX / "frames"),
+                "--preset",
+                "smoke",
+                "--gt",
+                str(FIX / "gt.npz"),
+                "--prompt",
+                prompt,
+                "--until",
+                "trajectory",
+                "--out",
+                str(out),
+            ]
+        )
         prof = read_json(out / "profile.json")
         assert validate(prof) == []
         got[prof["prompt_family"]["family"]] = prof["prompt_family"]
@@ -240,8 +322,9 @@ def test_a_prompt_gets_its_family_judged_on_the_estimated_path_and_the_record_fi
 
 
 def test_the_deformation_discipline_flag_follows_the_presets_thresholds(tiny_profile, tmp_path):
-    """The smoke preset's calibrated thresholds leave the fixture orbit (a static scene) unflagged; thresholds
-    it exceeds (set as data, in the preset's name and hash) raise the flag, with its note, on the same fit."""
+    """The smoke preset's calibrated thresholds leave the fixture orbit (a static scene) unflagged;
+    thresholds it exceeds (set as data, in the preset's name and hash) raise the flag, with its
+    note, on the same fit."""
     from geot2v.metrics.discipline import FLAG, SMOKE_DISCIPLINE
 
     base = json.loads((tiny_profile / "profile.json").read_text())
@@ -249,18 +332,43 @@ def test_the_deformation_discipline_flag_follows_the_presets_thresholds(tiny_pro
     assert base["gate"]["active"] and FLAG not in base["status"]["flags"]
     assert m["e_deform"] < SMOKE_DISCIPLINE.e_deform or m["sf_gap"] < SMOKE_DISCIPLINE.sf_gap
     out = tmp_path / "p"
-    shutil.copytree(tiny_profile, out)  # the fit and renders are reused: only the metrics stage runs again
-    below = ["--set", f"discipline.e_deform={m['e_deform'] / 2}", "--set", f"discipline.sf_gap={m['sf_gap'] - 1}"]
-    assert geot2v_main(["profile", str(FIX / "frames"), "--preset", "smoke", "--gt", str(FIX / "gt.npz"),
-                        "--out", str(out), *below]) == 0
+    # the fit and renders are reused: only the metrics stage runs again
+    shutil.copytree(tiny_profile, out)
+    below = [
+        "--set",
+        f"discipline.e_deform={m['e_deform'] / 2}",
+        "--set",
+        f"discipline.sf_gap={m['sf_gap'] - 1}",
+    ]
+    assert (
+        geot2v_main(
+            [
+                "profile",
+                str(FIX / "frames"),
+                "--preset",
+                "smoke",
+                "--gt",
+                str(FIX / "gt.npz"),
+                "--out",
+                str(out),
+                *below,
+            ]
+        )
+        == 0
+    )
     p = json.loads((out / "profile.json").read_text())
-    assert FLAG in p["status"]["flags"] and any("deformation discipline" in n for n in p["status"]["notes"])
-    assert p["metrics"]["e_deform"] == m["e_deform"] and p["provenance"]["config_hash"] != base["provenance"]["config_hash"]
+    assert FLAG in p["status"]["flags"] and any(
+        "deformation discipline" in n for n in p["status"]["notes"]
+    )
+    assert (
+        p["metrics"]["e_deform"] == m["e_deform"]
+        and p["provenance"]["config_hash"] != base["provenance"]["config_hash"]
+    )
 
 
 def test_a_written_profile_reads_back_as_the_record_it_was(tiny_profile, tmp_path):
-    """``read_profile`` is ``write_profile``'s inverse: the typed record (the gate a ``GateResult``, NaN for
-    null) writes back to the same JSON."""
+    """``read_profile`` is ``write_profile``'s inverse: the typed record (the gate a ``GateResult``,
+    NaN for null) writes back to the same JSON."""
     from geot2v.io.profiles import read_profile
     from geot2v.profile import write_profile
     from geot2v.records import GateResult

@@ -1,4 +1,5 @@
-"""The lazy backend registry: names resolve to classes, weights go where a constructor takes them."""
+"""The lazy backend registry: names resolve to classes, weights go where a constructor takes
+them."""
 
 import pytest
 
@@ -22,9 +23,11 @@ TABLE = {"weighted": f"{__name__}:_Weighted", "plain": f"{__name__}:_Plain"}
 
 def test_weights_go_only_to_a_backend_that_loads_them(tmp_path):
     assert build("thing", TABLE, "weighted", tmp_path, k=2).weights_dir == tmp_path
-    assert build("thing", TABLE, "plain", tmp_path, k=2).k == 2  # no weights_dir argument: none passed
+    # no weights_dir argument: none passed
+    assert build("thing", TABLE, "plain", tmp_path, k=2).k == 2
     assert build("thing", TABLE, "weighted", None).weights_dir is None
-    assert get_flow_backend("farneback", tmp_path).name == "farneback"  # a classical flow takes no weights
+    # a classical flow takes no weights
+    assert get_flow_backend("farneback", tmp_path).name == "farneback"
 
 
 def test_an_unknown_name_is_a_typed_error_with_the_near_names():

@@ -5,7 +5,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 seeds = st.integers(0, 2**31 - 1)
-scene_kinds = st.sampled_from(["object_centric", "indoor_room", "outdoor_street", "repeated_structure", "appearance_stress"])
+scene_kinds = st.sampled_from(
+    ["object_centric", "indoor_room", "outdoor_street", "repeated_structure", "appearance_stress"]
+)
 path_families = st.sampled_from(["orbit", "dolly", "lateral", "roll", "tilt"])
 speeds = st.sampled_from(["slow", "fast"])
 strengths = st.floats(0.05, 1.0)
@@ -31,6 +33,8 @@ def camera_paths(draw, min_len=3, max_len=60):
     k = rng.normal(0, 1, (4, 3))
     tt = np.linspace(0, 1, n)[:, None]
     c = k[0] + k[1] * tt + k[2] * tt**2 + 0.05 * rng.normal(0, 1, (n, 3))
-    R = Rotation.from_rotvec(rng.normal(0, 0.3, 3) + np.outer(tt[:, 0], rng.normal(0, 0.5, 3))).as_matrix()
+    R = Rotation.from_rotvec(
+        rng.normal(0, 0.3, 3) + np.outer(tt[:, 0], rng.normal(0, 0.5, 3))
+    ).as_matrix()
     t = -np.einsum("nij,nj->ni", R, c)
     return np.concatenate([R, t[..., None]], 2)

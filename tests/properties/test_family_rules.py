@@ -1,5 +1,5 @@
-"""A8's family rules on ground-truth camera paths: every ControlBench path family is classified as its
-own prompt family, and the rules see motion, not the world's coordinates."""
+"""A8's family rules on ground-truth camera paths: every ControlBench path family is classified as
+its own prompt family, and the rules see motion, not the world's coordinates."""
 
 from __future__ import annotations
 
@@ -10,28 +10,53 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, SPEEDS, PathSpec, build_scene, camera_path
+from controlbench.scenes import (
+    PATH_FAMILIES,
+    SCENE_KINDS,
+    SPEEDS,
+    PathSpec,
+    build_scene,
+    camera_path,
+)
 from controlbench.scenes.render import render_frame
-from geot2v.families import FamilyRules, family_compliance, family_rules, path_family, path_motion, scene_depth
+from geot2v.families import (
+    FamilyRules,
+    family_compliance,
+    family_rules,
+    path_family,
+    path_motion,
+    scene_depth,
+)
 from geot2v.geometry import focal_from_fov, intrinsics, look_at, rot_axis_angle
 
 #: the prompt family each procedural path family stands for (a pan is filed with lateral, as
 #: "pan left/right" is by the prompt parser)
-A8_FAMILY = {"orbit": "orbit", "dolly": "dolly/forward", "lateral": "lateral", "pan": "lateral",
-             "roll": "roll", "tilt": "tilt"}
+A8_FAMILY = {
+    "orbit": "orbit",
+    "dolly": "dolly/forward",
+    "lateral": "lateral",
+    "pan": "lateral",
+    "roll": "roll",
+    "tilt": "tilt",
+}
 SIZE = 24
 
 
 def gt_paths(family: str):
-    """Every scene kind x speed x 4 seeds x (no jitter, small jitter): poses and the GT scene depth of
-    the first view (from the ray caster's hit points, through geot2v's own scene_depth)."""
+    """Every scene kind x speed x 4 seeds x (no jitter, small jitter): poses and the GT scene depth
+    of the first view (from the ray caster's hit points, through geot2v's own scene_depth)."""
     K = intrinsics(focal_from_fov(60.0, SIZE), SIZE, SIZE)
     for kind in SCENE_KINDS:
         sc = build_scene(kind, 0)
         for speed in SPEEDS:
             for seed in range(4):
                 for jitter in (0.0, 0.004):
-                    T = camera_path(PathSpec(family, speed, 49, seed, jitter), sc.eye, sc.target, sc.orbit_center)
+                    T = camera_path(
+                        PathSpec(family, speed, 49, seed, jitter),
+                        sc.eye,
+                        sc.target,
+                        sc.orbit_center,
+                    )
                     _, z, X = render_frame(sc, K, T[0], SIZE, 1)
                     yield (kind, speed, seed, jitter), T, scene_depth(T, X[np.isfinite(z)])
 
@@ -53,7 +78,9 @@ def test_every_ground_truth_path_family_is_classified_as_itself(family):
 
 @pytest.mark.parametrize("family", PATH_FAMILIES)
 def test_ground_truth_paths_comply_with_their_prompt_family(family):
-    comp = [family_compliance(A8_FAMILY[family], T, depth).compliant for _, T, depth in gt_paths(family)]
+    comp = [
+        family_compliance(A8_FAMILY[family], T, depth).compliant for _, T, depth in gt_paths(family)
+    ]
     assert np.mean(comp) >= 0.9
 
 
@@ -86,10 +113,17 @@ def test_thresholds_are_the_rules_data():
 
 
 @settings(max_examples=40, deadline=None)
-@given(family=st.sampled_from(PATH_FAMILIES), seed=st.integers(0, 50),
-       axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: np.linalg.norm(a) > 0.1),
-       angle=st.floats(-np.pi, np.pi), shift=st.tuples(*[st.floats(-100, 100)] * 3), scale=st.floats(0.01, 100))
-def test_family_is_invariant_to_a_similarity_transform_of_the_world(family, seed, axis, angle, shift, scale):
+@given(
+    family=st.sampled_from(PATH_FAMILIES),
+    seed=st.integers(0, 50),
+    axis=st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda a: np.linalg.norm(a) > 0.1),
+    angle=st.floats(-np.pi, np.pi),
+    shift=st.tuples(*[st.floats(-100, 100)] * 3),
+    scale=st.floats(0.01, 100),
+)
+def test_family_is_invariant_to_a_similarity_transform_of_the_world(
+    family, seed, axis, angle, shift, scale
+):
     sc = build_scene("indoor_room", 0)
     T = camera_path(PathSpec(family, "slow", 25, seed), sc.eye, sc.target, sc.orbit_center)
     depth = 3.0

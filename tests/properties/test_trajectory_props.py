@@ -67,7 +67,8 @@ def _circle_poses(n, turns=1.0, radius=3.0):
 @settings(max_examples=30, deadline=None)
 @given(st.integers(30, 200), st.floats(0.1, 100))
 def test_circle_turns_one_revolution(n, radius):
-    # 10 arc-length samples of a closed circle: 9 chords of 40 deg each, 8 turns -> 320 deg (= 8/9 x 360)
+    # 10 arc-length samples of a closed circle: 9 chords of 40 deg each, 8 turns -> 320 deg (= 8/9 x
+    # 360)
     tr = trajectory_descriptors(_circle_poses(n, 1.0, radius))
     assert abs(tr.turn_deg - 320.0) < 6.0
     assert tr.turn_deg <= 360.0

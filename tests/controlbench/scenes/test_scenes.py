@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from controlbench.scenes import PATH_FAMILIES, SCENE_KINDS, PathSpec, RenderSpec, build_scene, camera_path, render_clip
+from controlbench.scenes import (
+    PATH_FAMILIES,
+    SCENE_KINDS,
+    PathSpec,
+    RenderSpec,
+    build_scene,
+    camera_path,
+    render_clip,
+)
 from geot2v.errors import SpecError
 from geot2v.geometry import camera_centers
 from tests.conftest import backward_warp
@@ -67,14 +75,20 @@ def test_fast_moves_more_than_slow():
     for fam in ("dolly", "lateral"):
         d = {}
         for sp in ("slow", "fast"):
-            c = camera_centers(camera_path(PathSpec(fam, sp, 10, seed=0), sc.eye, sc.target, sc.orbit_center))
+            c = camera_centers(
+                camera_path(PathSpec(fam, sp, 10, seed=0), sc.eye, sc.target, sc.orbit_center)
+            )
             d[sp] = np.linalg.norm(c[-1] - c[0])
         assert d["fast"] > 1.5 * d["slow"]
 
 
 def test_render_is_deterministic():
-    a, ga = render_clip("appearance_stress", 7, PathSpec("tilt", "slow", 3, seed=7), RenderSpec(32, 1))
-    b, gb = render_clip("appearance_stress", 7, PathSpec("tilt", "slow", 3, seed=7), RenderSpec(32, 1))
+    a, ga = render_clip(
+        "appearance_stress", 7, PathSpec("tilt", "slow", 3, seed=7), RenderSpec(32, 1)
+    )
+    b, gb = render_clip(
+        "appearance_stress", 7, PathSpec("tilt", "slow", 3, seed=7), RenderSpec(32, 1)
+    )
     assert np.array_equal(a, b) and np.array_equal(ga.flow, gb.flow)
 
 

@@ -20,7 +20,9 @@ def test_colmap_fill_rule():
     T2[[1, 4]] = np.nan
     Tf, st_ = fill_missing(T2, status)
     assert st_ == ["registered", "interpolated", "registered", "registered", "held"]
-    assert np.allclose(camera_centers(Tf)[1], [1, 0, 0]) and np.allclose(camera_centers(Tf)[4], [3, 0, 0])
+    assert np.allclose(camera_centers(Tf)[1], [1, 0, 0]) and np.allclose(
+        camera_centers(Tf)[4], [3, 0, 0]
+    )
 
 
 def _poses_along(C: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
@@ -29,9 +31,9 @@ def _poses_along(C: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
 
 
 def test_path_outliers_find_misplaced_frames_and_spare_a_jittery_orbit():
-    """A hand-held orbit (steps jittered by up to half their length) keeps every frame; one frame thrown
-    30 steps off and two neighbours thrown together are unposed; the rejected frames are then filled
-    between their neighbours, so the path's turn returns to the orbit's."""
+    """A hand-held orbit (steps jittered by up to half their length) keeps every frame; one frame
+    thrown 30 steps off and two neighbours thrown together are unposed; the rejected frames are then
+    filled between their neighbours, so the path's turn returns to the orbit's."""
     from geot2v.camera.colmap import fill_missing, path_outliers
     from geot2v.trajectory import trajectory_descriptors
 
@@ -52,7 +54,10 @@ def test_path_outliers_find_misplaced_frames_and_spare_a_jittery_orbit():
     T[out] = np.nan
     Tf, st = fill_missing(T, ["unposed" if i in out else s for i, s in enumerate(status)])
     assert [st[i] for i in out] == ["interpolated"] * 3
-    clean, thrown = trajectory_descriptors(_poses_along(C)).turn_deg, trajectory_descriptors(_poses_along(bad)).turn_deg
+    clean, thrown = (
+        trajectory_descriptors(_poses_along(C)).turn_deg,
+        trajectory_descriptors(_poses_along(bad)).turn_deg,
+    )
     assert abs(trajectory_descriptors(Tf).turn_deg - clean) < 0.25 * abs(thrown - clean)
 
 
@@ -70,8 +75,10 @@ def test_pycolmap_import_order_does_not_break_png_writing(tmp_path):
     """pycolmap and OpenCV bundle zlib/libpng: geot2v._pycolmap loads cv2 first (a subprocess,
     because the failure mode is an abort)."""
 
-    code = ("from geot2v._pycolmap import pycolmap\nimport cv2, numpy as np\n"
-            f"cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((32, 32, 3), np.uint8)); print('ok')")
+    code = (
+        "from geot2v._pycolmap import pycolmap\nimport cv2, numpy as np\n"
+        f"cv2.imwrite({str(tmp_path / 'x.png')!r}, np.zeros((32, 32, 3), np.uint8)); print('ok')"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-500:]
 
@@ -85,7 +92,9 @@ def test_colmap_backend_on_a_procedural_orbit(tmp_path):
     from geot2v.camera.colmap import ColmapCameras
     from geot2v.geometry import rotation_angle_deg
 
-    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "fast", 16, seed=0), RenderSpec(128, 1))
+    frames, gt = render_clip(
+        "object_centric", 0, PathSpec("orbit", "fast", 16, seed=0), RenderSpec(128, 1)
+    )
     cams = ColmapCameras().estimate(frames, tmp_path / "work")
     assert cams.posed.all(), cams.frame_status
     assert np.allclose(cams.T_w2c[0][:3, :4], np.eye(4)[:3], atol=1e-6)
@@ -97,7 +106,8 @@ def test_colmap_backend_on_a_procedural_orbit(tmp_path):
 
 
 def test_colmap_logs_stay_in_the_clip_folder(tmp_path):
-    """COLMAP's glog files go to the camera stage's work folder, not /tmp (dozens after a panel before)."""
+    """COLMAP's glog files go to the camera stage's work folder, not /tmp (dozens after a panel
+    before)."""
     import glob
     import tempfile
 
@@ -105,17 +115,20 @@ def test_colmap_logs_stay_in_the_clip_folder(tmp_path):
 
     before = set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*")))
     rng = np.random.default_rng(1)
-    cams = ColmapCameras().estimate((rng.random((6, 48, 48, 3)) * 255).astype(np.uint8), tmp_path / "work")
+    cams = ColmapCameras().estimate(
+        (rng.random((6, 48, 48, 3)) * 255).astype(np.uint8), tmp_path / "work"
+    )
     assert not cams.ok and (tmp_path / "work" / "log").is_dir()
     assert set(glob.glob(str(Path(tempfile.gettempdir()) / "*.log.*"))) == before
 
 
 @pytest.mark.realdata
 def test_points_a_bundle_adjustment_sent_to_infinity_are_filtered(shared_data, tmp_path):
-    """A generated clip whose final bundle adjustment sends points to 10^5-10^13 units (their rays meeting at
-    0 degrees): COLMAP's point filter after it leaves only points near the scene (median distance 1),
-    so no Gaussian starts where the deformation MLP reads a raw position of that size (the clip's
-    deformation energy read 956 before); without the filter the same reconstruction keeps them."""
+    """A generated clip whose final bundle adjustment sends points to 10^5-10^13 units (their rays
+    meeting at 0 degrees): COLMAP's point filter after it leaves only points near the scene (median
+    distance 1), so no Gaussian starts where the deformation MLP reads a raw position of that size
+    (the clip's deformation energy read 956 before); without the filter the same reconstruction
+    keeps them."""
     pytest.importorskip("pycolmap")
     import dataclasses
 
@@ -124,13 +137,17 @@ def test_points_a_bundle_adjustment_sent_to_infinity_are_filtered(shared_data, t
     from geot2v.presets import get_preset
 
     pr = get_preset("smoke:camera=colmap")
-    frames = load_fair(shared_data / "generated" / "cogvideox-2b" / "2.mp4",
-                       dataclasses.replace(pr.fmt, size=pr.camera_size)).frames
+    frames = load_fair(
+        shared_data / "generated" / "cogvideox-2b" / "2.mp4",
+        dataclasses.replace(pr.fmt, size=pr.camera_size),
+    ).frames
     kept = ColmapCameras(max_points=pr.max_init_points).estimate(frames, tmp_path / "a")
-    raw = ColmapCameras(max_points=pr.max_init_points, filter_max_reproj_error=1e9,
-                        filter_min_tri_angle=0.0).estimate(frames, tmp_path / "b")
+    raw = ColmapCameras(
+        max_points=pr.max_init_points, filter_max_reproj_error=1e9, filter_min_tri_angle=0.0
+    ).estimate(frames, tmp_path / "b")
     assert kept.posed.all() and raw.posed.all()
-    assert np.linalg.norm(raw.points, axis=1).max() > 1e4  # what the bundle adjustment did (median: 1)
+    # what the bundle adjustment did (median: 1)
+    assert np.linalg.norm(raw.points, axis=1).max() > 1e4
     assert np.linalg.norm(kept.points, axis=1).max() < 100.0
     assert kept.evidence["bundle_adjustment"]["points_filtered"] > 0
     assert len(kept.points) < len(raw.points)

@@ -1,6 +1,5 @@
 """The oracle camera backend."""
 
-
 import numpy as np
 import pytest
 

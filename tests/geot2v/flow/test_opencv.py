@@ -1,6 +1,5 @@
 """The OpenCV flow backends against known displacements and procedural ground truth."""
 
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,14 +12,21 @@ from tests.helpers import textured
 
 
 @settings(max_examples=8, deadline=None)
-@given(st.sampled_from(["farneback", "dis"]), st.integers(-3, 3), st.integers(-3, 3), st.integers(0, 100))
+@given(
+    st.sampled_from(["farneback", "dis"]),
+    st.integers(-3, 3),
+    st.integers(-3, 3),
+    st.integers(0, 100),
+)
 def test_integer_translation_is_recovered(name, dx, dy, seed):
     big = textured(160, 160, seed)
     a = big[32:128, 32:128]
     b = big[32 - dy : 128 - dy, 32 - dx : 128 - dx]  # content moves by (+dx, +dy)
     f = get_flow_backend(name)(a, b)
     inner = f[16:-16, 16:-16]
-    assert np.abs(np.median(inner[..., 0]) - dx) < 0.3 and np.abs(np.median(inner[..., 1]) - dy) < 0.3
+    assert (
+        np.abs(np.median(inner[..., 0]) - dx) < 0.3 and np.abs(np.median(inner[..., 1]) - dy) < 0.3
+    )
 
 
 def test_farneback_epe_on_procedural_gt(small_lateral):

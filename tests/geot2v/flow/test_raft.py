@@ -1,6 +1,5 @@
 """RAFT-Large's loading and plumbing with random weights."""
 
-
 import numpy as np
 import pytest
 

@@ -1,6 +1,5 @@
 """Readers of videos, GIFs, frame folders and their failures."""
 
-
 import numpy as np
 import pytest
 from PIL import Image
@@ -34,8 +33,11 @@ def test_png_folder_roundtrip_and_natural_order(tmp_path):
 def test_gif_and_webp(tmp_path):
     f = random_frames(6, 32, 32)
     ims = [Image.fromarray(x) for x in f]
-    ims[0].save(tmp_path / "a.gif", save_all=True, append_images=ims[1:], duration=250, loop=0)  # GIF stores centiseconds
-    ims[0].save(tmp_path / "a.webp", save_all=True, append_images=ims[1:], duration=100, lossless=True)
+    # GIF stores centiseconds
+    ims[0].save(tmp_path / "a.gif", save_all=True, append_images=ims[1:], duration=250, loop=0)
+    ims[0].save(
+        tmp_path / "a.webp", save_all=True, append_images=ims[1:], duration=100, lossless=True
+    )
     g = read_clip(tmp_path / "a.gif")
     assert g.n_frames == 6 and abs(g.fps - 4.0) < 1e-6
     w = read_clip(tmp_path / "a.webp")
@@ -116,7 +118,9 @@ def test_ground_truth_follows_a_resize_on_decode(tmp_path):
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
     from geot2v.io.video import load_fair, write_png_folder
 
-    frames, gt = render_clip("object_centric", 0, PathSpec("orbit", "slow", 49, seed=0), RenderSpec(64, 1))
+    frames, gt = render_clip(
+        "object_centric", 0, PathSpec("orbit", "slow", 49, seed=0), RenderSpec(64, 1)
+    )
     write_png_folder(tmp_path / "c", frames)
     clip = load_fair(tmp_path / "c", FairFormat(size=32))
     assert clip.meta["fair_format"]["source_hw"] == [64, 64]
@@ -125,8 +129,8 @@ def test_ground_truth_follows_a_resize_on_decode(tmp_path):
 
 
 def test_the_same_frames_encode_to_the_same_pixels(tmp_path):
-    """A suite must be rebuilt bit for bit: x264's CPU-specific macroblock-tree code gave 2-7 different
-    decodings of 8 encodings of one smoke clip, so the encoder runs cpu-independent."""
+    """A suite must be rebuilt bit for bit: x264's CPU-specific macroblock-tree code gave 2-7
+    different decodings of 8 encodings of one smoke clip, so the encoder runs cpu-independent."""
     from controlbench.suite import load_spec, make_clip, plan_jobs
 
     jobs, _ = plan_jobs(load_spec("smoke"))

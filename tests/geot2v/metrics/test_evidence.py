@@ -12,7 +12,11 @@ from geot2v.metrics.evidence import DESCRIPTORS, DYNAMIC_PX, GROUPS, video_evide
 def _texture(seed=0, n=9, hw=48):
     rng = np.random.default_rng(seed)
     f = (rng.random((hw, hw, 3)) * 255).astype(np.uint8)
-    f = cv2.resize(cv2.resize(f, (12, 12), interpolation=cv2.INTER_AREA), (hw, hw), interpolation=cv2.INTER_CUBIC)
+    f = cv2.resize(
+        cv2.resize(f, (12, 12), interpolation=cv2.INTER_AREA),
+        (hw, hw),
+        interpolation=cv2.INTER_CUBIC,
+    )
     return np.stack([np.roll(f, 2 * t, axis=1) for t in range(n)])
 
 
@@ -30,12 +34,19 @@ def test_every_descriptor_is_computed_and_every_group_names_descriptors():
 def test_a_static_clip_has_no_motion_no_flicker_and_no_interpolation_error():
     f = np.repeat(_texture()[:1], 9, axis=0)
     d = _ev(f)
-    assert d["frame_diff"] == 0 and d["flicker"] == 0 and d["interp_error"] == 0 and d["dynamic_degree"] == 0
+    assert (
+        d["frame_diff"] == 0
+        and d["flicker"] == 0
+        and d["interp_error"] == 0
+        and d["dynamic_degree"] == 0
+    )
     assert d["sharpness"] > 0 and d["entropy"] > 4  # texture is still there
 
 
 def test_dynamic_degree_is_the_share_of_pairs_above_its_threshold():
-    d = _ev(_texture(n=5), pair_flow=[0.0, DYNAMIC_PX * 2, DYNAMIC_PX * 0.5, DYNAMIC_PX * 3], f_orig=1.4)
+    d = _ev(
+        _texture(n=5), pair_flow=[0.0, DYNAMIC_PX * 2, DYNAMIC_PX * 0.5, DYNAMIC_PX * 3], f_orig=1.4
+    )
     assert d["dynamic_degree"] == 0.5 and d["flow"] == 1.4
 
 
@@ -51,11 +62,16 @@ def test_flicker_of_alternating_brightness_is_twice_its_amplitude_and_a_fade_has
     amp = 20
     flick = base.astype(int) + amp * np.array([(-1) ** t for t in range(9)])[:, None, None, None]
     d = _ev(flick.astype(np.uint8))
-    assert d["flicker"] == pytest.approx(2 * amp / 255, rel=1e-5)  # |m_t - mean of neighbours| = 2 amp
+    # |m_t - mean of neighbours| = 2 amp
+    assert d["flicker"] == pytest.approx(2 * amp / 255, rel=1e-5)
     assert d["interp_error"] == pytest.approx(2 * amp / 255, rel=1e-5)
     fade = (base.astype(int) + 10 * np.arange(9)[:, None, None, None]).astype(np.uint8)
     e = _ev(fade)
-    assert e["flicker"] < 1e-6 and e["interp_error"] < 1e-6 and e["frame_diff"] == pytest.approx(10 / 255, rel=1e-5)
+    assert (
+        e["flicker"] < 1e-6
+        and e["interp_error"] < 1e-6
+        and e["frame_diff"] == pytest.approx(10 / 255, rel=1e-5)
+    )
 
 
 def test_flat_and_two_level_frames_closed_forms():
@@ -65,7 +81,11 @@ def test_flat_and_two_level_frames_closed_forms():
     half = np.zeros((3, 8, 8, 3), np.uint8)
     half[:, :, 4:] = 255
     d = _ev(half)
-    assert d["entropy"] == pytest.approx(1.0) and d["contrast"] == pytest.approx(0.5) and d["exposure"] == 0
+    assert (
+        d["entropy"] == pytest.approx(1.0)
+        and d["contrast"] == pytest.approx(0.5)
+        and d["exposure"] == 0
+    )
     white = _ev(np.full((3, 8, 8, 3), 255, np.uint8))
     assert white["exposure"] == 0 and white["contrast"] == 0  # every pixel clipped
 

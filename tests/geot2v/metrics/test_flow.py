@@ -1,6 +1,5 @@
 """CEMR and its pairs in closed form."""
 
-
 import numpy as np
 import pytest
 
@@ -24,13 +23,23 @@ def test_cemr_closed_forms():
 
 def test_cemr_pairs_avoid_fair_format_repeats():
 
-    assert cemr_pairs(49, source_indices=list(range(49))) == [0, 23, 47]  # distinct frames: the paper's pairs
+    # distinct frames: the paper's pairs
+    assert cemr_pairs(49, source_indices=list(range(49))) == [
+        0,
+        23,
+        47,
+    ]
     for n_src in (13, 16, 25, 48):
         src, how = temporal_indices(n_src, 8.0, FairFormat())
         assert how == "uniform" and len(src) == 49
         pairs = cemr_pairs(49, source_indices=src)
         assert len(pairs) == 3 and all(src[i + 1] != src[i] for i in pairs)
         assert pairs[0] <= 2 and pairs[-1] >= 45  # still spread from the start to the end
-    assert cemr_pairs(49, source_indices=[0] * 49) == [0, 23, 47]  # one source frame: the 0/0 rule applies
+    # one source frame: the 0/0 rule applies
+    assert cemr_pairs(49, source_indices=[0] * 49) == [
+        0,
+        23,
+        47,
+    ]
     with pytest.raises(ValueError):
         cemr_pairs(49, source_indices=[0, 1])

@@ -1,4 +1,5 @@
-"""Manifest rows a panel cannot use are rejected one by one, or the file refused, never a stopped panel."""
+"""Manifest rows a panel cannot use are rejected one by one, or the file refused, never a stopped
+panel."""
 
 import pytest
 
@@ -26,12 +27,15 @@ def test_a_prompts_table_without_its_columns_is_one_line_naming_them(tmp_path):
     (tmp_path / "m").mkdir()
     (tmp_path / "m" / "a_0.mp4").write_bytes(b"")
     (tmp_path / "p.tsv").write_text("clip\tprompt\nx\ty\n")
-    with pytest.raises(InputError, match="needs the tab-separated columns path and prompt; it lacks path"):
+    with pytest.raises(
+        InputError, match="needs the tab-separated columns path and prompt; it lacks path"
+    ):
         manifest_from_layout(tmp_path, prompts_tsv=tmp_path / "p.tsv")
 
 
 def test_a_manifest_keeps_the_paths_the_user_gave(tmp_path):
-    """A clip reached through a link is listed by its path under the root, not by the link's target."""
+    """A clip reached through a link is listed by its path under the root, not by the link's
+    target."""
     import os
 
     from geot2v.panel.manifest import manifest_from_layout

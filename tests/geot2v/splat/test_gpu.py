@@ -48,7 +48,10 @@ def _backward(out, leaves):
 def _assert_within_tol(ref, fast):
     """``(image, gradients)`` of gsplat against the reference, by the tolerance table."""
     d = (fast[0] - ref[0]).abs()
-    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (d.mean().item(), d.max().item())
+    assert d.mean() < TOL["rgb_mean_abs"] and d.max() < TOL["rgb_max_abs"], (
+        d.mean().item(),
+        d.max().item(),
+    )
     for a, b in zip(ref[1], fast[1]):
         cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
         assert cos > TOL["grad_cosine"], cos.item()
@@ -89,13 +92,17 @@ def test_gsplat_sh_path_matches_reference_colours():
         leaves = [means, sh, opac, scales]
         for t in leaves:
             t.requires_grad_(True)
-        res[name] = _backward(render(means, quats, scales, opac, sh, 3, V, K, 128, 128, backend=name), leaves)
+        res[name] = _backward(
+            render(means, quats, scales, opac, sh, 3, V, K, 128, 128, backend=name), leaves
+        )
     _assert_within_tol(res["torch"], res["gsplat"])
 
 
 FIT_TOL = {
-    "psnr_db": 1.0,  # all-frame PSNR of the flexible fit, fast path vs the CPU reference (same seed)
-    "gaussians_rel": 0.35,  # final Gaussian count (densification follows the gradients, not bit-exact)
+    # all-frame PSNR of the flexible fit, fast path vs the CPU reference (same seed)
+    "psnr_db": 1.0,
+    # final Gaussian count (densification follows the gradients, not bit-exact)
+    "gaussians_rel": 0.35,
 }
 
 
@@ -114,8 +121,19 @@ def _fit_psnr(fit, frames, cams, dev, rast) -> float:
             sh = torch.cat([fit.params["sh0"], fit.params["shN"]], 1)
             V = torch.as_tensor(cams.T_w2c[t, :3], dtype=torch.float32, device=dev)
             K = torch.as_tensor(cams.K[t], dtype=torch.float32, device=dev)
-            o = render(m, q, s, torch.sigmoid(fit.params["opacities"]), sh, fit.config.sh_degree, V, K,
-                       frames.shape[2], frames.shape[1], backend=rast)
+            o = render(
+                m,
+                q,
+                s,
+                torch.sigmoid(fit.params["opacities"]),
+                sh,
+                fit.config.sh_degree,
+                V,
+                K,
+                frames.shape[2],
+                frames.shape[1],
+                backend=rast,
+            )
             renders.append(o["rgb"].clamp(0, 1).cpu().numpy())
     return float(np.mean(psnr_per_frame(frames, np.stack(renders))))
 
@@ -125,11 +143,22 @@ def _small_schedule(**kw):
 
     from geot2v.splat.train import TrainConfig
 
-    # no opacity reset: compressed to 200 iterations, a reset at the deformation start makes the field's
-    # scale offsets run away (benchmarks/RESULTS.md, "Root cause"), and the fit then draws nothing;
-    # on the GPU (2026-12-13) both paths ended at the same empty image, which compares nothing
-    return dataclasses.replace(TrainConfig(), iterations=200, warmup=100, densify_from=40, densify_every=40,
-                               densify_until=160, opacity_reset_every=10**6, sh_degree=1, sh_increase_every=60, **kw)
+    # no opacity reset: compressed to 200 iterations, a reset at the deformation start makes the
+    # field's scale offsets run away (benchmarks/RESULTS.md, "Root cause"), and the fit then draws
+    # nothing; on the GPU (2026-12-13) both paths ended at the same empty image, which compares
+    # nothing
+    return dataclasses.replace(
+        TrainConfig(),
+        iterations=200,
+        warmup=100,
+        densify_from=40,
+        densify_every=40,
+        densify_until=160,
+        opacity_reset_every=10**6,
+        sh_degree=1,
+        sh_increase_every=60,
+        **kw,
+    )
 
 
 def test_gpu_fit_matches_cpu_reference_fit(small_orbit):
@@ -145,8 +174,9 @@ def test_gpu_fit_matches_cpu_reference_fit(small_orbit):
     cams = OracleCameras(max_points=800).estimate(frames, None, gt)
     res = {}
     for name, dev, rast in (("reference", "cpu", "torch"), ("fast", "cuda", "gsplat")):
-        fit = Trainer(_small_schedule(rasterizer=rast), device=dev).fit(frames, cams.K, cams.T_w2c, cams.points,
-                                                                         cams.colors)
+        fit = Trainer(_small_schedule(rasterizer=rast), device=dev).fit(
+            frames, cams.K, cams.T_w2c, cams.points, cams.colors
+        )
         res[name] = (_fit_psnr(fit, frames, cams, dev, rast), len(fit.params["means"]))
     (p_ref, n_ref), (p_fast, n_fast) = res["reference"], res["fast"]
     assert abs(p_fast - p_ref) < FIT_TOL["psnr_db"], res
@@ -162,21 +192,42 @@ def test_gsplat_pack_render_matches_single_renders():
     from geot2v.splat.train import _padded
 
     scenes = [_scene(3000, seed=0), _scene(2000, seed=1)]
-    sh = [(0.3 * torch.randn(len(sc[0]), 4, 3, generator=torch.Generator().manual_seed(k))).cuda()
-          for k, sc in enumerate(scenes)]
+    sh = [
+        (0.3 * torch.randn(len(sc[0]), 4, 3, generator=torch.Generator().manual_seed(k))).cuda()
+        for k, sc in enumerate(scenes)
+    ]
     single = []
     for (means, quats, scales, opac, _, V, K), c in zip(scenes, sh):
         leaves = [t.clone().requires_grad_(True) for t in (means, c, opac)]
-        single.append(_backward(render(leaves[0], quats, scales, leaves[2], leaves[1], 1, V, K, 128, 128, "gsplat"),
-                                leaves))
+        single.append(
+            _backward(
+                render(leaves[0], quats, scales, leaves[2], leaves[1], 1, V, K, 128, 128, "gsplat"),
+                leaves,
+            )
+        )
     names = ("means", "quats", "scales", "opacities")
     packed = {n: _padded(n, [sc[i] for sc in scenes]) for i, n in enumerate(names)}
     psh = _padded("sh0", sh)
-    leaves = [packed["means"].requires_grad_(True), psh.requires_grad_(True), packed["opacities"].requires_grad_(True)]
+    leaves = [
+        packed["means"].requires_grad_(True),
+        psh.requires_grad_(True),
+        packed["opacities"].requires_grad_(True),
+    ]
     opac = leaves[2].clamp_min(0)  # padding rows: opacity 0
-    out = render_pack(leaves[0], packed["quats"], packed["scales"], opac, leaves[1], 1,
-                      torch.stack([sc[5] for sc in scenes]), torch.stack([sc[6] for sc in scenes]), [3000, 2000],
-                      128, 128, backend="gsplat")
+    out = render_pack(
+        leaves[0],
+        packed["quats"],
+        packed["scales"],
+        opac,
+        leaves[1],
+        1,
+        torch.stack([sc[5] for sc in scenes]),
+        torch.stack([sc[6] for sc in scenes]),
+        [3000, 2000],
+        128,
+        128,
+        backend="gsplat",
+    )
     H, W = 128, 128
     w = torch.linspace(0, 1, H * W * 3, device="cuda").reshape(H, W, 3)
     (out["rgb"] * w).sum().backward()
@@ -191,7 +242,8 @@ def test_gsplat_pack_render_matches_single_renders():
 
 
 def _two_clip_jobs(small_orbit, small_lateral):
-    """The first 9 frames of the two fixture clips with oracle cameras: their fit jobs and cameras."""
+    """The first 9 frames of the two fixture clips with oracle cameras: their fit jobs and
+    cameras."""
     from geot2v.camera.oracle import OracleCameras
     from geot2v.splat.train import FitJob
 
@@ -205,8 +257,8 @@ def _two_clip_jobs(small_orbit, small_lateral):
 
 
 def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
-    """Two clips fitted as one pack on the GPU, in fp32, with TF32 matmuls in the MLP and with the MLP
-    under bf16 autocast, against each clip fitted alone in fp32: all-frame PSNR within FIT_TOL
+    """Two clips fitted as one pack on the GPU, in fp32, with TF32 matmuls in the MLP and with the
+    MLP under bf16 autocast, against each clip fitted alone in fp32: all-frame PSNR within FIT_TOL
     (packing and the MLP's precision may not move the numbers)."""
     _require_gsplat()
     import dataclasses
@@ -215,7 +267,10 @@ def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
 
     jobs, cams = _two_clip_jobs(small_orbit, small_lateral)
     cfg = _small_schedule(rasterizer="gsplat")
-    alone = [_fit_psnr(Trainer(cfg, "cuda").fit_pack([j])[0], j.frames, c, "cuda", "gsplat") for j, c in zip(jobs, cams)]
+    alone = [
+        _fit_psnr(Trainer(cfg, "cuda").fit_pack([j])[0], j.frames, c, "cuda", "gsplat")
+        for j, c in zip(jobs, cams)
+    ]
     for precision in ({}, {"tf32": True}, {"bf16": True}):
         packed = Trainer(dataclasses.replace(cfg, **precision), "cuda").fit_pack(jobs)
         for a, f, j, c in zip(alone, packed, jobs, cams):
@@ -224,10 +279,10 @@ def test_gpu_pack_fit_matches_alone(small_orbit, small_lateral):
 
 
 def test_cuda_ssim_and_image_errors_match_the_cpu():
-    """SSIM's CUDA blur (banded matmuls, IEEE fp32 even while a TF32 pack fit has TF32 on) is as accurate
-    as the CPU's fp32 grouped convolutions: the loss's SSIM and its gradient against a float64 reference
-    (TF32 would be ~100x further off); and the metrics stage's per-frame errors computed on the GPU from
-    the same uint8 frames equal the CPU's to float32 rounding."""
+    """SSIM's CUDA blur (banded matmuls, IEEE fp32 even while a TF32 pack fit has TF32 on) is as
+    accurate as the CPU's fp32 grouped convolutions: the loss's SSIM and its gradient against a
+    float64 reference (TF32 would be ~100x further off); and the metrics stage's per-frame errors
+    computed on the GPU from the same uint8 frames equal the CPU's to float32 rounding."""
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
     import numpy as np
@@ -241,7 +296,11 @@ def test_cuda_ssim_and_image_errors_match_the_cpu():
     try:
         torch.backends.cuda.matmul.allow_tf32 = True
         res = {}
-        runs = (("ref", "cpu", torch.float64), ("cpu", "cpu", torch.float32), ("cuda", "cuda", torch.float32))
+        runs = (
+            ("ref", "cpu", torch.float64),
+            ("cpu", "cpu", torch.float32),
+            ("cuda", "cuda", torch.float32),
+        )
         for name, dev, dt in runs:
             x = a.to(dev, dt).detach().clone().requires_grad_()
             s = mean_ssim(x, b.to(dev, dt))
@@ -258,13 +317,16 @@ def test_cuda_ssim_and_image_errors_match_the_cpu():
     v = rng.integers(0, 256, (7, 256, 256, 3), dtype=np.uint8)
     r = np.clip(v.astype(int) + rng.integers(-20, 21, v.shape), 0, 255).astype(np.uint8)
     cpu, gpu = per_frame_errors(v, r), per_frame_errors(v, r, device="cuda")
-    assert all(np.allclose(gpu[k], cpu[k], rtol=1e-5, atol=1e-6) for k in cpu), {k: gpu[k] - cpu[k] for k in cpu}
+    assert all(np.allclose(gpu[k], cpu[k], rtol=1e-5, atol=1e-6) for k in cpu), {
+        k: gpu[k] - cpu[k] for k in cpu
+    }
 
 
 def test_cuda_folded_field_matches_the_cpu():
-    """The deformation field's CUDA layout (biases folded into padded batched matmuls) against the CPU's
-    per-clip addmm path in float64 at A6 size: offsets and weight gradients to float32 accuracy with TF32
-    off (ten times the CPU fp32 path's own error), and under bf16 autocast to bf16 rounding."""
+    """The deformation field's CUDA layout (biases folded into padded batched matmuls) against the
+    CPU's per-clip addmm path in float64 at A6 size: offsets and weight gradients to float32
+    accuracy with TF32 off (ten times the CPU fp32 path's own error), and under bf16 autocast to
+    bf16 rounding."""
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
     from geot2v.splat.deform import DeformField
@@ -276,27 +338,35 @@ def test_cuda_folded_field_matches_the_cpu():
     was = torch.backends.cuda.matmul.allow_tf32
     try:
         torch.backends.cuda.matmul.allow_tf32 = False
-        for name, dev, dt, bf16 in (("ref", "cpu", torch.float64, False), ("cpu", "cpu", torch.float32, False),
-                                    ("cuda", "cuda", torch.float32, False), ("bf16", "cuda", torch.float32, True)):
+        for name, dev, dt, bf16 in (
+            ("ref", "cpu", torch.float64, False),
+            ("cpu", "cpu", torch.float32, False),
+            ("cuda", "cuda", torch.float32, False),
+            ("bf16", "cuda", torch.float32, True),
+        ):
             f = DeformField(batch=3, seeds=[1, 2, 3]).to(dev, dt)
             with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
                 out = torch.cat([o.to(dt) for o in f(xyz.to(dev, dt), tau.to(dev, dt))], -1)
             assert f.last_path == ("batched" if dev == "cuda" else "per-clip")
             (out * w.to(dev, dt)).sum().backward()
-            res[name] = [out.detach().cpu().double()] + [p.grad.cpu().double() for p in f.parameters()]
+            res[name] = [out.detach().cpu().double()] + [
+                p.grad.cpu().double() for p in f.parameters()
+            ]
     finally:
         torch.backends.cuda.matmul.allow_tf32 = was
     for k in range(len(res["ref"])):
         scale = res["ref"][k].abs().max().item()
         err = {d: (res[d][k] - res["ref"][k]).abs().max().item() for d in ("cpu", "cuda", "bf16")}
         assert err["cuda"] <= 10 * max(err["cpu"], 1e-7 * scale), (k, err, scale)
-        # bf16 through 8 layers and back: the first layer's weight gradient was 0.133 x its largest entry off
-        # on an H200 (2026-12-17; the bound was 0.1 before any GPU run), the offsets within 0.1
+        # bf16 through 8 layers and back: the first layer's weight gradient was 0.133 x its largest
+        # entry off on an H200 (2026-12-17; the bound was 0.1 before any GPU run), the offsets
+        # within 0.1
         assert err["bf16"] <= 0.25 * scale, (k, err, scale)
 
 
 def _projected_pack(B=2, n=3000, size=128):
-    """gsplat's projection of B random scenes (one camera each): means2d, radii, depths as (B * 1, n, ...)."""
+    """gsplat's projection of B random scenes (one camera each): means2d, radii, depths as (B * 1,
+    n, ...)."""
     from gsplat.cuda._wrapper import fully_fused_projection
 
     scenes = [_scene(n, seed=b) for b in range(B)]
@@ -304,21 +374,35 @@ def _projected_pack(B=2, n=3000, size=128):
     vm = torch.eye(4, device="cuda").repeat(B, 1, 1, 1)
     vm[:, 0, :3, :4] = torch.stack([s[5] for s in scenes])
     K = torch.stack([s[6] for s in scenes])[:, None]
-    radii, m2d, depths, _, _ = fully_fused_projection(means, None, quats, scales, vm, K, size, size, eps2d=0.3,
-                                                      packed=False, near_plane=0.01, opacities=opac)
+    radii, m2d, depths, _, _ = fully_fused_projection(
+        means,
+        None,
+        quats,
+        scales,
+        vm,
+        K,
+        size,
+        size,
+        eps2d=0.3,
+        packed=False,
+        near_plane=0.01,
+        opacities=opac,
+    )
     return m2d.reshape(B, n, 2), radii.reshape(B, n, 2), depths.reshape(B, n)
 
 
 def test_fixed_capacity_tile_lists_are_gsplats():
-    """geot2v.splat.isect against gsplat's own isect_tiles + isect_offset_encode on a projected pack of two
-    scenes: every tile's Gaussians, in order, bit for bit, and the same pair count."""
+    """geot2v.splat.isect against gsplat's own isect_tiles + isect_offset_encode on a projected pack
+    of two scenes: every tile's Gaussians, in order, bit for bit, and the same pair count."""
     _require_gsplat()
     from gsplat.cuda._wrapper import isect_offset_encode, isect_tiles
 
     from geot2v.splat.isect import TileLists, isect_tiles_fixed
 
     m2d, radii, depths = _projected_pack()
-    tiles_per_gauss, isect_ids, flatten_ids = isect_tiles(m2d, radii, depths, 16, 8, 8, packed=False)
+    tiles_per_gauss, isect_ids, flatten_ids = isect_tiles(
+        m2d, radii, depths, 16, 8, 8, packed=False
+    )
     theirs = TileLists(isect_offset_encode(isect_ids, 2, 8, 8).reshape(2, 8, 8), flatten_ids, None)
     need = len(flatten_ids)
     for cap in (need, need + 1000):
@@ -328,19 +412,24 @@ def test_fixed_capacity_tile_lists_are_gsplats():
 
 
 def test_fixed_capacity_render_is_gsplats_and_graphs():
-    """render_pack with ``isect_capacity`` (gsplat's kernels, our tile lists, no host sync) against gsplat's
-    rasterization on a pack of two SH scenes: images and gradients (means, SH, opacities, scales, screen
-    positions) equal up to float rounding (the camera centre is -R^T t here, gsplat inverts the matrix); the
-    same call captured as a CUDA graph and replayed gives the eager call's image and gradients."""
+    """render_pack with ``isect_capacity`` (gsplat's kernels, our tile lists, no host sync) against
+    gsplat's rasterization on a pack of two SH scenes: images and gradients (means, SH, opacities,
+    scales, screen positions) equal up to float rounding (the camera centre is -R^T t here, gsplat
+    inverts the matrix); the same call captured as a CUDA graph and replayed gives the eager call's
+    image and gradients."""
     _require_gsplat()
     from geot2v.splat.graphs import GraphCache
     from geot2v.splat.render import render_pack
 
     scenes = [_scene(3000, seed=b) for b in range(2)]
     g = torch.Generator().manual_seed(5)
-    base = {"means": torch.stack([s[0] for s in scenes]), "quats": torch.stack([s[1] for s in scenes]),
-            "scales": torch.stack([s[2] for s in scenes]), "opac": torch.stack([s[3] for s in scenes]),
-            "sh": (0.3 * torch.randn(2, 3000, 16, 3, generator=g)).cuda()}
+    base = {
+        "means": torch.stack([s[0] for s in scenes]),
+        "quats": torch.stack([s[1] for s in scenes]),
+        "scales": torch.stack([s[2] for s in scenes]),
+        "opac": torch.stack([s[3] for s in scenes]),
+        "sh": (0.3 * torch.randn(2, 3000, 16, 3, generator=g)).cuda(),
+    }
     V, K = torch.stack([s[5] for s in scenes]), torch.stack([s[6] for s in scenes])
     w = torch.linspace(0, 1, 2 * 128 * 128 * 3, device="cuda").reshape(2, 128, 128, 3)
 
@@ -351,7 +440,9 @@ def test_fixed_capacity_render_is_gsplats_and_graphs():
         args = tuple(leaves.values())
 
         def draw(m, q, s, o, sh):
-            out = render_pack(m, q, s, o, sh, 3, V, K, [3000, 3000], 128, 128, "gsplat", isect_capacity=capacity)
+            out = render_pack(
+                m, q, s, o, sh, 3, V, K, [3000, 3000], 128, 128, "gsplat", isect_capacity=capacity
+            )
             return out["rgb"], out["radii"]
 
         if graph is None:
@@ -365,7 +456,10 @@ def test_fixed_capacity_render_is_gsplats_and_graphs():
     out = render_pack(*base.values(), 3, V, K, [3000, 3000], 128, 128, "gsplat", isect_capacity=1)
     cap = int(1.2 * int(out["isect_needed"]))
     fixed = run(cap)
-    graph, leaves = GraphCache(), {k: v.clone().requires_grad_(k != "quats") for k, v in base.items()}
+    graph, leaves = (
+        GraphCache(),
+        {k: v.clone().requires_grad_(k != "quats") for k, v in base.items()},
+    )
     graphed = [run(cap, graph, leaves) for _ in range(3)][-1]  # the capture, then replays
     assert graph.captures == 1
     for a, b, tol in ((ref, fixed, 1e-4), (fixed, graphed, 1e-6)):
@@ -378,19 +472,23 @@ def test_fixed_capacity_render_is_gsplats_and_graphs():
 
 @pytest.mark.parametrize("case", ["fixed-alone", "step-alone", "step-pack-bf16"])
 def test_fixed_isect_and_graphed_step_fits_match_eager(small_orbit, small_lateral, case):
-    """``fixed_isect`` (the fixed-capacity tile lists) eager, and ``cuda_graphs`` (the whole forward and backward
-    one captured graph, on those lists), against the eager fit with gsplat's own tile lists: one clip alone in
-    fp32, and the graphed step on a pack of two with the MLP under bf16. Gaussian counts and all-frame PSNR
-    within FIT_TOL (gsplat's backward accumulates with atomics, so two eager fits differ too); the lists
-    held the largest render; the step really was captured."""
+    """``fixed_isect`` (the fixed-capacity tile lists) eager, and ``cuda_graphs`` (the whole forward
+    and backward one captured graph, on those lists), against the eager fit with gsplat's own tile
+    lists: one clip alone in fp32, and the graphed step on a pack of two with the MLP under bf16.
+    Gaussian counts and all-frame PSNR within FIT_TOL (gsplat's backward accumulates with atomics,
+    so two eager fits differ too); the lists held the largest render; the step really was
+    captured."""
     _require_gsplat()
     import dataclasses
 
     from geot2v.splat.train import Trainer
 
     jobs, cams = _two_clip_jobs(small_orbit, small_lateral)
-    extra = {"fixed-alone": {"fixed_isect": True}, "step-alone": {"cuda_graphs": True},
-             "step-pack-bf16": {"cuda_graphs": True, "bf16": True}}[case]
+    extra = {
+        "fixed-alone": {"fixed_isect": True},
+        "step-alone": {"cuda_graphs": True},
+        "step-pack-bf16": {"cuda_graphs": True, "bf16": True},
+    }[case]
     run_jobs = jobs if "pack" in case else jobs[:1]
     base = dataclasses.replace(_small_schedule(rasterizer="gsplat"), bf16=extra.get("bf16", False))
     eager = Trainer(base, "cuda").fit_pack(run_jobs)
@@ -399,15 +497,18 @@ def test_fixed_isect_and_graphed_step_fits_match_eager(small_orbit, small_latera
     assert 0 < t["isect_pairs_peak"] <= t["isect_capacity"], t
     assert t.get("cuda_graph_captures_step", 0) >= (1 if extra.get("cuda_graphs") else 0), t
     for e, f, j, c in zip(eager, fast, run_jobs, cams):
-        assert abs(len(f.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"], extra
+        assert (
+            abs(len(f.params["means"]) / len(e.params["means"]) - 1) < FIT_TOL["gaussians_rel"]
+        ), extra
         pe, pf = (_fit_psnr(x, j.frames, c, "cuda", "gsplat") for x in (e, f))
         assert abs(pf - pe) < FIT_TOL["psnr_db"], (extra, pf, pe)
 
 
 def test_a_graphed_fit_survives_densification_and_the_deformation_start(small_orbit, small_lateral):
-    """The graphed single-clip fit at A6's schedule up to iteration 3,200: through densification every 100
-    iterations (captured again after each), an opacity reset, and the deformation's start at 3,000. It
-    finishes, and its loss curve follows the eager fit's (gsplat's atomics make two eager fits differ too)."""
+    """The graphed single-clip fit at A6's schedule up to iteration 3,200: through densification
+    every 100 iterations (captured again after each), an opacity reset, and the deformation's start
+    at 3,000. It finishes, and its loss curve follows the eager fit's (gsplat's atomics make two
+    eager fits differ too)."""
     _require_gsplat()
     import dataclasses
 

@@ -1,5 +1,5 @@
-"""The capture bookkeeping of the graphed step on the CPU, the CUDA calls stubbed: what is captured again
-when, and that no earlier capture is destroyed while another one is being made."""
+"""The capture bookkeeping of the graphed step on the CPU, the CUDA calls stubbed: what is captured
+again when, and that no earlier capture is destroyed while another one is being made."""
 
 import gc
 
@@ -9,10 +9,10 @@ from geot2v.splat import graphs
 
 
 class _Capture:
-    """A stand-in for ``make_graphed_callables``: it records each capture, and its graphs, like CUDA's,
-    refuse to be destroyed while a capture is in progress. Each capture's graph sits in a reference
-    cycle (as the autograd graph of the iterations that replayed it does), so only the cyclic collector
-    frees it."""
+    """A stand-in for ``make_graphed_callables``: it records each capture, and its graphs, like
+    CUDA's, refuse to be destroyed while a capture is in progress. Each capture's graph sits in a
+    reference cycle (as the autograd graph of the iterations that replayed it does), so only the
+    cyclic collector frees it."""
 
     capturing = False
     bad_destructions = 0
@@ -24,7 +24,9 @@ class _Capture:
 
         def __del__(self):
             if _Capture.capturing:
-                _Capture.bad_destructions += 1  # "operation not permitted when stream is capturing (function reset)"
+                _Capture.bad_destructions += (
+                    1  # "operation not permitted when stream is capturing (function reset)"
+                )
 
     def __call__(self, fn, sample, num_warmup_iters=2, allow_unused_input=False):
         _Capture.capturing = True
@@ -37,6 +39,7 @@ class _Capture:
 
         def replay(*args, _graph=graph):
             return fn(*args)
+
         return replay
 
 
@@ -49,7 +52,15 @@ def test_no_earlier_capture_is_destroyed_during_a_capture(monkeypatch):
     def step(x, w):
         return (x * w).sum()
 
-    for n in (4, 4, 5, 5, 6, 4):  # a new shape is a new capture (a densification), the same one a replay
+    # a new shape is a new capture (a densification), the same one a replay
+    for n in (
+        4,
+        4,
+        5,
+        5,
+        6,
+        4,
+    ):
         x = torch.ones(n, 3)
         out = cache.run(step, (x, w), key=())
         out.backward()
@@ -59,7 +70,8 @@ def test_no_earlier_capture_is_destroyed_during_a_capture(monkeypatch):
 
 
 def test_without_the_guard_a_capture_destroys_an_earlier_one(monkeypatch):
-    """The stand-in does detect the failure the guard prevents (the test above cannot pass by accident)."""
+    """The stand-in does detect the failure the guard prevents (the test above cannot pass by
+    accident)."""
     import contextlib
 
     monkeypatch.setattr(torch.cuda, "make_graphed_callables", _Capture())

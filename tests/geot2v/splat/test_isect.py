@@ -9,8 +9,9 @@ from tests.helpers import NoHostSync
 
 
 def _tile_lists_brute_force(means2d, radii, depths, tile_size, tile_width, tile_height):
-    """The definition: per image, per tile (row-major), the flattened indices of the Gaussians whose tile box
-    (gsplat's: floor/ceil of (centre -/+ radius) / tile size, clamped) covers it, nearest first, ties by index."""
+    """The definition: per image, per tile (row-major), the flattened indices of the Gaussians whose
+    tile box (gsplat's: floor/ceil of (centre -/+ radius) / tile size, clamped) covers it, nearest
+    first, ties by index."""
     I, N = depths.shape
     lists = []
     for i in range(I):
@@ -18,7 +19,10 @@ def _tile_lists_brute_force(means2d, radii, depths, tile_size, tile_width, tile_
         for n in sorted(range(N), key=lambda n: (float(depths[i, n]), n)):
             if (radii[i, n] <= 0).any():
                 continue
-            (cx, cy), (rx, ry) = (means2d[i, n] / tile_size).tolist(), (radii[i, n].float() / tile_size).tolist()
+            (cx, cy), (rx, ry) = (
+                (means2d[i, n] / tile_size).tolist(),
+                (radii[i, n].float() / tile_size).tolist(),
+            )
             xs = range(max(0, math.floor(cx - rx)), min(tile_width, math.ceil(cx + rx)))
             for ty in range(max(0, math.floor(cy - ry)), min(tile_height, math.ceil(cy + ry))):
                 for tx in xs:
@@ -28,8 +32,8 @@ def _tile_lists_brute_force(means2d, radii, depths, tile_size, tile_width, tile_
 
 
 def _projected(I=3, N=150, W=100, H=70, seed=0):
-    """Projected Gaussians as gsplat's projection gives them: centres partly off screen, integer per-axis radii
-    (some 0: culled), positive depths with ties."""
+    """Projected Gaussians as gsplat's projection gives them: centres partly off screen, integer
+    per-axis radii (some 0: culled), positive depths with ties."""
     g = torch.Generator().manual_seed(seed)
     m = torch.rand(I, N, 2, generator=g) * torch.tensor([W + 60.0, H + 60.0]) - 30
     r = (torch.rand(I, N, 2, generator=g) * 40).int()
@@ -62,18 +66,22 @@ def test_fixed_capacity_tile_lists_report_an_overflow_and_keep_the_first_pairs()
     lists = isect_tiles_fixed(m, r, d, 16, tw, th, need // 2)
     assert int(lists.needed) == need > len(lists.flatten_ids)
     N = m.shape[1]
-    last = int(lists.flatten_ids.max())  # the pairs kept are those of the Gaussians up to some flat index
+    # the pairs kept are those of the Gaussians up to some flat index
+    last = int(lists.flatten_ids.max())
     for img, ref_img in zip(lists.runs(), ref):
         for run, ref_run in zip(img, ref_img):
-            assert run == [k for k in ref_run if k < last] or run == [k for k in ref_run if k <= last]
+            assert run == [k for k in ref_run if k < last] or run == [
+                k for k in ref_run if k <= last
+            ]
     assert 0 < last < m.shape[0] * N - 1
     empty = isect_tiles_fixed(m[:, :0], r[:, :0], d[:, :0], 16, tw, th, 8)
     assert int(empty.needed) == 0 and all(t == [] for img in empty.runs() for t in img)
 
 
 def test_the_tile_capacity_grows_past_a_shortfall_and_shrinks_when_idle():
-    """isect.Capacity: per-Gaussian start; a count over it grows it to headroom x the count (rounded up to the
-    quantum) and asks for a redraw; settle() shrinks only where headroom x the window's peak is under half."""
+    """isect.Capacity: per-Gaussian start; a count over it grows it to headroom x the count (rounded
+    up to the quantum) and asks for a redraw; settle() shrinks only where headroom x the window's
+    peak is under half."""
     from geot2v.splat.isect import Capacity
 
     cap = Capacity(1000, per_gaussian=10, headroom=1.5, quantum=100)
@@ -90,8 +98,9 @@ def test_the_tile_capacity_grows_past_a_shortfall_and_shrinks_when_idle():
 
 
 def test_the_tile_lists_need_no_host_sync():
-    """isect_tiles_fixed (and its boxes) under the check a CUDA graph capture makes; the check itself fails
-    on what gsplat's own intersection does (reading the pair count back to size its buffers)."""
+    """isect_tiles_fixed (and its boxes) under the check a CUDA graph capture makes; the check
+    itself fails on what gsplat's own intersection does (reading the pair count back to size its
+    buffers)."""
     from geot2v.splat.isect import isect_tiles_fixed
 
     m, r, d, tw, th = _projected()

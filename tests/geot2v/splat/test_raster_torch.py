@@ -6,7 +6,15 @@ import pytest
 import torch
 
 from geot2v.splat import raster_torch
-from geot2v.splat.raster_torch import ALPHA_MAX, ALPHA_MIN, EPS2D, T_MIN, project_gaussians, quat_to_rotmat, rasterize
+from geot2v.splat.raster_torch import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    EPS2D,
+    T_MIN,
+    project_gaussians,
+    quat_to_rotmat,
+    rasterize,
+)
 
 
 def brute_force(means, quats, scales, opac, colors, V, K, W, H):
@@ -59,16 +67,21 @@ def test_rasterizer_matches_brute_force(seed):
 
 @pytest.mark.parametrize("seed", [4, 5])
 def test_faint_and_elongated_gaussians_match_brute_force(seed, monkeypatch):
-    """Fragments are generated only inside the ellipse outside which alpha < 1/255, row by row (tighter than
-    the 3-sigma square and than that ellipse's box for faint or elongated Gaussians): nothing that the dense
-    reference draws is cut, and every pixel generated is one that counts, but for a rounding margin."""
+    """Fragments are generated only inside the ellipse outside which alpha < 1/255, row by row
+    (tighter than the 3-sigma square and than that ellipse's box for faint or elongated Gaussians):
+    nothing that the dense reference draws is cut, and every pixel generated is one that counts, but
+    for a rounding margin."""
     made = []
     span_cells = raster_torch._span_cells
-    monkeypatch.setattr(raster_torch, "_span_cells", lambda *a: made.append(span_cells(*a)) or made[-1])
+    monkeypatch.setattr(
+        raster_torch, "_span_cells", lambda *a: made.append(span_cells(*a)) or made[-1]
+    )
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=16, seed=seed)
     g = torch.Generator().manual_seed(seed)
-    scales = scales * torch.tensor([4.0, 0.3, 1.0], dtype=scales.dtype)  # elongated, at random orientations
-    opac = torch.logspace(-2.5, 0, 16, dtype=opac.dtype)[torch.randperm(16, generator=g)]  # 0.003 .. 1
+    # elongated, at random orientations
+    scales = scales * torch.tensor([4.0, 0.3, 1.0], dtype=scales.dtype)
+    # 0.003 .. 1
+    opac = torch.logspace(-2.5, 0, 16, dtype=opac.dtype)[torch.randperm(16, generator=g)]
     s = (means, quats, scales, opac, colors, V, K, W, H)
     out = rasterize(*s)
     ref_img, ref_acc = brute_force(*s)
@@ -81,19 +94,22 @@ def test_faint_and_elongated_gaussians_match_brute_force(seed, monkeypatch):
 
 
 def _opaque_stack(n=10, seed=7):
-    """Large, nearly opaque Gaussians stacked in depth: most pixels saturate (transmittance under T_MIN)."""
+    """Large, nearly opaque Gaussians stacked in depth: most pixels saturate (transmittance under
+    T_MIN)."""
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=n, seed=seed)
     means = means * 0.2 + torch.tensor([0.0, 0.0, 0.0], dtype=means.dtype)
     return means, quats, scales * 3, torch.full_like(opac, 0.97), colors, V, K, W, H
 
 
 @pytest.mark.parametrize("slice_fragments", [None, 1, 4])
-def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped(slice_fragments, monkeypatch):
-    """Behind a saturated pixel's front the fragments carry no weight: the image matches the dense reference
-    and the gradients stay exact (gradcheck), with them (the shallow path) and, with ``slice_fragments``,
-    without them: the front-to-back slicing runs (slices of that many fragments a pixel, so several slices
-    here), skips Gaussians behind a saturated front whole and drops hidden fragments before the
-    differentiable pass."""
+def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped(
+    slice_fragments, monkeypatch
+):
+    """Behind a saturated pixel's front the fragments carry no weight: the image matches the dense
+    reference and the gradients stay exact (gradcheck), with them (the shallow path) and, with
+    ``slice_fragments``, without them: the front-to-back slicing runs (slices of that many fragments
+    a pixel, so several slices here), skips Gaussians behind a saturated front whole and drops
+    hidden fragments before the differentiable pass."""
     if slice_fragments is not None:
         monkeypatch.setattr(raster_torch, "PASS_FRAGMENTS", slice_fragments)
         monkeypatch.setattr(raster_torch, "SLICE_ABOVE", 0)
@@ -101,7 +117,9 @@ def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropp
     out = rasterize(*s)
     ref_img, ref_acc = brute_force(*s)
     assert float((ref_acc > 1 - T_MIN).float().mean()) > 0.2  # the scene saturates
-    assert torch.allclose(out["rgb"], ref_img, atol=1e-9) and torch.allclose(out["alpha"], ref_acc, atol=1e-9)
+    assert torch.allclose(out["rgb"], ref_img, atol=1e-9) and torch.allclose(
+        out["alpha"], ref_acc, atol=1e-9
+    )
     means, quats, scales, opac, colors, V, K, W, H = _opaque_stack(n=6)
     m, c = means.clone().requires_grad_(True), colors.clone().requires_grad_(True)
     o = torch.full_like(opac, 0.9).requires_grad_(True)
@@ -114,8 +132,8 @@ def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropp
 
 
 def test_rasterizer_gradcheck():
-    """The compositing's closed-form gradient (colour, alpha and depth; through the projection to means, scales,
-    rotations, opacities and colours) against finite differences."""
+    """The compositing's closed-form gradient (colour, alpha and depth; through the projection to
+    means, scales, rotations, opacities and colours) against finite differences."""
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
     ps = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
 
@@ -144,22 +162,36 @@ def test_projection_closed_form():
 
 def test_behind_camera_and_offscreen_are_culled():
     means = torch.tensor([[0.0, 0, -2], [500.0, 0, 2]])
-    out = rasterize(means, torch.tensor([[1.0, 0, 0, 0]] * 2), torch.full((2, 3), 0.1), torch.ones(2),
-                    torch.ones(2, 3), torch.eye(4)[:3], torch.tensor([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]]), 32, 32)
+    out = rasterize(
+        means,
+        torch.tensor([[1.0, 0, 0, 0]] * 2),
+        torch.full((2, 3), 0.1),
+        torch.ones(2),
+        torch.ones(2, 3),
+        torch.eye(4)[:3],
+        torch.tensor([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]]),
+        32,
+        32,
+    )
     assert out["alpha"].sum() == 0 and (out["radii"] == 0).all()
 
 
 def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monkeypatch):
-    """A deeply overlapping scene (a thousand fragments a pixel, most behind saturated fronts, like the
-    fit of a blank white clip): the sliced fragment generation makes under a fifth of the fragments and
-    returns the one-pass image bit for bit and its gradients to float rounding."""
+    """A deeply overlapping scene (a thousand fragments a pixel, most behind saturated fronts, like
+    the fit of a blank white clip): the sliced fragment generation makes under a fifth of the
+    fragments and returns the one-pass image bit for bit and its gradients to float rounding."""
     made = []
     span_cells = raster_torch._span_cells
-    monkeypatch.setattr(raster_torch, "_span_cells", lambda *a: made.append(span_cells(*a)[0].numel()) or
-                        span_cells(*a))
+    monkeypatch.setattr(
+        raster_torch,
+        "_span_cells",
+        lambda *a: made.append(span_cells(*a)[0].numel()) or span_cells(*a),
+    )
     g = torch.Generator().manual_seed(3)
     n = 4000
-    means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.5, 0.5]) + torch.tensor([0.0, 0.0, 3.0])
+    means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.5, 0.5]) + torch.tensor(
+        [0.0, 0.0, 3.0]
+    )
     quats, scales = torch.randn(n, 4, generator=g), torch.rand(n, 3, generator=g) * 0.3 + 0.2
     opac, colors = torch.rand(n, generator=g), torch.rand(n, 3, generator=g)
     V, K = torch.eye(4)[:3], torch.tensor([[30.0, 0, 16], [0, 30, 16], [0, 0, 1]])

@@ -1,6 +1,5 @@
 """MedianGS and mean collapse, offsets at every time, chunked view renders."""
 
-
 import numpy as np
 import torch
 
@@ -12,11 +11,16 @@ def test_median_and_mean_of_constant_offsets_coincide(small_orbit):
 
     frames, gt = small_orbit
     fit, _ = fit_clip(frames[:9], gt.select(range(9)))
-    const = (torch.full_like(fit.params["means"], 0.01), torch.zeros(len(fit.params["means"]), 4),
-             torch.zeros_like(fit.params["means"]))
+    const = (
+        torch.full_like(fit.params["means"], 0.01),
+        torch.zeros(len(fit.params["means"]), 4),
+        torch.zeros_like(fit.params["means"]),
+    )
     fit.offsets_at = lambda taus: tuple(torch.stack([c] * len(taus)) for c in const)
     a, b = collapse(fit, "median"), collapse(fit, "mean")
-    assert torch.allclose(a["means"], fit.params["means"] + 0.01) and torch.allclose(a["means"], b["means"])
+    assert torch.allclose(a["means"], fit.params["means"] + 0.01) and torch.allclose(
+        a["means"], b["means"]
+    )
     # the MedianGS quaternion follows the additive convention: normalize(q0) + median(dq)
     q0 = fit.params["quats"] / fit.params["quats"].norm(dim=-1, keepdim=True)
     assert torch.allclose(a["quats"], q0)
@@ -39,9 +43,9 @@ def test_median_is_robust_where_mean_is_not(small_orbit):
 
 
 def test_offsets_at_all_times_are_the_offsets_of_each_time(small_orbit):
-    """GaussianFit.offsets_at (several times' rows through the field per call, here in calls of just over
-    three times' rows and of one time's) equals the per-time offsets stacked, and collapse and flexible
-    built on them equal the per-time path."""
+    """GaussianFit.offsets_at (several times' rows through the field per call, here in calls of just
+    over three times' rows and of one time's) equals the per-time offsets stacked, and collapse and
+    flexible built on them equal the per-time path."""
     from geot2v.splat.static import collapse, flexible
 
     frames, gt = small_orbit
@@ -53,7 +57,8 @@ def test_offsets_at_all_times_are_the_offsets_of_each_time(small_orbit):
     each = [torch.stack(c) for c in zip(*(fit.offsets(t) for t in taus))]
     assert [a.shape for a in at] == [(9, n, 3), (9, n, 4), (9, n, 3)]
     assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(at, each))
-    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(fit.offsets_at(taus, rows=n), each))  # per time
+    # per time
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(fit.offsets_at(taus, rows=n), each))
     for agg in ("median", "mean"):
         got, want = collapse(fit, agg), collapse(fit, agg, offsets=tuple(each))
         assert all(torch.allclose(got[k], want[k], atol=1e-6) for k in got)
@@ -81,6 +86,8 @@ def test_views_rendered_in_chunks_are_the_views_rendered_one_by_one(small_orbit)
             g = geometry(t) if callable(geometry) else geometry
             with torch.no_grad():
                 V1, K1 = (torch.as_tensor(a, dtype=torch.float32) for a in (T[t, :3, :4], K[t]))
-                one = render(g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree, V1, K1, W, H)["rgb"]
+                one = render(
+                    g["means"], g["quats"], g["scales"], op, sh, fit.config.sh_degree, V1, K1, W, H
+                )["rgb"]
             assert np.array_equal(chunked[t], one.clamp(0, 1).numpy()), t
         assert chunked.shape == (9, H, W, 3) and chunked.dtype == np.float32
