@@ -22,6 +22,7 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
+from PIL import Image, ImageSequence, UnidentifiedImageError
 
 from geot2v.clip import Clip, FairFormat, resize_short_side, to_fair_format
 from geot2v.errors import InputError
@@ -149,8 +150,6 @@ def _original_hw(sizes: set) -> dict:
 
 
 def _read_pillow(path: Path, resize_short: int | None) -> Clip:
-    from PIL import Image, ImageSequence, UnidentifiedImageError
-
     src = str(path)
     frames, durations = [], []
     orig_hw: set = set()
