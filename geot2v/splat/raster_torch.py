@@ -298,7 +298,10 @@ class _Composite(torch.autograd.Function):
         # every fragment)
         run = torch.cumsum((w * gv).double(), 0)
         first = _segment_starts(pid)
-        last = torch.nonzero(torch.cat([first[1:], first.new_ones(1)]), as_tuple=True)[0]
+        # each pixel's last fragment: where the next one starts a pixel, and the list's end (if any)
+        last = torch.nonzero(
+            torch.cat([first[1:], first.new_ones(min(1, len(first)))]), as_tuple=True
+        )[0]
         S = (run[last].index_select(0, torch.cumsum(first, 0) - 1) - run).to(alpha.dtype)
         d_raw = (Tk * gv - S / (1 - alpha)) * (alpha < ALPHA_MAX)  # the cap passes no gradient
         u, v, ca, cb, cc, o = f[:6]

@@ -208,3 +208,16 @@ def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monk
     assert torch.equal(res[0][0], res[1][0]) and torch.equal(res[0][1], res[1][1])
     # the gradients sum the same nonzero terms over other fragment lists: equal to float rounding
     assert all(torch.allclose(a, b, rtol=1e-6, atol=1e-9) for a, b in zip(res[0][2], res[1][2]))
+
+
+def test_a_view_where_no_fragment_counts_renders_black_with_zero_gradients():
+    """Gaussians on screen but too faint for any pixel to reach alpha 1/255: no fragment counts, the
+    image is black and the backward pass gives zero gradients (it once indexed an empty fragment
+    list)."""
+    means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=6, seed=2)
+    ps = [t.clone().requires_grad_(True) for t in (means, scales, colors)]
+    faint = torch.full_like(opac, 1e-3)  # under 1/255 even at a footprint's centre
+    out = rasterize(ps[0], quats, ps[1], faint, ps[2], V, K, W, H)
+    assert out["visible"].any() and out["alpha"].abs().sum() == 0
+    (out["rgb"].sum() + out["alpha"].sum()).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() == 0 for p in ps)
