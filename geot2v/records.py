@@ -269,12 +269,7 @@ class _Section:
     def from_dict(cls, d: dict, where: str):
         """``to_dict``'s inverse; ``where`` names the section in an error."""
         _check_keys(d, _names(cls), _required(cls), where)
-        return cls(
-            **{
-                k: _nan(v) if isinstance(v, (float, type(None))) and k in cls._NUMBERS else v
-                for k, v in d.items()
-            }
-        )
+        return cls(**{k: _nan(v) if k in cls._NUMBERS else v for k, v in d.items()})
 
     _NUMBERS: ClassVar[tuple] = ()  # float fields whose NaN is written as null
 

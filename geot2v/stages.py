@@ -817,7 +817,12 @@ def _render_errors(
     pr = ctx.preset
     v = frames[eval_idx]
     m, pf = {}, {}
-    for name, e_fit, e_med, e_mean in _errors_by_distance(v, rend, eval_idx, dists, ctx.device):
+    errs = {
+        k: per_frame_errors(v, rend[k][eval_idx], dists, ctx.device)
+        for k in ("flexible", "median", "mean")
+    }
+    for name in dists:
+        e_fit, e_med, e_mean = (errs[k][name] for k in ("flexible", "median", "mean"))
         m.update(
             {
                 f"e_fit_{name}": float(np.mean(e_fit)),
@@ -841,18 +846,6 @@ def _render_errors(
         ssim_fit=m["e_fit_ssim"],
     )
     return m, pf
-
-
-def _errors_by_distance(v, rend: dict, eval_idx: list, dists: dict, device):
-    """(distance, per-frame errors of the flexible, MedianGS and mean-collapse renders) for each
-    distance."""
-    errs = {
-        k: per_frame_errors(v, rend[k][eval_idx], dists, device)
-        for k in ("flexible", "median", "mean")
-    }
-    return [
-        (name, errs["flexible"][name], errs["median"][name], errs["mean"][name]) for name in dists
-    ]
 
 
 def _cemr_section(ctx: Context, frames, flow: FlowRecord, median, m: dict, notes: list):

@@ -91,11 +91,12 @@ def project_gaussians(means, quats, scales, viewmat, K, width, height):
     return uv, conic, torch.where(visible, radius, torch.zeros_like(radius)), z, visible
 
 
-def _segment_starts(pid: torch.Tensor) -> torch.Tensor:
-    """Where each pixel's run begins in fragments sorted by pixel ``pid``."""
+def _segments(pid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """In fragments sorted by pixel ``pid``: where each pixel's run begins (bool) and each
+    fragment's run index."""
     first = torch.ones_like(pid, dtype=torch.bool)
     first[1:] = pid[1:] != pid[:-1]
-    return first
+    return first, torch.cumsum(first, 0) - 1
 
 
 def _log_q(alpha: torch.Tensor) -> torch.Tensor:
@@ -112,8 +113,7 @@ def _transmittance(alpha: torch.Tensor, pid: torch.Tensor) -> torch.Tensor:
     in its pixel; fragments sorted by pixel ``pid``, front to back inside each."""
     logq = _log_q(alpha)
     before = torch.cumsum(logq, 0) - logq  # the running sum before each fragment
-    first = _segment_starts(pid)
-    seg = torch.cumsum(first, 0) - 1
+    first, seg = _segments(pid)
     return torch.exp(before - before[first].index_select(0, seg)).to(alpha.dtype)
 
 
@@ -148,9 +148,8 @@ def _span_cells(shape: torch.Tensor, gidx, x0, x1, y0, y1, W: int):
     xe = torch.minimum(x1.index_select(0, k), torch.floor(mid + half).long() + 1)
     n = (xe - xs).clamp_min(0)
     r = torch.repeat_interleave(torch.arange(len(n), device=n.device), n)  # each pixel's row
-    px = torch.arange(int(n.sum()), device=n.device) + (xs - torch.cumsum(n, 0) + n).index_select(
-        0, r
-    )
+    row_start = xs - torch.cumsum(n, 0) + n  # a row's first x less its first pixel's index
+    px = torch.arange(int(n.sum()), device=n.device) + row_start.index_select(0, r)
     ints = torch.stack([g, y * W]).index_select(1, r)
     dx = px.to(shape.dtype) + (0.5 - u).index_select(0, r)
     a_, bdy_, cdy2_, o_ = torch.stack([ca, bdy, cdy2, o]).index_select(1, r)
@@ -259,18 +258,21 @@ def _live_fragments(shape, z, idx, x0, x1, y0, y1, W: int, H: int, front_pass: b
 
 
 class _Composite(torch.autograd.Function):
-    """Front-to-back compositing of the sorted, visible fragments into colour, alpha and depth (5, H
-    * W), with its gradient in closed form.
+    """Front-to-back compositing of the sorted, visible fragments into colour, alpha and depth,
+    (5, H * W), with its gradient in closed form.
 
-    Fragment k of a pixel has weight w_k = alpha_k T_k, T_k = prod_{j<k} (1 - alpha_j), and adds w_k
-    (rgb_k, 1, z_k). With g the loss gradient at its pixel and v_k = (rgb_k, 1, z_k): dL/d(rgb_k,
-    z_k) = w_k (g_rgb, g_z), and, since every later T_j carries the factor (1 - alpha_k),
-    dL/dalpha_k = T_k <g, v_k> - S_k / (1 - alpha_k) with S_k = sum_{j>k} w_j <g, v_j>, a suffix sum
-    inside the pixel. alpha_k = min(o_k exp(p_k), ALPHA_MAX) with the Gaussian exponent p_k = -(a
-    dx^2 + c dy^2) / 2 - b dx dy at dx = x + 0.5 - u, dy = y + 0.5 - v; the chain rule through it
-    gives each fragment's gradient on its Gaussian's column of the table (u, v, a, b, c, o, rgb, z),
-    summed per Gaussian. Autograd would build a graph of some thirty operations over the fragments
-    for the same expressions; this is one pass (held to finite differences by
+    Fragment k of a pixel has weight w_k = alpha_k T_k, with T_k = prod_{j<k} (1 - alpha_j), and
+    adds w_k (rgb_k, 1, z_k). With g the loss gradient at its pixel and v_k = (rgb_k, 1, z_k):
+
+    - dL/d(rgb_k, z_k) = w_k (g_rgb, g_z);
+    - dL/dalpha_k = T_k <g, v_k> - S_k / (1 - alpha_k), S_k = sum_{j>k} w_j <g, v_j> (a suffix sum
+      inside the pixel), since every later T_j carries the factor (1 - alpha_k);
+    - alpha_k = min(o_k exp(p_k), ALPHA_MAX), p_k = -(a dx^2 + c dy^2) / 2 - b dx dy at
+      dx = x + 0.5 - u, dy = y + 0.5 - v: the chain rule through it gives each fragment's gradient
+      on its Gaussian's column of the table (u, v, a, b, c, o, rgb, z), summed per Gaussian.
+
+    Autograd would build a graph of some thirty operations over the fragments for the same
+    expressions; this is one pass (held to finite differences by
     ``tests/geot2v/splat/test_raster_torch.py``).
     """
 
@@ -297,12 +299,11 @@ class _Composite(torch.autograd.Function):
         # S_k: the pixel's total less the running sum through k, in float64 (a running sum over
         # every fragment)
         run = torch.cumsum((w * gv).double(), 0)
-        first = _segment_starts(pid)
+        first, seg = _segments(pid)
         # each pixel's last fragment: where the next one starts a pixel, and the list's end (if any)
-        last = torch.nonzero(
-            torch.cat([first[1:], first.new_ones(min(1, len(first)))]), as_tuple=True
-        )[0]
-        S = (run[last].index_select(0, torch.cumsum(first, 0) - 1) - run).to(alpha.dtype)
+        ends = torch.cat([first[1:], first.new_ones(min(1, len(first)))])
+        last = torch.nonzero(ends, as_tuple=True)[0]
+        S = (run[last].index_select(0, seg) - run).to(alpha.dtype)
         d_raw = (Tk * gv - S / (1 - alpha)) * (alpha < ALPHA_MAX)  # the cap passes no gradient
         u, v, ca, cb, cc, o = f[:6]
         py = torch.div(pid.double(), ctx.width).floor_()
