@@ -26,10 +26,12 @@ import numpy as np
 
 from geot2v.clip import Clip, FairFormat, fair_intrinsics, spatial_fair
 from geot2v.errors import InputError
+from geot2v.flow import get_flow_backend
 from geot2v.geometry import camera_centers, rotation_angle_deg
 from geot2v.groundtruth import GroundTruth
 from geot2v.io.colmap_model import read_colmap_model
 from geot2v.io.video import list_frames, read_clip
+from geot2v.metrics.flow import flow_in_reference_units, mean_flow_magnitude
 
 
 # ----------------------------------------------------------------------------- pose readers
@@ -321,6 +323,29 @@ def distinct_windows(
         Window(taken[i][0].start, taken[i][0].stride, length, reverse=bool(reverse and flips[i]))
         for i in order
     ]
+
+
+MOTION_SIZE = 64  # the size at which a run's motion is measured: the CPU presets' profiling size
+
+
+def run_flow(frames: np.ndarray, idx=None, size: int = MOTION_SIZE) -> float:
+    """The apparent flow of source frames ``idx`` (default: all) played as a clip, in A5's unit
+    (px/frame at 256^2): the profile's F_orig (Farneback, every adjacent pair) on the fair-format
+    frames at ``size``^2, before any encode. What a suite's motion ceiling (``real.max_flow``)
+    reads.
+
+    >>> rng = np.random.default_rng(0)
+    >>> tex = cv2.GaussianBlur(rng.random((64, 96)).astype(np.float32), (0, 0), 2)
+    >>> rgb = np.repeat((255 * (tex - tex.min()) / np.ptp(tex)).astype(np.uint8)[..., None], 3, -1)
+    >>> frames = np.stack([np.roll(rgb, t, axis=1)[:, 16:80] for t in range(8)])  # 1 px/frame at 64
+    >>> round(run_flow(frames), 1), round(run_flow(frames, [0, 2, 4, 6]), 1)  # 4 and 8 at 256
+    (4.0, 8.0)
+    """
+    fb = get_flow_backend("farneback")
+    idx = range(len(frames)) if idx is None else idx
+    g = [spatial_fair(frames[i], size) for i in idx]
+    mags = [mean_flow_magnitude(fb(a, b)) for a, b in zip(g[:-1], g[1:])]
+    return flow_in_reference_units(mags, size)[0]
 
 
 # ------------------------------------------------------------------------------------ source kinds

@@ -48,6 +48,7 @@ from controlbench.sources import (
     classify,
     discover_sources,
     distinct_windows,
+    run_flow,
     split_of,
     subtrajectory_clip,
 )
@@ -80,6 +81,7 @@ PRESETS = (
     "estimated-cpu",
     "calibration-cpu",
     "calibration-lateral-cpu",
+    "calibration-repaint-cpu",
     "gpu-check",
 )
 PROCEDURAL_SUFFIX = (
@@ -115,6 +117,7 @@ _REAL_KEYS = {
     "split_salt",
     "kinds",
     "single_sweep",
+    "max_flow",
 }
 SPLITS = ("all", "calibration", "validation")
 _CTRL_KEYS = {"family", "count", "params", "seed", "from"}
@@ -278,6 +281,9 @@ def _parse_real(re_: dict, origin: str) -> dict:
         # the gate's descriptor on the source's own cameras, within the gate's 360 deg) are public
         # real: a run that circles twice is no acquisition the gate should keep (see gt_turns)
         "single_sweep": bool(re_.get("single_sweep", True)),
+        # a motion ceiling: only the runs whose apparent flow (``sources.run_flow``, px/frame at
+        # 256^2) is at most this are public real; 0 keeps every run
+        "max_flow": _float_in(re_.get("max_flow", 0.0), 0.0, 1000.0, "real.max_flow", origin),
     }
     if real["split"] not in SPLITS:
         raise SpecError(
@@ -397,6 +403,27 @@ def allocate(want: int, available: list[int]) -> list[int]:
     return got
 
 
+def quarter_cap(want: int, available: list[int]) -> int:
+    """The most runs one source may give so that none holds more than a quarter of the runs planned
+    (``want`` asked for, ``available`` in each source): the largest ``c`` with ``4 c`` at most
+    ``min(want, sum(min(a, c)))``. With fewer than four sources no spread can meet the rule, and
+    none is imposed.
+
+    >>> quarter_cap(100, [19, 7, 7, 6, 3]), quarter_cap(100, [48, 23, 14, 9, 7, 6, 3])
+    (7, 19)
+    >>> quarter_cap(8, [50, 50, 50, 50]), quarter_cap(100, [30, 2, 1])
+    (2, 100)
+    """
+    if len(available) < 4 or want < 4:
+        return want
+    ok = [
+        c
+        for c in range(1, max(available) + 1)
+        if 4 * c <= min(want, sum(min(a, c) for a in available))
+    ]
+    return max(ok)
+
+
 def real_sources(spec: SuiteSpec, real_root: str | None) -> tuple[Path, list[RealSource]]:
     """The real root and the sources a spec may draw from (``real.sources`` where it names them)."""
     rr = spec.real
@@ -421,6 +448,14 @@ def gt_turns(path: str, poses: str | None, order: str, windows: tuple) -> tuple 
         T = gt.T_w2c[Window(start, stride, length).indices]
         out.append(trajectory_descriptors(T).turn_deg if np.isfinite(T).all() else float("nan"))
     return tuple(out)
+
+
+@functools.lru_cache(maxsize=64)
+def run_flows(path: str, poses: str | None, order: str, windows: tuple) -> tuple:
+    """The apparent flow (``sources.run_flow``, px/frame at 256^2) of each window, given as (start,
+    stride, length) triples."""
+    clip, _ = _load_source(path, poses, order)
+    return tuple(run_flow(clip.frames, Window(*w).indices) for w in windows)
 
 
 def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict]:
@@ -449,10 +484,18 @@ def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict
             if ws and k.posed
             else None
         )
-        n_multi = 0
+        n_multi = n_fast = 0
         if turns is not None and rr["single_sweep"]:
             keep = [w for w, t in zip(ws, turns) if not t > limit]
             n_multi, ws = len(ws) - len(keep), keep
+        flows: tuple = ()
+        if ws and rr["max_flow"] > 0:
+            flows = run_flows(
+                src.path, src.poses, src.order, tuple((w.start, w.stride, w.length) for w in ws)
+            )
+            keep = [(w, f) for w, f in zip(ws, flows) if f <= rr["max_flow"]]
+            n_fast = len(ws) - len(keep)
+            ws, flows = [w for w, _ in keep], tuple(f for _, f in keep)
         why = (
             ""
             if ws
@@ -460,7 +503,9 @@ def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict
                 k.reason
                 if k.kind != "continuous"
                 else f"every run circles: its true turn over {limit:g} deg"
-                if n_multi
+                if n_multi and not n_fast
+                else f"every run moves faster than {rr['max_flow']:g} px/frame"
+                if n_fast
                 else f"too short: {k.n_frames} frames, fewer than {length} at stride "
                 f"{min(rr['strides'])}"
             )
@@ -471,7 +516,9 @@ def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict
                 "kind": k,
                 "split": split_of(src.name, rr["split_salt"]),
                 "windows": ws,
+                "flows": flows,
                 "multi_sweep": n_multi,
+                "too_fast": n_fast,
                 "why_none": why,
             }
         )
@@ -500,7 +547,7 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
         return [], {**note, "message": msg}
     rows = survey(spec, sources, fmt["n_frames"])
     used = [r for r in rows if r["windows"] and rr["split"] in ("all", r["split"])]
-    cap = max(1, rr["count"] // 4) if rr["count"] >= 4 and len(used) >= 4 else rr["count"]
+    cap = quarter_cap(rr["count"], [len(r["windows"]) for r in used])
     per = allocate(rr["count"], [min(len(r["windows"]), cap) for r in used])
     jobs = []
     for r, k in zip(used, per):
@@ -527,6 +574,7 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
             )
     distinct = sum(len(r["windows"]) for r in used)
     note.update(
+        max_flow=rr["max_flow"],
         sources=len(used),
         distinct_available=distinct,
         planned=len(jobs),
@@ -538,6 +586,10 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
                 "split": r["split"],
                 "distinct": len(r["windows"]),
                 "multi_sweep": r["multi_sweep"],
+                "too_fast": r["too_fast"],
+                "flow_range": [round(min(r["flows"]), 2), round(max(r["flows"]), 2)]
+                if r["flows"]
+                else [],
                 "why_none": r["why_none"],
             }
             for r in rows

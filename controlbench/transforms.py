@@ -299,15 +299,17 @@ def _smooth_mask(rng, h, w, n_regions: int, frac: float) -> np.ndarray:
 def _repaint(frames, gt, p, rng):
     T, h, w = frames.shape[:3]
     mask = _smooth_mask(rng, h, w, int(p["regions"]), p["area"]) * p["strength"]
+    cells = p["cells"]
     lat = rng.random((2, 34, 34)).astype(np.float32)
     hue0 = rng.uniform(0, 180)
     out = []
     jj, ii = _grid(h, w)
     for t in range(T):
         ph = t / max(T - 1, 1)
-        # A texture that drifts and changes hue over time, independent of the camera.
-        u = (jj / w * 8 + 3 * ph) % 32
-        v = (ii / h * 8 + 2 * ph) % 32
+        # A texture that drifts and changes hue over time, independent of the camera: a lattice of
+        # ``cells`` cells across the image, its values blending to a second lattice over the clip
+        u = (jj / w * cells + 3 * ph) % 32
+        v = (ii / h * cells + 2 * ph) % 32
         u0, v0 = u.astype(int), v.astype(int)
         fu, fv = u - u0, v - v0
         L = lat[0] * (1 - ph) + lat[1] * ph
@@ -494,6 +496,7 @@ CONTROLS: dict[str, Control] = {
                 "strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
                 "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
                 "regions": Param(3, 1, 12, "number of repainted regions"),
+                "cells": Param(8.0, 1.0, 30.0, "texture cells across the image (its grain)"),
             },
             "time-varying re-texturing of image regions",
         ),

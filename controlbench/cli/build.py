@@ -73,8 +73,9 @@ def real_line(note: dict) -> str:
         return "public real: none asked for"
     if "distinct_available" not in note:
         return f"public real: {note.get('message', 'none')}"
+    ceiling = f", at most {note['max_flow']:g} px/frame" if note.get("max_flow") else ""
     return (
-        f"public real: {note['planned']} distinct sub-trajectories "
+        f"public real: {note['planned']} distinct sub-trajectories{ceiling} "
         f"planned of {note['requested']} asked for; "
         f"{note['distinct_available']} distinct ones (49 "
         f"frames, at most half shared) exist in {note['sources']} "
@@ -82,18 +83,29 @@ def real_line(note: dict) -> str:
     )
 
 
-def source_lines(note: dict) -> list[str]:
+def source_lines(note: dict, slow: dict | None = None) -> list[str]:
     """One line per real source of a plan: kind, frames, split, distinct sub-trajectories, the
-    measurements behind the kind, and why a source gives none."""
+    measurements behind the kind, and why a source gives none; with ``slow`` (the note of a plan
+    under a motion ceiling, ``real.max_flow``) also how many of the runs stay under it and how fast
+    those move."""
     out = []
     for name, k in sorted(note.get("kinds", {}).items()):
         why = f"; none: {k['why_none']}" if k["why_none"] else ""
         multi = f" +{k['multi_sweep']} circling" if k.get("multi_sweep") else ""
+        multi += f" +{k['too_fast']} too fast" if k.get("too_fast") else ""
+        m = (slow or {}).get("kinds", {}).get(name, {})
+        lo_hi = m.get("flow_range") or []
+        motion = (
+            f"; {m['distinct']} at most {slow['max_flow']:g} px/frame"
+            + (f" ({lo_hi[0]:.1f}-{lo_hi[1]:.1f})" if lo_hi else "")
+            if m and k["distinct"]
+            else ""
+        )
         out.append(
             f"  {name:28s} {k['kind']:10s} {k['n_frames']:4d} frames  {k['split']:11s} "
             f"{k['distinct']:3d} distinct{multi}  "
             f"(step ratio {k['continuity']:.2f}, largest step {k['break_ratio']:.1f}x"
             f"{', posed' if k['posed'] else ''}{', reordered' if k['reordered'] else ''}"
-            f"{', kind set by the spec' if k['override'] else ''}){why}"
+            f"{', kind set by the spec' if k['override'] else ''}){motion}{why}"
         )
     return out

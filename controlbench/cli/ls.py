@@ -32,13 +32,16 @@ def run(a) -> int:
     print("scene kinds:  " + ", ".join(SCENE_KINDS))
     print("camera paths: " + ", ".join(PATH_FAMILIES) + "  speeds: " + ", ".join(SPEEDS))
     print("presets:")
-    every = {}
+    every, slow = {}, {}
     for p in PRESETS:
         s = load_spec(p)
         try:
             note = plan_jobs(s, real_root=a.real_root)[1].get("real", {})
             real = real_line(note)
-            every = note if len(note.get("kinds", {})) > len(every.get("kinds", {})) else every
+            if note.get("max_flow"):  # the runs under a motion ceiling: the widest split's
+                slow = note if note.get("split") == "all" or not slow else slow
+            else:
+                every = note if len(note.get("kinds", {})) > len(every.get("kinds", {})) else every
         except InputError as e:  # a spec that requires real sources where there are none
             real = f"public real: {e.problem}"
         print(f"  {p:14s} {s.description}\n  {'':14s} {real}")
@@ -49,5 +52,5 @@ def run(a) -> int:
             f"49-frame sub-trajectories at the widest spec's strides; "
             f"{total} in all):"
         )
-        print("\n".join(source_lines(every)))
+        print("\n".join(source_lines(every, slow)))
     return 0
