@@ -218,19 +218,25 @@ def lateral_displacement(
     shear: float,
     sign: float = 1.0,
     opposed: float = 1.0,
+    cycles: float = 0.0,
 ):
-    """The lateral warp's horizontal displacement (T, H, 1) in px: over the clip each row slides by
-    ``sign * s_t * strength * w * p(y)`` plus a shear ``sign * s_t * shear * (y - h/2)``, ``s_t``
-    going from
-    -1/2 to 1/2, with the row profile ``p(y) = opposed * c(y) + (1 - opposed) * (1 + c(y)) / 2`` of
-    ``c(y) = cos(pi * bands * (y + 0.5) / h)``. With ``opposed = 1`` and ``bands`` >= 1 neighbouring
-    bands of rows slide in opposite directions: no rigid camera moves the rows of a static scene so
-    (a rotation moves them all one way, a translation by an amount that falls with depth, never
-    reversing it across bands of rows). With ``opposed = 0`` every row slides one way, by an amount
-    that rises and falls down the image regardless of what the rows show (bands of rows standing
-    still between bands that travel the whole ``strength``): a translation would need each band's
-    depth to follow the profile, a depth the source's own parallax contradicts. ``bands = 0`` is a
-    uniform shift, which a panning camera makes.
+    """The lateral warp's horizontal displacement (T, H, 1) in px: each row moves by ``sign * s_t *
+    strength * w * p(y)`` plus a shear ``sign * s_t * shear * (y - h/2)``, where ``s_t`` goes from
+    -1/2 to 1/2 over the clip (``cycles = 0``: one progressive slide) or oscillates ``cycles``
+    times, ``s_t = sin(2 pi cycles t / (T - 1)) / 2``; ``strength`` is the peak-to-peak travel of a
+    band's centre row as a fraction of the width. The row profile is ``p(y) = opposed * c(y) + (1 -
+    opposed) * (1 + c(y)) / 2`` of ``c(y) = cos(pi * bands * (y + 0.5) / h)``.
+
+    With ``opposed = 1`` and ``bands`` >= 1 neighbouring bands of rows move in opposite directions:
+    no rigid camera moves the rows of a static scene so (a rotation moves them all one way, a
+    translation by an amount that falls with depth, never reversing it across bands of rows). With
+    ``opposed = 0`` every row moves one way, by an amount that rises and falls down the image
+    regardless of what the rows show: a translation would need each band's depth to follow the
+    profile, a depth the source's own parallax contradicts. ``bands = 0`` is a uniform shift, which a
+    panning camera makes. An oscillation puts the same displacement field back and forth: its
+    per-frame travel (``pi * cycles * strength * w / (T - 1)`` at the peak) is many times a
+    slide's of the same extent, so it adds apparent motion where a slide's is lost in the source's
+    own, while the content strays from its place only by the extent.
 
     >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0)
     >>> d.shape, float(d[-1, 0, 0]) > 0 > float(d[-1, -1, 0])  # top and bottom rows slide apart
@@ -238,8 +244,16 @@ def lateral_displacement(
     >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0, opposed=0.0)
     >>> bool((d[-1] >= 0).all()), float(d[-1, 0, 0]) > 10 * float(d[-1, -1, 0])  # one way, unevenly
     (True, True)
+    >>> d = lateral_displacement(2, 100, 49, 0.1, 0.0, 0.0, cycles=8)[:, 0, 0]  # 8 times within 5 px
+    >>> round(float(np.abs(d).max()), 2), int((np.diff(np.sign(d[1:-1])) != 0).sum())  # 5 sin(60)
+    (4.33, 15)
     """
-    s = np.linspace(-0.5, 0.5, T)[:, None, None]
+    t = np.arange(T, dtype=np.float64)[:, None, None]
+    s = (
+        0.5 * np.sin(2.0 * np.pi * cycles * t / max(T - 1, 1))
+        if cycles > 0
+        else np.linspace(-0.5, 0.5, T)[:, None, None]
+    )
     y = (np.arange(h, dtype=np.float64) + 0.5)[None, :, None]
     c = np.cos(np.pi * bands * y / h)
     profile = opposed * c + (1.0 - opposed) * 0.5 * (1.0 + c)
@@ -256,7 +270,9 @@ def _lateral(frames, gt, p, rng):
     # instead of cancelling it
     coin = 1.0 if rng.random() < 0.5 else -1.0
     sign = float(np.sign(drift)) if abs(drift) >= 0.05 else coin
-    d = lateral_displacement(h, w, T, p["strength"], p["bands"], p["shear"], sign, p["opposed"])
+    d = lateral_displacement(
+        h, w, T, p["strength"], p["bands"], p["shear"], sign, p["opposed"], p["cycles"]
+    )
     jj, ii = _grid(h, w)
     # out(x, y) = frame(x - d_t(y), y)
     out = [_remap(frames[k if still else t], jj - d[t], ii) for t in range(T)]
@@ -483,6 +499,9 @@ CONTROLS: dict[str, Control] = {
                     "1: neighbouring bands slide in opposite "
                     "directions; 0: all one way (with the source's motion), "
                     "by an amount that varies down the image",
+                ),
+                "cycles": Param(
+                    0.0, 0.0, 12.0, "oscillations of the travel over the clip (0: one slide)"
                 ),
                 "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
                 "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip"),

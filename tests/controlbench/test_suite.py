@@ -6,9 +6,18 @@ import hashlib
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controlbench.cli import main as cb_main
-from controlbench.suite import build_suite, load_spec, parse_spec, read_manifest
+from controlbench.suite import (
+    allocate,
+    build_suite,
+    load_spec,
+    parse_spec,
+    quarter_cap,
+    read_manifest,
+)
 from geot2v.errors import InputError, SpecError
 from geot2v.groundtruth import GroundTruth
 
@@ -275,11 +284,10 @@ def test_default_preset_plans_paper_proportions(shared_data):
     assert set(kinds) == {s.name for s in discover_sources(root)}
     continuous = {k for k, v in kinds.items() if v["kind"] == "continuous" and v["distinct"]}
     per = Counter(j.params["source"] for j in real)
-    assert set(per) == continuous and max(per.values()) <= max(1, n["requested"] // 4)
+    cap = quarter_cap(n["requested"], [kinds[s]["distinct"] for s in continuous])
+    assert set(per) == continuous and 4 * max(per.values()) <= len(real)
     assert (
-        c["public_real"]
-        == n["planned"]
-        == sum(min(kinds[s]["distinct"], n["requested"] // 4) for s in continuous)
+        c["public_real"] == n["planned"] == sum(min(kinds[s]["distinct"], cap) for s in continuous)
     )
     if n["planned"] < 1000:
         assert "1000" in n["message"]
@@ -322,7 +330,7 @@ def test_a_split_draws_from_its_own_sources_only(shared_data):
     )
     cal_sources = {j.params["source"] for j in cal if j.family == "public_real"}
     assert cal_sources and not cal_sources & {j.params["source"] for j in real}
-    assert max(Counter(j.params["source"] for j in real).values()) <= 25
+    assert 4 * max(Counter(j.params["source"] for j in real).values()) <= len(real)
 
 
 @pytest.mark.realdata
@@ -420,3 +428,60 @@ def test_build_and_ls_report_the_distinct_real_subtrajectories(tmp_path, shared_
     for s in discover_sources(shared_data / "real_static"):
         assert f"  {s.name} " in ls
     assert "too short: 25 frames" in ls and "view_set" in ls
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.integers(4, 400),
+    st.lists(st.integers(1, 60), min_size=4, max_size=10),
+)
+def test_no_source_holds_more_than_a_quarter_of_the_runs_planned(want, available):
+    """With four sources or more, no source gives more than a quarter of what is planned, and the
+    cap is the largest that does (one more run a source breaks the rule or plans nothing more)."""
+    cap = quarter_cap(want, available)
+    per = allocate(want, [min(a, cap) for a in available])
+    assert sum(per) <= want and 4 * max(per) <= sum(per)
+    more = allocate(want, [min(a, cap + 1) for a in available])
+    assert 4 * max(more) > sum(more) or more == per
+
+
+def _pan(width: int, speed: float, n: int = 60) -> np.ndarray:
+    """A smooth texture panned ``speed`` px/frame across a 64x64 window."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    tex = cv2.GaussianBlur(rng.random((64, width)).astype(np.float32), (0, 0), 3)
+    tex = (255 * (tex - tex.min()) / np.ptp(tex)).astype(np.uint8)
+    rgb = np.repeat(tex[..., None], 3, -1)
+    return np.stack([rgb[:, round(t * speed) : round(t * speed) + 64] for t in range(n)])
+
+
+def test_a_motion_ceiling_keeps_the_runs_that_move_slowly_enough(tmp_path, capsys):
+    """``real.max_flow``: a run whose apparent flow (measured on its source frames, px/frame at
+    256^2) exceeds the ceiling is no public real and is counted apart; a source all of whose runs
+    move faster gives none and says why; ``build`` names the ceiling."""
+    from controlbench.suite import plan_jobs
+    from geot2v.io.video import write_png_folder
+
+    write_png_folder(tmp_path / "real" / "slow", _pan(400, 1.0))  # 4 px/frame at 256
+    write_png_folder(tmp_path / "real" / "fast", _pan(400, 2.5))  # 10
+    base = {"name": "x", "format": {"size": 32}, "real": {"count": 10, "strides": [1]}}
+    spec = parse_spec(base | {"real": {**base["real"], "max_flow": 8.0}})
+    jobs, notes = plan_jobs(spec, real_root=str(tmp_path / "real"))
+    kinds = notes["real"]["kinds"]
+    assert {j.params["source"] for j in jobs if j.family == "public_real"} == {"slow"}
+    assert kinds["slow"]["distinct"] == 1 and 3.0 < kinds["slow"]["flow_range"][0] < 5.0
+    assert kinds["fast"]["distinct"] == 0 and kinds["fast"]["too_fast"] == 1
+    assert "faster than 8 px/frame" in kinds["fast"]["why_none"]
+    every, _ = plan_jobs(parse_spec(base), real_root=str(tmp_path / "real"))
+    assert {j.params["source"] for j in every if j.family == "public_real"} == {"slow", "fast"}
+    spec_file = tmp_path / "s.toml"
+    spec_file.write_text(
+        'version = 1\nname = "x"\n[format]\nsize = 32\n[real]\ncount = 10\nstrides = [1]\n'
+        "max_flow = 8.0\n"
+    )
+    args = ["build", str(spec_file), "--out", str(tmp_path / "suite"), "--quiet"]
+    assert cb_main([*args, "--real-root", str(tmp_path / "real")]) == 0
+    assert "at most 8 px/frame" in capsys.readouterr().out
+    with pytest.raises(SpecError, match="real.max_flow"):
+        parse_spec(base | {"real": {**base["real"], "max_flow": -1.0}})

@@ -144,6 +144,27 @@ def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):
     assert g.has_cameras  # geometry untouched
 
 
+def test_repaint_grain_follows_its_cells():
+    """``cells`` sets the texture's grain: with twice the cells the repainted frames' fine detail
+    (mean gradient magnitude of a flat grey clip's repaint, linear in the cells for the bilinear
+    lattice) rises, and the default keeps 8."""
+    flat = np.full((3, 96, 96, 3), 128, np.uint8)
+
+    def detail(cells):
+        out, _ = apply_control(
+            "texture_repaint", flat, None, {"area": 0.9, "regions": 1, "cells": cells}, seed=0
+        )
+        v = [f[..., 2].astype(np.float32) for f in out]
+        return float(np.mean([np.hypot(cv2.Sobel(g, -1, 1, 0), cv2.Sobel(g, -1, 0, 1)) for g in v]))
+
+    assert detail(16.0) > 1.5 * detail(8.0) > 1.5 * 1.5 * detail(4.0) > 0
+    default, _ = apply_control("texture_repaint", flat, None, {"area": 0.9, "regions": 1}, seed=0)
+    eight, _ = apply_control(
+        "texture_repaint", flat, None, {"area": 0.9, "regions": 1, "cells": 8.0}, seed=0
+    )
+    assert np.array_equal(default, eight)
+
+
 def test_tps_fits_control_points_exactly():
     rng = np.random.default_rng(0)
     src = rng.uniform(0, 100, (9, 2))
