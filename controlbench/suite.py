@@ -598,7 +598,9 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
     if len(jobs) < rr["count"]:
         note["message"] = (
             f"{rr['count']} public-real sub-trajectories asked for, {distinct} distinct ones (49 "
-            f"frames, at most half shared, strides {rr['strides']}) "
+            f"frames, at most half shared, strides {rr['strides']}"
+            + (f", moving at most {rr['max_flow']:g} px/frame" if rr["max_flow"] else "")
+            + ") "
             f"exist in the {len(used)} continuous "
             f"sources of split {rr['split']} under {root}, "
             f"at most {cap} a source: {len(jobs)} planned"

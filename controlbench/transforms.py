@@ -232,8 +232,8 @@ def lateral_displacement(
     translation by an amount that falls with depth, never reversing it across bands of rows). With
     ``opposed = 0`` every row moves one way, by an amount that rises and falls down the image
     regardless of what the rows show: a translation would need each band's depth to follow the
-    profile, a depth the source's own parallax contradicts. ``bands = 0`` is a uniform shift, which a
-    panning camera makes. An oscillation puts the same displacement field back and forth: its
+    profile, a depth the source's own parallax contradicts. ``bands = 0`` is a uniform shift, which
+    a panning camera makes. An oscillation puts the same displacement field back and forth: its
     per-frame travel (``pi * cycles * strength * w / (T - 1)`` at the peak) is many times a
     slide's of the same extent, so it adds apparent motion where a slide's is lost in the source's
     own, while the content strays from its place only by the extent.
@@ -244,7 +244,7 @@ def lateral_displacement(
     >>> d = lateral_displacement(4, 10, 3, 0.5, 1.0, 0.0, opposed=0.0)
     >>> bool((d[-1] >= 0).all()), float(d[-1, 0, 0]) > 10 * float(d[-1, -1, 0])  # one way, unevenly
     (True, True)
-    >>> d = lateral_displacement(2, 100, 49, 0.1, 0.0, 0.0, cycles=8)[:, 0, 0]  # 8 times within 5 px
+    >>> d = lateral_displacement(2, 100, 49, 0.1, 0.0, 0.0, cycles=8)[:, 0, 0]  # 8 times, 5 px
     >>> round(float(np.abs(d).max()), 2), int((np.diff(np.sign(d[1:-1])) != 0).sum())  # 5 sin(60)
     (4.33, 15)
     """
@@ -315,25 +315,28 @@ def _smooth_mask(rng, h, w, n_regions: int, frac: float) -> np.ndarray:
 def _repaint(frames, gt, p, rng):
     T, h, w = frames.shape[:3]
     mask = _smooth_mask(rng, h, w, int(p["regions"]), p["area"]) * p["strength"]
-    cells = p["cells"]
-    lat = rng.random((2, 34, 34)).astype(np.float32)
+    cells, renew = p["cells"], int(p["renew"])
+    lat = rng.random((renew + 1, 34, 34)).astype(np.float32)
     hue0 = rng.uniform(0, 180)
     out = []
     jj, ii = _grid(h, w)
     for t in range(T):
         ph = t / max(T - 1, 1)
         # A texture that drifts and changes hue over time, independent of the camera: a lattice of
-        # ``cells`` cells across the image, its values blending to a second lattice over the clip
+        # ``cells`` cells across the image, its values blending from one lattice to the next
+        # ``renew`` times over the clip, the hue turning half the colour circle each time
         u = (jj / w * cells + 3 * ph) % 32
         v = (ii / h * cells + 2 * ph) % 32
         u0, v0 = u.astype(int), v.astype(int)
         fu, fv = u - u0, v - v0
-        L = lat[0] * (1 - ph) + lat[1] * ph
+        q = ph * renew
+        i = min(int(q), renew - 1)
+        L = lat[i] * (1 - (q - i)) + lat[i + 1] * (q - i)
         n = (L[v0, u0] * (1 - fu) + L[v0, u0 + 1] * fu) * (1 - fv) + (
             L[v0 + 1, u0] * (1 - fu) + L[v0 + 1, u0 + 1] * fu
         ) * fv
         hsv = cv2.cvtColor(frames[t], cv2.COLOR_RGB2HSV).astype(np.float32)
-        hsv[..., 0] = (hsv[..., 0] + hue0 + 90 * ph) % 180
+        hsv[..., 0] = (hsv[..., 0] + hue0 + 90 * q) % 180
         # paint, not tint: at least 60 % saturation, so that the hue sweep shows on grey and beige
         # surfaces (real interiors), where a rotated hue alone changes nothing
         hsv[..., 1] = np.maximum(hsv[..., 1], 0.6 * 255 * p["strength"])
@@ -516,6 +519,7 @@ CONTROLS: dict[str, Control] = {
                 "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
                 "regions": Param(3, 1, 12, "number of repainted regions"),
                 "cells": Param(8.0, 1.0, 30.0, "texture cells across the image (its grain)"),
+                "renew": Param(1, 1, 12, "times the texture and its hue change over the clip"),
             },
             "time-varying re-texturing of image regions",
         ),

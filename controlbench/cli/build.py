@@ -73,12 +73,12 @@ def real_line(note: dict) -> str:
         return "public real: none asked for"
     if "distinct_available" not in note:
         return f"public real: {note.get('message', 'none')}"
-    ceiling = f", at most {note['max_flow']:g} px/frame" if note.get("max_flow") else ""
+    ceiling = f" moving at most {note['max_flow']:g} px/frame" if note.get("max_flow") else ""
     return (
-        f"public real: {note['planned']} distinct sub-trajectories{ceiling} "
+        f"public real: {note['planned']} distinct sub-trajectories "
         f"planned of {note['requested']} asked for; "
         f"{note['distinct_available']} distinct ones (49 "
-        f"frames, at most half shared) exist in {note['sources']} "
+        f"frames, at most half shared){ceiling} exist in {note['sources']} "
         f"continuous sources (split {note.get('split', 'all')})"
     )
 
