@@ -8,10 +8,12 @@ identity. All apply equally to procedural and real sources.
 frozen             one frame repeated: zero flow, one camera
 digital_zoom       progressive centred crop-and-resize of every frame (or of one, ``still=1``):
                    a focal length growing along the source's path, no parallax of its own
-lateral_warp       progressive horizontal sliding of every frame (or of one) whose travel changes
-                   sign down the image (bands of rows sliding in opposite directions): image
-                   motion that no rigid camera makes (:func:`lateral_displacement`)
-texture_repaint    time-varying re-texturing of image regions: appearance no static scene has
+lateral_warp       horizontal travel of every frame's rows (or of one frame's) that changes sign
+                   down the image, oscillating over the clip (bands of rows moving back and forth
+                   in opposite directions): image motion that no rigid camera makes
+                   (:func:`lateral_displacement`)
+texture_repaint    re-texturing of image regions that renews over the clip: appearance no static
+                   scene has
 tps_warp           smoothly time-varying thin-plate-spline deformation of a foreground region
 occlusion_swap     an occluding patch that jumps between two places mid-clip (qualitative)
 shuffled           frame order permuted (qualitative)
@@ -486,7 +488,9 @@ CONTROLS: dict[str, Control] = {
             "lateral_warp",
             _lateral,
             {
-                "strength": Param(0.5, 0.0, 1.0, "total travel of a row, fraction of width"),
+                "strength": Param(
+                    0.06, 0.0, 1.0, "peak-to-peak travel of a band's centre row, fraction of width"
+                ),
                 "bands": Param(
                     2.0,
                     0.0,
@@ -504,12 +508,12 @@ CONTROLS: dict[str, Control] = {
                     "by an amount that varies down the image",
                 ),
                 "cycles": Param(
-                    0.0, 0.0, 12.0, "oscillations of the travel over the clip (0: one slide)"
+                    10.0, 0.0, 12.0, "oscillations of the travel over the clip (0: one slide)"
                 ),
                 "still": Param(0.0, 0.0, 1.0, "1: warp one frame; 0: every frame"),
                 "frame": Param(0.0, 0.0, 1.0, "base frame of a still, fraction of the clip"),
             },
-            "progressive sliding of bands of rows in opposite directions (or of one frame)",
+            "bands of rows moving back and forth in opposite directions (or in one frame)",
         ),
         Control(
             "texture_repaint",
@@ -518,8 +522,8 @@ CONTROLS: dict[str, Control] = {
                 "strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
                 "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
                 "regions": Param(3, 1, 12, "number of repainted regions"),
-                "cells": Param(8.0, 1.0, 30.0, "texture cells across the image (its grain)"),
-                "renew": Param(1, 1, 12, "times the texture and its hue change over the clip"),
+                "cells": Param(16.0, 1.0, 30.0, "texture cells across the image (its grain)"),
+                "renew": Param(3, 1, 12, "times the texture and its hue change over the clip"),
             },
             "time-varying re-texturing of image regions",
         ),

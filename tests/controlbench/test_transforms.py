@@ -66,9 +66,10 @@ def test_zoom_has_no_parallax_and_the_lateral_warp_no_homography():
     )
     zoom, _ = apply_control("digital_zoom", frames, gt, {"strength": 0.4, "still": 1.0}, seed=0)
     uniform, _ = apply_control(
-        "lateral_warp", frames, gt, {"strength": 0.3, "bands": 0.0, "still": 1.0}, seed=0
+        "lateral_warp", frames, gt, {"strength": 0.3, "bands": 0.0, "still": 1.0, "cycles": 0.0}, seed=0
     )
-    bands, _ = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "still": 1.0}, seed=0)
+    slide = {"strength": 0.3, "still": 1.0, "cycles": 0.0}
+    bands, _ = apply_control("lateral_warp", frames, gt, slide, seed=0)
     for out in (zoom, uniform):
         for t in (0, 4, 7):
             res, inl = homography_residual(out[t], out[t + 1])
@@ -126,9 +127,10 @@ def test_zoom_of_a_moving_clip_is_its_acquisition_with_growing_focal(small_orbit
 
 def test_lateral_warp_of_a_moving_clip_keeps_the_source_cameras(small_orbit):
     frames, gt = small_orbit
-    out, g = apply_control("lateral_warp", frames, gt, {"strength": 0.3, "shear": 0.2}, seed=1)
+    slide = {"strength": 0.3, "shear": 0.2, "cycles": 0.0}
+    out, g = apply_control("lateral_warp", frames, gt, slide, seed=1)
     assert np.allclose(g.T_w2c, gt.T_w2c) and np.allclose(g.K, gt.K) and g.flow is None
-    mid = len(frames) // 2  # the warp is centred on the clip's middle
+    mid = len(frames) // 2  # the slide is centred on the clip's middle
     assert (
         not np.array_equal(out[-1], frames[-1])
         and np.abs(out[mid].astype(int) - frames[mid]).mean() < 8
@@ -144,25 +146,23 @@ def test_repaint_changes_appearance_over_time_only_in_regions(small_orbit):
     assert g.has_cameras  # geometry untouched
 
 
-def test_repaint_grain_follows_its_cells():
-    """``cells`` sets the texture's grain: with twice the cells the repainted frames' fine detail
-    (mean gradient magnitude of a flat grey clip's repaint, linear in the cells for the bilinear
-    lattice) rises, and the default keeps 8."""
-    flat = np.full((3, 96, 96, 3), 128, np.uint8)
+def test_repaint_grain_and_renewal_follow_their_parameters():
+    """``cells`` sets the texture's grain: with twice the cells the repaint of a flat grey clip has
+    more fine detail (mean gradient magnitude, linear in the cells for the bilinear lattice);
+    ``renew`` how often it changes: renewed three times, a frame differs more from the next."""
+    flat = np.full((9, 96, 96, 3), 128, np.uint8)
+
+    def repaint(**p):
+        out, _ = apply_control("texture_repaint", flat, None, {"area": 0.9, "regions": 1, **p}, 0)
+        return out.astype(np.float32)
 
     def detail(cells):
-        out, _ = apply_control(
-            "texture_repaint", flat, None, {"area": 0.9, "regions": 1, "cells": cells}, seed=0
-        )
-        v = [f[..., 2].astype(np.float32) for f in out]
+        v = [f[..., 2] for f in repaint(cells=cells)]
         return float(np.mean([np.hypot(cv2.Sobel(g, -1, 1, 0), cv2.Sobel(g, -1, 0, 1)) for g in v]))
 
     assert detail(16.0) > 1.5 * detail(8.0) > 1.5 * 1.5 * detail(4.0) > 0
-    default, _ = apply_control("texture_repaint", flat, None, {"area": 0.9, "regions": 1}, seed=0)
-    eight, _ = apply_control(
-        "texture_repaint", flat, None, {"area": 0.9, "regions": 1, "cells": 8.0}, seed=0
-    )
-    assert np.array_equal(default, eight)
+    step = {k: float(np.abs(np.diff(repaint(renew=k), axis=0)).mean()) for k in (1, 3)}
+    assert step[3] > 2 * step[1] > 0, step
 
 
 def test_tps_fits_control_points_exactly():
@@ -250,9 +250,9 @@ def _warped_flow(gt, d, t):
 )
 def test_no_rigid_camera_explains_the_lateral_warp(scene, path):
     """With the procedural ground truth (depth, flow, cameras), the best rigid camera motion
-    explains a static scene's flow exactly and a uniform shift nearly so (a pan makes it), but not
-    rows sliding in opposite directions: the lateral warp's residual is several times the uniform
-    shift's."""
+    explains a static scene's flow exactly and a uniform shift nearly so (a pan makes it, and a pan
+    to and fro a shift back and forth), but not rows sliding, or moving back and forth, in opposite
+    directions: the lateral warp's residual is several times the uniform shift's."""
     from controlbench.scenes import PathSpec, RenderSpec, render_clip
     from controlbench.transforms import lateral_displacement
     from geot2v.geometry import rigid_flow_residual
@@ -265,15 +265,21 @@ def test_no_rigid_camera_explains_the_lateral_warp(scene, path):
     )
     res = {}
     # 0: the former uniform shift; 2: bands sliding apart; "one way": bands sliding one way,
-    # unevenly
-    for key, bands, opposed in ((0.0, 0.0, 1.0), (2.0, 2.0, 1.0), ("one way", 2.0, 0.0)):
-        d = lateral_displacement(h, w, 49, 0.5, bands, 0.0, opposed=opposed)[..., 0]
+    # unevenly; "shake": a uniform shift back and forth (a camera panning to and fro); "osc": bands
+    # moving apart and back (the default warp)
+    for key, strength, bands, opposed, cycles in (
+        (0.0, 0.5, 0.0, 1.0, 0.0),
+        (2.0, 0.5, 2.0, 1.0, 0.0),
+        ("one way", 0.5, 2.0, 0.0, 0.0),
+        ("shake", 0.06, 0.0, 1.0, 10.0),
+        ("osc", 0.06, 2.0, 1.0, 10.0),
+    ):
+        d = lateral_displacement(h, w, 49, strength, bands, 0.0, opposed=opposed, cycles=cycles)
+        fzv = [_warped_flow(gt, d[..., 0], t) for t in ts]
         res[key] = np.median(
-            [
-                rigid_flow_residual(*_warped_flow(gt, d, t)[:2], gt.K[t], _warped_flow(gt, d, t)[2])
-                for t in ts
-            ]
+            [rigid_flow_residual(F, Z, gt.K[t], V) for (F, Z, V), t in zip(fzv, ts)]
         )
-    assert source < 0.02 and res[0.0] < 0.15
+    assert source < 0.02 and res[0.0] < 0.15 and res["shake"] < 0.25
     assert res[2.0] > 0.25 and res[2.0] > 3 * res[0.0], (source, res)
     assert res["one way"] > 2 * res[0.0], (source, res)
+    assert res["osc"] > 0.25 and res["osc"] > 3 * res["shake"], (source, res)
