@@ -466,7 +466,9 @@ def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict
     gate's threshold (``multi_sweep`` counts the others): the public-real expectation asks whether
     the estimated cameras keep what the ground truth says is one camera sweep, and a run that
     circles the scene twice fails the gate by the paper's own rule, whatever the cameras. A source
-    without poses keeps every run."""
+    without poses keeps every run. With ``real.max_flow`` only the runs that move at most that fast
+    (``too_fast`` counts the others; each kept run's flow in ``flows``): the paper's public real
+    moves 2.66 px/frame, and its family relations were measured there."""
     rr = spec.real
     limit = GateConfig().turn_threshold
     out = []

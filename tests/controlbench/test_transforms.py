@@ -65,10 +65,8 @@ def test_zoom_has_no_parallax_and_the_lateral_warp_no_homography():
         "indoor_room", 2, PathSpec("orbit", "slow", 9, seed=2), RenderSpec(128, 2)
     )
     zoom, _ = apply_control("digital_zoom", frames, gt, {"strength": 0.4, "still": 1.0}, seed=0)
-    uniform, _ = apply_control(
-        "lateral_warp", frames, gt, {"strength": 0.3, "bands": 0.0, "still": 1.0, "cycles": 0.0}, seed=0
-    )
     slide = {"strength": 0.3, "still": 1.0, "cycles": 0.0}
+    uniform, _ = apply_control("lateral_warp", frames, gt, {**slide, "bands": 0.0}, seed=0)
     bands, _ = apply_control("lateral_warp", frames, gt, slide, seed=0)
     for out in (zoom, uniform):
         for t in (0, 4, 7):
