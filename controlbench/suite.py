@@ -527,6 +527,20 @@ def survey(spec: SuiteSpec, sources: list[RealSource], length: int) -> list[dict
     return out
 
 
+def _source_note(row: dict) -> dict:
+    """What a plan's note says of one surveyed source (``ls`` and ``build`` print it)."""
+    flows = row["flows"]
+    return {
+        **row["kind"].to_dict(),
+        "split": row["split"],
+        "distinct": len(row["windows"]),
+        "multi_sweep": row["multi_sweep"],
+        "too_fast": row["too_fast"],
+        "flow_range": [round(min(flows), 2), round(max(flows), 2)] if flows else [],
+        "why_none": row["why_none"],
+    }
+
+
 def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[Job], dict]:
     """Public-real jobs: ``real.count`` sub-trajectories of 49 distinct frames from the continuous
     sources of the spec's split, spread evenly and no source holding more than a quarter of them
@@ -582,20 +596,7 @@ def _real_jobs(spec: SuiteSpec, real_root: str | None, fmt: dict) -> tuple[list[
         planned=len(jobs),
         split=rr["split"],
         per_source={r["source"].name: k for r, k in zip(used, per)},
-        kinds={
-            r["source"].name: {
-                **r["kind"].to_dict(),
-                "split": r["split"],
-                "distinct": len(r["windows"]),
-                "multi_sweep": r["multi_sweep"],
-                "too_fast": r["too_fast"],
-                "flow_range": [round(min(r["flows"]), 2), round(max(r["flows"]), 2)]
-                if r["flows"]
-                else [],
-                "why_none": r["why_none"],
-            }
-            for r in rows
-        },
+        kinds={r["source"].name: _source_note(r) for r in rows},
     )
     if len(jobs) < rr["count"]:
         note["message"] = (
