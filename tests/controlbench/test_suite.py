@@ -473,8 +473,13 @@ def test_a_motion_ceiling_keeps_the_runs_that_move_slowly_enough(tmp_path, capsy
     assert kinds["slow"]["distinct"] == 1 and 3.0 < kinds["slow"]["flow_range"][0] < 5.0
     assert kinds["fast"]["distinct"] == 0 and kinds["fast"]["too_fast"] == 1
     assert "faster than 8 px/frame" in kinds["fast"]["why_none"]
-    every, _ = plan_jobs(parse_spec(base), real_root=str(tmp_path / "real"))
+    every, every_notes = plan_jobs(parse_spec(base), real_root=str(tmp_path / "real"))
     assert {j.params["source"] for j in every if j.family == "public_real"} == {"slow", "fast"}
+    # ls: each source's runs, and how many of them stay under the ceiling at which speeds
+    from controlbench.cli.build import source_lines
+
+    lines = {ln.split()[0]: ln for ln in source_lines(every_notes["real"], notes["real"])}
+    assert "; 1 at most 8 px/frame (" in lines["slow"] and "; 0 at most 8" in lines["fast"]
     spec_file = tmp_path / "s.toml"
     spec_file.write_text(
         'version = 1\nname = "x"\n[format]\nsize = 32\n[real]\ncount = 10\nstrides = [1]\n'
