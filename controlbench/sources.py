@@ -26,7 +26,7 @@ import numpy as np
 
 from geot2v.clip import Clip, FairFormat, fair_intrinsics, spatial_fair
 from geot2v.errors import InputError
-from geot2v.flow import get_flow_backend
+from geot2v.flow import flow_pairs, get_flow_backend
 from geot2v.geometry import camera_centers, rotation_angle_deg
 from geot2v.groundtruth import GroundTruth
 from geot2v.io.colmap_model import read_colmap_model
@@ -341,11 +341,10 @@ def run_flow(frames: np.ndarray, idx=None, size: int = MOTION_SIZE) -> float:
     >>> round(run_flow(frames), 1), round(run_flow(frames, [0, 2, 4, 6]), 1)  # 4 and 8 at 256
     (4.0, 8.0)
     """
-    fb = get_flow_backend("farneback")
     idx = range(len(frames)) if idx is None else idx
-    g = [spatial_fair(frames[i], size) for i in idx]
-    mags = [mean_flow_magnitude(fb(a, b)) for a, b in zip(g[:-1], g[1:])]
-    return flow_in_reference_units(mags, size)[0]
+    small = np.stack([spatial_fair(frames[i], size) for i in idx])
+    flows = flow_pairs(get_flow_backend("farneback"), small)
+    return flow_in_reference_units([mean_flow_magnitude(f) for f in flows], size)[0]
 
 
 # ------------------------------------------------------------------------------------ source kinds

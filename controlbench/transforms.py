@@ -267,9 +267,9 @@ def _lateral(frames, gt, p, rng):
     k = _base_index(T, p["frame"])
     still = p["still"] >= 0.5
     drift = 0.0 if still else horizontal_drift(frames)
-    # over a moving clip the warp continues the source's own horizontal image motion, so that it
+    # over a moving clip a slide continues the source's own horizontal image motion, so that it
     # adds to the apparent motion (Table A4: lateral warp 5.64 px/frame against public real's 2.66)
-    # instead of cancelling it
+    # instead of cancelling it; an oscillation goes both ways, the sign only sets its phase
     coin = 1.0 if rng.random() < 0.5 else -1.0
     sign = float(np.sign(drift)) if abs(drift) >= 0.05 else coin
     d = lateral_displacement(

@@ -38,8 +38,8 @@ def run(a) -> int:
         try:
             note = plan_jobs(s, real_root=a.real_root)[1].get("real", {})
             real = real_line(note)
-            if note.get("max_flow"):  # the runs under a motion ceiling: the widest split's
-                slow = note if note.get("split") == "all" or not slow else slow
+            if note.get("max_flow"):  # every plan surveys every source: the first ceiling's
+                slow = slow or note
             else:
                 every = note if len(note.get("kinds", {})) > len(every.get("kinds", {})) else every
         except InputError as e:  # a spec that requires real sources where there are none
