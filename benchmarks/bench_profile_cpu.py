@@ -199,16 +199,22 @@ def agreement_table(agree: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def arguments(doc: str, work: str) -> argparse.ArgumentParser:
+    """The options of the CPU profile benchmarks: the clips, the preset, a work folder, the JSON
+    written, the baseline tree."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--clips", type=int, default=12)
     ap.add_argument("--preset", default="smoke:camera=colmap")
-    ap.add_argument("--work", default="/tmp/bench_profile_cpu")
+    ap.add_argument("--work", default=work)
     ap.add_argument("--json", required=True)
     ap.add_argument(
         "--baseline", type=Path, default=None, help="a checkout of the code to compare against"
     )
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    a = arguments(__doc__, "/tmp/bench_profile_cpu").parse_args(argv)
     clips = clip_set(a.clips)
     if len(clips) < a.clips:
         print(f"only {len(clips)} clips found under {SHARED / 'data'}", file=sys.stderr)
@@ -227,11 +233,7 @@ def main(argv=None) -> int:
             flush=True,
         )
     out = {
-        "preset": a.preset,
-        "machine": platform.processor() or platform.machine(),
-        "cores_used": 1,
-        "git": _git(ROOT),
-        "date": time.strftime("%Y-%m-%d"),
+        **run_header(a.preset),
         "clips": rows,
         "median": _medians(rows),
     }
@@ -248,6 +250,17 @@ def main(argv=None) -> int:
         print()
         print(agreement_table(out["baseline"]["agreement"]))
     return 0 if all(r["ok"] for r in rows + base) else 1
+
+
+def run_header(preset: str) -> dict:
+    """What a CPU profile benchmark's JSON opens with: the preset, machine, cores, code, date."""
+    return {
+        "preset": preset,
+        "machine": platform.processor() or platform.machine(),
+        "cores_used": 1,
+        "git": _git(ROOT),
+        "date": time.strftime("%Y-%m-%d"),
+    }
 
 
 def _git(tree: Path) -> str:

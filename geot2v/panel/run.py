@@ -2,12 +2,13 @@
 
 * Resumable: a clip whose ``profile.json`` exists for the same preset config hash is not redone;
   a killed run picks up where it stopped (and within a clip, the stage cache resumes).
-* Isolated: each pack of clips (``--pack K``, default 1) runs in its own process (a child of this
-  one locally, a task under Ray); the fits of a pack train together in one batched loop
-  (``Trainer.fit_pack``), every other stage and every failure stays per clip. A clip that raises,
-  crashes its backend or kills its worker gets a ``profile.json`` with the status that says so;
-  the rest of the panel goes on. A worker that died or timed out is marked ``retry`` (the clip is
-  tried again on resume); a clip that failed inside its profile is final.
+* Isolated: each pack of clips (``--pack K``, default 1) runs in its own process (locally a worker
+  forked from the run's launcher, which imports the profiling stack once:
+  :mod:`geot2v.panel.worker`; a task under Ray); the fits of a pack train together in one batched
+  loop (``Trainer.fit_pack``), every other stage and every failure stays per clip. A clip that
+  raises, crashes its backend or kills its worker gets a ``profile.json`` with the status that says
+  so; the rest of the panel goes on. A worker that died or timed out is marked ``retry`` (the clip
+  is tried again on resume); a clip that failed inside its profile is final.
 * Safe: clip ids go through :func:`safe_join`, so a manifest can never write outside RUN.
 * Local executor: N worker slots; with GPUs, slot k is pinned to GPU ``k % n_gpus`` through
   ``CUDA_VISIBLE_DEVICES`` (several slots per GPU share it by time-slicing, which measured no
@@ -19,10 +20,8 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
-import pickle
 import shutil
 import signal
 import subprocess
@@ -41,6 +40,7 @@ from geot2v.io.profiles import read_profile
 from geot2v.io.video import input_sha256
 from geot2v.panel.collect import collect
 from geot2v.panel.manifest import read_manifest
+from geot2v.panel.worker import Launcher
 from geot2v.profile import Profiler, check_preset_ready, git_hash, profile_pack, write_failure
 from geot2v.runspec import RunSpec
 from geot2v.stages import STAGE_VERSIONS
@@ -204,19 +204,41 @@ def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) 
     running.clear()
 
 
+#: what a worker would otherwise import for its first clip, imported once by the run's launcher:
+#: this module (the profiling stack), the compiler front end that torch's first optimizer pulls in
+#: and pycolmap (through its one importer, after OpenCV); about 4.5 s of CPU a process, measured on
+#: a ``smoke:camera=colmap`` profile
+PRELOAD = (__name__, "torch._dynamo", "geot2v._pycolmap")
+
+
 def _run_local(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack=1):
     """:func:`_run_local_loop`, its workers stopped and recorded when the run is stopped (a signal,
     an error)."""
     running: dict[int, tuple] = {}
+    logs = Path(clips_root).parent / "logs"  # each worker's stderr (fit progress, warnings), kept
+    logs.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    # concurrent workers must not oversubscribe the cores
+    threads = str(max(1, (os.cpu_count() or 1) // workers))
+    for var in THREAD_VARS:
+        env.setdefault(var, threads)
+    env["GEOT2V_PANEL_PARENT"] = str(os.getpid())  # the launcher and its workers die with this one
+    launcher = Launcher(env, logs / f"launcher-{os.getpid()}.log", PRELOAD)
     try:
-        return _run_local_loop(todo, spec, clips_root, workers, bar, timeout_s, pack, running)
+        return _run_local_loop(
+            todo, spec, clips_root, workers, bar, timeout_s, pack, running, launcher, logs
+        )
     except BaseException as e:
         _stop_workers(running, spec, _stop_reason(e))
         raise
+    finally:
+        launcher.close()
 
 
-def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack, running: dict):
-    """Each pack of ``pack`` clips in a fresh child process; ``workers`` at a time; GPU pinning by
+def _run_local_loop(
+    todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pack, running: dict, launcher, logs
+):
+    """Each pack of ``pack`` clips in a fresh worker process; ``workers`` at a time; GPU pinning by
     slot."""
     n_gpus = _gpu_count()
     if n_gpus and workers > n_gpus and spec.until is None:
@@ -231,8 +253,6 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
         )
     pending = _packs(todo, pack)
     results = []
-    logs = Path(clips_root).parent / "logs"  # each worker's stderr (fit progress, warnings), kept
-    logs.mkdir(parents=True, exist_ok=True)
     n_started = 0
     while pending or running:
         free = [s for s in range(workers) if s not in running]
@@ -241,7 +261,7 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
             n_started += 1
             log_path = logs / f"worker-{os.getpid()}-{n_started:05d}.log"
             running[slot] = _start_worker(
-                pending.pop(0), spec, clips_root, slot, workers, n_gpus, log_path
+                launcher, pending.pop(0), spec, clips_root, slot, n_gpus, log_path
             )
         time.sleep(0.2)
         for slot, (proc, rows, clip_dirs, t0, log_path) in list(running.items()):
@@ -260,33 +280,14 @@ def _run_local_loop(todo, spec: RunSpec, clips_root, workers, bar, timeout_s, pa
     return results
 
 
-def _start_worker(
-    rows, spec: RunSpec, clips_root, slot: int, workers: int, n_gpus: int, log_path: Path
-):
-    """A child process profiling one pack of clips, its stderr in ``log_path``: the entry of
+def _start_worker(launcher, rows, spec: RunSpec, clips_root, slot: int, n_gpus: int, log_path):
+    """A worker profiling one pack of clips, its stderr in ``log_path``: the entry of
     ``running``."""
     clip_dirs = [safe_join(clips_root, r["clip_id"]) for r in rows]
-    env = dict(os.environ)
-    # concurrent children must not oversubscribe the cores
-    threads = str(max(1, (os.cpu_count() or 1) // workers))
-    for var in THREAD_VARS:
-        env.setdefault(var, threads)
-    if n_gpus:
-        env["CUDA_VISIBLE_DEVICES"] = str(slot % n_gpus)
-    env["GEOT2V_PANEL_PARENT"] = str(os.getpid())  # the worker dies with this process
-    job = pickle.dumps({"rows": rows, "spec": spec, "clip_dirs": [str(d) for d in clip_dirs]})
+    env = {"CUDA_VISIBLE_DEVICES": str(slot % n_gpus)} if n_gpus else {}
     with open(log_path, "w") as lf:
         lf.write("clips: " + " ".join(r["clip_id"] for r in rows) + "\n")
-        lf.flush()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "geot2v.panel.worker"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=lf,
-            env=env,
-        )
-    proc.stdin.write(job)
-    proc.stdin.close()
+    proc = launcher.start(profile_rows, (rows, spec, [str(d) for d in clip_dirs]), log_path, env)
     return proc, rows, clip_dirs, time.monotonic(), log_path
 
 
@@ -295,19 +296,15 @@ def _worker_results(
 ):
     """A finished worker's records: the ones it printed, or each clip recorded unfinished with why
     (``reason``, else its exit)."""
-    out = proc.stdout.read().decode(errors="replace")
     err = log_path.read_text(errors="replace").strip()
-    res = None
-    if rc == 0 and reason is None:
-        try:
-            res = json.loads(out.strip().splitlines()[-1])
-        except (ValueError, IndexError):
-            pass
+    res = proc.results() if rc == 0 and reason is None else None
     if res is not None and len(res) == len(rows):
         return res
+    if reason is None and proc.lost:
+        reason = f"the workers' launcher ended (log: {proc.launcher_log})"
     if reason is None:
         reason = (
-            "worker printed no result"
+            "worker wrote no result"
             if rc == 0
             else (
                 f"worker exited with code {rc}"

@@ -300,20 +300,21 @@ def test_bad_panel_options_fail_before_any_output(tmp_path):
 
 
 def test_a_timed_out_worker_is_recorded_and_redone_on_resume(tmp_path):
-    """A worker killed at its timeout leaves a `worker` failure marked retry; the next run tries
-    the clip again (here it then fails for good at ingest: the file does not exist)."""
+    """A worker killed at its timeout (here mid-fit: the launcher has the profiling stack imported,
+    so the clip is well under way after a second) leaves a `worker` failure marked retry; the next
+    run tries the clip again."""
     from geot2v.io.atomic import read_json
     from geot2v.panel.run import run_panel
 
     man = tmp_path / "m.csv"
-    man.write_text("clip_id,path,model\nm/a,/nonexistent/a.mp4,m\n")
-    s = run_panel(man, "smoke", out=tmp_path / "run", timeout_s=0.3)
+    man.write_text(f"clip_id,path,gt_path\nm/a,{FIX / 'frames'},{FIX / 'gt.npz'}\n")
+    s = run_panel(man, "smoke", out=tmp_path / "run", timeout_s=1.0)
     st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
     assert s["not_ok"] == 1 and st["failed_stage"] == "worker" and st["retry"]
-    assert "timed out after 0.3 s" in st["reason"]
-    s2 = run_panel(man, "smoke", out=tmp_path / "run")
+    assert "timed out after 1.0 s" in st["reason"]
+    s2 = run_panel(man, RunSpec.build("smoke", until="flow"), out=tmp_path / "run")
     st = read_json(tmp_path / "run" / "clips" / "m" / "a" / "profile.json")["status"]
-    assert s2["skipped_done"] == 0 and st["failed_stage"] == "ingest" and not st.get("retry")
+    assert s2["ran"] == 1 and s2["skipped_done"] == 0 and st["stopped_after"] == "flow"
 
 
 def test_a_limited_run_records_the_whole_manifest_and_a_later_run_resumes_it(tmp_path):
