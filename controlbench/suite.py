@@ -72,18 +72,8 @@ from geot2v.trajectory import GateConfig, trajectory_descriptors
 
 log = logging.getLogger(__name__)
 SPEC_DIR = Path(__file__).parent / "specs"
-PRESETS = (
-    "smoke",
-    "smoke-estimated",
-    "default",
-    "paper",
-    "default-cpu",
-    "estimated-cpu",
-    "calibration-cpu",
-    "calibration-lateral-cpu",
-    "calibration-repaint-cpu",
-    "gpu-check",
-)
+#: the named suite specs: every TOML file of ``specs/`` but the expectations
+PRESETS = tuple(sorted(p.stem for p in SPEC_DIR.glob("*.toml") if p.stem != "expectations"))
 PROCEDURAL_SUFFIX = (
     "_procedural"  # family of a control drawn from a procedural scene: "frozen_procedural"
 )
