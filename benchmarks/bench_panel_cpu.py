@@ -5,8 +5,9 @@ every numerical library on one thread, and reports per clip the panel's wall tim
 time (``timings.total_s``, summed) and the difference: what starting and tearing down each clip's
 worker costs (imports, process start, the panel's bookkeeping). ``--baseline TREE`` (a checkout of
 other code) runs the same clips with that code too; to meet the same load, the clips are split in
-halves run in the order new, old, old, new. The JSON keeps every clip's stage timings and metrics;
-the metrics of both codes are compared value by value.
+halves run in the order new, old, old, new (``--baseline-first``: old, new, new, old, a second run
+against the machine's drift). The JSON keeps every clip's stage timings and metrics; the metrics of
+both codes are compared value by value.
 
     python benchmarks/bench_panel_cpu.py --baseline /tmp/base --json benchmarks/panel_cpu.json
 """
@@ -123,7 +124,13 @@ def table(s: dict, base: dict | None) -> str:
 
 
 def main(argv=None) -> int:
-    a = arguments(__doc__, "/tmp/bench_panel_cpu").parse_args(argv)
+    ap = arguments(__doc__, "/tmp/bench_panel_cpu")
+    ap.add_argument(
+        "--baseline-first",
+        action="store_true",
+        help="the order old, new, new, old (a second run against drift with the machine's load)",
+    )
+    a = ap.parse_args(argv)
     clips = clip_set(a.clips)
     ids = [f"c{i:02d}" for i in range(len(clips))]
     h = (len(clips) + 1) // 2
@@ -131,9 +138,9 @@ def main(argv=None) -> int:
     work = Path(a.work)
     new, old = [], []
     for k, (cs, cid) in enumerate(halves):
-        order = (
-            [("new", ROOT), ("old", a.baseline)] if k == 0 else [("old", a.baseline), ("new", ROOT)]
-        )
+        order = [("new", ROOT), ("old", a.baseline)]
+        if (k == 1) != a.baseline_first:
+            order.reverse()
         for tag, tree in order:
             if tree is None or not cs:
                 continue
