@@ -520,7 +520,7 @@ CONTROLS: dict[str, Control] = {
             _repaint,
             {
                 "strength": Param(1.0, 0.0, 1.0, "blend weight of the repaint"),
-                "area": Param(0.4, 0.01, 0.9, "fraction of the image repainted"),
+                "area": Param(0.55, 0.01, 0.9, "fraction of the image repainted"),
                 "regions": Param(3, 1, 12, "number of repainted regions"),
                 "cells": Param(16.0, 1.0, 30.0, "texture cells across the image (its grain)"),
                 "renew": Param(3, 1, 12, "times the texture and its hue change over the clip"),
