@@ -5,7 +5,7 @@ import json
 import pandas as pd
 import pytest
 
-from controlbench.expectations import FAILED, UNDERPOWERED
+from controlbench.expectations import FAILED, UNDERPOWERED, load_expectations
 from geot2v.runspec import RunSpec
 from geot2v.stages import STAGE_VERSIONS
 from tests.conftest import DATA
@@ -67,12 +67,21 @@ def test_estimated_camera_validation_judges_every_claim(estimated):
     ):
         # one clip a family: the direction holds, and the verdict says it is too few to vouch
         assert res[eid]["status"] == "underpowered" and res[eid]["holds"], (eid, res[eid])
+    df = pd.read_parquet(root / "validate" / "panel.parquet")
+    profiled = set(df.loc[df["ok"], "family"].astype(str))
+    defs = {ex.id: ex for ex in load_expectations()}
     for r in v["expectations"]:  # a required claim is never set aside for the camera backend
         if r["required"] and r["family"] != "procedural_static":
-            assert r["status"] in ("underpowered", "fail"), (r["id"], r["status"], r["note"])
+            # judged; or, where the family's one clip (or the one compared with) could not be
+            # profiled (COLMAP finds no reconstruction of a repaint, say), not evaluable, and so
+            # failing the validation, never passing it
+            other = defs[r["id"]].other
+            judged = r["family"] in profiled and (not other or other in profiled)
+            allowed = ("underpowered", "fail") if judged else ("not_evaluable",)
+            assert r["status"] in allowed, (r["id"], r["status"], r["note"])
+            assert judged or r["id"] in v["failed_required"]
     # no procedural scene in this suite: its required claims have no clips, so it cannot pass
     assert rc == FAILED and not v["passed"] and "procedural_static.active" in v["failed_required"]
-    df = pd.read_parquet(root / "validate" / "panel.parquet")
     frozen = df[df["family"] == "frozen"].iloc[0]
     assert frozen["cemr"] == -1.0 and "failed_camera_diagnostic" in frozen["flags"]
     real = df[df["family"] == "public_real"].iloc[0]
