@@ -112,12 +112,16 @@ def serve(preload: list[str]) -> int:
     end."""
     die_with_parent(int(os.environ.get("GEOT2V_PANEL_PARENT", os.getppid())))
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the panel stops its workers itself
+    # the protocol keeps the pipe to itself: what else writes to stdout (a library at import, say)
+    # goes to the log with stderr
+    out = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
     for mod in preload:
         try:
             __import__(mod)
         except ImportError as e:  # only a head start: the worker that needs it fails with it
             print(f"launcher: {mod} not preloaded: {e}", file=sys.stderr, flush=True)
-    inp, out, me = sys.stdin.fileno(), sys.stdout, os.getpid()
+    inp, me = sys.stdin.fileno(), os.getpid()
     children: set[int] = set()
 
     def reap(block: bool = False) -> None:
@@ -141,6 +145,7 @@ def serve(preload: list[str]) -> int:
         req = pickle.loads(body)
         pid = os.fork()
         if pid == 0:
+            out.close()
             _work(req, me)
         children.add(pid)
         out.write(f"started {pid}\n")
@@ -171,12 +176,12 @@ class _Server:
 
     def _listen(self) -> None:
         for line in self.proc.stdout:
-            word, pid, *rc = line.decode().split()
+            word, *nums = line.decode(errors="replace").split()
             with self.cond:
-                if word == "started":
-                    self.started.append(int(pid))
-                else:
-                    self.exits[int(pid)] = int(rc[0])
+                if word == "started" and len(nums) == 1:
+                    self.started.append(int(nums[0]))
+                elif word == "exit" and len(nums) == 2:
+                    self.exits[int(nums[0])] = int(nums[1])
                 self.cond.notify_all()
         with self.cond:
             self.dead = True

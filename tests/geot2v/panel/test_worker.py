@@ -36,7 +36,8 @@ def _sleep() -> None:
 @pytest.fixture
 def launcher(tmp_path):
     env = dict(os.environ, GEOT2V_PANEL_PARENT=str(os.getpid()))
-    la = Launcher(env, tmp_path / "launcher.log", ("json",))
+    # a preloaded module that prints to stdout at import must not garble the protocol
+    la = Launcher(env, tmp_path / "launcher.log", ("json", "this"))
     yield la
     la.close()
 
@@ -66,6 +67,8 @@ def test_each_worker_runs_its_call_from_the_launchers_state(launcher, tmp_path):
             "touched": False,  # the first worker's change stayed in that worker
         }
         assert f"hello from w{k}" in text and not path.exists()
+    # what the preloaded `this` printed went to the launcher's log, not into the protocol
+    assert "Beautiful is better than ugly" in (tmp_path / "launcher.log").read_text()
 
 
 def test_a_failed_worker_reports_its_exit_and_leaves_a_traceback(launcher, tmp_path):
