@@ -1,14 +1,14 @@
 """The local executor's workers: a fresh process per pack of clips, forked from a preloaded one.
 
 Importing the profiling stack (torch and its compiler front end, which the first optimizer pulls
-in, pycolmap, PyAV, OpenCV, SciPy) costs a process about 4.5 s of CPU, as much as a tenth of a
-``smoke`` profile. A run therefore starts one *launcher* process (``python -m
-geot2v.panel.worker MODULE...``, its environment the workers' own: thread counts, the panel's pid)
-that imports the modules named once and then forks one worker per pack on request. Each worker
-starts from the launcher's state, never from another clip's, so a clip's result does not depend on
-which clips ran before it (the tests compare resumed runs to whole ones); a worker that crashes or
-is killed takes only its own pack with it. This module imports nothing of the profiling stack
-itself: what a worker runs comes with its request.
+in, pycolmap, PyAV, OpenCV, SciPy) cost every clip's process about 2.5 s on one idle core, an eighth
+of a ``smoke`` profile (``benchmarks/bench_panel_cpu.py``). A run therefore starts one *launcher*
+process (``python -m geot2v.panel.worker MODULE...``, its environment the workers' own: thread
+counts, the panel's pid) that imports the modules named once and then forks one worker per pack on
+request. Each worker starts from the launcher's state, never from another clip's, so a clip's result
+does not depend on which clips ran before it (the tests compare resumed runs to whole ones); a
+worker that crashes or is killed takes only its own pack with it. This module imports nothing of the
+profiling stack itself: what a worker runs comes with its request.
 
 Protocol (pipes, one parent per launcher): the parent writes frames (4-byte big-endian length,
 then a pickle of ``{"call": bytes, "log": path, "result": path, "env": {...}}``, where ``call``
