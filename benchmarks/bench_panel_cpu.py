@@ -7,7 +7,8 @@ worker costs (imports, process start, the panel's bookkeeping). ``--baseline TRE
 other code) runs the same clips with that code too; to meet the same load, the clips are split in
 halves run in the order new, old, old, new (``--baseline-first``: old, new, new, old, a second run
 against the machine's drift). The JSON keeps every clip's stage timings and metrics; the metrics of
-both codes are compared value by value.
+both codes are compared as ``bench_profile_cpu.py`` compares them (Spearman, median and largest
+absolute change).
 
     python benchmarks/bench_panel_cpu.py --baseline /tmp/base --json benchmarks/panel_cpu.json
 """
@@ -19,7 +20,6 @@ import json
 import math
 import os
 import shutil
-import statistics
 import subprocess
 import sys
 import time
@@ -27,18 +27,20 @@ from pathlib import Path
 
 from bench_profile_cpu import (
     METRICS,
+    ONE_THREAD,
     ROOT,
     SHARED,
     STAGES,
     _git,
+    _median,
+    agreement,
+    agreement_table,
     arguments,
     clip_set,
     run_header,
 )
 
 from geot2v.io.profiles import read_profile
-
-THREADS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
 
 
 def run_panel(clips: list[Path], ids: list[str], work: Path, preset: str, tree: Path) -> dict:
@@ -52,7 +54,7 @@ def run_panel(clips: list[Path], ids: list[str], work: Path, preset: str, tree: 
         w = csv.writer(f)
         w.writerow(["clip_id", "path", "model"])
         w.writerows([cid, str(c), c.parent.name] for cid, c in zip(ids, clips))
-    env = dict(os.environ, PYTHONPATH=str(tree), **{v: "1" for v in THREADS})
+    env = dict(os.environ, PYTHONPATH=str(tree), **ONE_THREAD)
     cmd = [sys.executable, "-m", "geot2v.cli", "panel", "run", str(man), "--preset", preset]
     cmd += ["--out", str(work / "run"), "--workers", "1"]
     t0 = time.perf_counter()
@@ -84,26 +86,16 @@ def summary(runs: list[dict], n: int) -> dict:
         "wall_per_clip_s": wall / n,
         "profile_per_clip_s": own / n,
         "around_profile_per_clip_s": (wall - own) / n,
-        "stage_medians": {
-            k: statistics.median(r["stages"][k] for r in clips if r["stages"][k] is not None)
-            for k in STAGES
-        },
+        "stage_medians": {k: _median(clips, "stages", k) for k in STAGES},
     }
 
 
-def differences(new: list[dict], old: list[dict]) -> dict:
-    """The largest absolute difference of each metric between the two codes' clips."""
+def _aligned(new: list[dict], old: list[dict]) -> tuple[list[dict], list[dict]]:
+    """The two codes' clips, in one order (by clip id), for :func:`bench_profile_cpu.agreement`."""
     a = {cid: r for run in new for cid, r in run["clips"].items()}
     b = {cid: r for run in old for cid, r in run["clips"].items()}
-    out = {}
-    for m in METRICS:
-        d = [
-            abs(a[c]["metrics"][m] - b[c]["metrics"][m])
-            for c in a
-            if c in b and m in a[c]["metrics"] and m in b[c]["metrics"]
-        ]
-        out[m] = {"n": len(d), "max_abs_diff": max(d) if d else None}
-    return out
+    ids = sorted(a.keys() & b.keys())
+    return [a[c] for c in ids], [b[c] for c in ids]
 
 
 def table(s: dict, base: dict | None) -> str:
@@ -157,12 +149,13 @@ def main(argv=None) -> int:
             "git": _git(a.baseline),
             "summary": summary(old, len(clips)),
             "runs": old,
-            "metric_differences": differences(new, old),
+            "agreement": agreement(*_aligned(new, old)),
         }
     Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
     print(table(out["summary"], out["baseline"]["summary"] if a.baseline else None))
     if a.baseline:
-        print(json.dumps(out["baseline"]["metric_differences"]))
+        print()
+        print(agreement_table(out["baseline"]["agreement"]))
     ok = all(r["ok"] for run in new + old for r in run["clips"].values())
     return 0 if ok and all(run["rc"] == 0 for run in new + old) else 1
 

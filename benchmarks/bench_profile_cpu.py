@@ -34,6 +34,7 @@ from pathlib import Path
 from scipy.stats import spearmanr
 
 from geot2v.io.profiles import read_profile
+from geot2v.panel.run import THREAD_VARS
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("GEOT2V_SHARED", ROOT.parent / "shared"))
@@ -49,6 +50,8 @@ STAGES = (
     "total_s",
 )
 COLMAP = ("extraction_s", "matching_s", "mapping_s", "bundle_adjustment_s", "register_late_s")
+#: a child's environment additions: every numerical library on one thread
+ONE_THREAD = {v: "1" for v in THREAD_VARS}
 FIT = ("phase_forward_s", "phase_backward_s", "phase_densify_s", "phase_optimizer_s")
 
 
@@ -86,19 +89,7 @@ METRICS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr
 def profile_one(clip: Path, work: Path, preset: str, tree: Path = ROOT) -> dict:
     """One clip profiled in a child process on one thread by the code of ``tree``; its profile's
     timings, phases and metrics."""
-    env = dict(
-        os.environ,
-        PYTHONPATH=str(tree),
-        **{
-            v: "1"
-            for v in (
-                "OMP_NUM_THREADS",
-                "MKL_NUM_THREADS",
-                "OPENBLAS_NUM_THREADS",
-                "OPENCV_FOR_THREADS_NUM",
-            )
-        },
-    )
+    env = dict(os.environ, PYTHONPATH=str(tree), **ONE_THREAD)
     if work.exists():  # a fresh folder: no stage cache may answer for a timing
         shutil.rmtree(work)
     t0 = time.perf_counter()
@@ -166,7 +157,7 @@ def table(rows: list[dict], base: list[dict] | None = None) -> str:
 
 def agreement(rows: list[dict], base: list[dict]) -> dict:
     """Per metric, over the clips both codes profiled: n, Spearman's rho of the two codes' values
-    and the median absolute change."""
+    and the median and largest absolute change."""
     out = {}
     for k in METRICS:
         pairs = [
@@ -181,10 +172,12 @@ def agreement(rows: list[dict], base: list[dict]) -> dict:
             out[k] = {"n": len(pairs), "spearman": None, "median_abs_change": None}
             continue
         old, new = map(list, zip(*pairs))
+        change = [abs(a - b) for a, b in pairs]
         out[k] = {
             "n": len(pairs),
             "spearman": float(spearmanr(old, new)[0]),
-            "median_abs_change": statistics.median(abs(a - b) for a, b in pairs),
+            "median_abs_change": statistics.median(change),
+            "max_abs_change": max(change),
         }
     return out
 
