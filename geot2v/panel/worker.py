@@ -36,6 +36,8 @@ import threading
 import traceback
 from pathlib import Path
 
+from geot2v.io.atomic import write_json
+
 
 def die_with_parent(parent: int) -> None:
     """Ask the kernel to kill this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), and
@@ -91,10 +93,7 @@ def _work(req: dict, launcher: int) -> None:
             level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s"
         )
         fn, args = pickle.loads(req["call"])  # written by the executor, never by a user
-        res = fn(*args)
-        tmp = Path(req["result"] + ".tmp")
-        tmp.write_text(json.dumps(res))
-        os.replace(tmp, req["result"])
+        write_json(req["result"], fn(*args))
         code = 0
     except BaseException:
         traceback.print_exc()
