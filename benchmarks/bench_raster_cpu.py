@@ -1,7 +1,9 @@
-"""The reference (pure-PyTorch) rasterizer on the CPU: forward + backward of one view of synthetic
-scenes, and the smoke preset's whole profile of one procedural clip (the unit of the test suite and
-the demo). ``--baseline FILE`` times another version of ``raster_torch.py`` beside the current one,
-in the same process and on the same scenes, e.g. the version before a change:
+"""The CPU rasterizers: forward + backward of one view of synthetic scenes with the pure-PyTorch
+reference (kernel ``torch``) and its compiled compositing (``cpu``, what ``auto`` is on the CPU),
+and the smoke preset's whole profile of one procedural clip (the unit of the test suite and the
+demo).
+``--baseline FILE`` times another version of ``raster_torch.py`` beside the current one, in the same
+process and on the same scenes, e.g. the version before a change:
 
     git show 52ce903^:geot2v/splat/raster_torch.py > /tmp/raster_before.py
     python benchmarks/bench_raster_cpu.py --baseline /tmp/raster_before.py \\
@@ -11,6 +13,7 @@ in the same process and on the same scenes, e.g. the version before a change:
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import os
 import platform
@@ -102,7 +105,8 @@ def main(argv=None):
     ap.add_argument("--no-profile", action="store_true", help="skip the smoke profile of one clip")
     ap.add_argument("--json", required=True)
     a = ap.parse_args(argv)
-    impls = [("current", rasterize)] + ([("baseline", _load(ap, a.baseline))] if a.baseline else [])
+    impls = [(k, functools.partial(rasterize, kernel=k)) for k in ("torch", "cpu")]
+    impls += [("baseline", _load(ap, a.baseline))] if a.baseline else []
     rows = []
     print("| Gaussians | max scale | image | " + " | ".join(f"{n} ms" for n, _ in impls) + " |")
     print("|---:|---:|---|" + "---:|" * len(impls))

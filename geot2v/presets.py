@@ -12,7 +12,8 @@ A6, 10k iterations smoke      oracle (ground truth)   Farneback     DSSIM, PSNR,
 A preset never falls back to another backend: ``paper`` checks its package and weights up front
 and fails with the missing file's name. ``offline`` adds LPIPS only when its weights are present,
 and records whether it did. The rasterizer ``auto`` resolves to gsplat on a CUDA device with
-gsplat installed, else the PyTorch reference; the resolved choice is recorded in every profile.
+gsplat installed, to the compiled CPU kernel (``cpu``) on the CPU, else the PyTorch reference; the
+resolved choice is recorded in every profile and keys the fit and its renders.
 """
 
 from __future__ import annotations

@@ -91,7 +91,9 @@ class RunSpec:
 
     def rasterizer(self, device: str) -> str:
         """The preset's rasterizer on ``device``: ``auto`` is gsplat on CUDA with gsplat installed,
-        else torch."""
+        the compiled CPU kernel (``cpu``) on the CPU, else the PyTorch reference (``torch``)."""
         if self.preset.rasterizer != "auto":
             return self.preset.rasterizer
-        return "gsplat" if device.startswith("cuda") and gsplat_available() else "torch"
+        if device.startswith("cuda"):
+            return "gsplat" if gsplat_available() else "torch"
+        return "cpu" if device == "cpu" else "torch"

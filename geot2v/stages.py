@@ -971,12 +971,10 @@ STAGES = (
     Stage("evidence", 1, evidence),
     Stage("cameras", 5, cameras),
     Stage("trajectory", 2, trajectory),
-    Stage(
-        "fit", 5, fit
-    ),  # 5: the CPU rasterizer's closed-form compositing gradient (float rounding)
-    Stage(
-        "static", 3, static
-    ),  # 3: the CPU rasterizer's alpha and transmittance in another order (float rounding)
+    # 6: on the CPU, auto is the compiled kernel (transmittance as a running product: float
+    # rounding)
+    Stage("fit", 6, fit),
+    Stage("static", 4, static),  # 4: as the fit's 6
     Stage("metrics", 5, metrics),
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}

@@ -21,6 +21,8 @@ import math
 
 import torch
 
+from geot2v.splat.raster_cpu import composite
+
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
@@ -341,13 +343,18 @@ def rasterize(
     max_fragments: int = 60_000_000,
     screen_probe: torch.Tensor | None = None,
     front_pass: bool = True,
+    kernel: str = "torch",
 ):
     """Render one view. ``opacities`` (N,) in [0,1], ``colors`` (N,3). Returns dict with ``rgb``
     (H,W,3), ``alpha`` (H,W), ``depth`` (H,W), ``means2d`` (N,2), ``radii`` (N,). ``screen_probe``:
     zeros (N, 2) added to the projected centres, so that its gradient is theirs. ``front_pass``:
     where the screen boxes hold over ``SLICE_ABOVE`` fragments a pixel, generate them front to back
     in depth slices and skip what lies behind saturated pixels (the same image, the same gradients
-    to float rounding; False: all at once, the plain form the tests compare against)."""
+    to float rounding; False: all at once, the plain form the tests compare against). ``kernel``:
+    ``torch`` composites with the tensor operations here, ``cpu`` with the compiled loops of
+    :mod:`geot2v.splat.raster_cpu` (the same arithmetic; CPU tensors only)."""
+    if kernel not in ("torch", "cpu"):
+        raise ValueError(f"rasterize: unknown kernel {kernel!r} (torch or cpu)")
     dev = means.device
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
     if screen_probe is not None:
@@ -379,6 +386,13 @@ def rasterize(
     # the table: one column a Gaussian (u, v, conic a, b, c, opacity, rgb, depth), gathered per
     # fragment
     table = torch.cat([uv.T, conic.T, opacities[None], colors.T, z[None]])
+    if kernel == "cpu":  # the visible Gaussians front to back, ties by index (a stable sort)
+        front = torch.argsort(z.detach().index_select(0, idx), stable=True)
+        boxes = torch.stack([x0, x1, y0, y1], 1).index_select(0, front)
+        limits = (ALPHA_MIN, ALPHA_MAX, T_MIN)
+        img = composite(table, idx.index_select(0, front), boxes, W, H, total, limits)
+        img = img.T.reshape(H, W, 5)
+        return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
     # which fragments count, in compositing order, their alpha and transmittance
     with torch.no_grad():
         frags = _live_fragments(

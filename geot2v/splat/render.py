@@ -2,14 +2,16 @@
 
 ``render(means, quats, scales, opacities, sh, sh_degree, viewmat, K, W, H, backend)`` rasterizes one
 scene with the pure-PyTorch reference (``torch``: view-dependent colours from
-:mod:`geot2v.splat.sh`) or gsplat's CUDA kernels (``gsplat``: the SH are evaluated inside gsplat's
+:mod:`geot2v.splat.sh`), the same rasterizer with its compositing in compiled loops (``cpu``,
+:mod:`geot2v.splat.raster_cpu`: CPU tensors, the same images and gradients to float rounding) or
+gsplat's CUDA kernels (``gsplat``: the SH are evaluated inside gsplat's
 fused kernel, same basis, same ``max(rgb + 0.5, 0)``; measured 7.7 -> 2.6 ms per forward + backward
 at 20k Gaussians on an H100, and held to the reference by ``tests/geot2v/splat/test_gpu.py``).
 ``quats`` need not be normalised; ``scales`` are linear (already activated).
 
 ``render_pack`` draws B scenes, one camera each, from padded (B, N, ...) tensors: with gsplat in
 one launch over gsplat's batch dimension (padding rows carry opacity 0, which gsplat culls in
-its projection, so they cost nothing and receive no gradient); with the reference, scene by scene.
+its projection, so they cost nothing and receive no gradient); with torch or cpu, scene by scene.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from geot2v.splat.isect import isect_tiles_fixed
 from geot2v.splat.raster_torch import rasterize
 from geot2v.splat.sh import eval_sh
 
-BACKENDS = ("torch", "gsplat")
+BACKENDS = ("torch", "cpu", "gsplat")
 
 
 def view_colors(means, sh, sh_degree: int, viewmat) -> torch.Tensor:
@@ -51,8 +53,8 @@ def render(
     screen_probe=None,
 ):
     """One scene, one camera: ``rgb`` (H, W, 3), ``alpha``, ``depth``, ``means2d``, ``radii``,
-    ``visible``. ``screen_probe`` (reference only): see :func:`render_pack`."""
-    if backend == "torch":
+    ``visible``. ``screen_probe`` (torch and cpu only): see :func:`render_pack`."""
+    if backend in ("torch", "cpu"):
         colors = view_colors(means, sh, sh_degree, viewmat)
         return rasterize(
             means,
@@ -65,6 +67,7 @@ def render(
             width,
             height,
             screen_probe=screen_probe,
+            kernel=backend,
         )
     if screen_probe is not None:
         raise ValueError("a screen probe goes through render_pack on gsplat")
@@ -142,7 +145,7 @@ def render_pack(
 def _render_pack_reference(
     scenes, sh_degree, viewmats, Ks, counts, width, height, backend, screen_probe
 ) -> dict:
-    """:func:`render_pack` with the reference rasterizer, scene by scene (``scenes``: the padded
+    """:func:`render_pack` with the torch or cpu rasterizer, scene by scene (``scenes``: the padded
     means, quats, scales, opacities and SH)."""
     means = scenes[0]
     B, N = means.shape[:2]
@@ -155,7 +158,7 @@ def _render_pack_reference(
             Ks[b],
             width,
             height,
-            backend,  # the reference; render names an unknown backend
+            backend,  # torch or cpu; render names an unknown backend
             screen_probe=None if screen_probe is None else screen_probe[b, :n],
         )
         rgbs.append(o["rgb"])

@@ -96,7 +96,7 @@ class TrainConfig:
     # iterations undo and a short CPU schedule does not (0: the field starts as the identity)
     deform_out_scale: float = 1.0
     deform: bool = True  # False: a direct static 3DGS fit (A5-figure baseline)
-    rasterizer: str = "torch"  # torch | gsplat
+    rasterizer: str = "torch"  # torch | cpu | gsplat (geot2v.splat.render.BACKENDS)
     seed: int = 0
     deterministic: bool = (
         True  # torch deterministic algorithms during the fit (CPU: bit-identical reruns)

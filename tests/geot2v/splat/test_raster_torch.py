@@ -1,4 +1,5 @@
-"""The reference rasterizer against a dense brute force, its gradients and culling."""
+"""The rasterizer against a dense brute force, its gradients and culling: the PyTorch reference
+(kernel ``torch``) and its compiled compositing (``cpu``, :mod:`geot2v.splat.raster_cpu`) alike."""
 
 import math
 
@@ -55,10 +56,14 @@ def tiny_scene(n=12, seed=0, dtype=torch.float64):
     return means, quats, scales, opac, colors, V, K, 24, 20
 
 
+KERNELS = pytest.mark.parametrize("kernel", ["torch", "cpu"])
+
+
+@KERNELS
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_rasterizer_matches_brute_force(seed):
+def test_rasterizer_matches_brute_force(seed, kernel):
     s = tiny_scene(seed=seed)
-    out = rasterize(*s)
+    out = rasterize(*s, kernel=kernel)
     ref_img, ref_acc = brute_force(*s)
     assert torch.allclose(out["rgb"], ref_img, atol=1e-9)
     assert torch.allclose(out["alpha"], ref_acc, atol=1e-9)
@@ -101,20 +106,23 @@ def _opaque_stack(n=10, seed=7):
     return means, quats, scales * 3, torch.full_like(opac, 0.97), colors, V, K, W, H
 
 
-@pytest.mark.parametrize("slice_fragments", [None, 1, 4])
+@pytest.mark.parametrize(
+    "slice_fragments, kernel", [(None, "torch"), (1, "torch"), (4, "torch"), (None, "cpu")]
+)
 def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropped(
-    slice_fragments, monkeypatch
+    slice_fragments, kernel, monkeypatch
 ):
     """Behind a saturated pixel's front the fragments carry no weight: the image matches the dense
     reference and the gradients stay exact (gradcheck), with them (the shallow path) and, with
     ``slice_fragments``, without them: the front-to-back slicing runs (slices of that many fragments
     a pixel, so several slices here), skips Gaussians behind a saturated front whole and drops
-    hidden fragments before the differentiable pass."""
+    hidden fragments before the differentiable pass. The cpu kernel stops a pixel at its saturated
+    front as it goes."""
     if slice_fragments is not None:
         monkeypatch.setattr(raster_torch, "PASS_FRAGMENTS", slice_fragments)
         monkeypatch.setattr(raster_torch, "SLICE_ABOVE", 0)
     s = _opaque_stack()
-    out = rasterize(*s)
+    out = rasterize(*s, kernel=kernel)
     ref_img, ref_acc = brute_force(*s)
     assert float((ref_acc > 1 - T_MIN).float().mean()) > 0.2  # the scene saturates
     assert torch.allclose(out["rgb"], ref_img, atol=1e-9) and torch.allclose(
@@ -125,20 +133,21 @@ def test_saturated_pixels_match_brute_force_and_their_hidden_fragments_are_dropp
     o = torch.full_like(opac, 0.9).requires_grad_(True)
 
     def f(m, c, o):
-        r = rasterize(m, quats, scales, o, c, V, K, W, H)
+        r = rasterize(m, quats, scales, o, c, V, K, W, H, kernel=kernel)
         return r["rgb"].sum(-1), r["alpha"]
 
     assert torch.autograd.gradcheck(f, (m, c, o), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
-def test_rasterizer_gradcheck():
+@KERNELS
+def test_rasterizer_gradcheck(kernel):
     """The compositing's closed-form gradient (colour, alpha and depth; through the projection to
     means, scales, rotations, opacities and colours) against finite differences."""
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=5, seed=3)
     ps = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
 
     def f(m, q, s, o, c):
-        r = rasterize(m, q, s, o, c, V, K, W, H)
+        r = rasterize(m, q, s, o, c, V, K, W, H, kernel=kernel)
         return r["rgb"], r["alpha"], r["depth"]
 
     assert torch.autograd.gradcheck(f, tuple(ps), eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -160,7 +169,8 @@ def test_projection_closed_form():
     assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(8, 3, 3), atol=1e-5)
 
 
-def test_behind_camera_and_offscreen_are_culled():
+@KERNELS
+def test_behind_camera_and_offscreen_are_culled(kernel):
     means = torch.tensor([[0.0, 0, -2], [500.0, 0, 2]])
     out = rasterize(
         means,
@@ -172,6 +182,7 @@ def test_behind_camera_and_offscreen_are_culled():
         torch.tensor([[50.0, 0, 16], [0, 50, 16], [0, 0, 1]]),
         32,
         32,
+        kernel=kernel,
     )
     assert out["alpha"].sum() == 0 and (out["radii"] == 0).all()
 
@@ -210,14 +221,15 @@ def test_front_to_back_slices_give_the_same_image_and_gradients_as_one_pass(monk
     assert all(torch.allclose(a, b, rtol=1e-6, atol=1e-9) for a, b in zip(res[0][2], res[1][2]))
 
 
-def test_a_view_where_no_fragment_counts_renders_black_with_zero_gradients():
+@KERNELS
+def test_a_view_where_no_fragment_counts_renders_black_with_zero_gradients(kernel):
     """Gaussians on screen but too faint for any pixel to reach alpha 1/255: no fragment counts, the
     image is black and the backward pass gives zero gradients (it once indexed an empty fragment
     list)."""
     means, quats, scales, opac, colors, V, K, W, H = tiny_scene(n=6, seed=2)
     ps = [t.clone().requires_grad_(True) for t in (means, scales, colors)]
     faint = torch.full_like(opac, 1e-3)  # under 1/255 even at a footprint's centre
-    out = rasterize(ps[0], quats, ps[1], faint, ps[2], V, K, W, H)
+    out = rasterize(ps[0], quats, ps[1], faint, ps[2], V, K, W, H, kernel=kernel)
     assert out["visible"].any() and out["alpha"].abs().sum() == 0
     (out["rgb"].sum() + out["alpha"].sum()).backward()
     assert all(p.grad is not None and p.grad.abs().sum() == 0 for p in ps)

@@ -1,0 +1,129 @@
+"""The compiled CPU compositing (:mod:`geot2v.splat.raster_cpu`) against the PyTorch reference on
+fit-like scenes, how it is built, and how it says that it cannot be."""
+
+import os
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from geot2v.errors import BackendUnavailable
+from geot2v.runspec import RunSpec
+from geot2v.splat import raster_cpu
+from geot2v.splat.raster_torch import rasterize
+from geot2v.splat.render import render
+
+
+def _scene(n: int, seed: int, size: int, opacity: float, spread: float):
+    """``n`` Gaussians in front of a camera that sees ``size`` x ``size`` pixels: sizes from a
+    pixel to a third of the image, some opaque, some faint, overlapping in depth."""
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * torch.tensor([spread, spread, 0.3])
+    means[:, 2] += 2.0
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.exp(torch.randn(n, 3, generator=g) * 0.7 - 3.0)
+    opac = torch.rand(n, generator=g) ** (1 / opacity)
+    colors = torch.rand(n, 3, generator=g)
+    V = torch.eye(4)[:3]
+    K = torch.tensor([[size * 0.9, 0, size / 2], [0, size * 0.9, size / 2], [0, 0, 1]])
+    return means, quats, scales, opac, colors, V, K, size, size
+
+
+def _render_and_grads(scene, kernel):
+    means, quats, scales, opac, colors, V, K, W, H = scene
+    ps = [t.clone().requires_grad_(True) for t in (means, quats, scales, opac, colors)]
+    out = rasterize(*ps, V, K, W, H, kernel=kernel)
+    g = torch.Generator().manual_seed(1)
+    weights = [torch.rand(out[k].shape, generator=g) for k in ("rgb", "alpha", "depth")]
+    loss = sum((out[k] * w).sum() for k, w in zip(("rgb", "alpha", "depth"), weights))
+    loss.backward()
+    return out, [p.grad for p in ps]
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    n=st.integers(1, 600),
+    seed=st.integers(0, 2**16),
+    size=st.sampled_from([8, 24, 64]),
+    opacity=st.sampled_from([0.3, 1.0, 4.0]),  # mostly faint .. mostly opaque
+    spread=st.sampled_from([0.2, 0.6]),
+)
+def test_the_cpu_kernel_renders_and_differentiates_as_the_reference(n, seed, size, opacity, spread):
+    """Float32 scenes like a fit's (thousands of fragments a pixel where they pile up, saturated
+    fronts, faint footprints): colour, alpha, depth and every parameter's gradient agree with the
+    reference to float rounding (the same expressions in the same order; only the transmittance is
+    kept as a product rather than the exponential of a sum of logarithms)."""
+    scene = _scene(n, seed, size, opacity, spread)
+    ref, ref_g = _render_and_grads(scene, "torch")
+    out, out_g = _render_and_grads(scene, "cpu")
+    for k in ("rgb", "alpha", "depth"):
+        scale = float(ref[k].detach().abs().max()) + 1e-6
+        assert torch.allclose(out[k], ref[k], rtol=1e-5, atol=1e-5 * scale), k
+    for name, a, b in zip(("means", "quats", "scales", "opacities", "colours"), out_g, ref_g):
+        scale = float(b.abs().max()) + 1e-8
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5 * scale), name
+    assert torch.equal(out["radii"], ref["radii"]) and torch.equal(out["visible"], ref["visible"])
+
+
+def test_render_runs_the_cpu_kernel_and_auto_resolves_to_it_on_the_cpu():
+    """The ``cpu`` backend of :func:`render` is the reference's projection with the compiled
+    compositing; a preset's ``auto`` rasterizer is it on the CPU and never on CUDA."""
+    means, quats, scales, opac, colors, V, K, W, H = _scene(200, 3, 24, 1.0, 0.4)
+    sh = torch.zeros(len(means), 4, 3)
+    sh[:, 0] = (colors - 0.5) / 0.28209479177387814
+    a = render(means, quats, scales, opac, sh, 0, V, K, W, H, backend="torch")
+    b = render(means, quats, scales, opac, sh, 0, V, K, W, H, backend="cpu")
+    assert a["alpha"].sum() > 1 and torch.allclose(a["rgb"], b["rgb"], atol=1e-5)
+    spec = RunSpec.build("smoke")
+    assert spec.rasterizer("cpu") == "cpu"
+    assert spec.rasterizer("cuda") in ("gsplat", "torch")
+
+
+def test_the_library_is_built_once_into_its_folder(tmp_path, monkeypatch):
+    """Built into ``GEOT2V_NATIVE_DIR`` under a name from its source and compiler, once: a second
+    load finds it and compiles nothing; no temporary file stays."""
+    monkeypatch.setenv("GEOT2V_NATIVE_DIR", str(tmp_path))
+    raster_cpu.library.cache_clear()
+    try:
+        raster_cpu.library()
+        (so,) = list(tmp_path.iterdir())
+        assert so.name.startswith("raster_cpu-") and so.suffix == ".so"
+        stamp = so.stat().st_mtime_ns
+        raster_cpu.library.cache_clear()
+        raster_cpu.library()
+        assert list(tmp_path.iterdir()) == [so] and so.stat().st_mtime_ns == stamp
+    finally:
+        raster_cpu.library.cache_clear()
+
+
+def test_without_a_compiler_the_cpu_rasterizer_says_so(tmp_path, monkeypatch):
+    """No compiler: a BackendUnavailable that names what is missing and the reference to choose
+    instead (no silent fall-back); a compiler that fails: one that names the source and its
+    error."""
+    monkeypatch.setenv("GEOT2V_NATIVE_DIR", str(tmp_path))
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    raster_cpu.library.cache_clear()
+    try:
+        with pytest.raises(BackendUnavailable, match="no C compiler.*rasterizer=torch"):
+            raster_cpu.library()
+        bad = tmp_path / "bad-cc"
+        bad.write_text("#!/bin/sh\necho 'cc: internal error' >&2\nexit 1\n")
+        os.chmod(bad, 0o755)
+        monkeypatch.setenv("CC", str(bad))
+        with pytest.raises(BackendUnavailable, match="raster_cpu.c.*internal error"):
+            raster_cpu.library()
+        assert not [p for p in tmp_path.iterdir() if p.suffix == ".so"]
+    finally:
+        raster_cpu.library.cache_clear()
+
+
+def test_the_cpu_kernel_refuses_what_it_cannot_draw():
+    """Half precision and CUDA tensors are named, not drawn wrong."""
+    means, quats, scales, opac, colors, V, K, W, H = _scene(20, 0, 8, 1.0, 0.3)
+    with pytest.raises(TypeError, match="float32 or float64"):
+        rasterize(*(t.half() for t in (means, quats, scales, opac, colors)), V.half(), K.half(),
+                  W, H, kernel="cpu")  # fmt: skip
+    with pytest.raises(ValueError, match="unknown kernel"):
+        rasterize(means, quats, scales, opac, colors, V, K, W, H, kernel="fast")
