@@ -12,6 +12,10 @@ optimizer steps. Prints a Markdown table and writes JSON (``--json``).
 profiles every clip with that code too, right before the current code on the same clip, so that both
 meet the same load on the machine; the table then shows both medians and the JSON adds, per metric,
 Spearman's correlation of the two codes' values over the clips and the median absolute change.
+``--seed-floor`` refits every clip with another fit seed (``train.seed=1``, the cameras and flow
+reused from the timing run) and reports the same agreement between the two seeds: how far the
+metrics move when nothing but the fit's random start changes, the floor against which a code
+change's agreement is read.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --json benchmarks/profile_cpu.json
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --baseline /tmp/base --json out.json
@@ -20,7 +24,6 @@ Spearman's correlation of the two codes' values over the clips and the median ab
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -33,6 +36,7 @@ from pathlib import Path
 
 from scipy.stats import spearmanr
 
+from geot2v.io.atomic import write_json
 from geot2v.io.profiles import read_profile
 from geot2v.panel.run import THREAD_VARS
 
@@ -86,11 +90,14 @@ def clip_set(n: int) -> list[Path]:
 METRICS = ("flow", "turn", "e_fit", "e_med", "cemr", "sf_gap", "e_deform", "psnr_med")
 
 
-def profile_one(clip: Path, work: Path, preset: str, tree: Path = ROOT) -> dict:
-    """One clip profiled in a child process on one thread by the code of ``tree``; its profile's
-    timings, phases and metrics."""
+def profile_one(
+    clip: Path, work: Path, preset: str, tree: Path = ROOT, settings: tuple = (), fresh=True
+) -> dict:
+    """One clip profiled in a child process on one thread by the code of ``tree`` (with
+    ``FIELD=VALUE`` ``settings``); its profile's timings, phases and metrics. ``fresh``: in an empty
+    folder (no stage cache may answer for a timing), else reusing what ``work`` holds."""
     env = dict(os.environ, PYTHONPATH=str(tree), **ONE_THREAD)
-    if work.exists():  # a fresh folder: no stage cache may answer for a timing
+    if fresh and work.exists():
         shutil.rmtree(work)
     t0 = time.perf_counter()
     rc = subprocess.run(
@@ -104,6 +111,7 @@ def profile_one(clip: Path, work: Path, preset: str, tree: Path = ROOT) -> dict:
             preset,
             "--out",
             str(work),
+            *(x for kv in settings for x in ("--set", kv)),
         ],
         env=env,
         cwd=tree,
@@ -203,7 +211,28 @@ def arguments(doc: str, work: str) -> argparse.ArgumentParser:
     ap.add_argument(
         "--baseline", type=Path, default=None, help="a checkout of the code to compare against"
     )
+    ap.add_argument(
+        "--seed-floor",
+        action="store_true",
+        help="refit every clip with another seed: the metrics' agreement when only the seed moves",
+    )
     return ap
+
+
+SEED_FLOOR = ("train.seed=1",)
+
+
+def seed_floor(clips: list[Path], rows: list[dict], work: Path, preset: str) -> dict:
+    """The clips refitted with :data:`SEED_FLOOR` in copies of their timing folders (cameras and
+    flow reused), and the agreement of their metrics with ``rows``'."""
+    again = []
+    for i, c in enumerate(clips):
+        dst = work / f"{i:02d}-seed"
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(work / f"{i:02d}", dst)
+        again.append(profile_one(c, dst, preset, settings=SEED_FLOOR, fresh=False))
+    return {"settings": list(SEED_FLOOR), "clips": again, "agreement": agreement(again, rows)}
 
 
 def main(argv=None) -> int:
@@ -237,11 +266,16 @@ def main(argv=None) -> int:
             "median": _medians(base),
             "agreement": agreement(rows, base),
         }
-    Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
+    if a.seed_floor:
+        out["seed_floor"] = seed_floor(clips, rows, Path(a.work), a.preset)
+    write_json(a.json, out)
     print(table(rows, base or None))
     if a.baseline:
         print()
         print(agreement_table(out["baseline"]["agreement"]))
+    if a.seed_floor:
+        print(f"\nthe fit's seed alone ({', '.join(SEED_FLOOR)}):\n")
+        print(agreement_table(out["seed_floor"]["agreement"]))
     return 0 if all(r["ok"] for r in rows + base) else 1
 
 
