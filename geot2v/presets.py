@@ -31,8 +31,11 @@ from geot2v.errors import SpecError
 from geot2v.flow import BACKENDS as FLOWS
 from geot2v.metrics.discipline import SMOKE_DISCIPLINE, DisciplineConfig
 from geot2v.registry import check
+from geot2v.splat.render import BACKENDS as _RASTERIZERS
 from geot2v.splat.train import TrainConfig
 from geot2v.trajectory import GateConfig
+
+RASTERIZERS = dict.fromkeys(("auto", *_RASTERIZERS))  # auto: see the module's docstring
 
 
 @dataclass(frozen=True)
@@ -186,6 +189,7 @@ def _check_backends(p: Preset) -> None:
     """Refuse a backend name no registry knows when the preset is named, not when its stage runs."""
     check("camera", CAMERAS, p.camera)
     check("flow", FLOWS, p.flow)
+    check("rasterizer", RASTERIZERS, p.rasterizer)
     for b in [b for b in p.cemr_flows.split("+") if b]:
         check("flow", FLOWS, b, field="cemr_flows")
 

@@ -53,3 +53,6 @@ def test_an_unknown_backend_is_refused_when_the_preset_is_named():
         preset_spec("smoke", ["camera=bogus"])
     with pytest.raises(SpecError, match="did you mean raft"):
         preset_spec("smoke", ["cemr_flows='dis+rafft'"])
+    with pytest.raises(SpecError, match="unknown rasterizer backend 'cuda'.*auto, torch, cpu"):
+        preset_spec("smoke", ["rasterizer=cuda"])
+    assert preset_spec("smoke", ["rasterizer=torch"]) == "smoke:rasterizer=torch"
