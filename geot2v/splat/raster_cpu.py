@@ -6,8 +6,8 @@ boxes) and returns the composited colour, alpha and depth; its backward returns 
 that table in the closed form of the reference's ``_Composite``. It computes what the reference
 computes, in the same order of operations (the tests hold the two to float rounding), but finds
 each pixel's fragments by walking the visible Gaussians front to back over their boxes instead of
-materialising, sorting and scanning every fragment as tensors: on a 64^2 fit about ten times less
-time a render.
+materialising, sorting and scanning every fragment as tensors: one 64^2 view of a fit's ~1000
+visible Gaussians on a shared core, 24 -> 4.6 ms without gradient, 40 -> 9.5 ms with its backward.
 
 The C source is compiled with the system C compiler (``CC``, else ``cc``, ``gcc`` or ``clang``)
 into ``$GEOT2V_NATIVE_DIR`` (default ``$XDG_CACHE_HOME/geot2v/native``, else
