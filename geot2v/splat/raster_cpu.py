@@ -24,12 +24,12 @@ import hashlib
 import os
 import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
 import torch
 
 from geot2v.errors import BackendUnavailable
+from geot2v.io.atomic import atomic_path
 
 SOURCE = Path(__file__).with_name("raster_cpu.c")
 BODY = SOURCE.with_name("raster_cpu_body.h")  # included by SOURCE
@@ -64,23 +64,16 @@ def library() -> ctypes.CDLL:
     src = SOURCE.read_bytes() + BODY.read_bytes()
     key = hashlib.sha256(src + " ".join((cc, *FLAGS)).encode()).hexdigest()[:16]
     so = native_dir() / f"raster_cpu-{key}.so"
-    if not so.exists():
-        so.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=so.parent)
-        os.close(fd)
-        try:
+    if not so.exists():  # whole or not at all, also with concurrent builders
+        with atomic_path(so, suffix=".so") as tmp:
             done = subprocess.run(
-                [cc, *FLAGS, str(SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True
+                [cc, *FLAGS, str(SOURCE), "-o", str(tmp), "-lm"], capture_output=True, text=True
             )
             if done.returncode:
                 raise BackendUnavailable(
                     f"the 'cpu' rasterizer: {cc} could not compile {SOURCE}: "
                     f"{done.stderr.strip()[-800:]}"
                 )
-            os.replace(tmp, so)  # whole or not at all, also with concurrent builders
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
     lib = ctypes.CDLL(str(so))
     for suffix, real in (("f32", ctypes.c_float), ("f64", ctypes.c_double)):
         fwd, bwd = getattr(lib, f"forward_{suffix}"), getattr(lib, f"backward_{suffix}")
@@ -99,8 +92,8 @@ def _kernels(dtype: torch.dtype):
     return getattr(lib, f"forward_{suffix}"), getattr(lib, f"backward_{suffix}")
 
 
-def _ptr(t: torch.Tensor | None):
-    return None if t is None else ctypes.c_void_p(t.data_ptr())
+def _ptr(t: torch.Tensor):
+    return ctypes.c_void_p(t.data_ptr())
 
 
 class _Composite(torch.autograd.Function):
