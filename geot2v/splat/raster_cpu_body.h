@@ -10,17 +10,9 @@ int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *ord
                       T *trans_out, int64_t *off)
 {
     const int64_t hw = w * h;
-    double *trans_d = malloc((size_t)hw * sizeof(double));
-    T *trans = malloc((size_t)hw * sizeof(T));
-    if (!trans_d || !trans) {
-        free(trans_d);
-        free(trans);
-        return -1;
-    }
-    for (int64_t p = 0; p < hw; p++) {
-        trans_d[p] = 1.0;
-        trans[p] = (T)1;
-    }
+    double *trans = malloc((size_t)hw * sizeof(double)); /* each pixel's, as a running product */
+    if (!trans) return -1;
+    for (int64_t p = 0; p < hw; p++) trans[p] = 1.0;
     T *out_r = img, *out_g = img + hw, *out_b = img + 2 * hw, *out_a = img + 3 * hw,
       *out_z = img + 4 * hw;
     int64_t m = 0;
@@ -50,7 +42,7 @@ int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *ord
             const int64_t xs = xs_ > x0 ? xs_ : x0, xe = xe_ < x1 ? xe_ : x1;
             for (int64_t x = xs; x < xe; x++) {
                 const int64_t p = y * w + x;
-                const T tk = trans[p];
+                const T tk = (T)trans[p];
                 if (!(tk >= t_min)) continue; /* behind a saturated front */
                 const T dx = (T)x + half_u;
                 const T power = (T)(-0.5) * ((ca * dx) * dx + cdy2) - bdy * dx;
@@ -64,11 +56,9 @@ int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *ord
                 out_b[p] += wk * cbl;
                 out_a[p] += wk;
                 out_z[p] += wk * cz;
-                trans_d[p] *= 1.0 - (double)a;
-                trans[p] = (T)trans_d[p];
+                trans[p] *= 1.0 - (double)a;
                 if (capacity) {
                     if (m >= capacity) {
-                        free(trans_d);
                         free(trans);
                         return -2;
                     }
@@ -81,7 +71,6 @@ int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *ord
         }
     }
     off[n_vis] = m;
-    free(trans_d);
     free(trans);
     return m;
 }
