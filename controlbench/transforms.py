@@ -342,7 +342,9 @@ def _repaint(frames, gt, p, rng):
         # paint, not tint: at least 60 % saturation, so that the hue sweep shows on grey and beige
         # surfaces (real interiors), where a rotated hue alone changes nothing
         hsv[..., 1] = np.maximum(hsv[..., 1], 0.6 * 255 * p["strength"])
-        hsv[..., 2] = np.clip(hsv[..., 2] * (0.6 + 0.8 * n), 0, 255)
+        # brightness scaled by 1 - contrast .. 1 + contrast over the lattice's values
+        c = p["contrast"]
+        hsv[..., 2] = np.clip(hsv[..., 2] * ((1 - c) + 2 * c * n), 0, 255)
         rep = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
         f = frames[t].astype(np.float32) * (1 - mask[..., None]) + rep * mask[..., None]
         out.append(np.clip(np.round(f), 0, 255).astype(np.uint8))
@@ -524,6 +526,9 @@ CONTROLS: dict[str, Control] = {
                 "regions": Param(3, 1, 12, "number of repainted regions"),
                 "cells": Param(16.0, 1.0, 30.0, "texture cells across the image (its grain)"),
                 "renew": Param(3, 1, 12, "times the texture and its hue change over the clip"),
+                "contrast": Param(
+                    0.7, 0.0, 1.0, "brightness modulation of the texture (value x 1 +- contrast)"
+                ),
             },
             "time-varying re-texturing of image regions",
         ),

@@ -163,6 +163,27 @@ def test_repaint_grain_and_renewal_follow_their_parameters():
     assert step[3] > 2 * step[1] > 0, step
 
 
+def test_repaint_contrast_bounds_the_painted_brightness():
+    """``contrast`` c scales the painted value by 1 - c .. 1 + c over the lattice: on a flat grey
+    clip (value 128) the fully painted centre stays inside 128 (1 +- c), spans most of it, and a
+    larger c spreads it wider; c = 0 leaves the brightness flat."""
+    flat = np.full((5, 96, 96, 3), 128, np.uint8)
+
+    def values(c):
+        out, _ = apply_control(
+            "texture_repaint", flat, None, {"area": 0.9, "regions": 1, "contrast": c}, 0
+        )
+        hsv = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2HSV) for f in out])
+        return hsv[:, 40:56, 40:56, 2].astype(float)  # the blob's centre: mask weight 1
+
+    for c in (0.0, 0.4, 0.7):
+        v = values(c)
+        assert v.min() >= 128 * (1 - c) - 2 and v.max() <= 128 * (1 + c) + 2, (c, v.min(), v.max())
+    assert np.ptp(values(0.0)) <= 2
+    spread = {c: np.ptp(values(c)) for c in (0.4, 0.7)}
+    assert spread[0.7] > 1.4 * spread[0.4] > 0.5 * 2 * 0.4 * 128, spread
+
+
 def test_tps_fits_control_points_exactly():
     rng = np.random.default_rng(0)
     src = rng.uniform(0, 100, (9, 2))
