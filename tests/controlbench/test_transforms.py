@@ -176,11 +176,11 @@ def test_repaint_contrast_bounds_the_painted_brightness():
         hsv = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2HSV) for f in out])
         return hsv[:, 40:56, 40:56, 2].astype(float)  # the blob's centre: mask weight 1
 
-    for c in (0.0, 0.4, 0.7):
-        v = values(c)
+    painted = {c: values(c) for c in (0.0, 0.4, 0.7)}
+    for c, v in painted.items():
         assert v.min() >= 128 * (1 - c) - 2 and v.max() <= 128 * (1 + c) + 2, (c, v.min(), v.max())
-    assert np.ptp(values(0.0)) <= 2
-    spread = {c: np.ptp(values(c)) for c in (0.4, 0.7)}
+    spread = {c: np.ptp(v) for c, v in painted.items()}
+    assert spread[0.0] <= 2
     assert spread[0.7] > 1.4 * spread[0.4] > 0.5 * 2 * 0.4 * 128, spread
 
 
