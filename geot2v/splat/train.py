@@ -31,6 +31,7 @@ import torch
 from geot2v.config import RESULT, Later
 from geot2v.errors import StageFailed
 from geot2v.metrics.image import gaussian_window, mean_ssim
+from geot2v.splat.adam import adam
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
 from geot2v.splat.graphs import GraphCache
@@ -196,12 +197,6 @@ def _set_deterministic(mode: bool, warn_only: bool, fill: bool | None = None) ->
         fill_setter(fill)
 
 
-def _fused(t: torch.Tensor):
-    """Adam's fused kernel on CUDA (the same update rule as the per-tensor loop); default
-    elsewhere."""
-    return True if t.is_cuda else None
-
-
 def expon_lr(
     step: int,
     lr_init: float,
@@ -316,11 +311,11 @@ class _Pack:
             "scales": c.scaling_lr * (c.spatial_lr_scale if c.scaling_lr_spatial else 1.0),
             "quats": c.rotation_lr,
         }
-        self.opt = torch.optim.Adam(
+        self.opt = adam(
             [{"params": [self.params[k]], "lr": lrs[k], "name": k} for k in PARAM_NAMES],
             lr=0.0,
             eps=c.adam_eps,
-            fused=_fused(self.params["means"]),
+            device=self.params["means"].device,
         )
 
     def group(self, name: str) -> dict:
@@ -364,9 +359,7 @@ class _Pack:
         )
 
 
-def _swap(
-    opt: torch.optim.Optimizer, group: dict, i: int, new: torch.Tensor, moments
-) -> torch.nn.Parameter:
+def _swap(opt, group: dict, i: int, new: torch.Tensor, moments) -> torch.nn.Parameter:
     """Put ``new`` as a fresh parameter in place of ``group``'s i-th one; its Adam moments (j = 0:
     exp_avg, 1: exp_avg_sq) become ``moments(j, old_moment)``, its step count stays. The one home of
     optimizer surgery: densification, the opacity reset and dropping a clip from a pack."""
@@ -380,7 +373,7 @@ def _swap(
     return p
 
 
-def _select_rows(opt: torch.optim.Optimizer, keep: torch.Tensor) -> list:
+def _select_rows(opt, keep: torch.Tensor) -> list:
     """Keep rows ``keep`` (batch dim 0) of every parameter of ``opt`` and of its Adam moments; the
     new parameters in the optimizer's order."""
     return [
@@ -646,11 +639,11 @@ class _PackRun:
                 seeds=[c.seed] * B0,
                 out_scale=c.deform_out_scale,
             ).to(dev)
-            self.dopt = torch.optim.Adam(
+            self.dopt = adam(
                 self.field.parameters(),
                 lr=c.position_lr_init * c.spatial_lr_scale,
                 eps=c.adam_eps,
-                fused=_fused(self.pack.params["means"]),
+                device=dev,
             )
         self.window = gaussian_window(device=dev)
         self.slots = list(range(B0))  # the job behind each row of the pack

@@ -445,3 +445,21 @@ def test_a_render_short_of_tile_capacity_is_drawn_again(monkeypatch, eager_pack)
         assert len(calls) == cfg.iterations + len(short)
         # each redraw with a larger capacity
         assert all(calls[k] > calls[k - 1] for k in (7, 8, 40))
+
+
+def test_the_fit_is_the_same_under_torchs_adam(monkeypatch, eager_pack):
+    """The CPU fit's own Adam (``splat.adam``) changes no result: the eager pack, fitted again with
+    ``torch.optim.Adam``, is bit-identical (parameters, deformation field)."""
+    from geot2v.splat import train
+
+    jobs, ours = eager_pack
+    monkeypatch.setattr(
+        train, "adam", lambda params, lr, eps, device: torch.optim.Adam(params, lr=lr, eps=eps)
+    )
+    theirs = train.Trainer(_pack_cfg()).fit_pack(jobs)
+    for a, t in zip(ours, theirs):
+        assert all(torch.equal(a.params[k], t.params[k]) for k in a.params)
+        assert all(
+            torch.equal(u, v)
+            for u, v in zip(a.field.state_dict().values(), t.field.state_dict().values())
+        )
