@@ -969,7 +969,7 @@ STAGES = (
     Stage("ingest", 1, ingest),
     Stage("flow", 2, flow),
     Stage("evidence", 1, evidence),
-    Stage("cameras", 5, cameras),
+    Stage("cameras", 6, cameras),  # 6: late registration pairs the right keypoints
     Stage("trajectory", 2, trajectory),
     # 6: on the CPU, auto is the compiled kernel (transmittance as a running product: float
     # rounding)

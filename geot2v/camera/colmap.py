@@ -402,8 +402,8 @@ class ColmapCameras:
                         continue
                     if m.size == 0:
                         continue
-                    if q.image_id > rid_db:
-                        m = m[:, ::-1]
+                    # in the order asked for: column 0 indexes q's keypoints (swapping the columns
+                    # when q's id is the larger paired wrong keypoints)
                     for a, b in m:
                         p2d = rim.points2D[int(b)]
                         if p2d.has_point3D() and int(a) not in seen:

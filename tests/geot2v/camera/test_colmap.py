@@ -151,3 +151,32 @@ def test_points_a_bundle_adjustment_sent_to_infinity_are_filtered(shared_data, t
     assert np.linalg.norm(kept.points, axis=1).max() < 100.0
     assert kept.evidence["bundle_adjustment"]["points_filtered"] > 0
     assert len(kept.points) < len(raw.points)
+
+
+def test_late_registration_recovers_the_mappers_pose(tmp_path):
+    """A frame registered late (absolute pose from its verified matches to the model's points) lands
+    where the mapper put it: on a rendered orbit, each of three frames re-registered against the
+    others' points is within 0.5 degrees and 2 % of the path's length of its mapped pose."""
+    pytest.importorskip("pycolmap")
+    from controlbench.scenes import PathSpec, RenderSpec, render_clip
+    from geot2v.camera.colmap import ColmapCameras
+    from geot2v.geometry import camera_centers, focal_from_fov, rotation_angle_deg
+
+    frames, _ = render_clip(
+        "object_centric", 0, PathSpec("orbit", "fast", 16, seed=0), RenderSpec(128, 1)
+    )
+    cc = ColmapCameras()
+    recs, db, names = cc._reconstruct(
+        frames, tmp_path / "work", focal_from_fov(cc.cfg.fov_prior_deg, 128)
+    )
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    mapped = {im.name: im.cam_from_world().matrix() for im in rec.images.values() if im.has_pose}
+    assert len(mapped) == len(frames)
+    C = camera_centers(np.array([mapped[n] for n in names]))
+    path = np.linalg.norm(np.diff(C, axis=0), axis=1).sum()
+    late = dict(cc._register_late(rec, db, names, [2, 8, 14]))
+    assert sorted(late) == [2, 8, 14]
+    for i, M in late.items():
+        ref = mapped[names[i]]
+        assert rotation_angle_deg(M[None, :3, :3], ref[None, :3, :3])[0] < 0.5
+        assert np.linalg.norm(camera_centers(M[None])[0] - C[i]) < 0.02 * path
