@@ -205,9 +205,9 @@ def _stop_workers(running: dict, spec: RunSpec, why: str, grace_s: float = 5.0) 
 
 
 #: what a worker would otherwise import for its first clip, imported once by the run's launcher:
-#: this module (the profiling stack), the compiler front end that torch's first optimizer pulls in
-#: and pycolmap (through its one importer, after OpenCV): what a ``smoke:camera=colmap`` profile
-#: imports after its start (``benchmarks/bench_panel_cpu.py`` measures what it saves)
+#: this module (the profiling stack), the compiler front end that torch's fused Adam pulls in (a fit
+#: on CUDA; the CPU fit's own Adam does not) and pycolmap (through its one importer, after OpenCV):
+#: what a profile imports after its start (``benchmarks/bench_panel_cpu.py`` measures what it saves)
 PRELOAD = (__name__, "torch._dynamo", "geot2v._pycolmap")
 
 
