@@ -10,8 +10,10 @@ optimizer steps. Prints a Markdown table and writes JSON (``--json``).
 
 ``--baseline TREE`` (a checkout of other code, e.g. ``git worktree add /tmp/base <commit>``)
 profiles every clip with that code too, right before the current code on the same clip, so that both
-meet the same load on the machine; the table then shows both medians and the JSON adds, per metric,
-Spearman's correlation of the two codes' values over the clips and the median absolute change.
+meet the same load on the machine (put it at a path as long as this tree's: the same COLMAP code's
+time moved by more than a second with the tree's path, ``benchmarks/RESULTS.md``); the table then
+shows both medians and the JSON adds, per metric, Spearman's correlation of the two codes' values
+over the clips and the median absolute change.
 ``--seed-floor`` refits every clip with another fit seed (``train.seed=1``, the cameras and flow
 reused from the timing run) and reports the same agreement between the two seeds: how far the
 metrics move when nothing but the fit's random start changes, the floor against which a code
