@@ -402,8 +402,7 @@ class ColmapCameras:
                         continue
                     if m.size == 0:
                         continue
-                    # in the order asked for: column 0 indexes q's keypoints (swapping the columns
-                    # when q's id is the larger paired wrong keypoints)
+                    # the database answers in the order asked: column 0 indexes q's keypoints
                     for a, b in m:
                         p2d = rim.points2D[int(b)]
                         if p2d.has_point3D() and int(a) not in seen:
