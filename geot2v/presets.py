@@ -1,12 +1,12 @@
 """Named presets: whole backend sets, so numbers stay comparable (docs/DESIGN.md).
 
-========  ======================  ============  ========================  ====================
+========  ======================  ============  ==========================  ====================
 preset    cameras                 flow          distance d (primary first)  Gaussians
-========  ======================  ============  ========================  ====================
-paper     VGGT                    RAFT-Large    LPIPS-Alex, SSIM, PSNR    A6, 10k iterations
-offline   COLMAP (global, prior)  Farneback     DSSIM, PSNR, L1 (+LPIPS)  A6, 10k iterations
-smoke     oracle (ground truth)   Farneback     DSSIM, PSNR, L1           64^2, 240 iterations
-========  ======================  ============  ========================  ====================
+========  ======================  ============  ==========================  ====================
+paper     VGGT                    RAFT-Large    LPIPS-Alex, SSIM, PSNR      A6, 10k iterations
+offline   COLMAP (global, prior)  Farneback     DSSIM, PSNR, L1 (+LPIPS)    A6, 10k iterations
+smoke     oracle (ground truth)   Farneback     DSSIM, PSNR, L1             64^2, 240 iterations
+========  ======================  ============  ==========================  ====================
 
 A preset never falls back to another backend: ``paper`` checks its package and weights up front
 and fails with the missing file's name. ``offline`` adds LPIPS only when its weights are present,
@@ -152,21 +152,6 @@ PRESETS = {
 }
 
 
-# What a camera backend brings with it when a setting switches a preset to it, as settings applied
-# before the ones given (which win over them) and left out of the canonical name:
-# ``smoke:camera=colmap``, the estimated cameras of the CPU validations, runs COLMAP's SIFT on the
-# clip read at 384 px on its shorter side at octave 0 (COLMAP's default, octave -1, upsamples 256 px
-# frames twice) and matches a sequential window of 10 frames, not 20: on the calibration split's
-# posed runs the same rotation and centre errors in about 0.7 of the time (benchmarks/RESULTS.md)
-CAMERA_COMPANIONS = {
-    ("smoke", "colmap"): {
-        "camera_size": 384,
-        "camera_config.first_octave": 0,
-        "camera_config.overlap": 10,
-    },
-}
-
-
 def get_preset(name: str, **overrides) -> Preset:
     """A named preset, or one with settings changed: ``"offline:train.tf32=True"`` (see
     :func:`preset_spec`). The name travels as this string through panels, workers and Ray tasks, is
@@ -192,17 +177,9 @@ def _resolve(name: str, settings=()) -> Preset:
     p = _base_preset(base)
     if not kv:
         return p
-    # the name keeps the settings that differ from what they would be without them: the camera
-    # against the base preset, every other one against the base with the camera's companions
-    companions = CAMERA_COMPANIONS.get((base, kv.get("camera")), {})
-    ref = _apply(p, companions) if companions else p
-    changed = _apply(p, companions | kv)
+    changed = _apply(p, kv)
     _check_backends(changed)
-    keep = {
-        k: _field(changed, k)
-        for k in kv
-        if _field(changed, k) != _field(p if k == "camera" else ref, k)
-    }
+    keep = {k: _field(changed, k) for k in kv if _field(changed, k) != _field(p, k)}
     spec = ",".join(f"{k}={_literal(keep[k])}" for k in sorted(keep))
     return changed.replace(name=f"{base}:{spec}" if spec else base)
 

@@ -132,8 +132,7 @@ class ColmapConfig:
     # frames as they are. Measured on the calibration split's posed runs at 256^2 (bird x6, juice):
     # 0 makes the backend 2.2-2.6x faster but its relative-rotation error 1.0-1.8x larger (bird
     # 0.49-0.97 -> 0.68-1.41 deg, juice 0.07 -> 0.29 deg, juice's centre error 0.2 -> 3.8 % of the
-    # path): kept at -1 here; ``smoke:camera=colmap`` detects at 0 on frames read at 384 px instead,
-    # as accurate as -1 at 256 px there, and faster (presets.CAMERA_COMPANIONS; benchmarks)
+    # path): kept at -1 (benchmarks/RESULTS.md)
     first_octave: int = -1
     register_late: bool = True
     # one or two posed frames whose camera centres lie this many median steps off the path where it

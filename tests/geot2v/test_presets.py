@@ -56,29 +56,3 @@ def test_an_unknown_backend_is_refused_when_the_preset_is_named():
     with pytest.raises(SpecError, match="unknown rasterizer backend 'cuda'.*auto, torch, cpu"):
         preset_spec("smoke", ["rasterizer=cuda"])
     assert preset_spec("smoke", ["rasterizer=torch"]) == "smoke:rasterizer=torch"
-
-
-def test_a_switched_camera_brings_its_companion_settings():
-    """``smoke:camera=colmap`` is the smoke preset with the COLMAP settings measured for it: they
-    come with the camera, stay out of the name, and a setting given beside them wins and is named;
-    the other presets and the smoke preset's own cameras are untouched."""
-    from geot2v.config import config_dict
-    from geot2v.io.atomic import hash_obj
-    from geot2v.presets import CAMERA_COMPANIONS, get_preset, preset_spec
-
-    companions = CAMERA_COMPANIONS[("smoke", "colmap")]
-    p = get_preset("smoke:camera=colmap")
-    assert p.name == "smoke:camera=colmap" and get_preset(p.name) == p
-    assert p.camera_size == companions["camera_size"] == 384
-    assert p.camera_config == {"first_octave": 0, "overlap": 10}
-    # the companion's own value given again names nothing new; another value is named and wins
-    assert preset_spec("smoke", ["camera=colmap", "camera_config.overlap=10"]) == p.name
-    q = get_preset(preset_spec("smoke", ["camera=colmap", "camera_size=256"]))
-    assert q.name == "smoke:camera=colmap,camera_size=256" and get_preset(q.name) == q
-    assert q.camera_size == 256 and q.camera_config == p.camera_config
-    assert hash_obj(config_dict(q)) != hash_obj(config_dict(p))
-    # no companions where none is declared: the smoke preset's oracle, another camera, another
-    # preset's COLMAP
-    assert get_preset("smoke").camera_config == {} and get_preset("smoke").camera_size == 256
-    assert get_preset("smoke:camera=vggt").camera_config == {}
-    assert get_preset("offline:camera=colmap") == get_preset("offline")

@@ -11,8 +11,8 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
     tmp_path, monkeypatch
 ):
     """A preset working at 64² with estimated cameras (smoke with --camera colmap) gives the backend
-    the clip at camera_size (384², the read a 300x400 source gives) and scales K to 64² (the same
-    centre crop): f and c divide by 6."""
+    the clip at camera_size (256²) and scales K to 64² (the same centre crop): f and c divide by
+    4."""
     import glob
 
     import geot2v.stages as stages
@@ -49,7 +49,7 @@ def test_small_presets_estimate_cameras_at_the_camera_size_and_scale_the_intrins
     Profiler(RunSpec.build("smoke", ["camera=colmap"], until="cameras"), out=tmp_path / "out").run(
         str(src)
     )
-    assert seen == [(384, 384)]
+    assert seen == [(256, 256)]
     z = np.load(glob.glob(str(tmp_path / "out" / "stages" / "cameras-*.npz"))[0])
     assert np.allclose(z["K"][0], [[1.2 * 64, 0, 32], [0, 1.2 * 64, 32], [0, 0, 1]])
 

@@ -136,12 +136,10 @@ def test_points_a_bundle_adjustment_sent_to_infinity_are_filtered(shared_data, t
     from geot2v.io.video import load_fair
     from geot2v.presets import get_preset
 
-    # the settings it was seen with: the backend's defaults on the clip read at 256 px (the smoke
-    # preset's COLMAP settings, 384 px at octave 0, keep its points near the scene unfiltered)
     pr = get_preset("smoke:camera=colmap")
     frames = load_fair(
         shared_data / "generated" / "cogvideox-2b" / "2.mp4",
-        dataclasses.replace(pr.fmt, size=256),
+        dataclasses.replace(pr.fmt, size=pr.camera_size),
     ).frames
     kept = ColmapCameras(max_points=pr.max_init_points).estimate(frames, tmp_path / "a")
     raw = ColmapCameras(
