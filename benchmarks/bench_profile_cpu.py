@@ -18,6 +18,9 @@ over the clips and the median absolute change.
 reused from the timing run) and reports the same agreement between the two seeds: how far the
 metrics move when nothing but the fit's random start changes, the floor against which a code
 change's agreement is read.
+``--camera-floor`` profiles every clip afresh with another COLMAP seed (``camera_config.seed=1``):
+the same agreement when only the camera stage's random draws change, the floor for a change that
+moves the cameras.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --json benchmarks/profile_cpu.json
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --baseline /tmp/base --json out.json
@@ -222,23 +225,43 @@ def arguments(doc: str, work: str) -> argparse.ArgumentParser:
 
 
 SEED_FLOOR = ("train.seed=1",)
+#: COLMAP's random sampling alone: how far the metrics move when only the camera stage's RANSAC and
+#: mapper draws change (on generated clips COLMAP's path moves with them)
+CAMERA_FLOOR = ("camera_config.seed=1",)
 
 
-def seed_floor(clips: list[Path], rows: list[dict], work: Path, preset: str) -> dict:
-    """The clips refitted with :data:`SEED_FLOOR` in copies of their timing folders (cameras and
-    flow reused), and the agreement of their metrics with ``rows``'."""
+def seed_floor(
+    clips: list[Path],
+    rows: list[dict],
+    work: Path,
+    preset: str,
+    settings: tuple = SEED_FLOOR,
+    reuse: bool = True,
+) -> dict:
+    """The clips profiled again with ``settings`` and the agreement of their metrics with
+    ``rows``': ``reuse``, in copies of their timing folders (the stages the settings leave alone,
+    cameras and flow for the fit's seed, reused); else afresh."""
     again = []
+    tag = "seed" if reuse else "floor"
     for i, c in enumerate(clips):
-        dst = work / f"{i:02d}-seed"
+        dst = work / f"{i:02d}-{tag}"
         if dst.exists():
             shutil.rmtree(dst)
-        shutil.copytree(work / f"{i:02d}", dst)
-        again.append(profile_one(c, dst, preset, settings=SEED_FLOOR, fresh=False))
-    return {"settings": list(SEED_FLOOR), "clips": again, "agreement": agreement(again, rows)}
+        if reuse:
+            shutil.copytree(work / f"{i:02d}", dst)
+        again.append(profile_one(c, dst, preset, settings=settings, fresh=not reuse))
+    return {"settings": list(settings), "clips": again, "agreement": agreement(again, rows)}
 
 
 def main(argv=None) -> int:
-    a = arguments(__doc__, "/tmp/bench_profile_cpu").parse_args(argv)
+    ap = arguments(__doc__, "/tmp/bench_profile_cpu")
+    ap.add_argument(
+        "--camera-floor",
+        action="store_true",
+        help="profile every clip afresh with another COLMAP seed: the agreement when only the "
+        "camera stage's random draws move",
+    )
+    a = ap.parse_args(argv)
     clips = clip_set(a.clips)
     if len(clips) < a.clips:
         print(f"only {len(clips)} clips found under {SHARED / 'data'}", file=sys.stderr)
@@ -270,6 +293,10 @@ def main(argv=None) -> int:
         }
     if a.seed_floor:
         out["seed_floor"] = seed_floor(clips, rows, Path(a.work), a.preset)
+    if a.camera_floor:
+        out["camera_floor"] = seed_floor(
+            clips, rows, Path(a.work), a.preset, CAMERA_FLOOR, reuse=False
+        )
     write_json(a.json, out)
     print(table(rows, base or None))
     if a.baseline:
@@ -278,6 +305,9 @@ def main(argv=None) -> int:
     if a.seed_floor:
         print(f"\nthe fit's seed alone ({', '.join(SEED_FLOOR)}):\n")
         print(agreement_table(out["seed_floor"]["agreement"]))
+    if a.camera_floor:
+        print(f"\nCOLMAP's seed alone ({', '.join(CAMERA_FLOOR)}):\n")
+        print(agreement_table(out["camera_floor"]["agreement"]))
     return 0 if all(r["ok"] for r in rows + base) else 1
 
 
