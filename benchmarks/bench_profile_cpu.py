@@ -216,11 +216,6 @@ def arguments(doc: str, work: str) -> argparse.ArgumentParser:
     ap.add_argument(
         "--baseline", type=Path, default=None, help="a checkout of the code to compare against"
     )
-    ap.add_argument(
-        "--seed-floor",
-        action="store_true",
-        help="refit every clip with another seed: the metrics' agreement when only the seed moves",
-    )
     return ap
 
 
@@ -255,6 +250,11 @@ def seed_floor(
 
 def main(argv=None) -> int:
     ap = arguments(__doc__, "/tmp/bench_profile_cpu")
+    ap.add_argument(
+        "--seed-floor",
+        action="store_true",
+        help="refit every clip with another seed: the metrics' agreement when only the seed moves",
+    )
     ap.add_argument(
         "--camera-floor",
         action="store_true",
