@@ -5,10 +5,21 @@
   focal error, Farneback/DIS end-point error against the GT rigid flow, gate decisions on the
   moving clip and its frozen control;
 * real static scenes with reference poses (cup COLMAP/LLFF, RealEstate10K): the same camera errors;
-* real generated clips: fraction of frames posed and repeatability (two runs, same output?).
+* real generated clips: fraction of frames posed and repeatability (two runs, same output?);
+* settings variants of the camera stage on a built suite's posed clips (``--suite``): each clip's
+  camera stage alone under every variant, its phases' seconds and its errors against the suite's
+  ground truth, the variants of one clip side by side on the workers so that they meet one load.
 
     python benchmarks/bench_cameras.py --procedural --real ../shared/data/real_static \\
         --generated ../shared/data/generated --workers 2 --json benchmarks/cameras.json
+    controlbench build posed-calibration-cpu --out posed_suite
+    python benchmarks/bench_cameras.py --suite posed_suite --variant 'in_use={}' \\
+        --variant 'window10={"overlap": 10}' --variant 'octave0_384={"read_size": 384, \\
+        "first_octave": 0}' --json cameras_variants.json
+
+A variant is ``NAME=JSON``: ``ColmapCameras`` settings (``geot2v.camera.colmap.ColmapConfig``
+fields), and ``read_size``, the size the clip is read at for the camera stage (the suite's size
+where absent; the estimate's intrinsics are scaled back to the ground truth's size).
 """
 
 from __future__ import annotations
@@ -155,6 +166,113 @@ def run_generated(path):
     }
 
 
+def parse_variant(text: str) -> tuple[str, int | None, dict]:
+    """``NAME=JSON`` as (name, read size or None, ColmapCameras settings); ValueError saying what is
+    wrong."""
+    from geot2v.camera.colmap import ColmapConfig
+
+    name, sep, js = text.partition("=")
+    if not sep or not name:
+        raise ValueError(f"--variant {text!r}: expected NAME=JSON, e.g. 'in_use={{}}'")
+    try:
+        settings = json.loads(js)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--variant {name}: not JSON ({e})") from None
+    if not isinstance(settings, dict):
+        raise ValueError(f"--variant {name}: the settings must be a JSON object")
+    size = settings.pop("read_size", None)
+    try:  # an unknown field fails here, before any clip runs
+        ColmapConfig(**settings)
+    except TypeError as e:
+        raise ValueError(f"--variant {name}: {e}") from None
+    return name, size, settings
+
+
+def suite_clips(suite: Path, families: tuple, only: tuple = ()) -> list[dict]:
+    """The manifest rows of a built suite whose ground truth holds every frame's camera, in the
+    ``families`` asked for (and whose id contains one of ``only``, where given)."""
+    from controlbench.suite import read_manifest
+    from geot2v.groundtruth import GroundTruth
+
+    rows = []
+    for r in read_manifest(suite):
+        if r["family"] not in families or not r["gt_path"]:
+            continue
+        if only and not any(o in r["clip_id"] for o in only):
+            continue
+        gt = GroundTruth.load(suite / r["gt_path"])
+        if gt.has_cameras and np.isfinite(gt.T_w2c).all():
+            rows.append(r)
+    return rows
+
+
+def run_variant(job):
+    """One suite clip's camera stage under one variant: seconds (whole and per phase), errors
+    against the ground truth, points and registration."""
+    from geot2v.camera.colmap import ColmapCameras
+    from geot2v.clip import FairFormat
+    from geot2v.groundtruth import GroundTruth
+    from geot2v.io.video import load_fair
+
+    suite, row, name, size, settings, work = job
+    gt = GroundTruth.load(Path(suite) / row["gt_path"])
+    size = size or row["size"]
+    frames = load_fair(Path(suite) / row["video_path"], FairFormat(size=size)).frames
+    t0 = time.perf_counter()
+    cams = ColmapCameras(**settings).estimate(frames, f"{work}/{name}_{row['clip_id']}")
+    dt = time.perf_counter() - t0
+    K = cams.K.copy()
+    K[:, :2] *= row["size"] / size
+    return {
+        "kind": "variant",
+        "variant": name,
+        "family": row["family"],
+        "clip": row["clip_id"],
+        "read_size": size,
+        "time_s": dt,
+        "timings": dict(cams.provenance.get("timings") or {}),
+        "n_points": int(len(cams.points)) if cams.points is not None else 0,
+        "frac_registered": float(cams.registered.mean()),
+        "confidence": cams.evidence.get("camera_confidence", 0.0),
+        "error": cams.provenance.get("error"),
+    } | camera_errors(K, cams.T_w2c, cams.registered, gt.K, gt.T_w2c)
+
+
+#: the camera stage's phases a variant's table shows (``ColmapCameras``' recorded timings)
+PHASES = ("extraction_s", "matching_s", "mapping_s", "bundle_adjustment_s")
+
+
+def variant_table(rows: list[dict], names: list[str]) -> str:
+    """Per variant and family: medians (worst clip) of the stage's time, its phases, the errors and
+    the model's points."""
+
+    def med(v, worst=False):
+        v = [x for x in v if x is not None and np.isfinite(x)]
+        if not v:
+            return "-"
+        m = f"{np.median(v):.2f}"
+        return f"{m} ({max(v):.2f})" if worst else m
+
+    head = (
+        "| variant | family | n | camera stage s | " + " / ".join(p[:-2] for p in PHASES) + " s "
+        "| rel. rotation ° | centre % of path | focal % | points |"
+    )
+    lines = [head, "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name in names:
+        for fam in sorted({r["family"] for r in rows}):
+            rs = [r for r in rows if r["variant"] == name and r["family"] == fam]
+            if not rs:
+                continue
+            phases = " / ".join(med([r["timings"].get(p) for r in rs]) for p in PHASES)
+            lines.append(
+                f"| {name} | {fam} | {len(rs)} | {med([r['time_s'] for r in rs])} | {phases} "
+                f"| {med([r['rel_rot_err_deg'] for r in rs], True)} "
+                f"| {med([r['centre_err_pct'] for r in rs], True)} "
+                f"| {med([r['focal_err_pct'] for r in rs])} | {med([r['n_points'] for r in rs])} |"
+            )
+    return "\n".join(lines)
+
+
 def summarise(rows) -> dict:
     s = {}
     proc = [r for r in rows if r["kind"] == "procedural"]
@@ -203,9 +321,21 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--real", default=None)
     ap.add_argument("--generated", default=None)
+    ap.add_argument("--suite", type=Path, default=None, help="a built suite (variant mode)")
+    ap.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="NAME=JSON: camera settings (and read_size) to run on every posed clip of --suite",
+    )
+    ap.add_argument("--family", action="append", default=None, help="--suite families")
+    ap.add_argument("--only", action="append", default=[], help="--suite clip ids containing this")
+    ap.add_argument("--work", default="/tmp/bench_cam")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", required=True)
     a = ap.parse_args(argv)
+    if a.suite is not None:
+        return run_suite(a)
     rows = []
     with ProcessPoolExecutor(a.workers) as ex:
         futs = []
@@ -269,6 +399,57 @@ def main(argv=None):
                 )
                 + f"conf {r['confidence']:.2f} {r['time_s']:.0f}s {r.get('error') or ''}"
             )
+
+
+def run_suite(a) -> int:
+    """The variant mode: every variant on every posed clip of ``a.suite``, the variants of one clip
+    submitted together; the JSON rewritten after every run."""
+    from geot2v.io.atomic import write_json
+
+    try:
+        variants = [parse_variant(v) for v in a.variant or ["in_use={}"]]
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    names = [v[0] for v in variants]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"--variant names repeat: {names}")
+    clips = suite_clips(a.suite, tuple(a.family or ("public_real", "procedural_static")), a.only)
+    if not clips:
+        raise SystemExit(f"{a.suite}: no clip of these families has ground-truth cameras")
+    jobs = [(str(a.suite), r, *v, a.work) for r in clips for v in variants]
+    rows = []
+    with ProcessPoolExecutor(a.workers) as ex:
+        futs = {ex.submit(run_variant, j): j for j in jobs}
+        for f in as_completed(futs):
+            try:
+                rows.append(f.result())
+            except Exception as e:
+                _, r, name, *_ = futs[f]
+                rows.append(
+                    {
+                        "kind": "error",
+                        "variant": name,
+                        "clip": r["clip_id"],
+                        "error": f"{type(e).__name__}: {e}",
+                    }
+                )
+            write_json(
+                a.json,
+                {
+                    "suite": str(a.suite),
+                    "variants": {n: {"read_size": s, "settings": c} for n, s, c in variants},
+                    "rows": rows,
+                    "cpu_count": os.cpu_count(),
+                    "workers": a.workers,
+                    "complete": len(rows) == len(jobs),
+                },
+            )
+    ok = [r for r in rows if r["kind"] == "variant"]
+    print(variant_table(ok, names))
+    for r in rows:
+        if r["kind"] == "error":
+            print(f"{r['variant']} {r['clip']}: {r['error']}")
+    return 0 if len(ok) == len(rows) else 1
 
 
 if __name__ == "__main__":

@@ -102,6 +102,7 @@ _REAL_KEYS = {
     "seed",
     "required",
     "sources",
+    "posed_only",
     "control_exclude",
     "split",
     "split_salt",
@@ -257,6 +258,8 @@ def _parse_real(re_: dict, origin: str) -> dict:
         "seed": _int_in(re_.get("seed", 0), 0, 2**31 - 1, "real.seed", origin),
         "required": bool(re_.get("required", False)),
         "sources": list(_list_of(re_.get("sources", []), str, "real.sources", origin)),
+        # only the sources with reference poses (a suite that measures cameras against them)
+        "posed_only": bool(re_.get("posed_only", False)),
         # sources profiled as public real but never used as a control's base (a spec says why)
         "control_exclude": list(
             _list_of(re_.get("control_exclude", []), str, "real.control_exclude", origin)
@@ -415,12 +418,15 @@ def quarter_cap(want: int, available: list[int]) -> int:
 
 
 def real_sources(spec: SuiteSpec, real_root: str | None) -> tuple[Path, list[RealSource]]:
-    """The real root and the sources a spec may draw from (``real.sources`` where it names them)."""
+    """The real root and the sources a spec may draw from (``real.sources`` where it names them,
+    those with poses under ``real.posed_only``)."""
     rr = spec.real
     root = Path(real_root or rr["root"] or ".")
     sources = discover_sources(root)
     if rr["sources"]:
         sources = [s for s in sources if s.name in rr["sources"]]
+    if rr.get("posed_only"):
+        sources = [s for s in sources if s.poses]
     return root, sources
 
 

@@ -1,10 +1,12 @@
-"""The GPU fit benchmark at toy scale on the CPU (torch rasterizer, a few iterations): it runs, a
-second run over the same work folder is timed again, and a failed or cached fit is never reported as
-a timing."""
+"""The benchmarks at toy scale on the CPU: the GPU fit benchmark (torch rasterizer, a few
+iterations) runs, a second run over the same work folder is timed again, and a failed or cached fit
+is never reported as a timing; the camera benchmark's settings variants run on a suite's posed
+clips against its ground truth."""
 
 import importlib.util
 import json
 import os
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -16,11 +18,10 @@ CLIP = (
 )
 
 
-def _bench():
-    spec = importlib.util.spec_from_file_location(
-        "bench_gpu_fit", ROOT / "benchmarks" / "bench_gpu_fit.py"
-    )
+def _bench(name: str = "bench_gpu_fit"):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # importable by name: a worker process unpickles its functions
     spec.loader.exec_module(mod)
     return mod
 
@@ -94,3 +95,42 @@ def test_a_cached_or_failed_fit_has_no_timing_and_no_throughput():
     )
     timed = _row(bench, [_Prof(prof | {"timings": {"fit_s": 41.0}})])
     assert timed["timed"] and timed["clips_per_gpu_hour"] == pytest.approx(360.0)
+
+
+def test_camera_variants_run_on_a_suites_posed_clips_against_its_ground_truth(validated, tmp_path):
+    """Two settings of the camera stage on one procedural clip of the smoke suite: a row each, with
+    the phases' seconds, the model's points and finite errors against the rendered cameras."""
+    import numpy as np
+
+    root, _ = validated
+    bench = _bench("bench_cameras")
+    out = tmp_path / "variants.json"
+    args = ["--suite", str(root / "suite"), "--family", "procedural_static"]
+    args += ["--only", "object_centric", "--variant", "in_use={}"]
+    args += ["--variant", 'window5={"overlap": 5}', "--workers", "1"]
+    assert bench.main([*args, "--work", str(tmp_path / "w"), "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["complete"] and d["variants"]["window5"] == {
+        "read_size": None,
+        "settings": {"overlap": 5},
+    }
+    assert sorted(r["variant"] for r in d["rows"]) == ["in_use", "window5"]
+    for r in d["rows"]:
+        assert r["kind"] == "variant" and r["read_size"] == 64 and r["n_points"] > 0
+        assert set(bench.PHASES) <= set(r["timings"]) and r["time_s"] > 0
+        assert np.isfinite(r["rel_rot_err_deg"]) and r["rel_rot_err_deg"] < 5.0
+        assert np.isfinite(r["centre_err_pct"])
+
+
+@pytest.mark.parametrize(
+    "text, why",
+    [
+        ("in_use", "NAME=JSON"),
+        ("v={x", "not JSON"),
+        ("v=[1]", "JSON object"),
+        ('v={"nope": 1}', "nope"),
+    ],
+)
+def test_a_camera_variant_that_cannot_run_is_refused_before_any_clip(text, why):
+    with pytest.raises(ValueError, match=why):
+        _bench("bench_cameras").parse_variant(text)

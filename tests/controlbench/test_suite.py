@@ -334,6 +334,29 @@ def test_a_split_draws_from_its_own_sources_only(shared_data):
 
 
 @pytest.mark.realdata
+def test_posed_only_draws_public_real_from_the_sources_with_poses(shared_data):
+    """``real.posed_only`` keeps the sources with reference poses: the camera-settings suite's
+    public-real runs all have them, and the same spec without it draws from more sources."""
+    from controlbench.sources import discover_sources
+    from controlbench.suite import plan_jobs
+
+    root = shared_data / "real_static"
+    posed = {s.name for s in discover_sources(root) if s.poses}
+    spec = load_spec("posed-calibration-cpu")
+    jobs, _ = plan_jobs(spec, real_root=str(root))
+    real = {j.params["source"] for j in jobs if j.family == "public_real"}
+    every, _ = plan_jobs(
+        dataclasses.replace(spec, real={**spec.real, "posed_only": False}), real_root=str(root)
+    )
+    if not real:
+        pytest.skip("no posed continuous source in the calibration split of the shared data")
+    assert real <= posed
+    assert {j.params["source"] for j in every if j.family == "public_real"} - posed
+    assert sum(j.family == "procedural_static" for j in jobs) == 6
+    assert not any(j.kind == "control" for j in jobs)
+
+
+@pytest.mark.realdata
 def test_a_posed_source_gives_only_runs_whose_true_path_is_one_sweep(shared_data):
     """With ``real.single_sweep`` (the default) a posed source keeps the runs whose ground-truth
     path turns at most the gate's 360 deg, and the others are counted; without it every distinct run
