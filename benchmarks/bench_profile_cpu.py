@@ -21,9 +21,13 @@ change's agreement is read.
 ``--camera-floor`` profiles every clip afresh with another COLMAP seed (``camera_config.seed=1``):
 the same agreement when only the camera stage's random draws change, the floor for a change that
 moves the cameras.
+``--set FIELD=VALUE`` (repeatable) profiles the current code with a candidate setting, its floors
+too; with ``--baseline .`` the same code without it is the baseline.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --json benchmarks/profile_cpu.json
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --baseline /tmp/base --json out.json
+    OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --baseline . --camera-floor \\
+        --set camera_config.overlap=10 --json window10.json
 """
 
 from __future__ import annotations
@@ -261,7 +265,17 @@ def main(argv=None) -> int:
         help="profile every clip afresh with another COLMAP seed: the agreement when only the "
         "camera stage's random draws move",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="settings",
+        metavar="FIELD=VALUE",
+        help="a setting of the new code's profiles (and its floors) only: a candidate setting "
+        "against --baseline without it (which may be this checkout)",
+    )
     a = ap.parse_args(argv)
+    cand = tuple(a.settings)
     clips = clip_set(a.clips)
     if len(clips) < a.clips:
         print(f"only {len(clips)} clips found under {SHARED / 'data'}", file=sys.stderr)
@@ -269,7 +283,7 @@ def main(argv=None) -> int:
     for i, c in enumerate(clips):
         if a.baseline:
             base.append(profile_one(c, Path(a.work) / f"{i:02d}-base", a.preset, a.baseline))
-        rows.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset))
+        rows.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset, settings=cand))
         r = rows[-1]
         was = f" (baseline {base[-1]['stages']['total_s'] or 0:.1f} s)" if a.baseline else ""
         print(
@@ -281,6 +295,7 @@ def main(argv=None) -> int:
         )
     out = {
         **run_header(a.preset),
+        "settings": list(cand),
         "clips": rows,
         "median": _medians(rows),
     }
@@ -292,10 +307,10 @@ def main(argv=None) -> int:
             "agreement": agreement(rows, base),
         }
     if a.seed_floor:
-        out["seed_floor"] = seed_floor(clips, rows, Path(a.work), a.preset)
+        out["seed_floor"] = seed_floor(clips, rows, Path(a.work), a.preset, cand + SEED_FLOOR)
     if a.camera_floor:
         out["camera_floor"] = seed_floor(
-            clips, rows, Path(a.work), a.preset, CAMERA_FLOOR, reuse=False
+            clips, rows, Path(a.work), a.preset, cand + CAMERA_FLOOR, reuse=False
         )
     write_json(a.json, out)
     print(table(rows, base or None))
