@@ -376,11 +376,18 @@ def vouches(v: ValidationRecord, df: pd.DataFrame) -> tuple[bool, str]:
     return not why, why
 
 
+#: the project's root: a committed validation is named by its path inside the project
+PROJECT = Path(__file__).resolve().parents[2]
+
+
 def describe(path, v: ValidationRecord) -> str:
-    """A validation's name in one line: path, clips, date, commit."""
+    """A validation's name in one line: path (inside the project relative to it, as every checkout
+    has it), clips, date, commit."""
     commit = str(v.code.get("git", "?"))
     dirty = "-dirty" if commit.endswith("-dirty") else ""
-    return f"{path} ({v.n_clips} clips, {v.created}, commit {commit[:12]}{dirty})"
+    p = Path(path).resolve()
+    name = p.relative_to(PROJECT) if p.is_relative_to(PROJECT) else path
+    return f"{name} ({v.n_clips} clips, {v.created}, commit {commit[:12]}{dirty})"
 
 
 # ---------------------------------------------------------------------------------------- rendering
@@ -461,7 +468,7 @@ def registry_dirs() -> list[Path]:
     """Where committed validations are looked for: ``$GEOT2V_VALIDATIONS`` (folders,
     ``os.pathsep``-separated), then the project's ``reports/controlbench/`` beside the package."""
     env = [Path(p) for p in os.environ.get("GEOT2V_VALIDATIONS", "").split(os.pathsep) if p]
-    return env + [Path(__file__).resolve().parents[2] / "reports" / "controlbench"]
+    return env + [PROJECT / "reports" / "controlbench"]
 
 
 def registry(dirs: list[Path] | None = None) -> list[tuple[Path, ValidationRecord | None, str]]:

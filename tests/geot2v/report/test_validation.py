@@ -193,6 +193,16 @@ def test_the_registry_takes_the_largest_vouching_validation_and_says_why_none_vo
     assert path is None and "no committed validation of preset smoke" in why
 
 
+def test_a_committed_validation_is_named_by_its_path_inside_the_project(tmp_path):
+    """A report names a validation of the project's own registry as every checkout has it
+    (``reports/controlbench/...``), one elsewhere by the path it was found at."""
+    _write(tmp_path, _doc([_row()], n_clips=230))
+    v = V.read_validation(tmp_path / "validation.json")
+    inside = V.PROJECT / "reports" / "controlbench" / "x" / "validation.json"
+    assert V.describe(inside, v).startswith("reports/controlbench/x/validation.json (230 clips, ")
+    assert V.describe(tmp_path / "validation.json", v).startswith(f"{tmp_path}/validation.json (")
+
+
 def test_every_stage_declares_a_version_that_profiles_record():
     from geot2v.profile import new_profile
     from geot2v.runspec import STAGE_NAMES, RunSpec
