@@ -532,7 +532,7 @@ PLANS = {
         "controlbench build estimated-cpu --out suite && "
         "controlbench validate suite --preset smoke "
         "--set camera=colmap --out validate --workers 2",
-        "215 clips: 55 min on 2 CPU cores (build 9 min, validate 47 min)",
+        "208 clips: about 61 min on 2 idle CPU cores (build 10 min, validate 51 min)",
     ),
     "smoke": Plan(
         "default-cpu",
