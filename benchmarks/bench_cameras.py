@@ -219,7 +219,10 @@ def run_variant(job):
     size = size or row["size"]
     frames = load_fair(Path(suite) / row["video_path"], FairFormat(size=size)).frames
     t0 = time.perf_counter()
-    cams = ColmapCameras(**settings).estimate(frames, f"{work}/{name}_{row['clip_id']}")
+    # the work folder's name from the variant and the clip id, reduced to a name (no separator or
+    # "..": a manifest never places it outside ``work``)
+    leaf = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in f"{name}_{row['clip_id']}")
+    cams = ColmapCameras(**settings).estimate(frames, str(Path(work) / leaf))
     dt = time.perf_counter() - t0
     K = cams.K.copy()
     K[:, :2] *= row["size"] / size
