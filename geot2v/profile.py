@@ -459,10 +459,24 @@ def _advance(gen, fit=_START):
 
 def _device_name(device) -> str:
     """The accelerator's name (e.g. "NVIDIA H200") for timings to be read against, or the CPU's
-    architecture."""
+    architecture and model: the same code's floats differ between CPU models at rounding (the fit's,
+    COLMAP's), so a bit-for-bit comparison of two profiles holds only where these agree."""
     if device is not None and str(device).startswith("cuda") and torch.cuda.is_available():
         return torch.cuda.get_device_name(torch.device(device))
-    return f"cpu ({platform.machine()})"
+    model = _cpu_model()
+    return f"cpu ({platform.machine()}, {model})" if model else f"cpu ({platform.machine()})"
+
+
+def _cpu_model() -> str:
+    """The CPU's model name where the system gives it (``/proc/cpuinfo``), else ``platform``'s
+    processor string (often empty)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
 
 
 def _pkg_versions() -> dict:

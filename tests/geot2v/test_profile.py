@@ -378,3 +378,23 @@ def test_a_written_profile_reads_back_as_the_record_it_was(tiny_profile, tmp_pat
     assert isinstance(p.gate, GateResult) and p.gate.active == doc["gate"]["active"]
     write_profile(tmp_path, p)
     assert json.loads((tmp_path / "profile.json").read_text()) == doc
+
+
+def test_a_cpu_profile_names_the_cpu_model_its_floats_came_from():
+    """On a CPU the provenance's device names the architecture and, where the system gives it, the
+    model: the same code's results differ between CPU models at rounding."""
+    import platform
+    from pathlib import Path
+
+    from geot2v.profile import _device_name
+
+    name = _device_name(None)
+    assert name.startswith(f"cpu ({platform.machine()}")
+    info = Path("/proc/cpuinfo")
+    models = [
+        ln.split(":", 1)[1].strip()
+        for ln in (info.read_text().splitlines() if info.exists() else [])
+        if ln.startswith("model name")
+    ]
+    if models:
+        assert name == f"cpu ({platform.machine()}, {models[0]})"
