@@ -212,17 +212,16 @@ def run_variant(job):
     from geot2v.camera.colmap import ColmapCameras
     from geot2v.clip import FairFormat
     from geot2v.groundtruth import GroundTruth
+    from geot2v.io.atomic import safe_join
     from geot2v.io.video import load_fair
 
     suite, row, name, size, settings, work = job
     gt = GroundTruth.load(Path(suite) / row["gt_path"])
     size = size or row["size"]
     frames = load_fair(Path(suite) / row["video_path"], FairFormat(size=size)).frames
+    out = safe_join(work, f"{name}/{row['clip_id']}")  # a manifest's id never leaves ``work``
     t0 = time.perf_counter()
-    # the work folder's name from the variant and the clip id, reduced to a name (no separator or
-    # "..": a manifest never places it outside ``work``)
-    leaf = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in f"{name}_{row['clip_id']}")
-    cams = ColmapCameras(**settings).estimate(frames, str(Path(work) / leaf))
+    cams = ColmapCameras(**settings).estimate(frames, str(out))
     dt = time.perf_counter() - t0
     K = cams.K.copy()
     K[:, :2] *= row["size"] / size

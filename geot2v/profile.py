@@ -467,6 +467,7 @@ def _device_name(device) -> str:
     return f"cpu ({platform.machine()}, {model})" if model else f"cpu ({platform.machine()})"
 
 
+@functools.lru_cache(maxsize=1)
 def _cpu_model() -> str:
     """The CPU's model name where the system gives it (``/proc/cpuinfo``), else ``platform``'s
     processor string (often empty)."""
