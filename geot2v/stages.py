@@ -971,10 +971,10 @@ STAGES = (
     Stage("evidence", 1, evidence),
     Stage("cameras", 6, cameras),  # 6: late registration pairs the right keypoints
     Stage("trajectory", 2, trajectory),
-    # 6: on the CPU, auto is the compiled kernel (transmittance as a running product: float
-    # rounding)
-    Stage("fit", 6, fit),
-    Stage("static", 4, static),  # 4: as the fit's 6
+    # 7: on the CPU, the compiled kernel projects, colours and composites (its own exponential and
+    # sums: float rounding)
+    Stage("fit", 7, fit),
+    Stage("static", 5, static),  # 5: as the fit's 7
     Stage("metrics", 5, metrics),
 )
 STAGE_VERSIONS = {s.name: s.version for s in STAGES}

@@ -21,7 +21,7 @@ import math
 
 import torch
 
-from geot2v.splat.raster_cpu import composite
+from geot2v.splat.raster_cpu import composite, project
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
@@ -355,6 +355,10 @@ def rasterize(
     :mod:`geot2v.splat.raster_cpu` (the same arithmetic; CPU tensors only)."""
     if kernel not in ("torch", "cpu"):
         raise ValueError(f"rasterize: unknown kernel {kernel!r} (torch or cpu)")
+    if kernel == "cpu":
+        return _rasterize_cpu(
+            means, quats, scales, opacities, colors, viewmat, K, width, height, screen_probe
+        )
     dev = means.device
     uv, conic, radii, z, vis = project_gaussians(means, quats, scales, viewmat, K, width, height)
     if screen_probe is not None:
@@ -386,13 +390,6 @@ def rasterize(
     # the table: one column a Gaussian (u, v, conic a, b, c, opacity, rgb, depth), gathered per
     # fragment
     table = torch.cat([uv.T, conic.T, opacities[None], colors.T, z[None]])
-    if kernel == "cpu":  # the visible Gaussians front to back, ties by index (a stable sort)
-        front = torch.argsort(z.detach().index_select(0, idx), stable=True)
-        boxes = torch.stack([x0, x1, y0, y1], 1).index_select(0, front)
-        limits = (ALPHA_MIN, ALPHA_MAX, T_MIN)
-        img = composite(table, idx.index_select(0, front), boxes, W, H, total, limits)
-        img = img.T.reshape(H, W, 5)
-        return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
     # which fragments count, in compositing order, their alpha and transmittance
     with torch.no_grad():
         frags = _live_fragments(
@@ -408,4 +405,23 @@ def rasterize(
             front_pass and total > SLICE_ABOVE * H * W,
         )
     img = _Composite.apply(table, *frags, W, H).T.reshape(H, W, 5)  # colour, alpha, depth
+    return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+
+
+def _rasterize_cpu(means, quats, scales, opacities, colors, viewmat, K, W, H, screen_probe):
+    """:func:`rasterize` with the compiled kernels of :mod:`geot2v.splat.raster_cpu`: the
+    projection, the screen boxes and the front-to-back order (depth, ties by index) in one loop over
+    the Gaussians, then the compositing: the expressions above, equal to float rounding."""
+    uv, conic, z, radii, vis, order, boxes, total = project(
+        means, quats, scales, opacities.detach(), viewmat, K, W, H, NEAR, EPS2D
+    )
+    if screen_probe is not None:
+        uv = uv + screen_probe
+    out = {"means2d": uv, "radii": radii, "visible": vis}
+    if not bool(vis.any()):
+        img = torch.zeros(H, W, 5, dtype=means.dtype)
+        return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+    table = torch.cat([uv.T, conic.T, opacities[None], colors.T, z[None]])
+    img = composite(table, order, boxes, W, H, total, (ALPHA_MIN, ALPHA_MAX, T_MIN))
+    img = img.reshape(H, W, 5)
     return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}

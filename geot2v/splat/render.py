@@ -21,6 +21,7 @@ import functools
 import torch
 
 from geot2v.errors import BackendUnavailable
+from geot2v.splat import raster_cpu
 from geot2v.splat.isect import isect_tiles_fixed
 from geot2v.splat.raster_torch import rasterize
 from geot2v.splat.sh import eval_sh
@@ -55,7 +56,9 @@ def render(
     """One scene, one camera: ``rgb`` (H, W, 3), ``alpha``, ``depth``, ``means2d``, ``radii``,
     ``visible``. ``screen_probe`` (torch and cpu only): see :func:`render_pack`."""
     if backend in ("torch", "cpu"):
-        colors = view_colors(means, sh, sh_degree, viewmat)
+        colors = (view_colors if backend == "torch" else raster_cpu.view_colors)(
+            means, sh, sh_degree, viewmat
+        )
         return rasterize(
             means,
             quats,

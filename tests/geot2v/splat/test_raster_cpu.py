@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from geot2v.errors import BackendUnavailable
 from geot2v.runspec import RunSpec
 from geot2v.splat import raster_cpu
-from geot2v.splat.raster_torch import rasterize
-from geot2v.splat.render import render
+from geot2v.splat.raster_torch import EPS2D, NEAR, project_gaussians, rasterize
+from geot2v.splat.render import render, view_colors
 
 
 def _scene(n: int, seed: int, size: int, opacity: float, spread: float):
@@ -127,3 +127,81 @@ def test_the_cpu_kernel_refuses_what_it_cannot_draw():
                   W, H, kernel="cpu")  # fmt: skip
     with pytest.raises(ValueError, match="unknown kernel"):
         rasterize(means, quats, scales, opac, colors, V, K, W, H, kernel="fast")
+
+
+@settings(max_examples=10, deadline=None)
+@given(n=st.integers(1, 300), seed=st.integers(0, 2**16), size=st.sampled_from([16, 64]))
+def test_the_compiled_projection_is_the_references_in_float64(n, seed, size):
+    """The projection's outputs, the boxes' order and every gradient of an arbitrary weighting of
+    uv, conic and depth equal autograd through the reference's ``project_gaussians`` in float64 to
+    1e-9 (the closed-form backward, term by term), off-screen, behind-the-camera and
+    clamped-Jacobian Gaussians included."""
+    means, quats, scales, opac, _, V, K, W, H = _scene(n, seed, size, 1.0, 1.5)
+    means[: n // 4, 2] -= 2.5  # some behind the camera or at its plane
+    ps = [t.double().requires_grad_(True) for t in (means, quats, scales)]
+    Vd, Kd = V.double(), K.double()
+    g = torch.Generator().manual_seed(seed + 1)
+    w_uv, w_conic, w_z = (torch.randn(n, k, generator=g).double().squeeze(-1) for k in (2, 3, 1))
+    uv, conic, radii, z, vis = project_gaussians(*ps, Vd, Kd, W, H)
+    ref = torch.autograd.grad(((uv * w_uv).sum() + (conic * w_conic).sum() + (z * w_z).sum()), ps)
+    qs = [t.detach().clone().requires_grad_(True) for t in ps]
+    c_uv, c_conic, c_z, c_radii, c_vis, order, boxes, total = raster_cpu.project(
+        *qs, opac.double(), Vd, Kd, W, H, NEAR, EPS2D
+    )
+    got = torch.autograd.grad(
+        (c_uv * w_uv).sum() + (c_conic * w_conic).sum() + (c_z * w_z).sum(), qs
+    )
+    for a, b in ((c_uv, uv), (c_conic, conic), (c_z, z), (c_radii, radii)):
+        assert torch.allclose(a, b.detach(), rtol=1e-9, atol=1e-12)
+    assert torch.equal(c_vis, vis)
+    for name, a, b in zip(("means", "quats", "scales"), got, ref):
+        assert torch.allclose(a, b, rtol=1e-8, atol=1e-10 * (float(b.abs().max()) + 1)), name
+    zs = c_z.detach()[order]
+    assert bool((zs[1:] >= zs[:-1]).all()) and set(order.tolist()) <= set(
+        torch.nonzero(vis).flatten().tolist()
+    )
+    assert total == int(((boxes[:, 1] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 2])).sum())
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_the_compiled_view_colours_are_the_references(degree):
+    """Colours and gradients (means, SH coefficients) of the compiled view colours against
+    autograd through ``render.view_colors`` in float64, at every SH degree, clamped colours
+    included; coefficients beyond the degree get no gradient."""
+    g = torch.Generator().manual_seed(degree)
+    n = 400
+    means = (torch.randn(n, 3, generator=g) + torch.tensor([0.0, 0.0, 2.0])).double()
+    sh = (torch.randn(n, 16, 3, generator=g) * 0.6).double()
+    V = torch.eye(4, dtype=torch.float64)[:3]
+    V[:, 3] = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+    w = torch.randn(n, 3, generator=g).double()
+    a = [means.clone().requires_grad_(True), sh.clone().requires_grad_(True)]
+    ref = view_colors(*a[:1], a[1], degree, V)
+    ref_g = [  # degree 0: no direction, no gradient on the means
+        torch.zeros_like(x) if d is None else d
+        for x, d in zip(a, torch.autograd.grad((ref * w).sum(), a, allow_unused=True))
+    ]
+    b = [means.clone().requires_grad_(True), sh.clone().requires_grad_(True)]
+    out = raster_cpu.view_colors(b[0], b[1], degree, V)
+    out_g = torch.autograd.grad((out * w).sum(), b)
+    assert bool((ref == 0).any())  # some colours clamped at 0
+    assert torch.allclose(out, ref, rtol=1e-12, atol=1e-12)
+    for x, y in zip(out_g, ref_g):
+        assert torch.allclose(x, y, rtol=1e-10, atol=1e-12)
+    assert not out_g[1][:, (degree + 1) ** 2 :].any()
+    with pytest.raises(ValueError, match="coefficients"):
+        raster_cpu.view_colors(means, sh[:, :4], 2, V)
+
+
+def test_the_compositings_exponential_is_within_an_ulp_or_two():
+    """The compiled compositing's own vectorisable ``expf`` against the correctly rounded
+    exponential over the range it serves ([-87, 0], 2^20 points, the ends and 0 included): within
+    2 ulp everywhere, and 1 at exactly 0."""
+    import numpy as np
+
+    x = np.concatenate([np.linspace(-87.0, 0.0, 2**20), [-87.0, -1e-30, 0.0]]).astype(np.float32)
+    out = np.empty_like(x)
+    raster_cpu.library().exp_f32(len(x), x.ctypes.data, out.ctypes.data)
+    ref = np.exp(x.astype(np.float64)).astype(np.float32)
+    ulp = np.abs(out.view(np.int32).astype(np.int64) - ref.view(np.int32).astype(np.int64))
+    assert ulp.max() <= 2 and out[-1] == 1.0
