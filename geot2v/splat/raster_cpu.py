@@ -16,9 +16,7 @@ projection and colours to 1e-9 in float64) without its tensors of intermediates:
 walks the visible Gaussians front to back over their boxes instead of materialising, sorting and
 scanning every fragment, takes each box row's exponentials in one vectorised pass (its own
 ``expf``, within 2 ulp), and reads each pixel's sum behind a fragment off the image in the
-backward. One 64^2 view of a fit's ~1000 visible Gaussians with its backward: 5.1 ms with the
-reference's projection and colours beside the compiled compositing, 2.0 ms all compiled
-(``benchmarks/RESULTS.md``).
+backward (what that buys a profile: ``benchmarks/RESULTS.md``).
 
 The C source is compiled with the system C compiler (``CC``, else ``cc``, ``gcc`` or ``clang``)
 into ``$GEOT2V_NATIVE_DIR`` (default ``$XDG_CACHE_HOME/geot2v/native``, else

@@ -9,8 +9,8 @@ typedef struct {
 } NAME(px_t);
 
 /* Composites the visible Gaussians into img (hw, 5). With capacity > 0, stores each fragment for
- * the backward (at most capacity: -2 beyond). Returns the fragments' number, -1 when out of
- * memory. */
+ * the backward (-2 where the boxes' area passes capacity: room for every fragment a box may hold
+ * is checked once a Gaussian). Returns the fragments' number, -1 when out of memory. */
 int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *order,
                       const int64_t *boxes, int64_t w, int64_t h, T alpha_min, T alpha_max,
                       T t_min, T *img, int64_t capacity, int32_t *pid, T *alpha_out,
