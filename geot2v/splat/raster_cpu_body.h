@@ -157,14 +157,18 @@ int64_t NAME(backward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *or
     return 0;
 }
 
-/* The reference's project_gaussians for Gaussian g, and what rasterize derives from it without a
- * gradient: the screen box of the fragments that count. Fills the projection's intermediates that
- * the backward needs (see project_backward). */
+/* One Gaussian's projection and the intermediates its backward reads: the camera-frame centre xc,
+ * the depth zs the Jacobian is taken at (1 behind the near plane), x / z and y / z (rr) and their
+ * clamps to 1.3 fields of view (cl), the Jacobian's four entries J, the rotation Rq of the unit
+ * quaternion q (norm qn, clamped), M = Rq diag(scale), the covariance S = M M^T (upper triangle),
+ * W = J R_view and the 2D covariance (a, b; b, c) with its determinant; vis: in front of the near
+ * plane, ok: the determinant's clamp passes the gradient. */
 typedef struct {
-    T xc[3], zs, rr[2], cl[2], J[4], R[9], q[4], qn, M[9], S[6], W[6], a, b, c, det;
+    T xc[3], zs, rr[2], cl[2], J[4], Rq[9], q[4], qn, M[9], S[6], W[6], a, b, c, det;
     int vis, ok;
 } NAME(proj_t);
 
+/* The reference's project_gaussians for the Gaussian (m, q, s), into p. */
 static void NAME(project_one)(const T *m, const T *q, const T *s, const T *view, const T *K,
                               int64_t w, int64_t h, T near, T eps2d, NAME(proj_t) *p)
 {
@@ -194,7 +198,7 @@ static void NAME(project_one)(const T *m, const T *q, const T *s, const T *view,
     p->qn = qn_raw > (T)1e-12 ? qn_raw : (T)1e-12;
     for (int k = 0; k < 4; k++) p->q[k] = q[k] / p->qn;
     const T qw = p->q[0], qx = p->q[1], qy = p->q[2], qz = p->q[3];
-    T *G = p->R;
+    T *G = p->Rq;
     G[0] = 1 - 2 * (qy * qy + qz * qz);
     G[1] = 2 * (qx * qy - qw * qz);
     G[2] = 2 * (qx * qz + qw * qy);
@@ -363,7 +367,7 @@ void NAME(project_backward)(int64_t n, const T *means, const T *quats, const T *
         T dSs[9]; /* dS + dS^T = W^T Gs W */
         for (int i = 0; i < 3; i++)
             for (int j = 0; j < 3; j++) dSs[3 * i + j] = Wm[i] * GW[j] + Wm[3 + i] * GW[3 + j];
-        const T *M = p.M, *G = p.R;
+        const T *M = p.M, *G = p.Rq;
         T dR[9];
         for (int i = 0; i < 3; i++)
             for (int j = 0; j < 3; j++) {
@@ -396,8 +400,8 @@ void NAME(project_backward)(int64_t n, const T *means, const T *quats, const T *
         const T dt[2] = {dtx, dty};
         for (int k = 0; k < 2; k++) { /* t_k = clamp(xc_k / zs) zs */
             dzs += dt[k] * p.cl[k];
-            const T in = p.rr[k] >= -lim[k] && p.rr[k] <= lim[k];
-            const T dr = in ? dt[k] * zs : (T)0;
+            const int inside = p.rr[k] >= -lim[k] && p.rr[k] <= lim[k]; /* clamp passes */
+            const T dr = inside ? dt[k] * zs : (T)0;
             dxc[k] += dr / zs;
             dzs += -dr * p.xc[k] / zs2;
         }
