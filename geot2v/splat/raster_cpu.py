@@ -243,6 +243,12 @@ def project(means, quats, scales, opacities, viewmat, K, width: int, height: int
     return _Project.apply(means, quats, scales, opacities, viewmat, K, width, height, near, eps2d)
 
 
+@functools.cache
+def _sh_constants(dtype: torch.dtype) -> torch.Tensor:
+    """:data:`SH_CONSTANTS` as a tensor of ``dtype``, made once (read-only to the kernels)."""
+    return torch.tensor(SH_CONSTANTS, dtype=dtype)
+
+
 class _ViewColors(torch.autograd.Function):
     """:func:`geot2v.splat.render.view_colors` in one loop: each Gaussian's colour from the camera
     of ``viewmat`` (a constant), ``max(SH(d) + 0.5, 0)`` of its ``(N, K, 3)`` coefficients at degree
@@ -261,7 +267,7 @@ class _ViewColors(torch.autograd.Function):
         dt = means.dtype
         m, s = means.detach().contiguous(), sh.detach().to(dt).contiguous()
         view = viewmat.detach()[:3, :4].to(dt).contiguous()
-        cs = torch.tensor(SH_CONSTANTS, dtype=dt)
+        cs = _sh_constants(dt)
         colors = torch.empty(len(m), 3, dtype=dt)
         fwd(len(m), _ptr(m), _ptr(s), s.shape[1], sh_degree, _ptr(cs), _ptr(view), _ptr(colors))
         ctx.save_for_backward(m, s, view, cs)

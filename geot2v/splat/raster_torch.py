@@ -330,6 +330,11 @@ class _Composite(torch.autograd.Function):
         return grad, None, None, None, None, None, None
 
 
+def _with_image(out: dict, img: torch.Tensor) -> dict:
+    """``out`` with the (H, W, 5) image's colour, alpha and depth."""
+    return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+
+
 def rasterize(
     means,
     quats,
@@ -368,7 +373,7 @@ def rasterize(
     out = {"means2d": uv, "radii": radii, "visible": vis}
     img = torch.zeros(H, W, 5, device=dev, dtype=means.dtype)  # colour, alpha, depth
     if idx.numel() == 0:
-        return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+        return _with_image(out, img)
     u, v, r = uv[idx, 0].detach(), uv[idx, 1].detach(), radii[idx]
     # the screen box: the 3-sigma square, cut to the box of the ellipse outside which alpha < 1/255
     # (opacity * exp(-q / 2) >= 1/255 needs q = d^T cov2^-1 d <= 2 ln(255 opacity), whose bounding
@@ -405,7 +410,7 @@ def rasterize(
             front_pass and total > SLICE_ABOVE * H * W,
         )
     img = _Composite.apply(table, *frags, W, H).T.reshape(H, W, 5)  # colour, alpha, depth
-    return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+    return _with_image(out, img)
 
 
 def _rasterize_cpu(means, quats, scales, opacities, colors, viewmat, K, W, H, screen_probe):
@@ -420,8 +425,8 @@ def _rasterize_cpu(means, quats, scales, opacities, colors, viewmat, K, W, H, sc
     out = {"means2d": uv, "radii": radii, "visible": vis}
     if not bool(vis.any()):
         img = torch.zeros(H, W, 5, dtype=means.dtype)
-        return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+        return _with_image(out, img)
     table = torch.cat([uv.T, conic.T, opacities[None], colors.T, z[None]])
     img = composite(table, order, boxes, W, H, total, (ALPHA_MIN, ALPHA_MAX, T_MIN))
     img = img.reshape(H, W, 5)
-    return out | {"rgb": img[..., :3], "alpha": img[..., 3], "depth": img[..., 4]}
+    return _with_image(out, img)
