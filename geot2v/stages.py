@@ -972,8 +972,8 @@ STAGES = (
     Stage("cameras", 6, cameras),  # 6: late registration pairs the right keypoints
     Stage("trajectory", 2, trajectory),
     # 7: on the CPU, the compiled kernel projects, colours and composites (its own exponential and
-    # sums: float rounding)
-    Stage("fit", 7, fit),
+    # sums: float rounding); 8: and takes the loss (float rounding)
+    Stage("fit", 8, fit),
     Stage("static", 5, static),  # 5: as the fit's 7
     Stage("metrics", 5, metrics),
 )

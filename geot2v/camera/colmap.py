@@ -64,8 +64,10 @@ def is_static(frames: np.ndarray, tolerance: float = 1.0) -> bool:
     >>> is_static(f), is_static(np.concatenate([f, f[:1] + 9]))
     (True, False)
     """
-    g = frames.astype(np.float32).mean(-1)
-    return bool(np.abs(g - g[:1]).mean((1, 2)).max() <= tolerance)
+    grey = lambda f: f.astype(np.float32).mean(-1)
+    g0 = grey(frames[0])
+    # frame by frame, the last first: a moving clip is told by one or two frames
+    return not any(np.abs(grey(f) - g0).mean() > tolerance for f in frames[:0:-1])
 
 
 def static_cameras(frames: np.ndarray, focal: float, provenance: dict, grid: int = 64) -> Cameras:
@@ -515,7 +517,12 @@ class ColmapCameras:
         h, w = frames.shape[1:3]
         names = [f"{i:03d}.png" for i in range(len(frames))]
         for n, f in zip(names, frames):
-            cv2.imwrite(str(img_dir / n), np.ascontiguousarray(f[:, :, ::-1]))
+            # uncompressed (lossless either way): COLMAP reads the same pixels, sooner
+            cv2.imwrite(
+                str(img_dir / n),
+                np.ascontiguousarray(f[:, :, ::-1]),
+                [cv2.IMWRITE_PNG_COMPRESSION, 0],
+            )
         db = workdir / "database.db"
         pycolmap.set_random_seed(c.seed)
         reader, ext, match = self._options(f0, w, h)

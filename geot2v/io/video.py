@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageSequence, UnidentifiedImageError
 
-from geot2v.clip import Clip, FairFormat, resize_short_side, to_fair_format
+from geot2v.clip import Clip, FairFormat, resize_short_side, temporal_indices, to_fair_format
 from geot2v.errors import InputError
 from geot2v.io.atomic import atomic_dir, atomic_path, sha256_bytes, sha256_file
 
@@ -189,15 +189,22 @@ def list_frames(path: Path) -> list[Path]:
     )
 
 
-def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Clip:
+def _read_folder(
+    path: Path, fps: float | None, resize_short: int | None, keep: np.ndarray | None = None
+) -> Clip:
+    """A folder's frames in natural order; with ``keep`` (source indices), only those are decoded
+    (the others are zero frames of the same size: a fair format that keeps a few of many files
+    reads no more). Every file's bytes make the identity either way."""
     src = str(path)
     files = list_frames(path)
     if not files:
         raise InputError(src, f"no {'/'.join(sorted(FRAME_EXT))} frames in folder")
-    frames = []
+    decoded = {}
     orig_hw: set = set()
     blobs = [p.read_bytes() for p in files]
-    for p, data in zip(files, blobs):
+    wanted = range(len(files)) if keep is None else sorted({int(i) for i in keep})
+    for i in wanted:
+        p, data = files[i], blobs[i]
         try:
             arr = (
                 cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
@@ -207,7 +214,7 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
         if arr is None:
             raise InputError(p, "cannot decode image (corrupt or truncated)")
         if arr.ndim == 3 and arr.shape[2] == 3:
-            arr = arr[:, :, ::-1]
+            arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)  # a contiguous copy, as the flip's
         elif arr.ndim == 3 and arr.shape[2] == 4:
             arr = arr[:, :, [2, 1, 0, 3]]
         img = to_rgb8(arr, str(p))
@@ -215,13 +222,20 @@ def _read_folder(path: Path, fps: float | None, resize_short: int | None) -> Cli
         orig_hw.add(img.shape[:2])
         if resize_short:
             img = resize_short_side(img, resize_short)
-        frames.append(img)
+        decoded[i] = img
     meta = {
         "reader": "frames",
         "fps_assumed": fps is None,
         "files": [p.name for p in files],
         **_original_hw(orig_hw),
     }
+    if keep is not None:
+        _finish(list(decoded.values()), 1.0, src, "", {})  # the kept frames' sizes agree
+        first = next(iter(decoded.values()))
+        blank = np.zeros_like(first)
+        frames = [decoded.get(i, blank) for i in range(len(files))]
+    else:
+        frames = [decoded[i] for i in range(len(files))]
     return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, _folder_sha256(blobs), meta)
 
 
@@ -299,9 +313,13 @@ def load_fair(
 ) -> Clip:
     """Read any supported input and normalise it to the fair format (shrunk while decoding unless
     the format keeps the source's pixels)."""
-    return to_fair_format(
-        read_clip(path, fps=fps, resize_short=None if cfg.spatial == "native" else cfg.size), cfg
-    )
+    resize = None if cfg.spatial == "native" else cfg.size
+    p = Path(path)
+    if p.is_dir() and (n := len(list_frames(p))):
+        # a folder's frames are files: only those the fair format keeps are decoded
+        keep, _ = temporal_indices(n, fps or DEFAULT_FOLDER_FPS, cfg, str(p))
+        return to_fair_format(_read_folder(p, fps, resize, keep), cfg)
+    return to_fair_format(read_clip(path, fps=fps, resize_short=resize), cfg)
 
 
 def clip_from_frames(frames: np.ndarray, fps: float, source: str, meta: dict | None = None) -> Clip:

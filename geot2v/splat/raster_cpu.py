@@ -105,17 +105,25 @@ def library() -> ctypes.CDLL:
         col.restype = cbwd.restype = None
         col.argtypes = [_I64, _PTR, _PTR, _I64, _I64] + [_PTR] * 3
         cbwd.argtypes = [_I64, _PTR, _PTR, _I64, _I64] + [_PTR] * 5
+        loss, lbwd = (
+            getattr(lib, f"photometric_loss_{suffix}"),
+            getattr(lib, f"photometric_loss_backward_{suffix}"),
+        )
+        loss.restype = lbwd.restype = None
+        loss.argtypes = [_I64] * 3 + [_PTR] * 3 + [_I64, real] + [_PTR] * 4
+        lbwd.argtypes = [_I64] * 3 + [_PTR] * 3 + [_I64, real] + [_PTR] * 4
     return lib
 
 
 def _kernels(dtype: torch.dtype, stage: str = ""):
     """The forward and backward of the compositing (``stage`` ""), of the projection
-    (``"project"``) or of the view colours (``"view_colors"``), for ``dtype``."""
+    (``"project"``), of the view colours (``"view_colors"``) or of the fit's loss
+    (``"photometric_loss"``), for ``dtype``."""
     suffix = {torch.float32: "f32", torch.float64: "f64"}.get(dtype)
     if suffix is None:
         raise TypeError(f"the 'cpu' rasterizer takes float32 or float64 tensors, not {dtype}")
     lib = library()
-    if stage in ("project", "view_colors"):
+    if stage in ("project", "view_colors", "photometric_loss"):
         return getattr(lib, f"{stage}_{suffix}"), getattr(lib, f"{stage}_backward_{suffix}")
     return getattr(lib, f"forward_{suffix}"), getattr(lib, f"backward_{suffix}")
 
@@ -290,3 +298,56 @@ def view_colors(means, sh, sh_degree: int, viewmat) -> torch.Tensor:
     if viewmat.requires_grad:
         raise ValueError("the 'cpu' rasterizer takes the camera as a constant (no gradient)")
     return _ViewColors.apply(means, sh, sh_degree, viewmat)
+
+
+class _PhotometricLoss(torch.autograd.Function):
+    """:func:`geot2v.splat.train.photometric_loss` in two loops: the (B,) losses (1 - lam) L1 + lam
+    (1 - SSIM) of (B, H, W, 3) renders against their targets (constants), and their L1 terms (not
+    differentiated). SSIM's five local moments are blurred in one pass over the pixel-major images
+    and its gradient is the closed form of :class:`geot2v.metrics.image._MeanSSIM`, one more blur of
+    three maps; ``taps``: the 1-D window of :func:`geot2v.metrics.image.gaussian_window`."""
+
+    @staticmethod
+    def forward(ctx, pred, gt, taps, lam):
+        if pred.device.type != "cpu":
+            raise BackendUnavailable("the 'cpu' rasterizer needs CPU tensors")
+        if pred.ndim != 4 or pred.shape[-1] != 3 or gt.shape != pred.shape:
+            raise ValueError(
+                f"the loss takes (B, H, W, 3) renders and targets, not {tuple(pred.shape)} and "
+                f"{tuple(gt.shape)}"
+            )
+        fwd, _ = _kernels(pred.dtype, "photometric_loss")
+        dt = pred.dtype
+        a, b = pred.detach().contiguous(), gt.detach().to(dt).contiguous()
+        t = taps.detach().to(dt).contiguous()
+        n, h, w = a.shape[:3]
+        loss, l1 = torch.empty(n, dtype=dt), torch.empty(n, dtype=dt)
+        coef = torch.empty(n, 3, h * w * 3, dtype=dt)
+        work = torch.empty(6 * h * w * 3, dtype=dt)
+        fwd(n, h, w, _ptr(a), _ptr(b), _ptr(t), t.numel(), lam, _ptr(loss), _ptr(l1), _ptr(coef),
+            _ptr(work))  # fmt: skip
+        ctx.save_for_backward(a, b, t.flip(0).contiguous(), coef)
+        ctx.lam = lam
+        ctx.mark_non_differentiable(l1)
+        return loss, l1
+
+    @staticmethod
+    def backward(ctx, g_loss, _g_l1):
+        a, b, rtaps, coef = ctx.saved_tensors
+        _, bwd = _kernels(a.dtype, "photometric_loss")
+        n, h, w = a.shape[:3]
+        g = g_loss.to(a.dtype).contiguous()
+        grad = torch.empty_like(a)
+        work = torch.empty(h * w * 3, dtype=a.dtype)
+        # the backward blurs the coefficients in place: a second backward through the same graph
+        # would read them blurred, which autograd's freed graph already refuses
+        bwd(n, h, w, _ptr(a), _ptr(b), _ptr(rtaps), rtaps.numel(), ctx.lam, _ptr(g), _ptr(coef),
+            _ptr(grad), _ptr(work))  # fmt: skip
+        return grad, None, None, None
+
+
+def photometric_loss(pred, gt, taps, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """See :class:`_PhotometricLoss`: the (B,) losses and their L1 terms."""
+    if gt.requires_grad:
+        raise ValueError("the loss differentiates the render only; the target must not need grad")
+    return _PhotometricLoss.apply(pred, gt, taps, float(lam))

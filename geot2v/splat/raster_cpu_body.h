@@ -520,3 +520,101 @@ void NAME(view_colors_backward)(int64_t n, const T *means, const T *sh, int64_t 
         }
     }
 }
+
+/* ------------------------------------------------------------------ the fit's photometric loss */
+
+/* y = the zero-padded "same" correlation of the (h, w, c) image x with the k taps along rows,
+ * then along columns (geot2v.metrics.image.conv_blur's order, each output's taps in ascending
+ * order); tmp holds the row pass. Each tap is one contiguous multiply-add over a row (or the
+ * image), which vectorises. y may be x. */
+static void NAME(blur_hwc)(const T *x, T *tmp, T *y, int64_t h, int64_t w, int64_t c,
+                           const T *taps, int64_t k)
+{
+    const int64_t r = k / 2, row = w * c;
+    for (int64_t i = 0; i < h; i++) {
+        const T *src = x + i * row;
+        T *dst = tmp + i * row;
+        for (int64_t q = 0; q < row; q++) dst[q] = 0;
+        for (int64_t t = 0; t < k; t++) {
+            const int64_t off = t - r, j0 = off < 0 ? -off : 0, j1 = off > 0 ? w - off : w;
+            const T tap = taps[t], *s = src + off * c;
+            for (int64_t q = j0 * c; q < j1 * c; q++) dst[q] += tap * s[q];
+        }
+    }
+    for (int64_t i = 0; i < h; i++) {
+        T *o = y + i * row;
+        for (int64_t q = 0; q < row; q++) o[q] = 0;
+        const int64_t t0 = r - i > 0 ? r - i : 0, t1 = h + r - i < k ? h + r - i : k;
+        for (int64_t t = t0; t < t1; t++) {
+            const T *s = tmp + (i + t - r) * row, tap = taps[t];
+            for (int64_t q = 0; q < row; q++) o[q] += tap * s[q];
+        }
+    }
+}
+
+/* The fit's loss of n (h, w, 3) renders a against their targets b (geot2v.splat.train's
+ * photometric_loss): loss[i] = (1 - lam) mean|a - b| + lam (1 - mean SSIM), l1[i] its mean |a - b|.
+ * SSIM as geot2v.metrics.image._ssim_terms (the five local moments under the blur, C1 and C2 of
+ * images in [0, 1]). coef (n, 3, h * w * 3) receives what the backward blurs: per value ds/dmu_a,
+ * ds/dE[a^2] and ds/dE[ab] (geot2v.metrics.image._MeanSSIM), each times s over the image's value
+ * count. work: 6 * h * w * 3 values (the five moments' planes and the blur's row pass). */
+void NAME(photometric_loss)(int64_t n, int64_t h, int64_t w, const T *a, const T *b,
+                            const T *taps, int64_t k, T lam, T *loss, T *l1, T *coef, T *work)
+{
+    const int64_t m = h * w * 3;
+    const T c1 = (T)(0.01 * 0.01), c2 = (T)(0.03 * 0.03), inv = (T)1 / (T)m;
+    T *mu_a = work, *mu_b = work + m, *e_aa = work + 2 * m, *e_bb = work + 3 * m;
+    T *e_ab = work + 4 * m, *tmp = work + 5 * m;
+    for (int64_t i = 0; i < n; i++) {
+        const T *ai = a + i * m, *bi = b + i * m;
+        T *g_mu = coef + i * 3 * m, *g_aa = g_mu + m, *g_ab = g_mu + 2 * m;
+        for (int64_t v = 0; v < m; v++) {
+            const T x = ai[v], y = bi[v];
+            mu_a[v] = x;
+            mu_b[v] = y;
+            e_aa[v] = x * x;
+            e_bb[v] = y * y;
+            e_ab[v] = x * y;
+        }
+        /* the image's sums in double (3 h w terms), in loops of their own: a double reduction in
+         * a loop keeps the loop from vectorising */
+        double sum_l1 = 0, sum_s = 0;
+        for (int64_t v = 0; v < m; v++) sum_l1 += ai[v] > bi[v] ? ai[v] - bi[v] : bi[v] - ai[v];
+        for (int p = 0; p < 5; p++) NAME(blur_hwc)(work + p * m, tmp, work + p * m, h, w, 3, taps, k);
+        for (int64_t v = 0; v < m; v++) {
+            const T mab = mu_a[v] * mu_b[v], maa = mu_a[v] * mu_a[v], mbb = mu_b[v] * mu_b[v];
+            const T n1 = 2 * mab + c1, n2 = 2 * (e_ab[v] - mab) + c2;
+            const T d1 = (maa + mbb) + c1, d2 = ((e_aa[v] - maa) + (e_bb[v] - mbb)) + c2;
+            const T s = (n1 * n2) / (d1 * d2), q = s * inv;
+            tmp[v] = s;
+            g_mu[v] = 2 * q * (mu_b[v] * (1 / n1 - 1 / n2) + mu_a[v] * (1 / d2 - 1 / d1));
+            g_aa[v] = -q / d2;
+            g_ab[v] = 2 * q / n2;
+        }
+        for (int64_t v = 0; v < m; v++) sum_s += tmp[v];
+        l1[i] = (T)(sum_l1 / (double)m);
+        loss[i] = (1 - lam) * l1[i] + lam * (1 - (T)(sum_s / (double)m));
+    }
+}
+
+/* d loss / d a of photometric_loss, given d(sum_i g[i] loss[i]): g[i] ((1 - lam) sign(a - b) / m
+ * - lam (B(g_mu) + 2 a B(g_aa) + b B(g_ab))), B the blur with the taps reversed (the adjoint of
+ * the zero-padded correlation). coef is blurred in place; work: h * w * 3 values. */
+void NAME(photometric_loss_backward)(int64_t n, int64_t h, int64_t w, const T *a, const T *b,
+                                     const T *rtaps, int64_t k, T lam, const T *g, T *coef,
+                                     T *grad, T *work)
+{
+    const int64_t m = h * w * 3;
+    const T inv = (T)1 / (T)m;
+    for (int64_t i = 0; i < n; i++) {
+        const T *ai = a + i * m, *bi = b + i * m;
+        T *g_mu = coef + i * 3 * m, *g_aa = g_mu + m, *g_ab = g_mu + 2 * m, *gi = grad + i * m;
+        for (int p = 0; p < 3; p++) NAME(blur_hwc)(g_mu + p * m, work, g_mu + p * m, h, w, 3, rtaps, k);
+        const T gl1 = g[i] * (1 - lam) * inv, gs = g[i] * lam;
+        for (int64_t v = 0; v < m; v++) {
+            const T x = ai[v], y = bi[v];
+            const T sign = x > y ? (T)1 : x < y ? (T)-1 : (T)0;
+            gi[v] = gl1 * sign - gs * ((g_mu[v] + 2 * x * g_aa[v]) + y * g_ab[v]);
+        }
+    }
+}

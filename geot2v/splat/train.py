@@ -31,6 +31,7 @@ import torch
 from geot2v.config import RESULT, Later
 from geot2v.errors import StageFailed
 from geot2v.metrics.image import gaussian_window, mean_ssim
+from geot2v.splat import raster_cpu
 from geot2v.splat.adam import adam
 from geot2v.splat.deform import DeformField, deformed
 from geot2v.splat.gaussians import PARAM_NAMES, init_gaussians, scene_extent
@@ -441,11 +442,19 @@ def densify_and_prune(
 
 
 def photometric_loss(
-    pred: torch.Tensor, gt: torch.Tensor, window: torch.Tensor, lambda_dssim: float
+    pred: torch.Tensor,
+    gt: torch.Tensor,
+    window: torch.Tensor,
+    lambda_dssim: float,
+    compiled: bool = False,
 ):
     """The fit's loss per image of (B, H, W, 3) renders and targets, A6: (1 - lambda) L1 + lambda (1
     - SSIM), with SSIM over the images' NCHW views (:func:`~geot2v.metrics.image.mean_ssim`, its
-    gradient in closed form). Returns the (B,) losses and their L1 terms."""
+    gradient in closed form). ``compiled``: the same expressions in the CPU rasterizer's compiled
+    loops (:func:`geot2v.splat.raster_cpu.photometric_loss`; equal to float rounding). Returns the
+    (B,) losses and their L1 terms."""
+    if compiled:
+        return raster_cpu.photometric_loss(pred, gt, window, lambda_dssim)
     l1 = (pred - gt).abs().mean((1, 2, 3))
     ssim = mean_ssim(pred.permute(0, 3, 1, 2), gt.permute(0, 3, 1, 2), window)
     return (1 - lambda_dssim) * l1 + lambda_dssim * (1 - ssim), l1
@@ -703,7 +712,11 @@ class _PackRun:
     def loss_of(self, pred, frame):
         """The clips' own (B,) losses and their L1 terms (not differentiated)."""
         loss, l1 = photometric_loss(
-            pred, self.imgs[frame].float().div_(255.0), self.window, self.cfg.lambda_dssim
+            pred,
+            self.imgs[frame].float().div_(255.0),
+            self.window,
+            self.cfg.lambda_dssim,
+            compiled=self.cfg.rasterizer == "cpu",
         )
         return loss, l1.detach()
 

@@ -112,6 +112,30 @@ def test_load_fair_of_short_clip(tmp_path):
     assert c.meta["fair_format"]["n_unique_source_frames"] == 5
 
 
+def test_a_long_folder_decodes_only_the_frames_the_fair_format_keeps(tmp_path):
+    """A folder of 120 frames at the assumed 8 fps keeps the first 49 (the head policy): the fair
+    clip is the one made from every frame decoded, its identity still covers every file, and a
+    corrupt file among the frames it drops does not stop it; one among those it keeps names
+    itself."""
+    from geot2v.clip import to_fair_format
+
+    frames = random_frames(120, 24, 40)
+    write_png_folder(tmp_path / "fr", frames)
+    cfg = FairFormat(size=16)
+    every = to_fair_format(read_clip(tmp_path / "fr", resize_short=16), cfg)
+    c = load_fair(tmp_path / "fr", cfg)
+    assert c.meta["fair_format"]["temporal_applied"] == "head"
+    assert c.meta["fair_format"]["source_n_frames"] == 120
+    np.testing.assert_array_equal(c.frames, every.frames)
+    assert c.sha256 == every.sha256 and c.meta == every.meta
+    names = sorted(p.name for p in (tmp_path / "fr").iterdir())
+    (tmp_path / "fr" / names[100]).write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    np.testing.assert_array_equal(load_fair(tmp_path / "fr", cfg).frames, every.frames)
+    (tmp_path / "fr" / names[10]).write_bytes(b"\x89PNG\r\n\x1a\n broken")
+    with pytest.raises(InputError, match=names[10]):
+        load_fair(tmp_path / "fr", cfg)
+
+
 def test_ground_truth_follows_a_resize_on_decode(tmp_path):
     """A clip read at a smaller fair size (resized while decoding) maps its GT intrinsics from the
     original frame size, not from the already-resized frames."""

@@ -205,3 +205,56 @@ def test_the_compositings_exponential_is_within_an_ulp_or_two():
     ref = np.exp(x.astype(np.float64)).astype(np.float32)
     ulp = np.abs(out.view(np.int32).astype(np.int64) - ref.view(np.int32).astype(np.int64))
     assert ulp.max() <= 2 and out[-1] == 1.0
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    h=st.integers(1, 19),
+    w=st.integers(1, 23),
+    batch=st.integers(1, 3),
+    lam=st.sampled_from([0.0, 0.2, 1.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_the_compiled_loss_is_the_fits_loss_with_its_gradient(h, w, batch, lam, seed):
+    """The compiled photometric loss against the PyTorch one (L1 and SSIM through autograd's
+    closed form) in float64: the (B,) losses, their L1 terms and the gradient on the renders to
+    1e-12, on images smaller and larger than the 11-tap window, with ties between render and target
+    (where |.|'s gradient is 0) and a weight per image; the target gets none."""
+    from geot2v.metrics.image import gaussian_window
+    from geot2v.splat.train import photometric_loss
+
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.rand(batch, h, w, 3, generator=g, dtype=torch.float64)
+    gt = torch.rand(batch, h, w, 3, generator=g, dtype=torch.float64)
+    gt[:, ::2, ::3] = pred[:, ::2, ::3]  # ties
+    weight = torch.rand(batch, generator=g, dtype=torch.float64)
+    taps = gaussian_window(dtype=torch.float64)
+    outs = []
+    for compiled in (False, True):
+        p = pred.clone().requires_grad_(True)
+        loss, l1 = photometric_loss(p, gt, taps, lam, compiled=compiled)
+        (loss * weight).sum().backward()
+        outs.append((loss.detach(), l1, p.grad))
+    for ref, got in zip(*outs):
+        assert torch.allclose(ref, got, rtol=1e-12, atol=1e-14)
+    assert not outs[1][1].requires_grad
+    with pytest.raises(ValueError, match="target"):
+        photometric_loss(pred, gt.requires_grad_(True), taps, lam, compiled=True)
+
+
+def test_the_compiled_loss_in_float32_is_the_fits_to_rounding():
+    """The fits' own case: one 64 x 64 render in float32, loss and gradient within float rounding
+    of the PyTorch loss's."""
+    from geot2v.metrics.image import gaussian_window
+    from geot2v.splat.train import photometric_loss
+
+    g = torch.Generator().manual_seed(3)
+    pred, gt = torch.rand(2, 1, 64, 64, 3, generator=g)
+    outs = []
+    for compiled in (False, True):
+        p = pred.clone().requires_grad_(True)
+        loss, l1 = photometric_loss(p, gt, gaussian_window(), 0.2, compiled=compiled)
+        loss.sum().backward()
+        outs.append((loss.detach(), l1, p.grad))
+    for ref, got in zip(*outs):
+        assert torch.allclose(ref, got, rtol=1e-5, atol=1e-9)
