@@ -9,7 +9,10 @@ rasterizer of :func:`geot2v.splat.raster_torch.rasterize` and :func:`geot2v.spla
   and what ``rasterize`` derives from it without a gradient: the screen boxes and the visible
   Gaussians' front-to-back order;
 - :func:`composite`: the table of screen means, conics, opacities, colours and depths composited
-  into colour, alpha and depth, the gradient on that table that of the reference's ``_Composite``.
+  into colour, alpha and depth, the gradient on that table that of the reference's ``_Composite``;
+
+and the fit's loss on those images, :func:`photometric_loss` (L1 and SSIM, the expressions of
+:func:`geot2v.splat.train.photometric_loss`).
 
 They compute the reference's expressions (the tests hold the two to float rounding, and the
 projection and colours to 1e-9 in float64) without its tensors of intermediates: the compositing
