@@ -23,6 +23,9 @@ the same agreement when only the camera stage's random draws change, the floor f
 moves the cameras.
 ``--set FIELD=VALUE`` (repeatable) profiles the current code with a candidate setting, its floors
 too; with ``--baseline .`` the same code without it is the baseline.
+``--repeats R`` profiles each clip R times with each code, alternating, and keeps each timing's
+median and every run's whole profile (for a machine whose speed wanders: the same code's camera
+stage has taken 0.78-1.17x as long from one run of a clip to the next).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --json benchmarks/profile_cpu.json
     OMP_NUM_THREADS=1 python benchmarks/bench_profile_cpu.py --baseline /tmp/base --json out.json
@@ -141,6 +144,33 @@ def profile_one(
         "colmap": {k: cams.get(k) for k in COLMAP},
         "fit": {k: fit.get(k) for k in FIT},
         "metrics": {k: v for k, v in values.items() if isinstance(v, (int, float))},
+    }
+
+
+def combine(runs: list[dict]) -> dict:
+    """One clip's repeated profiles by one code as one row: each timing the median of the runs'
+    (the run-to-run spread kept as ``repeats``: every run's whole profile), the metrics the first
+    run's, with whether every run gave the same (a profile is deterministic on one machine and
+    thread count)."""
+    first = runs[0]
+    if len(runs) == 1:
+        return first
+    med = lambda part, k: (
+        statistics.median(v)
+        if (v := [r[part][k] for r in runs if r[part].get(k) is not None])
+        else None
+    )
+    return {
+        **first,
+        "ok": all(r["ok"] for r in runs),
+        "rc": next((r["rc"] for r in runs if r["rc"]), 0),
+        "wall_s": statistics.median(r["wall_s"] for r in runs),
+        **{part: {k: med(part, k) for k in first[part]} for part in ("stages", "colmap", "fit")},
+        "repeats": {
+            "n": len(runs),
+            "total_s": [r["stages"].get("total_s") for r in runs],
+            "same_metrics": all(r["metrics"] == first["metrics"] for r in runs),
+        },
     }
 
 
@@ -274,16 +304,31 @@ def main(argv=None) -> int:
         help="a setting of the new code's profiles (and its floors) only: a candidate setting "
         "against --baseline without it (which may be this checkout)",
     )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="profile each clip this many times with each code, the two codes alternating, and "
+        "keep each timing's median (on a machine whose speed wanders from one minute to the next)",
+    )
     a = ap.parse_args(argv)
+    if a.repeats < 1:
+        ap.error("--repeats must be at least 1")
     cand = tuple(a.settings)
     clips = clip_set(a.clips)
     if len(clips) < a.clips:
         print(f"only {len(clips)} clips found under {SHARED / 'data'}", file=sys.stderr)
     rows, base = [], []
     for i, c in enumerate(clips):
-        if a.baseline:
-            base.append(profile_one(c, Path(a.work) / f"{i:02d}-base", a.preset, a.baseline))
-        rows.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset, settings=cand))
+        runs_base, runs = [], []
+        for _ in range(a.repeats):
+            if a.baseline:
+                runs_base.append(
+                    profile_one(c, Path(a.work) / f"{i:02d}-base", a.preset, a.baseline)
+                )
+            runs.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset, settings=cand))
+        base += [combine(runs_base)] if a.baseline else []
+        rows.append(combine(runs))
         r = rows[-1]
         was = f" (baseline {base[-1]['stages']['total_s'] or 0:.1f} s)" if a.baseline else ""
         print(
@@ -296,6 +341,7 @@ def main(argv=None) -> int:
     out = {
         **run_header(a.preset),
         "settings": list(cand),
+        "repeats": a.repeats,
         "clips": rows,
         "median": _medians(rows),
     }

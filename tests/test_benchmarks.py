@@ -134,3 +134,34 @@ def test_camera_variants_run_on_a_suites_posed_clips_against_its_ground_truth(va
 def test_a_camera_variant_that_cannot_run_is_refused_before_any_clip(text, why):
     with pytest.raises(ValueError, match=why):
         _bench("bench_cameras").parse_variant(text)
+
+
+def test_repeated_profiles_of_a_clip_keep_each_timings_median_and_every_runs_total():
+    """``bench_profile_cpu --repeats``: the runs of one clip by one code become one row, each
+    timing the median of the runs' (a timing a run lacks left out), the metrics the first run's
+    with whether all agree, every run's whole profile kept; one run is itself."""
+    bench = _bench("bench_profile_cpu")
+
+    def run(total, fit, cemr, rc=0, bundle=None):
+        return {
+            "clip": "c",
+            "ok": rc == 0,
+            "rc": rc,
+            "wall_s": total + 4,
+            "stages": {"total_s": total, "fit_s": fit},
+            "colmap": {"bundle_adjustment_s": bundle},
+            "fit": {"phase_forward_s": fit / 2},
+            "metrics": {"cemr": cemr},
+        }
+
+    runs = [run(10.0, 3.0, 0.5, bundle=1.0), run(14.0, 2.0, 0.5), run(11.0, 4.0, 0.5, bundle=3.0)]
+    row = bench.combine(runs)
+    assert row["stages"] == {"total_s": 11.0, "fit_s": 3.0}
+    assert row["wall_s"] == 15.0 and row["fit"]["phase_forward_s"] == 1.5
+    assert row["colmap"]["bundle_adjustment_s"] == 2.0
+    assert row["repeats"] == {"n": 3, "total_s": [10.0, 14.0, 11.0], "same_metrics": True}
+    assert row["ok"] and row["rc"] == 0
+    odd = bench.combine([run(10.0, 3.0, 0.5), run(12.0, 3.0, 0.6, rc=1)])
+    assert odd["repeats"]["same_metrics"] is False and not odd["ok"] and odd["rc"] == 1
+    assert odd["metrics"] == {"cemr": 0.5}
+    assert bench.combine(runs[:1]) is runs[0]
