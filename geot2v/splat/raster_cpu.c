@@ -26,6 +26,21 @@
 
 #include <math.h>
 #include <stdint.h>
+
+/* The loops that vectorise (the compositing's, the loss's) are built twice on x86-64, for AVX2 and
+ * for the baseline, and the loader picks one by the CPU it runs on. Both compute the same bits:
+ * without fused multiply-adds (-ffp-contract=off) and without reassociated sums, a wider vector
+ * only does more of the same element-wise operations at once (tests/geot2v/splat/test_raster_cpu.py
+ * holds a build without the AVX2 copies to the same bits). GEOT2V_NO_CLONES builds the baseline
+ * alone. */
+#if defined(__x86_64__) && defined(__has_attribute) && !defined(GEOT2V_NO_CLONES)
+#if __has_attribute(target_clones)
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#endif
+#endif
+#ifndef CLONES
+#define CLONES
+#endif
 #include <stdlib.h>
 #include <string.h>
 

@@ -73,16 +73,18 @@ def compiler() -> str:
 
 
 @functools.cache
-def library() -> ctypes.CDLL:
-    """The compiled kernels, built if this source and compiler have not been yet."""
+def library(defines: tuple[str, ...] = ()) -> ctypes.CDLL:
+    """The compiled kernels, built if this source and compiler have not been yet; ``defines``:
+    macros of another build (``GEOT2V_NO_CLONES``: the baseline x86-64 code alone, for tests)."""
     cc = compiler()
+    flags = (*FLAGS, *(f"-D{d}" for d in defines))
     src = SOURCE.read_bytes() + BODY.read_bytes()
-    key = hashlib.sha256(src + " ".join((cc, *FLAGS)).encode()).hexdigest()[:16]
+    key = hashlib.sha256(src + " ".join((cc, *flags)).encode()).hexdigest()[:16]
     so = native_dir() / f"raster_cpu-{key}.so"
     if not so.exists():  # whole or not at all, also with concurrent builders
         with atomic_path(so, suffix=".so") as tmp:
             done = subprocess.run(
-                [cc, *FLAGS, str(SOURCE), "-o", str(tmp), "-lm"], capture_output=True, text=True
+                [cc, *flags, str(SOURCE), "-o", str(tmp), "-lm"], capture_output=True, text=True
             )
             if done.returncode:
                 raise BackendUnavailable(

@@ -258,3 +258,24 @@ def test_the_compiled_loss_in_float32_is_the_fits_to_rounding():
         outs.append((loss.detach(), l1, p.grad))
     for ref, got in zip(*outs):
         assert torch.allclose(ref, got, rtol=1e-5, atol=1e-9)
+
+
+def test_the_vectorised_copies_compute_the_baselines_bits(monkeypatch):
+    """Where the library carries AVX2 copies of its vectorising loops (x86-64), they give the same
+    bits as the build without them: a fit-like scene's colour, alpha, depth and every gradient, and
+    the loss with its gradient, compared exactly (elsewhere both builds are one)."""
+    from geot2v.metrics.image import gaussian_window
+
+    def run():
+        out, grads = _render_and_grads(_scene(400, 7, 64, 1.0, 0.6), "cpu")
+        pred = out["rgb"].detach()[None].clone().requires_grad_(True)
+        target = torch.rand(pred.shape, generator=torch.Generator().manual_seed(2))
+        loss, _ = raster_cpu.photometric_loss(pred, target, gaussian_window(), 0.2)
+        loss.sum().backward()
+        return [*(out[k].detach() for k in ("rgb", "alpha", "depth")), *grads, loss, pred.grad]
+
+    dispatched = run()
+    baseline = raster_cpu.library(("GEOT2V_NO_CLONES",))
+    monkeypatch.setattr(raster_cpu, "library", lambda defines=(): baseline)
+    for a, b in zip(dispatched, run(), strict=True):
+        assert torch.equal(a, b)
