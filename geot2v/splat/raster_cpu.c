@@ -33,7 +33,8 @@
  * only does more of the same element-wise operations at once (tests/geot2v/splat/test_raster_cpu.py
  * holds a build without the AVX2 copies to the same bits). GEOT2V_NO_CLONES builds the baseline
  * alone. */
-#if defined(__x86_64__) && defined(__has_attribute) && !defined(GEOT2V_NO_CLONES)
+#if defined(__x86_64__) && defined(__GLIBC__) && defined(__has_attribute) && \
+    !defined(GEOT2V_NO_CLONES) /* the loader's choice is an ifunc: glibc's */
 #if __has_attribute(target_clones)
 #define CLONES __attribute__((target_clones("avx2", "default")))
 #endif
