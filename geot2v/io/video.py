@@ -16,6 +16,7 @@ import hashlib
 import os
 import re
 import stat
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
@@ -190,11 +191,15 @@ def list_frames(path: Path) -> list[Path]:
 
 
 def _read_folder(
-    path: Path, fps: float | None, resize_short: int | None, keep: np.ndarray | None = None
+    path: Path,
+    fps: float | None,
+    resize_short: int | None,
+    keep: Callable[[int], np.ndarray] | None = None,
 ) -> Clip:
-    """A folder's frames in natural order; with ``keep`` (source indices), only those are decoded
-    (the others are zero frames of the same size: a fair format that keeps a few of many files
-    reads no more). Every file's bytes make the identity either way."""
+    """A folder's frames in natural order; with ``keep`` (the source indices wanted of a folder of
+    n files), only those are decoded (the others are zero frames of the same size: a fair format
+    that keeps a few of many files reads no more). Every file's bytes make the identity either
+    way."""
     src = str(path)
     files = list_frames(path)
     if not files:
@@ -202,7 +207,7 @@ def _read_folder(
     decoded = {}
     orig_hw: set = set()
     blobs = [p.read_bytes() for p in files]
-    wanted = range(len(files)) if keep is None else sorted({int(i) for i in keep})
+    wanted = range(len(files)) if keep is None else sorted({int(i) for i in keep(len(files))})
     for i in wanted:
         p, data = files[i], blobs[i]
         try:
@@ -229,13 +234,9 @@ def _read_folder(
         "files": [p.name for p in files],
         **_original_hw(orig_hw),
     }
-    if keep is not None:
-        _finish(list(decoded.values()), 1.0, src, "", {})  # the kept frames' sizes agree
-        first = next(iter(decoded.values()))
-        blank = np.zeros_like(first)
-        frames = [decoded.get(i, blank) for i in range(len(files))]
-    else:
-        frames = [decoded[i] for i in range(len(files))]
+    # a frame not decoded is a blank of the first's size (_finish still compares the decoded ones)
+    blank = np.zeros_like(next(iter(decoded.values())))
+    frames = [decoded.get(i, blank) for i in range(len(files))]
     return _finish(frames, fps or DEFAULT_FOLDER_FPS, src, _folder_sha256(blobs), meta)
 
 
@@ -315,9 +316,9 @@ def load_fair(
     the format keeps the source's pixels)."""
     resize = None if cfg.spatial == "native" else cfg.size
     p = Path(path)
-    if p.is_dir() and (n := len(list_frames(p))):
+    if p.is_dir():
         # a folder's frames are files: only those the fair format keeps are decoded
-        keep, _ = temporal_indices(n, fps or DEFAULT_FOLDER_FPS, cfg, str(p))
+        keep = lambda n: temporal_indices(n, fps or DEFAULT_FOLDER_FPS, cfg, str(p))[0]
         return to_fair_format(_read_folder(p, fps, resize, keep), cfg)
     return to_fair_format(read_clip(path, fps=fps, resize_short=resize), cfg)
 

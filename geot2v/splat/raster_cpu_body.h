@@ -11,7 +11,8 @@ typedef struct {
 /* Composites the visible Gaussians into img (hw, 5). With capacity > 0, stores each fragment for
  * the backward (-2 where the boxes' area passes capacity: room for every fragment a box may hold
  * is checked once a Gaussian). Returns the fragments' number, -1 when out of memory. */
-CLONES int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *order,
+CLONES
+int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *order,
                       const int64_t *boxes, int64_t w, int64_t h, T alpha_min, T alpha_max,
                       T t_min, T *img, int64_t capacity, int32_t *pid, T *alpha_out,
                       T *trans_out, int64_t *off)
@@ -103,8 +104,9 @@ CLONES int64_t NAME(forward)(int64_t n, int64_t n_vis, const T *tab, const int64
 /* Adds the gradient of sum(g_img * img) on tab to grad (zeroed by the caller), from the image
  * and the fragments the forward stored (img and g_img (hw, 5)): the closed form of the
  * reference's _Composite.backward. Returns 0, -1 when out of memory. */
-CLONES int64_t NAME(backward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *order,
-                              int64_t w, int64_t h, T alpha_max, const int32_t *pid, const T *alpha,
+CLONES
+int64_t NAME(backward)(int64_t n, int64_t n_vis, const T *tab, const int64_t *order, int64_t w,
+                       int64_t h, T alpha_max, const int32_t *pid, const T *alpha,
                        const T *trans, const int64_t *off, const T *img, const T *g_img, T *grad)
 {
     const int64_t hw = w * h;
@@ -527,7 +529,8 @@ void NAME(view_colors_backward)(int64_t n, const T *means, const T *sh, int64_t 
  * then along columns (geot2v.metrics.image.conv_blur's order, each output's taps in ascending
  * order); tmp holds the row pass. Each tap is one contiguous multiply-add over a row (or the
  * image), which vectorises. y may be x. */
-CLONES static void NAME(blur_hwc)(const T *x, T *tmp, T *y, int64_t h, int64_t w, int64_t c,
+CLONES
+static void NAME(blur_hwc)(const T *x, T *tmp, T *y, int64_t h, int64_t w, int64_t c,
                            const T *taps, int64_t k)
 {
     const int64_t r = k / 2, row = w * c;
@@ -558,7 +561,8 @@ CLONES static void NAME(blur_hwc)(const T *x, T *tmp, T *y, int64_t h, int64_t w
  * images in [0, 1]). coef (n, 3, h * w * 3) receives what the backward blurs: per value ds/dmu_a,
  * ds/dE[a^2] and ds/dE[ab] (geot2v.metrics.image._MeanSSIM), each times s over the image's value
  * count. work: 6 * h * w * 3 values (the five moments' planes and the blur's row pass). */
-CLONES void NAME(photometric_loss)(int64_t n, int64_t h, int64_t w, const T *a, const T *b,
+CLONES
+void NAME(photometric_loss)(int64_t n, int64_t h, int64_t w, const T *a, const T *b,
                             const T *taps, int64_t k, T lam, T *loss, T *l1, T *coef, T *work)
 {
     const int64_t m = h * w * 3;
@@ -580,7 +584,8 @@ CLONES void NAME(photometric_loss)(int64_t n, int64_t h, int64_t w, const T *a, 
          * a loop keeps the loop from vectorising */
         double sum_l1 = 0, sum_s = 0;
         for (int64_t v = 0; v < m; v++) sum_l1 += ai[v] > bi[v] ? ai[v] - bi[v] : bi[v] - ai[v];
-        for (int p = 0; p < 5; p++) NAME(blur_hwc)(work + p * m, tmp, work + p * m, h, w, 3, taps, k);
+        for (int p = 0; p < 5; p++)
+            NAME(blur_hwc)(work + p * m, tmp, work + p * m, h, w, 3, taps, k);
         for (int64_t v = 0; v < m; v++) {
             const T mab = mu_a[v] * mu_b[v], maa = mu_a[v] * mu_a[v], mbb = mu_b[v] * mu_b[v];
             const T n1 = 2 * mab + c1, n2 = 2 * (e_ab[v] - mab) + c2;
@@ -600,8 +605,9 @@ CLONES void NAME(photometric_loss)(int64_t n, int64_t h, int64_t w, const T *a, 
 /* d loss / d a of photometric_loss, given d(sum_i g[i] loss[i]): g[i] ((1 - lam) sign(a - b) / m
  * - lam (B(g_mu) + 2 a B(g_aa) + b B(g_ab))), B the blur with the taps reversed (the adjoint of
  * the zero-padded correlation). coef is blurred in place; work: h * w * 3 values. */
-CLONES void NAME(photometric_loss_backward)(int64_t n, int64_t h, int64_t w, const T *a,
-                                            const T *b, const T *rtaps, int64_t k, T lam, const T *g, T *coef,
+CLONES
+void NAME(photometric_loss_backward)(int64_t n, int64_t h, int64_t w, const T *a, const T *b,
+                                     const T *rtaps, int64_t k, T lam, const T *g, T *coef,
                                      T *grad, T *work)
 {
     const int64_t m = h * w * 3;
@@ -609,7 +615,8 @@ CLONES void NAME(photometric_loss_backward)(int64_t n, int64_t h, int64_t w, con
     for (int64_t i = 0; i < n; i++) {
         const T *ai = a + i * m, *bi = b + i * m;
         T *g_mu = coef + i * 3 * m, *g_aa = g_mu + m, *g_ab = g_mu + 2 * m, *gi = grad + i * m;
-        for (int p = 0; p < 3; p++) NAME(blur_hwc)(g_mu + p * m, work, g_mu + p * m, h, w, 3, rtaps, k);
+        for (int p = 0; p < 3; p++)
+            NAME(blur_hwc)(g_mu + p * m, work, g_mu + p * m, h, w, 3, rtaps, k);
         const T gl1 = g[i] * (1 - lam) * inv, gs = g[i] * lam;
         for (int64_t v = 0; v < m; v++) {
             const T x = ai[v], y = bi[v];
