@@ -155,17 +155,15 @@ def combine(runs: list[dict]) -> dict:
     first = runs[0]
     if len(runs) == 1:
         return first
-    med = lambda part, k: (
-        statistics.median(v)
-        if (v := [r[part][k] for r in runs if r[part].get(k) is not None])
-        else None
-    )
     return {
         **first,
         "ok": all(r["ok"] for r in runs),
         "rc": next((r["rc"] for r in runs if r["rc"]), 0),
         "wall_s": statistics.median(r["wall_s"] for r in runs),
-        **{part: {k: med(part, k) for k in first[part]} for part in ("stages", "colmap", "fit")},
+        **{
+            part: {k: _median(runs, part, k) for k in first[part]}
+            for part in ("stages", "colmap", "fit")
+        },
         "repeats": {
             "n": len(runs),
             "total_s": [r["stages"].get("total_s") for r in runs],
@@ -327,7 +325,8 @@ def main(argv=None) -> int:
                     profile_one(c, Path(a.work) / f"{i:02d}-base", a.preset, a.baseline)
                 )
             runs.append(profile_one(c, Path(a.work) / f"{i:02d}", a.preset, settings=cand))
-        base += [combine(runs_base)] if a.baseline else []
+        if a.baseline:
+            base.append(combine(runs_base))
         rows.append(combine(runs))
         r = rows[-1]
         was = f" (baseline {base[-1]['stages']['total_s'] or 0:.1f} s)" if a.baseline else ""

@@ -26,6 +26,8 @@
 
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
 
 /* The loops that vectorise (the compositing's, the loss's) are built twice on x86-64, for AVX2 and
  * for the baseline, and the loader picks one by the CPU it runs on. Both compute the same bits:
@@ -42,8 +44,6 @@
 #ifndef CLONES
 #define CLONES
 #endif
-#include <stdlib.h>
-#include <string.h>
 
 /* exp(x) in float for x in [-87, 0] (clamped there: the compositing reads no exponential below
  * log(1/255)): x = k ln 2 + r with |r| <= ln 2 / 2 (Cody and Waite's two-part ln 2), exp(r) by
