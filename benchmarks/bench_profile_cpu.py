@@ -44,13 +44,13 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
-
-from scipy.stats import spearmanr
 
 from geot2v.io.atomic import write_json
 from geot2v.io.profiles import read_profile
 from geot2v.panel.run import THREAD_VARS
+from geot2v.report.agreement import metric_agreement
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("GEOT2V_SHARED", ROOT.parent / "shared"))
@@ -178,7 +178,7 @@ def _median(rows: list[dict], part: str, key: str):
 
 
 def _fmt(v, digits: int = 2) -> str:
-    return "—" if v is None else f"{v:.{digits}f}"
+    return "—" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
 
 
 def table(rows: list[dict], base: list[dict] | None = None) -> str:
@@ -202,37 +202,32 @@ def table(rows: list[dict], base: list[dict] | None = None) -> str:
 
 def agreement(rows: list[dict], base: list[dict]) -> dict:
     """Per metric, over the clips both codes profiled: n, Spearman's rho of the two codes' values
-    and the median and largest absolute change."""
+    with its bootstrap interval over the clips, and the median and largest absolute change
+    (:func:`geot2v.report.agreement.metric_agreement`)."""
     out = {}
     for k in METRICS:
         pairs = [
             (b["metrics"][k], r["metrics"][k])
             for r, b in zip(rows, base)
-            if k in r["metrics"]
-            and k in b["metrics"]
-            and math.isfinite(r["metrics"][k])
-            and math.isfinite(b["metrics"][k])
+            if k in r["metrics"] and k in b["metrics"]
         ]
-        if len(pairs) < 3:
-            out[k] = {"n": len(pairs), "spearman": None, "median_abs_change": None}
-            continue
-        old, new = map(list, zip(*pairs))
-        change = [abs(a - b) for a, b in pairs]
-        out[k] = {
-            "n": len(pairs),
-            "spearman": float(spearmanr(old, new)[0]),
-            "median_abs_change": statistics.median(change),
-            "max_abs_change": max(change),
-        }
+        old, new = (list(v) for v in zip(*pairs)) if pairs else ([], [])
+        a = asdict(metric_agreement(k, old, new))
+        out[k] = {f: v for f, v in a.items() if f != "metric"}
     return out
 
 
 def agreement_table(agree: dict) -> str:
     """The agreement of the two codes' metrics as Markdown."""
-    lines = ["| metric | n | Spearman | median abs change |", "|---|---:|---:|---:|"]
+    lines = [
+        "| metric | n | Spearman | 95% interval | median abs change |",
+        "|---|---:|---:|---|---:|",
+    ]
     for k, a in agree.items():
+        ci = f"[{_fmt(a.get('ci_lo'), 3)}, {_fmt(a.get('ci_hi'), 3)}]"
         lines.append(
-            f"| {k} | {a['n']} | {_fmt(a['spearman'], 3)} | {_fmt(a['median_abs_change'], 4)} |"
+            f"| {k} | {a['n']} | {_fmt(a['spearman'], 3)} | {ci} | "
+            f"{_fmt(a['median_abs_change'], 4)} |"
         )
     return "\n".join(lines)
 

@@ -165,3 +165,24 @@ def test_repeated_profiles_of_a_clip_keep_each_timings_median_and_every_runs_tot
     assert odd["repeats"]["same_metrics"] is False and not odd["ok"] and odd["rc"] == 1
     assert odd["metrics"] == {"cemr": 0.5}
     assert bench.combine(runs[:1]) is runs[0]
+
+
+def test_two_codes_agreement_is_the_panels_rule_over_the_clips_both_profiled():
+    """``bench_profile_cpu``'s agreement of two codes: per metric the same numbers as two panels'
+    (:func:`geot2v.report.agreement.metric_agreement`), a clip lacking the metric left out."""
+    import math
+
+    from geot2v.report.agreement import metric_agreement
+
+    bench = _bench("bench_profile_cpu")
+    old = [{"metrics": {"cemr": v, "flow": 1.0}} for v in (0.1, 0.2, 0.3, 0.4)]
+    new = [{"metrics": {"cemr": v, "flow": 1.0}} for v in (0.15, 0.2, 0.35, 0.3)]
+    del new[3]["metrics"]["flow"]
+    agree = bench.agreement(new, old)
+    ref = metric_agreement("cemr", [0.1, 0.2, 0.3, 0.4], [0.15, 0.2, 0.35, 0.3])
+    assert agree["cemr"]["spearman"] == ref.spearman == 0.8
+    assert (agree["cemr"]["ci_lo"], agree["cemr"]["ci_hi"]) == (ref.ci_lo, ref.ci_hi)
+    assert agree["cemr"]["median_abs_change"] == pytest.approx(0.05)  # 0.05, 0, 0.05, 0.1
+    assert agree["flow"]["n"] == 3 and math.isnan(agree["flow"]["spearman"])
+    assert "constant" in agree["flow"]["reason"]
+    assert "| cemr | 4 | 0.800 | [" in bench.agreement_table(agree)

@@ -1,5 +1,5 @@
-"""``geot2v panel manifest | run | collect``: a panel's manifest, its profiles (local or Ray), its
-table."""
+"""``geot2v panel manifest | run | collect | agree``: a panel's manifest, its profiles (local or
+Ray), its table, and two panels' agreement."""
 
 from __future__ import annotations
 
@@ -34,14 +34,15 @@ example:
 
 
 def add(sub) -> None:
-    """``geot2v panel manifest | run | collect``."""
-    pn = sub.add_parser("panel", help="panels: manifest, run, collect")
+    """``geot2v panel manifest | run | collect | agree``."""
+    pn = sub.add_parser("panel", help="panels: manifest, run, collect, agree")
     ps = pn.add_subparsers(dest="panel_cmd", required=True)
     _add_manifest(ps)
     _add_run(ps)
     co = ps.add_parser("collect", help="compile RUN/clips/*/profile.json into RUN/panel.parquet")
     co.add_argument("run")
     co.set_defaults(fn=collect)
+    _add_agree(ps)
 
 
 def _add_manifest(ps) -> None:
@@ -134,6 +135,22 @@ def _add_run(ps) -> None:
         help="a setting on top of the protocol's own (repeatable), e.g. fmt.spatial=aspect",
     )
     r.set_defaults(fn=run)
+
+
+def _add_agree(ps) -> None:
+    """``geot2v panel agree``."""
+    ag = ps.add_parser(
+        "agree",
+        help="how far two collected panels of the same clips agree (per metric: Spearman with a "
+        "bootstrap interval, median and largest change; gate decisions; verdicts of validations)",
+    )
+    ag.add_argument("run_a", help="a run folder holding panel.parquet (or the parquet file)")
+    ag.add_argument("run_b")
+    ag.add_argument("--json", default=None, help="also write the comparison as JSON")
+    ag.add_argument(
+        "--boot", type=positive(), default=2000, help="bootstrap resamples of the clips"
+    )
+    ag.set_defaults(fn=agree)
 
 
 def manifest(a) -> int:
@@ -256,4 +273,17 @@ def collect(a) -> int:
 
     p, n = collect(a.run)
     print(f"wrote {p} ({n} rows)")
+    return 0
+
+
+def agree(a) -> int:
+    """Print (and with ``--json`` write) two runs' agreement."""
+    from geot2v.io.atomic import write_json  # startup
+    from geot2v.report.agreement import agreement_markdown, compare_runs  # startup
+
+    result = compare_runs(a.run_a, a.run_b, n_boot=a.boot)
+    print(agreement_markdown(result))
+    if a.json:
+        write_json(a.json, result)
+        print(f"wrote {a.json}")
     return 0
