@@ -20,7 +20,6 @@ from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 from PIL import Image, ImageSequence, UnidentifiedImageError
@@ -73,6 +72,8 @@ def _finish(frames: list[np.ndarray], fps: float, source: str, sha: str, meta: d
 
 
 def _read_av(path: Path, resize_short: int | None) -> Clip:
+    import av  # decoding needs it; frame folders do not
+
     src = str(path)
     try:
         container = av.open(src)
@@ -336,6 +337,8 @@ def clip_from_frames(frames: np.ndarray, fps: float, source: str, meta: dict | N
 
 
 def _pick_codec():
+    import av  # encoding needs it; frame folders do not
+
     for name in ("libx264", "h264", "libopenh264", "mpeg4"):
         try:
             av.codec.Codec(name, "w")
@@ -357,6 +360,8 @@ def write_mp4(
     """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the
     codec used. Atomic."""
     frames = np.asarray(frames)
+    import av  # encoding needs it; frame folders do not
+
     codec = _pick_codec()
     h, w = frames.shape[1:3]
     with atomic_path(path, suffix=".mp4") as tmp:
