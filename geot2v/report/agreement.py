@@ -13,7 +13,7 @@ as well as another seed does moves the metric no further than the metric's own n
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -97,15 +97,11 @@ def metric_agreement(metric: str, old, new, n_boot: int = 2000, seed: int = 0) -
         metric, n, median_abs_change=float(np.median(change)), max_abs_change=float(change.max())
     )
     if n < MIN_N:
-        return _with(out, reason=f"{n} clips with a value in both, a correlation needs {MIN_N}")
+        return replace(out, reason=f"{n} clips with a value in both, a correlation needs {MIN_N}")
     rho, lo, hi = spearman_ci(old, new, n_boot, seed)
     if not math.isfinite(rho):
-        return _with(out, reason="constant in one of the two: no rank correlation")
-    return _with(out, spearman=rho, ci_lo=lo, ci_hi=hi)
-
-
-def _with(m: MetricAgreement, **kw) -> MetricAgreement:
-    return MetricAgreement(**(asdict(m) | kw))
+        return replace(out, reason="constant in one of the two: no rank correlation")
+    return replace(out, spearman=rho, ci_lo=lo, ci_hi=hi)
 
 
 def panel_table(run: str | Path) -> pd.DataFrame:
