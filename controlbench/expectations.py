@@ -486,6 +486,7 @@ def run_validation(
     expectations_file=EXPECTATIONS_FILE,
     pack: int = 1,
     first: int | None = None,
+    stages_from=None,
 ) -> int:
     """Profile the suite as a panel into ``out`` (resumable) as ``spec`` says (a
     :class:`~geot2v.runspec.RunSpec` or a preset name), judge every expectation and write the
@@ -493,7 +494,9 @@ def run_validation(
     (1) when one failed or could not be judged, :data:`UNDERPOWERED` (3) when none failed but some
     were judged on fewer clips than their least n (a validation that shows the directions, never one
     that vouches). The spec's ``until`` and ``first`` (profile only the manifest's first N clips)
-    both return 0 without judging (a later run resumes and judges)."""
+    both return 0 without judging (a later run resumes and judges). ``stages_from``: another run's
+    ``clips`` folder whose stage caches each clip starts from (as in
+    :func:`geot2v.panel.run.run_panel`)."""
     from geot2v.panel.run import run_panel  # heavy
 
     spec = RunSpec.build(spec)
@@ -503,7 +506,13 @@ def run_validation(
     out.mkdir(parents=True, exist_ok=True)
     write_manifest(rows, out / "manifest.csv")
     summary = run_panel(
-        out / "manifest.csv", spec, out=out, workers=workers, pack=pack, limit=first
+        out / "manifest.csv",
+        spec,
+        out=out,
+        workers=workers,
+        pack=pack,
+        limit=first,
+        stages_from=stages_from,
     )
     if spec.until or (first and first < len(rows)):  # nothing to judge yet: clips left on purpose
         log.warning(

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from geot2v.cli.common import positive, preset_arguments, run_spec
+from geot2v.cli.common import STAGES_FROM_HELP, positive, preset_arguments, run_spec, stages_from
 
 
 def add(sub) -> None:
@@ -38,6 +38,7 @@ def add(sub) -> None:
         help="profile every clip up to this stage and stop without judging (e.g. cameras on a CPU "
         "machine; the same command without it resumes from the stage cache and judges)",
     )
+    v.add_argument("--stages-from", default=None, metavar="RUN", help=STAGES_FROM_HELP)
     v.set_defaults(fn=run)
 
 
@@ -56,6 +57,7 @@ def run(a) -> int:
         limit=a.limit,
         pack=a.pack,
         first=a.first,
+        stages_from=stages_from(a.stages_from),
     )
     vj = Path(a.out) / "validation.json"
     if vj.exists() and not (a.until or a.first):

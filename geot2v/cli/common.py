@@ -6,8 +6,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 
-from geot2v.errors import GeoT2VError
+from geot2v.errors import GeoT2VError, InputError
 
 
 def positive(kind=int, zero: bool = False):
@@ -47,6 +48,24 @@ def preset_arguments(p, default: str) -> None:
         "(repeatable): e.g. --set train.tf32=true (TF32 deformation MLP), "
         "--set train.densify_grad_threshold=2e-4",
     )
+
+
+STAGES_FROM_HELP = (
+    "start every clip's stage cache from another run of the same clips (RUN/clips; hard links): "
+    "the stages this run's settings leave alone are reused, e.g. the cameras and flow when only "
+    "--set train.seed changes"
+)
+
+
+def stages_from(run) -> Path | None:
+    """The ``clips`` folder of the run named by ``--stages-from`` (None without one); an
+    :class:`~geot2v.errors.InputError` naming it when it has none."""
+    if run is None:
+        return None
+    clips = Path(run) / "clips"
+    if not clips.is_dir():
+        raise InputError(run, "--stages-from: not a run folder (no clips/ in it)")
+    return clips
 
 
 def preset_name(a, *extra) -> str:

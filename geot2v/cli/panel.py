@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from geot2v.cli.common import positive, preset_arguments, run_spec
+from geot2v.cli.common import STAGES_FROM_HELP, positive, preset_arguments, run_spec, stages_from
 from geot2v.errors import InputError, SpecError
 from geot2v.io.atomic import read_parquet_table
 
@@ -134,6 +134,7 @@ def _add_run(ps) -> None:
         metavar="FIELD=VALUE",
         help="a setting on top of the protocol's own (repeatable), e.g. fmt.spatial=aspect",
     )
+    r.add_argument("--stages-from", default=None, metavar="RUN", help=STAGES_FROM_HELP)
     r.set_defaults(fn=run)
 
 
@@ -170,9 +171,13 @@ def run(a) -> int:
 
     spec, out, extra = run_spec(a), a.out, {}
     if a.protocol:
+        if a.stages_from:
+            raise SpecError("--stages-from", "a protocol starts from its own panel's stage caches")
         spec, out, extra = protocol_run(spec, Path(a.out), a.protocol, a.protocol_set)
     elif a.protocol_set:
         raise SpecError("--protocol-set", "settings on top of a protocol need --protocol NAME")
+    elif a.stages_from:
+        extra = {"stages_from": stages_from(a.stages_from)}
     summary = run_panel(
         a.manifest,
         spec,

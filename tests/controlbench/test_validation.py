@@ -173,3 +173,30 @@ def test_validation_stopped_early_judges_nothing_and_resumes(validated, tmp_path
     assert not (out / "validation.json").exists()
     rows = read_json(out / "manifest_rows.json")
     assert len(rows) > 2 and len(list(out.glob("clips/**/profile.json"))) == 2
+
+
+def test_another_seed_starts_from_the_validated_runs_stages_and_refits_only(validated, tmp_path):
+    """``validate --set train.seed=1 --stages-from RUN``: each clip's cameras and flow are the
+    validated run's own files (linked, not recomputed: a recomputed stage is written anew), its fit
+    is a new one; a folder that is not a run is refused on one line."""
+    from controlbench.cli import main
+    from geot2v.io.atomic import read_json
+
+    root, _ = validated
+    out = tmp_path / "seed1"
+    args = ["validate", str(root / "suite"), "--preset", "smoke", "--set", "train.seed=1"]
+    assert (
+        main([*args, "--stages-from", str(root / "validate"), "--first", "1", "--out", str(out)])
+        == 0
+    )
+    done = sorted(p.parent for p in out.glob("clips/**/profile.json"))
+    assert len(done) == 1
+    for clip in done:
+        assert read_json(clip / "profile.json")["provenance"]["preset"] == "smoke:train.seed=1"
+        src = root / "validate" / clip.relative_to(out) / "stages"
+        for stage in ("cameras", "flow"):
+            (mine,) = (clip / "stages").glob(f"{stage}-*")
+            assert mine.samefile(src / mine.name)
+        fits = {p.name for p in (clip / "stages").glob("fit-*.pt")}
+        assert fits - {p.name for p in src.glob("fit-*.pt")}  # refit under the new seed
+    assert main([*args, "--stages-from", str(tmp_path), "--out", str(tmp_path / "x")]) == 2

@@ -176,3 +176,17 @@ def test_native_format_profiles_a_short_wide_static_clip_as_it_is(small_orbit, t
     # Farneback against the rigid ground-truth flow
     assert m["flow"] == pytest.approx(gt_flow, rel=0.25)
     assert prof["status"]["ok"] and m["cemr"] > 0.5 and m["e_med"] < 0.2 and abs(m["sf_gap"]) < 0.02
+
+
+def test_a_protocol_takes_no_other_runs_stages_and_a_panel_only_a_run_folders(tmp_path, capsys):
+    """``panel run --protocol X --stages-from RUN`` is refused (a protocol starts from its own
+    panel's caches), and so is ``--stages-from`` naming a folder without ``clips/``; both before
+    any output."""
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("clip_id,path\n")
+    base = ["panel", "run", str(manifest), "--preset", "smoke", "--out", str(tmp_path / "run")]
+    assert main([*base, "--protocol", "heldout", "--stages-from", str(tmp_path)]) == 2
+    assert "a protocol starts from its own panel's stage caches" in capsys.readouterr().err
+    assert main([*base, "--stages-from", str(tmp_path / "nope")]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
