@@ -359,9 +359,9 @@ def write_mp4(
 ) -> str:
     """Write frames as an mp4 (H.264 when available), the same pixels on every run. Returns the
     codec used. Atomic."""
-    frames = np.asarray(frames)
     import av  # encoding needs it; frame folders do not
 
+    frames = np.asarray(frames)
     codec = _pick_codec()
     h, w = frames.shape[1:3]
     with atomic_path(path, suffix=".mp4") as tmp:

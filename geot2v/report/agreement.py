@@ -224,12 +224,12 @@ def _made_by(df: pd.DataFrame) -> dict:
     }
 
 
-def _f(v, digits: int) -> str:
-    return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+def _finite(v) -> bool:
+    return v is not None and math.isfinite(v)
 
 
-def _g(v) -> str:
-    return "-" if v is None or not math.isfinite(v) else f"{v:.4g}"
+def _num(v, spec: str) -> str:
+    return format(v, spec) if _finite(v) else "-"
 
 
 def agreement_markdown(result: dict) -> str:
@@ -251,13 +251,13 @@ def agreement_markdown(result: dict) -> str:
     ]
     for m in result["metrics"]:
         ci = (
-            f"[{_f(m['ci_lo'], 3)}, {_f(m['ci_hi'], 3)}]"
-            if math.isfinite(m["ci_lo"])
+            f"[{_num(m['ci_lo'], '.3f')}, {_num(m['ci_hi'], '.3f')}]"
+            if _finite(m["ci_lo"])
             else (m["reason"] or "-")
         )
         lines.append(
-            f"| {m['metric']} | {m['n']} | {_f(m['spearman'], 3)} | {ci} | "
-            f"{_g(m['median_abs_change'])} | {_g(m['max_abs_change'])} |"
+            f"| {m['metric']} | {m['n']} | {_num(m['spearman'], '.3f')} | {ci} | "
+            f"{_num(m['median_abs_change'], '.4g')} | {_num(m['max_abs_change'], '.4g')} |"
         )
     lines += ["", f"gate decisions changed: {len(result['gate_changed'])}"]
     lines += [f"  {c}" for c in result["gate_changed"]]
@@ -289,7 +289,7 @@ def _verdict(e: dict, tag: str) -> str:
     rate, eff = e[f"pass_rate_{tag}"], e[f"effect_{tag}"]
     return (
         f"{s} (n {e[f'n_{tag}']}"
-        + (f", rate {_f(rate, 2)}" if rate is not None and math.isfinite(rate) else "")
-        + (f", effect {eff:+.3g}" if eff is not None and math.isfinite(eff) else "")
+        + (f", rate {rate:.2f}" if _finite(rate) else "")
+        + (f", effect {eff:+.3g}" if _finite(eff) else "")
         + ")"
     )
